@@ -1,0 +1,196 @@
+//! GDAL output: the class raster (a tiled GeoTIFF written tile by tile), its conversion to a
+//! Cloud-Optimised GeoTIFF by GDAL's COG driver, and publication by atomic rename.
+
+use std::ffi::{c_char, c_int, c_void, CString};
+use std::path::Path;
+
+use gdal::raster::{
+    ColorEntry, ColorInterpretation, ColorTable, PaletteInterpretation, RasterCreationOptions,
+};
+use gdal::spatial_ref::SpatialRef;
+use gdal::{Dataset, DriverManager, Metadata};
+
+use crate::engine::ClassWriter;
+use crate::error::{Error, Result};
+use crate::grid::Rect;
+use crate::io::last_gdal_message;
+use crate::progress::{Mode, Pass};
+
+/// The colour table of SPEC.md, as RGBA per class value.
+pub const COLOURS: [(u8, [i16; 4]); 4] = [
+    (0, [0, 0, 0, 0]),
+    (1, [0, 0, 255, 255]),
+    (2, [173, 216, 230, 255]),
+    (3, [255, 255, 0, 255]),
+];
+
+/// The SPEC colour table as a GDAL colour table.
+pub fn colour_table() -> ColorTable<'static> {
+    let mut ct = ColorTable::new(PaletteInterpretation::Rgba);
+    for (v, [r, g, b, a]) in COLOURS {
+        ct.set_color_entry(v as u16, &ColorEntry::rgba(r, g, b, a));
+    }
+    ct
+}
+
+/// Georeferencing copied from the inputs to the output.
+#[derive(Debug, Clone)]
+pub struct GeoRef {
+    pub geo_transform: [f64; 6],
+    pub wkt: Option<String>,
+}
+
+/// The intermediate class raster, written one processing tile at a time.
+pub struct ClassRaster {
+    ds: Dataset,
+}
+
+impl ClassRaster {
+    /// Creates the tiled GeoTIFF at `path`. When the processing tile is a multiple of 16 pixels
+    /// each tile is exactly one TIFF block, so blocks can be compressed once and never rewritten;
+    /// otherwise (small test tiles) the file is uncompressed and blocks are updated in place.
+    pub fn create(
+        path: &Path,
+        width: usize,
+        height: usize,
+        tile: usize,
+        georef: &GeoRef,
+        metadata: &[(String, String)],
+    ) -> Result<Self> {
+        let driver = DriverManager::get_driver_by_name("GTiff")
+            .map_err(|e| Error::gdal("GTiff driver", e))?;
+        let block = if tile % 16 == 0 { tile.min(4096) } else { 256 };
+        let mut opts = vec![
+            "TILED=YES".to_string(),
+            format!("BLOCKXSIZE={block}"),
+            format!("BLOCKYSIZE={block}"),
+            "BIGTIFF=IF_SAFER".to_string(),
+        ];
+        if tile % 16 == 0 && tile <= 4096 {
+            opts.push("COMPRESS=ZSTD".to_string());
+            opts.push("ZSTD_LEVEL=1".to_string());
+        }
+        let opts = RasterCreationOptions::from_iter(opts.iter().map(String::as_str));
+        let mut ds = driver
+            .create_with_band_type_with_options::<u8, _>(path, width, height, 1, &opts)
+            .map_err(|e| Error::gdal(format!("creating {}", path.display()), e))?;
+        ds.set_geo_transform(&georef.geo_transform)
+            .map_err(|e| Error::gdal("setting the geotransform", e))?;
+        if let Some(wkt) = &georef.wkt {
+            let srs = SpatialRef::from_wkt(wkt).map_err(|e| Error::gdal("reading the CRS", e))?;
+            ds.set_spatial_ref(&srs)
+                .map_err(|e| Error::gdal("setting the CRS", e))?;
+        }
+        for (k, v) in metadata {
+            ds.set_metadata_item(k, v, "")
+                .map_err(|e| Error::gdal("setting metadata", e))?;
+        }
+        {
+            let mut band = ds
+                .rasterband(1)
+                .map_err(|e| Error::gdal("output band", e))?;
+            band.set_no_data_value(Some(0.0))
+                .map_err(|e| Error::gdal("setting nodata", e))?;
+            band.set_color_table(&colour_table());
+            band.set_color_interpretation(ColorInterpretation::PaletteIndex)
+                .map_err(|e| Error::gdal("setting the colour interpretation", e))?;
+            band.set_description("landing class: 0 nodata, 1 landing, 2 steep or small, 3 object")
+                .map_err(|e| Error::gdal("setting the band description", e))?;
+        }
+        Ok(ClassRaster { ds })
+    }
+
+    /// Flushes and closes the file.
+    pub fn close(self) -> Result<()> {
+        self.ds
+            .close()
+            .map_err(|e| Error::gdal("closing the class raster", e))
+    }
+}
+
+impl ClassWriter for ClassRaster {
+    fn write(&mut self, core: Rect, classes: &[u8]) -> Result<()> {
+        let mut band = self
+            .ds
+            .rasterband(1)
+            .map_err(|e| Error::gdal("output band", e))?;
+        let mut buf = gdal::raster::Buffer::new((core.w, core.h), classes.to_vec());
+        band.write(
+            (core.x as isize, core.y as isize),
+            (core.w, core.h),
+            &mut buf,
+        )
+        .map_err(|e| Error::gdal(format!("writing tile at ({}, {})", core.x, core.y), e))
+    }
+}
+
+struct CopyProgress {
+    pass: Pass,
+    reported: u64,
+}
+
+extern "C" fn copy_progress(complete: f64, _msg: *const c_char, arg: *mut c_void) -> c_int {
+    // SAFETY: `arg` is the `CopyProgress` passed by `write_cog`, alive for the whole copy.
+    let p = unsafe { &mut *(arg as *mut CopyProgress) };
+    let now = (complete.clamp(0.0, 1.0) * 100.0) as u64;
+    if now > p.reported {
+        p.pass.inc(now - p.reported);
+        p.reported = now;
+    }
+    1
+}
+
+/// Converts the class raster at `src` into a COG at `dst` with GDAL's COG driver: DEFLATE,
+/// 512-pixel blocks, NEAREST overviews down to one block, the colour table, nodata and metadata
+/// carried over. Returns the seconds it took.
+pub fn write_cog(src: &Path, dst: &Path, threads: usize, progress: Mode) -> Result<f64> {
+    let source =
+        Dataset::open(src).map_err(|e| Error::gdal(format!("opening {}", src.display()), e))?;
+    let driver =
+        DriverManager::get_driver_by_name("COG").map_err(|e| Error::gdal("COG driver", e))?;
+    let opts: Vec<CString> = [
+        "COMPRESS=DEFLATE".to_string(),
+        "BLOCKSIZE=512".to_string(),
+        "OVERVIEW_RESAMPLING=NEAREST".to_string(),
+        "BIGTIFF=IF_SAFER".to_string(),
+        format!("NUM_THREADS={}", threads.max(1)),
+    ]
+    .into_iter()
+    .map(|s| CString::new(s).expect("no NUL"))
+    .collect();
+    let mut ptrs: Vec<*mut c_char> = opts.iter().map(|c| c.as_ptr() as *mut c_char).collect();
+    ptrs.push(std::ptr::null_mut());
+    let name = CString::new(dst.to_string_lossy().as_bytes()).expect("path without NUL");
+    let mut state = CopyProgress {
+        pass: Pass::start(progress, "COG", 100),
+        reported: 0,
+    };
+    // SAFETY: all pointers outlive the call; the returned dataset is closed right away.
+    let out = unsafe {
+        gdal_sys::GDALCreateCopy(
+            driver.c_driver(),
+            name.as_ptr(),
+            source.c_dataset(),
+            0,
+            ptrs.as_mut_ptr(),
+            Some(copy_progress),
+            &mut state as *mut CopyProgress as *mut c_void,
+        )
+    };
+    if out.is_null() {
+        return Err(Error::Runtime(format!(
+            "writing the COG {} failed: {}",
+            dst.display(),
+            last_gdal_message()
+        )));
+    }
+    // SAFETY: `out` is a valid dataset handle owned here.
+    unsafe { gdal_sys::GDALClose(out) };
+    Ok(state.pass.finish())
+}
+
+/// Makes `tmp` appear at `out` in one step (same directory, so `rename` is atomic).
+pub fn publish(tmp: &Path, out: &Path) -> Result<()> {
+    std::fs::rename(tmp, out)
+        .map_err(|e| Error::io(format!("moving the finished file to {}", out.display()), e))
+}

@@ -1,0 +1,337 @@
+//! The `detect` command: check everything that can be checked before any work, run the engine
+//! over GDAL inputs, write the COG, and only then make the results appear.
+//!
+//! All temporary files live in one hidden work directory beside `--out`, removed on success and
+//! on failure alike; `--out`, `--summary` and `--preview` each appear by a rename once complete.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::cog::{self, ClassRaster, GeoRef};
+use crate::engine::{self, DirScratch, RunStats};
+use crate::error::{Error, Result};
+use crate::grid::TileGrid;
+use crate::io::{self, GdalInputs, Nodata, RasterInfo};
+use crate::mask::class;
+use crate::params::{CellSize, Params};
+use crate::preview;
+use crate::progress::Mode;
+
+/// Everything `detect` needs, already parsed.
+#[derive(Debug, Clone)]
+pub struct DetectArgs {
+    pub dsm: String,
+    pub dtm: String,
+    pub out: PathBuf,
+    pub params: Params,
+    pub tile_size: usize,
+    pub threads: usize,
+    pub summary: Option<PathBuf>,
+    pub preview: Option<PathBuf>,
+    pub progress: Mode,
+}
+
+/// The JSON written by `--summary`.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Summary {
+    pub tool: &'static str,
+    pub version: &'static str,
+    pub dsm: InputSummary,
+    pub dtm: InputSummary,
+    pub output: String,
+    pub width: usize,
+    pub height: usize,
+    pub pixels: u64,
+    pub cell_size_m: CellSize,
+    pub crs: Option<String>,
+    pub parameters: Params,
+    pub tile_size: usize,
+    pub threads: usize,
+    pub class_pixels: ClassPixels,
+    /// Connected flat components that pass the area filter and keep at least one landing pixel.
+    pub landing_zones: u64,
+    pub landing_area_m2: f64,
+    pub seam_components: u64,
+    pub scratch_bytes: u64,
+    pub seconds: Seconds,
+    pub warnings: Vec<String>,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct InputSummary {
+    pub given: String,
+    pub files: usize,
+    pub data_type: String,
+    pub nodata: Nodata,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ClassPixels {
+    pub nodata: u64,
+    pub landing: u64,
+    pub no_landing: u64,
+    pub object: u64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Seconds {
+    pub pass1: f64,
+    pub stitch: f64,
+    pub pass2: f64,
+    pub cog: f64,
+    pub preview: f64,
+    pub total: f64,
+}
+
+fn input_summary(r: &RasterInfo) -> InputSummary {
+    InputSummary {
+        given: r.given.clone(),
+        files: r.files,
+        data_type: r.data_type.clone(),
+        nodata: r.nodata,
+    }
+}
+
+/// The directory a file will be written in, checked to exist and be a directory.
+fn target_dir(path: &Path, what: &str) -> Result<PathBuf> {
+    if path.as_os_str().is_empty() {
+        return Err(Error::Input(format!("{what}: empty path")));
+    }
+    if path.is_dir() {
+        return Err(Error::Input(format!(
+            "{what} {} is a directory; give a file name",
+            path.display()
+        )));
+    }
+    let parent = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    if !parent.is_dir() {
+        return Err(Error::Input(format!(
+            "{what} {}: the directory {} does not exist",
+            path.display(),
+            parent.display()
+        )));
+    }
+    Ok(parent)
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
+fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = target_dir(path, "output")?;
+    let tmp = tempfile::NamedTempFile::new_in(&dir)
+        .map_err(|e| Error::io(format!("writing in {}", dir.display()), e))?;
+    std::fs::write(tmp.path(), bytes)
+        .map_err(|e| Error::io(format!("writing {}", path.display()), e))?;
+    tmp.persist(path)
+        .map_err(|e| Error::io(format!("moving into place {}", path.display()), e.error))?;
+    Ok(())
+}
+
+/// Keeps GDAL's block cache bounded (SPEC "Bounded memory") unless the user set it.
+fn configure_gdal(quiet: bool) {
+    if std::env::var_os("GDAL_CACHEMAX").is_none() {
+        let _ = gdal::config::set_config_option("GDAL_CACHEMAX", "128");
+    }
+    // GDAL's own errors come back to us as results and are reported once, with context; its
+    // warnings are passed on unless --quiet.
+    gdal::config::set_error_handler(move |class, _no, msg| {
+        if class == gdal::errors::CplErrType::Warning && !quiet {
+            eprintln!("warning: GDAL: {msg}");
+        }
+    });
+}
+
+/// Runs `detect`. Prints warnings on stderr (unless quiet) and returns the summary.
+pub fn detect(args: &DetectArgs) -> Result<Summary> {
+    let started = Instant::now();
+    let quiet = args.progress == Mode::Quiet;
+    let warn = |w: &str| {
+        if !quiet {
+            eprintln!("warning: {w}");
+        }
+    };
+    // Everything the user can get wrong is checked before any work is done.
+    if args.tile_size < crate::grid::MIN_TILE || args.tile_size > crate::grid::MAX_TILE {
+        TileGrid::new(1, 1, args.tile_size)?;
+    }
+    if args.threads == 0 {
+        return Err(Error::Input("--threads must be at least 1".into()));
+    }
+    let out_dir = target_dir(&args.out, "--out")?;
+    for (p, what) in [(&args.summary, "--summary"), (&args.preview, "--preview")] {
+        if let Some(p) = p {
+            target_dir(p, what)?;
+            if p == &args.out {
+                return Err(Error::Input(format!(
+                    "{what} and --out are the same file {}",
+                    p.display()
+                )));
+            }
+        }
+    }
+    for given in [&args.dsm, &args.dtm] {
+        let same = std::fs::canonicalize(given)
+            .ok()
+            .zip(std::fs::canonicalize(&args.out).ok());
+        if same.is_some_and(|(a, b)| a == b) {
+            return Err(Error::Input(format!(
+                "--out {} would overwrite the input {given}",
+                args.out.display()
+            )));
+        }
+    }
+    configure_gdal(quiet);
+    let out_name = args
+        .out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let work = tempfile::Builder::new()
+        .prefix(&format!(".{out_name}.landing-sites-"))
+        .tempdir_in(&out_dir)
+        .map_err(|e| {
+            Error::Input(format!(
+                "cannot write in the output directory {}: {e}",
+                out_dir.display()
+            ))
+        })?;
+
+    let dsm = io::resolve("DSM", &args.dsm, work.path())?;
+    let dtm = io::resolve("DTM", &args.dtm, work.path())?;
+    let (cell, crs_warning) = io::check_pair(&dsm, &dtm)?;
+    let mut warnings: Vec<String> = crs_warning.into_iter().collect();
+    warnings.iter().for_each(|w| warn(w));
+    let grid = TileGrid::new(dsm.width, dsm.height, args.tile_size)?;
+
+    // ---- the run ----
+    let georef = GeoRef {
+        geo_transform: dsm.geo_transform,
+        wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
+    };
+    let metadata = metadata(args, &dsm, &dtm, cell);
+    let classes_path = work.path().join("classes.tif");
+    let mut raster = ClassRaster::create(
+        &classes_path,
+        grid.width(),
+        grid.height(),
+        grid.tile_size(),
+        &georef,
+        &metadata,
+    )?;
+    let scratch = DirScratch::new(work.path().join("scratch"))?;
+    let inputs = GdalInputs { dsm, dtm };
+    let stats: RunStats = engine::run(
+        grid,
+        &args.params,
+        cell,
+        &inputs,
+        &scratch,
+        &mut raster,
+        args.threads,
+        args.progress,
+    )?;
+    raster.close()?;
+    let scratch_bytes = scratch.bytes_on_disk();
+    let [nodata, landing, no_landing, object] = stats.class_counts;
+    let pixels = (grid.width() * grid.height()) as u64;
+    if nodata == pixels {
+        let w = "every pixel is nodata (the DTM has no valid pixel): the output is all nodata"
+            .to_string();
+        warn(&w);
+        warnings.push(w);
+    }
+
+    let cog_tmp = work.path().join("out.tif");
+    let cog_seconds = cog::write_cog(&classes_path, &cog_tmp, args.threads, args.progress)?;
+    let _ = std::fs::remove_file(&classes_path);
+    let t = Instant::now();
+    let preview_tmp = work.path().join("preview.png");
+    if args.preview.is_some() {
+        preview::write_preview(&cog_tmp, &preview_tmp)?;
+    }
+    let preview_seconds = t.elapsed().as_secs_f64();
+
+    let summary = Summary {
+        tool: "landing-sites",
+        version: crate::VERSION,
+        dsm: input_summary(&inputs.dsm),
+        dtm: input_summary(&inputs.dtm),
+        output: args.out.display().to_string(),
+        width: grid.width(),
+        height: grid.height(),
+        pixels,
+        cell_size_m: cell,
+        crs: georef.wkt.as_deref().map(io::crs_name),
+        parameters: args.params,
+        tile_size: grid.tile_size(),
+        threads: args.threads,
+        class_pixels: ClassPixels {
+            nodata,
+            landing,
+            no_landing,
+            object,
+        },
+        landing_zones: stats.zones,
+        landing_area_m2: landing as f64 * cell.area(),
+        seam_components: stats.seam_components,
+        scratch_bytes,
+        seconds: Seconds {
+            pass1: stats.seconds_pass1,
+            stitch: stats.seconds_stitch,
+            pass2: stats.seconds_pass2,
+            cog: cog_seconds,
+            preview: preview_seconds,
+            total: started.elapsed().as_secs_f64(),
+        },
+        warnings,
+    };
+    debug_assert_eq!(class::COUNT, 4);
+
+    // ---- publication: nothing appears until everything above succeeded ----
+    cog::publish(&cog_tmp, &args.out)?;
+    if let Some(p) = &args.preview {
+        std::fs::rename(&preview_tmp, p)
+            .or_else(|_| std::fs::copy(&preview_tmp, p).map(|_| ()))
+            .map_err(|e| Error::io(format!("writing {}", p.display()), e))?;
+    }
+    if let Some(p) = &args.summary {
+        let json = serde_json::to_vec_pretty(&summary).expect("summary serialises");
+        write_atomically(p, &json)?;
+    }
+    drop(work);
+    Ok(summary)
+}
+
+/// Metadata recorded in the output: the tool, its version, the inputs and every parameter.
+fn metadata(
+    args: &DetectArgs,
+    dsm: &RasterInfo,
+    dtm: &RasterInfo,
+    cell: CellSize,
+) -> Vec<(String, String)> {
+    let p = &args.params;
+    [
+        ("LANDING_SITES_VERSION", crate::VERSION.to_string()),
+        (
+            "LANDING_SITES_METHOD",
+            "Kakaletsis & Nikolaidis (EUSIPCO 2019), Horn slope".to_string(),
+        ),
+        ("DSM", dsm.given.clone()),
+        ("DTM", dtm.given.clone()),
+        ("MAX_SLOPE_DEG", p.max_slope_deg().to_string()),
+        ("OBJECT_HEIGHT_M", p.object_height_m().to_string()),
+        ("MIN_AREA_M2", p.min_area_m2().to_string()),
+        ("CONNECTIVITY", p.connectivity().to_string()),
+        ("ORDER", p.order().to_string()),
+        ("CELL_SIZE_M", format!("{} {}", cell.dx(), cell.dy())),
+        (
+            "CLASSES",
+            "0=nodata 1=landing 2=steep-or-small 3=object".to_string(),
+        ),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect()
+}

@@ -1,0 +1,394 @@
+//! The generic driver of a run, with no GDAL in it: pass 1 over all tiles, the stitch, pass 2.
+//!
+//! ```text
+//! readers (1 per thread, own dataset) ─▶ bounded ─▶ rayon: first_pass ─▶ scratch.put
+//!                                                             └─ seams ─▶ Stitcher (this thread)
+//! tile ids ─▶ rayon: scratch.get + second_pass ─▶ bounded ─▶ ClassWriter (this thread)
+//! ```
+//! Every channel is bounded, so at most a few tiles per thread are in memory whatever the size
+//! of the raster. The output does not depend on the order tiles finish in (SPEC "Seam exactness").
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use crossbeam_channel::bounded;
+use rayon::prelude::*;
+
+use crate::classify::{second_pass, Classified};
+use crate::error::{Error, Result};
+use crate::grid::{Rect, TileGrid, Window};
+use crate::mask::class;
+use crate::params::{CellSize, Params};
+use crate::progress::{Mode, Pass};
+use crate::stitch::{SeamTable, Stitcher};
+use crate::tile::{first_pass, FirstPass, TileInput};
+
+/// Reads padded windows (NaN for nodata and outside the raster). One per reading thread.
+pub trait Reader {
+    /// Fills `dsm` and `dtm` (each `padded_size` of the window) for `window`.
+    fn read(&mut self, window: &Window, dsm: &mut [f64], dtm: &mut [f64]) -> Result<()>;
+}
+
+/// Opens readers: each reading thread gets its own (a GDAL dataset is not `Sync`).
+pub trait Inputs: Sync {
+    type Reader<'a>: Reader
+    where
+        Self: 'a;
+    fn reader(&self) -> Result<Self::Reader<'_>>;
+}
+
+/// Where first-pass results wait for the second pass.
+pub trait Scratch: Sync {
+    fn put(&self, tile_index: usize, fp: &FirstPass) -> Result<()>;
+    fn get(&self, tile_index: usize) -> Result<FirstPass>;
+}
+
+/// Receives classified tiles, one at a time, on the thread that called [`run`].
+pub trait ClassWriter {
+    fn write(&mut self, core: Rect, classes: &[u8]) -> Result<()>;
+}
+
+/// What a run found and how long each pass took.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct RunStats {
+    /// Pixels per output class 0..=3.
+    pub class_counts: [u64; class::COUNT],
+    /// Large flat components that keep at least one landing pixel.
+    pub zones: u64,
+    /// Components that crossed a tile seam (size of the global graph).
+    pub seam_components: u64,
+    pub seconds_pass1: f64,
+    pub seconds_stitch: f64,
+    pub seconds_pass2: f64,
+}
+
+/// Runs the three steps over `grid` with `threads` threads.
+#[allow(clippy::too_many_arguments)]
+pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
+    grid: TileGrid,
+    params: &Params,
+    cell: CellSize,
+    inputs: &I,
+    scratch: &S,
+    writer: &mut W,
+    threads: usize,
+    progress: Mode,
+) -> Result<RunStats> {
+    let threads = threads.max(1);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("compute-{i}"))
+        .build()
+        .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
+    let pool = &pool;
+    let mut stats = RunStats::default();
+
+    // ---- pass 1: read, compute, keep the scratch, stitch as seams arrive ----
+    let bar = Pass::start(progress, "pass 1", grid.len() as u64);
+    let failure = Failure::default();
+    let next = AtomicUsize::new(0);
+    let mut stitcher = Stitcher::new(grid, params.connectivity());
+    let mut interior_zones = 0u64;
+    std::thread::scope(|s| {
+        let (tile_tx, tile_rx) = bounded::<TileInput>(threads);
+        let (seam_tx, seam_rx) = bounded(2 * threads);
+        for i in 0..threads {
+            let tile_tx = tile_tx.clone();
+            let (next, failure) = (&next, &failure);
+            std::thread::Builder::new()
+                .name(format!("reader-{i}"))
+                .spawn_scoped(s, move || {
+                    let result = (|| -> Result<()> {
+                        let mut reader = inputs.reader()?;
+                        loop {
+                            let index = next.fetch_add(1, Ordering::Relaxed);
+                            if index >= grid.len() || failure.stopped() {
+                                return Ok(());
+                            }
+                            let id = grid.id(index);
+                            let window = grid.window(id);
+                            let (pw, ph) = window.padded_size();
+                            let mut dsm = vec![f64::NAN; pw * ph];
+                            let mut dtm = vec![f64::NAN; pw * ph];
+                            reader.read(&window, &mut dsm, &mut dtm)?;
+                            if tile_tx
+                                .send(TileInput {
+                                    id,
+                                    window,
+                                    dsm,
+                                    dtm,
+                                })
+                                .is_err()
+                            {
+                                return Ok(()); // compute side stopped; it recorded why
+                            }
+                        }
+                    })();
+                    failure.record(result);
+                })
+                .expect("spawn reader");
+        }
+        drop(tile_tx);
+        let failure = &failure;
+        s.spawn(move || {
+            pool.install(|| {
+                tile_rx.into_iter().par_bridge().for_each(|input| {
+                    if failure.stopped() {
+                        return;
+                    }
+                    let index = grid.index(input.id);
+                    let fp = first_pass(input, params, cell);
+                    let put = scratch.put(index, &fp);
+                    if put.is_ok() {
+                        let _ = seam_tx.send((fp.seams, fp.interior_zones));
+                    }
+                    failure.record(put);
+                })
+            });
+            drop(seam_tx);
+        });
+        for (seams, zones) in seam_rx {
+            stitcher.add(seams);
+            interior_zones += zones;
+            bar.inc(1);
+        }
+    });
+    failure.take()?;
+    stats.seconds_pass1 = bar.finish();
+
+    // ---- stitch ----
+    let t = std::time::Instant::now();
+    stats.seam_components = stitcher.nodes() as u64;
+    let table: SeamTable = stitcher.finish(cell, params);
+    stats.zones = interior_zones + table.zones;
+    stats.seconds_stitch = t.elapsed().as_secs_f64();
+
+    // ---- pass 2: classify tiles in parallel, write them from this thread ----
+    let bar = Pass::start(progress, "pass 2", grid.len() as u64);
+    let failure = Failure::default();
+    let mut write_result = Ok(());
+    std::thread::scope(|s| {
+        let (out_tx, out_rx) = bounded::<(Rect, Classified)>(threads);
+        let (table, failure) = (&table, &failure);
+        s.spawn(move || {
+            pool.install(|| {
+                (0..grid.len()).par_bridge().for_each(|index| {
+                    if failure.stopped() {
+                        return;
+                    }
+                    let result = scratch.get(index).map(|fp| {
+                        let core = grid.core(grid.id(index));
+                        let done = second_pass(&fp, index, table, params, cell);
+                        let _ = out_tx.send((core, done));
+                    });
+                    failure.record(result);
+                })
+            });
+        });
+        for (core, done) in &out_rx {
+            if let Err(e) = writer.write(core, &done.classes) {
+                failure.stop();
+                write_result = Err(e);
+                break;
+            }
+            for (total, n) in stats.class_counts.iter_mut().zip(done.counts) {
+                *total += n;
+            }
+            bar.inc(1);
+        }
+        drop(out_rx); // unblocks workers if the writer failed
+    });
+    write_result?;
+    failure.take()?;
+    stats.seconds_pass2 = bar.finish();
+    Ok(stats)
+}
+
+/// The first error of any worker, and a flag that tells the others to stop.
+#[derive(Default)]
+struct Failure {
+    stop: AtomicBool,
+    first: Mutex<Option<Error>>,
+}
+
+impl Failure {
+    fn stopped(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+    fn stop(&self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+    fn record(&self, r: Result<()>) {
+        if let Err(e) = r {
+            self.stop();
+            self.first.lock().expect("failure lock").get_or_insert(e);
+        }
+    }
+    fn take(&self) -> Result<()> {
+        match self.first.lock().expect("failure lock").take() {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Plain-memory implementations: the engine on ordinary arrays, for tests and small rasters.
+// ---------------------------------------------------------------------------------------------
+
+/// A DSM and DTM held in memory, row-major, NaN for nodata.
+#[derive(Debug, Clone)]
+pub struct MemoryInputs {
+    pub width: usize,
+    pub height: usize,
+    pub dsm: Vec<f64>,
+    pub dtm: Vec<f64>,
+}
+
+impl Inputs for MemoryInputs {
+    type Reader<'a> = MemoryReader<'a>;
+    fn reader(&self) -> Result<MemoryReader<'_>> {
+        Ok(MemoryReader { inputs: self })
+    }
+}
+
+/// Reader over [`MemoryInputs`].
+pub struct MemoryReader<'a> {
+    inputs: &'a MemoryInputs,
+}
+
+impl Reader for MemoryReader<'_> {
+    fn read(&mut self, window: &Window, dsm: &mut [f64], dtm: &mut [f64]) -> Result<()> {
+        let m = self.inputs;
+        let (rect, ox, oy) = window.readable();
+        let (pw, _) = window.padded_size();
+        for r in 0..rect.h {
+            let src = (rect.y + r) * m.width + rect.x;
+            let dst = (oy + r) * pw + ox;
+            dsm[dst..dst + rect.w].copy_from_slice(&m.dsm[src..src + rect.w]);
+            dtm[dst..dst + rect.w].copy_from_slice(&m.dtm[src..src + rect.w]);
+        }
+        Ok(())
+    }
+}
+
+/// Scratch kept in memory (tests); [`DirScratch`] is the bounded-memory one.
+#[derive(Default)]
+pub struct MemoryScratch {
+    tiles: Mutex<std::collections::HashMap<usize, Vec<u8>>>,
+}
+
+impl Scratch for MemoryScratch {
+    fn put(&self, tile_index: usize, fp: &FirstPass) -> Result<()> {
+        let bytes = fp.encode();
+        self.tiles
+            .lock()
+            .expect("scratch lock")
+            .insert(tile_index, bytes);
+        Ok(())
+    }
+    fn get(&self, tile_index: usize) -> Result<FirstPass> {
+        let tiles = self.tiles.lock().expect("scratch lock");
+        let bytes = tiles
+            .get(&tile_index)
+            .ok_or_else(|| Error::Internal(format!("tile {tile_index} missing from scratch")))?;
+        FirstPass::decode(bytes).map_err(|source| Error::Scratch {
+            path: PathBuf::from(format!("<memory tile {tile_index}>")),
+            source,
+        })
+    }
+}
+
+/// Scratch as one small file per tile in a directory, read back through a memory map.
+pub struct DirScratch {
+    dir: PathBuf,
+}
+
+impl DirScratch {
+    pub fn new(dir: impl Into<PathBuf>) -> Result<Self> {
+        let dir = dir.into();
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| Error::io(format!("creating {}", dir.display()), e))?;
+        Ok(DirScratch { dir })
+    }
+    pub fn path(&self, tile_index: usize) -> PathBuf {
+        self.dir.join(format!("tile-{tile_index:08}.bin"))
+    }
+    /// Bytes on disk for all tiles.
+    pub fn bytes_on_disk(&self) -> u64 {
+        std::fs::read_dir(&self.dir)
+            .map(|d| {
+                d.filter_map(|e| e.ok()?.metadata().ok())
+                    .map(|m| m.len())
+                    .sum()
+            })
+            .unwrap_or(0)
+    }
+}
+
+impl Scratch for DirScratch {
+    fn put(&self, tile_index: usize, fp: &FirstPass) -> Result<()> {
+        let path = self.path(tile_index);
+        std::fs::write(&path, fp.encode())
+            .map_err(|e| Error::io(format!("writing {}", path.display()), e))
+    }
+    fn get(&self, tile_index: usize) -> Result<FirstPass> {
+        let path = self.path(tile_index);
+        let file = std::fs::File::open(&path)
+            .map_err(|e| Error::io(format!("opening {}", path.display()), e))?;
+        // SAFETY: the file is private to this run's work directory and not modified while mapped.
+        let map = unsafe { memmap2::Mmap::map(&file) }
+            .map_err(|e| Error::io(format!("mapping {}", path.display()), e))?;
+        FirstPass::decode(&map).map_err(|source| Error::Scratch { path, source })
+    }
+}
+
+/// Collects the classes of a whole raster in memory (tests, previews of small rasters).
+pub struct MemoryWriter {
+    pub width: usize,
+    pub classes: Vec<u8>,
+}
+
+impl MemoryWriter {
+    pub fn new(width: usize, height: usize) -> Self {
+        MemoryWriter {
+            width,
+            classes: vec![u8::MAX; width * height],
+        }
+    }
+}
+
+impl ClassWriter for MemoryWriter {
+    fn write(&mut self, core: Rect, classes: &[u8]) -> Result<()> {
+        for r in 0..core.h {
+            let dst = (core.y + r) * self.width + core.x;
+            self.classes[dst..dst + core.w].copy_from_slice(&classes[r * core.w..(r + 1) * core.w]);
+        }
+        Ok(())
+    }
+}
+
+/// Runs the whole method on in-memory arrays; the reference path for tests.
+pub fn run_in_memory(
+    inputs: &MemoryInputs,
+    params: &Params,
+    cell: CellSize,
+    tile: usize,
+    threads: usize,
+) -> Result<(Vec<u8>, RunStats)> {
+    let grid = TileGrid::new(inputs.width, inputs.height, tile)?;
+    let scratch = MemoryScratch::default();
+    let mut writer = MemoryWriter::new(inputs.width, inputs.height);
+    let stats = run(
+        grid,
+        params,
+        cell,
+        inputs,
+        &scratch,
+        &mut writer,
+        threads,
+        Mode::Quiet,
+    )?;
+    Ok((writer.classes, stats))
+}

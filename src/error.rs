@@ -1,0 +1,73 @@
+//! The library's error type: each variant says whose fault it is, which decides the exit code.
+
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+use crate::grid::GridError;
+use crate::params::ParamError;
+use crate::tile::DecodeError;
+
+#[derive(Debug, Error)]
+pub enum Error {
+    /// A parameter out of range (exit 2).
+    #[error(transparent)]
+    Param(#[from] ParamError),
+    /// A tile size that cannot work (exit 2).
+    #[error(transparent)]
+    Grid(#[from] GridError),
+    /// Inputs or output location the run cannot use; the message says which and why (exit 2).
+    #[error("{0}")]
+    Input(String),
+    /// GDAL failed while running (exit 1).
+    #[error("{context}: {source}")]
+    Gdal {
+        context: String,
+        #[source]
+        source: gdal::errors::GdalError,
+    },
+    /// The filesystem failed while running (exit 1).
+    #[error("{context}: {source}")]
+    Io {
+        context: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A scratch file did not read back as written (exit 1).
+    #[error("scratch file {path} is unusable: {source}")]
+    Scratch {
+        path: PathBuf,
+        #[source]
+        source: DecodeError,
+    },
+    /// Something failed while running that is not the user's doing (exit 1).
+    #[error("{0}")]
+    Runtime(String),
+    /// A worker thread went away (exit 1).
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// 2 when the user can fix the command or the inputs, 1 for failures while running.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Error::Param(_) | Error::Grid(_) | Error::Input(_) => 2,
+            _ => 1,
+        }
+    }
+    pub fn io(context: impl Into<String>, source: std::io::Error) -> Self {
+        Error::Io {
+            context: context.into(),
+            source,
+        }
+    }
+    pub fn gdal(context: impl Into<String>, source: gdal::errors::GdalError) -> Self {
+        Error::Gdal {
+            context: context.into(),
+            source,
+        }
+    }
+}

@@ -1,0 +1,243 @@
+//! The tile grid: how a raster is cut into cores, and the 1-pixel halo each core is read with.
+
+use thiserror::Error;
+
+/// An axis-aligned block of pixels, in raster coordinates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub struct Rect {
+    pub x: usize,
+    pub y: usize,
+    pub w: usize,
+    pub h: usize,
+}
+
+impl Rect {
+    pub fn len(&self) -> usize {
+        self.w * self.h
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Position of a tile in the grid (row-major index = `row * cols + col`).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
+pub struct TileId {
+    pub row: usize,
+    pub col: usize,
+}
+
+/// A tile's core and the halo around it.
+///
+/// The halo is always exactly one pixel on every side; where it falls outside the raster the
+/// reader fills it with NaN ("not there"), so kernels never need to know where the raster ends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Window {
+    core: Rect,
+    raster_w: usize,
+    raster_h: usize,
+}
+
+impl Window {
+    /// The pixels this tile owns and writes.
+    pub fn core(&self) -> Rect {
+        self.core
+    }
+    /// Size of the padded buffer: core plus one pixel each side.
+    pub fn padded_size(&self) -> (usize, usize) {
+        (self.core.w + 2, self.core.h + 2)
+    }
+    /// The part of the padded window that lies inside the raster, and where it goes in the
+    /// padded buffer: `(read rect in raster coordinates, offset x, offset y in the buffer)`.
+    pub fn readable(&self) -> (Rect, usize, usize) {
+        let x0 = self.core.x.saturating_sub(1);
+        let y0 = self.core.y.saturating_sub(1);
+        let x1 = (self.core.x + self.core.w + 1).min(self.raster_w);
+        let y1 = (self.core.y + self.core.h + 1).min(self.raster_h);
+        let rect = Rect {
+            x: x0,
+            y: y0,
+            w: x1 - x0,
+            h: y1 - y0,
+        };
+        (rect, x0 + 1 - self.core.x, y0 + 1 - self.core.y)
+    }
+}
+
+#[derive(Debug, Error, PartialEq)]
+pub enum GridError {
+    #[error("tile size {0} is too small: a tile must be at least {MIN_TILE} pixels so its core is larger than the 1-pixel halo")]
+    TileTooSmall(usize),
+    #[error("tile size {0} is too large: at most {MAX_TILE} pixels")]
+    TileTooLarge(usize),
+    #[error("the raster is empty ({0}×{1} pixels)")]
+    Empty(usize, usize),
+}
+
+/// Smallest tile side accepted.
+pub const MIN_TILE: usize = 3;
+/// Largest tile side accepted (keeps one tile's buffers within a few GiB and labels within u32).
+pub const MAX_TILE: usize = 16384;
+
+/// A raster of `width × height` pixels cut into square tiles of `tile` pixels (the last row and
+/// column of tiles may be smaller).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct TileGrid {
+    width: usize,
+    height: usize,
+    tile: usize,
+}
+
+impl TileGrid {
+    pub fn new(width: usize, height: usize, tile: usize) -> Result<Self, GridError> {
+        if tile < MIN_TILE {
+            return Err(GridError::TileTooSmall(tile));
+        }
+        if tile > MAX_TILE {
+            return Err(GridError::TileTooLarge(tile));
+        }
+        if width == 0 || height == 0 {
+            return Err(GridError::Empty(width, height));
+        }
+        Ok(TileGrid {
+            width,
+            height,
+            tile,
+        })
+    }
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    pub fn tile_size(&self) -> usize {
+        self.tile
+    }
+    pub fn cols(&self) -> usize {
+        self.width.div_ceil(self.tile)
+    }
+    pub fn rows(&self) -> usize {
+        self.height.div_ceil(self.tile)
+    }
+    pub fn len(&self) -> usize {
+        self.rows() * self.cols()
+    }
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+    pub fn index(&self, id: TileId) -> usize {
+        id.row * self.cols() + id.col
+    }
+    pub fn id(&self, index: usize) -> TileId {
+        TileId {
+            row: index / self.cols(),
+            col: index % self.cols(),
+        }
+    }
+    /// All tiles, row by row (the order readers take them in, so neighbours finish close in time).
+    pub fn tiles(&self) -> impl Iterator<Item = TileId> + '_ {
+        (0..self.len()).map(|i| self.id(i))
+    }
+    pub fn core(&self, id: TileId) -> Rect {
+        let x = id.col * self.tile;
+        let y = id.row * self.tile;
+        Rect {
+            x,
+            y,
+            w: self.tile.min(self.width - x),
+            h: self.tile.min(self.height - y),
+        }
+    }
+    pub fn window(&self, id: TileId) -> Window {
+        Window {
+            core: self.core(id),
+            raster_w: self.width,
+            raster_h: self.height,
+        }
+    }
+    /// The tile at `(row + dr, col + dc)`, if it exists.
+    pub fn neighbour(&self, id: TileId, dr: isize, dc: isize) -> Option<TileId> {
+        let r = id.row.checked_add_signed(dr)?;
+        let c = id.col.checked_add_signed(dc)?;
+        (r < self.rows() && c < self.cols()).then_some(TileId { row: r, col: c })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cores_partition_the_raster() {
+        for (w, h, t) in [(10, 7, 3), (1, 1, 3), (1024, 1000, 1024), (5, 9, 4)] {
+            let g = TileGrid::new(w, h, t).unwrap();
+            let mut seen = vec![0u8; w * h];
+            for id in g.tiles() {
+                let c = g.core(id);
+                for y in c.y..c.y + c.h {
+                    for x in c.x..c.x + c.w {
+                        seen[y * w + x] += 1;
+                    }
+                }
+            }
+            assert!(seen.iter().all(|&s| s == 1), "{w}x{h} tile {t}");
+        }
+    }
+
+    #[test]
+    fn halo_is_clipped_at_raster_edges() {
+        let g = TileGrid::new(10, 10, 4).unwrap();
+        let (r, ox, oy) = g.window(TileId { row: 0, col: 0 }).readable();
+        assert_eq!(
+            (r, ox, oy),
+            (
+                Rect {
+                    x: 0,
+                    y: 0,
+                    w: 5,
+                    h: 5
+                },
+                1,
+                1
+            )
+        );
+        let (r, ox, oy) = g.window(TileId { row: 1, col: 1 }).readable();
+        assert_eq!(
+            (r, ox, oy),
+            (
+                Rect {
+                    x: 3,
+                    y: 3,
+                    w: 6,
+                    h: 6
+                },
+                0,
+                0
+            )
+        );
+        let (r, ox, oy) = g.window(TileId { row: 2, col: 2 }).readable();
+        assert_eq!(
+            (r, ox, oy),
+            (
+                Rect {
+                    x: 7,
+                    y: 7,
+                    w: 3,
+                    h: 3
+                },
+                0,
+                0
+            )
+        );
+        assert_eq!(g.window(TileId { row: 2, col: 2 }).padded_size(), (4, 4));
+    }
+
+    #[test]
+    fn rejects_tiles_without_room_for_a_halo() {
+        assert_eq!(TileGrid::new(10, 10, 2), Err(GridError::TileTooSmall(2)));
+        assert!(TileGrid::new(0, 10, 8).is_err());
+    }
+}

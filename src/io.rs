@@ -1,0 +1,395 @@
+//! GDAL inputs: resolving what the user named (a file, a directory or a glob of tiles, a VRT),
+//! checking that the DSM and DTM share a grid, and reading padded windows.
+
+use std::ffi::{c_void, CString};
+use std::path::{Path, PathBuf};
+
+use gdal::raster::GdalDataType;
+use gdal::spatial_ref::SpatialRef;
+use gdal::Dataset;
+
+use crate::engine;
+use crate::error::{Error, Result};
+use crate::grid::Window;
+use crate::params::CellSize;
+
+/// File endings taken from a directory of tiles.
+pub const TILE_EXTENSIONS: &[&str] = &[
+    "tif", "tiff", "asc", "img", "vrt", "bil", "flt", "hgt", "dem",
+];
+
+/// One input model (DSM or DTM) as GDAL sees it.
+#[derive(Debug, Clone)]
+pub struct RasterInfo {
+    /// Which model this is ("DSM" or "DTM"), for messages.
+    pub role: &'static str,
+    /// What the user gave.
+    pub given: String,
+    /// What GDAL opens: the file itself or the mosaic VRT built for a directory or glob.
+    pub path: PathBuf,
+    /// Number of source files (1 unless a directory or glob).
+    pub files: usize,
+    pub width: usize,
+    pub height: usize,
+    pub geo_transform: [f64; 6],
+    /// The CRS as WKT, when the raster declares one.
+    pub wkt: Option<String>,
+    pub nodata: Nodata,
+    pub data_type: String,
+    pub block: (usize, usize),
+}
+
+/// SPEC "nodata": the band's nodata value, compared at the band's precision, or NaN.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Nodata {
+    pub value: Option<f64>,
+    /// Float32 bands: compare in f32, so a nodata of -3.4028235e38 matches `f32::MIN`.
+    pub single: bool,
+}
+
+impl Nodata {
+    #[inline]
+    pub fn is_nodata(&self, v: f64) -> bool {
+        v.is_nan()
+            || match self.value {
+                Some(nd) if self.single => v as f32 == nd as f32,
+                Some(nd) => v == nd,
+                None => false,
+            }
+    }
+}
+
+fn has_glob_chars(s: &str) -> bool {
+    s.contains(['*', '?', '['])
+}
+
+/// The files a directory or glob names, sorted (so a mosaic is the same on every run).
+fn list_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
+    let p = Path::new(given);
+    let mut files: Vec<PathBuf> = if p.is_dir() {
+        std::fs::read_dir(p)
+            .map_err(|e| Error::Input(format!("cannot list directory {given}: {e}")))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|f| {
+                f.is_file()
+                    && f.extension()
+                        .and_then(|x| x.to_str())
+                        .is_some_and(|x| TILE_EXTENSIONS.contains(&x.to_ascii_lowercase().as_str()))
+            })
+            .collect()
+    } else if has_glob_chars(given) && !p.exists() {
+        glob::glob(given)
+            .map_err(|e| Error::Input(format!("bad glob pattern {given}: {e}")))?
+            .filter_map(|r| r.ok())
+            .filter(|f| f.is_file())
+            .collect()
+    } else {
+        return Ok(None);
+    };
+    if files.is_empty() {
+        return Err(Error::Input(format!(
+            "{given} names no raster files (looked for *.{})",
+            TILE_EXTENSIONS.join(", *.")
+        )));
+    }
+    files.sort();
+    Ok(Some(files))
+}
+
+/// Builds a VRT mosaic of `files` at `vrt` with GDAL's own VRT builder (`gdalbuildvrt`), by
+/// file name, so that GDAL opens tiles lazily instead of all at once.
+fn build_vrt(files: &[PathBuf], vrt: &Path) -> Result<()> {
+    let names: Vec<CString> = files
+        .iter()
+        .map(|f| {
+            let abs = std::fs::canonicalize(f).unwrap_or_else(|_| f.clone());
+            CString::new(abs.to_string_lossy().as_bytes()).expect("path without NUL")
+        })
+        .collect();
+    let mut ptrs: Vec<*mut std::ffi::c_char> = names.iter().map(|c| c.as_ptr() as *mut _).collect();
+    ptrs.push(std::ptr::null_mut());
+    let dest = CString::new(vrt.to_string_lossy().as_bytes()).expect("path without NUL");
+    // SAFETY: every pointer passed lives until the call returns; the options and the returned
+    // dataset are released here.
+    unsafe {
+        let opts = gdal_sys::GDALBuildVRTOptionsNew(std::ptr::null_mut(), std::ptr::null_mut());
+        let mut usage_error = 0;
+        let ds = gdal_sys::GDALBuildVRT(
+            dest.as_ptr(),
+            files.len() as i32,
+            std::ptr::null_mut(),
+            ptrs.as_ptr() as *const *const std::ffi::c_char,
+            opts,
+            &mut usage_error,
+        );
+        gdal_sys::GDALBuildVRTOptionsFree(opts);
+        if ds.is_null() {
+            let msg = last_gdal_message();
+            return Err(Error::Input(format!(
+                "cannot mosaic the tiles into a VRT: {msg}"
+            )));
+        }
+        gdal_sys::GDALClose(ds);
+    }
+    Ok(())
+}
+
+pub(crate) fn last_gdal_message() -> String {
+    // SAFETY: CPLGetLastErrorMsg returns a pointer to a thread-local, NUL-terminated string.
+    unsafe {
+        let p = gdal_sys::CPLGetLastErrorMsg();
+        if p.is_null() {
+            String::new()
+        } else {
+            std::ffi::CStr::from_ptr(p).to_string_lossy().into_owned()
+        }
+    }
+}
+
+/// Opens what the user named for `role`, building a mosaic VRT in `workdir` when it is a
+/// directory or a glob.
+pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<RasterInfo> {
+    let (path, files) = match list_tiles(given)? {
+        Some(files) if files.len() == 1 => (files[0].clone(), 1),
+        Some(files) => {
+            let vrt = workdir.join(format!("{}-mosaic.vrt", role.to_ascii_lowercase()));
+            build_vrt(&files, &vrt)?;
+            (vrt, files.len())
+        }
+        None => {
+            let p = PathBuf::from(given);
+            if !given.starts_with("/vsi") && !p.exists() {
+                return Err(Error::Input(format!(
+                    "{role} {given}: no such file or directory"
+                )));
+            }
+            (p, 1)
+        }
+    };
+    let ds = Dataset::open(&path)
+        .map_err(|e| Error::Input(format!("{role} {given} cannot be opened as a raster: {e}")))?;
+    if ds.raster_count() < 1 {
+        return Err(Error::Input(format!("{role} {given} has no raster band")));
+    }
+    let (width, height) = ds.raster_size();
+    let geo_transform = ds.geo_transform().map_err(|_| {
+        Error::Input(format!(
+            "{role} {given} has no geotransform: cell sizes are unknown"
+        ))
+    })?;
+    let wkt = ds
+        .spatial_ref()
+        .ok()
+        .and_then(|s| s.to_wkt().ok())
+        .filter(|w| !w.is_empty());
+    let band = ds
+        .rasterband(1)
+        .map_err(|e| Error::gdal(format!("{role} band 1"), e))?;
+    let data_type = band.band_type();
+    Ok(RasterInfo {
+        role,
+        given: given.to_string(),
+        path,
+        files,
+        width,
+        height,
+        geo_transform,
+        wkt,
+        nodata: Nodata {
+            value: band.no_data_value(),
+            single: data_type == GdalDataType::Float32,
+        },
+        data_type: data_type.name(),
+        block: band.block_size(),
+    })
+}
+
+fn fmt_gt(gt: &[f64; 6]) -> String {
+    format!(
+        "[{}, {}, {}, {}, {}, {}]",
+        gt[0], gt[1], gt[2], gt[3], gt[4], gt[5]
+    )
+}
+
+pub fn crs_name(wkt: &str) -> String {
+    SpatialRef::from_wkt(wkt)
+        .ok()
+        .and_then(|s| {
+            let code = s.auth_code().ok();
+            let name = s.name();
+            Some(match (s.auth_name(), code, name) {
+                (Some(a), Some(c), Some(n)) => format!("{n} ({a}:{c})"),
+                (_, _, Some(n)) => n,
+                _ => return None,
+            })
+        })
+        .unwrap_or_else(|| wkt.chars().take(80).collect())
+}
+
+/// The checks of SPEC "Inputs": same size, geotransform and CRS; no rotation; metric cells.
+/// Returns the cell size in metres and a warning when neither model declares a CRS.
+pub fn check_pair(dsm: &RasterInfo, dtm: &RasterInfo) -> Result<(CellSize, Option<String>)> {
+    let both = "(the DSM and DTM must share size, geotransform and CRS)";
+    if (dsm.width, dsm.height) != (dtm.width, dtm.height) {
+        return Err(Error::Input(format!(
+            "DSM {} is {}×{} pixels but DTM {} is {}×{} {both}",
+            dsm.given, dsm.width, dsm.height, dtm.given, dtm.width, dtm.height
+        )));
+    }
+    for r in [dsm, dtm] {
+        let gt = &r.geo_transform;
+        if gt[2] != 0.0 || gt[4] != 0.0 {
+            return Err(Error::Input(format!(
+                "{} {} has a rotated geotransform {}; warp it north-up first (gdalwarp)",
+                r.role,
+                r.given,
+                fmt_gt(gt)
+            )));
+        }
+    }
+    let (a, b) = (&dsm.geo_transform, &dtm.geo_transform);
+    let px = a[1].abs().min(a[5].abs());
+    let close = |x: f64, y: f64, tol: f64| (x - y).abs() <= tol;
+    let same_gt = close(a[0], b[0], 1e-6 * px)
+        && close(a[3], b[3], 1e-6 * px)
+        && close(a[1], b[1], 1e-9 * a[1].abs())
+        && close(a[5], b[5], 1e-9 * a[5].abs());
+    if !same_gt {
+        return Err(Error::Input(format!(
+            "DSM {} has geotransform {} but DTM {} has {} {both}",
+            dsm.given,
+            fmt_gt(a),
+            dtm.given,
+            fmt_gt(b)
+        )));
+    }
+    let srs = |r: &RasterInfo| r.wkt.as_deref().and_then(|w| SpatialRef::from_wkt(w).ok());
+    let (sa, sb) = (srs(dsm), srs(dtm));
+    if let (Some(x), Some(y)) = (&sa, &sb) {
+        if x != y {
+            return Err(Error::Input(format!(
+                "DSM {} is in CRS {} but DTM {} is in {} {both}",
+                dsm.given,
+                crs_name(dsm.wkt.as_deref().unwrap_or_default()),
+                dtm.given,
+                crs_name(dtm.wkt.as_deref().unwrap_or_default())
+            )));
+        }
+    }
+    let mut warning = None;
+    let mut to_metres = 1.0;
+    match sa.as_ref().or(sb.as_ref()) {
+        Some(s) if s.is_geographic() || !s.is_projected() && s.angular_units_name().is_some() && !s.is_local() => {
+            return Err(Error::Input(format!(
+                "{} uses the geographic CRS {}: its cells are in degrees, not metres. Reproject both models to a projected CRS first, e.g. `gdalwarp -t_srs EPSG:27700 in.tif out.tif`",
+                dsm.given,
+                crs_name(dsm.wkt.as_deref().or(dtm.wkt.as_deref()).unwrap_or_default())
+            )));
+        }
+        Some(s) => {
+            let unit = s.linear_units();
+            if unit > 0.0 && (unit - 1.0).abs() > 1e-12 {
+                to_metres = unit;
+                warning = Some(format!(
+                    "the CRS unit is {} ({unit} m): cell sizes are converted to metres; elevations are taken as metres",
+                    s.linear_units_name().unwrap_or_default()
+                ));
+            }
+        }
+        None => {
+            warning = Some(
+                "neither the DSM nor the DTM declares a CRS: cell sizes are taken as metres (true for Environment Agency .asc tiles, British National Grid)".to_string(),
+            )
+        }
+    }
+    let cell = CellSize::new(a[1].abs() * to_metres, a[5].abs() * to_metres)
+        .map_err(|e| Error::Input(format!("DSM {}: unusable cell size: {e}", dsm.given)))?;
+    Ok((cell, warning))
+}
+
+/// The pair of inputs, opened by every reading thread for itself.
+pub struct GdalInputs {
+    pub dsm: RasterInfo,
+    pub dtm: RasterInfo,
+}
+
+/// One reading thread's own datasets.
+pub struct GdalReader {
+    dsm: Dataset,
+    dtm: Dataset,
+    nodata: [Nodata; 2],
+}
+
+impl engine::Inputs for GdalInputs {
+    type Reader<'a> = GdalReader;
+    fn reader(&self) -> Result<GdalReader> {
+        let open = |r: &RasterInfo| {
+            Dataset::open(&r.path)
+                .map_err(|e| Error::gdal(format!("opening {} {}", r.role, r.given), e))
+        };
+        Ok(GdalReader {
+            dsm: open(&self.dsm)?,
+            dtm: open(&self.dtm)?,
+            nodata: [self.dsm.nodata, self.dtm.nodata],
+        })
+    }
+}
+
+/// Reads `rect` of band 1 straight into the padded buffer at `(ox, oy)`, as f64.
+fn read_padded(ds: &Dataset, window: &Window, buf: &mut [f64], what: &str) -> Result<()> {
+    let (rect, ox, oy) = window.readable();
+    let (pw, ph) = window.padded_size();
+    assert_eq!(buf.len(), pw * ph);
+    let band = ds
+        .rasterband(1)
+        .map_err(|e| Error::gdal(what.to_string(), e))?;
+    // SAFETY: the destination region (rect.h rows of rect.w values, pw apart, starting at
+    // (ox, oy)) lies inside `buf`, which outlives the call.
+    let err = unsafe {
+        gdal_sys::GDALRasterIOEx(
+            band.c_rasterband(),
+            gdal_sys::GDALRWFlag::GF_Read,
+            rect.x as i32,
+            rect.y as i32,
+            rect.w as i32,
+            rect.h as i32,
+            buf.as_mut_ptr().add(oy * pw + ox) as *mut c_void,
+            rect.w as i32,
+            rect.h as i32,
+            gdal_sys::GDALDataType::GDT_Float64,
+            8,
+            (pw * 8) as i64,
+            std::ptr::null_mut(),
+        )
+    };
+    if err != gdal_sys::CPLErr::CE_None {
+        return Err(Error::Runtime(format!(
+            "{what}: reading pixels {}..{} × {}..{} failed: {}",
+            rect.x,
+            rect.x + rect.w,
+            rect.y,
+            rect.y + rect.h,
+            last_gdal_message()
+        )));
+    }
+    Ok(())
+}
+
+impl engine::Reader for GdalReader {
+    fn read(&mut self, window: &Window, dsm: &mut [f64], dtm: &mut [f64]) -> Result<()> {
+        read_padded(&self.dsm, window, dsm, "DSM")?;
+        read_padded(&self.dtm, window, dtm, "DTM")?;
+        // SPEC: a pixel equal to the band's nodata (or NaN) is nodata. Outside-raster pixels are
+        // already NaN.
+        for (buf, nd) in [(dsm, self.nodata[0]), (dtm, self.nodata[1])] {
+            if nd.value.is_some() {
+                for v in buf.iter_mut() {
+                    if nd.is_nodata(*v) {
+                        *v = f64::NAN;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}

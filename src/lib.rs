@@ -1,0 +1,45 @@
+//! landing-sites: flat, large, unobstructed UAV landing zones from a DSM and a DTM.
+//!
+//! The method is Kakaletsis & Nikolaidis (EUSIPCO 2019 workshop); `docs/SPEC.md` is the
+//! contract of what each output pixel means. The core (everything above `io`) needs no GDAL
+//! and runs on plain arrays; `io`, `cog`, `preview` and `detect` are the GDAL layer.
+
+/// Second pass of one tile: the final classes.
+pub mod classify;
+/// The generic, GDAL-free driver of a run (pass 1, stitch, pass 2) and in-memory backends.
+pub mod engine;
+/// The library error type and its exit codes.
+pub mod error;
+/// The tile grid: cores and their 1-pixel halo.
+pub mod grid;
+/// Connected-component labelling of one tile and its perimeter.
+pub mod label;
+/// Per-pixel states: gap fill, objects, flatness; output classes.
+pub mod mask;
+/// Validated parameters (thresholds, connectivity, order) and cell size.
+pub mod params;
+/// Progress reporting on stderr.
+pub mod progress;
+/// Horn's 3×3 slope kernel.
+pub mod slope;
+/// Global union-find across tile seams.
+pub mod stitch;
+/// First pass of one tile and its serialisable result.
+pub mod tile;
+/// Compact disjoint-set forest.
+pub mod union_find;
+
+/// GDAL output: the class raster, the Cloud-Optimised GeoTIFF, atomic publication.
+pub mod cog;
+/// The `detect` command: inputs → engine → COG, with summary.
+pub mod detect;
+/// GDAL inputs: opening, mosaicking, validating and reading windows.
+pub mod io;
+/// A downsampled PNG preview in the class colours.
+pub mod preview;
+
+pub use error::{Error, Result};
+pub use params::{CellSize, Connectivity, Order, Params};
+
+/// The tool's version, recorded in every output.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -1,0 +1,168 @@
+//! Per-pixel states of SPEC steps 1–3: DSM gap fill, objects, flatness.
+//!
+//! A pixel's [`Cell`] is everything the later steps need to know about it, in one byte; it is
+//! what the first pass keeps as its per-tile scratch.
+
+use crate::params::{CellSize, Order, Params};
+use crate::slope::{horn_tan_sq, window_at};
+
+/// What steps 1–3 say about one pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum Cell {
+    /// DTM missing: nodata in the output.
+    Nodata = 0,
+    /// Slope above the threshold, no object.
+    Steep = 1,
+    /// Slope above the threshold, object on it.
+    SteepObject = 2,
+    /// Slope within the threshold, no object.
+    Flat = 3,
+    /// Slope within the threshold, object on it.
+    FlatObject = 4,
+}
+
+impl Cell {
+    pub fn from_u8(v: u8) -> Option<Cell> {
+        Some(match v {
+            0 => Cell::Nodata,
+            1 => Cell::Steep,
+            2 => Cell::SteepObject,
+            3 => Cell::Flat,
+            4 => Cell::FlatObject,
+            _ => return None,
+        })
+    }
+    /// Whether the pixel takes part in connected-component labelling (SPEC step 4).
+    #[inline]
+    pub fn labelled(self, order: Order) -> bool {
+        match order {
+            Order::Paper => matches!(self, Cell::Flat | Cell::FlatObject),
+            Order::Strict => self == Cell::Flat,
+        }
+    }
+    /// Flat ground with no object: a pixel that is landing when its component is large.
+    #[inline]
+    pub fn is_clear_flat(self) -> bool {
+        self == Cell::Flat
+    }
+}
+
+/// Output classes (SPEC.md "Output classes").
+pub mod class {
+    pub const NODATA: u8 = 0;
+    pub const LANDING: u8 = 1;
+    pub const NO_LANDING: u8 = 2;
+    pub const OBJECT: u8 = 3;
+    /// Number of classes, for per-class counts.
+    pub const COUNT: usize = 4;
+}
+
+/// The final class of a pixel given its cell and whether its component is large (step 5).
+#[inline]
+pub fn final_class(cell: Cell, large: bool) -> u8 {
+    match cell {
+        Cell::Nodata => class::NODATA,
+        Cell::SteepObject | Cell::FlatObject => class::OBJECT,
+        Cell::Steep => class::NO_LANDING,
+        Cell::Flat if large => class::LANDING,
+        Cell::Flat => class::NO_LANDING,
+    }
+}
+
+/// Step 1's gap fill, in place on padded buffers: a DSM gap takes the DTM value; where the DTM
+/// is missing the pixel is invalid and both become NaN.
+pub fn fill_dsm_gaps(dsm: &mut [f64], dtm: &[f64]) {
+    assert_eq!(dsm.len(), dtm.len());
+    for (s, &t) in dsm.iter_mut().zip(dtm) {
+        if t.is_nan() {
+            *s = f64::NAN;
+        } else if s.is_nan() {
+            *s = t;
+        }
+    }
+}
+
+/// Cells of the core of padded `pw × ph` buffers: `dsm` already gap-filled, `dtm` with NaN for
+/// missing pixels.
+pub fn cells(
+    dsm: &[f64],
+    dtm: &[f64],
+    pw: usize,
+    ph: usize,
+    cell: CellSize,
+    params: &Params,
+) -> Vec<Cell> {
+    assert!(
+        dsm.len() == pw * ph && dtm.len() == pw * ph,
+        "padded buffer size"
+    );
+    let (w, h) = (pw - 2, ph - 2);
+    // Comparing tan² with tan²(max slope) would avoid an atan per pixel, but could flip pixels
+    // within rounding of the threshold; we keep the SPEC's formula exactly, in degrees.
+    let max_slope = params.max_slope_deg();
+    let object_height = params.object_height_m();
+    let mut out = Vec::with_capacity(w * h);
+    for y in 0..h {
+        for x in 0..w {
+            let i = (y + 1) * pw + x + 1;
+            let t = dtm[i];
+            if t.is_nan() {
+                out.push(Cell::Nodata);
+                continue;
+            }
+            let object = dsm[i] - t > object_height;
+            let slope = horn_tan_sq(window_at(dsm, pw, x, y), cell)
+                .sqrt()
+                .atan()
+                .to_degrees();
+            out.push(match (slope <= max_slope, object) {
+                (true, false) => Cell::Flat,
+                (true, true) => Cell::FlatObject,
+                (false, false) => Cell::Steep,
+                (false, true) => Cell::SteepObject,
+            });
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fill_takes_dtm_and_invalidates_missing_dtm() {
+        let n = f64::NAN;
+        let mut dsm = vec![1.0, n, 3.0, n];
+        let dtm = vec![0.5, 2.0, n, n];
+        fill_dsm_gaps(&mut dsm, &dtm);
+        assert_eq!(dsm[0], 1.0);
+        assert_eq!(dsm[1], 2.0);
+        assert!(dsm[2].is_nan() && dsm[3].is_nan());
+    }
+
+    #[test]
+    fn single_pixel_states() {
+        let p = Params::paper_defaults();
+        let c = CellSize::new(1.0, 1.0).unwrap();
+        let n = f64::NAN;
+        let pad = |v: f64| vec![n, n, n, n, v, n, n, n, n];
+        // A 1×1 raster is flat (no neighbours); 0.6 m above ground is an object.
+        assert_eq!(
+            cells(&pad(10.6), &pad(10.0), 3, 3, c, &p),
+            vec![Cell::FlatObject]
+        );
+        assert_eq!(cells(&pad(10.5), &pad(10.0), 3, 3, c, &p), vec![Cell::Flat]);
+        assert_eq!(cells(&pad(n), &pad(n), 3, 3, c, &p), vec![Cell::Nodata]);
+    }
+
+    #[test]
+    fn object_wins_in_the_final_class() {
+        assert_eq!(final_class(Cell::FlatObject, true), class::OBJECT);
+        assert_eq!(final_class(Cell::Flat, true), class::LANDING);
+        assert_eq!(final_class(Cell::Flat, false), class::NO_LANDING);
+        assert_eq!(final_class(Cell::Steep, true), class::NO_LANDING);
+        assert_eq!(final_class(Cell::Nodata, true), class::NODATA);
+    }
+}

@@ -1,0 +1,183 @@
+//! Detection parameters, validated once at the boundary so the core never sees a bad value.
+
+use std::fmt;
+
+use thiserror::Error;
+
+/// Which neighbours make two flat pixels part of the same zone.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum Connectivity {
+    /// Edge neighbours only (N, S, E, W).
+    Four,
+    /// Edge and corner neighbours (the default, as in the paper).
+    Eight,
+}
+
+impl Connectivity {
+    /// The number used on the command line and in metadata (4 or 8).
+    pub fn as_number(self) -> u8 {
+        match self {
+            Connectivity::Four => 4,
+            Connectivity::Eight => 8,
+        }
+    }
+}
+
+impl fmt::Display for Connectivity {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.as_number())
+    }
+}
+
+/// When objects are removed relative to the connected-component step (SPEC.md, step 4/5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum Order {
+    /// The paper's order: label `flat`, filter by area, then cut objects out.
+    Paper,
+    /// Label `flat && !object`, so every zone is at least `min_area` of clear ground.
+    Strict,
+}
+
+impl fmt::Display for Order {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Order::Paper => "paper",
+            Order::Strict => "strict",
+        })
+    }
+}
+
+/// A parameter that cannot be used, named as the user typed it.
+#[derive(Debug, Error, PartialEq)]
+pub enum ParamError {
+    #[error("{name} must be a finite number greater than 0, got {value}")]
+    NotPositive { name: &'static str, value: f64 },
+    #[error("--max-slope must be below 90 degrees, got {0}")]
+    SlopeTooLarge(f64),
+}
+
+/// The thresholds of the method, all in metres / degrees, checked to be usable.
+///
+/// Fields are private: the only way to get a `Params` is [`Params::new`], so code that holds one
+/// never has to re-check for NaN, zero or negative values.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Params {
+    max_slope_deg: f64,
+    object_height_m: f64,
+    min_area_m2: f64,
+    connectivity: Connectivity,
+    order: Order,
+}
+
+fn positive(name: &'static str, value: f64) -> Result<f64, ParamError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(value)
+    } else {
+        Err(ParamError::NotPositive { name, value })
+    }
+}
+
+impl Params {
+    /// Validates and builds the parameters.
+    pub fn new(
+        max_slope_deg: f64,
+        object_height_m: f64,
+        min_area_m2: f64,
+        connectivity: Connectivity,
+        order: Order,
+    ) -> Result<Self, ParamError> {
+        let max_slope_deg = positive("--max-slope", max_slope_deg)?;
+        if max_slope_deg >= 90.0 {
+            return Err(ParamError::SlopeTooLarge(max_slope_deg));
+        }
+        Ok(Params {
+            max_slope_deg,
+            object_height_m: positive("--object-height", object_height_m)?,
+            min_area_m2: positive("--min-area", min_area_m2)?,
+            connectivity,
+            order,
+        })
+    }
+
+    /// The paper's defaults: 10°, 0.5 m, 100 m², 8-connected, paper order.
+    pub fn paper_defaults() -> Self {
+        Params::new(10.0, 0.5, 100.0, Connectivity::Eight, Order::Paper).expect("valid defaults")
+    }
+
+    pub fn max_slope_deg(&self) -> f64 {
+        self.max_slope_deg
+    }
+    pub fn object_height_m(&self) -> f64 {
+        self.object_height_m
+    }
+    pub fn min_area_m2(&self) -> f64 {
+        self.min_area_m2
+    }
+    pub fn connectivity(&self) -> Connectivity {
+        self.connectivity
+    }
+    pub fn order(&self) -> Order {
+        self.order
+    }
+}
+
+/// Size of one pixel on the ground, in metres; both sides finite and positive.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CellSize {
+    dx: f64,
+    dy: f64,
+}
+
+impl CellSize {
+    pub fn new(dx: f64, dy: f64) -> Result<Self, ParamError> {
+        Ok(CellSize {
+            dx: positive("cell width", dx)?,
+            dy: positive("cell height", dy)?,
+        })
+    }
+    pub fn dx(&self) -> f64 {
+        self.dx
+    }
+    pub fn dy(&self) -> f64 {
+        self.dy
+    }
+    /// Ground area of one pixel in m².
+    pub fn area(&self) -> f64 {
+        self.dx * self.dy
+    }
+    /// Whether `pixels` cells make a zone of at least `min_area` (SPEC step 4).
+    ///
+    /// Every caller decides "large" through this one function so that the local decision (a
+    /// component inside one tile) and the global one (a component across seams) cannot differ
+    /// by rounding.
+    pub fn is_large(&self, pixels: u64, params: &Params) -> bool {
+        pixels as f64 * self.area() >= params.min_area_m2()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rejects_zero_negative_nan_and_vertical() {
+        let c = Connectivity::Eight;
+        let o = Order::Paper;
+        assert!(Params::new(0.0, 0.5, 100.0, c, o).is_err());
+        assert!(Params::new(-1.0, 0.5, 100.0, c, o).is_err());
+        assert!(Params::new(f64::NAN, 0.5, 100.0, c, o).is_err());
+        assert!(Params::new(90.0, 0.5, 100.0, c, o).is_err());
+        assert!(Params::new(10.0, 0.0, 100.0, c, o).is_err());
+        assert!(Params::new(10.0, 0.5, f64::INFINITY, c, o).is_err());
+        assert!(Params::new(10.0, 0.5, -3.0, c, o).is_err());
+        assert!(Params::new(10.0, 0.5, 100.0, c, o).is_ok());
+    }
+
+    #[test]
+    fn large_is_inclusive() {
+        let p = Params::paper_defaults();
+        let cell = CellSize::new(2.0, 2.0).unwrap();
+        assert!(!cell.is_large(24, &p));
+        assert!(cell.is_large(25, &p));
+    }
+}

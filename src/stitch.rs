@@ -1,0 +1,192 @@
+//! The global step of SPEC step 4: a union-find over the components that touch tile seams.
+//!
+//! Only seam labels enter the graph (RichDEM's "exchange only perimeters"), so its size is the
+//! number of components crossing tile edges, not the number of pixels. Tiles may arrive in any
+//! order; a tile's perimeter is kept only until all its neighbours have arrived.
+
+use std::collections::HashMap;
+
+use crate::grid::{TileGrid, TileId};
+use crate::label::Perimeter;
+use crate::params::{CellSize, Connectivity, Params};
+use crate::tile::Seams;
+use crate::union_find::UnionFind;
+
+const NOT_ARRIVED: u32 = u32::MAX;
+
+/// Accumulates tiles' seams and merges components across tile edges.
+pub struct Stitcher {
+    grid: TileGrid,
+    eight: bool,
+    /// First global node of each tile's seam labels (`NOT_ARRIVED` until it arrives).
+    offsets: Vec<u32>,
+    uf: UnionFind,
+    /// Pixel and clear-pixel counts per node; meaningful at roots.
+    size: Vec<u64>,
+    clear: Vec<u64>,
+    /// Perimeters still needed by a neighbour that has not arrived.
+    waiting: HashMap<usize, Perimeter>,
+}
+
+/// The 8 neighbour directions.
+const AROUND: [(isize, isize); 8] = [
+    (-1, -1),
+    (-1, 0),
+    (-1, 1),
+    (0, -1),
+    (0, 1),
+    (1, -1),
+    (1, 0),
+    (1, 1),
+];
+
+impl Stitcher {
+    pub fn new(grid: TileGrid, connectivity: Connectivity) -> Self {
+        Stitcher {
+            grid,
+            eight: connectivity == Connectivity::Eight,
+            offsets: vec![NOT_ARRIVED; grid.len()],
+            uf: UnionFind::new(),
+            size: Vec::new(),
+            clear: Vec::new(),
+            waiting: HashMap::new(),
+        }
+    }
+
+    /// Number of global nodes so far (seam labels of all arrived tiles).
+    pub fn nodes(&self) -> usize {
+        self.uf.len()
+    }
+
+    /// Perimeters currently held (bounded by about one row of tiles in row-major arrival order).
+    pub fn held(&self) -> usize {
+        self.waiting.len()
+    }
+
+    fn arrived(&self, id: TileId) -> bool {
+        self.offsets[self.grid.index(id)] != NOT_ARRIVED
+    }
+
+    /// Adds a tile's seams and merges them with every neighbour that has already arrived.
+    pub fn add(&mut self, seams: Seams) {
+        let idx = self.grid.index(seams.id);
+        assert!(!self.arrived(seams.id), "tile {:?} added twice", seams.id);
+        let first = self.uf.extend(seams.perimeter.count as usize);
+        assert!(first < NOT_ARRIVED, "more than 2^32 seam components");
+        self.offsets[idx] = first;
+        self.size.extend_from_slice(&seams.sizes);
+        self.clear.extend_from_slice(&seams.clear);
+        let id = seams.id;
+        self.waiting.insert(idx, seams.perimeter);
+
+        for (dr, dc) in AROUND {
+            let Some(n) = self.grid.neighbour(id, dr, dc) else {
+                continue;
+            };
+            if !self.arrived(n) {
+                continue;
+            }
+            // Normalise so that `a` is above, or left of, `b`.
+            let (a, b, dir) = if (dr, dc) > (0, 0) {
+                (id, n, (dr, dc))
+            } else {
+                (n, id, (-dr, -dc))
+            };
+            self.join_seam(a, b, dir);
+        }
+        // Free perimeters whose whole neighbourhood has arrived.
+        for (dr, dc) in AROUND.iter().copied().chain([(0, 0)]) {
+            let Some(t) = self.grid.neighbour(id, dr, dc) else {
+                continue;
+            };
+            let done = AROUND
+                .iter()
+                .all(|&(r, c)| self.grid.neighbour(t, r, c).is_none_or(|m| self.arrived(m)));
+            if done {
+                self.waiting.remove(&self.grid.index(t));
+            }
+        }
+    }
+
+    /// Unions the components across the seam between `a` and `b`, where `b` lies in direction
+    /// `dir` from `a`: (0,1) right, (1,0) below, (1,1) below-right, (1,-1) below-left.
+    fn join_seam(&mut self, a: TileId, b: TileId, dir: (isize, isize)) {
+        let (ia, ib) = (self.grid.index(a), self.grid.index(b));
+        let (oa, ob) = (self.offsets[ia], self.offsets[ib]);
+        let pa = &self.waiting[&ia];
+        let pb = &self.waiting[&ib];
+        let mut pairs: Vec<(u32, u32)> = Vec::new();
+        let mut edge = |ea: &[u32], eb: &[u32], eight: bool| {
+            for (i, &la) in ea.iter().enumerate() {
+                if la == 0 {
+                    continue;
+                }
+                let lo = if eight { i.saturating_sub(1) } else { i };
+                let hi = if eight { (i + 1).min(eb.len() - 1) } else { i };
+                for &lb in &eb[lo..=hi] {
+                    if lb != 0 {
+                        pairs.push((oa + la - 1, ob + lb - 1));
+                    }
+                }
+            }
+        };
+        match dir {
+            (0, 1) => edge(&pa.right, &pb.left, self.eight),
+            (1, 0) => edge(&pa.bottom, &pb.top, self.eight),
+            (1, 1) if self.eight => edge(&pa.bottom[pa.bottom.len() - 1..], &pb.top[..1], false),
+            (1, -1) if self.eight => edge(&pa.bottom[..1], &pb.top[pb.top.len() - 1..], false),
+            _ => {}
+        }
+        for (x, y) in pairs {
+            if let Some((keep, gone)) = self.uf.union(x, y) {
+                self.size[keep as usize] += self.size[gone as usize];
+                self.clear[keep as usize] += self.clear[gone as usize];
+            }
+        }
+    }
+
+    /// Ends the stitch: decides for every seam node whether its global component is large.
+    pub fn finish(mut self, cell: CellSize, params: &Params) -> SeamTable {
+        assert!(
+            self.offsets.iter().all(|&o| o != NOT_ARRIVED),
+            "stitch finished before every tile arrived"
+        );
+        let n = self.uf.len();
+        let mut large = vec![0u64; n.div_ceil(64)];
+        let mut zones = 0;
+        for i in 0..n as u32 {
+            let root = self.uf.find(i);
+            let is_large = cell.is_large(self.size[root as usize], params);
+            if is_large {
+                large[i as usize / 64] |= 1 << (i % 64);
+            }
+            if root == i && is_large && self.clear[i as usize] > 0 {
+                zones += 1;
+            }
+        }
+        SeamTable {
+            offsets: self.offsets,
+            large,
+            zones,
+        }
+    }
+}
+
+/// The stitch's answer, small enough to share with every second-pass worker: one bit per seam
+/// label saying whether its global component is large.
+#[derive(Debug, Clone)]
+pub struct SeamTable {
+    offsets: Vec<u32>,
+    large: Vec<u64>,
+    /// Large components that cross at least one seam and keep a clear pixel.
+    pub zones: u64,
+}
+
+impl SeamTable {
+    /// Whether seam label `k` (1-based) of tile `tile_index` belongs to a large component.
+    #[inline]
+    pub fn is_large(&self, tile_index: usize, k: u32) -> bool {
+        let node = (self.offsets[tile_index] + k - 1) as usize;
+        self.large[node / 64] >> (node % 64) & 1 == 1
+    }
+}

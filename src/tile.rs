@@ -1,0 +1,281 @@
+//! The first pass over one tile (SPEC steps 1–4, local part) and its serialisable result.
+//!
+//! A tile's first pass depends only on its own padded window, so tiles can run in any order, on
+//! any thread (or, later, any machine); everything the rest of the run needs from a tile is in
+//! [`FirstPass`], which round-trips through bytes for the on-disk scratch.
+
+use thiserror::Error;
+
+use crate::grid::{TileId, Window};
+use crate::label::{label, perimeter, Labels, Perimeter};
+use crate::mask::{self, Cell};
+use crate::params::{CellSize, Params};
+
+/// A tile's padded DSM and DTM (core + 1-pixel ring), NaN for nodata and outside the raster.
+#[derive(Debug, Clone)]
+pub struct TileInput {
+    pub id: TileId,
+    pub window: Window,
+    pub dsm: Vec<f64>,
+    pub dtm: Vec<f64>,
+}
+
+/// What the global stitch needs from a tile: its perimeter and the size of each seam label.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Seams {
+    pub id: TileId,
+    pub perimeter: Perimeter,
+    /// Pixel count of seam label `k` at index `k - 1`.
+    pub sizes: Vec<u64>,
+    /// Clear flat (landing-capable) pixels of seam label `k` at index `k - 1`.
+    pub clear: Vec<u64>,
+}
+
+/// The whole first-pass result of a tile.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FirstPass {
+    pub seams: Seams,
+    /// Core width and height.
+    pub width: usize,
+    pub height: usize,
+    /// Components entirely inside the tile that are large and keep at least one clear pixel.
+    pub interior_zones: u64,
+    /// The per-pixel scratch: one [`Cell`] per core pixel, row-major.
+    pub cells: Vec<Cell>,
+}
+
+/// Labels the cells of a tile the way both passes must: same mask, same order, same numbers.
+pub fn label_cells(
+    cells: &[Cell],
+    w: usize,
+    h: usize,
+    params: &Params,
+) -> (Labels, Perimeter, Vec<u32>) {
+    let order = params.order();
+    let mask: Vec<bool> = cells.iter().map(|c| c.labelled(order)).collect();
+    let labels = label(&mask, w, h, params.connectivity());
+    let (perim, seam_of) = perimeter(&labels);
+    (labels, perim, seam_of)
+}
+
+/// Runs steps 1–4 on one tile.
+pub fn first_pass(mut input: TileInput, params: &Params, cell: CellSize) -> FirstPass {
+    let (pw, ph) = input.window.padded_size();
+    let (w, h) = (pw - 2, ph - 2);
+    mask::fill_dsm_gaps(&mut input.dsm, &input.dtm);
+    let cells = mask::cells(&input.dsm, &input.dtm, pw, ph, cell, params);
+    let (labels, perim, seam_of) = label_cells(&cells, w, h, params);
+
+    let mut clear = vec![0u64; labels.count()];
+    for (&l, c) in labels.labels.iter().zip(&cells) {
+        if l != 0 && c.is_clear_flat() {
+            clear[l as usize - 1] += 1;
+        }
+    }
+    let n_seam = perim.count as usize;
+    let mut seam_sizes = vec![0u64; n_seam];
+    let mut seam_clear = vec![0u64; n_seam];
+    let mut interior_zones = 0;
+    for l in 1..=labels.count() {
+        let (size, cl) = (labels.sizes[l - 1], clear[l - 1]);
+        match seam_of[l] {
+            0 => interior_zones += u64::from(cell.is_large(size, params) && cl > 0),
+            k => {
+                seam_sizes[k as usize - 1] = size;
+                seam_clear[k as usize - 1] = cl;
+            }
+        }
+    }
+    FirstPass {
+        seams: Seams {
+            id: input.id,
+            perimeter: perim,
+            sizes: seam_sizes,
+            clear: seam_clear,
+        },
+        width: w,
+        height: h,
+        interior_zones,
+        cells,
+    }
+}
+
+#[derive(Debug, Error, PartialEq)]
+pub enum DecodeError {
+    #[error("not a landing-sites tile scratch (bad magic)")]
+    Magic,
+    #[error("checksum mismatch")]
+    Checksum,
+    #[error("truncated or malformed: {0}")]
+    Malformed(&'static str),
+}
+
+const MAGIC: &[u8; 8] = b"LSTILE01";
+
+/// FNV-1a: cheap, dependency-free detection of torn or corrupted scratch files.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf29ce484222325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
+
+impl FirstPass {
+    /// Serialises to `MAGIC, checksum, lz4(payload)`; the cells compress to a few bits per pixel
+    /// on real terrain because flat and steep ground come in runs.
+    pub fn encode(&self) -> Vec<u8> {
+        let s = &self.seams;
+        let p = &s.perimeter;
+        let mut b =
+            Vec::with_capacity(64 + self.cells.len() + 4 * (2 * self.width + 2 * self.height));
+        for v in [
+            s.id.row,
+            s.id.col,
+            self.width,
+            self.height,
+            p.count as usize,
+        ] {
+            b.extend_from_slice(&(v as u64).to_le_bytes());
+        }
+        b.extend_from_slice(&self.interior_zones.to_le_bytes());
+        for edge in [&p.top, &p.bottom, &p.left, &p.right] {
+            for v in edge {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        for v in s.sizes.iter().chain(&s.clear) {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        b.extend(self.cells.iter().map(|&c| c as u8));
+        let body = lz4_flex::compress_prepend_size(&b);
+        let mut out = Vec::with_capacity(16 + body.len());
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&fnv1a(&body).to_le_bytes());
+        out.extend_from_slice(&body);
+        out
+    }
+
+    pub fn decode(bytes: &[u8]) -> Result<FirstPass, DecodeError> {
+        if bytes.len() < 16 || &bytes[..8] != MAGIC {
+            return Err(DecodeError::Magic);
+        }
+        let body = &bytes[16..];
+        if fnv1a(body).to_le_bytes() != bytes[8..16] {
+            return Err(DecodeError::Checksum);
+        }
+        let b =
+            lz4_flex::decompress_size_prepended(body).map_err(|_| DecodeError::Malformed("lz4"))?;
+        let mut r = Reader { b: &b, at: 0 };
+        let row = r.u64()? as usize;
+        let col = r.u64()? as usize;
+        let width = r.u64()? as usize;
+        let height = r.u64()? as usize;
+        let count = r.u64()? as u32;
+        let interior_zones = r.u64()?;
+        let top = r.u32s(width)?;
+        let bottom = r.u32s(width)?;
+        let left = r.u32s(height)?;
+        let right = r.u32s(height)?;
+        let sizes = r.u64s(count as usize)?;
+        let clear = r.u64s(count as usize)?;
+        let cells = r
+            .take(width * height)?
+            .iter()
+            .map(|&v| Cell::from_u8(v).ok_or(DecodeError::Malformed("cell value")))
+            .collect::<Result<Vec<_>, _>>()?;
+        if r.at != b.len() {
+            return Err(DecodeError::Malformed("trailing bytes"));
+        }
+        Ok(FirstPass {
+            seams: Seams {
+                id: TileId { row, col },
+                perimeter: Perimeter {
+                    top,
+                    bottom,
+                    left,
+                    right,
+                    count,
+                },
+                sizes,
+                clear,
+            },
+            width,
+            height,
+            interior_zones,
+            cells,
+        })
+    }
+}
+
+struct Reader<'a> {
+    b: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], DecodeError> {
+        let end = self.at.checked_add(n).filter(|&e| e <= self.b.len());
+        let end = end.ok_or(DecodeError::Malformed("truncated"))?;
+        let s = &self.b[self.at..end];
+        self.at = end;
+        Ok(s)
+    }
+    fn u64(&mut self) -> Result<u64, DecodeError> {
+        Ok(u64::from_le_bytes(self.take(8)?.try_into().unwrap()))
+    }
+    fn u32s(&mut self, n: usize) -> Result<Vec<u32>, DecodeError> {
+        let s = self.take(n.checked_mul(4).ok_or(DecodeError::Malformed("size"))?)?;
+        Ok(s.chunks_exact(4)
+            .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
+            .collect())
+    }
+    fn u64s(&mut self, n: usize) -> Result<Vec<u64>, DecodeError> {
+        let s = self.take(n.checked_mul(8).ok_or(DecodeError::Malformed("size"))?)?;
+        Ok(s.chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().unwrap()))
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::TileGrid;
+
+    fn sample() -> FirstPass {
+        let g = TileGrid::new(7, 5, 4).unwrap();
+        let id = TileId { row: 1, col: 0 };
+        let window = g.window(id);
+        let (pw, ph) = window.padded_size();
+        let mut dsm: Vec<f64> = (0..pw * ph).map(|i| ((i * 37) % 11) as f64 * 0.1).collect();
+        let dtm = dsm.clone();
+        dsm[5] = f64::NAN;
+        first_pass(
+            TileInput {
+                id,
+                window,
+                dsm,
+                dtm,
+            },
+            &Params::paper_defaults(),
+            CellSize::new(1.0, 1.0).unwrap(),
+        )
+    }
+
+    #[test]
+    fn encode_decode_round_trips() {
+        let fp = sample();
+        assert_eq!(FirstPass::decode(&fp.encode()).unwrap(), fp);
+    }
+
+    #[test]
+    fn corruption_is_detected() {
+        let mut bytes = sample().encode();
+        let last = bytes.len() - 1;
+        bytes[last] ^= 0x55;
+        assert_eq!(FirstPass::decode(&bytes), Err(DecodeError::Checksum));
+        assert_eq!(FirstPass::decode(&bytes[..10]), Err(DecodeError::Magic));
+    }
+}
