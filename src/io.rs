@@ -99,6 +99,8 @@ fn list_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
 /// Builds a VRT mosaic of `files` at `vrt` with GDAL's own VRT builder (`gdalbuildvrt`), by
 /// file name, so that GDAL opens tiles lazily instead of all at once.
 fn build_vrt(files: &[PathBuf], vrt: &Path) -> Result<()> {
+    // Raw GDAL calls below do not register drivers by themselves as the safe API does.
+    gdal::DriverManager::register_all();
     let names: Vec<CString> = files
         .iter()
         .map(|f| {
@@ -391,5 +393,36 @@ impl engine::Reader for GdalReader {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nodata_compares_at_band_precision_and_nan_is_always_nodata() {
+        let f32_band = Nodata {
+            value: Some(-3.4028235e38),
+            single: true,
+        };
+        assert!(f32_band.is_nodata(f32::MIN as f64));
+        assert!(f32_band.is_nodata(f64::NAN));
+        assert!(!f32_band.is_nodata(0.0));
+        let f64_band = Nodata {
+            value: Some(-3.4028235e38),
+            single: false,
+        };
+        assert!(!f64_band.is_nodata(f32::MIN as f64));
+        assert!(Nodata {
+            value: None,
+            single: false
+        }
+        .is_nodata(f64::NAN));
+        assert!(!Nodata {
+            value: None,
+            single: false
+        }
+        .is_nodata(-9999.0));
     }
 }

@@ -69,13 +69,28 @@ struct DetectCli {
     #[arg(long, value_name = "ZONES.tif")]
     out: PathBuf,
     /// Steepest ground that still counts as flat, in degrees (Horn's slope of the DSM)
-    #[arg(long, value_name = "DEG", default_value_t = 10.0)]
+    #[arg(
+        long,
+        value_name = "DEG",
+        default_value_t = 10.0,
+        allow_negative_numbers = true
+    )]
     max_slope: f64,
     /// Height above the DTM from which a DSM pixel is an object (building, vegetation), metres
-    #[arg(long, value_name = "M", default_value_t = 0.5)]
+    #[arg(
+        long,
+        value_name = "M",
+        default_value_t = 0.5,
+        allow_negative_numbers = true
+    )]
     object_height: f64,
     /// Smallest flat area that counts as a landing zone, square metres
-    #[arg(long, value_name = "M2", default_value_t = 100.0)]
+    #[arg(
+        long,
+        value_name = "M2",
+        default_value_t = 100.0,
+        allow_negative_numbers = true
+    )]
     min_area: f64,
     /// Pixel connectivity of zones: 8 (corners touch) or 4 (edges only)
     #[arg(long, value_enum, default_value = "8")]

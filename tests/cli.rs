@@ -1,0 +1,782 @@
+//! End to end: the built binary on real rasters, checked against the whole-raster oracle, GDAL's
+//! COG validator, and every kind of bad input SPEC.md and the detect issue name.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{data, listing, oracle, read, read_u8, run, run_ok, sh, validate_cog, Spec};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Runs detect and checks the output against the oracle of the same inputs.
+fn check_against_oracle(
+    dsm: &Path,
+    dtm: &Path,
+    spec: Spec,
+    extra: &[&str],
+) -> (Vec<u8>, std::process::Output) {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("zones.tif");
+    let mut args = vec![
+        "detect",
+        "--dsm",
+        s(dsm),
+        "--dtm",
+        s(dtm),
+        "--out",
+        s(&out),
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    let o = run_ok(&args);
+    let (a, b) = (read(dsm), read(dtm));
+    let spec = Spec {
+        dx: a.gt[1].abs(),
+        dy: a.gt[5].abs(),
+        ..spec
+    };
+    let want = oracle(&a.values, &b.values, a.w, a.h, spec);
+    let (w, h, got) = read_u8(&out);
+    assert_eq!((w, h), (a.w, a.h));
+    let diff = got
+        .iter()
+        .zip(&want.classes)
+        .filter(|(x, y)| x != y)
+        .count();
+    assert_eq!(
+        diff,
+        0,
+        "{} pixels differ from the oracle for {} {:?}",
+        diff,
+        dsm.display(),
+        extra
+    );
+    (got, o)
+}
+
+fn uniform_surface(dir: &Path, dsm: &Path, dem: &Path, cdsm: &Path) -> PathBuf {
+    // SOURCES.md: the UMEP DSM has buildings only; trees come from the canopy raster.
+    let out = dir.join("surface.tif");
+    sh(
+        "gdal_calc.py",
+        &[
+            "-A",
+            s(dsm),
+            "-B",
+            s(dem),
+            "-C",
+            s(cdsm),
+            "--outfile",
+            s(&out),
+            "--type=Float32",
+            "--NoDataValue=-9999",
+            "--calc",
+            "maximum(A, B + C)",
+            "--quiet",
+        ],
+    );
+    out
+}
+
+#[test]
+fn athens_float64_matches_the_oracle_for_every_tile_size_and_order() {
+    let (dsm, dtm) = (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"));
+    for tile in ["64", "97", "400", "1024"] {
+        for strict in [false, true] {
+            let mut extra = vec![
+                "--tile-size",
+                tile,
+                "--threads",
+                if tile == "97" { "1" } else { "2" },
+            ];
+            if strict {
+                extra.push("--strict");
+            }
+            check_against_oracle(
+                &dsm,
+                &dtm,
+                Spec {
+                    strict,
+                    ..Spec::default()
+                },
+                &extra,
+            );
+        }
+    }
+}
+
+#[test]
+fn gothenburg_pairs_match_the_oracle_with_other_parameters() {
+    let dir = tempfile::tempdir().unwrap();
+    let kr = (
+        "umep_goteborg_kronenhuset",
+        "DSM_KRbig.tif",
+        "DEM_KRbig.tif",
+        "CDSM_KRbig.tif",
+    );
+    let ga = (
+        "umep_gustav_adolfs",
+        "DSM_GA.tif",
+        "DEM_GA.tif",
+        "CDSM_GA.tif",
+    );
+    let gvc = (
+        "umep_gvc",
+        "DSM_GVC_1m.tif",
+        "DEM_GVC_1m.tif",
+        "CDSM_GVC_1m.tif",
+    );
+    for (i, (folder, dsm, dem, cdsm)) in [kr, ga, gvc].into_iter().enumerate() {
+        let sub = dir.path().join(folder);
+        std::fs::create_dir(&sub).unwrap();
+        let dem = data(&format!("{folder}/{dem}"));
+        let surface = uniform_surface(
+            &sub,
+            &data(&format!("{folder}/{dsm}")),
+            &dem,
+            &data(&format!("{folder}/{cdsm}")),
+        );
+        let spec = Spec {
+            max_slope: 7.5,
+            object_height: 2.0,
+            min_area: 60.0,
+            four: i == 1,
+            ..Spec::default()
+        };
+        let conn = if spec.four { "4" } else { "8" };
+        check_against_oracle(
+            &surface,
+            &dem,
+            spec,
+            &[
+                "--max-slope",
+                "7.5",
+                "--object-height",
+                "2",
+                "--min-area",
+                "60",
+                "--connectivity",
+                conn,
+                "--tile-size",
+                "64",
+            ],
+        );
+    }
+}
+
+#[test]
+fn output_is_a_valid_cog_with_georeferencing_colours_and_metadata() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("zones.tif");
+    let summary = dir.path().join("summary.json");
+    let preview = dir.path().join("preview.png");
+    // Upsample Athens 2× (800×800 at 0.5 m) so the COG has overviews.
+    let big = dir.path().join("dsm.tif");
+    let big_dtm = dir.path().join("dtm.tif");
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-outsize",
+            "200%",
+            "200%",
+            "-r",
+            "bilinear",
+            s(&data("umep_athens/DSM.tif")),
+            s(&big),
+        ],
+    );
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-outsize",
+            "200%",
+            "200%",
+            "-r",
+            "bilinear",
+            s(&data("umep_athens/DEM.tif")),
+            s(&big_dtm),
+        ],
+    );
+    let o = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&big),
+        "--dtm",
+        s(&big_dtm),
+        "--out",
+        s(&out),
+        "--summary",
+        s(&summary),
+        "--preview",
+        s(&preview),
+        "--tile-size",
+        "256",
+    ]);
+    validate_cog(&out);
+    // Nothing but the three outputs (and the inputs) is left in the directory.
+    assert_eq!(
+        listing(dir.path()),
+        [
+            "dsm.tif",
+            "dtm.tif",
+            "preview.png",
+            "summary.json",
+            "zones.tif"
+        ]
+    );
+
+    let ds = gdal::Dataset::open(&out).unwrap();
+    let src = gdal::Dataset::open(&big).unwrap();
+    assert_eq!(ds.geo_transform().unwrap(), src.geo_transform().unwrap());
+    assert!(ds.spatial_ref().unwrap() == src.spatial_ref().unwrap());
+    let band = ds.rasterband(1).unwrap();
+    assert_eq!(band.band_type(), gdal::raster::GdalDataType::UInt8);
+    assert_eq!(band.no_data_value(), Some(0.0));
+    assert!(
+        band.overview_count().unwrap() >= 1,
+        "COG should have overviews"
+    );
+    let ct = band.color_table().expect("colour table");
+    for (v, rgba) in [
+        (0, [0, 0, 0, 0]),
+        (1, [0, 0, 255, 255]),
+        (2, [173, 216, 230, 255]),
+        (3, [255, 255, 0, 255]),
+    ] {
+        let e = ct.entry_as_rgb(v).unwrap();
+        assert_eq!([e.r, e.g, e.b, e.a], rgba, "colour of class {v}");
+    }
+    use gdal::Metadata;
+    assert_eq!(ds.metadata_item("MAX_SLOPE_DEG", "").as_deref(), Some("10"));
+    assert_eq!(ds.metadata_item("MIN_AREA_M2", "").as_deref(), Some("100"));
+    assert_eq!(ds.metadata_item("ORDER", "").as_deref(), Some("paper"));
+    assert_eq!(
+        ds.metadata_item("LANDING_SITES_VERSION", "").as_deref(),
+        Some(env!("CARGO_PKG_VERSION"))
+    );
+
+    // The summary agrees with the pixels of the output.
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let (_, _, px) = read_u8(&out);
+    let count = |c: u8| px.iter().filter(|&&v| v == c).count() as u64;
+    assert_eq!(j["class_pixels"]["landing"].as_u64(), Some(count(1)));
+    assert_eq!(j["class_pixels"]["no_landing"].as_u64(), Some(count(2)));
+    assert_eq!(j["class_pixels"]["object"].as_u64(), Some(count(3)));
+    assert_eq!(j["width"].as_u64(), Some(800));
+    assert_eq!(j["cell_size_m"]["dx"].as_f64(), Some(0.5));
+    assert!((j["landing_area_m2"].as_f64().unwrap() - count(1) as f64 * 0.25).abs() < 1e-9);
+    assert!(j["landing_zones"].as_u64().unwrap() > 0);
+    for k in ["pass1", "stitch", "pass2", "cog", "total"] {
+        assert!(j["seconds"][k].as_f64().is_some(), "seconds.{k}");
+    }
+    // The preview is a paletted PNG no larger than the raster.
+    let p = gdal::Dataset::open(&preview).unwrap();
+    assert_eq!(p.driver().short_name(), "PNG");
+    assert_eq!(p.raster_size(), (800, 800));
+    assert!(p.rasterband(1).unwrap().color_table().is_some());
+    // Progress went to stderr as plain lines (stderr is not a terminal here).
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("pass 1: done") && err.contains("pass 2: done") && err.contains("COG: done"),
+        "{err}"
+    );
+}
+
+#[test]
+fn quiet_prints_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("z.tif");
+    let o = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&data("umep_gustav_adolfs/DSM_GA.tif")),
+        "--dtm",
+        s(&data("umep_gustav_adolfs/DEM_GA.tif")),
+        "--out",
+        s(&out),
+        "-q",
+    ]);
+    assert!(o.stderr.is_empty() && o.stdout.is_empty());
+}
+
+#[test]
+fn a_directory_or_glob_mosaic_equals_one_merged_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let tiles = data("ea_tl35ne_dsm");
+    let vrt = dir.path().join("both.vrt");
+    let merged = dir.path().join("merged.tif");
+    sh(
+        "gdalbuildvrt",
+        &[
+            "-q",
+            s(&vrt),
+            s(&tiles.join("tl3555_DSM_1M.asc")),
+            s(&tiles.join("tl3556_DSM_1M.asc")),
+        ],
+    );
+    sh("gdal_translate", &["-q", s(&vrt), s(&merged)]);
+    // The EA tiles are DSM only: a DTM 1 m under the DSM on a checkerboard of 50 m squares
+    // gives objects too (a made-up but deterministic object layer).
+    let dtm_merged = dir.path().join("dtm_merged.tif");
+    sh(
+        "gdal_calc.py",
+        &[
+            "-A",
+            s(&merged),
+            "--outfile",
+            s(&dtm_merged),
+            "--NoDataValue=-9999",
+            "--calc",
+            "A - 0.8*(((indices(A.shape)[0]//50 + indices(A.shape)[1]//50) % 2)==0)",
+            "--quiet",
+        ],
+    );
+    let dtm_tiles = dir.path().join("dtm_tiles");
+    std::fs::create_dir(&dtm_tiles).unwrap();
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-srcwin",
+            "0",
+            "0",
+            "1000",
+            "1000",
+            s(&dtm_merged),
+            s(&dtm_tiles.join("north.tif")),
+        ],
+    );
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-srcwin",
+            "0",
+            "1000",
+            "1000",
+            "1000",
+            s(&dtm_merged),
+            s(&dtm_tiles.join("south.tif")),
+        ],
+    );
+
+    let (whole, _) = check_against_oracle(
+        &merged,
+        &dtm_merged,
+        Spec::default(),
+        &["--tile-size", "300"],
+    );
+    for (dsm, tile) in [
+        (s(&tiles).to_string(), "256"),
+        (format!("{}/*_DSM_1M.asc", s(&tiles)), "1000"),
+    ] {
+        let out = dir.path().join(format!("mosaic-{tile}.tif"));
+        let o = run_ok(&[
+            "detect",
+            "--dsm",
+            &dsm,
+            "--dtm",
+            s(&dtm_tiles),
+            "--out",
+            s(&out),
+            "--tile-size",
+            tile,
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("CRS"),
+            "a warning about the missing CRS: {err}"
+        );
+        let (_, _, got) = read_u8(&out);
+        assert_eq!(got, whole, "mosaic {dsm} tile {tile}");
+    }
+}
+
+#[test]
+fn holes_odd_nodata_values_and_mixed_types_follow_the_spec() {
+    let dir = tempfile::tempdir().unwrap();
+    let src_dsm = data("umep_goteborg_kronenhuset/DSM_KRbig.tif");
+    let src_dtm = data("umep_goteborg_kronenhuset/DEM_KRbig.tif");
+    let dsm = dir.path().join("dsm.tif");
+    let dtm = dir.path().join("dtm.tif");
+    // DSM: Float64 with nodata 12345.5 in diagonal stripes, plus NaN pixels; DTM: Float32 with
+    // the original odd nodata −3.4028235e38 (f32::MIN), a block and scattered pixels missing.
+    let mut a = read(&src_dsm).values;
+    let mut b = read(&src_dtm).values;
+    let w = 234;
+    for (i, v) in a.iter_mut().enumerate() {
+        let (x, y) = (i % w, i / w);
+        if (x + y) % 17 < 2 {
+            *v = f64::NAN;
+        }
+    }
+    for (i, v) in b.iter_mut().enumerate() {
+        let (x, y) = (i % w, i / w);
+        if (100..130).contains(&y) && x < 60 || (y * 31 + x * 7) % 53 == 0 {
+            *v = f64::NAN;
+        }
+    }
+    common::write_like(&src_dsm, &dsm, &a, false, 12345.5);
+    common::write_like(&src_dtm, &dtm, &b, true, f32::MIN as f64);
+    let a = read(&dsm);
+    let b = read(&dtm);
+    assert!(a.values.iter().filter(|v| v.is_nan()).count() > 2000);
+    let dtm_holes = b.values.iter().filter(|v| v.is_nan()).count();
+    assert!(dtm_holes > 1500);
+    for tile in ["64", "100"] {
+        let (got, _) = check_against_oracle(&dsm, &dtm, Spec::default(), &["--tile-size", tile]);
+        assert_eq!(
+            got.iter().filter(|&&c| c == 0).count(),
+            dtm_holes,
+            "nodata exactly where the DTM is missing"
+        );
+    }
+}
+
+#[test]
+fn one_by_one_and_two_by_two_rasters_work() {
+    let dir = tempfile::tempdir().unwrap();
+    for n in ["1", "2"] {
+        let dsm = dir.path().join(format!("dsm{n}.tif"));
+        let dtm = dir.path().join(format!("dtm{n}.tif"));
+        sh(
+            "gdal_translate",
+            &[
+                "-q",
+                "-srcwin",
+                "10",
+                "10",
+                n,
+                n,
+                s(&data("umep_athens/DSM.tif")),
+                s(&dsm),
+            ],
+        );
+        sh(
+            "gdal_translate",
+            &[
+                "-q",
+                "-srcwin",
+                "10",
+                "10",
+                n,
+                n,
+                s(&data("umep_athens/DEM.tif")),
+                s(&dtm),
+            ],
+        );
+        check_against_oracle(
+            &dsm,
+            &dtm,
+            Spec {
+                min_area: 1.0,
+                ..Spec::default()
+            },
+            &["--min-area", "1"],
+        );
+        let out = dir.path().join(format!("z{n}.tif"));
+        run_ok(&[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&out),
+            "-q",
+        ]);
+        validate_cog(&out);
+    }
+}
+
+#[test]
+fn an_all_nodata_dtm_gives_a_warning_and_an_all_nodata_cog() {
+    let dir = tempfile::tempdir().unwrap();
+    let dtm = dir.path().join("empty.tif");
+    sh(
+        "gdal_calc.py",
+        &[
+            "-A",
+            s(&data("umep_gustav_adolfs/DEM_GA.tif")),
+            "--outfile",
+            s(&dtm),
+            "--NoDataValue=-9999",
+            "--calc",
+            "A*0-9999",
+            "--quiet",
+        ],
+    );
+    let out = dir.path().join("z.tif");
+    let o = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&data("umep_gustav_adolfs/DSM_GA.tif")),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&out),
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("every pixel is nodata"));
+    let (_, _, px) = read_u8(&out);
+    assert!(px.iter().all(|&v| v == 0));
+    validate_cog(&out);
+}
+
+/// Runs detect expecting exit 2, a message containing `needle`, and nothing at --out.
+fn refused(dsm: &str, dtm: &str, extra: &[&str], needle: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("zones.tif");
+    let mut args = vec!["detect", "--dsm", dsm, "--dtm", dtm, "--out", s(&out)];
+    args.extend_from_slice(extra);
+    let o = run(&args);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+    assert!(
+        err.contains(needle),
+        "{args:?}: expected {needle:?} in {err}"
+    );
+    assert!(
+        listing(dir.path()).is_empty(),
+        "{args:?} left {:?}",
+        listing(dir.path())
+    );
+}
+
+#[test]
+fn bad_inputs_are_refused_with_exit_2_and_nothing_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let ath_dsm = data("umep_athens/DSM.tif");
+    let ath_dtm = data("umep_athens/DEM.tif");
+    let (dsm, dtm) = (s(&ath_dsm), s(&ath_dtm));
+    let kr = data("umep_goteborg_kronenhuset/DEM_KRbig.tif");
+    let text = dir.path().join("notes.tif");
+    std::fs::write(&text, "not a raster\n").unwrap();
+    let shifted = dir.path().join("shifted.tif");
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-a_ullr",
+            "476810",
+            "4206250",
+            "477210",
+            "4205850",
+            dtm,
+            s(&shifted),
+        ],
+    );
+    let other_crs = dir.path().join("other_crs.tif");
+    sh(
+        "gdal_translate",
+        &["-q", "-a_srs", "EPSG:3006", dtm, s(&other_crs)],
+    );
+    let geo_dsm = dir.path().join("geo_dsm.tif");
+    let geo_dtm = dir.path().join("geo_dtm.tif");
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-a_srs",
+            "EPSG:4326",
+            "-a_ullr",
+            "23.7",
+            "38.0",
+            "23.704",
+            "37.996",
+            dsm,
+            s(&geo_dsm),
+        ],
+    );
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-a_srs",
+            "EPSG:4326",
+            "-a_ullr",
+            "23.7",
+            "38.0",
+            "23.704",
+            "37.996",
+            dtm,
+            s(&geo_dtm),
+        ],
+    );
+    let rotated = dir.path().join("rotated.tif");
+    sh("gdal_translate", &["-q", dtm, s(&rotated)]);
+    sh("/usr/bin/python3", &["-c", &format!("from osgeo import gdal; d=gdal.Open('{}', 1); g=list(d.GetGeoTransform()); g[2]=0.1; g[4]=0.1; d.SetGeoTransform(g)", s(&rotated))]);
+    let rotated_dsm = dir.path().join("rotated_dsm.tif");
+    sh("gdal_translate", &["-q", dsm, s(&rotated_dsm)]);
+    sh("/usr/bin/python3", &["-c", &format!("from osgeo import gdal; d=gdal.Open('{}', 1); g=list(d.GetGeoTransform()); g[2]=0.1; g[4]=0.1; d.SetGeoTransform(g)", s(&rotated_dsm))]);
+    let empty_dir = dir.path().join("no_tiles");
+    std::fs::create_dir(&empty_dir).unwrap();
+
+    refused("/nonexistent/dsm.tif", dtm, &[], "no such file");
+    refused(dsm, "/nonexistent/dtm.tif", &[], "DTM /nonexistent/dtm.tif");
+    refused(s(&text), dtm, &[], "cannot be opened as a raster");
+    refused(dsm, s(&kr), &[], "400×400 pixels but DTM");
+    refused(
+        dsm,
+        s(&shifted),
+        &[],
+        "geotransform [476800, 1, 0, 4206250, 0, -1] but DTM",
+    );
+    refused(dsm, s(&other_crs), &[], "EPSG:3006");
+    refused(s(&geo_dsm), s(&geo_dtm), &[], "geographic CRS");
+    refused(s(&rotated_dsm), s(&rotated), &[], "rotated geotransform");
+    refused(s(&empty_dir), dtm, &[], "names no raster files");
+    refused(
+        &format!("{}/*.nothing", s(&empty_dir)),
+        dtm,
+        &[],
+        "names no raster files",
+    );
+    for (flag, value, needle) in [
+        (
+            "--max-slope",
+            "-1",
+            "--max-slope must be a finite number greater than 0",
+        ),
+        ("--max-slope", "0", "--max-slope must be"),
+        ("--max-slope", "NaN", "--max-slope must be"),
+        ("--max-slope", "90", "below 90"),
+        ("--min-area", "0", "--min-area must be"),
+        ("--min-area", "-5", "--min-area must be"),
+        ("--object-height", "nan", "--object-height must be"),
+        ("--object-height", "0", "--object-height must be"),
+        ("--tile-size", "2", "tile size 2 is too small"),
+        ("--tile-size", "0", "too small"),
+        ("--threads", "0", "--threads must be at least 1"),
+        ("--connectivity", "6", "invalid value '6'"),
+        ("--tile-size", "many", "invalid value"),
+    ] {
+        refused(dsm, dtm, &[flag, value], needle);
+    }
+}
+
+#[test]
+fn unusable_output_locations_are_refused() {
+    let (dsm, dtm) = (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"));
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("no/such/dir/zones.tif");
+    for (out, needle) in [
+        (missing.to_str().unwrap().to_string(), "does not exist"),
+        (
+            "/proc/landing-sites-test.tif".to_string(),
+            "cannot write in the output directory",
+        ),
+        (dir.path().to_str().unwrap().to_string(), "is a directory"),
+        (s(&dsm).to_string(), "would overwrite the input"),
+    ] {
+        let o = run(&["detect", "--dsm", s(&dsm), "--dtm", s(&dtm), "--out", &out]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{out}: {err}");
+        assert!(err.contains(needle), "{out}: {err}");
+    }
+    assert!(listing(dir.path()).is_empty());
+    let missing_summary = dir.path().join("nope/s.json");
+    let o = run(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&dir.path().join("z.tif")),
+        "--summary",
+        s(&missing_summary),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(listing(dir.path()).is_empty());
+}
+
+#[test]
+fn a_failure_while_running_exits_1_and_leaves_the_previous_output() {
+    // A mosaic whose second tile vanishes after the VRT is built cannot be read mid-run.
+    let dir = tempfile::tempdir().unwrap();
+    let tiles = dir.path().join("tiles");
+    std::fs::create_dir(&tiles).unwrap();
+    let src = data("umep_athens/DSM.tif");
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-srcwin",
+            "0",
+            "0",
+            "400",
+            "200",
+            s(&src),
+            s(&tiles.join("a.tif")),
+        ],
+    );
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-srcwin",
+            "0",
+            "200",
+            "400",
+            "200",
+            s(&src),
+            s(&tiles.join("b.tif")),
+        ],
+    );
+    let vrt = dir.path().join("m.vrt");
+    sh(
+        "gdalbuildvrt",
+        &[
+            "-q",
+            s(&vrt),
+            s(&tiles.join("a.tif")),
+            s(&tiles.join("b.tif")),
+        ],
+    );
+    std::fs::write(tiles.join("b.tif"), b"truncated").unwrap();
+    let out_dir = dir.path().join("out");
+    std::fs::create_dir(&out_dir).unwrap();
+    let out = out_dir.join("zones.tif");
+    std::fs::write(&out, b"previous output").unwrap();
+    let o = run(&[
+        "detect",
+        "--dsm",
+        s(&vrt),
+        "--dtm",
+        s(&vrt),
+        "--out",
+        s(&out),
+        "--tile-size",
+        "64",
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(std::fs::read(&out).unwrap(), b"previous output");
+    assert_eq!(listing(&out_dir), ["zones.tif"]);
+}
+
+#[test]
+fn help_explains_the_options() {
+    let o = run_ok(&["detect", "--help"]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    for word in [
+        "--max-slope",
+        "--strict",
+        "--tile-size",
+        "--summary",
+        "--preview",
+        "Output classes",
+        "Examples",
+    ] {
+        assert!(text.contains(word), "--help lacks {word}");
+    }
+}

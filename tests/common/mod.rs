@@ -1,0 +1,323 @@
+//! Shared test helpers: an independent, whole-raster implementation of SPEC.md (the oracle),
+//! and GDAL helpers for end-to-end tests.
+#![allow(dead_code)]
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The SPEC parameters, spelled out for the oracle.
+#[derive(Debug, Clone, Copy)]
+pub struct Spec {
+    pub dx: f64,
+    pub dy: f64,
+    pub max_slope: f64,
+    pub object_height: f64,
+    pub min_area: f64,
+    pub four: bool,
+    pub strict: bool,
+}
+
+impl Default for Spec {
+    fn default() -> Self {
+        Spec {
+            dx: 1.0,
+            dy: 1.0,
+            max_slope: 10.0,
+            object_height: 0.5,
+            min_area: 100.0,
+            four: false,
+            strict: false,
+        }
+    }
+}
+
+/// What the oracle computes: the class map and the number of landing zones (large labelled
+/// components keeping at least one landing pixel).
+pub struct Oracle {
+    pub classes: Vec<u8>,
+    pub zones: u64,
+    /// Horn slope in degrees per pixel (NaN where invalid).
+    pub slope: Vec<f64>,
+}
+
+/// SPEC.md, literally, on a whole raster at once: NaN marks nodata in both inputs.
+pub fn oracle(dsm: &[f64], dtm: &[f64], w: usize, h: usize, s: Spec) -> Oracle {
+    let n = w * h;
+    let valid: Vec<bool> = dtm.iter().map(|t| !t.is_nan()).collect();
+    // Step 1: gap fill.
+    let z: Vec<f64> = (0..n)
+        .map(|i| {
+            if !valid[i] {
+                f64::NAN
+            } else if dsm[i].is_nan() {
+                dtm[i]
+            } else {
+                dsm[i]
+            }
+        })
+        .collect();
+    let object: Vec<bool> = (0..n)
+        .map(|i| valid[i] && z[i] - dtm[i] > s.object_height)
+        .collect();
+    // Step 2: Horn slope; outside or invalid neighbours take the centre value.
+    let mut slope = vec![f64::NAN; n];
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if !valid[i] {
+                continue;
+            }
+            let e = z[i];
+            let at = |dx: isize, dy: isize| -> f64 {
+                let (nx, ny) = (x as isize + dx, y as isize + dy);
+                if nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
+                    return e;
+                }
+                let j = ny as usize * w + nx as usize;
+                if valid[j] {
+                    z[j]
+                } else {
+                    e
+                }
+            };
+            let (a, b, c) = (at(-1, -1), at(0, -1), at(1, -1));
+            let (d, f) = (at(-1, 0), at(1, 0));
+            let (g, hh, ii) = (at(-1, 1), at(0, 1), at(1, 1));
+            let dzdx = ((c + 2.0 * f + ii) - (a + 2.0 * d + g)) / (8.0 * s.dx);
+            let dzdy = ((g + 2.0 * hh + ii) - (a + 2.0 * b + c)) / (8.0 * s.dy);
+            slope[i] = (dzdx * dzdx + dzdy * dzdy).sqrt().atan() * 180.0 / std::f64::consts::PI;
+        }
+    }
+    // Step 3 and the labelled mask of step 4.
+    let flat: Vec<bool> = (0..n)
+        .map(|i| valid[i] && slope[i] <= s.max_slope)
+        .collect();
+    let mask: Vec<bool> = (0..n)
+        .map(|i| flat[i] && !(s.strict && object[i]))
+        .collect();
+    // Step 4: breadth-first flood fill.
+    let mut comp = vec![usize::MAX; n];
+    let mut large = Vec::new();
+    let mut zones = 0;
+    for start in 0..n {
+        if !mask[start] || comp[start] != usize::MAX {
+            continue;
+        }
+        let id = large.len();
+        let mut members = vec![start];
+        comp[start] = id;
+        let mut q = VecDeque::from([start]);
+        while let Some(p) = q.pop_front() {
+            let (x, y) = ((p % w) as isize, (p / w) as isize);
+            for (ox, oy) in [
+                (-1, -1),
+                (0, -1),
+                (1, -1),
+                (-1, 0),
+                (1, 0),
+                (-1, 1),
+                (0, 1),
+                (1, 1),
+            ] {
+                if s.four && ox != 0 && oy != 0 {
+                    continue;
+                }
+                let (nx, ny) = (x + ox, y + oy);
+                if nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
+                    continue;
+                }
+                let j = ny as usize * w + nx as usize;
+                if mask[j] && comp[j] == usize::MAX {
+                    comp[j] = id;
+                    members.push(j);
+                    q.push_back(j);
+                }
+            }
+        }
+        let is_large = members.len() as f64 * s.dx * s.dy >= s.min_area;
+        if is_large && members.iter().any(|&m| !object[m]) {
+            zones += 1;
+        }
+        large.push(is_large);
+    }
+    // Step 5.
+    let classes = (0..n)
+        .map(|i| {
+            if !valid[i] {
+                0
+            } else if object[i] {
+                3
+            } else if flat[i] && large[comp[i]] {
+                1
+            } else {
+                2
+            }
+        })
+        .collect();
+    Oracle {
+        classes,
+        zones,
+        slope,
+    }
+}
+
+// ------------------------------------------------------------------------------------------
+// GDAL helpers
+// ------------------------------------------------------------------------------------------
+
+pub fn data(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(name)
+}
+
+pub fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_landing-sites"))
+}
+
+/// A raster read by GDAL: values as f64 with the band's nodata (at band precision) as NaN.
+pub struct Raster {
+    pub w: usize,
+    pub h: usize,
+    pub values: Vec<f64>,
+    pub gt: [f64; 6],
+}
+
+pub fn read(path: &Path) -> Raster {
+    let ds = gdal::Dataset::open(path).unwrap_or_else(|e| panic!("open {}: {e}", path.display()));
+    let band = ds.rasterband(1).unwrap();
+    let (w, h) = band.size();
+    let nd = band.no_data_value();
+    let single = band.band_type() == gdal::raster::GdalDataType::Float32;
+    let buf = band.read_as::<f64>((0, 0), (w, h), (w, h), None).unwrap();
+    let values = buf
+        .data()
+        .iter()
+        .map(|&v| {
+            let is_nd = match nd {
+                Some(nd) if single => (v as f32) == (nd as f32),
+                Some(nd) => v == nd,
+                None => false,
+            };
+            if is_nd || v.is_nan() {
+                f64::NAN
+            } else {
+                v
+            }
+        })
+        .collect();
+    Raster {
+        w,
+        h,
+        values,
+        gt: ds.geo_transform().unwrap(),
+    }
+}
+
+pub fn read_u8(path: &Path) -> (usize, usize, Vec<u8>) {
+    let ds = gdal::Dataset::open(path).unwrap_or_else(|e| panic!("open {}: {e}", path.display()));
+    let band = ds.rasterband(1).unwrap();
+    let (w, h) = band.size();
+    (
+        w,
+        h,
+        band.read_as::<u8>((0, 0), (w, h), (w, h), None)
+            .unwrap()
+            .data()
+            .to_vec(),
+    )
+}
+
+/// Runs `gdal_translate`/`gdalbuildvrt`-style commands; panics with their stderr on failure.
+pub fn sh(cmd: &str, args: &[&str]) {
+    let o = Command::new(cmd)
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("{cmd}: {e}"));
+    assert!(
+        o.status.success(),
+        "{cmd} {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// Runs the tool; returns its output.
+pub fn run(args: &[&str]) -> Output {
+    Command::new(bin())
+        .args(args)
+        .output()
+        .expect("run landing-sites")
+}
+
+pub fn run_ok(args: &[&str]) -> Output {
+    let o = run(args);
+    assert!(
+        o.status.success(),
+        "landing-sites {args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+/// Debian's Python with GDAL (the first `python3` on PATH may be another interpreter).
+pub fn validate_cog(path: &Path) {
+    let o = Command::new("/usr/bin/python3")
+        .args([
+            "-m",
+            "osgeo_utils.samples.validate_cloud_optimized_geotiff",
+            "--full-check=yes",
+        ])
+        .arg(path)
+        .output()
+        .expect("run the COG validator (/usr/bin/python3 with python3-gdal)");
+    let text = String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() && text.contains("is a valid cloud optimized GeoTIFF"),
+        "COG validation of {}: {text}",
+        path.display()
+    );
+}
+
+/// Files in `dir`, for checking that nothing was left behind.
+pub fn listing(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+/// Writes `values` as a GeoTIFF of type f32 or f64 with the georeferencing of `like`, NaN
+/// written as `nodata`.
+pub fn write_like(like: &Path, path: &Path, values: &[f64], single: bool, nodata: f64) {
+    let src = gdal::Dataset::open(like).unwrap();
+    let (w, h) = src.raster_size();
+    let driver = gdal::DriverManager::get_driver_by_name("GTiff").unwrap();
+    let mut ds = if single {
+        driver
+            .create_with_band_type::<f32, _>(path, w, h, 1)
+            .unwrap()
+    } else {
+        driver
+            .create_with_band_type::<f64, _>(path, w, h, 1)
+            .unwrap()
+    };
+    ds.set_geo_transform(&src.geo_transform().unwrap()).unwrap();
+    ds.set_spatial_ref(&src.spatial_ref().unwrap()).unwrap();
+    let mut band = ds.rasterband(1).unwrap();
+    band.set_no_data_value(Some(nodata)).unwrap();
+    let v: Vec<f64> = values
+        .iter()
+        .map(|&v| if v.is_nan() { nodata } else { v })
+        .collect();
+    if single {
+        let mut b =
+            gdal::raster::Buffer::new((w, h), v.iter().map(|&x| x as f32).collect::<Vec<f32>>());
+        band.write((0, 0), (w, h), &mut b).unwrap();
+    } else {
+        let mut b = gdal::raster::Buffer::new((w, h), v);
+        band.write((0, 0), (w, h), &mut b).unwrap();
+    }
+}

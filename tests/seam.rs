@@ -1,0 +1,180 @@
+//! THE invariant (SPEC "Seam exactness"): for random rasters, masks, parameters, tile sizes and
+//! thread counts, the tiled engine equals the whole-raster oracle pixel for pixel.
+
+mod common;
+
+use common::{oracle, Spec};
+use landing_sites::engine::{run_in_memory, MemoryInputs};
+use landing_sites::{CellSize, Connectivity, Order, Params};
+use proptest::prelude::*;
+
+/// A random scene: terrain from a few levels (so both flat runs and steep steps occur), objects,
+/// and nodata holes in either model.
+fn scene() -> impl Strategy<Value = (usize, usize, Vec<f64>, Vec<f64>)> {
+    (1usize..48, 1usize..48).prop_flat_map(|(w, h)| {
+        let n = w * h;
+        (
+            Just(w),
+            Just(h),
+            proptest::collection::vec((0u8..8, 0u8..20, 0u8..40, 0u8..30), n),
+        )
+            .prop_map(|(w, h, cells)| {
+                let mut dsm = Vec::with_capacity(w * h);
+                let mut dtm = Vec::with_capacity(w * h);
+                for (level, obj, hole, dtm_hole) in cells {
+                    // Mostly gentle ground, sometimes a 1 m step: slopes straddle 10°.
+                    let t = if level < 6 {
+                        f64::from(level) * 0.02
+                    } else {
+                        f64::from(level) - 5.0
+                    };
+                    let s = t + if obj == 0 { 2.0 } else { 0.0 };
+                    dtm.push(if dtm_hole == 0 { f64::NAN } else { t });
+                    dsm.push(if hole == 0 { f64::NAN } else { s });
+                }
+                (w, h, dsm, dtm)
+            })
+    })
+}
+
+fn tile_for(choice: u8, w: usize, h: usize, random: usize) -> usize {
+    match choice % 6 {
+        0 => 3,
+        1 => [5, 7, 11, 13][random % 4],
+        2 => w.max(h).max(3),
+        3 => w.max(h) + 7,
+        4 => (w.max(h) / 2).max(3) + 1, // a non-divisor near half
+        _ => 3 + random % 40,
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 400, ..ProptestConfig::default() })]
+
+    #[test]
+    fn tiled_equals_whole_raster_oracle(
+        (w, h, dsm, dtm) in scene(),
+        tile_choice in 0u8..6,
+        random in 0usize..1000,
+        threads in 1usize..=2,
+        four in any::<bool>(),
+        strict in any::<bool>(),
+        min_area in 1.0f64..40.0,
+        cell in prop_oneof![Just(1.0f64), Just(0.5), Just(2.0)],
+    ) {
+        let tile = tile_for(tile_choice, w, h, random);
+        let conn = if four { Connectivity::Four } else { Connectivity::Eight };
+        let order = if strict { Order::Strict } else { Order::Paper };
+        let params = Params::new(10.0, 0.5, min_area, conn, order).unwrap();
+        let cs = CellSize::new(cell, cell).unwrap();
+        let inputs = MemoryInputs { width: w, height: h, dsm: dsm.clone(), dtm: dtm.clone() };
+        let (got, stats) = run_in_memory(&inputs, &params, cs, tile, threads).unwrap();
+        let want = oracle(&dsm, &dtm, w, h, Spec {
+            dx: cell, dy: cell, min_area, four, strict, ..Spec::default()
+        });
+        prop_assert_eq!(&got, &want.classes, "tile {} threads {}", tile, threads);
+        prop_assert_eq!(stats.zones, want.zones);
+        let mut counts = [0u64; 4];
+        for &c in &want.classes { counts[c as usize] += 1; }
+        prop_assert_eq!(stats.class_counts, counts);
+    }
+}
+
+/// A single component snaking through many tiles, whose area only passes the filter when every
+/// seam is joined: a tiling bug shows up as class 2 instead of 1.
+#[test]
+fn a_zone_spanning_many_tiles_is_measured_whole() {
+    let (w, h) = (40, 40);
+    // Flat ground at 0 everywhere but a comb of 1-pixel-wide walls 3 m high (steep around them),
+    // leaving a serpentine corridor.
+    let mut dtm = vec![0.0; w * h];
+    for x in (4..w).step_by(8) {
+        for y in 0..h - 4 {
+            dtm[y * w + x] = 3.0;
+        }
+    }
+    for x in (8..w).step_by(8) {
+        for y in 4..h {
+            dtm[y * w + x] = 3.0;
+        }
+    }
+    let dsm = dtm.clone();
+    let want = oracle(
+        &dsm,
+        &dtm,
+        w,
+        h,
+        Spec {
+            min_area: 600.0,
+            ..Spec::default()
+        },
+    );
+    assert!(
+        want.classes.contains(&1),
+        "the corridor should be one large zone"
+    );
+    let params = Params::new(10.0, 0.5, 600.0, Connectivity::Eight, Order::Paper).unwrap();
+    for tile in [3, 4, 5, 7, 9, 16, 39, 40, 64] {
+        for threads in [1, 2] {
+            let inputs = MemoryInputs {
+                width: w,
+                height: h,
+                dsm: dsm.clone(),
+                dtm: dtm.clone(),
+            };
+            let (got, _) = run_in_memory(
+                &inputs,
+                &params,
+                CellSize::new(1.0, 1.0).unwrap(),
+                tile,
+                threads,
+            )
+            .unwrap();
+            assert_eq!(got, want.classes, "tile {tile} threads {threads}");
+        }
+    }
+}
+
+/// Diagonal contact across a tile corner joins components with 8-connectivity only.
+#[test]
+fn corner_contact_follows_connectivity() {
+    // Two flat 3×3 blocks of valid ground in a 6×6 raster that is otherwise nodata; they touch
+    // only at the corner shared by tiles (0,0) and (1,1) of a 3-pixel grid. Each block is 9 m²,
+    // so with min_area 10 m² they are landing only when joined.
+    let (w, h) = (6, 6);
+    let mut dtm = vec![f64::NAN; w * h];
+    for y in 0..3 {
+        for x in 0..3 {
+            dtm[y * w + x] = 0.0;
+            dtm[(y + 3) * w + x + 3] = 0.0;
+        }
+    }
+    let dsm = dtm.clone();
+    for (four, expect) in [(false, 1u8), (true, 2u8)] {
+        let spec = Spec {
+            min_area: 10.0,
+            four,
+            ..Spec::default()
+        };
+        let want = oracle(&dsm, &dtm, w, h, spec);
+        assert_eq!(want.classes[0], expect, "oracle, four={four}");
+        let conn = if four {
+            Connectivity::Four
+        } else {
+            Connectivity::Eight
+        };
+        let params = Params::new(10.0, 0.5, 10.0, conn, Order::Paper).unwrap();
+        let inputs = MemoryInputs {
+            width: w,
+            height: h,
+            dsm: dsm.clone(),
+            dtm: dtm.clone(),
+        };
+        for tile in [3, 4, 6] {
+            let (got, stats) =
+                run_in_memory(&inputs, &params, CellSize::new(1.0, 1.0).unwrap(), tile, 2).unwrap();
+            assert_eq!(got, want.classes, "tile {tile} four={four}");
+            assert_eq!(stats.zones, want.zones, "tile {tile} four={four}");
+        }
+    }
+}
