@@ -129,10 +129,17 @@ fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// GDAL block cache (MiB): holds a band's worth of source blocks so halos rarely decode a
+/// block twice (see `engine::READ_BAND_PX`), while keeping peak memory well under 512 MiB.
+pub const DEFAULT_CACHE_MB: &str = "128";
+
+/// GDAL block cache while writing the COG.
+const COG_CACHE_BYTES: i64 = 48 << 20;
+
 /// Keeps GDAL's block cache bounded (SPEC "Bounded memory") unless the user set it.
 fn configure_gdal(quiet: bool) {
     if std::env::var_os("GDAL_CACHEMAX").is_none() {
-        let _ = gdal::config::set_config_option("GDAL_CACHEMAX", "128");
+        let _ = gdal::config::set_config_option("GDAL_CACHEMAX", DEFAULT_CACHE_MB);
     }
     // GDAL's own errors come back to us as results and are reported once, with context; its
     // warnings are passed on unless --quiet.
@@ -244,6 +251,12 @@ pub fn detect(args: &DetectArgs) -> Result<Summary> {
     }
 
     let cog_tmp = work.path().join("out.tif");
+    // The inputs are closed; the COG copy needs far less cache than reading did, and what it
+    // does not get it does not keep.
+    if std::env::var_os("GDAL_CACHEMAX").is_none() {
+        // SAFETY: a plain setter of GDAL's global cache size.
+        unsafe { gdal_sys::GDALSetCacheMax64(COG_CACHE_BYTES) };
+    }
     let cog_seconds = cog::write_cog(&classes_path, &cog_tmp, args.threads, args.progress)?;
     let _ = std::fs::remove_file(&classes_path);
     let t = Instant::now();

@@ -1,41 +1,50 @@
 //! The generic driver of a run, with no GDAL in it: pass 1 over all tiles, the stitch, pass 2.
 //!
 //! ```text
-//! readers (1 per thread, own dataset) ─▶ bounded ─▶ rayon: first_pass ─▶ scratch.put
-//!                                                             └─ seams ─▶ Stitcher (this thread)
+//! DSM reader ┐ (a pair per band group,  ─▶ bounded ─▶ rayon: first_pass ─▶ scratch.put
+//! DTM reader ┘  each its own dataset)                         └─ seams ─▶ Stitcher (this thread)
 //! tile ids ─▶ rayon: scratch.get + second_pass ─▶ bounded ─▶ ClassWriter (this thread)
 //! ```
 //! Every channel is bounded, so at most a few tiles per thread are in memory whatever the size
 //! of the raster. The output does not depend on the order tiles finish in (SPEC "Seam exactness").
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
-use crossbeam_channel::bounded;
+use crossbeam_channel::{bounded, unbounded, Receiver};
 use rayon::prelude::*;
 
 use crate::classify::{second_pass, Classified};
 use crate::error::{Error, Result};
-use crate::grid::{Rect, TileGrid, Window};
+use crate::grid::{Rect, TileGrid, TileId, Window};
 use crate::mask::class;
 use crate::params::{CellSize, Params};
 use crate::progress::{Mode, Pass};
 use crate::stitch::{SeamTable, Stitcher};
 use crate::tile::{first_pass, FirstPass, TileInput};
 
-/// Reads padded windows (NaN for nodata and outside the raster). One per reading thread.
-pub trait Reader {
-    /// Fills `dsm` and `dtm` (each `padded_size` of the window) for `window`.
-    fn read(&mut self, window: &Window, dsm: &mut [f64], dtm: &mut [f64]) -> Result<()>;
+/// Which of the two input models.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Model {
+    Dsm,
+    Dtm,
 }
 
-/// Opens readers: each reading thread gets its own (a GDAL dataset is not `Sync`).
+/// Reads padded windows of one model (NaN for nodata and outside the raster).
+pub trait Reader {
+    /// Fills `buf` (`padded_size` of the window) for `window`.
+    fn read(&mut self, window: &Window, buf: &mut [f64]) -> Result<()>;
+}
+
+/// Opens readers. Each reading thread gets its own, and each reader always reads the same
+/// band group of tiles: GDAL caches decoded blocks per dataset, so a halo finds its block in
+/// the cache only if the same dataset decoded the neighbouring tile.
 pub trait Inputs: Sync {
     type Reader<'a>: Reader
     where
         Self: 'a;
-    fn reader(&self) -> Result<Self::Reader<'_>>;
+    fn reader(&self, model: Model) -> Result<Self::Reader<'_>>;
 }
 
 /// Where first-pass results wait for the second pass.
@@ -63,6 +72,13 @@ pub struct RunStats {
     pub seconds_pass2: f64,
 }
 
+/// Width of the vertical bands tiles are read in (see [`TileGrid::reading_order`]). A band's
+/// halo rows must still be in GDAL's block cache when the next tile row needs them: 4096 px
+/// of 512-pixel Float32 blocks is ~36 MiB per model and block row, which the default 128 MiB
+/// cache holds; wider bands need a larger cache, narrower ones decode more halo blocks twice
+/// (measured in docs/PERFORMANCE.md).
+pub const READ_BAND_PX: usize = 4096;
+
 /// Runs the three steps over `grid` with `threads` threads.
 #[allow(clippy::too_many_arguments)]
 pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
@@ -87,31 +103,41 @@ pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
     // ---- pass 1: read, compute, keep the scratch, stitch as seams arrive ----
     let bar = Pass::start(progress, "pass 1", grid.len() as u64);
     let failure = Failure::default();
-    let next = AtomicUsize::new(0);
+    let order = grid.reading_order(READ_BAND_PX);
+    let order = &order;
     let mut stitcher = Stitcher::new(grid, params.connectivity());
     let mut interior_zones = 0u64;
+    // Reading: with one thread, it reads both models in turn; with more, a DSM thread and a
+    // DTM thread per band group decode in parallel and their windows are zipped.
+    let groups = if threads == 1 { 1 } else { threads / 2 };
+    let band_tiles = (READ_BAND_PX / grid.tile_size()).max(1);
+    let group_of = |id: TileId| (id.col / band_tiles) % groups;
+    // Spare window buffers; as many circulate as windows can be in flight.
+    let (spare_tx, spare_rx) = unbounded::<Vec<f64>>();
+    let (spare_tx, spare_rx) = (&spare_tx, &spare_rx);
     std::thread::scope(|s| {
-        let (tile_tx, tile_rx) = bounded::<TileInput>(threads);
+        let (tile_tx, tile_rx) = bounded::<TileInput>(1);
         let (seam_tx, seam_rx) = bounded(2 * threads);
-        for i in 0..threads {
+        for g in 0..groups {
+            let mine: Vec<TileId> = order
+                .iter()
+                .copied()
+                .filter(|&id| group_of(id) == g)
+                .collect();
             let tile_tx = tile_tx.clone();
-            let (next, failure) = (&next, &failure);
-            std::thread::Builder::new()
-                .name(format!("reader-{i}"))
-                .spawn_scoped(s, move || {
-                    let result = (|| -> Result<()> {
-                        let mut reader = inputs.reader()?;
-                        loop {
-                            let index = next.fetch_add(1, Ordering::Relaxed);
-                            if index >= grid.len() || failure.stopped() {
-                                return Ok(());
+            let failure = &failure;
+            if threads == 1 {
+                spawn_named(s, format!("reader-{g}"), move || {
+                    failure.record((|| {
+                        let mut dsm_reader = inputs.reader(Model::Dsm)?;
+                        let mut dtm_reader = inputs.reader(Model::Dtm)?;
+                        for id in mine {
+                            if failure.stopped() {
+                                break;
                             }
-                            let id = grid.id(index);
                             let window = grid.window(id);
-                            let (pw, ph) = window.padded_size();
-                            let mut dsm = vec![f64::NAN; pw * ph];
-                            let mut dtm = vec![f64::NAN; pw * ph];
-                            reader.read(&window, &mut dsm, &mut dtm)?;
+                            let dsm = read_window(&mut dsm_reader, &window, spare_rx)?;
+                            let dtm = read_window(&mut dtm_reader, &window, spare_rx)?;
                             if tile_tx
                                 .send(TileInput {
                                     id,
@@ -121,24 +147,65 @@ pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
                                 })
                                 .is_err()
                             {
-                                return Ok(()); // compute side stopped; it recorded why
+                                break; // compute side stopped; it recorded why
                             }
                         }
-                    })();
-                    failure.record(result);
-                })
-                .expect("spawn reader");
+                        Ok(())
+                    })())
+                });
+                continue;
+            }
+            // Capacity 1: decoding is the slow side, so deeper queues would only hold memory.
+            let (dsm_tx, dsm_rx) = bounded::<Vec<f64>>(1);
+            let (dtm_tx, dtm_rx) = bounded::<Vec<f64>>(1);
+            for (model, tx) in [(Model::Dsm, dsm_tx), (Model::Dtm, dtm_tx)] {
+                let mine = mine.clone();
+                spawn_named(s, format!("reader-{g}-{model:?}"), move || {
+                    failure.record((|| {
+                        let mut reader = inputs.reader(model)?;
+                        for id in mine {
+                            if failure.stopped()
+                                || tx
+                                    .send(read_window(&mut reader, &grid.window(id), spare_rx)?)
+                                    .is_err()
+                            {
+                                break;
+                            }
+                        }
+                        Ok(())
+                    })())
+                });
+            }
+            spawn_named(s, format!("zip-{g}"), move || {
+                for (id, (dsm, dtm)) in mine.into_iter().zip(dsm_rx.iter().zip(dtm_rx.iter())) {
+                    let window = grid.window(id);
+                    if tile_tx
+                        .send(TileInput {
+                            id,
+                            window,
+                            dsm,
+                            dtm,
+                        })
+                        .is_err()
+                    {
+                        break;
+                    }
+                }
+            });
         }
         drop(tile_tx);
         let failure = &failure;
         s.spawn(move || {
             pool.install(|| {
-                tile_rx.into_iter().par_bridge().for_each(|input| {
+                tile_rx.into_iter().par_bridge().for_each(|mut input| {
                     if failure.stopped() {
                         return;
                     }
                     let index = grid.index(input.id);
-                    let fp = first_pass(input, params, cell);
+                    let fp = first_pass(&mut input, params, cell);
+                    // Window buffers go back to the readers: steady memory, no page faults.
+                    let _ = spare_tx.send(input.dsm);
+                    let _ = spare_tx.send(input.dtm);
                     let put = scratch.put(index, &fp);
                     if put.is_ok() {
                         let _ = seam_tx.send((fp.seams, fp.interior_zones));
@@ -205,6 +272,30 @@ pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
     Ok(stats)
 }
 
+/// Reads a window into a spare buffer when there is one.
+fn read_window<R: Reader>(
+    reader: &mut R,
+    window: &Window,
+    spare: &Receiver<Vec<f64>>,
+) -> Result<Vec<f64>> {
+    let (pw, ph) = window.padded_size();
+    let mut buf = spare.try_recv().unwrap_or_default();
+    buf.clear();
+    buf.resize(pw * ph, f64::NAN);
+    reader.read(window, &mut buf)?;
+    Ok(buf)
+}
+
+fn spawn_named<'scope, 'env, F>(s: &'scope std::thread::Scope<'scope, 'env>, name: String, f: F)
+where
+    F: FnOnce() + Send + 'scope,
+{
+    std::thread::Builder::new()
+        .name(name)
+        .spawn_scoped(s, f)
+        .expect("spawn thread");
+}
+
 /// The first error of any worker, and a flag that tells the others to stop.
 #[derive(Default)]
 struct Failure {
@@ -248,26 +339,32 @@ pub struct MemoryInputs {
 
 impl Inputs for MemoryInputs {
     type Reader<'a> = MemoryReader<'a>;
-    fn reader(&self) -> Result<MemoryReader<'_>> {
-        Ok(MemoryReader { inputs: self })
+    fn reader(&self, model: Model) -> Result<MemoryReader<'_>> {
+        let values = match model {
+            Model::Dsm => &self.dsm,
+            Model::Dtm => &self.dtm,
+        };
+        Ok(MemoryReader {
+            width: self.width,
+            values,
+        })
     }
 }
 
-/// Reader over [`MemoryInputs`].
+/// Reader over one array of [`MemoryInputs`].
 pub struct MemoryReader<'a> {
-    inputs: &'a MemoryInputs,
+    width: usize,
+    values: &'a [f64],
 }
 
 impl Reader for MemoryReader<'_> {
-    fn read(&mut self, window: &Window, dsm: &mut [f64], dtm: &mut [f64]) -> Result<()> {
-        let m = self.inputs;
+    fn read(&mut self, window: &Window, buf: &mut [f64]) -> Result<()> {
         let (rect, ox, oy) = window.readable();
         let (pw, _) = window.padded_size();
         for r in 0..rect.h {
-            let src = (rect.y + r) * m.width + rect.x;
+            let src = (rect.y + r) * self.width + rect.x;
             let dst = (oy + r) * pw + ox;
-            dsm[dst..dst + rect.w].copy_from_slice(&m.dsm[src..src + rect.w]);
-            dtm[dst..dst + rect.w].copy_from_slice(&m.dtm[src..src + rect.w]);
+            buf[dst..dst + rect.w].copy_from_slice(&self.values[src..src + rect.w]);
         }
         Ok(())
     }

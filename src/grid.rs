@@ -141,6 +141,22 @@ impl TileGrid {
     pub fn tiles(&self) -> impl Iterator<Item = TileId> + '_ {
         (0..self.len()).map(|i| self.id(i))
     }
+    /// The order tiles are read in: vertical bands about `band_px` pixels wide (at least one
+    /// tile), row by row inside each band. Neighbouring windows then share source blocks within
+    /// a short time, so a bounded block cache decodes each source block about once whatever
+    /// the raster's width.
+    pub fn reading_order(&self, band_px: usize) -> Vec<TileId> {
+        let band = (band_px / self.tile).max(1);
+        let mut order = Vec::with_capacity(self.len());
+        for c0 in (0..self.cols()).step_by(band) {
+            for row in 0..self.rows() {
+                for col in c0..(c0 + band).min(self.cols()) {
+                    order.push(TileId { row, col });
+                }
+            }
+        }
+        order
+    }
     pub fn core(&self, id: TileId) -> Rect {
         let x = id.col * self.tile;
         let y = id.row * self.tile;
@@ -185,6 +201,20 @@ mod tests {
             }
             assert!(seen.iter().all(|&s| s == 1), "{w}x{h} tile {t}");
         }
+    }
+
+    #[test]
+    fn reading_order_visits_every_tile_once_band_by_band() {
+        let g = TileGrid::new(100, 30, 10).unwrap();
+        let order = g.reading_order(40);
+        let mut seen: Vec<usize> = order.iter().map(|&t| g.index(t)).collect();
+        assert_eq!(
+            order[..5],
+            [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0)].map(|(row, col)| TileId { row, col })
+        );
+        assert_eq!(order[12], TileId { row: 0, col: 4 });
+        seen.sort();
+        assert_eq!(seen, (0..g.len()).collect::<Vec<_>>());
     }
 
     #[test]

@@ -315,24 +315,26 @@ pub struct GdalInputs {
     pub dtm: RasterInfo,
 }
 
-/// One reading thread's own datasets.
+/// One reading thread's own dataset of one model.
 pub struct GdalReader {
-    dsm: Dataset,
-    dtm: Dataset,
-    nodata: [Nodata; 2],
+    ds: Dataset,
+    nodata: Nodata,
+    role: &'static str,
 }
 
 impl engine::Inputs for GdalInputs {
     type Reader<'a> = GdalReader;
-    fn reader(&self) -> Result<GdalReader> {
-        let open = |r: &RasterInfo| {
-            Dataset::open(&r.path)
-                .map_err(|e| Error::gdal(format!("opening {} {}", r.role, r.given), e))
+    fn reader(&self, model: engine::Model) -> Result<GdalReader> {
+        let r = match model {
+            engine::Model::Dsm => &self.dsm,
+            engine::Model::Dtm => &self.dtm,
         };
+        let ds = Dataset::open(&r.path)
+            .map_err(|e| Error::gdal(format!("opening {} {}", r.role, r.given), e))?;
         Ok(GdalReader {
-            dsm: open(&self.dsm)?,
-            dtm: open(&self.dtm)?,
-            nodata: [self.dsm.nodata, self.dtm.nodata],
+            ds,
+            nodata: r.nodata,
+            role: r.role,
         })
     }
 }
@@ -378,17 +380,14 @@ fn read_padded(ds: &Dataset, window: &Window, buf: &mut [f64], what: &str) -> Re
 }
 
 impl engine::Reader for GdalReader {
-    fn read(&mut self, window: &Window, dsm: &mut [f64], dtm: &mut [f64]) -> Result<()> {
-        read_padded(&self.dsm, window, dsm, "DSM")?;
-        read_padded(&self.dtm, window, dtm, "DTM")?;
+    fn read(&mut self, window: &Window, buf: &mut [f64]) -> Result<()> {
+        read_padded(&self.ds, window, buf, self.role)?;
         // SPEC: a pixel equal to the band's nodata (or NaN) is nodata. Outside-raster pixels are
         // already NaN.
-        for (buf, nd) in [(dsm, self.nodata[0]), (dtm, self.nodata[1])] {
-            if nd.value.is_some() {
-                for v in buf.iter_mut() {
-                    if nd.is_nodata(*v) {
-                        *v = f64::NAN;
-                    }
+        if self.nodata.value.is_some() {
+            for v in buf.iter_mut() {
+                if self.nodata.is_nodata(*v) {
+                    *v = f64::NAN;
                 }
             }
         }

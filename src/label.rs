@@ -24,68 +24,83 @@ impl Labels {
     }
 }
 
+/// A horizontal run of mask pixels `[x0, x1)` in one row, with its provisional label.
+#[derive(Clone, Copy)]
+struct Run {
+    x0: u32,
+    x1: u32,
+    label: u32,
+}
+
 /// Labels the pixels where `mask` is true.
+///
+/// Run-based two-pass labelling: each row is cut into runs, a run is joined with the runs of
+/// the previous row it touches (sharing a column, or a corner with 8-connectivity), and a
+/// union-find resolves provisional labels. Runs make flat ground (long runs) cheap.
 pub fn label(mask: &[bool], width: usize, height: usize, conn: Connectivity) -> Labels {
     assert_eq!(mask.len(), width * height, "mask size");
-    let mut prov = vec![0u32; mask.len()];
+    let reach = u32::from(conn == Connectivity::Eight);
     let mut uf = UnionFind::new();
-    uf.push(); // id 0 = background, never joined
-    let eight = conn == Connectivity::Eight;
+    let mut runs: Vec<Run> = Vec::new();
+    let mut row_start = Vec::with_capacity(height + 1);
     for y in 0..height {
-        let row = y * width;
-        for x in 0..width {
-            if !mask[row + x] {
+        let row = &mask[y * width..(y + 1) * width];
+        let prev = row_start.last().copied().unwrap_or(0)..runs.len();
+        row_start.push(runs.len());
+        let mut j = prev.start;
+        let mut x = 0;
+        while x < width {
+            if !row[x] {
+                x += 1;
                 continue;
             }
-            // Already-visited neighbours: W, and in the previous row NW, N, NE.
-            let mut current = 0u32;
-            let join = |n: u32, current: &mut u32, uf: &mut UnionFind| {
-                if n != 0 {
-                    if *current == 0 {
-                        *current = n;
-                    } else if n != *current {
-                        uf.union(*current, n);
-                    }
-                }
-            };
-            if x > 0 {
-                join(prov[row + x - 1], &mut current, &mut uf);
+            let x0 = x;
+            while x < width && row[x] {
+                x += 1;
             }
-            if y > 0 {
-                let up = row - width;
-                join(prov[up + x], &mut current, &mut uf);
-                if eight {
-                    if x > 0 {
-                        join(prov[up + x - 1], &mut current, &mut uf);
-                    }
-                    if x + 1 < width {
-                        join(prov[up + x + 1], &mut current, &mut uf);
-                    }
-                }
+            let (x0, x1) = (x0 as u32, x as u32);
+            // Previous-row runs touch [x0, x1) when they overlap [x0 - reach, x1 + reach).
+            while j < prev.end && runs[j].x1 + reach <= x0 {
+                j += 1;
             }
-            prov[row + x] = if current == 0 { uf.push() } else { current };
+            let mut label = u32::MAX;
+            let mut k = j;
+            while k < prev.end && runs[k].x0 < x1 + reach {
+                let other = runs[k].label;
+                if label == u32::MAX {
+                    label = other;
+                } else {
+                    uf.union(label, other);
+                }
+                k += 1;
+            }
+            if label == u32::MAX {
+                label = uf.push();
+            }
+            runs.push(Run { x0, x1, label });
         }
     }
-    // Second pass: provisional id -> root -> final label in first-appearance order.
+    row_start.push(runs.len());
+    // Second pass: final labels numbered by first appearance in the row-major scan.
     let mut final_of_root = vec![0u32; uf.len()];
     let mut sizes: Vec<u64> = Vec::new();
-    for p in prov.iter_mut() {
-        if *p == 0 {
-            continue;
+    let mut labels = vec![0u32; width * height];
+    for y in 0..height {
+        for run in &runs[row_start[y]..row_start[y + 1]] {
+            let root = uf.find(run.label) as usize;
+            if final_of_root[root] == 0 {
+                sizes.push(0);
+                final_of_root[root] = sizes.len() as u32;
+            }
+            let l = final_of_root[root];
+            sizes[l as usize - 1] += u64::from(run.x1 - run.x0);
+            labels[y * width + run.x0 as usize..y * width + run.x1 as usize].fill(l);
         }
-        let root = uf.find(*p) as usize;
-        if final_of_root[root] == 0 {
-            sizes.push(0);
-            final_of_root[root] = sizes.len() as u32;
-        }
-        let l = final_of_root[root];
-        sizes[l as usize - 1] += 1;
-        *p = l;
     }
     Labels {
         width,
         height,
-        labels: prov,
+        labels,
         sizes,
     }
 }

@@ -162,7 +162,19 @@ fn run_detect(c: DetectCli) -> Result<(), landing_sites::Error> {
     Ok(())
 }
 
+/// Tile buffers are allocated by reader threads and freed by compute threads; glibc's default
+/// of one arena per thread then keeps freed memory in arenas nobody reuses. Two arenas keep
+/// peak memory flat over long runs (measured in docs/PERFORMANCE.md).
+fn limit_malloc_arenas() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets an allocator parameter; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+    }
+}
+
 fn main() -> ExitCode {
+    limit_malloc_arenas();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Detect(c) => run_detect(c),

@@ -4,7 +4,6 @@
 //! what the first pass keeps as its per-tile scratch.
 
 use crate::params::{CellSize, Order, Params};
-use crate::slope::{horn_tan_sq, window_at};
 
 /// What steps 1–3 say about one pixel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -83,6 +82,22 @@ pub fn fill_dsm_gaps(dsm: &mut [f64], dtm: &[f64]) {
     }
 }
 
+/// Cells by code `1 + object + 2·flat` (0 = nodata), so the kernel loop stays branch-free.
+const BY_CODE: [Cell; 5] = [
+    Cell::Nodata,
+    Cell::Steep,
+    Cell::SteepObject,
+    Cell::Flat,
+    Cell::FlatObject,
+];
+
+/// `tan²` of the slope threshold: `slope <= max` exactly when `tan²(slope) <= tan²(max)`, since
+/// tan is increasing on [0°, 90°). Comparing squared gradients avoids an `atan` and a `sqrt`
+/// per pixel; the two tests can differ only for a slope within float rounding of the threshold.
+pub fn tan2_threshold(params: &Params) -> f64 {
+    params.max_slope_deg().to_radians().tan().powi(2)
+}
+
 /// Cells of the core of padded `pw × ph` buffers: `dsm` already gap-filled, `dtm` with NaN for
 /// missing pixels.
 pub fn cells(
@@ -98,31 +113,32 @@ pub fn cells(
         "padded buffer size"
     );
     let (w, h) = (pw - 2, ph - 2);
-    // Comparing tan² with tan²(max slope) would avoid an atan per pixel, but could flip pixels
-    // within rounding of the threshold; we keep the SPEC's formula exactly, in degrees.
-    let max_slope = params.max_slope_deg();
+    let tan2_max = tan2_threshold(params);
     let object_height = params.object_height_m();
+    let (ex, ey) = (8.0 * cell.dx(), 8.0 * cell.dy());
     let mut out = Vec::with_capacity(w * h);
     for y in 0..h {
-        for x in 0..w {
-            let i = (y + 1) * pw + x + 1;
-            let t = dtm[i];
-            if t.is_nan() {
-                out.push(Cell::Nodata);
-                continue;
-            }
-            let object = dsm[i] - t > object_height;
-            let slope = horn_tan_sq(window_at(dsm, pw, x, y), cell)
-                .sqrt()
-                .atan()
-                .to_degrees();
-            out.push(match (slope <= max_slope, object) {
-                (true, false) => Cell::Flat,
-                (true, true) => Cell::FlatObject,
-                (false, false) => Cell::Steep,
-                (false, true) => Cell::SteepObject,
-            });
-        }
+        let r0 = &dsm[y * pw..(y + 1) * pw];
+        let r1 = &dsm[(y + 1) * pw..(y + 2) * pw];
+        let r2 = &dsm[(y + 2) * pw..(y + 3) * pw];
+        let t = &dtm[(y + 1) * pw + 1..(y + 1) * pw + 1 + w];
+        out.extend((0..w).map(|x| {
+            let e = r1[x + 1];
+            let v = |z: f64| if z.is_nan() { e } else { z };
+            let (a, b, c) = (v(r0[x]), v(r0[x + 1]), v(r0[x + 2]));
+            let (d, f) = (v(r1[x]), v(r1[x + 2]));
+            let (g, hh, i) = (v(r2[x]), v(r2[x + 1]), v(r2[x + 2]));
+            let dzdx = ((c + 2.0 * f + i) - (a + 2.0 * d + g)) / ex;
+            let dzdy = ((g + 2.0 * hh + i) - (a + 2.0 * b + c)) / ey;
+            let flat = dzdx * dzdx + dzdy * dzdy <= tan2_max;
+            let object = e - t[x] > object_height;
+            let code = if t[x].is_nan() {
+                0
+            } else {
+                1 + object as usize + 2 * flat as usize
+            };
+            BY_CODE[code]
+        }));
     }
     out
 }
@@ -155,6 +171,19 @@ mod tests {
         );
         assert_eq!(cells(&pad(10.5), &pad(10.0), 3, 3, c, &p), vec![Cell::Flat]);
         assert_eq!(cells(&pad(n), &pad(n), 3, 3, c, &p), vec![Cell::Nodata]);
+    }
+
+    #[test]
+    fn tan2_threshold_agrees_with_the_degree_test() {
+        let p = Params::paper_defaults();
+        let t2 = tan2_threshold(&p);
+        for k in 0..2000 {
+            let g2 = k as f64 * 1e-4; // gradients² from 0 to 0.2 (tan²(10°) ≈ 0.0311)
+            let deg = g2.sqrt().atan().to_degrees();
+            if (deg - 10.0).abs() > 1e-9 {
+                assert_eq!(g2 <= t2, deg <= 10.0, "g2 {g2}");
+            }
+        }
     }
 
     #[test]

@@ -58,8 +58,9 @@ pub fn label_cells(
     (labels, perim, seam_of)
 }
 
-/// Runs steps 1–4 on one tile.
-pub fn first_pass(mut input: TileInput, params: &Params, cell: CellSize) -> FirstPass {
+/// Runs steps 1–4 on one tile. The DSM buffer is gap-filled in place; the caller may reuse
+/// both buffers afterwards.
+pub fn first_pass(input: &mut TileInput, params: &Params, cell: CellSize) -> FirstPass {
     let (pw, ph) = input.window.padded_size();
     let (w, h) = (pw - 2, ph - 2);
     mask::fill_dsm_gaps(&mut input.dsm, &input.dtm);
@@ -253,7 +254,7 @@ mod tests {
         let dtm = dsm.clone();
         dsm[5] = f64::NAN;
         first_pass(
-            TileInput {
+            &mut TileInput {
                 id,
                 window,
                 dsm,
