@@ -189,6 +189,29 @@ pub fn write_cog(src: &Path, dst: &Path, threads: usize, progress: Mode) -> Resu
     Ok(state.pass.finish())
 }
 
+/// Writes a whole class raster (e.g. a synthetic truth) as a tiled GeoTIFF with the colour
+/// table, nodata 0 and `metadata`.
+pub fn write_classes(
+    path: &Path,
+    width: usize,
+    height: usize,
+    georef: &GeoRef,
+    classes: &[u8],
+    metadata: &[(String, String)],
+) -> Result<()> {
+    let mut r = ClassRaster::create(path, width, height, 256, georef, metadata)?;
+    r.write(
+        Rect {
+            x: 0,
+            y: 0,
+            w: width,
+            h: height,
+        },
+        classes,
+    )?;
+    r.close()
+}
+
 /// Makes `tmp` appear at `out` in one step (same directory, so `rename` is atomic).
 pub fn publish(tmp: &Path, out: &Path) -> Result<()> {
     std::fs::rename(tmp, out)

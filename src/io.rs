@@ -231,11 +231,20 @@ pub fn crs_name(wkt: &str) -> String {
 /// The checks of SPEC "Inputs": same size, geotransform and CRS; no rotation; metric cells.
 /// Returns the cell size in metres and a warning when neither model declares a CRS.
 pub fn check_pair(dsm: &RasterInfo, dtm: &RasterInfo) -> Result<(CellSize, Option<String>)> {
-    let both = "(the DSM and DTM must share size, geotransform and CRS)";
+    same_grid(
+        dsm,
+        dtm,
+        "(the DSM and DTM must share size, geotransform and CRS)",
+    )?;
+    metric_cell_size(dsm, dtm)
+}
+
+/// Refuses two rasters that are not on one north-up grid in one CRS; `both` ends each message.
+pub fn same_grid(dsm: &RasterInfo, dtm: &RasterInfo, both: &str) -> Result<()> {
     if (dsm.width, dsm.height) != (dtm.width, dtm.height) {
         return Err(Error::Input(format!(
-            "DSM {} is {}×{} pixels but DTM {} is {}×{} {both}",
-            dsm.given, dsm.width, dsm.height, dtm.given, dtm.width, dtm.height
+            "{} {} is {}×{} pixels but {} {} is {}×{} {both}",
+            dsm.role, dsm.given, dsm.width, dsm.height, dtm.role, dtm.given, dtm.width, dtm.height
         )));
     }
     for r in [dsm, dtm] {
@@ -258,9 +267,11 @@ pub fn check_pair(dsm: &RasterInfo, dtm: &RasterInfo) -> Result<(CellSize, Optio
         && close(a[5], b[5], 1e-9 * a[5].abs());
     if !same_gt {
         return Err(Error::Input(format!(
-            "DSM {} has geotransform {} but DTM {} has {} {both}",
+            "{} {} has geotransform {} but {} {} has {} {both}",
+            dsm.role,
             dsm.given,
             fmt_gt(a),
+            dtm.role,
             dtm.given,
             fmt_gt(b)
         )));
@@ -270,14 +281,24 @@ pub fn check_pair(dsm: &RasterInfo, dtm: &RasterInfo) -> Result<(CellSize, Optio
     if let (Some(x), Some(y)) = (&sa, &sb) {
         if x != y {
             return Err(Error::Input(format!(
-                "DSM {} is in CRS {} but DTM {} is in {} {both}",
+                "{} {} is in CRS {} but {} {} is in {} {both}",
+                dsm.role,
                 dsm.given,
                 crs_name(dsm.wkt.as_deref().unwrap_or_default()),
+                dtm.role,
                 dtm.given,
                 crs_name(dtm.wkt.as_deref().unwrap_or_default())
             )));
         }
     }
+    Ok(())
+}
+
+/// Cell size in metres of two rasters already on the same grid, refusing degrees.
+fn metric_cell_size(dsm: &RasterInfo, dtm: &RasterInfo) -> Result<(CellSize, Option<String>)> {
+    let srs = |r: &RasterInfo| r.wkt.as_deref().and_then(|w| SpatialRef::from_wkt(w).ok());
+    let (sa, sb) = (srs(dsm), srs(dtm));
+    let a = &dsm.geo_transform;
     let mut warning = None;
     let mut to_metres = 1.0;
     match sa.as_ref().or(sb.as_ref()) {
@@ -393,6 +414,94 @@ impl engine::Reader for GdalReader {
         }
         Ok(())
     }
+}
+
+/// How a model raster is written: as national LiDAR tiles are (GeoTIFF, DEFLATE with the
+/// floating-point predictor, 512-pixel blocks), nodata −9999.
+pub const MODEL_NODATA: f64 = -9999.0;
+
+/// Writes `values` (row-major, NaN = nodata) as a Float32 GeoTIFF model raster at `path`.
+pub fn write_model(
+    path: &Path,
+    width: usize,
+    height: usize,
+    geo_transform: [f64; 6],
+    wkt: &str,
+    values: &[f32],
+) -> Result<()> {
+    let driver = gdal::DriverManager::get_driver_by_name("GTiff")
+        .map_err(|e| Error::gdal("GTiff driver", e))?;
+    let opts = gdal::raster::RasterCreationOptions::from_iter([
+        "COMPRESS=DEFLATE",
+        "PREDICTOR=3",
+        "TILED=YES",
+        "BLOCKXSIZE=512",
+        "BLOCKYSIZE=512",
+        "BIGTIFF=IF_SAFER",
+    ]);
+    let mut ds = driver
+        .create_with_band_type_with_options::<f32, _>(path, width, height, 1, &opts)
+        .map_err(|e| Error::gdal(format!("creating {}", path.display()), e))?;
+    ds.set_geo_transform(&geo_transform)
+        .map_err(|e| Error::gdal("geotransform", e))?;
+    let srs = SpatialRef::from_wkt(wkt).map_err(|e| Error::gdal("CRS", e))?;
+    ds.set_spatial_ref(&srs)
+        .map_err(|e| Error::gdal("CRS", e))?;
+    let mut band = ds.rasterband(1).map_err(|e| Error::gdal("band", e))?;
+    band.set_no_data_value(Some(MODEL_NODATA))
+        .map_err(|e| Error::gdal("nodata", e))?;
+    let data: Vec<f32> = values
+        .iter()
+        .map(|&v| if v.is_nan() { MODEL_NODATA as f32 } else { v })
+        .collect();
+    let mut buf = gdal::raster::Buffer::new((width, height), data);
+    band.write((0, 0), (width, height), &mut buf)
+        .map_err(|e| Error::gdal(format!("writing {}", path.display()), e))?;
+    ds.close()
+        .map_err(|e| Error::gdal(format!("closing {}", path.display()), e))
+}
+
+/// Writes `values` as `k × k` model tiles `NAME_ROW_COL.tif` in `dir` and a VRT mosaic of them
+/// at `vrt` (built by GDAL's VRT builder), as national coverage is distributed.
+#[allow(clippy::too_many_arguments)]
+pub fn write_model_tiles(
+    dir: &Path,
+    name: &str,
+    vrt: &Path,
+    k: usize,
+    width: usize,
+    height: usize,
+    gt: [f64; 6],
+    wkt: &str,
+    values: &[f32],
+) -> Result<()> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| Error::io(format!("creating {}", dir.display()), e))?;
+    let mut files = Vec::new();
+    for r in 0..k {
+        for c in 0..k {
+            let (x0, x1) = (c * width / k, (c + 1) * width / k);
+            let (y0, y1) = (r * height / k, (r + 1) * height / k);
+            if x1 == x0 || y1 == y0 {
+                continue;
+            }
+            let part: Vec<f32> = (y0..y1)
+                .flat_map(|y| values[y * width + x0..y * width + x1].iter().copied())
+                .collect();
+            let tgt = [
+                gt[0] + x0 as f64 * gt[1],
+                gt[1],
+                0.0,
+                gt[3] + y0 as f64 * gt[5],
+                0.0,
+                gt[5],
+            ];
+            let path = dir.join(format!("{name}_{r}_{c}.tif"));
+            write_model(&path, x1 - x0, y1 - y0, tgt, wkt, &part)?;
+            files.push(path);
+        }
+    }
+    build_vrt(&files, vrt)
 }
 
 #[cfg(test)]

@@ -10,6 +10,8 @@ pub mod classify;
 pub mod engine;
 /// The library error type and its exit codes.
 pub mod error;
+/// Precision, recall, F1, IoU and the confusion matrix of a prediction against a truth.
+pub mod eval;
 /// The tile grid: cores and their 1-pixel halo.
 pub mod grid;
 /// Connected-component labelling of one tile and its perimeter.
@@ -24,6 +26,8 @@ pub mod progress;
 pub mod slope;
 /// Global union-find across tile seams.
 pub mod stitch;
+/// Synthetic scenes with ground truth (the paper's synthetic procedure).
+pub mod synth;
 /// First pass of one tile and its serialisable result.
 pub mod tile;
 /// Compact disjoint-set forest.
@@ -37,6 +41,8 @@ pub mod detect;
 pub mod io;
 /// A downsampled PNG preview in the class colours.
 pub mod preview;
+/// Writing synthetic scenes to disk.
+pub mod scene;
 
 pub use error::{Error, Result};
 pub use params::{CellSize, Connectivity, Order, Params};

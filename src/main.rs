@@ -30,6 +30,161 @@ enum Command {
     /// Classify every pixel as landing zone, steep-or-small, or object, into a COG
     #[command(after_long_help = DETECT_EXAMPLES)]
     Detect(DetectCli),
+    /// Generate a synthetic DSM/DTM scene with its ground truth (the paper's synthetic maps)
+    #[command(after_long_help = SYNTH_HELP)]
+    Synth(SynthCli),
+    /// Score a landing map against a truth: precision, recall, F1, IoU, confusion matrix
+    #[command(after_long_help = EVAL_HELP)]
+    Eval(EvalCli),
+}
+
+const SYNTH_HELP: &str = "\
+Writes into --out: dsm.tif and dtm.tif (or, with --tiles K, K×K tiles in dsm/ and dtm/ behind
+dsm.vrt and dtm.vrt), truth.tif (classes 0-3 like detect's output) and ground.tif (the clean
+bare ground before noise, on which the truth is defined). GeoTIFF, EPSG:27700, nodata -9999.
+
+Scenes hold multi-scale relief, levelled fields/terraces/car parks, narrow level lanes,
+flat-roofed buildings, tree clusters, 3 cm LiDAR noise on both models, DSM gaps and an
+irregular survey edge. The same seed always gives the same files.
+
+Example:
+  landing-sites synth --out scene --landscape urban --seed 4
+  landing-sites detect --dsm scene/dsm.tif --dtm scene/dtm.tif --out scene/zones.tif
+  landing-sites eval --pred scene/zones.tif --truth scene/truth.tif";
+
+const EVAL_HELP: &str = "\
+Scores count the landing class (1) over pixels that are valid (non-zero) in both rasters:
+precision = TP/(TP+FP), recall = TP/(TP+FN), F1, IoU = TP/(TP+FP+FN). The confusion matrix
+(rows: truth class 0-3, columns: predicted class 0-3) counts every pixel.";
+
+#[derive(Clone, Copy, ValueEnum)]
+enum LandscapeArg {
+    Rolling,
+    Mountain,
+    Urban,
+}
+
+#[derive(clap::Args)]
+struct SynthCli {
+    /// Output directory (created if missing)
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Width and height in pixels
+    #[arg(long, num_args = 2, value_names = ["W", "H"], default_values_t = [2000, 1500])]
+    size: Vec<usize>,
+    /// Cell size in metres
+    #[arg(long, value_name = "M", default_value_t = 1.0)]
+    res: f64,
+    /// Random seed: the same seed gives the same scene
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    seed: u64,
+    /// Split the DSM and DTM into K×K tile files behind a VRT
+    #[arg(long, value_name = "K", default_value_t = 1)]
+    tiles: usize,
+    /// Kind of terrain
+    #[arg(long, value_enum, default_value = "rolling")]
+    landscape: LandscapeArg,
+    /// Truth: steepest flat ground, degrees
+    #[arg(long, value_name = "DEG", default_value_t = 10.0)]
+    max_slope: f64,
+    /// Truth: smallest landing zone, m²
+    #[arg(long, value_name = "M2", default_value_t = 100.0)]
+    min_area: f64,
+    /// Truth: objects lower than this (m) above ground are not obstacles
+    #[arg(long, value_name = "M", default_value_t = 0.5)]
+    object_height: f64,
+}
+
+#[derive(clap::Args)]
+struct EvalCli {
+    /// The landing map to score (detect's output)
+    #[arg(long, value_name = "ZONES.tif")]
+    pred: String,
+    /// The truth on the same grid (e.g. synth's truth.tif)
+    #[arg(long, value_name = "TRUTH.tif")]
+    truth: String,
+    /// Print one JSON object (precision, recall, f1, iou, counts, confusion)
+    #[arg(long)]
+    json: bool,
+}
+
+fn run_synth(c: SynthCli) -> Result<(), landing_sites::Error> {
+    use landing_sites::synth::{generate, Landscape, SynthParams};
+    let bad = |m: String| landing_sites::Error::Input(m);
+    let (w, h) = (c.size[0], c.size[1]);
+    if w == 0 || h == 0 || w.saturating_mul(h) > 400_000_000 {
+        return Err(bad(format!(
+            "--size {w} {h}: each side must be at least 1 and the scene at most 4×10⁸ pixels"
+        )));
+    }
+    if !(c.res.is_finite() && c.res > 0.0) {
+        return Err(bad(format!(
+            "--res must be a finite number greater than 0, got {}",
+            c.res
+        )));
+    }
+    if c.tiles == 0 || c.tiles > w.min(h) {
+        return Err(bad(format!(
+            "--tiles must be between 1 and the smaller side ({}), got {}",
+            w.min(h),
+            c.tiles
+        )));
+    }
+    // Validate the thresholds the same way detect does.
+    Params::new(
+        c.max_slope,
+        c.object_height,
+        c.min_area,
+        Connectivity::Eight,
+        Order::Strict,
+    )?;
+    let landscape = match c.landscape {
+        LandscapeArg::Rolling => Landscape::Rolling,
+        LandscapeArg::Mountain => Landscape::Mountain,
+        LandscapeArg::Urban => Landscape::Urban,
+    };
+    let p = SynthParams {
+        width: w,
+        height: h,
+        res: c.res,
+        seed: c.seed,
+        landscape,
+        max_slope_deg: c.max_slope,
+        min_area_m2: c.min_area,
+        object_height_m: c.object_height,
+        truth: true,
+    };
+    let scene = generate(&p);
+    let files = landing_sites::scene::write_scene(&scene, &c.out, c.tiles)?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&files).expect("serialisable")
+    );
+    Ok(())
+}
+
+fn run_eval(c: EvalCli) -> Result<(), landing_sites::Error> {
+    let s = landing_sites::eval::evaluate_files(&c.pred, &c.truth)?;
+    if c.json {
+        println!("{}", serde_json::to_string(&s).expect("serialisable"));
+    } else {
+        println!(
+            "precision {:.4}  recall {:.4}  F1 {:.4}  IoU {:.4}",
+            s.precision, s.recall, s.f1, s.iou
+        );
+        println!(
+            "TP {}  FP {}  FN {}  over {} pixels valid in both",
+            s.true_positives, s.false_positives, s.false_negatives, s.valid_pixels
+        );
+        println!("confusion (rows truth 0-3, columns prediction 0-3):");
+        for row in &s.confusion.matrix {
+            println!(
+                "  {:>12} {:>12} {:>12} {:>12}",
+                row[0], row[1], row[2], row[3]
+            );
+        }
+    }
+    Ok(())
 }
 
 const DETECT_EXAMPLES: &str = "\
@@ -178,6 +333,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Detect(c) => run_detect(c),
+        Command::Synth(c) => run_synth(c),
+        Command::Eval(c) => run_eval(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -151,7 +151,11 @@ impl CellSize {
     /// component inside one tile) and the global one (a component across seams) cannot differ
     /// by rounding.
     pub fn is_large(&self, pixels: u64, params: &Params) -> bool {
-        pixels as f64 * self.area() >= params.min_area_m2()
+        self.is_large_area(pixels, params.min_area_m2())
+    }
+    /// The same test against an explicit minimum area in m².
+    pub fn is_large_area(&self, pixels: u64, min_area_m2: f64) -> bool {
+        pixels as f64 * self.area() >= min_area_m2
     }
 }
 

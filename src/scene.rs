@@ -1,0 +1,85 @@
+//! Writing a synthetic scene to disk with GDAL: the `synth` command's output.
+
+use std::path::{Path, PathBuf};
+
+use crate::cog::{self, GeoRef};
+use crate::error::{Error, Result};
+use crate::io;
+use crate::synth::Scene;
+
+/// British National Grid: the scenes stand in for Environment Agency coverage.
+pub const SCENE_EPSG: u32 = 27700;
+
+/// The files a scene was written to.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SceneFiles {
+    pub dsm: PathBuf,
+    pub dtm: PathBuf,
+    pub truth: PathBuf,
+    /// The clean bare ground (before noise) the truth is defined on.
+    pub ground: PathBuf,
+}
+
+/// Writes `dsm`, `dtm` (as `k × k` tiles behind a VRT when `tiles > 1`), `truth` and `ground`
+/// into `dir`.
+pub fn write_scene(scene: &Scene, dir: &Path, tiles: usize) -> Result<SceneFiles> {
+    let p = &scene.params;
+    if !dir.is_dir() {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Error::Input(format!("cannot create --out {}: {e}", dir.display())))?;
+    }
+    let wkt = gdal::spatial_ref::SpatialRef::from_epsg(SCENE_EPSG)
+        .and_then(|s| s.to_wkt())
+        .map_err(|e| Error::gdal("EPSG:27700", e))?;
+    let gt = [
+        400_000.0,
+        p.res,
+        0.0,
+        300_000.0 + p.height as f64 * p.res,
+        0.0,
+        -p.res,
+    ];
+    let (w, h) = (p.width, p.height);
+    let model = |name: &str, values: &[f32]| -> Result<PathBuf> {
+        if tiles > 1 {
+            let vrt = dir.join(format!("{name}.vrt"));
+            io::write_model_tiles(&dir.join(name), name, &vrt, tiles, w, h, gt, &wkt, values)?;
+            Ok(vrt)
+        } else {
+            let path = dir.join(format!("{name}.tif"));
+            io::write_model(&path, w, h, gt, &wkt, values)?;
+            Ok(path)
+        }
+    };
+    let dsm = model("dsm", &scene.dsm)?;
+    let dtm = model("dtm", &scene.dtm)?;
+    let ground_path = dir.join("ground.tif");
+    io::write_model(&ground_path, w, h, gt, &wkt, &scene.ground)?;
+    let truth = dir.join("truth.tif");
+    let metadata: Vec<(String, String)> = [
+        ("SYNTH_SEED", p.seed.to_string()),
+        ("SYNTH_LANDSCAPE", p.landscape.name().to_string()),
+        ("MAX_SLOPE_DEG", p.max_slope_deg.to_string()),
+        ("MIN_AREA_M2", p.min_area_m2.to_string()),
+        ("OBJECT_HEIGHT_M", p.object_height_m.to_string()),
+        (
+            "TRUTH_DEFINITION",
+            "1 = 8-connected components of (Horn slope of ground.tif <= MAX_SLOPE_DEG and no object) with area >= MIN_AREA_M2; 3 = object footprint (buildings, trees higher than OBJECT_HEIGHT_M); 2 = other surveyed ground; 0 = outside the survey".to_string(),
+        ),
+        ("LANDING_SITES_VERSION", crate::VERSION.to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let georef = GeoRef {
+        geo_transform: gt,
+        wkt: Some(wkt.clone()),
+    };
+    cog::write_classes(&truth, w, h, &georef, &scene.truth, &metadata)?;
+    Ok(SceneFiles {
+        dsm,
+        dtm,
+        truth,
+        ground: ground_path,
+    })
+}

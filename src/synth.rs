@@ -1,0 +1,439 @@
+//! Synthetic scenes with ground truth (the paper's synthetic procedure), deterministic for a seed.
+//!
+//! A scene is a bare-ground model built from multi-scale value noise, with levelled areas
+//! (fields, terraces, car parks), narrow level lanes, buildings with flat roofs and tree
+//! clusters on top; LiDAR-like noise on both models, DSM gaps, and an irregular survey edge
+//! outside which both models are nodata. The truth is computed on the clean bare ground, before
+//! noise: slope ≤ max slope, minus the object footprints, 8-connected components of at least the
+//! minimum area.
+
+use crate::label::label;
+use crate::mask::class;
+use crate::params::{CellSize, Connectivity};
+use crate::slope::{horn_tan_sq, window_at};
+
+/// The kind of terrain.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub enum Landscape {
+    Rolling,
+    Mountain,
+    Urban,
+}
+
+impl Landscape {
+    pub fn name(self) -> &'static str {
+        match self {
+            Landscape::Rolling => "rolling",
+            Landscape::Mountain => "mountain",
+            Landscape::Urban => "urban",
+        }
+    }
+}
+
+/// What to generate.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct SynthParams {
+    pub width: usize,
+    pub height: usize,
+    /// Cell size in metres.
+    pub res: f64,
+    pub seed: u64,
+    pub landscape: Landscape,
+    /// Truth thresholds (SPEC defaults: 10°, 100 m²).
+    pub max_slope_deg: f64,
+    pub min_area_m2: f64,
+    /// Objects lower than this above ground are not part of the truth's object footprint.
+    pub object_height_m: f64,
+    /// Compute the truth (skipped by the benchmark, which needs only the models).
+    pub truth: bool,
+}
+
+/// A generated scene: NaN marks nodata in the models.
+pub struct Scene {
+    pub params: SynthParams,
+    pub dsm: Vec<f32>,
+    pub dtm: Vec<f32>,
+    /// Classes 0..=3 as in SPEC.md; empty when `params.truth` is false.
+    pub truth: Vec<u8>,
+    /// The clean bare ground the truth is defined on (before noise; NaN outside the survey).
+    pub ground: Vec<f32>,
+}
+
+/// SplitMix64: tiny, fast and good enough for terrain.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    fn f(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn range(&mut self, a: f64, b: f64) -> f64 {
+        a + (b - a) * self.f()
+    }
+    /// Standard normal (Box–Muller).
+    fn normal(&mut self) -> f64 {
+        let u = self.f().max(1e-300);
+        let v = self.f();
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+}
+
+/// A hash of a lattice point to [0, 1).
+fn lattice(seed: u64, ix: i64, iy: i64) -> f64 {
+    let mut r = Rng(seed
+        ^ (ix as u64).wrapping_mul(0x9E3779B97F4A7C15)
+        ^ (iy as u64).wrapping_mul(0xC2B2AE3D27D4EB4F));
+    r.next();
+    r.f()
+}
+
+/// Smooth value noise in [0, 1) with unit lattice spacing.
+fn value_noise(seed: u64, x: f64, y: f64) -> f64 {
+    let (x0, y0) = (x.floor(), y.floor());
+    let (fx, fy) = (x - x0, y - y0);
+    let (sx, sy) = (fx * fx * (3.0 - 2.0 * fx), fy * fy * (3.0 - 2.0 * fy));
+    let (ix, iy) = (x0 as i64, y0 as i64);
+    let a = lattice(seed, ix, iy);
+    let b = lattice(seed, ix + 1, iy);
+    let c = lattice(seed, ix, iy + 1);
+    let d = lattice(seed, ix + 1, iy + 1);
+    (a + (b - a) * sx) + ((c + (d - c) * sx) - (a + (b - a) * sx)) * sy
+}
+
+/// Fractional Brownian motion: `octaves` of value noise, wavelength halving each time.
+fn fbm(seed: u64, x: f64, y: f64, wavelength: f64, octaves: u32) -> f64 {
+    let (mut sum, mut amp, mut norm, mut f) = (0.0, 1.0, 0.0, 1.0 / wavelength);
+    for o in 0..octaves {
+        sum += amp * (value_noise(seed.wrapping_add(o as u64 * 7919), x * f, y * f) - 0.5);
+        norm += amp;
+        amp *= 0.5;
+        f *= 2.0;
+    }
+    sum / norm
+}
+
+/// Per-landscape character: relief, and how many features per hectare.
+struct Character {
+    wavelength_m: f64,
+    relief_m: f64,
+    octaves: u32,
+    levelled_per_ha: f64,
+    lanes_per_ha: f64,
+    buildings_per_ha: f64,
+    tree_clusters_per_ha: f64,
+}
+
+fn character(l: Landscape) -> Character {
+    match l {
+        Landscape::Mountain => Character {
+            wavelength_m: 700.0,
+            relief_m: 260.0,
+            octaves: 7,
+            levelled_per_ha: 0.06,
+            lanes_per_ha: 0.05,
+            buildings_per_ha: 0.03,
+            tree_clusters_per_ha: 0.6,
+        },
+        Landscape::Rolling => Character {
+            wavelength_m: 900.0,
+            relief_m: 150.0,
+            octaves: 6,
+            levelled_per_ha: 0.15,
+            lanes_per_ha: 0.1,
+            buildings_per_ha: 0.2,
+            tree_clusters_per_ha: 1.0,
+        },
+        Landscape::Urban => Character {
+            wavelength_m: 1200.0,
+            relief_m: 40.0,
+            octaves: 5,
+            levelled_per_ha: 0.2,
+            lanes_per_ha: 0.3,
+            buildings_per_ha: 5.0,
+            tree_clusters_per_ha: 0.3,
+        },
+    }
+}
+
+/// A rotated rectangle in pixel coordinates.
+struct Rot {
+    cx: f64,
+    cy: f64,
+    half_l: f64,
+    half_w: f64,
+    cos: f64,
+    sin: f64,
+}
+
+impl Rot {
+    fn random(r: &mut Rng, w: usize, h: usize, l: (f64, f64), wd: (f64, f64), res: f64) -> Rot {
+        let a = r.range(0.0, std::f64::consts::PI);
+        Rot {
+            cx: r.range(0.0, w as f64),
+            cy: r.range(0.0, h as f64),
+            half_l: r.range(l.0, l.1) / res / 2.0,
+            half_w: r.range(wd.0, wd.1) / res / 2.0,
+            cos: a.cos(),
+            sin: a.sin(),
+        }
+    }
+    /// Pixels inside, as `(x, y)`.
+    fn pixels(&self, w: usize, h: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
+        let ext = self.half_l.hypot(self.half_w).ceil() as i64 + 1;
+        let (x0, x1) = (
+            (self.cx as i64 - ext).max(0),
+            (self.cx as i64 + ext).min(w as i64 - 1),
+        );
+        let (y0, y1) = (
+            (self.cy as i64 - ext).max(0),
+            (self.cy as i64 + ext).min(h as i64 - 1),
+        );
+        (y0..=y1)
+            .flat_map(move |y| (x0..=x1).map(move |x| (x, y)))
+            .filter_map(move |(x, y)| {
+                let (dx, dy) = (x as f64 + 0.5 - self.cx, y as f64 + 0.5 - self.cy);
+                let u = dx * self.cos + dy * self.sin;
+                let v = -dx * self.sin + dy * self.cos;
+                (u.abs() <= self.half_l && v.abs() <= self.half_w)
+                    .then_some((x as usize, y as usize))
+            })
+    }
+}
+
+/// Generates a scene.
+pub fn generate(p: &SynthParams) -> Scene {
+    let (w, h, res) = (p.width, p.height, p.res);
+    let n = w * h;
+    let ch = character(p.landscape);
+    let mut rng = Rng(p.seed ^ 0x5EED_1A4D_1A6D_0001);
+    let hectares = n as f64 * res * res / 1e4;
+    let count =
+        |per_ha: f64, rng: &mut Rng| -> usize { (per_ha * hectares + rng.f()).floor() as usize };
+
+    // Bare ground: multi-scale relief plus a gentle regional tilt.
+    let tilt = (rng.range(-0.01, 0.01), rng.range(-0.01, 0.01));
+    let mut ground: Vec<f64> = (0..n)
+        .map(|i| {
+            let (x, y) = ((i % w) as f64 * res, (i / w) as f64 * res);
+            ch.relief_m * fbm(p.seed, x, y, ch.wavelength_m, ch.octaves)
+                + tilt.0 * x
+                + tilt.1 * y
+                + 100.0
+        })
+        .collect();
+    // Levelled areas (fields, terraces, car parks) and lanes: level at the ground's centre height.
+    let level = |ground: &mut Vec<f64>, rot: &Rot| {
+        let (cx, cy) = ((rot.cx as usize).min(w - 1), (rot.cy as usize).min(h - 1));
+        let z = ground[cy * w + cx];
+        for (x, y) in rot.pixels(w, h) {
+            ground[y * w + x] = z;
+        }
+    };
+    for _ in 0..count(ch.levelled_per_ha, &mut rng) {
+        let rot = Rot::random(&mut rng, w, h, (15.0, 90.0), (12.0, 60.0), res);
+        level(&mut ground, &rot);
+    }
+    for _ in 0..count(ch.lanes_per_ha, &mut rng) {
+        let rot = Rot::random(&mut rng, w, h, (60.0, 300.0), (2.0, 4.0), res);
+        level(&mut ground, &rot);
+    }
+
+    // Objects on top: flat-roofed buildings and tree clusters (height above ground).
+    let mut above = vec![0.0f64; n];
+    for _ in 0..count(ch.buildings_per_ha, &mut rng) {
+        let rot = Rot::random(&mut rng, w, h, (8.0, 45.0), (6.0, 25.0), res);
+        let (cx, cy) = ((rot.cx as usize).min(w - 1), (rot.cy as usize).min(h - 1));
+        let roof = ground[cy * w + cx] + rng.range(3.0, 25.0);
+        for (x, y) in rot.pixels(w, h) {
+            let i = y * w + x;
+            above[i] = above[i].max(roof - ground[i]);
+        }
+    }
+    for _ in 0..count(ch.tree_clusters_per_ha, &mut rng) {
+        let (cx, cy) = (rng.range(0.0, w as f64), rng.range(0.0, h as f64));
+        let spread = rng.range(5.0, 30.0) / res;
+        for _ in 0..(3 + (rng.f() * 25.0) as usize) {
+            let tx = cx + rng.normal() * spread;
+            let ty = cy + rng.normal() * spread;
+            let radius = rng.range(1.5, 6.0) / res;
+            let top = rng.range(2.0, 20.0);
+            let r = radius.ceil() as i64;
+            for y in (ty as i64 - r).max(0)..=(ty as i64 + r).min(h as i64 - 1) {
+                for x in (tx as i64 - r).max(0)..=(tx as i64 + r).min(w as i64 - 1) {
+                    let d = ((x as f64 + 0.5 - tx).powi(2) + (y as f64 + 0.5 - ty).powi(2)).sqrt()
+                        / radius;
+                    if d < 1.0 {
+                        let i = y as usize * w + x as usize;
+                        above[i] = above[i].max(top * (1.0 - d * d).sqrt());
+                    }
+                }
+            }
+        }
+    }
+
+    // The truth is computed on exactly the values written to ground.tif.
+    for g in ground.iter_mut() {
+        *g = *g as f32 as f64;
+    }
+
+    // The survey: an irregular edge, up to 6 % of the smaller side in from the raster border.
+    let margin = 0.06 * w.min(h) as f64;
+    let inside: Vec<bool> = (0..n)
+        .map(|i| {
+            let (x, y) = (i % w, i / w);
+            let d = x.min(y).min(w - 1 - x).min(h - 1 - y) as f64;
+            let m = margin * value_noise(p.seed ^ 0xED6E, x as f64 / 40.0, y as f64 / 40.0);
+            d >= m
+        })
+        .collect();
+
+    // Truth on the clean bare ground.
+    let truth = if p.truth {
+        truth(p, &ground, &above, &inside)
+    } else {
+        Vec::new()
+    };
+
+    // Observed models: LiDAR noise of a few centimetres, DSM gaps, nodata outside the survey.
+    let mut dtm = vec![f32::NAN; n];
+    let mut dsm = vec![f32::NAN; n];
+    let mut noise = Rng(p.seed ^ 0x0015E);
+    for i in 0..n {
+        if inside[i] {
+            dtm[i] = (ground[i] + 0.03 * noise.normal()) as f32;
+            dsm[i] = (ground[i] + above[i] + 0.03 * noise.normal()) as f32;
+        }
+    }
+    for _ in 0..count(0.5, &mut rng) {
+        let (cx, cy, r) = (
+            rng.range(0.0, w as f64),
+            rng.range(0.0, h as f64),
+            rng.range(1.0, 5.0) / res,
+        );
+        let ri = r.ceil() as i64;
+        for y in (cy as i64 - ri).max(0)..=(cy as i64 + ri).min(h as i64 - 1) {
+            for x in (cx as i64 - ri).max(0)..=(cx as i64 + ri).min(w as i64 - 1) {
+                if (x as f64 - cx).hypot(y as f64 - cy) <= r {
+                    dsm[y as usize * w + x as usize] = f32::NAN;
+                }
+            }
+        }
+    }
+    let ground = ground
+        .iter()
+        .zip(&inside)
+        .map(|(&g, &i)| if i { g as f32 } else { f32::NAN })
+        .collect();
+    Scene {
+        params: *p,
+        dsm,
+        dtm,
+        truth,
+        ground,
+    }
+}
+
+/// The truth classes: the paper's synthetic definition on clean bare ground.
+fn truth(p: &SynthParams, ground: &[f64], above: &[f64], inside: &[bool]) -> Vec<u8> {
+    let (w, h) = (p.width, p.height);
+    let cell = CellSize::new(p.res, p.res).expect("positive resolution");
+    let pw = w + 2;
+    let mut z = vec![f64::NAN; pw * (h + 2)];
+    for y in 0..h {
+        for x in 0..w {
+            if inside[y * w + x] {
+                z[(y + 1) * pw + x + 1] = ground[y * w + x];
+            }
+        }
+    }
+    let tan2_max = p.max_slope_deg.to_radians().tan().powi(2);
+    let object: Vec<bool> = above.iter().map(|&a| a > p.object_height_m).collect();
+    let clear_flat: Vec<bool> = (0..w * h)
+        .map(|i| {
+            let (x, y) = (i % w, i / w);
+            inside[i] && !object[i] && horn_tan_sq(window_at(&z, pw, x, y), cell) <= tan2_max
+        })
+        .collect();
+    let labels = label(&clear_flat, w, h, Connectivity::Eight);
+    (0..w * h)
+        .map(|i| {
+            let l = labels.labels[i];
+            if !inside[i] {
+                class::NODATA
+            } else if object[i] {
+                class::OBJECT
+            } else if l != 0 && cell.is_large_area(labels.sizes[l as usize - 1], p.min_area_m2) {
+                class::LANDING
+            } else {
+                class::NO_LANDING
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small(landscape: Landscape, seed: u64) -> SynthParams {
+        SynthParams {
+            width: 300,
+            height: 200,
+            res: 1.0,
+            seed,
+            landscape,
+            max_slope_deg: 10.0,
+            min_area_m2: 100.0,
+            object_height_m: 0.5,
+            truth: true,
+        }
+    }
+
+    #[test]
+    fn deterministic_for_a_seed_and_different_across_seeds() {
+        let a = generate(&small(Landscape::Rolling, 7));
+        let b = generate(&small(Landscape::Rolling, 7));
+        let c = generate(&small(Landscape::Rolling, 8));
+        assert_eq!(a.truth, b.truth);
+        assert!(a
+            .dsm
+            .iter()
+            .zip(&b.dsm)
+            .all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert_ne!(a.truth, c.truth);
+    }
+
+    #[test]
+    fn scenes_have_every_ingredient() {
+        for l in [Landscape::Rolling, Landscape::Mountain, Landscape::Urban] {
+            let s = generate(&SynthParams {
+                width: 600,
+                height: 500,
+                ..small(l, 3)
+            });
+            let n = s.truth.len() as f64;
+            let share = |c: u8| s.truth.iter().filter(|&&t| t == c).count() as f64 / n;
+            assert!(share(class::NODATA) > 0.0, "{l:?}: a survey edge");
+            assert!(share(class::LANDING) > 0.02, "{l:?}: some landing ground");
+            assert!(
+                share(class::NO_LANDING) > 0.02,
+                "{l:?}: some steep or small ground"
+            );
+            assert!(share(class::OBJECT) > 0.005, "{l:?}: objects");
+            let gaps = s
+                .dsm
+                .iter()
+                .zip(&s.dtm)
+                .filter(|(d, t)| d.is_nan() && !t.is_nan())
+                .count();
+            assert!(gaps > 0, "{l:?}: DSM gaps");
+        }
+    }
+}
