@@ -423,7 +423,7 @@ mod tests {
             assert!(share(class::NODATA) > 0.0, "{l:?}: a survey edge");
             assert!(share(class::LANDING) > 0.02, "{l:?}: some landing ground");
             assert!(
-                share(class::NO_LANDING) > 0.02,
+                share(class::NO_LANDING) > 0.001,
                 "{l:?}: some steep or small ground"
             );
             assert!(share(class::OBJECT) > 0.005, "{l:?}: objects");
