@@ -47,8 +47,9 @@ pub struct ClassRaster {
 
 impl ClassRaster {
     /// Creates the tiled GeoTIFF at `path`. When the processing tile is a multiple of 16 pixels
-    /// each tile is exactly one TIFF block, so blocks can be compressed once and never rewritten;
-    /// otherwise (small test tiles) the file is uncompressed and blocks are updated in place.
+    /// each tile is exactly one TIFF block, so blocks can be compressed once and never rewritten
+    /// (PackBits: run-length coding, nearly free for class maps, which come in runs); otherwise
+    /// (small test tiles) the file is uncompressed and blocks are updated in place.
     pub fn create(
         path: &Path,
         width: usize,
@@ -59,16 +60,16 @@ impl ClassRaster {
     ) -> Result<Self> {
         let driver = DriverManager::get_driver_by_name("GTiff")
             .map_err(|e| Error::gdal("GTiff driver", e))?;
-        let block = if tile % 16 == 0 { tile.min(4096) } else { 256 };
+        let aligned = tile % 16 == 0 && tile <= 4096;
+        let block = if aligned { tile } else { 256 };
         let mut opts = vec![
             "TILED=YES".to_string(),
             format!("BLOCKXSIZE={block}"),
             format!("BLOCKYSIZE={block}"),
             "BIGTIFF=IF_SAFER".to_string(),
         ];
-        if tile % 16 == 0 && tile <= 4096 {
-            opts.push("COMPRESS=ZSTD".to_string());
-            opts.push("ZSTD_LEVEL=1".to_string());
+        if aligned {
+            opts.push("COMPRESS=PACKBITS".to_string());
         }
         let opts = RasterCreationOptions::from_iter(opts.iter().map(String::as_str));
         let mut ds = driver
@@ -150,6 +151,7 @@ pub fn write_cog(src: &Path, dst: &Path, threads: usize, progress: Mode) -> Resu
         DriverManager::get_driver_by_name("COG").map_err(|e| Error::gdal("COG driver", e))?;
     let opts: Vec<CString> = [
         "COMPRESS=DEFLATE".to_string(),
+        "LEVEL=1".to_string(),
         "BLOCKSIZE=512".to_string(),
         "OVERVIEW_RESAMPLING=NEAREST".to_string(),
         "BIGTIFF=IF_SAFER".to_string(),

@@ -280,8 +280,8 @@ fn read_window<R: Reader>(
 ) -> Result<Vec<f64>> {
     let (pw, ph) = window.padded_size();
     let mut buf = spare.try_recv().unwrap_or_default();
-    buf.clear();
     buf.resize(pw * ph, f64::NAN);
+    window.fill_outside(&mut buf, f64::NAN);
     reader.read(window, &mut buf)?;
     Ok(buf)
 }

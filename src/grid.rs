@@ -66,6 +66,24 @@ impl Window {
     }
 }
 
+impl Window {
+    /// Sets every pixel of a padded buffer that lies outside the raster to `value` (the rest is
+    /// what the reader fills).
+    pub fn fill_outside<T: Copy>(&self, buf: &mut [T], value: T) {
+        let (pw, ph) = self.padded_size();
+        let (rect, ox, oy) = self.readable();
+        for y in 0..ph {
+            let row = &mut buf[y * pw..(y + 1) * pw];
+            if y < oy || y >= oy + rect.h {
+                row.fill(value);
+            } else {
+                row[..ox].fill(value);
+                row[ox + rect.w..].fill(value);
+            }
+        }
+    }
+}
+
 #[derive(Debug, Error, PartialEq)]
 pub enum GridError {
     #[error("tile size {0} is too small: a tile must be at least {MIN_TILE} pixels so its core is larger than the 1-pixel halo")]
@@ -263,6 +281,25 @@ mod tests {
             )
         );
         assert_eq!(g.window(TileId { row: 2, col: 2 }).padded_size(), (4, 4));
+    }
+
+    #[test]
+    fn fill_outside_marks_exactly_the_pixels_beyond_the_raster() {
+        let g = TileGrid::new(5, 4, 3).unwrap();
+        for id in g.tiles() {
+            let w = g.window(id);
+            let (pw, ph) = w.padded_size();
+            let mut buf = vec![0u8; pw * ph];
+            w.fill_outside(&mut buf, 1);
+            let c = w.core();
+            for y in 0..ph {
+                for x in 0..pw {
+                    let (rx, ry) = (c.x as isize + x as isize - 1, c.y as isize + y as isize - 1);
+                    let outside = rx < 0 || ry < 0 || rx >= 5 || ry >= 4;
+                    assert_eq!(buf[y * pw + x] == 1, outside, "{id:?} ({x},{y})");
+                }
+            }
+        }
     }
 
     #[test]

@@ -15,7 +15,8 @@ pub const SCENE_EPSG: u32 = 27700;
 pub struct SceneFiles {
     pub dsm: PathBuf,
     pub dtm: PathBuf,
-    pub truth: PathBuf,
+    /// Absent when the scene was generated without truth.
+    pub truth: Option<PathBuf>,
     /// The clean bare ground (before noise) the truth is defined on.
     pub ground: PathBuf,
 }
@@ -75,7 +76,12 @@ pub fn write_scene(scene: &Scene, dir: &Path, tiles: usize) -> Result<SceneFiles
         geo_transform: gt,
         wkt: Some(wkt.clone()),
     };
-    cog::write_classes(&truth, w, h, &georef, &scene.truth, &metadata)?;
+    let truth = if scene.truth.is_empty() {
+        None
+    } else {
+        cog::write_classes(&truth, w, h, &georef, &scene.truth, &metadata)?;
+        Some(truth)
+    };
     Ok(SceneFiles {
         dsm,
         dtm,
