@@ -210,7 +210,7 @@ pub fn detect(args: &DetectArgs) -> Result<Summary> {
     let (cell, crs_warning) = io::check_pair(&dsm, &dtm)?;
     let mut warnings: Vec<String> = crs_warning.into_iter().collect();
     warnings.iter().for_each(|w| warn(w));
-    let grid = TileGrid::new(dsm.width, dsm.height, args.tile_size)?;
+    let grid = TileGrid::new(dsm.width, dsm.height, args.params.tile_for(args.tile_size))?;
 
     // ---- the run ----
     let georef = GeoRef {
@@ -317,6 +317,16 @@ pub fn detect(args: &DetectArgs) -> Result<Summary> {
     Ok(summary)
 }
 
+fn method_description(p: &Params) -> String {
+    match p.method() {
+        crate::params::Method::Paper => "paper".to_string(),
+        crate::params::Method::Quadtree(q) => format!(
+            "quadtree max_variance_m2={} min_block={} max_block={} merge_tolerance_m={}",
+            q.max_variance_m2, q.min_block, q.max_block, q.merge_tolerance_m
+        ),
+    }
+}
+
 /// Metadata recorded in the output: the tool, its version, the inputs and every parameter.
 fn metadata(
     args: &DetectArgs,
@@ -338,6 +348,7 @@ fn metadata(
         ("MIN_AREA_M2", p.min_area_m2().to_string()),
         ("CONNECTIVITY", p.connectivity().to_string()),
         ("ORDER", p.order().to_string()),
+        ("METHOD", method_description(p)),
         ("CELL_SIZE_M", format!("{} {}", cell.dx(), cell.dy())),
         (
             "CLASSES",

@@ -105,7 +105,7 @@ pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
     let failure = Failure::default();
     let order = grid.reading_order(READ_BAND_PX);
     let order = &order;
-    let mut stitcher = Stitcher::new(grid, params.connectivity());
+    let mut stitcher = Stitcher::new(grid, params.connectivity(), params.merge_tolerance());
     let mut interior_zones = 0u64;
     // Reading: with one thread, it reads both models in turn; with more, a DSM thread and a
     // DTM thread per band group decode in parallel and their windows are zipped.
@@ -115,9 +115,23 @@ pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
     // Spare window buffers; as many circulate as windows can be in flight.
     let (spare_tx, spare_rx) = unbounded::<Vec<f64>>();
     let (spare_tx, spare_rx) = (&spare_tx, &spare_rx);
+    // Seams are small (a tile's perimeter) and the stitcher is fast: an unbounded channel means
+    // a worker never waits on it, so the stitcher can stop listening after a failure.
+    let (seam_tx, seam_rx) = unbounded();
+    // First pass of one tile: compute, keep the scratch, hand the seams to the stitcher.
+    let compute = |mut input: TileInput| -> Result<()> {
+        let index = grid.index(input.id);
+        let fp = first_pass(&mut input, params, cell);
+        // Window buffers go back to the readers: steady memory, no page faults.
+        let _ = spare_tx.send(input.dsm);
+        let _ = spare_tx.send(input.dtm);
+        scratch.put(index, &fp)?;
+        let _ = seam_tx.send((fp.seams, fp.interior_zones));
+        Ok(())
+    };
+    let compute = &compute;
     std::thread::scope(|s| {
         let (tile_tx, tile_rx) = bounded::<TileInput>(1);
-        let (seam_tx, seam_rx) = bounded(2 * threads);
         for g in 0..groups {
             let mine: Vec<TileId> = order
                 .iter()
@@ -135,20 +149,16 @@ pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
                             if failure.stopped() {
                                 break;
                             }
+                            // One thread: read and compute in turn, so --threads 1 uses one core.
                             let window = grid.window(id);
                             let dsm = read_window(&mut dsm_reader, &window, spare_rx)?;
                             let dtm = read_window(&mut dtm_reader, &window, spare_rx)?;
-                            if tile_tx
-                                .send(TileInput {
-                                    id,
-                                    window,
-                                    dsm,
-                                    dtm,
-                                })
-                                .is_err()
-                            {
-                                break; // compute side stopped; it recorded why
-                            }
+                            compute(TileInput {
+                                id,
+                                window,
+                                dsm,
+                                dtm,
+                            })?;
                         }
                         Ok(())
                     })())
@@ -197,28 +207,25 @@ pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
         let failure = &failure;
         s.spawn(move || {
             pool.install(|| {
-                tile_rx.into_iter().par_bridge().for_each(|mut input| {
-                    if failure.stopped() {
-                        return;
+                tile_rx.into_iter().par_bridge().for_each(|input| {
+                    if !failure.stopped() {
+                        failure.record(compute(input));
                     }
-                    let index = grid.index(input.id);
-                    let fp = first_pass(&mut input, params, cell);
-                    // Window buffers go back to the readers: steady memory, no page faults.
-                    let _ = spare_tx.send(input.dsm);
-                    let _ = spare_tx.send(input.dtm);
-                    let put = scratch.put(index, &fp);
-                    if put.is_ok() {
-                        let _ = seam_tx.send((fp.seams, fp.interior_zones));
-                    }
-                    failure.record(put);
                 })
             });
-            drop(seam_tx);
         });
-        for (seams, zones) in seam_rx {
-            stitcher.add(seams);
-            interior_zones += zones;
-            bar.inc(1);
+        let mut received = 0;
+        while received < grid.len() {
+            match seam_rx.recv_timeout(std::time::Duration::from_millis(50)) {
+                Ok((seams, zones)) => {
+                    stitcher.add(seams);
+                    interior_zones += zones;
+                    received += 1;
+                    bar.inc(1);
+                }
+                Err(_) if failure.stopped() => break,
+                Err(_) => {}
+            }
         }
     });
     failure.take()?;
@@ -474,7 +481,7 @@ pub fn run_in_memory(
     tile: usize,
     threads: usize,
 ) -> Result<(Vec<u8>, RunStats)> {
-    let grid = TileGrid::new(inputs.width, inputs.height, tile)?;
+    let grid = TileGrid::new(inputs.width, inputs.height, params.tile_for(tile))?;
     let scratch = MemoryScratch::default();
     let mut writer = MemoryWriter::new(inputs.width, inputs.height);
     let stats = run(

@@ -105,10 +105,64 @@ pub fn label(mask: &[bool], width: usize, height: usize, conn: Connectivity) -> 
     }
 }
 
+/// Labels 4-connected components of `mask` where two neighbours join only when their `levels`
+/// differ by at most `tolerance` (the quadtree's merge of neighbouring blocks, pixel by pixel:
+/// pixels of one block share its mean, so blocks join exactly when they share an edge and
+/// their means are close). Numbered by first appearance, like [`label`].
+pub fn label_levels(
+    mask: &[bool],
+    levels: &[f32],
+    tolerance: f32,
+    width: usize,
+    height: usize,
+) -> Labels {
+    assert!(
+        mask.len() == width * height && levels.len() == mask.len(),
+        "mask size"
+    );
+    let mut prov = vec![0u32; mask.len()];
+    let mut uf = UnionFind::new();
+    uf.push(); // 0 = background
+    let joins = |a: usize, b: usize| mask[b] && (levels[a] - levels[b]).abs() <= tolerance;
+    for i in 0..mask.len() {
+        if !mask[i] {
+            continue;
+        }
+        let (x, y) = (i % width, i / width);
+        let w = (x > 0 && joins(i, i - 1)).then(|| prov[i - 1]);
+        let n = (y > 0 && joins(i, i - width)).then(|| prov[i - width]);
+        prov[i] = match (w, n) {
+            (Some(a), Some(b)) => {
+                uf.union(a, b);
+                a.min(b)
+            }
+            (Some(a), None) | (None, Some(a)) => a,
+            (None, None) => uf.push(),
+        };
+    }
+    let mut final_of_root = vec![0u32; uf.len()];
+    let mut sizes: Vec<u64> = Vec::new();
+    for p in prov.iter_mut().filter(|p| **p != 0) {
+        let root = uf.find(*p) as usize;
+        if final_of_root[root] == 0 {
+            sizes.push(0);
+            final_of_root[root] = sizes.len() as u32;
+        }
+        *p = final_of_root[root];
+        sizes[*p as usize - 1] += 1;
+    }
+    Labels {
+        width,
+        height,
+        labels: prov,
+        sizes,
+    }
+}
+
 /// The components of a tile that touch its edges, numbered compactly as *seam labels*
 /// `1..=count` (0 = no component there), in a fixed order: top row, bottom row, left column,
 /// right column, each in increasing coordinate. Only these can continue into a neighbour tile.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Perimeter {
     pub top: Vec<u32>,
     pub bottom: Vec<u32>,
@@ -116,6 +170,21 @@ pub struct Perimeter {
     pub right: Vec<u32>,
     /// Number of seam labels.
     pub count: u32,
+    /// With the quadtree: the level (block mean) of each edge pixel, same layout as the labels;
+    /// empty otherwise.
+    pub levels: [Vec<f32>; 4],
+}
+
+impl Perimeter {
+    /// Records the levels of the edge pixels of a `w × h` tile.
+    pub fn set_levels(&mut self, levels: &[f32], w: usize, h: usize) {
+        self.levels = [
+            levels[..w].to_vec(),
+            levels[(h - 1) * w..].to_vec(),
+            (0..h).map(|y| levels[y * w]).collect(),
+            (0..h).map(|y| levels[y * w + w - 1]).collect(),
+        ];
+    }
 }
 
 /// The perimeter of a labelled tile, and for each local label its seam label (index = local
@@ -150,6 +219,7 @@ pub fn perimeter(labels: &Labels) -> (Perimeter, Vec<u32>) {
             left,
             right,
             count,
+            levels: Default::default(),
         },
         seam_of,
     )
@@ -231,6 +301,38 @@ mod tests {
                 prop_assert_eq!(p.top[x], seam_of[l.at(x, 0) as usize]);
                 prop_assert_eq!(p.bottom[x], seam_of[l.at(x, h - 1) as usize]);
             }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn label_levels_equals_a_flood_fill_with_the_predicate((w, h, mask) in mask_strategy(), seed in 0u64..1000) {
+            let levels: Vec<f32> = (0..w * h).map(|i| ((i as u64 * 2654435761 + seed) % 7) as f32 * 0.2).collect();
+            let got = label_levels(&mask, &levels, 0.25, w, h);
+            // Oracle: flood fill over 4-neighbours whose levels differ by at most 0.25.
+            let mut want = vec![0u32; w * h];
+            let mut next = 0;
+            for start in 0..w * h {
+                if !mask[start] || want[start] != 0 { continue; }
+                next += 1;
+                want[start] = next;
+                let mut stack = vec![start];
+                while let Some(p) = stack.pop() {
+                    let (x, y) = (p % w, p / w);
+                    let mut around = vec![];
+                    if x > 0 { around.push(p - 1); }
+                    if x + 1 < w { around.push(p + 1); }
+                    if y > 0 { around.push(p - w); }
+                    if y + 1 < h { around.push(p + w); }
+                    for q in around {
+                        if mask[q] && want[q] == 0 && (levels[p] - levels[q]).abs() <= 0.25 {
+                            want[q] = next;
+                            stack.push(q);
+                        }
+                    }
+                }
+            }
+            prop_assert_eq!(got.labels, want);
         }
     }
 

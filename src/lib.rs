@@ -22,6 +22,8 @@ pub mod mask;
 pub mod params;
 /// Progress reporting on stderr.
 pub mod progress;
+/// The quadtree height-variance comparator's per-tile kernel.
+pub mod quadtree;
 /// Horn's 3×3 slope kernel.
 pub mod slope;
 /// Global union-find across tile seams.
@@ -45,7 +47,7 @@ pub mod preview;
 pub mod scene;
 
 pub use error::{Error, Result};
-pub use params::{CellSize, Connectivity, Order, Params};
+pub use params::{CellSize, Connectivity, Method, Order, Params, Quadtree};
 
 /// The tool's version, recorded in every output.
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -8,7 +8,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 use landing_sites::detect::{detect, DetectArgs};
 use landing_sites::progress::Mode;
-use landing_sites::{Connectivity, Order, Params};
+use landing_sites::{Connectivity, Order, Params, Quadtree};
 
 #[derive(Parser)]
 #[command(
@@ -56,6 +56,12 @@ const EVAL_HELP: &str = "\
 Scores count the landing class (1) over pixels that are valid (non-zero) in both rasters:
 precision = TP/(TP+FP), recall = TP/(TP+FN), F1, IoU = TP/(TP+FP+FN). The confusion matrix
 (rows: truth class 0-3, columns: predicted class 0-3) counts every pixel.";
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+enum MethodArg {
+    Paper,
+    Quadtree,
+}
 
 #[derive(Clone, Copy, ValueEnum)]
 enum LandscapeArg {
@@ -254,6 +260,33 @@ struct DetectCli {
     /// ground (default: the paper's order, objects cut out after the area filter)
     #[arg(long)]
     strict: bool,
+    /// Method: the paper's slope/object/area method, or its quadtree height-variance
+    /// comparator (which ignores objects: classes 0, 1 and 2 only)
+    #[arg(long, value_enum, default_value = "paper")]
+    method: MethodArg,
+    /// Quadtree: largest height variance of a landing block, m² (default: best mean F1 of a
+    /// sweep on synthetic scenes, docs/RESULTS.md)
+    #[arg(
+        long,
+        value_name = "M2",
+        default_value_t = 1.0,
+        allow_negative_numbers = true
+    )]
+    max_variance: f64,
+    /// Quadtree: smallest block side, pixels (a power of two)
+    #[arg(long, value_name = "PX", default_value_t = 4)]
+    min_block: usize,
+    /// Quadtree: root block side, pixels (a power of two; tiles are rounded up to multiples)
+    #[arg(long, value_name = "PX", default_value_t = 64)]
+    max_block: usize,
+    /// Quadtree: neighbouring blocks merge when their mean heights differ by at most this, m
+    #[arg(
+        long,
+        value_name = "M",
+        default_value_t = 0.15,
+        allow_negative_numbers = true
+    )]
+    merge_tolerance: f64,
     /// Processing tile side in pixels (memory grows with its square; the output does not change)
     #[arg(long, value_name = "PX", default_value_t = 1024)]
     tile_size: usize,
@@ -281,13 +314,21 @@ fn run_detect(c: DetectCli) -> Result<(), landing_sites::Error> {
     } else {
         Order::Paper
     };
-    let params = Params::new(
+    let mut params = Params::new(
         c.max_slope,
         c.object_height,
         c.min_area,
         connectivity,
         order,
     )?;
+    if c.method == MethodArg::Quadtree {
+        params = params.with_quadtree(Quadtree {
+            max_variance_m2: c.max_variance,
+            min_block: c.min_block,
+            max_block: c.max_block,
+            merge_tolerance_m: c.merge_tolerance,
+        })?;
+    }
     let threads = c
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));

@@ -47,6 +47,28 @@ impl fmt::Display for Order {
     }
 }
 
+/// The quadtree height-variance comparator of the paper (`detect --method quadtree`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Quadtree {
+    /// A block is a landing candidate when the variance of its DSM heights is at most this (m²).
+    pub max_variance_m2: f64,
+    /// Blocks are not split below this side (pixels, a power of two).
+    pub min_block: usize,
+    /// Side of the root blocks (pixels, a power of two), aligned to a grid of this size.
+    pub max_block: usize,
+    /// Neighbouring candidates merge when their mean heights differ by at most this (m).
+    pub merge_tolerance_m: f64,
+}
+
+/// Which method classifies the pixels.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub enum Method {
+    /// Kakaletsis & Nikolaidis: slope, objects, connected components (SPEC.md).
+    Paper,
+    /// The quadtree height-variance comparator; ignores objects (classes 0, 1, 2 only).
+    Quadtree(Quadtree),
+}
+
 /// A parameter that cannot be used, named as the user typed it.
 #[derive(Debug, Error, PartialEq)]
 pub enum ParamError {
@@ -54,6 +76,12 @@ pub enum ParamError {
     NotPositive { name: &'static str, value: f64 },
     #[error("--max-slope must be below 90 degrees, got {0}")]
     SlopeTooLarge(f64),
+    #[error("{name} must be a power of two from 1 to 4096, got {value}")]
+    NotPowerOfTwo { name: &'static str, value: usize },
+    #[error("--min-block {min} must not exceed --max-block {max}")]
+    BlockOrder { min: usize, max: usize },
+    #[error("{name} must be a finite number, at least 0, got {value}")]
+    Negative { name: &'static str, value: f64 },
 }
 
 /// The thresholds of the method, all in metres / degrees, checked to be usable.
@@ -67,6 +95,7 @@ pub struct Params {
     min_area_m2: f64,
     connectivity: Connectivity,
     order: Order,
+    method: Method,
 }
 
 fn positive(name: &'static str, value: f64) -> Result<f64, ParamError> {
@@ -96,7 +125,58 @@ impl Params {
             min_area_m2: positive("--min-area", min_area_m2)?,
             connectivity,
             order,
+            method: Method::Paper,
         })
+    }
+
+    /// The same thresholds with the quadtree comparator, validated.
+    pub fn with_quadtree(self, q: Quadtree) -> Result<Self, ParamError> {
+        for (name, value) in [("--min-block", q.min_block), ("--max-block", q.max_block)] {
+            if !value.is_power_of_two() || value > 4096 {
+                return Err(ParamError::NotPowerOfTwo { name, value });
+            }
+        }
+        if q.min_block > q.max_block {
+            return Err(ParamError::BlockOrder {
+                min: q.min_block,
+                max: q.max_block,
+            });
+        }
+        for (name, value) in [
+            ("--max-variance", q.max_variance_m2),
+            ("--merge-tolerance", q.merge_tolerance_m),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(ParamError::Negative { name, value });
+            }
+        }
+        Ok(Params {
+            method: Method::Quadtree(q),
+            ..self
+        })
+    }
+
+    pub fn method(&self) -> Method {
+        self.method
+    }
+
+    /// The processing tile side actually used for a requested one: the quadtree needs tiles
+    /// that are whole numbers of root blocks, so it rounds up to a multiple of `max_block`.
+    pub fn tile_for(&self, requested: usize) -> usize {
+        match self.method {
+            Method::Paper => requested,
+            Method::Quadtree(q) => {
+                requested.max(crate::grid::MIN_TILE).div_ceil(q.max_block) * q.max_block
+            }
+        }
+    }
+
+    /// The stitcher's merge tolerance: only the quadtree joins by level.
+    pub fn merge_tolerance(&self) -> Option<f32> {
+        match self.method {
+            Method::Paper => None,
+            Method::Quadtree(q) => Some(q.merge_tolerance_m as f32),
+        }
     }
 
     /// The paper's defaults: 10°, 0.5 m, 100 m², 8-connected, paper order.
@@ -113,8 +193,12 @@ impl Params {
     pub fn min_area_m2(&self) -> f64 {
         self.min_area_m2
     }
+    /// The connectivity of zones; the quadtree merges blocks that share an edge, so it is 4.
     pub fn connectivity(&self) -> Connectivity {
-        self.connectivity
+        match self.method {
+            Method::Paper => self.connectivity,
+            Method::Quadtree(_) => Connectivity::Four,
+        }
     }
     pub fn order(&self) -> Order {
         self.order

@@ -18,6 +18,8 @@ const NOT_ARRIVED: u32 = u32::MAX;
 pub struct Stitcher {
     grid: TileGrid,
     eight: bool,
+    /// With the quadtree: edge pixels join only when their levels differ by at most this.
+    tolerance: Option<f32>,
     /// First global node of each tile's seam labels (`NOT_ARRIVED` until it arrives).
     offsets: Vec<u32>,
     uf: UnionFind,
@@ -41,10 +43,11 @@ const AROUND: [(isize, isize); 8] = [
 ];
 
 impl Stitcher {
-    pub fn new(grid: TileGrid, connectivity: Connectivity) -> Self {
+    pub fn new(grid: TileGrid, connectivity: Connectivity, tolerance: Option<f32>) -> Self {
         Stitcher {
             grid,
             eight: connectivity == Connectivity::Eight,
+            tolerance,
             offsets: vec![NOT_ARRIVED; grid.len()],
             uf: UnionFind::new(),
             size: Vec::new(),
@@ -116,25 +119,41 @@ impl Stitcher {
         let pa = &self.waiting[&ia];
         let pb = &self.waiting[&ib];
         let mut pairs: Vec<(u32, u32)> = Vec::new();
-        let mut edge = |ea: &[u32], eb: &[u32], eight: bool| {
+        let tolerance = self.tolerance;
+        // `va`, `vb`: the edges' levels, used only with a tolerance (4-connected, no diagonals).
+        let mut edge = |ea: &[u32], eb: &[u32], va: &[f32], vb: &[f32], eight: bool| {
             for (i, &la) in ea.iter().enumerate() {
                 if la == 0 {
                     continue;
                 }
                 let lo = if eight { i.saturating_sub(1) } else { i };
                 let hi = if eight { (i + 1).min(eb.len() - 1) } else { i };
-                for &lb in &eb[lo..=hi] {
-                    if lb != 0 {
+                for (j, &lb) in eb.iter().enumerate().take(hi + 1).skip(lo) {
+                    let close = tolerance.is_none_or(|t| (va[i] - vb[j]).abs() <= t);
+                    if lb != 0 && close {
                         pairs.push((oa + la - 1, ob + lb - 1));
                     }
                 }
             }
         };
+        let (la, lb) = (&pa.levels, &pb.levels);
         match dir {
-            (0, 1) => edge(&pa.right, &pb.left, self.eight),
-            (1, 0) => edge(&pa.bottom, &pb.top, self.eight),
-            (1, 1) if self.eight => edge(&pa.bottom[pa.bottom.len() - 1..], &pb.top[..1], false),
-            (1, -1) if self.eight => edge(&pa.bottom[..1], &pb.top[pb.top.len() - 1..], false),
+            (0, 1) => edge(&pa.right, &pb.left, &la[3], &lb[2], self.eight),
+            (1, 0) => edge(&pa.bottom, &pb.top, &la[1], &lb[0], self.eight),
+            (1, 1) if self.eight => edge(
+                &pa.bottom[pa.bottom.len() - 1..],
+                &pb.top[..1],
+                &[],
+                &[],
+                false,
+            ),
+            (1, -1) if self.eight => edge(
+                &pa.bottom[..1],
+                &pb.top[pb.top.len() - 1..],
+                &[],
+                &[],
+                false,
+            ),
             _ => {}
         }
         for (x, y) in pairs {

@@ -296,7 +296,7 @@ pub fn generate(p: &SynthParams) -> Scene {
 
     // Truth on the clean bare ground.
     let truth = if p.truth {
-        truth(p, &ground, &above, &inside)
+        truth_classes(&ground, &above, &inside, p)
     } else {
         Vec::new()
     };
@@ -340,8 +340,12 @@ pub fn generate(p: &SynthParams) -> Scene {
     }
 }
 
-/// The truth classes: the paper's synthetic definition on clean bare ground.
-fn truth(p: &SynthParams, ground: &[f64], above: &[f64], inside: &[bool]) -> Vec<u8> {
+/// The truth classes, the paper's procedure on known layers: `ground` (bare ground), `above`
+/// (object height over ground: buildings, canopy), `inside` (surveyed). Landing (1): 8-connected
+/// components of (Horn slope of ground ≤ max slope and no object higher than the object
+/// height) of at least the minimum area; object (3); other surveyed ground (2); 0 outside.
+/// Uses `p.width`, `p.height`, `p.res`, `p.max_slope_deg`, `p.min_area_m2`, `p.object_height_m`.
+pub fn truth_classes(ground: &[f64], above: &[f64], inside: &[bool], p: &SynthParams) -> Vec<u8> {
     let (w, h) = (p.width, p.height);
     let cell = CellSize::new(p.res, p.res).expect("positive resolution");
     let pw = w + 2;

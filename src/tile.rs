@@ -7,9 +7,10 @@
 use thiserror::Error;
 
 use crate::grid::{TileId, Window};
-use crate::label::{label, perimeter, Labels, Perimeter};
+use crate::label::{label, label_levels, perimeter, Labels, Perimeter};
 use crate::mask::{self, Cell};
-use crate::params::{CellSize, Params};
+use crate::params::{CellSize, Method, Params};
+use crate::quadtree;
 
 /// A tile's padded DSM and DTM (core + 1-pixel ring), NaN for nodata and outside the raster.
 #[derive(Debug, Clone)]
@@ -21,7 +22,7 @@ pub struct TileInput {
 }
 
 /// What the global stitch needs from a tile: its perimeter and the size of each seam label.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Seams {
     pub id: TileId,
     pub perimeter: Perimeter,
@@ -32,7 +33,7 @@ pub struct Seams {
 }
 
 /// The whole first-pass result of a tile.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct FirstPass {
     pub seams: Seams,
     /// Core width and height.
@@ -42,19 +43,33 @@ pub struct FirstPass {
     pub interior_zones: u64,
     /// The per-pixel scratch: one [`Cell`] per core pixel, row-major.
     pub cells: Vec<Cell>,
+    /// With the quadtree: each pixel's block mean (its merge level); empty otherwise.
+    pub levels: Vec<f32>,
 }
 
 /// Labels the cells of a tile the way both passes must: same mask, same order, same numbers.
 pub fn label_cells(
     cells: &[Cell],
+    levels: &[f32],
     w: usize,
     h: usize,
     params: &Params,
 ) -> (Labels, Perimeter, Vec<u32>) {
-    let order = params.order();
-    let mask: Vec<bool> = cells.iter().map(|c| c.labelled(order)).collect();
-    let labels = label(&mask, w, h, params.connectivity());
-    let (perim, seam_of) = perimeter(&labels);
+    let labels = match params.method() {
+        Method::Paper => {
+            let order = params.order();
+            let mask: Vec<bool> = cells.iter().map(|c| c.labelled(order)).collect();
+            label(&mask, w, h, params.connectivity())
+        }
+        Method::Quadtree(q) => {
+            let mask: Vec<bool> = cells.iter().map(|&c| c == Cell::Flat).collect();
+            label_levels(&mask, levels, q.merge_tolerance_m as f32, w, h)
+        }
+    };
+    let (mut perim, seam_of) = perimeter(&labels);
+    if !levels.is_empty() {
+        perim.set_levels(levels, w, h);
+    }
     (labels, perim, seam_of)
 }
 
@@ -64,8 +79,14 @@ pub fn first_pass(input: &mut TileInput, params: &Params, cell: CellSize) -> Fir
     let (pw, ph) = input.window.padded_size();
     let (w, h) = (pw - 2, ph - 2);
     mask::fill_dsm_gaps(&mut input.dsm, &input.dtm);
-    let cells = mask::cells(&input.dsm, &input.dtm, pw, ph, cell, params);
-    let (labels, perim, seam_of) = label_cells(&cells, w, h, params);
+    let (cells, levels) = match params.method() {
+        Method::Paper => (
+            mask::cells(&input.dsm, &input.dtm, pw, ph, cell, params),
+            Vec::new(),
+        ),
+        Method::Quadtree(q) => quadtree::cells(&input.dsm, pw, ph, input.window.core(), &q),
+    };
+    let (labels, perim, seam_of) = label_cells(&cells, &levels, w, h, params);
 
     let mut clear = vec![0u64; labels.count()];
     for (&l, c) in labels.labels.iter().zip(&cells) {
@@ -98,6 +119,7 @@ pub fn first_pass(input: &mut TileInput, params: &Params, cell: CellSize) -> Fir
         height: h,
         interior_zones,
         cells,
+        levels,
     }
 }
 
@@ -150,6 +172,10 @@ impl FirstPass {
             b.extend_from_slice(&v.to_le_bytes());
         }
         b.extend(self.cells.iter().map(|&c| c as u8));
+        b.extend_from_slice(&(self.levels.len() as u64).to_le_bytes());
+        for v in &self.levels {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
         let body = lz4_flex::compress_prepend_size(&b);
         let mut out = Vec::with_capacity(16 + body.len());
         out.extend_from_slice(MAGIC);
@@ -186,10 +212,12 @@ impl FirstPass {
             .iter()
             .map(|&v| Cell::from_u8(v).ok_or(DecodeError::Malformed("cell value")))
             .collect::<Result<Vec<_>, _>>()?;
+        let n_levels = r.u64()? as usize;
+        let levels = r.u32s(n_levels)?.into_iter().map(f32::from_bits).collect();
         if r.at != b.len() {
             return Err(DecodeError::Malformed("trailing bytes"));
         }
-        Ok(FirstPass {
+        let mut fp = FirstPass {
             seams: Seams {
                 id: TileId { row, col },
                 perimeter: Perimeter {
@@ -198,6 +226,7 @@ impl FirstPass {
                     left,
                     right,
                     count,
+                    levels: Default::default(),
                 },
                 sizes,
                 clear,
@@ -206,7 +235,12 @@ impl FirstPass {
             height,
             interior_zones,
             cells,
-        })
+            levels,
+        };
+        if !fp.levels.is_empty() {
+            fp.seams.perimeter.set_levels(&fp.levels, width, height);
+        }
+        Ok(fp)
     }
 }
 

@@ -178,3 +178,144 @@ fn corner_contact_follows_connectivity() {
         }
     }
 }
+
+/// Whole-raster quadtree oracle: recursive blocks on a global grid, then a flood fill over
+/// 4-neighbour candidates whose block means (as f32) differ by at most the tolerance.
+fn quadtree_oracle(
+    dsm: &[f64],
+    dtm: &[f64],
+    w: usize,
+    h: usize,
+    q: landing_sites::Quadtree,
+    min_area: f64,
+    cell: f64,
+) -> Vec<u8> {
+    let valid: Vec<bool> = dtm.iter().map(|t| !t.is_nan()).collect();
+    let z: Vec<f64> = (0..w * h)
+        .map(|i| {
+            if !valid[i] {
+                f64::NAN
+            } else if dsm[i].is_nan() {
+                dtm[i]
+            } else {
+                dsm[i]
+            }
+        })
+        .collect();
+    let mut level: Vec<Option<f32>> = vec![None; w * h];
+    fn block(
+        z: &[f64],
+        w: usize,
+        h: usize,
+        x0: usize,
+        y0: usize,
+        s: usize,
+        q: &landing_sites::Quadtree,
+        level: &mut [Option<f32>],
+    ) {
+        let (x1, y1) = ((x0 + s).min(w), (y0 + s).min(h));
+        let px: Vec<f64> = (y0..y1)
+            .flat_map(|y| (x0..x1).map(move |x| (x, y)))
+            .map(|(x, y)| z[y * w + x])
+            .collect();
+        let ok = px.iter().all(|v| !v.is_nan());
+        let mean = px.iter().sum::<f64>() / px.len() as f64;
+        let var = px.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / px.len() as f64;
+        if ok && var <= q.max_variance_m2 {
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    level[y * w + x] = Some(mean as f32);
+                }
+            }
+        } else if s > q.min_block {
+            let hs = s / 2;
+            for (dx, dy) in [(0, 0), (hs, 0), (0, hs), (hs, hs)] {
+                if x0 + dx < x1 && y0 + dy < y1 {
+                    block(z, w, h, x0 + dx, y0 + dy, hs, q, level);
+                }
+            }
+        }
+    }
+    for by in (0..h).step_by(q.max_block) {
+        for bx in (0..w).step_by(q.max_block) {
+            block(&z, w, h, bx, by, q.max_block, &q, &mut level);
+        }
+    }
+    let tol = q.merge_tolerance_m as f32;
+    let mut out = vec![0u8; w * h];
+    let mut seen = vec![false; w * h];
+    for start in 0..w * h {
+        if !valid[start] {
+            continue;
+        }
+        if level[start].is_none() {
+            out[start] = 2;
+            continue;
+        }
+        if seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        let mut members = vec![start];
+        let mut k = 0;
+        while k < members.len() {
+            let p = members[k];
+            k += 1;
+            let (x, y) = (p % w, p / w);
+            let mut around = vec![];
+            if x > 0 {
+                around.push(p - 1);
+            }
+            if x + 1 < w {
+                around.push(p + 1);
+            }
+            if y > 0 {
+                around.push(p - w);
+            }
+            if y + 1 < h {
+                around.push(p + w);
+            }
+            for n in around {
+                if let (Some(a), Some(b)) = (level[p], level[n]) {
+                    if !seen[n] && (a - b).abs() <= tol {
+                        seen[n] = true;
+                        members.push(n);
+                    }
+                }
+            }
+        }
+        let class = if members.len() as f64 * cell * cell >= min_area {
+            1
+        } else {
+            2
+        };
+        for m in members {
+            out[m] = class;
+        }
+    }
+    out
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+    #[test]
+    fn quadtree_tiled_equals_whole_raster_oracle(
+        (w, h, dsm, dtm) in scene(),
+        tile in 1usize..7,
+        threads in 1usize..=2,
+        max_block_log in 1u32..4,
+        min_area in 1.0f64..30.0,
+        var in prop_oneof![Just(0.0f64), Just(0.001), Just(0.05), Just(0.5)],
+        tol in prop_oneof![Just(0.0f64), Just(0.05), Just(1.0)],
+    ) {
+        let max_block = 1usize << max_block_log;
+        let q = landing_sites::Quadtree { max_variance_m2: var, min_block: 1, max_block, merge_tolerance_m: tol };
+        let params = Params::new(10.0, 0.5, min_area, Connectivity::Eight, Order::Paper).unwrap().with_quadtree(q).unwrap();
+        let inputs = MemoryInputs { width: w, height: h, dsm: dsm.clone(), dtm: dtm.clone() };
+        // Tile sizes are rounded up to whole root blocks; 1..7 blocks covers smaller and larger than the raster.
+        let (got, _) = run_in_memory(&inputs, &params, CellSize::new(1.0, 1.0).unwrap(), tile * max_block, threads).unwrap();
+        let want = quadtree_oracle(&dsm, &dtm, w, h, q, min_area, 1.0);
+        prop_assert_eq!(got, want, "tile {} max_block {}", tile * max_block, max_block);
+    }
+}

@@ -273,3 +273,96 @@ fn eval_refuses_rasters_on_different_grids() {
     ]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn quadtree_ignores_objects_and_the_paper_method_is_more_precise() {
+    let t = tempfile::tempdir().unwrap();
+    synth(
+        t.path(),
+        &[
+            "--seed",
+            "21",
+            "--landscape",
+            "urban",
+            "--size",
+            "600",
+            "500",
+        ],
+    );
+    let (dsm, dtm, truth) = (
+        t.path().join("dsm.tif"),
+        t.path().join("dtm.tif"),
+        t.path().join("truth.tif"),
+    );
+    let precision = |out: &Path, extra: &[&str]| {
+        let mut a = vec![
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(out),
+            "-q",
+        ];
+        a.extend_from_slice(extra);
+        run_ok(&a);
+        let j: serde_json::Value = serde_json::from_slice(
+            &run_ok(&["eval", "--pred", s(out), "--truth", s(&truth), "--json"]).stdout,
+        )
+        .unwrap();
+        j["precision"].as_f64().unwrap()
+    };
+    let qt = t.path().join("qt.tif");
+    let q = precision(&qt, &["--method", "quadtree", "--tile-size", "100"]);
+    let p = precision(&t.path().join("paper.tif"), &[]);
+    assert!(p >= 0.9 && p > q, "paper {p} quadtree {q}");
+    let (_, _, px) = read_u8(&qt);
+    assert!(
+        px.iter().all(|&c| c <= 2),
+        "quadtree output has classes 0..=2 only"
+    );
+    assert!(px.contains(&1));
+    common::validate_cog(&qt);
+    // The tile size is rounded up to whole root blocks; the output does not depend on it.
+    let qt2 = t.path().join("qt2.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&qt2),
+        "-q",
+        "--method",
+        "quadtree",
+        "--tile-size",
+        "1000",
+        "--threads",
+        "1",
+    ]);
+    assert_eq!(read_u8(&qt2).2, px);
+    for (flag, value) in [
+        ("--min-block", "3"),
+        ("--max-block", "8192"),
+        ("--max-variance", "-1"),
+        ("--merge-tolerance", "NaN"),
+    ] {
+        let o = run(&[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&t.path().join("bad.tif")),
+            "--method",
+            "quadtree",
+            flag,
+            value,
+        ]);
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}");
+        assert!(!t.path().join("bad.tif").exists());
+    }
+}
