@@ -203,6 +203,7 @@ fn quadtree_oracle(
         })
         .collect();
     let mut level: Vec<Option<f32>> = vec![None; w * h];
+    #[allow(clippy::too_many_arguments)]
     fn block(
         z: &[f64],
         w: usize,
