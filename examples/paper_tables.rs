@@ -31,6 +31,44 @@ struct Score {
     r: f64,
     f1: f64,
     secs_per_mpx: f64,
+    /// Share of missed landing pixels (truth 1, predicted otherwise) within 2 pixels of an object.
+    misses_near_objects: f64,
+}
+
+fn classes(path: &Path) -> (usize, usize, Vec<u8>) {
+    let ds = gdal::Dataset::open(path).unwrap();
+    let b = ds.rasterband(1).unwrap();
+    let (w, h) = b.size();
+    (
+        w,
+        h,
+        b.read_as::<u8>((0, 0), (w, h), (w, h), None)
+            .unwrap()
+            .data()
+            .to_vec(),
+    )
+}
+
+fn misses_near_objects(pred: &Path, truth: &Path) -> f64 {
+    let (w, h, p) = classes(pred);
+    let (_, _, t) = classes(truth);
+    let near = |i: usize| {
+        let (x, y) = ((i % w) as isize, (i / w) as isize);
+        (-2..=2).any(|dy| {
+            (-2..=2).any(|dx| {
+                let (nx, ny) = (x + dx, y + dy);
+                nx >= 0
+                    && ny >= 0
+                    && nx < w as isize
+                    && ny < h as isize
+                    && t[ny as usize * w + nx as usize] == 3
+            })
+        })
+    };
+    let missed: Vec<usize> = (0..w * h)
+        .filter(|&i| t[i] == 1 && p[i] != 1 && p[i] != 0)
+        .collect();
+    missed.iter().filter(|&&i| near(i)).count() as f64 / missed.len().max(1) as f64
 }
 
 fn run(bin: &str, args: &[&str]) -> String {
@@ -74,8 +112,10 @@ fn score(bin: &str, sc: &Scene, dir: &Path, tag: &str, extra: &[&str]) -> Score 
     ))
     .unwrap();
     let sm: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let misses_near_objects = misses_near_objects(&out, &sc.truth);
     let _ = std::fs::remove_file(&out);
     Score {
+        misses_near_objects,
         p: j["precision"].as_f64().unwrap(),
         r: j["recall"].as_f64().unwrap(),
         f1: j["f1"].as_f64().unwrap(),
@@ -281,16 +321,16 @@ fn main() {
         .unwrap();
 
     println!("### Precision and recall of the landing class (defaults: 10°, 0.5 m, 100 m²)\n");
-    println!("| scene | size | paper P | paper R | paper F1 | strict P | strict R | quadtree P | quadtree R | quadtree F1 |");
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("| scene | size | paper P | paper R | paper F1 | paper misses ≤ 2 px from an object | strict P | strict R | quadtree P | quadtree R | quadtree F1 |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let mut times = Vec::new();
     for (i, sc) in scenes.iter().enumerate() {
         let paper = score(&bin, sc, &dir, "paper", &[]);
         let strict = score(&bin, sc, &dir, "strict", &["--strict"]);
         let q = sweep[best][i];
         println!(
-            "| {} | {:.2} Mpx | **{:.3}** | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
-            sc.name, sc.mpx, paper.p, paper.r, paper.f1, strict.p, strict.r, q.p, q.r, q.f1
+            "| {} | {:.2} Mpx | **{:.3}** | {:.3} | {:.3} | {:.1} % | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            sc.name, sc.mpx, paper.p, paper.r, paper.f1, 100.0 * paper.misses_near_objects, strict.p, strict.r, q.p, q.r, q.f1
         );
         times.push((sc.name.clone(), sc.mpx, paper.secs_per_mpx, q.secs_per_mpx));
     }
