@@ -76,6 +76,8 @@ fn main() {
     let runs: usize = arg("--runs", "3").parse().unwrap();
     let dir = PathBuf::from(arg("--dir", "target/bench"));
     std::fs::create_dir_all(&dir).unwrap();
+    // Absolute, so the mosaic VRTs name their sources wherever they are opened from.
+    let dir = std::fs::canonicalize(&dir).unwrap();
     sh(
         "cargo",
         &["build", "--release", "--quiet", "--bin", "landing-sites"],
