@@ -16,6 +16,7 @@ use crate::mask::class;
 use crate::params::{CellSize, Params};
 use crate::preview;
 use crate::progress::Mode;
+use crate::state::{self, fnv, Fingerprint, Manifest, Published, Source, State, StateScratch};
 
 /// Everything `detect` needs, already parsed.
 #[derive(Debug, Clone)]
@@ -29,6 +30,17 @@ pub struct DetectArgs {
     pub summary: Option<PathBuf>,
     pub preview: Option<PathBuf>,
     pub progress: Mode,
+    /// `--state DIR`: reuse unchanged tiles from earlier runs (see `state`).
+    pub state: Option<PathBuf>,
+}
+
+/// What `detect` did.
+#[derive(Debug)]
+pub enum Report {
+    /// A run, complete and published.
+    Ran(Box<Summary>),
+    /// Nothing changed since the run recorded in the state; `--out` is that run's output.
+    UpToDate { previous: serde_json::Value },
 }
 
 /// The JSON written by `--summary`.
@@ -55,6 +67,9 @@ pub struct Summary {
     pub scratch_bytes: u64,
     pub seconds: Seconds,
     pub warnings: Vec<String>,
+    /// With `--state`: tiles kept from earlier runs and tiles computed now.
+    pub tiles_reused: u64,
+    pub tiles_computed: u64,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -151,7 +166,7 @@ fn configure_gdal(quiet: bool) {
 }
 
 /// Runs `detect`. Prints warnings on stderr (unless quiet) and returns the summary.
-pub fn detect(args: &DetectArgs) -> Result<Summary> {
+pub fn detect(args: &DetectArgs) -> Result<Report> {
     let started = Instant::now();
     let quiet = args.progress == Mode::Quiet;
     let warn = |w: &str| {
@@ -195,6 +210,17 @@ pub fn detect(args: &DetectArgs) -> Result<Summary> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
+    let state = match &args.state {
+        Some(dir) => {
+            let st = State::open(dir)?;
+            // With the lock held, work directories of earlier killed runs for this output and
+            // torn tile files can go.
+            remove_stale(&out_dir, &format!(".{out_name}.landing-sites-"));
+            remove_stale(&st.tiles_dir(), "tile-");
+            Some(st)
+        }
+        None => None,
+    };
     let work = tempfile::Builder::new()
         .prefix(&format!(".{out_name}.landing-sites-"))
         .tempdir_in(&out_dir)
@@ -227,20 +253,56 @@ pub fn detect(args: &DetectArgs) -> Result<Summary> {
         &georef,
         &metadata,
     )?;
-    let scratch = DirScratch::new(work.path().join("scratch"))?;
+    // With --state: keys of every tile's inputs, and the shortcut when nothing changed.
+    let plan = match &state {
+        Some(st) => Some(plan_state(st, args, &dsm, &dtm, &grid, cell, &warn)?),
+        None => None,
+    };
+    if let (Some(st), Some(p)) = (&state, &plan) {
+        if let Some(mut previous) = up_to_date(st, &args.out, p.run_key) {
+            drop(raster);
+            previous["up_to_date"] = serde_json::Value::Bool(true);
+            if let Some(path) = &args.summary {
+                write_atomically(
+                    path,
+                    &serde_json::to_vec_pretty(&previous).expect("serialises"),
+                )?;
+            }
+            return Ok(Report::UpToDate { previous });
+        }
+    }
     let inputs = GdalInputs { dsm, dtm };
-    let stats: RunStats = engine::run(
-        grid,
-        &args.params,
-        cell,
-        &inputs,
-        &scratch,
-        &mut raster,
-        args.threads,
-        args.progress,
-    )?;
+    let (stats, scratch_bytes): (RunStats, u64) = match (&state, &plan) {
+        (Some(st), Some(p)) => {
+            let scratch = StateScratch::new(st.tiles_dir(), p.keys.clone());
+            let stats = engine::run(
+                grid,
+                &args.params,
+                cell,
+                &inputs,
+                &scratch,
+                &mut raster,
+                args.threads,
+                args.progress,
+            )?;
+            (stats, scratch.bytes_on_disk())
+        }
+        _ => {
+            let scratch = DirScratch::new(work.path().join("scratch"))?;
+            let stats = engine::run(
+                grid,
+                &args.params,
+                cell,
+                &inputs,
+                &scratch,
+                &mut raster,
+                args.threads,
+                args.progress,
+            )?;
+            (stats, scratch.bytes_on_disk())
+        }
+    };
     raster.close()?;
-    let scratch_bytes = scratch.bytes_on_disk();
     let [nodata, landing, no_landing, object] = stats.class_counts;
     let pixels = (grid.width() * grid.height()) as u64;
     if nodata == pixels {
@@ -299,6 +361,8 @@ pub fn detect(args: &DetectArgs) -> Result<Summary> {
             total: started.elapsed().as_secs_f64(),
         },
         warnings,
+        tiles_reused: stats.tiles_reused,
+        tiles_computed: stats.tiles_computed,
     };
     debug_assert_eq!(class::COUNT, 4);
 
@@ -313,8 +377,22 @@ pub fn detect(args: &DetectArgs) -> Result<Summary> {
         let json = serde_json::to_vec_pretty(&summary).expect("summary serialises");
         write_atomically(p, &json)?;
     }
+    if let (Some(st), Some(p)) = (&state, plan) {
+        let summary_json = serde_json::to_value(&summary).expect("summary serialises");
+        st.save(&Manifest {
+            version: crate::VERSION.to_string(),
+            base_key: p.base_key,
+            sources: p.sources,
+            published: Some(Published {
+                out: args.out.clone(),
+                out_fingerprint: Fingerprint::of(&args.out).ok(),
+                run_key: p.run_key,
+                summary: Some(summary_json),
+            }),
+        })?;
+    }
     drop(work);
-    Ok(summary)
+    Ok(Report::Ran(Box::new(summary)))
 }
 
 fn method_description(p: &Params) -> String {
@@ -324,6 +402,95 @@ fn method_description(p: &Params) -> String {
             "quadtree max_variance_m2={} min_block={} max_block={} merge_tolerance_m={}",
             q.max_variance_m2, q.min_block, q.max_block, q.merge_tolerance_m
         ),
+    }
+}
+
+/// What a run with `--state` computed before starting.
+struct StatePlan {
+    base_key: u64,
+    sources: Vec<Source>,
+    keys: Vec<u64>,
+    run_key: u64,
+}
+
+/// Fingerprints the sources, keys every tile, and voids the state if it was made with other
+/// parameters, another grid or another version.
+fn plan_state(
+    st: &State,
+    args: &DetectArgs,
+    dsm: &RasterInfo,
+    dtm: &RasterInfo,
+    grid: &TileGrid,
+    cell: CellSize,
+    warn: &dyn Fn(&str),
+) -> Result<StatePlan> {
+    let base = serde_json::to_vec(&(
+        crate::VERSION,
+        &args.params,
+        grid,
+        dsm.geo_transform,
+        &dsm.wkt,
+        cell,
+    ))
+    .expect("serialises");
+    let base_key = fnv(0, &base);
+    if let Some(prev) = &st.previous {
+        if prev.base_key != base_key {
+            warn("the state was made with other parameters, another grid or another version of landing-sites: rebuilding it");
+            st.clear_tiles()?;
+        }
+    }
+    let mut sources = Vec::new();
+    for r in [dsm, dtm] {
+        let files = if r.sources.is_empty() {
+            state::gdal_file_list(&r.path)?
+        } else {
+            r.sources.clone()
+        };
+        sources.extend(state::sources(
+            &files,
+            &dsm.geo_transform,
+            grid.width(),
+            grid.height(),
+            st.previous.as_ref(),
+        )?);
+    }
+    let keys = state::tile_keys(grid, base_key, &sources);
+    let run_key = keys.iter().fold(base_key, |h, k| fnv(h, &k.to_le_bytes()));
+    Ok(StatePlan {
+        base_key,
+        sources,
+        keys,
+        run_key,
+    })
+}
+
+/// The previous run's summary when it published exactly this run's result and `out` is still
+/// the file it wrote.
+fn up_to_date(st: &State, out: &Path, run_key: u64) -> Option<serde_json::Value> {
+    let p = st.previous.as_ref()?.published.as_ref()?;
+    let same_out = std::fs::canonicalize(&p.out).ok()? == std::fs::canonicalize(out).ok()?;
+    (same_out && p.run_key == run_key && p.out_fingerprint == Fingerprint::of(out).ok())
+        .then(|| p.summary.clone().unwrap_or_default())
+}
+
+/// Removes entries of `dir` whose names start with `prefix` and that a killed run left:
+/// directories (work directories) and `*.tmp` files.
+fn remove_stale(dir: &Path, prefix: &str) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if !name.starts_with(prefix) {
+            continue;
+        }
+        let p = e.path();
+        if p.is_dir() {
+            let _ = std::fs::remove_dir_all(&p);
+        } else if name.ends_with(".tmp") {
+            let _ = std::fs::remove_file(&p);
+        }
     }
 }
 

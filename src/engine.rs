@@ -51,6 +51,10 @@ pub trait Inputs: Sync {
 pub trait Scratch: Sync {
     fn put(&self, tile_index: usize, fp: &FirstPass) -> Result<()>;
     fn get(&self, tile_index: usize) -> Result<FirstPass>;
+    /// A first pass kept from an earlier run that is still valid for this one (see `state`).
+    fn reuse(&self, _tile_index: usize) -> Option<FirstPass> {
+        None
+    }
 }
 
 /// Receives classified tiles, one at a time, on the thread that called [`run`].
@@ -67,6 +71,9 @@ pub struct RunStats {
     pub zones: u64,
     /// Components that crossed a tile seam (size of the global graph).
     pub seam_components: u64,
+    /// Tiles whose first pass was kept from an earlier run, and tiles computed now.
+    pub tiles_reused: u64,
+    pub tiles_computed: u64,
     pub seconds_pass1: f64,
     pub seconds_stitch: f64,
     pub seconds_pass2: f64,
@@ -103,10 +110,22 @@ pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
     // ---- pass 1: read, compute, keep the scratch, stitch as seams arrive ----
     let bar = Pass::start(progress, "pass 1", grid.len() as u64);
     let failure = Failure::default();
-    let order = grid.reading_order(READ_BAND_PX);
-    let order = &order;
-    let mut stitcher = Stitcher::new(grid, params.connectivity(), params.merge_tolerance());
+    // Tiles kept from an earlier run go straight to the stitcher; the rest are read.
+    let mut order = grid.reading_order(READ_BAND_PX);
     let mut interior_zones = 0u64;
+    let mut stitcher = Stitcher::new(grid, params.connectivity(), params.merge_tolerance());
+    order.retain(|&id| match scratch.reuse(grid.index(id)) {
+        Some(fp) => {
+            interior_zones += fp.interior_zones;
+            stitcher.add(fp.seams);
+            bar.inc(1);
+            false
+        }
+        None => true,
+    });
+    stats.tiles_reused = (grid.len() - order.len()) as u64;
+    stats.tiles_computed = order.len() as u64;
+    let order = &order;
     // Reading: with one thread, it reads both models in turn; with more, a DSM thread and a
     // DTM thread per band group decode in parallel and their windows are zipped.
     let groups = if threads == 1 { 1 } else { threads / 2 };
@@ -215,7 +234,7 @@ pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
             });
         });
         let mut received = 0;
-        while received < grid.len() {
+        while received < order.len() {
             match seam_rx.recv_timeout(std::time::Duration::from_millis(50)) {
                 Ok((seams, zones)) => {
                     stitcher.add(seams);

@@ -29,6 +29,8 @@ pub struct RasterInfo {
     pub path: PathBuf,
     /// Number of source files (1 unless a directory or glob).
     pub files: usize,
+    /// The files of a directory or glob mosaic (empty for a single file or VRT given as such).
+    pub sources: Vec<PathBuf>,
     pub width: usize,
     pub height: usize,
     pub geo_transform: [f64; 6],
@@ -151,12 +153,12 @@ pub(crate) fn last_gdal_message() -> String {
 /// Opens what the user named for `role`, building a mosaic VRT in `workdir` when it is a
 /// directory or a glob.
 pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<RasterInfo> {
-    let (path, files) = match list_tiles(given)? {
-        Some(files) if files.len() == 1 => (files[0].clone(), 1),
+    let (path, files, sources) = match list_tiles(given)? {
+        Some(files) if files.len() == 1 => (files[0].clone(), 1, files),
         Some(files) => {
             let vrt = workdir.join(format!("{}-mosaic.vrt", role.to_ascii_lowercase()));
             build_vrt(&files, &vrt)?;
-            (vrt, files.len())
+            (vrt, files.len(), files)
         }
         None => {
             let p = PathBuf::from(given);
@@ -165,7 +167,7 @@ pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<Raster
                     "{role} {given}: no such file or directory"
                 )));
             }
-            (p, 1)
+            (p, 1, Vec::new())
         }
     };
     let ds = Dataset::open(&path)
@@ -193,6 +195,7 @@ pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<Raster
         given: given.to_string(),
         path,
         files,
+        sources,
         width,
         height,
         geo_transform,

@@ -45,6 +45,8 @@ pub mod io;
 pub mod preview;
 /// Writing synthetic scenes to disk.
 pub mod scene;
+/// Incremental, resumable runs: the state directory.
+pub mod state;
 
 pub use error::{Error, Result};
 pub use params::{CellSize, Connectivity, Method, Order, Params, Quadtree};

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
 
-use landing_sites::detect::{detect, DetectArgs};
+use landing_sites::detect::{detect, DetectArgs, Report};
 use landing_sites::progress::Mode;
 use landing_sites::{Connectivity, Order, Params, Quadtree};
 
@@ -299,6 +299,11 @@ struct DetectCli {
     /// Also write a downsampled PNG preview in the class colours
     #[arg(long, value_name = "PREVIEW.png")]
     preview: Option<PathBuf>,
+    /// Keep per-tile results in DIR so a later run recomputes only the tiles whose source files
+    /// changed, resumes after a crash, and skips the whole run when nothing changed
+    /// (docs/NIGHTLY.md). One run at a time per DIR.
+    #[arg(long, value_name = "DIR")]
+    state: Option<PathBuf>,
     /// No progress and no warnings on stderr (errors are still reported)
     #[arg(long, short)]
     quiet: bool,
@@ -342,18 +347,29 @@ fn run_detect(c: DetectCli) -> Result<(), landing_sites::Error> {
         summary: c.summary,
         preview: c.preview,
         progress: Mode::detect(c.quiet),
+        state: c.state,
     };
-    let s = detect(&args)?;
-    if !c.quiet {
-        eprintln!(
-            "{}: {} landing zones, {:.0} m² of landing ground ({:.1} % of valid pixels), {:.1} s",
-            args.out.display(),
-            s.landing_zones,
-            s.landing_area_m2,
-            100.0 * s.class_pixels.landing as f64
-                / (s.pixels - s.class_pixels.nodata).max(1) as f64,
-            s.seconds.total
-        );
+    match detect(&args)? {
+        Report::UpToDate { .. } if !c.quiet => eprintln!(
+            "{}: up to date — no input tile and no parameter changed since the run recorded in the state",
+            args.out.display()
+        ),
+        Report::Ran(s) if !c.quiet => {
+            let reuse = if args.state.is_some() {
+                format!(", {} tiles reused, {} computed", s.tiles_reused, s.tiles_computed)
+            } else {
+                String::new()
+            };
+            eprintln!(
+                "{}: {} landing zones, {:.0} m² of landing ground ({:.1} % of valid pixels), {:.1} s{reuse}",
+                args.out.display(),
+                s.landing_zones,
+                s.landing_area_m2,
+                100.0 * s.class_pixels.landing as f64 / (s.pixels - s.class_pixels.nodata).max(1) as f64,
+                s.seconds.total
+            );
+        }
+        _ => {}
     }
     Ok(())
 }

@@ -1,0 +1,320 @@
+//! Incremental, resumable runs (`detect --state DIR`): what a later run can reuse.
+//!
+//! ```text
+//! DIR/lock            flock'ed for the whole run: a second run on DIR refuses
+//! DIR/manifest.json   version, parameters, grid, every source file's fingerprint and window,
+//!                     and what was last published (output fingerprint, run key)
+//! DIR/tiles/tile-N.bin  each processing tile's first pass, prefixed by its input key
+//! ```
+//! A tile's *input key* hashes the tool version, the parameters, the grid and the fingerprints
+//! of the source files its padded window touches, so a tile is reused exactly when nothing it
+//! was computed from changed; a tile file that is torn or corrupt fails its checksum and is
+//! recomputed. Tile files are written to a temporary name and renamed, so a killed run leaves
+//! only whole tiles behind, and the next run resumes from them.
+
+use std::collections::HashMap;
+use std::fs::File;
+use std::io::Read;
+use std::os::unix::fs::MetadataExt;
+use std::os::unix::io::AsRawFd;
+use std::path::{Path, PathBuf};
+
+use crate::engine::Scratch;
+use crate::error::{Error, Result};
+use crate::grid::TileGrid;
+use crate::tile::FirstPass;
+
+/// What identifies a file's content without reading it: size, modification and change times
+/// (the change time moves on every write and cannot be set back by `touch`), inode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub struct Fingerprint {
+    pub len: u64,
+    pub mtime_ns: i128,
+    pub ctime_ns: i128,
+    pub ino: u64,
+}
+
+impl Fingerprint {
+    pub fn of(path: &Path) -> Result<Fingerprint> {
+        let m = std::fs::metadata(path)
+            .map_err(|e| Error::io(format!("reading the metadata of {}", path.display()), e))?;
+        Ok(Fingerprint {
+            len: m.len(),
+            mtime_ns: m.mtime() as i128 * 1_000_000_000 + m.mtime_nsec() as i128,
+            ctime_ns: m.ctime() as i128 * 1_000_000_000 + m.ctime_nsec() as i128,
+            ino: m.ino(),
+        })
+    }
+}
+
+/// A source file of one model and the pixels of the run's grid it covers `[x0, y0, x1, y1)`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Source {
+    pub path: PathBuf,
+    pub fingerprint: Fingerprint,
+    pub window: [usize; 4],
+}
+
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct Published {
+    pub out: PathBuf,
+    pub out_fingerprint: Option<Fingerprint>,
+    pub run_key: u64,
+    /// The summary JSON of the run that published, re-emitted when a rerun has nothing to do.
+    pub summary: Option<serde_json::Value>,
+}
+
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct Manifest {
+    pub version: String,
+    /// Hash of version, parameters, grid and cell size: tiles made under another base are void.
+    pub base_key: u64,
+    pub sources: Vec<Source>,
+    pub published: Option<Published>,
+}
+
+/// FNV-1a over bytes, chained.
+pub fn fnv(seed: u64, bytes: &[u8]) -> u64 {
+    let mut h = seed ^ 0xcbf29ce484222325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
+
+/// An open, locked state directory.
+pub struct State {
+    dir: PathBuf,
+    _lock: File,
+    pub previous: Option<Manifest>,
+}
+
+impl State {
+    /// Opens (creating) `dir` and takes its lock; refuses when another run holds it.
+    pub fn open(dir: &Path) -> Result<State> {
+        std::fs::create_dir_all(dir.join("tiles")).map_err(|e| {
+            Error::Input(format!(
+                "cannot create the state directory {}: {e}",
+                dir.display()
+            ))
+        })?;
+        let lock_path = dir.join("lock");
+        let lock = File::options()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_path)
+            .map_err(|e| Error::io(format!("opening {}", lock_path.display()), e))?;
+        // SAFETY: flock on a file descriptor we own; the kernel releases it when the process
+        // ends, however it ends (SIGKILL included), so a crash never leaves the state locked.
+        if unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+            return Err(Error::Runtime(format!(
+                "another landing-sites run is using the state directory {} (its lock {} is held); wait for it to finish",
+                dir.display(),
+                lock_path.display()
+            )));
+        }
+        let previous = std::fs::read(dir.join("manifest.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok());
+        Ok(State {
+            dir: dir.to_path_buf(),
+            _lock: lock,
+            previous,
+        })
+    }
+
+    pub fn tiles_dir(&self) -> PathBuf {
+        self.dir.join("tiles")
+    }
+
+    /// Removes every tile (the parameters, grid or version changed).
+    pub fn clear_tiles(&self) -> Result<()> {
+        let d = self.tiles_dir();
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).map_err(|e| Error::io(format!("recreating {}", d.display()), e))
+    }
+
+    /// Writes the manifest atomically.
+    pub fn save(&self, m: &Manifest) -> Result<()> {
+        let tmp = self.dir.join("manifest.json.tmp");
+        let bytes = serde_json::to_vec_pretty(m).expect("manifest serialises");
+        std::fs::write(&tmp, bytes)
+            .map_err(|e| Error::io(format!("writing {}", tmp.display()), e))?;
+        std::fs::rename(&tmp, self.dir.join("manifest.json"))
+            .map_err(|e| Error::io("saving the state manifest", e))
+    }
+}
+
+/// The files GDAL reads for `path` (a VRT lists its sources), minus `exclude` (a mosaic VRT
+/// built by this run, whose sources are listed instead).
+pub fn gdal_file_list(path: &Path) -> Result<Vec<PathBuf>> {
+    let ds = gdal::Dataset::open(path)
+        .map_err(|e| Error::gdal(format!("opening {}", path.display()), e))?;
+    // SAFETY: GDALGetFileList returns a NULL-terminated string list owned by the caller.
+    let list = unsafe { gdal_sys::GDALGetFileList(ds.c_dataset()) };
+    let mut out = Vec::new();
+    if !list.is_null() {
+        let mut i = 0;
+        loop {
+            // SAFETY: entries up to the terminating NULL are valid C strings.
+            let p = unsafe { *list.add(i) };
+            if p.is_null() {
+                break;
+            }
+            out.push(PathBuf::from(
+                unsafe { std::ffi::CStr::from_ptr(p) }
+                    .to_string_lossy()
+                    .into_owned(),
+            ));
+            i += 1;
+        }
+        // SAFETY: frees the list returned above.
+        unsafe { gdal_sys::CSLDestroy(list) };
+    }
+    Ok(out)
+}
+
+/// The window of the run's grid (geotransform `gt`, `w × h`) covered by raster `path`.
+fn window_of(path: &Path, gt: &[f64; 6], w: usize, h: usize) -> [usize; 4] {
+    let whole = [0, 0, w, h];
+    let Ok(ds) = gdal::Dataset::open(path) else {
+        return whole;
+    };
+    let Ok(sgt) = ds.geo_transform() else {
+        return whole;
+    };
+    let (sw, sh) = ds.raster_size();
+    let px = |x: f64| (x - gt[0]) / gt[1];
+    let py = |y: f64| (y - gt[3]) / gt[5];
+    let (xa, xb) = (px(sgt[0]), px(sgt[0] + sw as f64 * sgt[1]));
+    let (ya, yb) = (py(sgt[3]), py(sgt[3] + sh as f64 * sgt[5]));
+    let clamp = |v: f64, hi: usize| v.max(0.0).min(hi as f64) as usize;
+    [
+        clamp(xa.min(xb).floor(), w),
+        clamp(ya.min(yb).floor(), h),
+        clamp(xa.max(xb).ceil(), w),
+        clamp(ya.max(yb).ceil(), h),
+    ]
+}
+
+/// The sources of one model with their windows; windows of unchanged files come from the
+/// previous manifest, so an unchanged mosaic is not reopened file by file.
+pub fn sources(
+    files: &[PathBuf],
+    gt: &[f64; 6],
+    w: usize,
+    h: usize,
+    previous: Option<&Manifest>,
+) -> Result<Vec<Source>> {
+    let known: HashMap<&Path, &Source> = previous
+        .map(|m| m.sources.iter().map(|s| (s.path.as_path(), s)).collect())
+        .unwrap_or_default();
+    files
+        .iter()
+        .map(|f| {
+            let path = std::fs::canonicalize(f).unwrap_or_else(|_| f.clone());
+            let fingerprint = Fingerprint::of(&path)?;
+            let window = match known.get(path.as_path()) {
+                Some(s) if s.fingerprint == fingerprint => s.window,
+                _ => window_of(&path, gt, w, h),
+            };
+            Ok(Source {
+                path,
+                fingerprint,
+                window,
+            })
+        })
+        .collect()
+}
+
+/// Each tile's input key: the base key and the fingerprints of the sources its padded window
+/// touches.
+pub fn tile_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64> {
+    let mut keys = vec![base_key; grid.len()];
+    let t = grid.tile_size();
+    for s in sources {
+        let [x0, y0, x1, y1] = s.window;
+        if x1 <= x0 || y1 <= y0 {
+            continue;
+        }
+        // Tiles whose padded window ([core.x - 1, core.x + w + 1)) meets [x0, x1).
+        let c0 = x0.saturating_sub(1) / t;
+        let c1 = ((x1 + 1) / t).min(grid.cols() - 1);
+        let r0 = y0.saturating_sub(1) / t;
+        let r1 = ((y1 + 1) / t).min(grid.rows() - 1);
+        let fp = serde_json::to_vec(&(&s.path, &s.fingerprint)).expect("serialises");
+        for r in r0..=r1 {
+            for c in c0..=c1 {
+                let i = grid.index(crate::grid::TileId { row: r, col: c });
+                keys[i] = fnv(keys[i], &fp);
+            }
+        }
+    }
+    keys
+}
+
+/// The state's tiles as the engine's scratch: reused when their key matches.
+pub struct StateScratch {
+    dir: PathBuf,
+    keys: Vec<u64>,
+}
+
+impl StateScratch {
+    pub fn new(dir: PathBuf, keys: Vec<u64>) -> Self {
+        StateScratch { dir, keys }
+    }
+    fn path(&self, i: usize) -> PathBuf {
+        self.dir.join(format!("tile-{i:08}.bin"))
+    }
+    pub fn bytes_on_disk(&self) -> u64 {
+        std::fs::read_dir(&self.dir)
+            .map(|d| {
+                d.filter_map(|e| e.ok()?.metadata().ok())
+                    .map(|m| m.len())
+                    .sum()
+            })
+            .unwrap_or(0)
+    }
+    fn read(&self, i: usize) -> Option<Vec<u8>> {
+        let mut f = File::open(self.path(i)).ok()?;
+        let mut key = [0u8; 8];
+        f.read_exact(&mut key).ok()?;
+        if u64::from_le_bytes(key) != self.keys[i] {
+            return None;
+        }
+        let mut rest = Vec::new();
+        f.read_to_end(&mut rest).ok()?;
+        Some(rest)
+    }
+}
+
+impl Scratch for StateScratch {
+    fn put(&self, i: usize, fp: &FirstPass) -> Result<()> {
+        let path = self.path(i);
+        let tmp = self.dir.join(format!("tile-{i:08}.bin.tmp"));
+        let mut bytes = self.keys[i].to_le_bytes().to_vec();
+        bytes.extend_from_slice(&fp.encode());
+        std::fs::write(&tmp, &bytes)
+            .map_err(|e| Error::io(format!("writing {}", tmp.display()), e))?;
+        std::fs::rename(&tmp, &path)
+            .map_err(|e| Error::io(format!("writing {}", path.display()), e))
+    }
+    fn get(&self, i: usize) -> Result<FirstPass> {
+        let bytes = self.read(i).ok_or_else(|| {
+            Error::Runtime(format!(
+                "state tile {} is missing or stale",
+                self.path(i).display()
+            ))
+        })?;
+        FirstPass::decode(&bytes).map_err(|source| Error::Scratch {
+            path: self.path(i),
+            source,
+        })
+    }
+    fn reuse(&self, i: usize) -> Option<FirstPass> {
+        // A torn or corrupted file fails the checksum: it is recomputed, never trusted.
+        FirstPass::decode(&self.read(i)?).ok()
+    }
+}

@@ -1,0 +1,336 @@
+//! `detect --state`: incremental, resumable, atomic reruns over a tile mosaic. Every output is
+//! compared with a clean run without `--state` on the same inputs.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+use common::{bin, listing, read_u8, run, run_ok, sh};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// A mosaic of 3×3 source tiles per model (1200×900 px), optionally uncompressed.
+fn scene(dir: &Path, seed: &str) -> PathBuf {
+    let sc = dir.join("scene");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&sc),
+        "--size",
+        "1200",
+        "900",
+        "--tiles",
+        "3",
+        "--seed",
+        seed,
+        "--landscape",
+        "rolling",
+    ]);
+    sc
+}
+
+fn detect(sc: &Path, out: &Path, state: Option<&Path>, extra: &[&str]) -> std::process::Output {
+    let dsm = sc.join("dsm");
+    let dtm = sc.join("dtm");
+    let mut a = vec![
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(out),
+        "--tile-size",
+        "128",
+    ];
+    if let Some(st) = state {
+        a.extend(["--state", s(st)]);
+    }
+    a.extend_from_slice(extra);
+    run(&a)
+}
+
+/// The classes of a clean run (no state) on the current inputs.
+fn clean(sc: &Path, extra: &[&str]) -> Vec<u8> {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("clean.tif");
+    let o = detect(sc, &out, None, extra);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    read_u8(&out).2
+}
+
+fn summary(path: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+}
+
+/// Rewrites `rows × cols` pixels of a source tile in place with GDAL (`f(x, y, old) -> new`
+/// written as a numpy expression of `a`, `y`, `x`).
+fn edit(tile: &Path, expr: &str) {
+    sh(
+        "/usr/bin/python3",
+        &["-c", &format!("from osgeo import gdal\nimport numpy as np\nd=gdal.Open('{}', 1)\nb=d.GetRasterBand(1)\na=b.ReadAsArray().astype('float64')\ny,x=np.indices(a.shape)\na={expr}\nb.WriteArray(a)\nd=None", s(tile))],
+    );
+}
+
+#[test]
+fn unchanged_rerun_is_skipped_and_changed_tiles_alone_are_recomputed() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "31");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    let s1 = t.path().join("s1.json");
+    assert!(detect(&sc, &out, Some(&st), &["--summary", s(&s1), "-q"])
+        .status
+        .success());
+    let first = summary(&s1);
+    let total = first["tiles_computed"].as_u64().unwrap();
+    assert_eq!(first["tiles_reused"].as_u64(), Some(0));
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+    let bytes = std::fs::read(&out).unwrap();
+
+    // Unchanged: nothing to do, and it says so; the output is the same file.
+    let s2 = t.path().join("s2.json");
+    let o = detect(&sc, &out, Some(&st), &["--summary", s(&s2)]);
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("up to date"));
+    assert_eq!(summary(&s2)["up_to_date"].as_bool(), Some(true));
+    assert_eq!(std::fs::read(&out).unwrap(), bytes);
+
+    // Changes: a corner tile; a flat platform straddling the seam of two source tiles (merges
+    // zones across it); a 5 m wall through the middle tile (splits zones).
+    let changes: [(&str, &str); 3] = [
+        ("dsm_0_0.tif", "np.where((y < 40) & (x < 40), a + 3.0, a)"),
+        (
+            "dtm_1_1.tif",
+            "np.where((y > 100) & (y < 160) & (x > 330), 120.0, a)",
+        ),
+        ("dsm_1_1.tif", "np.where((x > 180) & (x < 183), a + 5.0, a)"),
+    ];
+    for (i, (tile, expr)) in changes.iter().enumerate() {
+        let model = &tile[..3];
+        edit(&sc.join(model).join(tile), expr);
+        if tile.starts_with("dtm_1_1") {
+            // keep the DSM consistent: the platform is bare ground
+            edit(
+                &sc.join("dsm").join("dsm_1_1.tif"),
+                "np.where((y > 100) & (y < 160) & (x > 330), 120.0, a)",
+            );
+        }
+        let sj = t.path().join(format!("c{i}.json"));
+        let o = detect(&sc, &out, Some(&st), &["--summary", s(&sj), "-q"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let j = summary(&sj);
+        let computed = j["tiles_computed"].as_u64().unwrap();
+        assert!(
+            computed > 0 && computed < total / 2,
+            "change {i}: {computed} of {total} tiles recomputed"
+        );
+        assert_eq!(j["tiles_reused"].as_u64().unwrap() + computed, total);
+        assert_eq!(read_u8(&out).2, clean(&sc, &[]), "change {i}");
+    }
+    assert_eq!(
+        listing(t.path()),
+        ["c0.json", "c1.json", "c2.json", "out.tif", "s1.json", "s2.json", "scene", "state"]
+    );
+}
+
+#[test]
+fn a_change_that_keeps_the_file_size_is_still_seen() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "32");
+    // Uncompressed copies of the DSM tiles: an edit keeps each file's size.
+    for f in std::fs::read_dir(sc.join("dsm")).unwrap() {
+        let p = f.unwrap().path();
+        let tmp = p.with_extension("raw.tif");
+        sh(
+            "gdal_translate",
+            &["-q", "-co", "COMPRESS=NONE", s(&p), s(&tmp)],
+        );
+        std::fs::rename(&tmp, &p).unwrap();
+    }
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    assert!(detect(&sc, &out, Some(&st), &["-q"]).status.success());
+    let tile = sc.join("dsm/dsm_2_2.tif");
+    let size = std::fs::metadata(&tile).unwrap().len();
+    edit(
+        &tile,
+        "np.where((y > 50) & (y < 90) & (x > 50) & (x < 90), a + 4.0, a)",
+    );
+    assert_eq!(
+        std::fs::metadata(&tile).unwrap().len(),
+        size,
+        "the edit keeps the size"
+    );
+    let sj = t.path().join("s.json");
+    assert!(detect(&sc, &out, Some(&st), &["-q", "--summary", s(&sj)])
+        .status
+        .success());
+    assert!(summary(&sj)["tiles_computed"].as_u64().unwrap() > 0);
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+}
+
+#[test]
+fn a_killed_run_leaves_the_previous_output_and_resumes_to_the_clean_result() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "33");
+    let out = t.path().join("out.tif");
+    assert!(detect(&sc, &out, None, &["-q"]).status.success());
+    let previous = std::fs::read(&out).unwrap();
+    // New inputs: the published output must survive every kill until a run completes.
+    edit(&sc.join("dtm/dtm_0_1.tif"), "a - 0.7");
+    let want = clean(&sc, &[]);
+    let start = Instant::now();
+    assert!(detect(&sc, &t.path().join("timing.tif"), None, &["-q"])
+        .status
+        .success());
+    let full = start.elapsed();
+    std::fs::remove_file(t.path().join("timing.tif")).unwrap();
+    let mut reused_total = 0;
+    for (k, frac) in [0.05, 0.2, 0.4, 0.6, 0.8, 0.95].iter().enumerate() {
+        let st = t.path().join(format!("state{k}"));
+        // Kill the same run twice, at an early and a later moment, then let it finish.
+        for f in [frac * 0.5, *frac] {
+            let mut child = Command::new(bin())
+                .args([
+                    "detect",
+                    "--dsm",
+                    s(&sc.join("dsm")),
+                    "--dtm",
+                    s(&sc.join("dtm")),
+                    "--out",
+                    s(&out),
+                    "--tile-size",
+                    "128",
+                    "-q",
+                    "--state",
+                    s(&st),
+                ])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap();
+            std::thread::sleep(full.mul_f64(f));
+            let _ = child.kill(); // SIGKILL
+            let _ = child.wait();
+            let now = std::fs::read(&out).unwrap();
+            assert!(
+                now == previous || read_u8(&out).2 == want,
+                "kill at {f:.2}: --out is neither the previous nor the finished output"
+            );
+        }
+        let sj = t.path().join(format!("resume{k}.json"));
+        let o = detect(&sc, &out, Some(&st), &["-q", "--summary", s(&sj)]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert_eq!(read_u8(&out).2, want, "resumed after kills at {frac}");
+        reused_total += summary(&sj)["tiles_reused"].as_u64().unwrap_or(0);
+        std::fs::remove_file(&sj).unwrap();
+        // The resumed run cleaned what the killed ones left beside --out.
+        let stray: Vec<String> = listing(t.path())
+            .into_iter()
+            .filter(|n| n.starts_with(".out.tif"))
+            .collect();
+        assert!(stray.is_empty(), "left behind: {stray:?}");
+        // restore the previous output for the next round
+        std::fs::write(&out, &previous).unwrap();
+    }
+    assert!(
+        reused_total > 0,
+        "later kills leave finished tiles that the resumed runs reuse"
+    );
+}
+
+#[test]
+fn corrupt_state_is_rebuilt_not_trusted_and_other_parameters_void_it() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "34");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    assert!(detect(&sc, &out, Some(&st), &["-q"]).status.success());
+    // Flip bytes in the middle of some tile files and lose the output.
+    let mut n = 0;
+    for f in std::fs::read_dir(st.join("tiles")).unwrap().take(5) {
+        let p = f.unwrap().path();
+        let mut b = std::fs::read(&p).unwrap();
+        let m = b.len() / 2;
+        b[m] ^= 0xFF;
+        std::fs::write(&p, b).unwrap();
+        n += 1;
+    }
+    std::fs::remove_file(&out).unwrap();
+    let sj = t.path().join("s.json");
+    assert!(detect(&sc, &out, Some(&st), &["-q", "--summary", s(&sj)])
+        .status
+        .success());
+    assert!(summary(&sj)["tiles_computed"].as_u64().unwrap() >= n);
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+    // A garbage manifest is ignored, not fatal.
+    std::fs::write(st.join("manifest.json"), b"{ not json").unwrap();
+    assert!(detect(&sc, &out, Some(&st), &["-q"]).status.success());
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+    // Other parameters: the state is rebuilt, with a message.
+    let o = detect(&sc, &out, Some(&st), &["--max-slope", "6"]);
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("rebuilding"));
+    assert_eq!(read_u8(&out).2, clean(&sc, &["--max-slope", "6"]));
+}
+
+#[test]
+fn a_second_run_on_the_same_state_refuses() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "35");
+    let st = t.path().join("state");
+    std::fs::create_dir_all(&st).unwrap();
+    let lock = std::fs::File::create(st.join("lock")).unwrap();
+    use std::os::unix::io::AsRawFd;
+    // SAFETY: flock on a descriptor this test owns, held like a running detect would hold it.
+    assert_eq!(
+        unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) },
+        0
+    );
+    let out = t.path().join("out.tif");
+    let o = detect(&sc, &out, Some(&st), &[]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr)
+        .contains("another landing-sites run is using the state directory"));
+    assert!(!out.exists());
+    drop(lock);
+    assert!(detect(&sc, &out, Some(&st), &["-q"]).status.success());
+}
+
+#[test]
+fn a_write_error_exits_1_and_keeps_the_previous_output_and_a_usable_state() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "36");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    assert!(detect(&sc, &out, Some(&st), &["-q"]).status.success());
+    let previous = std::fs::read(&out).unwrap();
+    edit(&sc.join("dsm/dsm_1_0.tif"), "a + 0.9");
+    // A tiny filesystem: the file-size limit makes every write past 100 KiB fail (EFBIG).
+    let cmd = format!(
+        "ulimit -f 200; trap '' XFSZ; exec {} detect --dsm {} --dtm {} --out {} --tile-size 128 -q --state {}",
+        s(&bin()),
+        s(&sc.join("dsm")),
+        s(&sc.join("dtm")),
+        s(&out),
+        s(&st)
+    );
+    let o = Command::new("sh").args(["-c", &cmd]).output().unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(String::from_utf8_lossy(&o.stderr).starts_with("error:"));
+    assert_eq!(std::fs::read(&out).unwrap(), previous);
+    // The state is still usable: the next run finishes with the clean result.
+    assert!(detect(&sc, &out, Some(&st), &["-q"]).status.success());
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+    let stray: Vec<String> = listing(t.path())
+        .into_iter()
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(stray.is_empty(), "{stray:?}");
+}
