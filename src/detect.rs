@@ -16,7 +16,7 @@ use crate::mask::class;
 use crate::params::{CellSize, Params};
 use crate::preview;
 use crate::progress::Mode;
-use crate::state::{self, fnv, Fingerprint, Manifest, Published, Source, State, StateScratch};
+use crate::state::{self, fnv, Fingerprint, Manifest, Published, Source, State};
 
 /// Everything `detect` needs, already parsed.
 #[derive(Debug, Clone)]
@@ -272,36 +272,21 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         }
     }
     let inputs = GdalInputs { dsm, dtm };
-    let (stats, scratch_bytes): (RunStats, u64) = match (&state, &plan) {
-        (Some(st), Some(p)) => {
-            let scratch = StateScratch::new(st.tiles_dir(), p.keys.clone());
-            let stats = engine::run(
-                grid,
-                &args.params,
-                cell,
-                &inputs,
-                &scratch,
-                &mut raster,
-                args.threads,
-                args.progress,
-            )?;
-            (stats, scratch.bytes_on_disk())
-        }
-        _ => {
-            let scratch = DirScratch::new(work.path().join("scratch"))?;
-            let stats = engine::run(
-                grid,
-                &args.params,
-                cell,
-                &inputs,
-                &scratch,
-                &mut raster,
-                args.threads,
-                args.progress,
-            )?;
-            (stats, scratch.bytes_on_disk())
-        }
+    let scratch = match (&state, &plan) {
+        (Some(st), Some(p)) => DirScratch::with_keys(st.tiles_dir(), p.keys.clone())?,
+        _ => DirScratch::new(work.path().join("scratch"))?,
     };
+    let stats: RunStats = engine::run(
+        grid,
+        &args.params,
+        cell,
+        &inputs,
+        &scratch,
+        &mut raster,
+        args.threads,
+        args.progress,
+    )?;
+    let scratch_bytes = engine::dir_bytes(scratch.dir());
     raster.close()?;
     let [nodata, landing, no_landing, object] = stats.class_counts;
     let pixels = (grid.width() * grid.height()) as u64;

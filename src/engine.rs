@@ -8,7 +8,7 @@
 //! Every channel is bounded, so at most a few tiles per thread are in memory whatever the size
 //! of the raster. The output does not depend on the order tiles finish in (SPEC "Seam exactness").
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
@@ -88,7 +88,7 @@ pub const READ_BAND_PX: usize = 4096;
 
 /// Runs the three steps over `grid` with `threads` threads.
 #[allow(clippy::too_many_arguments)]
-pub fn run<I: Inputs, S: Scratch, W: ClassWriter>(
+pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     grid: TileGrid,
     params: &Params,
     cell: CellSize,
@@ -424,46 +424,101 @@ impl Scratch for MemoryScratch {
 }
 
 /// Scratch as one small file per tile in a directory, read back through a memory map.
+///
+/// With input keys (`--state`, see `state::tile_keys`) each file starts with its tile's key,
+/// and [`Scratch::reuse`] hands back a tile kept from an earlier run when the key still
+/// matches. Files are written under a temporary name and renamed, so a killed run leaves only
+/// whole files; a torn or corrupted one fails its checksum and is recomputed, never trusted.
 pub struct DirScratch {
     dir: PathBuf,
+    keys: Option<Vec<u64>>,
+}
+
+/// Bytes of the files directly in `dir`.
+pub fn dir_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .map(|d| {
+            d.filter_map(|e| e.ok()?.metadata().ok())
+                .map(|m| m.len())
+                .sum()
+        })
+        .unwrap_or(0)
 }
 
 impl DirScratch {
+    /// A scratch for this run only.
     pub fn new(dir: impl Into<PathBuf>) -> Result<Self> {
-        let dir = dir.into();
+        Self::create(dir.into(), None)
+    }
+    /// A scratch whose tiles carry input keys and can be reused by later runs.
+    pub fn with_keys(dir: impl Into<PathBuf>, keys: Vec<u64>) -> Result<Self> {
+        Self::create(dir.into(), Some(keys))
+    }
+    fn create(dir: PathBuf, keys: Option<Vec<u64>>) -> Result<Self> {
         std::fs::create_dir_all(&dir)
             .map_err(|e| Error::io(format!("creating {}", dir.display()), e))?;
-        Ok(DirScratch { dir })
+        Ok(DirScratch { dir, keys })
     }
     pub fn path(&self, tile_index: usize) -> PathBuf {
         self.dir.join(format!("tile-{tile_index:08}.bin"))
     }
-    /// Bytes on disk for all tiles.
-    pub fn bytes_on_disk(&self) -> u64 {
-        std::fs::read_dir(&self.dir)
-            .map(|d| {
-                d.filter_map(|e| e.ok()?.metadata().ok())
-                    .map(|m| m.len())
-                    .sum()
-            })
-            .unwrap_or(0)
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+    /// Maps a tile's file and returns it with the key prefix checked and stripped; `None` when
+    /// the file is missing or was made from other inputs.
+    fn load(&self, tile_index: usize) -> Result<Option<(PathBuf, memmap2::Mmap, usize)>> {
+        let path = self.path(tile_index);
+        let file = match std::fs::File::open(&path) {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(Error::io(format!("opening {}", path.display()), e)),
+        };
+        // SAFETY: tile files are replaced by rename, never rewritten in place, so a mapping
+        // never sees a file change under it.
+        let map = unsafe { memmap2::Mmap::map(&file) }
+            .map_err(|e| Error::io(format!("mapping {}", path.display()), e))?;
+        let skip = match &self.keys {
+            None => 0,
+            Some(keys) => {
+                if map.len() < 8 || map[..8] != keys[tile_index].to_le_bytes() {
+                    return Ok(None);
+                }
+                8
+            }
+        };
+        Ok(Some((path, map, skip)))
     }
 }
 
 impl Scratch for DirScratch {
     fn put(&self, tile_index: usize, fp: &FirstPass) -> Result<()> {
         let path = self.path(tile_index);
-        std::fs::write(&path, fp.encode())
+        let tmp = self.dir.join(format!("tile-{tile_index:08}.bin.tmp"));
+        let mut bytes = self
+            .keys
+            .as_ref()
+            .map(|k| k[tile_index].to_le_bytes().to_vec())
+            .unwrap_or_default();
+        bytes.extend_from_slice(&fp.encode());
+        std::fs::write(&tmp, &bytes)
+            .map_err(|e| Error::io(format!("writing {}", tmp.display()), e))?;
+        std::fs::rename(&tmp, &path)
             .map_err(|e| Error::io(format!("writing {}", path.display()), e))
     }
     fn get(&self, tile_index: usize) -> Result<FirstPass> {
-        let path = self.path(tile_index);
-        let file = std::fs::File::open(&path)
-            .map_err(|e| Error::io(format!("opening {}", path.display()), e))?;
-        // SAFETY: the file is private to this run's work directory and not modified while mapped.
-        let map = unsafe { memmap2::Mmap::map(&file) }
-            .map_err(|e| Error::io(format!("mapping {}", path.display()), e))?;
-        FirstPass::decode(&map).map_err(|source| Error::Scratch { path, source })
+        let (path, map, skip) = self.load(tile_index)?.ok_or_else(|| {
+            Error::Runtime(format!(
+                "scratch tile {} is missing or stale",
+                self.path(tile_index).display()
+            ))
+        })?;
+        FirstPass::decode(&map[skip..]).map_err(|source| Error::Scratch { path, source })
+    }
+    fn reuse(&self, tile_index: usize) -> Option<FirstPass> {
+        self.keys.as_ref()?;
+        let (_, map, skip) = self.load(tile_index).ok()??;
+        FirstPass::decode(&map[skip..]).ok()
     }
 }
 

@@ -9,20 +9,17 @@
 //! A tile's *input key* hashes the tool version, the parameters, the grid and the fingerprints
 //! of the source files its padded window touches, so a tile is reused exactly when nothing it
 //! was computed from changed; a tile file that is torn or corrupt fails its checksum and is
-//! recomputed. Tile files are written to a temporary name and renamed, so a killed run leaves
-//! only whole tiles behind, and the next run resumes from them.
+//! recomputed. The tiles are an `engine::DirScratch` with keys: written to a temporary name and
+//! renamed, so a killed run leaves only whole tiles behind, and the next run resumes from them.
 
 use std::collections::HashMap;
 use std::fs::File;
-use std::io::Read;
 use std::os::unix::fs::MetadataExt;
 use std::os::unix::io::AsRawFd;
 use std::path::{Path, PathBuf};
 
-use crate::engine::Scratch;
 use crate::error::{Error, Result};
 use crate::grid::TileGrid;
-use crate::tile::FirstPass;
 
 /// What identifies a file's content without reading it: size, modification and change times
 /// (the change time moves on every write and cannot be set back by `touch`), inode.
@@ -253,68 +250,4 @@ pub fn tile_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64>
         }
     }
     keys
-}
-
-/// The state's tiles as the engine's scratch: reused when their key matches.
-pub struct StateScratch {
-    dir: PathBuf,
-    keys: Vec<u64>,
-}
-
-impl StateScratch {
-    pub fn new(dir: PathBuf, keys: Vec<u64>) -> Self {
-        StateScratch { dir, keys }
-    }
-    fn path(&self, i: usize) -> PathBuf {
-        self.dir.join(format!("tile-{i:08}.bin"))
-    }
-    pub fn bytes_on_disk(&self) -> u64 {
-        std::fs::read_dir(&self.dir)
-            .map(|d| {
-                d.filter_map(|e| e.ok()?.metadata().ok())
-                    .map(|m| m.len())
-                    .sum()
-            })
-            .unwrap_or(0)
-    }
-    fn read(&self, i: usize) -> Option<Vec<u8>> {
-        let mut f = File::open(self.path(i)).ok()?;
-        let mut key = [0u8; 8];
-        f.read_exact(&mut key).ok()?;
-        if u64::from_le_bytes(key) != self.keys[i] {
-            return None;
-        }
-        let mut rest = Vec::new();
-        f.read_to_end(&mut rest).ok()?;
-        Some(rest)
-    }
-}
-
-impl Scratch for StateScratch {
-    fn put(&self, i: usize, fp: &FirstPass) -> Result<()> {
-        let path = self.path(i);
-        let tmp = self.dir.join(format!("tile-{i:08}.bin.tmp"));
-        let mut bytes = self.keys[i].to_le_bytes().to_vec();
-        bytes.extend_from_slice(&fp.encode());
-        std::fs::write(&tmp, &bytes)
-            .map_err(|e| Error::io(format!("writing {}", tmp.display()), e))?;
-        std::fs::rename(&tmp, &path)
-            .map_err(|e| Error::io(format!("writing {}", path.display()), e))
-    }
-    fn get(&self, i: usize) -> Result<FirstPass> {
-        let bytes = self.read(i).ok_or_else(|| {
-            Error::Runtime(format!(
-                "state tile {} is missing or stale",
-                self.path(i).display()
-            ))
-        })?;
-        FirstPass::decode(&bytes).map_err(|source| Error::Scratch {
-            path: self.path(i),
-            source,
-        })
-    }
-    fn reuse(&self, i: usize) -> Option<FirstPass> {
-        // A torn or corrupted file fails the checksum: it is recomputed, never trusted.
-        FirstPass::decode(&self.read(i)?).ok()
-    }
 }
