@@ -86,6 +86,15 @@ pub struct RunStats {
 /// (measured in docs/PERFORMANCE.md).
 pub const READ_BAND_PX: usize = 4096;
 
+/// A compute pool of `threads` threads.
+fn compute_pool(threads: usize) -> Result<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("compute-{i}"))
+        .build()
+        .map_err(|e| Error::Internal(format!("thread pool: {e}")))
+}
+
 /// Runs the three steps over `grid` with `threads` threads.
 #[allow(clippy::too_many_arguments)]
 pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
@@ -98,18 +107,7 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     threads: usize,
     progress: Mode,
 ) -> Result<RunStats> {
-    let threads = threads.max(1);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .thread_name(|i| format!("compute-{i}"))
-        .build()
-        .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
-    let pool = &pool;
     let mut stats = RunStats::default();
-
-    // ---- pass 1: read, compute, keep the scratch, stitch as seams arrive ----
-    let bar = Pass::start(progress, "pass 1", grid.len() as u64);
-    let failure = Failure::default();
     // Tiles kept from an earlier run go straight to the stitcher; the rest are read.
     let mut order = grid.reading_order(READ_BAND_PX);
     let mut interior_zones = 0u64;
@@ -118,14 +116,62 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
         Some(fp) => {
             interior_zones += fp.interior_zones;
             stitcher.add(fp.seams);
-            bar.inc(1);
             false
         }
         None => true,
     });
     stats.tiles_reused = (grid.len() - order.len()) as u64;
     stats.tiles_computed = order.len() as u64;
-    let order = &order;
+    stats.seconds_pass1 = pass1(
+        grid,
+        &order,
+        params,
+        cell,
+        inputs,
+        scratch,
+        threads,
+        progress,
+        &mut |seams, zones| {
+            stitcher.add(seams);
+            interior_zones += zones;
+        },
+    )?;
+
+    let t = std::time::Instant::now();
+    stats.seam_components = stitcher.nodes() as u64;
+    let table: SeamTable = stitcher.finish(cell, params);
+    stats.zones = interior_zones + table.zones;
+    stats.seconds_stitch = t.elapsed().as_secs_f64();
+
+    let all: Vec<usize> = (0..grid.len()).collect();
+    let (counts, secs) = pass2(
+        grid, &all, &table, params, cell, scratch, writer, threads, progress,
+    )?;
+    stats.class_counts = counts;
+    stats.seconds_pass2 = secs;
+    Ok(stats)
+}
+
+/// Pass 1 over `tiles` (in reading order): read, compute, keep the scratch; each tile's seams
+/// and interior zone count are handed to `on_seams` on this thread. Returns its seconds.
+#[allow(clippy::too_many_arguments)]
+pub fn pass1<I: Inputs, S: Scratch + ?Sized>(
+    grid: TileGrid,
+    tiles: &[TileId],
+    params: &Params,
+    cell: CellSize,
+    inputs: &I,
+    scratch: &S,
+    threads: usize,
+    progress: Mode,
+    on_seams: &mut dyn FnMut(crate::tile::Seams, u64),
+) -> Result<f64> {
+    let threads = threads.max(1);
+    let pool = compute_pool(threads)?;
+    let pool = &pool;
+    let bar = Pass::start(progress, "pass 1", tiles.len() as u64);
+    let failure = Failure::default();
+    let order = tiles;
     // Reading: with one thread, it reads both models in turn; with more, a DSM thread and a
     // DTM thread per band group decode in parallel and their windows are zipped.
     let groups = if threads == 1 { 1 } else { threads / 2 };
@@ -237,8 +283,7 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
         while received < order.len() {
             match seam_rx.recv_timeout(std::time::Duration::from_millis(50)) {
                 Ok((seams, zones)) => {
-                    stitcher.add(seams);
-                    interior_zones += zones;
+                    on_seams(seams, zones);
                     received += 1;
                     bar.inc(1);
                 }
@@ -248,17 +293,28 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
         }
     });
     failure.take()?;
-    stats.seconds_pass1 = bar.finish();
+    Ok(bar.finish())
+}
 
-    // ---- stitch ----
-    let t = std::time::Instant::now();
-    stats.seam_components = stitcher.nodes() as u64;
-    let table: SeamTable = stitcher.finish(cell, params);
-    stats.zones = interior_zones + table.zones;
-    stats.seconds_stitch = t.elapsed().as_secs_f64();
-
-    // ---- pass 2: classify tiles in parallel, write them from this thread ----
-    let bar = Pass::start(progress, "pass 2", grid.len() as u64);
+/// Pass 2 over `tiles` (indices): classify in parallel, write from this thread. Returns the
+/// pixels per class and its seconds.
+#[allow(clippy::too_many_arguments)]
+pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
+    grid: TileGrid,
+    tiles: &[usize],
+    table: &SeamTable,
+    params: &Params,
+    cell: CellSize,
+    scratch: &S,
+    writer: &mut W,
+    threads: usize,
+    progress: Mode,
+) -> Result<([u64; class::COUNT], f64)> {
+    let threads = threads.max(1);
+    let pool = compute_pool(threads)?;
+    let pool = &pool;
+    let mut counts = [0u64; class::COUNT];
+    let bar = Pass::start(progress, "pass 2", tiles.len() as u64);
     let failure = Failure::default();
     let mut write_result = Ok(());
     std::thread::scope(|s| {
@@ -266,7 +322,7 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
         let (table, failure) = (&table, &failure);
         s.spawn(move || {
             pool.install(|| {
-                (0..grid.len()).par_bridge().for_each(|index| {
+                tiles.iter().copied().par_bridge().for_each(|index| {
                     if failure.stopped() {
                         return;
                     }
@@ -285,7 +341,7 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
                 write_result = Err(e);
                 break;
             }
-            for (total, n) in stats.class_counts.iter_mut().zip(done.counts) {
+            for (total, n) in counts.iter_mut().zip(done.counts) {
                 *total += n;
             }
             bar.inc(1);
@@ -294,8 +350,7 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     });
     write_result?;
     failure.take()?;
-    stats.seconds_pass2 = bar.finish();
-    Ok(stats)
+    Ok((counts, bar.finish()))
 }
 
 /// Reads a window into a spare buffer when there is one.
