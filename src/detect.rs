@@ -108,7 +108,7 @@ fn input_summary(r: &RasterInfo) -> InputSummary {
 }
 
 /// The directory a file will be written in, checked to exist and be a directory.
-fn target_dir(path: &Path, what: &str) -> Result<PathBuf> {
+pub fn target_dir(path: &Path, what: &str) -> Result<PathBuf> {
     if path.as_os_str().is_empty() {
         return Err(Error::Input(format!("{what}: empty path")));
     }
@@ -152,7 +152,7 @@ pub const DEFAULT_CACHE_MB: &str = "128";
 const COG_CACHE_BYTES: i64 = 48 << 20;
 
 /// Keeps GDAL's block cache bounded (SPEC "Bounded memory") unless the user set it.
-fn configure_gdal(quiet: bool) {
+pub fn configure_gdal(quiet: bool) {
     if std::env::var_os("GDAL_CACHEMAX").is_none() {
         let _ = gdal::config::set_config_option("GDAL_CACHEMAX", DEFAULT_CACHE_MB);
     }
@@ -243,7 +243,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         geo_transform: dsm.geo_transform,
         wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
     };
-    let metadata = metadata(args, &dsm, &dtm, cell);
+    let metadata = metadata(&args.params, &dsm, &dtm, cell);
     let classes_path = work.path().join("classes.tif");
     let mut raster = ClassRaster::create(
         &classes_path,
@@ -480,13 +480,12 @@ fn remove_stale(dir: &Path, prefix: &str) {
 }
 
 /// Metadata recorded in the output: the tool, its version, the inputs and every parameter.
-fn metadata(
-    args: &DetectArgs,
+pub fn metadata(
+    p: &Params,
     dsm: &RasterInfo,
     dtm: &RasterInfo,
     cell: CellSize,
 ) -> Vec<(String, String)> {
-    let p = &args.params;
     [
         ("LANDING_SITES_VERSION", crate::VERSION.to_string()),
         (

@@ -35,6 +35,8 @@ pub mod tile;
 /// Compact disjoint-set forest.
 pub mod union_find;
 
+/// The run spread over machines: plan, pass1, stitch, classify, publish, slurm.
+pub mod cluster;
 /// GDAL output: the class raster, the Cloud-Optimised GeoTIFF, atomic publication.
 pub mod cog;
 /// The `detect` command: inputs → engine → COG, with summary.

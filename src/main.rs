@@ -6,6 +6,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
 
+use landing_sites::cluster;
 use landing_sites::detect::{detect, DetectArgs, Report};
 use landing_sites::progress::Mode;
 use landing_sites::{Connectivity, Order, Params, Quadtree};
@@ -36,6 +37,107 @@ enum Command {
     /// Score a landing map against a truth: precision, recall, F1, IoU, confusion matrix
     #[command(after_long_help = EVAL_HELP)]
     Eval(EvalCli),
+    /// Cluster step 1 of 5: fix inputs, grid, parameters and shard count in a shared directory
+    #[command(after_long_help = CLUSTER_HELP)]
+    Plan(PlanCli),
+    /// Cluster step 2 (array task I): first pass of shard I's tiles
+    Pass1(ShardCli),
+    /// Cluster step 3 (one job): join components across all tile seams
+    Stitch(StateCli),
+    /// Cluster step 4 (array task I): classes of shard I's rows
+    Classify(ShardCli),
+    /// Cluster step 5 (one job): assemble the Cloud-Optimised GeoTIFF
+    Publish(PublishCli),
+    /// Write the four steps as Slurm batch scripts (and submit them with --submit)
+    #[command(after_long_help = CLUSTER_HELP)]
+    Slurm(SlurmCli),
+}
+
+const CLUSTER_HELP: &str = "\
+The cluster steps give the same output as `detect`, pixel for pixel, spread over machines that
+share DIR (and can read the inputs: a shared filesystem, /vsicurl/, /vsis3/):
+
+  landing-sites plan --dsm DSM --dtm DTM --state DIR --shards 4
+  landing-sites slurm --state DIR --out national.tif --submit     # or, by hand:
+  landing-sites pass1 --state DIR --shard I        # I = 0..3, in parallel
+  landing-sites stitch --state DIR
+  landing-sites classify --state DIR --shard I     # I = 0..3, in parallel
+  landing-sites publish --state DIR --out national.tif
+
+Each step can be rerun alone after a failure; pass1 reuses the tiles it already finished.
+See docs/SCALE_OUT.md.";
+
+#[derive(clap::Args)]
+struct PlanCli {
+    /// Surface model (same forms as detect --dsm)
+    #[arg(long)]
+    dsm: String,
+    /// Terrain model (same forms as detect --dtm)
+    #[arg(long)]
+    dtm: String,
+    /// The shared state directory
+    #[arg(long, value_name = "DIR")]
+    state: PathBuf,
+    /// Number of shards (array tasks) for pass1 and classify
+    #[arg(long, value_name = "N")]
+    shards: usize,
+    #[command(flatten)]
+    method: MethodCli,
+    /// Processing tile side in pixels
+    #[arg(long, value_name = "PX", default_value_t = 1024)]
+    tile_size: usize,
+    /// Threads per task
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    threads: usize,
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+struct StateCli {
+    /// The shared state directory made by `plan`
+    #[arg(long, value_name = "DIR")]
+    state: PathBuf,
+}
+
+#[derive(clap::Args)]
+struct ShardCli {
+    /// The shared state directory made by `plan`
+    #[arg(long, value_name = "DIR")]
+    state: PathBuf,
+    /// Which shard, 0..N-1 (Slurm: $SLURM_ARRAY_TASK_ID)
+    #[arg(long, value_name = "I")]
+    shard: usize,
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+struct PublishCli {
+    /// The shared state directory made by `plan`
+    #[arg(long, value_name = "DIR")]
+    state: PathBuf,
+    /// The Cloud-Optimised GeoTIFF to write (renamed into place when complete)
+    #[arg(long, value_name = "ZONES.tif")]
+    out: PathBuf,
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+struct SlurmCli {
+    /// The shared state directory made by `plan`
+    #[arg(long, value_name = "DIR")]
+    state: PathBuf,
+    /// Where `publish` writes the COG
+    #[arg(long, value_name = "ZONES.tif")]
+    out: PathBuf,
+    /// Slurm partition for all jobs
+    #[arg(long)]
+    partition: Option<String>,
+    /// Submit the jobs (pass1 array → stitch → classify array → publish, afterok) and print their ids
+    #[arg(long)]
+    submit: bool,
 }
 
 const SYNTH_HELP: &str = "\
@@ -209,7 +311,7 @@ Examples:
   landing-sites detect --dsm dsm.tif --dtm dtm.tif --out zones.tif \\
       --max-slope 5 --min-area 400 --strict --preview zones.png";
 
-#[derive(Clone, Copy, ValueEnum)]
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
 enum ConnArg {
     #[value(name = "8")]
     Eight,
@@ -217,18 +319,9 @@ enum ConnArg {
     Four,
 }
 
-#[derive(clap::Args)]
-struct DetectCli {
-    /// Surface model: a raster file GDAL opens (GeoTIFF, .asc, VRT), a directory of tiles, or a
-    /// quoted glob such as 'tiles/*_DSM_1M.asc'
-    #[arg(long, value_name = "DSM")]
-    dsm: String,
-    /// Terrain model (bare ground) on the same grid as the DSM; same forms as --dsm
-    #[arg(long, value_name = "DTM")]
-    dtm: String,
-    /// Output Cloud-Optimised GeoTIFF; written beside itself and renamed into place when complete
-    #[arg(long, value_name = "ZONES.tif")]
-    out: PathBuf,
+/// The method and its thresholds, shared by `detect` and `plan`.
+#[derive(clap::Args, Clone)]
+struct MethodCli {
     /// Steepest ground that still counts as flat, in degrees (Horn's slope of the DSM)
     #[arg(
         long,
@@ -287,6 +380,56 @@ struct DetectCli {
         allow_negative_numbers = true
     )]
     merge_tolerance: f64,
+}
+
+impl MethodCli {
+    fn params(&self) -> Result<Params, landing_sites::Error> {
+        let connectivity = match self.connectivity {
+            ConnArg::Eight => Connectivity::Eight,
+            ConnArg::Four => Connectivity::Four,
+        };
+        let order = if self.strict {
+            Order::Strict
+        } else {
+            Order::Paper
+        };
+        let mut params = Params::new(
+            self.max_slope,
+            self.object_height,
+            self.min_area,
+            connectivity,
+            order,
+        )?;
+        if self.method == MethodArg::Quadtree {
+            params = params.with_quadtree(Quadtree {
+                max_variance_m2: self.max_variance,
+                min_block: self.min_block,
+                max_block: self.max_block,
+                merge_tolerance_m: self.merge_tolerance,
+            })?;
+        }
+        Ok(params)
+    }
+}
+
+fn all_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+#[derive(clap::Args)]
+struct DetectCli {
+    /// Surface model: a raster file GDAL opens (GeoTIFF, .asc, VRT), a directory of tiles, or a
+    /// quoted glob such as 'tiles/*_DSM_1M.asc'
+    #[arg(long, value_name = "DSM")]
+    dsm: String,
+    /// Terrain model (bare ground) on the same grid as the DSM; same forms as --dsm
+    #[arg(long, value_name = "DTM")]
+    dtm: String,
+    /// Output Cloud-Optimised GeoTIFF; written beside itself and renamed into place when complete
+    #[arg(long, value_name = "ZONES.tif")]
+    out: PathBuf,
+    #[command(flatten)]
+    method: MethodCli,
     /// Processing tile side in pixels (memory grows with its square; the output does not change)
     #[arg(long, value_name = "PX", default_value_t = 1024)]
     tile_size: usize,
@@ -310,33 +453,8 @@ struct DetectCli {
 }
 
 fn run_detect(c: DetectCli) -> Result<(), landing_sites::Error> {
-    let connectivity = match c.connectivity {
-        ConnArg::Eight => Connectivity::Eight,
-        ConnArg::Four => Connectivity::Four,
-    };
-    let order = if c.strict {
-        Order::Strict
-    } else {
-        Order::Paper
-    };
-    let mut params = Params::new(
-        c.max_slope,
-        c.object_height,
-        c.min_area,
-        connectivity,
-        order,
-    )?;
-    if c.method == MethodArg::Quadtree {
-        params = params.with_quadtree(Quadtree {
-            max_variance_m2: c.max_variance,
-            min_block: c.min_block,
-            max_block: c.max_block,
-            merge_tolerance_m: c.merge_tolerance,
-        })?;
-    }
-    let threads = c
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let params = c.method.params()?;
+    let threads = c.threads.unwrap_or_else(all_cores);
     let args = DetectArgs {
         dsm: c.dsm,
         dtm: c.dtm,
@@ -392,6 +510,59 @@ fn main() -> ExitCode {
         Command::Detect(c) => run_detect(c),
         Command::Synth(c) => run_synth(c),
         Command::Eval(c) => run_eval(c),
+        Command::Plan(c) => (|| {
+            let params = c.method.params()?;
+            let p = cluster::plan(
+                &c.dsm,
+                &c.dtm,
+                &c.state,
+                c.shards,
+                params,
+                c.tile_size,
+                c.threads.max(1),
+                c.quiet,
+            )?;
+            if !c.quiet {
+                eprintln!(
+                    "planned {}×{} px in {} shards in {}",
+                    p.width,
+                    p.height,
+                    p.shards,
+                    c.state.display()
+                );
+            }
+            Ok(())
+        })(),
+        Command::Pass1(c) => {
+            cluster::pass1(&c.state, c.shard, Mode::detect(c.quiet)).map(|(reused, computed)| {
+                if !c.quiet {
+                    eprintln!(
+                        "shard {}: {computed} tiles computed, {reused} already done",
+                        c.shard
+                    );
+                }
+            })
+        }
+        Command::Stitch(c) => {
+            cluster::stitch(&c.state).map(|zones| eprintln!("stitched: {zones} landing zones"))
+        }
+        Command::Classify(c) => {
+            cluster::classify(&c.state, c.shard, Mode::detect(c.quiet)).map(|_| ())
+        }
+        Command::Publish(c) => cluster::publish(&c.state, &c.out, Mode::detect(c.quiet)),
+        Command::Slurm(c) => cluster::slurm(&c.state, &c.out, c.partition.as_deref(), c.submit)
+            .map(|ids| {
+                if ids.is_empty() {
+                    eprintln!(
+                        "wrote {}/slurm/{{pass1,stitch,classify,publish}}.sbatch",
+                        c.state.display()
+                    );
+                } else {
+                    for (step, id) in ["pass1", "stitch", "classify", "publish"].iter().zip(ids) {
+                        println!("{step} {id}");
+                    }
+                }
+            }),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

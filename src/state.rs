@@ -33,6 +33,9 @@ pub struct Fingerprint {
 
 impl Fingerprint {
     pub fn of(path: &Path) -> Result<Fingerprint> {
+        if path.to_string_lossy().starts_with("/vsi") {
+            return Self::of_vsi(path);
+        }
         let m = std::fs::metadata(path)
             .map_err(|e| Error::io(format!("reading the metadata of {}", path.display()), e))?;
         Ok(Fingerprint {
@@ -40,6 +43,32 @@ impl Fingerprint {
             mtime_ns: m.mtime() as i128 * 1_000_000_000 + m.mtime_nsec() as i128,
             ctime_ns: m.ctime() as i128 * 1_000_000_000 + m.ctime_nsec() as i128,
             ino: m.ino(),
+        })
+    }
+}
+
+impl Fingerprint {
+    /// For GDAL virtual files (`/vsicurl/`, `/vsis3/`, …): size and modification time as the
+    /// server reports them (HTTP Content-Length and Last-Modified).
+    fn of_vsi(path: &Path) -> Result<Fingerprint> {
+        let c = std::ffi::CString::new(path.to_string_lossy().as_bytes()).expect("no NUL");
+        // SAFETY: VSIStatBufL is the platform's `struct stat64` (opaque in the bindings), which
+        // libc describes; VSIStatL fills it; both live across the call.
+        let mut st: libc::stat64 = unsafe { std::mem::zeroed() };
+        if unsafe {
+            gdal_sys::VSIStatL(
+                c.as_ptr(),
+                &mut st as *mut libc::stat64 as *mut gdal_sys::VSIStatBufL,
+            )
+        } != 0
+        {
+            return Err(Error::Input(format!("cannot stat {}", path.display())));
+        }
+        Ok(Fingerprint {
+            len: st.st_size as u64,
+            mtime_ns: st.st_mtime as i128 * 1_000_000_000,
+            ctime_ns: 0,
+            ino: 0,
         })
     }
 }
@@ -211,7 +240,11 @@ pub fn sources(
     files
         .iter()
         .map(|f| {
-            let path = std::fs::canonicalize(f).unwrap_or_else(|_| f.clone());
+            let path = if f.to_string_lossy().starts_with("/vsi") {
+                f.clone()
+            } else {
+                std::fs::canonicalize(f).unwrap_or_else(|_| f.clone())
+            };
             let fingerprint = Fingerprint::of(&path)?;
             let window = match known.get(path.as_path()) {
                 Some(s) if s.fingerprint == fingerprint => s.window,

@@ -209,3 +209,49 @@ impl SeamTable {
         self.large[node / 64] >> (node % 64) & 1 == 1
     }
 }
+
+impl SeamTable {
+    /// Serialises the table for the cluster's stitch step (read by every classify task).
+    pub fn encode(&self) -> Vec<u8> {
+        let mut b = b"LSSEAM01".to_vec();
+        b.extend_from_slice(&self.zones.to_le_bytes());
+        b.extend_from_slice(&(self.offsets.len() as u64).to_le_bytes());
+        b.extend_from_slice(&(self.large.len() as u64).to_le_bytes());
+        self.offsets
+            .iter()
+            .for_each(|v| b.extend_from_slice(&v.to_le_bytes()));
+        self.large
+            .iter()
+            .for_each(|v| b.extend_from_slice(&v.to_le_bytes()));
+        b
+    }
+
+    pub fn decode(b: &[u8]) -> Option<SeamTable> {
+        let word = |at: usize| {
+            b.get(at..at + 8)
+                .map(|s| u64::from_le_bytes(s.try_into().unwrap()))
+        };
+        if b.get(..8)? != b"LSSEAM01" {
+            return None;
+        }
+        let zones = word(8)?;
+        let (n_off, n_large) = (word(16)? as usize, word(24)? as usize);
+        let off_end = 32 + 4 * n_off;
+        if b.len() != off_end + 8 * n_large {
+            return None;
+        }
+        let offsets = b[32..off_end]
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        let large = b[off_end..]
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        Some(SeamTable {
+            offsets,
+            large,
+            zones,
+        })
+    }
+}

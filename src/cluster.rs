@@ -1,0 +1,523 @@
+//! The same run spread over many machines: `plan`, `pass1 --shard I`, `stitch`,
+//! `classify --shard I`, `publish`, and `slurm` to write (and submit) them as Slurm jobs.
+//!
+//! Everything moves through one shared directory (the state of `detect --state`, plus):
+//! ```text
+//! DIR/plan.json            inputs, grid, parameters, shard count (written by plan)
+//! DIR/keys.json            each tile's input key (plan)
+//! DIR/inputs/*.vrt         mosaics of directory or glob inputs (plan)
+//! DIR/tiles/tile-N.bin     first pass of each tile (pass1 shards; reused when still valid)
+//! DIR/seams.bin            one bit per seam component: large or not (stitch)
+//! DIR/classes/strip-I.tif  classes of shard I's rows (classify shards)
+//! ```
+//! Shard I owns the tile rows `[I·rows/N, (I+1)·rows/N)`. Every step is idempotent and
+//! writes by rename, so a failed task is simply run again; the output equals `detect`'s.
+
+use std::path::{Path, PathBuf};
+
+use crate::cog::{self, ClassRaster, GeoRef};
+use crate::detect::{self, target_dir};
+use crate::engine::{self, ClassWriter, DirScratch, Scratch, READ_BAND_PX};
+use crate::error::{Error, Result};
+use crate::grid::{Rect, TileGrid, TileId};
+use crate::io::{self, GdalInputs, RasterInfo};
+use crate::params::{CellSize, Params};
+use crate::progress::Mode;
+use crate::state;
+use crate::stitch::{SeamTable, Stitcher};
+
+/// What `plan` fixes for all later steps.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Plan {
+    pub version: String,
+    /// What GDAL opens for each model (a file, a `/vsi…` path or `DIR/inputs/*.vrt`).
+    pub dsm: String,
+    pub dtm: String,
+    /// As the user gave them, for the output's metadata.
+    pub dsm_given: String,
+    pub dtm_given: String,
+    pub params: Params,
+    pub tile_size: usize,
+    pub width: usize,
+    pub height: usize,
+    pub shards: usize,
+    pub threads: usize,
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let b = std::fs::read(path).map_err(|e| {
+        Error::Input(format!(
+            "cannot read {}: {e} (run `landing-sites plan` first)",
+            path.display()
+        ))
+    })?;
+    serde_json::from_slice(&b)
+        .map_err(|e| Error::Input(format!("{} is not a valid plan file: {e}", path.display())))
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| Error::io(format!("writing {}", tmp.display()), e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(format!("writing {}", path.display()), e))
+}
+
+/// The opened inputs, grid and cell size of a plan, checked to be what `plan` saw.
+struct Opened {
+    plan: Plan,
+    dsm: RasterInfo,
+    dtm: RasterInfo,
+    grid: TileGrid,
+    cell: CellSize,
+    keys: Vec<u64>,
+}
+
+fn open(dir: &Path, quiet: bool) -> Result<Opened> {
+    detect::configure_gdal(quiet);
+    let plan: Plan = read_json(&dir.join("plan.json"))?;
+    let keys: Vec<u64> = read_json(&dir.join("keys.json"))?;
+    let inputs = dir.join("inputs");
+    let dsm = io::resolve("DSM", &plan.dsm, &inputs)?;
+    let dtm = io::resolve("DTM", &plan.dtm, &inputs)?;
+    let (cell, _) = io::check_pair(&dsm, &dtm)?;
+    if (dsm.width, dsm.height) != (plan.width, plan.height) {
+        return Err(Error::Input(format!(
+            "the inputs changed size since `plan` ({}×{} now); plan again",
+            dsm.width, dsm.height
+        )));
+    }
+    let grid = TileGrid::new(
+        plan.width,
+        plan.height,
+        plan.params.tile_for(plan.tile_size),
+    )?;
+    if keys.len() != grid.len() {
+        return Err(Error::Input(format!(
+            "{} does not match the plan; plan again",
+            dir.join("keys.json").display()
+        )));
+    }
+    Ok(Opened {
+        plan,
+        dsm,
+        dtm,
+        grid,
+        cell,
+        keys,
+    })
+}
+
+/// The tile rows of shard `i` of `n`.
+pub fn shard_rows(rows: usize, n: usize, i: usize) -> std::ops::Range<usize> {
+    i * rows / n..(i + 1) * rows / n
+}
+
+fn shard_tiles(grid: &TileGrid, n: usize, i: usize) -> Vec<TileId> {
+    let rows = shard_rows(grid.rows(), n, i);
+    grid.reading_order(READ_BAND_PX)
+        .into_iter()
+        .filter(|t| rows.contains(&t.row))
+        .collect()
+}
+
+fn check_shard(plan: &Plan, shard: usize) -> Result<()> {
+    if shard >= plan.shards {
+        return Err(Error::Input(format!(
+            "--shard {shard}: the plan has shards 0..{}",
+            plan.shards
+        )));
+    }
+    Ok(())
+}
+
+/// `plan`: resolve and check the inputs, key every tile, fix the shard count.
+#[allow(clippy::too_many_arguments)]
+pub fn plan(
+    dsm: &str,
+    dtm: &str,
+    dir: &Path,
+    shards: usize,
+    params: Params,
+    tile_size: usize,
+    threads: usize,
+    quiet: bool,
+) -> Result<Plan> {
+    if shards == 0 {
+        return Err(Error::Input("--shards must be at least 1".into()));
+    }
+    TileGrid::new(1, 1, tile_size)?;
+    detect::configure_gdal(quiet);
+    let inputs = dir.join("inputs");
+    std::fs::create_dir_all(&inputs)
+        .map_err(|e| Error::Input(format!("cannot create {}: {e}", inputs.display())))?;
+    let st = state::State::open(dir)?;
+    let d = io::resolve("DSM", dsm, &inputs)?;
+    let t = io::resolve("DTM", dtm, &inputs)?;
+    let (cell, warning) = io::check_pair(&d, &t)?;
+    if let (Some(w), false) = (warning, quiet) {
+        eprintln!("warning: {w}");
+    }
+    let grid = TileGrid::new(d.width, d.height, params.tile_for(tile_size))?;
+    let base = serde_json::to_vec(&(
+        crate::VERSION,
+        &params,
+        &grid,
+        d.geo_transform,
+        &d.wkt,
+        cell,
+    ))
+    .expect("serialises");
+    let base_key = state::fnv(0, &base);
+    let mut sources = Vec::new();
+    for r in [&d, &t] {
+        let files = if r.sources.is_empty() {
+            state::gdal_file_list(&r.path)?
+        } else {
+            r.sources.clone()
+        };
+        sources.extend(state::sources(
+            &files,
+            &d.geo_transform,
+            grid.width(),
+            grid.height(),
+            st.previous.as_ref(),
+        )?);
+    }
+    let keys = state::tile_keys(&grid, base_key, &sources);
+    let abs = |r: &RasterInfo| {
+        std::fs::canonicalize(&r.path)
+            .map(|p| p.display().to_string())
+            .unwrap_or_else(|_| r.path.display().to_string())
+    };
+    let plan = Plan {
+        version: crate::VERSION.to_string(),
+        dsm: abs(&d),
+        dtm: abs(&t),
+        dsm_given: dsm.to_string(),
+        dtm_given: dtm.to_string(),
+        params,
+        tile_size,
+        width: grid.width(),
+        height: grid.height(),
+        shards: shards.min(grid.rows()),
+        threads,
+    };
+    write_atomic(
+        &dir.join("keys.json"),
+        &serde_json::to_vec(&keys).expect("serialises"),
+    )?;
+    write_atomic(
+        &dir.join("plan.json"),
+        &serde_json::to_vec_pretty(&plan).expect("serialises"),
+    )?;
+    // Results of another plan are void.
+    let _ = std::fs::remove_file(dir.join("seams.bin"));
+    let _ = std::fs::remove_dir_all(dir.join("classes"));
+    Ok(plan)
+}
+
+/// `pass1 --shard I`: first pass of the shard's tiles not already valid in the state.
+pub fn pass1(dir: &Path, shard: usize, progress: Mode) -> Result<(usize, usize)> {
+    let o = open(dir, progress == Mode::Quiet)?;
+    check_shard(&o.plan, shard)?;
+    let scratch = DirScratch::with_keys(dir.join("tiles"), o.keys.clone())?;
+    let mine = shard_tiles(&o.grid, o.plan.shards, shard);
+    let todo: Vec<TileId> = mine
+        .iter()
+        .copied()
+        .filter(|&t| scratch.reuse(o.grid.index(t)).is_none())
+        .collect();
+    let inputs = GdalInputs {
+        dsm: o.dsm,
+        dtm: o.dtm,
+    };
+    engine::pass1(
+        o.grid,
+        &todo,
+        &o.plan.params,
+        o.cell,
+        &inputs,
+        &scratch,
+        o.plan.threads,
+        progress,
+        &mut |_, _| {},
+    )?;
+    Ok((mine.len() - todo.len(), todo.len()))
+}
+
+/// `stitch`: the global union-find over every tile's seams.
+pub fn stitch(dir: &Path) -> Result<u64> {
+    let o = open(dir, true)?;
+    let scratch = DirScratch::with_keys(dir.join("tiles"), o.keys.clone())?;
+    let mut stitcher = Stitcher::new(
+        o.grid,
+        o.plan.params.connectivity(),
+        o.plan.params.merge_tolerance(),
+    );
+    let mut zones = 0;
+    let mut missing = Vec::new();
+    for id in o.grid.reading_order(READ_BAND_PX) {
+        match scratch.reuse(o.grid.index(id)) {
+            Some(fp) => {
+                zones += fp.interior_zones;
+                stitcher.add(fp.seams);
+            }
+            None => missing.push(id),
+        }
+    }
+    if !missing.is_empty() {
+        let shards: std::collections::BTreeSet<usize> = missing
+            .iter()
+            .map(|t| {
+                (0..o.plan.shards)
+                    .find(|&i| shard_rows(o.grid.rows(), o.plan.shards, i).contains(&t.row))
+                    .unwrap_or(0)
+            })
+            .collect();
+        return Err(Error::Runtime(format!(
+            "{} tiles have no valid first pass; rerun pass1 for shards {shards:?}",
+            missing.len()
+        )));
+    }
+    let table = stitcher.finish(o.cell, &o.plan.params);
+    zones += table.zones;
+    write_atomic(&dir.join("seams.bin"), &table.encode())?;
+    write_atomic(&dir.join("zones.json"), zones.to_string().as_bytes())?;
+    Ok(zones)
+}
+
+/// Writes tiles into a strip raster whose first row is raster row `y0`.
+struct StripWriter {
+    raster: ClassRaster,
+    y0: usize,
+}
+
+impl ClassWriter for StripWriter {
+    fn write(&mut self, core: Rect, classes: &[u8]) -> Result<()> {
+        self.raster.write(
+            Rect {
+                y: core.y - self.y0,
+                ..core
+            },
+            classes,
+        )
+    }
+}
+
+fn strip_path(dir: &Path, i: usize) -> PathBuf {
+    dir.join("classes").join(format!("strip-{i:05}.tif"))
+}
+
+/// `classify --shard I`: second pass of the shard's tiles into its strip.
+pub fn classify(dir: &Path, shard: usize, progress: Mode) -> Result<[u64; 4]> {
+    let o = open(dir, progress == Mode::Quiet)?;
+    check_shard(&o.plan, shard)?;
+    let seams = std::fs::read(dir.join("seams.bin")).map_err(|e| {
+        Error::Input(format!(
+            "no stitch result in {}: {e} (run `landing-sites stitch`)",
+            dir.display()
+        ))
+    })?;
+    let table = SeamTable::decode(&seams).ok_or_else(|| {
+        Error::Runtime("seams.bin is corrupt; rerun `landing-sites stitch`".into())
+    })?;
+    let scratch = DirScratch::with_keys(dir.join("tiles"), o.keys.clone())?;
+    let rows = shard_rows(o.grid.rows(), o.plan.shards, shard);
+    let t = o.grid.tile_size();
+    let (y0, y1) = (rows.start * t, (rows.end * t).min(o.grid.height()));
+    let tiles: Vec<usize> = shard_tiles(&o.grid, o.plan.shards, shard)
+        .iter()
+        .map(|&id| o.grid.index(id))
+        .collect();
+    std::fs::create_dir_all(dir.join("classes")).map_err(|e| Error::io("creating classes/", e))?;
+    let out = strip_path(dir, shard);
+    let tmp = out.with_extension("part.tif");
+    let gt = o.dsm.geo_transform;
+    let georef = GeoRef {
+        geo_transform: [gt[0], gt[1], 0.0, gt[3] + y0 as f64 * gt[5], 0.0, gt[5]],
+        wkt: o.dsm.wkt.clone().or(o.dtm.wkt.clone()),
+    };
+    let raster = ClassRaster::create(&tmp, o.grid.width(), y1 - y0, t, &georef, &[])?;
+    let mut w = StripWriter { raster, y0 };
+    let (counts, _) = engine::pass2(
+        o.grid,
+        &tiles,
+        &table,
+        &o.plan.params,
+        o.cell,
+        &scratch,
+        &mut w,
+        o.plan.threads,
+        progress,
+    )?;
+    w.raster.close()?;
+    std::fs::rename(&tmp, &out).map_err(|e| Error::io(format!("writing {}", out.display()), e))?;
+    Ok(counts)
+}
+
+/// `publish --out`: the strips into one COG, renamed into place when complete.
+pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
+    let o = open(dir, progress == Mode::Quiet)?;
+    let out_dir = target_dir(out, "--out")?;
+    let strips: Vec<PathBuf> = (0..o.plan.shards).map(|i| strip_path(dir, i)).collect();
+    if let Some(m) = strips.iter().position(|p| !p.exists()) {
+        return Err(Error::Runtime(format!(
+            "shard {m} has no classes yet ({}); run classify --shard {m}",
+            strips[m].display()
+        )));
+    }
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let work = tempfile::Builder::new()
+        .prefix(&format!(".{name}.landing-sites-"))
+        .tempdir_in(&out_dir)
+        .map_err(|e| Error::Input(format!("cannot write in {}: {e}", out_dir.display())))?;
+    let georef = GeoRef {
+        geo_transform: o.dsm.geo_transform,
+        wkt: o.dsm.wkt.clone().or(o.dtm.wkt.clone()),
+    };
+    let mut dsm_named = o.dsm.clone();
+    dsm_named.given = o.plan.dsm_given.clone();
+    let mut dtm_named = o.dtm.clone();
+    dtm_named.given = o.plan.dtm_given.clone();
+    let metadata = detect::metadata(&o.plan.params, &dsm_named, &dtm_named, o.cell);
+    let classes = work.path().join("classes.tif");
+    let mut full = ClassRaster::create(
+        &classes,
+        o.grid.width(),
+        o.grid.height(),
+        o.grid.tile_size(),
+        &georef,
+        &metadata,
+    )?;
+    let t = o.grid.tile_size();
+    for (i, p) in strips.iter().enumerate() {
+        let ds = gdal::Dataset::open(p)
+            .map_err(|e| Error::gdal(format!("opening {}", p.display()), e))?;
+        let band = ds.rasterband(1).map_err(|e| Error::gdal("strip band", e))?;
+        let (w, h) = band.size();
+        let y0 = shard_rows(o.grid.rows(), o.plan.shards, i).start * t;
+        let mut y = 0;
+        while y < h {
+            let n = t.min(h - y);
+            let buf = band
+                .read_as::<u8>((0, y as isize), (w, n), (w, n), None)
+                .map_err(|e| Error::gdal(format!("reading {}", p.display()), e))?;
+            full.write(
+                Rect {
+                    x: 0,
+                    y: y0 + y,
+                    w,
+                    h: n,
+                },
+                buf.data(),
+            )?;
+            y += n;
+        }
+    }
+    full.close()?;
+    let tmp = work.path().join("out.tif");
+    cog::write_cog(&classes, &tmp, o.plan.threads, progress)?;
+    cog::publish(&tmp, out)
+}
+
+/// `slurm`: writes the four sbatch scripts into `DIR/slurm/` and, with `submit`, submits them
+/// chained by `afterok` dependencies; returns the job ids when submitted.
+pub fn slurm(dir: &Path, out: &Path, partition: Option<&str>, submit: bool) -> Result<Vec<String>> {
+    let plan: Plan = read_json(&dir.join("plan.json"))?;
+    let exe = std::env::current_exe().map_err(|e| Error::io("locating landing-sites", e))?;
+    let dir = std::fs::canonicalize(dir)
+        .map_err(|e| Error::io(format!("resolving {}", dir.display()), e))?;
+    let out = if out.is_absolute() {
+        out.to_path_buf()
+    } else {
+        std::env::current_dir()
+            .map_err(|e| Error::io("cwd", e))?
+            .join(out)
+    };
+    let sdir = dir.join("slurm");
+    std::fs::create_dir_all(sdir.join("logs")).map_err(|e| Error::io("creating slurm/", e))?;
+    let q = |p: &Path| format!("'{}'", p.display().to_string().replace('\'', "'\\''"));
+    let header = |name: &str, array: bool| {
+        let mut h = format!(
+            "#!/bin/bash\n#SBATCH --job-name=ls-{name}\n#SBATCH --cpus-per-task={}\n",
+            plan.threads
+        );
+        if array {
+            h += &format!(
+                "#SBATCH --array=0-{}\n#SBATCH --output={}/logs/{name}-%a.log\n",
+                plan.shards - 1,
+                sdir.display()
+            );
+        } else {
+            h += &format!("#SBATCH --output={}/logs/{name}.log\n", sdir.display());
+        }
+        if let Some(p) = partition {
+            h += &format!("#SBATCH --partition={p}\n");
+        }
+        h + "set -euo pipefail\n"
+    };
+    let (e, d) = (q(&exe), q(&dir));
+    let scripts = [
+        (
+            "pass1",
+            format!(
+                "{}exec {e} pass1 --state {d} --shard \"$SLURM_ARRAY_TASK_ID\"\n",
+                header("pass1", true)
+            ),
+        ),
+        (
+            "stitch",
+            format!("{}exec {e} stitch --state {d}\n", header("stitch", false)),
+        ),
+        (
+            "classify",
+            format!(
+                "{}exec {e} classify --state {d} --shard \"$SLURM_ARRAY_TASK_ID\"\n",
+                header("classify", true)
+            ),
+        ),
+        (
+            "publish",
+            format!(
+                "{}exec {e} publish --state {d} --out {}\n",
+                header("publish", false),
+                q(&out)
+            ),
+        ),
+    ];
+    for (name, text) in &scripts {
+        std::fs::write(sdir.join(format!("{name}.sbatch")), text)
+            .map_err(|e| Error::io(format!("writing {name}.sbatch"), e))?;
+    }
+    if !submit {
+        return Ok(Vec::new());
+    }
+    let mut ids: Vec<String> = Vec::new();
+    for (name, _) in &scripts {
+        let mut cmd = std::process::Command::new("sbatch");
+        cmd.arg("--parsable");
+        if let Some(prev) = ids.last() {
+            cmd.arg(format!("--dependency=afterok:{prev}"));
+        }
+        let o = cmd
+            .arg(sdir.join(format!("{name}.sbatch")))
+            .output()
+            .map_err(|e| Error::Runtime(format!("running sbatch: {e} (is Slurm installed?)")))?;
+        if !o.status.success() {
+            return Err(Error::Runtime(format!(
+                "sbatch {name}.sbatch failed: {}",
+                String::from_utf8_lossy(&o.stderr).trim()
+            )));
+        }
+        let id = String::from_utf8_lossy(&o.stdout)
+            .trim()
+            .split(';')
+            .next()
+            .unwrap_or_default()
+            .to_string();
+        ids.push(id);
+    }
+    Ok(ids)
+}

@@ -1,0 +1,424 @@
+//! The run spread over shards — by hand, through a real single-node Slurm on loopback, and
+//! reading inputs through /vsicurl/ from a local HTTP server — equals single-machine `detect`.
+
+mod common;
+
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{read_u8, run, run_ok, validate_cog};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn scene(dir: &Path) -> PathBuf {
+    let sc = dir.join("scene");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&sc),
+        "--size",
+        "1100",
+        "800",
+        "--tiles",
+        "3",
+        "--seed",
+        "41",
+        "--landscape",
+        "urban",
+    ]);
+    sc
+}
+
+fn detect_classes(dsm: &str, dtm: &str, dir: &Path, extra: &[&str]) -> Vec<u8> {
+    let out = dir.join("single.tif");
+    let mut a = vec!["detect", "--dsm", dsm, "--dtm", dtm, "--out", s(&out), "-q"];
+    a.extend_from_slice(extra);
+    run_ok(&a);
+    let c = read_u8(&out).2;
+    std::fs::remove_file(out).unwrap();
+    c
+}
+
+fn steps_by_hand(state: &Path, shards: usize, out: &Path) {
+    for i in 0..shards {
+        run_ok(&[
+            "pass1",
+            "--state",
+            s(state),
+            "--shard",
+            &i.to_string(),
+            "-q",
+        ]);
+    }
+    run_ok(&["stitch", "--state", s(state)]);
+    for i in 0..shards {
+        run_ok(&[
+            "classify",
+            "--state",
+            s(state),
+            "--shard",
+            &i.to_string(),
+            "-q",
+        ]);
+    }
+    run_ok(&["publish", "--state", s(state), "--out", s(out), "-q"]);
+}
+
+#[test]
+fn shards_by_hand_equal_single_machine_detect() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path());
+    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
+    for (shards, tile, extra) in [
+        (1, "200", vec![]),
+        (3, "128", vec!["--strict"]),
+        (4, "100", vec!["--connectivity", "4"]),
+    ] {
+        let want = detect_classes(
+            s(&dsm),
+            s(&dtm),
+            t.path(),
+            &[&["--tile-size", tile][..], &extra].concat(),
+        );
+        let st = t.path().join(format!("state{shards}"));
+        let n = shards.to_string();
+        let mut a = vec![
+            "plan",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--state",
+            s(&st),
+            "--shards",
+            n.as_str(),
+            "--tile-size",
+            tile,
+            "-q",
+        ];
+        a.extend(extra.iter().copied());
+        run_ok(&a);
+        let out = t.path().join(format!("out{shards}.tif"));
+        steps_by_hand(&st, shards, &out);
+        assert_eq!(read_u8(&out).2, want, "{shards} shards");
+        validate_cog(&out);
+    }
+}
+
+#[test]
+fn a_failed_shard_is_rerun_alone() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path());
+    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
+    let st = t.path().join("state");
+    run_ok(&[
+        "plan",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--state",
+        s(&st),
+        "--shards",
+        "4",
+        "--tile-size",
+        "128",
+        "-q",
+    ]);
+    for i in [0, 1, 3] {
+        run_ok(&["pass1", "--state", s(&st), "--shard", &i.to_string(), "-q"]);
+    }
+    // Shard 2 never ran: the stitch refuses and names it.
+    let o = run(&["stitch", "--state", s(&st)]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("rerun pass1 for shards {2}"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = run_ok(&["pass1", "--state", s(&st), "--shard", "2"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already done"));
+    // Rerunning a finished shard recomputes nothing.
+    let o = run_ok(&["pass1", "--state", s(&st), "--shard", "1"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("0 tiles computed"));
+    let out = t.path().join("out.tif");
+    run_ok(&["stitch", "--state", s(&st)]);
+    for i in 0..4 {
+        run_ok(&[
+            "classify",
+            "--state",
+            s(&st),
+            "--shard",
+            &i.to_string(),
+            "-q",
+        ]);
+    }
+    run_ok(&["publish", "--state", s(&st), "--out", s(&out), "-q"]);
+    assert_eq!(
+        read_u8(&out).2,
+        detect_classes(s(&dsm), s(&dtm), t.path(), &["--tile-size", "128"])
+    );
+    let o = run(&["classify", "--state", s(&st), "--shard", "4"]);
+    assert_eq!(o.status.code(), Some(2));
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A single-node Slurm started by this test, stopped (by pid) when dropped.
+struct Slurm {
+    dir: PathBuf,
+}
+
+impl Slurm {
+    fn start(dir: &Path) -> Slurm {
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/slurm/start.sh");
+        let o = Command::new("bash")
+            .args([s(&script), s(dir), &free_port().to_string(), &free_port().to_string()])
+            .output()
+            .expect("run tests/slurm/start.sh (needs slurmctld, slurmd, munge: scripts/deps.sh installs them)");
+        assert!(
+            o.status.success(),
+            "slurm did not start: {}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        Slurm {
+            dir: dir.to_path_buf(),
+        }
+    }
+    fn conf(&self) -> PathBuf {
+        self.dir.join("slurm.conf")
+    }
+    fn cmd(&self, program: &str) -> Command {
+        let mut c = Command::new(program);
+        c.env("SLURM_CONF", self.conf());
+        c
+    }
+    fn out(&self, program: &str, args: &[&str]) -> String {
+        let o = self.cmd(program).args(args).output().unwrap();
+        assert!(
+            o.status.success(),
+            "{program} {args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        String::from_utf8_lossy(&o.stdout).trim().to_string()
+    }
+    /// Waits (bounded) until none of `ids` is queued or running.
+    fn wait(&self, ids: &[String]) {
+        let start = Instant::now();
+        loop {
+            let q = self.out("squeue", &["-h", "-o", "%i", "-j", &ids.join(",")]);
+            if q.is_empty() {
+                return;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(180),
+                "jobs still queued after 180 s: {q}"
+            );
+            std::thread::sleep(Duration::from_millis(300));
+        }
+    }
+}
+
+impl Drop for Slurm {
+    fn drop(&mut self) {
+        for name in ["slurmd", "slurmctld", "munged"] {
+            if let Ok(pid) = std::fs::read_to_string(self.dir.join(format!("{name}.pid"))) {
+                let pid = pid.trim();
+                let _ = Command::new("kill").arg(pid).status();
+                // Dead daemons can linger as zombies here: judge by process state.
+                for _ in 0..50 {
+                    let st =
+                        std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+                    if st.is_empty()
+                        || st
+                            .lines()
+                            .any(|l| l.starts_with("State:") && l.contains('Z'))
+                    {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                let _ = Command::new("kill")
+                    .args(["-9", pid])
+                    .stderr(Stdio::null())
+                    .status();
+            }
+        }
+    }
+}
+
+#[test]
+fn a_four_shard_run_through_a_real_slurm_equals_detect_and_survives_a_killed_task() {
+    let t = tempfile::tempdir().unwrap();
+    let slurm = Slurm::start(&t.path().join("slurm"));
+    let sc = scene(t.path());
+    let (dsm, dtm) = (sc.join("dsm.vrt"), sc.join("dtm.vrt"));
+    let want = detect_classes(s(&dsm), s(&dtm), t.path(), &["--tile-size", "128"]);
+    let st = t.path().join("state");
+    run_ok(&[
+        "plan",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--state",
+        s(&st),
+        "--shards",
+        "4",
+        "--tile-size",
+        "128",
+        "-q",
+    ]);
+    let out = t.path().join("national.tif");
+
+    // The whole chain, submitted with afterok dependencies.
+    let o = slurm
+        .cmd(s(&common::bin()))
+        .args([
+            "slurm",
+            "--state",
+            s(&st),
+            "--out",
+            s(&out),
+            "--partition",
+            "test",
+            "--submit",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ids: Vec<String> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| l.split_whitespace().nth(1).unwrap().to_string())
+        .collect();
+    assert_eq!(ids.len(), 4);
+    slurm.wait(&ids);
+    assert_eq!(read_u8(&out).2, want, "Slurm run equals detect");
+    validate_cog(&out);
+    let script = std::fs::read_to_string(st.join("slurm/pass1.sbatch")).unwrap();
+    assert!(script.contains("#SBATCH --array=0-3") && script.contains("--partition=test"));
+
+    // Again from scratch, with one array task killed: the chain stops, the shard is rerun alone.
+    std::fs::remove_dir_all(st.join("tiles")).unwrap();
+    std::fs::remove_file(&out).unwrap();
+    let sb = |args: &[&str]| slurm.out("sbatch", args);
+    let pass1 = sb(&["--parsable", "--hold", s(&st.join("slurm/pass1.sbatch"))]);
+    for i in [0, 2, 3] {
+        slurm.out("scontrol", &["release", &format!("{pass1}_{i}")]);
+    }
+    slurm.out("scancel", &[&format!("{pass1}_1")]);
+    slurm.wait(std::slice::from_ref(&pass1));
+    let o = slurm
+        .cmd("sbatch")
+        .args(["--wait", s(&st.join("slurm/stitch.sbatch"))])
+        .output()
+        .unwrap();
+    assert!(
+        !o.status.success(),
+        "the stitch must fail while shard 1 is missing"
+    );
+    let log = std::fs::read_to_string(st.join("slurm/logs/stitch.log")).unwrap_or_default();
+    assert!(log.contains("rerun pass1 for shards {1}"), "{log}");
+    // Rerun shard 1 alone, then the rest of the chain.
+    sb(&["--wait", "--array=1", s(&st.join("slurm/pass1.sbatch"))]);
+    for step in ["stitch", "classify", "publish"] {
+        sb(&["--wait", s(&st.join(format!("slurm/{step}.sbatch")))]);
+    }
+    assert_eq!(
+        read_u8(&out).2,
+        want,
+        "after rerunning the killed shard alone"
+    );
+}
+
+/// A static HTTP server with Range support on 127.0.0.1 (tests/http/range_server.py), stopped
+/// when dropped.
+struct Http(Child, u16);
+
+impl Drop for Http {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn serve(dir: &Path) -> Http {
+    let port = free_port();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/http/range_server.py");
+    let child = Command::new("/usr/bin/python3")
+        .args([s(&script), &port.to_string(), s(dir)])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "http server did not start"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    Http(child, port)
+}
+
+#[test]
+fn inputs_read_through_vsicurl_from_a_local_server_give_the_same_output() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&sc),
+        "--size",
+        "600",
+        "500",
+        "--seed",
+        "42",
+    ]);
+    let http = serve(&sc);
+    let url = |f: &str| format!("/vsicurl/http://127.0.0.1:{}/{f}", http.1);
+    let local = detect_classes(
+        s(&sc.join("dsm.tif")),
+        s(&sc.join("dtm.tif")),
+        t.path(),
+        &["--tile-size", "128"],
+    );
+    let remote = detect_classes(
+        &url("dsm.tif"),
+        &url("dtm.tif"),
+        t.path(),
+        &["--tile-size", "128"],
+    );
+    assert_eq!(local, remote);
+    // The cluster steps too (plan fingerprints the remote files by size and date).
+    let st = t.path().join("state");
+    run_ok(&[
+        "plan",
+        "--dsm",
+        &url("dsm.tif"),
+        "--dtm",
+        &url("dtm.tif"),
+        "--state",
+        s(&st),
+        "--shards",
+        "2",
+        "--tile-size",
+        "128",
+        "-q",
+    ]);
+    let out = t.path().join("out.tif");
+    steps_by_hand(&st, 2, &out);
+    assert_eq!(read_u8(&out).2, local);
+}
