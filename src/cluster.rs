@@ -42,6 +42,9 @@ pub struct Plan {
     pub height: usize,
     pub shards: usize,
     pub threads: usize,
+    /// Where `slurm`'s publish job writes when `slurm --out` is not given.
+    #[serde(default)]
+    pub out: Option<PathBuf>,
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
@@ -139,6 +142,7 @@ pub fn plan(
     params: Params,
     tile_size: usize,
     threads: usize,
+    out: Option<&Path>,
     quiet: bool,
 ) -> Result<Plan> {
     if shards == 0 {
@@ -200,6 +204,7 @@ pub fn plan(
         height: grid.height(),
         shards: shards.min(grid.rows()),
         threads,
+        out: out.map(|o| std::path::absolute(o).unwrap_or_else(|_| o.to_path_buf())),
     };
     write_atomic(
         &dir.join("keys.json"),
@@ -423,9 +428,19 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
 }
 
 /// `slurm`: writes the four sbatch scripts into `DIR/slurm/` and, with `submit`, submits them
-/// chained by `afterok` dependencies; returns the job ids when submitted.
-pub fn slurm(dir: &Path, out: &Path, partition: Option<&str>, submit: bool) -> Result<Vec<String>> {
+/// chained by `afterok` dependencies; returns where publish writes and the job ids when
+/// submitted. Without `out`, publish writes to `plan --out`, else to `DIR/landing-zones.tif`.
+pub fn slurm(
+    dir: &Path,
+    out: Option<&Path>,
+    partition: Option<&str>,
+    submit: bool,
+) -> Result<(PathBuf, Vec<String>)> {
     let plan: Plan = read_json(&dir.join("plan.json"))?;
+    let out = out
+        .map(Path::to_path_buf)
+        .or(plan.out.clone())
+        .unwrap_or_else(|| dir.join("landing-zones.tif"));
     let exe = std::env::current_exe().map_err(|e| Error::io("locating landing-sites", e))?;
     let dir = std::fs::canonicalize(dir)
         .map_err(|e| Error::io(format!("resolving {}", dir.display()), e))?;
@@ -492,7 +507,7 @@ pub fn slurm(dir: &Path, out: &Path, partition: Option<&str>, submit: bool) -> R
             .map_err(|e| Error::io(format!("writing {name}.sbatch"), e))?;
     }
     if !submit {
-        return Ok(Vec::new());
+        return Ok((out, Vec::new()));
     }
     let mut ids: Vec<String> = Vec::new();
     for (name, _) in &scripts {
@@ -519,5 +534,5 @@ pub fn slurm(dir: &Path, out: &Path, partition: Option<&str>, submit: bool) -> R
             .to_string();
         ids.push(id);
     }
-    Ok(ids)
+    Ok((out, ids))
 }

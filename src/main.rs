@@ -89,6 +89,9 @@ struct PlanCli {
     /// Threads per task
     #[arg(long, value_name = "N", default_value_t = 1)]
     threads: usize,
+    /// Where `slurm`'s publish job writes the COG [default: DIR/landing-zones.tif]
+    #[arg(long, value_name = "ZONES.tif")]
+    out: Option<PathBuf>,
     #[arg(long, short)]
     quiet: bool,
 }
@@ -129,9 +132,9 @@ struct SlurmCli {
     /// The shared state directory made by `plan`
     #[arg(long, value_name = "DIR")]
     state: PathBuf,
-    /// Where `publish` writes the COG
+    /// Where the publish job writes the COG [default: plan --out, else DIR/landing-zones.tif]
     #[arg(long, value_name = "ZONES.tif")]
-    out: PathBuf,
+    out: Option<PathBuf>,
     /// Slurm partition for all jobs
     #[arg(long)]
     partition: Option<String>,
@@ -520,6 +523,7 @@ fn main() -> ExitCode {
                 params,
                 c.tile_size,
                 c.threads.max(1),
+                c.out.as_deref(),
                 c.quiet,
             )?;
             if !c.quiet {
@@ -550,19 +554,22 @@ fn main() -> ExitCode {
             cluster::classify(&c.state, c.shard, Mode::detect(c.quiet)).map(|_| ())
         }
         Command::Publish(c) => cluster::publish(&c.state, &c.out, Mode::detect(c.quiet)),
-        Command::Slurm(c) => cluster::slurm(&c.state, &c.out, c.partition.as_deref(), c.submit)
-            .map(|ids| {
-                if ids.is_empty() {
-                    eprintln!(
-                        "wrote {}/slurm/{{pass1,stitch,classify,publish}}.sbatch",
-                        c.state.display()
-                    );
-                } else {
-                    for (step, id) in ["pass1", "stitch", "classify", "publish"].iter().zip(ids) {
-                        println!("{step} {id}");
-                    }
-                }
-            }),
+        Command::Slurm(c) => cluster::slurm(
+            &c.state,
+            c.out.as_deref(),
+            c.partition.as_deref(),
+            c.submit,
+        )
+        .map(|(out, ids)| {
+            eprintln!(
+                "wrote {}/slurm/{{pass1,stitch,classify,publish}}.sbatch; publish writes {}",
+                c.state.display(),
+                out.display()
+            );
+            for (step, id) in ["pass1", "stitch", "classify", "publish"].iter().zip(ids) {
+                println!("{step} {id}");
+            }
+        }),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -142,9 +142,29 @@ fn a_failed_shard_is_rerun_alone() {
     );
     let o = run_ok(&["pass1", "--state", s(&st), "--shard", "2"]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("already done"));
-    // Rerunning a finished shard recomputes nothing.
+    // Rerunning a finished shard recomputes nothing; a shard killed half-way (two of its tile
+    // files missing, one torn) recomputes just those.
     let o = run_ok(&["pass1", "--state", s(&st), "--shard", "1"]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("0 tiles computed"));
+    let mut shard3: Vec<PathBuf> = std::fs::read_dir(st.join("tiles"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    shard3.sort();
+    let last = &shard3[shard3.len() - 3..];
+    std::fs::remove_file(&last[0]).unwrap();
+    std::fs::remove_file(&last[1]).unwrap();
+    std::fs::write(&last[2], b"torn").unwrap();
+    let o = run_ok(&["pass1", "--state", s(&st), "--shard", "3"]);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("shard 3: 3 tiles computed"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // Scripts without --out: publish writes where the plan says, by default DIR/landing-zones.tif.
+    let o = run_ok(&["slurm", "--state", s(&st)]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("landing-zones.tif"));
+    assert!(st.join("slurm/classify.sbatch").exists());
     let out = t.path().join("out.tif");
     run_ok(&["stitch", "--state", s(&st)]);
     for i in 0..4 {
