@@ -554,22 +554,20 @@ fn main() -> ExitCode {
             cluster::classify(&c.state, c.shard, Mode::detect(c.quiet)).map(|_| ())
         }
         Command::Publish(c) => cluster::publish(&c.state, &c.out, Mode::detect(c.quiet)),
-        Command::Slurm(c) => cluster::slurm(
-            &c.state,
-            c.out.as_deref(),
-            c.partition.as_deref(),
-            c.submit,
-        )
-        .map(|(out, ids)| {
-            eprintln!(
+        Command::Slurm(c) => {
+            cluster::slurm(&c.state, c.out.as_deref(), c.partition.as_deref(), c.submit).map(
+                |(out, ids)| {
+                    eprintln!(
                 "wrote {}/slurm/{{pass1,stitch,classify,publish}}.sbatch; publish writes {}",
                 c.state.display(),
                 out.display()
             );
-            for (step, id) in ["pass1", "stitch", "classify", "publish"].iter().zip(ids) {
-                println!("{step} {id}");
-            }
-        }),
+                    for (step, id) in ["pass1", "stitch", "classify", "publish"].iter().zip(ids) {
+                        println!("{step} {id}");
+                    }
+                },
+            )
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -255,3 +255,57 @@ impl SeamTable {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::label::Perimeter;
+    use crate::params::Connectivity;
+
+    fn seams(id: TileId, t: usize) -> Seams {
+        // Every edge pixel is one component: the worst case for what the stitcher holds.
+        let edge = vec![1u32; t];
+        Seams {
+            id,
+            perimeter: Perimeter {
+                top: edge.clone(),
+                bottom: edge.clone(),
+                left: edge.clone(),
+                right: edge,
+                count: 1,
+                levels: Default::default(),
+            },
+            sizes: vec![(t * t) as u64],
+            clear: vec![(t * t) as u64],
+        }
+    }
+
+    #[test]
+    fn perimeters_are_held_only_until_the_neighbours_arrive() {
+        let grid = TileGrid::new(100, 80, 10).unwrap();
+        let mut st = Stitcher::new(grid, Connectivity::Eight, None);
+        let mut most = 0;
+        for id in grid.tiles() {
+            st.add(seams(id, 10));
+            most = most.max(st.held());
+        }
+        // Row-major arrival: at most about one row of tiles (10 columns) plus one is waiting.
+        assert!(most <= grid.cols() + 2, "held {most}");
+        assert_eq!(st.held(), 0);
+        // All tiles touch: one component of the whole raster.
+        let cell = CellSize::new(1.0, 1.0).unwrap();
+        let params = Params::new(
+            10.0,
+            0.5,
+            8000.0,
+            Connectivity::Eight,
+            crate::params::Order::Paper,
+        )
+        .unwrap();
+        let table = st.finish(cell, &params);
+        assert_eq!(table.zones, 1);
+        let round = SeamTable::decode(&table.encode()).unwrap();
+        assert_eq!(round.zones, 1);
+        assert!(round.is_large(grid.len() - 1, 1));
+    }
+}
