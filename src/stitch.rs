@@ -165,7 +165,13 @@ impl Stitcher {
     }
 
     /// Ends the stitch: decides for every seam node whether its global component is large.
-    pub fn finish(mut self, cell: CellSize, params: &Params) -> SeamTable {
+    pub fn finish(self, cell: CellSize, params: &Params) -> SeamTable {
+        self.finish_by(|size, clear| (cell.is_large(size, params), clear > 0))
+    }
+
+    /// Ends the stitch with another rule: `decide(size, clear)` of a whole component says
+    /// whether it is kept (its seam bit) and whether it counts as a zone.
+    pub fn finish_by(mut self, decide: impl Fn(u64, u64) -> (bool, bool)) -> SeamTable {
         assert!(
             self.offsets.iter().all(|&o| o != NOT_ARRIVED),
             "stitch finished before every tile arrived"
@@ -175,11 +181,11 @@ impl Stitcher {
         let mut zones = 0;
         for i in 0..n as u32 {
             let root = self.uf.find(i);
-            let is_large = cell.is_large(self.size[root as usize], params);
-            if is_large {
+            let (keep, counts) = decide(self.size[root as usize], self.clear[root as usize]);
+            if keep {
                 large[i as usize / 64] |= 1 << (i % 64);
             }
-            if root == i && is_large && self.clear[i as usize] > 0 {
+            if root == i && keep && counts {
                 zones += 1;
             }
         }

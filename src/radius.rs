@@ -1,0 +1,195 @@
+//! Footprint-aware safety (`--min-radius R`): a landing zone counts only if a disc of radius R
+//! of landing pixels fits in it; other zones become class 2.
+//!
+//! Distances are Euclidean, in metres, from a landing pixel's centre to the nearest centre of a
+//! non-landing pixel; the raster edge and nodata are obstacles (pixels outside the raster count
+//! as non-landing). A zone (an 8-connected component of landing pixels in the final map) passes
+//! when some pixel has distance ≥ R. Each tile computes an exact distance transform
+//! (Felzenszwalb–Huttenlocher) over its core plus a halo of `⌈R / cell⌉ + 1` pixels: an
+//! obstacle nearer than R always lies in the halo, so "distance ≥ R" is decided exactly, and a
+//! zone's verdict crosses tile seams through the same stitcher as the area filter.
+
+use crate::grid::{Rect, TileGrid};
+use crate::label::{label, perimeter};
+use crate::mask::class;
+use crate::params::{CellSize, Connectivity};
+use crate::stitch::Stitcher;
+use crate::tile::Seams;
+
+/// Squared distance transform of one line: `f` holds 0 at obstacles and +∞ elsewhere (or the
+/// squared distances of a previous pass); `s` is the spacing between samples. Lower envelope
+/// of parabolas, O(n).
+fn edt_1d(f: &[f64], s: f64, out: &mut [f64], v: &mut Vec<usize>, z: &mut Vec<f64>) {
+    let n = f.len();
+    v.clear();
+    z.clear();
+    let s2 = s * s;
+    for q in 0..n {
+        if f[q].is_infinite() {
+            continue;
+        }
+        loop {
+            match v.last() {
+                None => {
+                    v.push(q);
+                    z.push(f64::NEG_INFINITY);
+                    break;
+                }
+                Some(&p) => {
+                    let (qf, pf) = (q as f64, p as f64);
+                    let x = ((f[q] + s2 * qf * qf) - (f[p] + s2 * pf * pf)) / (2.0 * s2 * (qf - pf));
+                    if x <= *z.last().unwrap() {
+                        v.pop();
+                        z.pop();
+                    } else {
+                        v.push(q);
+                        z.push(x);
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    if v.is_empty() {
+        out.iter_mut().for_each(|o| *o = f64::INFINITY);
+        return;
+    }
+    let mut k = 0;
+    for (i, o) in out.iter_mut().enumerate() {
+        while k + 1 < v.len() && z[k + 1] < i as f64 {
+            k += 1;
+        }
+        let d = (i as f64 - v[k] as f64) * s;
+        *o = d * d + f[v[k]];
+    }
+}
+
+/// Squared Euclidean distance (m²) from each cell to the nearest obstacle (`!free`), for a
+/// `w × h` grid of `cell`-sized pixels; +∞ when there is no obstacle.
+pub fn distance_sq(free: &[bool], w: usize, h: usize, cell: CellSize) -> Vec<f64> {
+    let mut d: Vec<f64> = free.iter().map(|&f| if f { f64::INFINITY } else { 0.0 }).collect();
+    let (mut v, mut z) = (Vec::new(), Vec::new());
+    let mut col = vec![0.0; h];
+    let mut out = vec![0.0; h.max(w)];
+    for x in 0..w {
+        for y in 0..h {
+            col[y] = d[y * w + x];
+        }
+        edt_1d(&col, cell.dy(), &mut out[..h], &mut v, &mut z);
+        for y in 0..h {
+            d[y * w + x] = out[y];
+        }
+    }
+    let mut row = vec![0.0; w];
+    for y in 0..h {
+        row.copy_from_slice(&d[y * w..(y + 1) * w]);
+        edt_1d(&row, cell.dx(), &mut out[..w], &mut v, &mut z);
+        d[y * w..(y + 1) * w].copy_from_slice(&out[..w]);
+    }
+    d
+}
+
+/// Halo in pixels for radius `r` metres.
+pub fn halo(r: f64, cell: CellSize) -> usize {
+    (r / cell.dx().min(cell.dy())).ceil() as usize + 1
+}
+
+/// Applies the radius filter to a class map read through `read` (any window, pixels outside
+/// the raster given as nodata) and written through `write`, tile by tile. Returns the number
+/// of zones kept, and of zones lying inside one tile that were removed (zones crossing seams
+/// are counted only when kept).
+pub fn filter(
+    grid: TileGrid,
+    cell: CellSize,
+    min_radius_m: f64,
+    mut read: impl FnMut(Rect) -> crate::Result<Vec<u8>>,
+    mut write: impl FnMut(Rect, &[u8]) -> crate::Result<()>,
+) -> crate::Result<(u64, u64)> {
+    let hpx = halo(min_radius_m, cell);
+    let r2 = min_radius_m * min_radius_m;
+    let mut stitcher = Stitcher::new(grid, Connectivity::Eight, None);
+    // Per tile: for each local label whether its component holds a disc (interior ones are
+    // final here; seam ones are decided by the stitcher).
+    let mut local: Vec<Vec<bool>> = Vec::with_capacity(grid.len());
+    let (mut kept, mut removed) = (0u64, 0u64);
+    for id in grid.tiles() {
+        let core = grid.core(id);
+        let win = Rect {
+            x: core.x.saturating_sub(hpx),
+            y: core.y.saturating_sub(hpx),
+            w: 0,
+            h: 0,
+        };
+        let win = Rect {
+            w: (core.x + core.w + hpx).min(grid.width()) - win.x,
+            h: (core.y + core.h + hpx).min(grid.height()) - win.y,
+            ..win
+        };
+        let classes = read(win)?;
+        // Pad by one obstacle ring where the window meets the raster edge.
+        let (pw, ph) = (win.w + 2, win.h + 2);
+        let mut free = vec![false; pw * ph];
+        for y in 0..win.h {
+            for x in 0..win.w {
+                free[(y + 1) * pw + x + 1] = classes[y * win.w + x] == class::LANDING;
+            }
+        }
+        let d2 = distance_sq(&free, pw, ph, cell);
+        let (ox, oy) = (core.x - win.x + 1, core.y - win.y + 1);
+        let mask: Vec<bool> = (0..core.len()).map(|i| free[(oy + i / core.w) * pw + ox + i % core.w]).collect();
+        let labels = label(&mask, core.w, core.h, Connectivity::Eight);
+        let mut disc = vec![0u64; labels.count()];
+        for (i, &l) in labels.labels.iter().enumerate() {
+            if l != 0 && d2[(oy + i / core.w) * pw + ox + i % core.w] >= r2 {
+                disc[l as usize - 1] += 1;
+            }
+        }
+        let (perim, seam_of) = perimeter(&labels);
+        let mut sizes = vec![0u64; perim.count as usize];
+        let mut discs = vec![0u64; perim.count as usize];
+        let mut pass = vec![false; labels.count() + 1];
+        for l in 1..=labels.count() {
+            match seam_of[l] {
+                0 => {
+                    pass[l] = disc[l - 1] > 0;
+                    if pass[l] {
+                        kept += 1;
+                    } else {
+                        removed += 1;
+                    }
+                }
+                k => {
+                    sizes[k as usize - 1] = labels.sizes[l - 1];
+                    discs[k as usize - 1] = disc[l - 1];
+                }
+            }
+        }
+        local.push(pass);
+        stitcher.add(Seams { id, perimeter: perim, sizes, clear: discs });
+    }
+    // Seam components: kept when any part holds a disc; counted once, at their root.
+    let table = stitcher.finish_by(|_, discs| (discs > 0, true));
+    for id in grid.tiles() {
+        let core = grid.core(id);
+        let mut classes = read(core)?;
+        let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
+        let labels = label(&mask, core.w, core.h, Connectivity::Eight);
+        let (_, seam_of) = perimeter(&labels);
+        let index = grid.index(id);
+        let pass = &local[index];
+        for (c, &l) in classes.iter_mut().zip(&labels.labels) {
+            if l == 0 {
+                continue;
+            }
+            let ok = match seam_of[l as usize] {
+                0 => pass[l as usize],
+                k => table.is_large(index, k),
+            };
+            if !ok {
+                *c = class::NO_LANDING;
+            }
+        }
+        write(core, &classes)?;
+    }
+    Ok((kept + table.zones, removed))
+}
