@@ -32,6 +32,8 @@ pub struct DetectArgs {
     pub progress: Mode,
     /// `--state DIR`: reuse unchanged tiles from earlier runs (see `state`).
     pub state: Option<PathBuf>,
+    /// `--min-radius R`: zones must hold a disc of radius R metres (see `radius`).
+    pub min_radius: Option<f64>,
 }
 
 /// What `detect` did.
@@ -67,6 +69,10 @@ pub struct Summary {
     pub scratch_bytes: u64,
     pub seconds: Seconds,
     pub warnings: Vec<String>,
+    /// With `--min-radius`: the radius, and the zones (8-connected landing components) that
+    /// hold a disc of that radius and remain.
+    pub min_radius_m: Option<f64>,
+    pub zones_with_disc: Option<u64>,
     /// With `--state`: tiles kept from earlier runs and tiles computed now.
     pub tiles_reused: u64,
     pub tiles_computed: u64,
@@ -243,7 +249,10 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         geo_transform: dsm.geo_transform,
         wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
     };
-    let metadata = metadata(&args.params, &dsm, &dtm, cell);
+    let mut metadata = metadata(&args.params, &dsm, &dtm, cell);
+    if let Some(r) = args.min_radius {
+        metadata.push(("MIN_RADIUS_M".to_string(), r.to_string()));
+    }
     let classes_path = work.path().join("classes.tif");
     let mut raster = ClassRaster::create(
         &classes_path,
@@ -288,6 +297,22 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     )?;
     let scratch_bytes = engine::dir_bytes(scratch.dir());
     raster.close()?;
+    let mut stats = stats;
+    let mut zones_with_disc = None;
+    let classes_path = match args.min_radius {
+        None => classes_path,
+        Some(r) => {
+            let t = Instant::now();
+            let filtered = work.path().join("classes-radius.tif");
+            let (counts, kept) =
+                apply_min_radius(&classes_path, &filtered, grid, cell, r, &georef, &metadata)?;
+            let _ = std::fs::remove_file(&classes_path);
+            stats.class_counts = counts;
+            zones_with_disc = Some(kept);
+            stats.seconds_pass2 += t.elapsed().as_secs_f64();
+            filtered
+        }
+    };
     let [nodata, landing, no_landing, object] = stats.class_counts;
     let pixels = (grid.width() * grid.height()) as u64;
     if nodata == pixels {
@@ -346,6 +371,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             total: started.elapsed().as_secs_f64(),
         },
         warnings,
+        min_radius_m: args.min_radius,
+        zones_with_disc,
         tiles_reused: stats.tiles_reused,
         tiles_computed: stats.tiles_computed,
     };
@@ -388,6 +415,50 @@ fn method_description(p: &Params) -> String {
             q.max_variance_m2, q.min_block, q.max_block, q.merge_tolerance_m
         ),
     }
+}
+
+/// Rewrites the class raster `src` into `dst` with the radius filter; returns the pixels per
+/// class and the zones kept.
+fn apply_min_radius(
+    src: &Path,
+    dst: &Path,
+    grid: TileGrid,
+    cell: CellSize,
+    r: f64,
+    georef: &GeoRef,
+    metadata: &[(String, String)],
+) -> Result<([u64; class::COUNT], u64)> {
+    let ds = gdal::Dataset::open(src)
+        .map_err(|e| Error::gdal(format!("opening {}", src.display()), e))?;
+    let band = ds.rasterband(1).map_err(|e| Error::gdal("class band", e))?;
+    let mut out = ClassRaster::create(
+        dst,
+        grid.width(),
+        grid.height(),
+        grid.tile_size(),
+        georef,
+        metadata,
+    )?;
+    let mut counts = [0u64; class::COUNT];
+    let read = |rect: crate::grid::Rect| -> Result<Vec<u8>> {
+        let b = band
+            .read_as::<u8>(
+                (rect.x as isize, rect.y as isize),
+                (rect.w, rect.h),
+                (rect.w, rect.h),
+                None,
+            )
+            .map_err(|e| Error::gdal("reading classes for --min-radius", e))?;
+        Ok(b.data().to_vec())
+    };
+    let (kept, _) = crate::radius::filter(grid, cell, r, read, |rect, classes| {
+        for &c in classes {
+            counts[(c as usize).min(class::COUNT - 1)] += 1;
+        }
+        engine::ClassWriter::write(&mut out, rect, classes)
+    })?;
+    out.close()?;
+    Ok((counts, kept))
 }
 
 /// What a run with `--state` computed before starting.

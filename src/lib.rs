@@ -4,8 +4,6 @@
 //! contract of what each output pixel means. The core (everything above `io`) needs no GDAL
 //! and runs on plain arrays; `io`, `cog`, `preview` and `detect` are the GDAL layer.
 
-/// Footprint-aware safety: the minimum-radius filter and its distance transform.
-pub mod radius;
 /// Second pass of one tile: the final classes.
 pub mod classify;
 /// The generic, GDAL-free driver of a run (pass 1, stitch, pass 2) and in-memory backends.
@@ -26,6 +24,8 @@ pub mod params;
 pub mod progress;
 /// The quadtree height-variance comparator's per-tile kernel.
 pub mod quadtree;
+/// Footprint-aware safety: the minimum-radius filter and its distance transform.
+pub mod radius;
 /// Horn's 3×3 slope kernel.
 pub mod slope;
 /// Global union-find across tile seams.

@@ -445,6 +445,10 @@ struct DetectCli {
     /// Also write a downsampled PNG preview in the class colours
     #[arg(long, value_name = "PREVIEW.png")]
     preview: Option<PathBuf>,
+    /// Footprint-aware safety: a zone counts only if a disc of this radius (metres) of landing
+    /// ground fits in it (raster edge and nodata are obstacles); others become class 2
+    #[arg(long, value_name = "M", allow_negative_numbers = true)]
+    min_radius: Option<f64>,
     /// Keep per-tile results in DIR so a later run recomputes only the tiles whose source files
     /// changed, resumes after a crash, and skips the whole run when nothing changed
     /// (docs/NIGHTLY.md). One run at a time per DIR.
@@ -457,6 +461,13 @@ struct DetectCli {
 
 fn run_detect(c: DetectCli) -> Result<(), landing_sites::Error> {
     let params = c.method.params()?;
+    if let Some(r) = c.min_radius {
+        if !(r.is_finite() && r > 0.0) {
+            return Err(landing_sites::Error::Input(format!(
+                "--min-radius must be a finite number greater than 0, got {r}"
+            )));
+        }
+    }
     let threads = c.threads.unwrap_or_else(all_cores);
     let args = DetectArgs {
         dsm: c.dsm,
@@ -469,6 +480,7 @@ fn run_detect(c: DetectCli) -> Result<(), landing_sites::Error> {
         preview: c.preview,
         progress: Mode::detect(c.quiet),
         state: c.state,
+        min_radius: c.min_radius,
     };
     match detect(&args)? {
         Report::UpToDate { .. } if !c.quiet => eprintln!(

@@ -37,7 +37,8 @@ fn edt_1d(f: &[f64], s: f64, out: &mut [f64], v: &mut Vec<usize>, z: &mut Vec<f6
                 }
                 Some(&p) => {
                     let (qf, pf) = (q as f64, p as f64);
-                    let x = ((f[q] + s2 * qf * qf) - (f[p] + s2 * pf * pf)) / (2.0 * s2 * (qf - pf));
+                    let x =
+                        ((f[q] + s2 * qf * qf) - (f[p] + s2 * pf * pf)) / (2.0 * s2 * (qf - pf));
                     if x <= *z.last().unwrap() {
                         v.pop();
                         z.pop();
@@ -67,7 +68,10 @@ fn edt_1d(f: &[f64], s: f64, out: &mut [f64], v: &mut Vec<usize>, z: &mut Vec<f6
 /// Squared Euclidean distance (m²) from each cell to the nearest obstacle (`!free`), for a
 /// `w × h` grid of `cell`-sized pixels; +∞ when there is no obstacle.
 pub fn distance_sq(free: &[bool], w: usize, h: usize, cell: CellSize) -> Vec<f64> {
-    let mut d: Vec<f64> = free.iter().map(|&f| if f { f64::INFINITY } else { 0.0 }).collect();
+    let mut d: Vec<f64> = free
+        .iter()
+        .map(|&f| if f { f64::INFINITY } else { 0.0 })
+        .collect();
     let (mut v, mut z) = (Vec::new(), Vec::new());
     let mut col = vec![0.0; h];
     let mut out = vec![0.0; h.max(w)];
@@ -136,7 +140,9 @@ pub fn filter(
         }
         let d2 = distance_sq(&free, pw, ph, cell);
         let (ox, oy) = (core.x - win.x + 1, core.y - win.y + 1);
-        let mask: Vec<bool> = (0..core.len()).map(|i| free[(oy + i / core.w) * pw + ox + i % core.w]).collect();
+        let mask: Vec<bool> = (0..core.len())
+            .map(|i| free[(oy + i / core.w) * pw + ox + i % core.w])
+            .collect();
         let labels = label(&mask, core.w, core.h, Connectivity::Eight);
         let mut disc = vec![0u64; labels.count()];
         for (i, &l) in labels.labels.iter().enumerate() {
@@ -165,7 +171,12 @@ pub fn filter(
             }
         }
         local.push(pass);
-        stitcher.add(Seams { id, perimeter: perim, sizes, clear: discs });
+        stitcher.add(Seams {
+            id,
+            perimeter: perim,
+            sizes,
+            clear: discs,
+        });
     }
     // Seam components: kept when any part holds a disc; counted once, at their root.
     let table = stitcher.finish_by(|_, discs| (discs > 0, true));

@@ -780,3 +780,67 @@ fn help_explains_the_options() {
         assert!(text.contains(word), "--help lacks {word}");
     }
 }
+
+#[test]
+fn min_radius_keeps_exactly_the_zones_that_hold_a_disc_for_every_tile_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let (dsm, dtm) = (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"));
+    let plain = dir.path().join("plain.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&plain),
+        "-q",
+    ]);
+    let (w, h, before) = read_u8(&plain);
+    let want = common::radius_oracle(&before, w, h, 1.0, 1.0, 4.0);
+    assert!(
+        want.iter().filter(|&&c| c == 1).count() < before.iter().filter(|&&c| c == 1).count(),
+        "the filter removes something here"
+    );
+    for tile in ["64", "97", "1000"] {
+        let out = dir.path().join(format!("r{tile}.tif"));
+        let summary = dir.path().join(format!("r{tile}.json"));
+        run_ok(&[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&out),
+            "-q",
+            "--min-radius",
+            "4",
+            "--tile-size",
+            tile,
+            "--summary",
+            s(&summary),
+        ]);
+        assert_eq!(read_u8(&out).2, want, "tile {tile}");
+        let j: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+        assert_eq!(
+            j["class_pixels"]["landing"].as_u64(),
+            Some(want.iter().filter(|&&c| c == 1).count() as u64)
+        );
+        assert!(j["zones_with_disc"].as_u64().unwrap() > 0);
+    }
+    validate_cog(&dir.path().join("r97.tif"));
+    let o = run(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&dir.path().join("bad.tif")),
+        "--min-radius",
+        "-2",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+}

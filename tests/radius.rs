@@ -6,71 +6,21 @@ use landing_sites::radius::{distance_sq, filter};
 use landing_sites::CellSize;
 use proptest::prelude::*;
 
-/// Brute force: for every landing pixel the distance to the nearest non-landing centre, the
-/// raster surrounded by a ring of obstacles; 8-connected zones pass when a pixel reaches r.
-fn oracle(classes: &[u8], w: usize, h: usize, dx: f64, dy: f64, r: f64) -> Vec<u8> {
-    let wi = w as isize;
-    let hi = h as isize;
-    let obstacle = |x: isize, y: isize| x < 0 || y < 0 || x >= wi || y >= hi || classes[(y * wi + x) as usize] != 1;
-    let mut obstacles = vec![];
-    for y in -1..=hi {
-        for x in -1..=wi {
-            if obstacle(x, y) {
-                obstacles.push((x, y));
-            }
-        }
-    }
-    let dist = |x: isize, y: isize| {
-        obstacles
-            .iter()
-            .map(|&(ox, oy)| ((ox - x) as f64 * dx).hypot((oy - y) as f64 * dy))
-            .fold(f64::INFINITY, f64::min)
-    };
-    let mut out = classes.to_vec();
-    let mut seen = vec![false; w * h];
-    for start in 0..w * h {
-        if classes[start] != 1 || seen[start] {
-            continue;
-        }
-        seen[start] = true;
-        let mut members = vec![start];
-        let mut k = 0;
-        while k < members.len() {
-            let p = members[k];
-            k += 1;
-            let (x, y) = ((p % w) as isize, (p / w) as isize);
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    let (nx, ny) = (x + dx, y + dy);
-                    if !obstacle(nx, ny) {
-                        let q = (ny * wi + nx) as usize;
-                        if !seen[q] {
-                            seen[q] = true;
-                            members.push(q);
-                        }
-                    }
-                }
-            }
-        }
-        let holds = members.iter().any(|&p| dist((p % w) as isize, (p / w) as isize) >= r);
-        if !holds {
-            for m in members {
-                out[m] = 2;
-            }
-        }
-    }
-    out
-}
+mod common;
+use common::radius_oracle as oracle;
 
 fn run(classes: &[u8], w: usize, h: usize, tile: usize, cell: CellSize, r: f64) -> Vec<u8> {
     let grid = TileGrid::new(w, h, tile).unwrap();
     let mut out = vec![u8::MAX; w * h];
     let read = |rect: Rect| -> landing_sites::Result<Vec<u8>> {
-        Ok((rect.y..rect.y + rect.h).flat_map(|y| classes[y * w + rect.x..y * w + rect.x + rect.w].to_vec()).collect())
+        Ok((rect.y..rect.y + rect.h)
+            .flat_map(|y| classes[y * w + rect.x..y * w + rect.x + rect.w].to_vec())
+            .collect())
     };
     filter(grid, cell, r, read, |rect, c| {
         for y in 0..rect.h {
-            out[(rect.y + y) * w + rect.x..(rect.y + y) * w + rect.x + rect.w].copy_from_slice(&c[y * rect.w..(y + 1) * rect.w]);
+            out[(rect.y + y) * w + rect.x..(rect.y + y) * w + rect.x + rect.w]
+                .copy_from_slice(&c[y * rect.w..(y + 1) * rect.w]);
         }
         Ok(())
     })
@@ -81,7 +31,14 @@ fn run(classes: &[u8], w: usize, h: usize, tile: usize, cell: CellSize, r: f64) 
 fn classes() -> impl Strategy<Value = (usize, usize, Vec<u8>)> {
     (1usize..28, 1usize..28).prop_flat_map(|(w, h)| {
         // Mostly landing, with scattered obstacles of every class.
-        (Just(w), Just(h), proptest::collection::vec(prop_oneof![8 => Just(1u8), 1 => Just(2u8), 1 => Just(3u8), 1 => Just(0u8)], w * h))
+        (
+            Just(w),
+            Just(h),
+            proptest::collection::vec(
+                prop_oneof![8 => Just(1u8), 1 => Just(2u8), 1 => Just(3u8), 1 => Just(0u8)],
+                w * h,
+            ),
+        )
     })
 }
 
@@ -106,9 +63,16 @@ fn distance_transform_matches_brute_force_with_rectangular_cells() {
         for x in 0..w {
             let want = (0..w * h)
                 .filter(|&j| !free[j])
-                .map(|j| ((j % w) as f64 - x as f64).powi(2) * 4.0 + ((j / w) as f64 - y as f64).powi(2) * 0.25)
+                .map(|j| {
+                    ((j % w) as f64 - x as f64).powi(2) * 4.0
+                        + ((j / w) as f64 - y as f64).powi(2) * 0.25
+                })
                 .fold(f64::INFINITY, f64::min);
-            assert!((d2[y * w + x] - want).abs() < 1e-9, "({x},{y}) {} vs {want}", d2[y * w + x]);
+            assert!(
+                (d2[y * w + x] - want).abs() < 1e-9,
+                "({x},{y}) {} vs {want}",
+                d2[y * w + x]
+            );
         }
     }
 }

@@ -321,3 +321,63 @@ pub fn write_like(like: &Path, path: &Path, values: &[f64], single: bool, nodata
         band.write((0, 0), (w, h), &mut b).unwrap();
     }
 }
+
+/// Brute force: for every landing pixel the distance to the nearest non-landing centre, the
+/// raster surrounded by a ring of obstacles; 8-connected zones pass when a pixel reaches r.
+pub fn radius_oracle(classes: &[u8], w: usize, h: usize, dx: f64, dy: f64, r: f64) -> Vec<u8> {
+    let wi = w as isize;
+    let hi = h as isize;
+    let obstacle = |x: isize, y: isize| {
+        x < 0 || y < 0 || x >= wi || y >= hi || classes[(y * wi + x) as usize] != 1
+    };
+    let mut obstacles = vec![];
+    for y in -1..=hi {
+        for x in -1..=wi {
+            if obstacle(x, y) {
+                obstacles.push((x, y));
+            }
+        }
+    }
+    let dist = |x: isize, y: isize| {
+        obstacles
+            .iter()
+            .map(|&(ox, oy)| ((ox - x) as f64 * dx).hypot((oy - y) as f64 * dy))
+            .fold(f64::INFINITY, f64::min)
+    };
+    let mut out = classes.to_vec();
+    let mut seen = vec![false; w * h];
+    for start in 0..w * h {
+        if classes[start] != 1 || seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        let mut members = vec![start];
+        let mut k = 0;
+        while k < members.len() {
+            let p = members[k];
+            k += 1;
+            let (x, y) = ((p % w) as isize, (p / w) as isize);
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if !obstacle(nx, ny) {
+                        let q = (ny * wi + nx) as usize;
+                        if !seen[q] {
+                            seen[q] = true;
+                            members.push(q);
+                        }
+                    }
+                }
+            }
+        }
+        let holds = members
+            .iter()
+            .any(|&p| dist((p % w) as isize, (p / w) as isize) >= r);
+        if !holds {
+            for m in members {
+                out[m] = 2;
+            }
+        }
+    }
+    out
+}
