@@ -349,6 +349,29 @@ fn main() {
         }
         println!(" {:.3} |", mean_f1(&sweep[k]));
     }
+    println!("\n### Order and footprint: precision / recall of the landing class\n");
+    let variants: [(&str, &[&str]); 6] = [
+        ("paper order", &[]),
+        ("strict order", &["--strict"]),
+        ("paper, --min-radius 2", &["--min-radius", "2"]),
+        ("paper, --min-radius 4", &["--min-radius", "4"]),
+        ("paper, --min-radius 8", &["--min-radius", "8"]),
+        ("strict, --min-radius 4", &["--strict", "--min-radius", "4"]),
+    ];
+    print!("| variant |");
+    for sc in &scenes {
+        print!(" {} |", sc.name);
+    }
+    println!();
+    println!("|---|{}", "---|".repeat(scenes.len()));
+    for (name, extra) in variants {
+        print!("| {name} |");
+        for sc in &scenes {
+            let v = score(&bin, sc, &dir, &format!("v{}", name.replace([' ', ',', '-'], "")), extra);
+            print!(" {:.3} / {:.3} |", v.p, v.r);
+        }
+        println!();
+    }
     println!("\n### Time per megapixel (whole run: read, compute, COG; 2 threads)\n");
     println!("| scene | size | paper method | quadtree |");
     println!("|---|---|---|---|");
