@@ -367,7 +367,13 @@ fn main() {
     for (name, extra) in variants {
         print!("| {name} |");
         for sc in &scenes {
-            let v = score(&bin, sc, &dir, &format!("v{}", name.replace([' ', ',', '-'], "")), extra);
+            let v = score(
+                &bin,
+                sc,
+                &dir,
+                &format!("v{}", name.replace([' ', ',', '-'], "")),
+                extra,
+            );
             print!(" {:.3} / {:.3} |", v.p, v.r);
         }
         println!();

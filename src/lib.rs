@@ -36,6 +36,8 @@ pub mod synth;
 pub mod tile;
 /// Compact disjoint-set forest.
 pub mod union_find;
+/// Landing zones as features: per-zone statistics, inscribed radius, touchdown point.
+pub mod zones;
 
 /// The run spread over machines: plan, pass1, stitch, classify, publish, slurm.
 pub mod cluster;

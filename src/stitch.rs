@@ -169,6 +169,12 @@ impl Stitcher {
         self.finish_by(|size, clear| (cell.is_large(size, params), clear > 0))
     }
 
+    /// Ends the stitch by handing back the root node of every seam node (nodes are numbered in
+    /// the order tiles were added, each tile's seam labels consecutively).
+    pub fn into_roots(mut self) -> Vec<u32> {
+        (0..self.uf.len() as u32).map(|i| self.uf.find(i)).collect()
+    }
+
     /// Ends the stitch with another rule: `decide(size, clear)` of a whole component says
     /// whether it is kept (its seam bit) and whether it counts as a zone.
     pub fn finish_by(mut self, decide: impl Fn(u64, u64) -> (bool, bool)) -> SeamTable {

@@ -96,3 +96,134 @@ fn a_long_narrow_lane_fails_and_a_square_field_passes() {
     assert_eq!(out[3 * w + 30], 2, "the lane holds no disc of 4 m");
     assert_eq!(out[17 * w + 27], 1, "the field does");
 }
+
+/// Brute-force zone statistics: flood fill, distances to every obstacle (with the outside ring).
+fn zones_oracle(
+    c: &[u8],
+    w: usize,
+    h: usize,
+    d: f64,
+    slope: &[f64],
+) -> std::collections::HashMap<(u32, u32), (u64, f64, (u32, u32), f64, f64)> {
+    let (wi, hi) = (w as isize, h as isize);
+    let obstacle =
+        |x: isize, y: isize| x < 0 || y < 0 || x >= wi || y >= hi || c[(y * wi + x) as usize] != 1;
+    let mut obs = vec![];
+    for y in -1..=hi {
+        for x in -1..=wi {
+            if obstacle(x, y) {
+                obs.push((x, y));
+            }
+        }
+    }
+    let d2 = |x: isize, y: isize| {
+        obs.iter()
+            .map(|&(ox, oy)| (((ox - x) as f64) * d).powi(2) + (((oy - y) as f64) * d).powi(2))
+            .fold(f64::INFINITY, f64::min)
+    };
+    let mut seen = vec![false; w * h];
+    let mut out = std::collections::HashMap::new();
+    for start in 0..w * h {
+        if c[start] != 1 || seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        let mut m = vec![start];
+        let mut k = 0;
+        while k < m.len() {
+            let p = m[k];
+            k += 1;
+            let (x, y) = ((p % w) as isize, (p / w) as isize);
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    if !obstacle(x + dx, y + dy) {
+                        let q = ((y + dy) * wi + x + dx) as usize;
+                        if !seen[q] {
+                            seen[q] = true;
+                            m.push(q);
+                        }
+                    }
+                }
+            }
+        }
+        m.sort();
+        let first = ((m[0] / w) as u32, (m[0] % w) as u32);
+        let (mut best, mut at) = (f64::NEG_INFINITY, (0, 0));
+        for &p in &m {
+            let v = d2((p % w) as isize, (p / w) as isize);
+            if v > best {
+                best = v;
+                at = ((p / w) as u32, (p % w) as u32);
+            }
+        }
+        let mean_slope = m.iter().map(|&p| slope[p]).sum::<f64>() / m.len() as f64;
+        let max_slope = m
+            .iter()
+            .map(|&p| slope[p])
+            .fold(f64::NEG_INFINITY, f64::max);
+        out.insert(first, (m.len() as u64, best, at, mean_slope, max_slope));
+    }
+    out
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+    #[test]
+    fn zone_statistics_equal_brute_force_for_every_tile_size((w, h, c) in classes(), tile in 3usize..40, half in any::<bool>()) {
+        let d = if half { 0.5 } else { 1.0 };
+        let cell = CellSize::new(d, d).unwrap();
+        let slope: Vec<f64> = (0..w * h).map(|i| ((i * 37) % 23) as f64 * 0.5).collect();
+        let grid = TileGrid::new(w, h, tile).unwrap();
+        let read = |rect: Rect| -> landing_sites::Result<Vec<u8>> {
+            Ok((rect.y..rect.y + rect.h).flat_map(|y| c[y * w + rect.x..y * w + rect.x + rect.w].to_vec()).collect())
+        };
+        let tile_slope = |id: landing_sites::grid::TileId| -> landing_sites::Result<Vec<f64>> {
+            let r = grid.core(id);
+            Ok((r.y..r.y + r.h).flat_map(|y| slope[y * w + r.x..y * w + r.x + r.w].to_vec()).collect())
+        };
+        let got = landing_sites::zones::zone_stats(grid, cell, read, tile_slope).unwrap();
+        let want = zones_oracle(&c, w, h, d, &slope);
+        prop_assert_eq!(got.len(), want.len());
+        for (k, z) in &got {
+            let (n, d2, at, mean, max) = want[k];
+            prop_assert_eq!(z.pixels, n);
+            prop_assert!((z.max_d2 - d2).abs() < 1e-9, "{:?}: {} vs {}", k, z.max_d2, d2);
+            prop_assert_eq!(z.touchdown, at);
+            prop_assert!((z.mean_slope_deg() - mean).abs() < 1e-9);
+            prop_assert_eq!(z.slope_max, max);
+        }
+    }
+}
+
+#[test]
+fn a_large_field_grows_the_halo_until_the_radius_is_exact() {
+    // 150 × 120 of landing with two small obstacles: the inscribed disc (radius ~50 px) is far
+    // larger than the first halo, so tiles of 32 px must widen their windows.
+    let (w, h) = (150, 120);
+    let mut c = vec![1u8; w * h];
+    c[30 * w + 40] = 3;
+    c[90 * w + 120] = 2;
+    let slope = vec![1.0; w * h];
+    let want = zones_oracle(&c, w, h, 1.0, &slope);
+    let grid = TileGrid::new(w, h, 32).unwrap();
+    let read = |rect: Rect| -> landing_sites::Result<Vec<u8>> {
+        Ok((rect.y..rect.y + rect.h)
+            .flat_map(|y| c[y * w + rect.x..y * w + rect.x + rect.w].to_vec())
+            .collect())
+    };
+    let got =
+        landing_sites::zones::zone_stats(grid, CellSize::new(1.0, 1.0).unwrap(), read, |id| {
+            Ok(vec![1.0; grid.core(id).len()])
+        })
+        .unwrap();
+    assert_eq!(got.len(), 1);
+    let z = got.values().next().unwrap();
+    let (n, d2, at, _, _) = want[&z.first];
+    assert_eq!((z.pixels, z.touchdown), (n, at));
+    assert!(
+        (z.max_d2 - d2).abs() < 1e-9 && d2 > 40.0 * 40.0,
+        "{} vs {d2}",
+        z.max_d2
+    );
+}

@@ -1,0 +1,191 @@
+//! Landing zones as features (`detect --zones`): per zone — an 8-connected component of
+//! landing pixels in the final map, across tile seams — its area, centroid, slope statistics,
+//! inscribed radius and touchdown point (the centre of the largest disc of landing pixels).
+//!
+//! The inscribed radius is the largest distance from a zone pixel's centre to the nearest
+//! non-landing pixel centre (raster edge and nodata are obstacles), computed exactly per tile:
+//! the tile is read with a halo, and the halo is doubled until every distance found is shorter
+//! than the halo, so no obstacle outside it could be nearer. Statistics of zones crossing seams
+//! are merged through the stitcher's union-find. Zones are keyed by their first pixel in a
+//! row-major scan, which is also the top-left corner of their polygon's topmost row.
+
+use std::collections::HashMap;
+
+use crate::grid::{Rect, TileGrid, TileId};
+use crate::label::{label, perimeter};
+use crate::mask::class;
+use crate::params::{CellSize, Connectivity};
+use crate::radius::distance_sq;
+use crate::stitch::Stitcher;
+use crate::tile::Seams;
+
+/// What is known of one zone (or part of one).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ZoneStats {
+    /// First pixel in row-major order: `(row, col)`.
+    pub first: (u32, u32),
+    pub pixels: u64,
+    /// Sums of pixel-centre column and row indices (for the centroid).
+    pub sum_col: f64,
+    pub sum_row: f64,
+    pub slope_sum: f64,
+    pub slope_max: f64,
+    /// Largest squared distance (m²) to an obstacle, and where (`(row, col)`; ties: first).
+    pub max_d2: f64,
+    pub touchdown: (u32, u32),
+}
+
+impl ZoneStats {
+    fn pixel(row: u32, col: u32, slope: f64, d2: f64) -> ZoneStats {
+        ZoneStats {
+            first: (row, col),
+            pixels: 1,
+            sum_col: col as f64,
+            sum_row: row as f64,
+            slope_sum: slope,
+            slope_max: slope,
+            max_d2: d2,
+            touchdown: (row, col),
+        }
+    }
+    /// Merges another part of the same zone (commutative, so seams may join in any order).
+    pub fn merge(&mut self, o: &ZoneStats) {
+        self.first = self.first.min(o.first);
+        self.pixels += o.pixels;
+        self.sum_col += o.sum_col;
+        self.sum_row += o.sum_row;
+        self.slope_sum += o.slope_sum;
+        self.slope_max = self.slope_max.max(o.slope_max);
+        if o.max_d2 > self.max_d2 || (o.max_d2 == self.max_d2 && o.touchdown < self.touchdown) {
+            self.max_d2 = o.max_d2;
+            self.touchdown = o.touchdown;
+        }
+    }
+    pub fn inscribed_radius_m(&self) -> f64 {
+        self.max_d2.sqrt()
+    }
+    pub fn mean_slope_deg(&self) -> f64 {
+        self.slope_sum / self.pixels as f64
+    }
+}
+
+/// First halo tried, in pixels.
+const FIRST_HALO: usize = 16;
+
+/// Exact squared distances to the nearest obstacle for the core pixels of `core`, reading
+/// windows through `read` with a growing halo.
+fn core_distances(
+    grid: &TileGrid,
+    core: Rect,
+    cell: CellSize,
+    read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
+) -> crate::Result<Vec<f64>> {
+    let min_cell = cell.dx().min(cell.dy());
+    let mut halo = FIRST_HALO;
+    loop {
+        let x0 = core.x.saturating_sub(halo);
+        let y0 = core.y.saturating_sub(halo);
+        let win = Rect {
+            x: x0,
+            y: y0,
+            w: (core.x + core.w + halo).min(grid.width()) - x0,
+            h: (core.y + core.h + halo).min(grid.height()) - y0,
+        };
+        let classes = read(win)?;
+        let (pw, ph) = (win.w + 2, win.h + 2);
+        let mut free = vec![false; pw * ph];
+        for y in 0..win.h {
+            for x in 0..win.w {
+                free[(y + 1) * pw + x + 1] = classes[y * win.w + x] == class::LANDING;
+            }
+        }
+        let d2 = distance_sq(&free, pw, ph, cell);
+        let (ox, oy) = (core.x - x0 + 1, core.y - y0 + 1);
+        let out: Vec<f64> = (0..core.len())
+            .map(|i| d2[(oy + i / core.w) * pw + ox + i % core.w])
+            .collect();
+        let whole = win.w == grid.width() && win.h == grid.height();
+        let limit = ((halo + 1) as f64 * min_cell).powi(2);
+        if whole || out.iter().all(|&d| d.is_infinite() || d < limit) {
+            return Ok(out);
+        }
+        halo *= 2;
+    }
+}
+
+/// Statistics of every zone, keyed by first pixel. `read` gives windows of the final class
+/// map; `slope` gives the Horn slope (degrees) of a tile's core pixels.
+pub fn zone_stats(
+    grid: TileGrid,
+    cell: CellSize,
+    mut read: impl FnMut(Rect) -> crate::Result<Vec<u8>>,
+    mut slope: impl FnMut(TileId) -> crate::Result<Vec<f64>>,
+) -> crate::Result<HashMap<(u32, u32), ZoneStats>> {
+    let mut stitcher = Stitcher::new(grid, Connectivity::Eight, None);
+    let mut zones = HashMap::new();
+    let mut seam_parts: Vec<ZoneStats> = Vec::new();
+    for id in grid.tiles() {
+        let core = grid.core(id);
+        let classes = read(core)?;
+        let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
+        let labels = label(&mask, core.w, core.h, Connectivity::Eight);
+        if labels.count() == 0 {
+            stitcher.add(Seams {
+                id,
+                perimeter: perimeter(&labels).0,
+                sizes: vec![],
+                clear: vec![],
+            });
+            continue;
+        }
+        let d2 = core_distances(&grid, core, cell, &mut read)?;
+        let slopes = slope(id)?;
+        let mut parts: Vec<Option<ZoneStats>> = vec![None; labels.count()];
+        for (i, &l) in labels.labels.iter().enumerate() {
+            if l == 0 {
+                continue;
+            }
+            let (row, col) = ((core.y + i / core.w) as u32, (core.x + i % core.w) as u32);
+            let px = ZoneStats::pixel(row, col, slopes[i], d2[i]);
+            match &mut parts[l as usize - 1] {
+                Some(z) => z.merge(&px),
+                slot => *slot = Some(px),
+            }
+        }
+        let (perim, seam_of) = perimeter(&labels);
+        let n_seam = perim.count as usize;
+        let mut seam_stats = vec![None; n_seam];
+        for (l, part) in parts.into_iter().enumerate() {
+            let part = part.expect("every label has pixels");
+            match seam_of[l + 1] {
+                0 => {
+                    zones.insert(part.first, part);
+                }
+                k => seam_stats[k as usize - 1] = Some(part),
+            }
+        }
+        seam_parts.extend(
+            seam_stats
+                .into_iter()
+                .map(|s| s.expect("every seam label has pixels")),
+        );
+        stitcher.add(Seams {
+            id,
+            perimeter: perim,
+            sizes: vec![0; n_seam],
+            clear: vec![0; n_seam],
+        });
+    }
+    let roots = stitcher.into_roots();
+    let mut merged: HashMap<u32, ZoneStats> = HashMap::new();
+    for (node, part) in seam_parts.iter().enumerate() {
+        merged
+            .entry(roots[node])
+            .and_modify(|z| z.merge(part))
+            .or_insert(*part);
+    }
+    for z in merged.into_values() {
+        zones.insert(z.first, z);
+    }
+    Ok(zones)
+}
