@@ -97,14 +97,11 @@ fn a_long_narrow_lane_fails_and_a_square_field_passes() {
     assert_eq!(out[17 * w + 27], 1, "the field does");
 }
 
+/// Per zone (keyed by first pixel): pixels, max squared distance, touchdown, mean and max slope.
+type ZoneTruth = std::collections::HashMap<(u32, u32), (u64, f64, (u32, u32), f64, f64)>;
+
 /// Brute-force zone statistics: flood fill, distances to every obstacle (with the outside ring).
-fn zones_oracle(
-    c: &[u8],
-    w: usize,
-    h: usize,
-    d: f64,
-    slope: &[f64],
-) -> std::collections::HashMap<(u32, u32), (u64, f64, (u32, u32), f64, f64)> {
+fn zones_oracle(c: &[u8], w: usize, h: usize, d: f64, slope: &[f64]) -> ZoneTruth {
     let (wi, hi) = (w as isize, h as isize);
     let obstacle =
         |x: isize, y: isize| x < 0 || y < 0 || x >= wi || y >= hi || c[(y * wi + x) as usize] != 1;
