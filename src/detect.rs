@@ -34,6 +34,8 @@ pub struct DetectArgs {
     pub state: Option<PathBuf>,
     /// `--min-radius R`: zones must hold a disc of radius R metres (see `radius`).
     pub min_radius: Option<f64>,
+    /// `--zones FILE`: the landing zones as polygons (GeoPackage, or GeoJSON by extension).
+    pub zones: Option<PathBuf>,
 }
 
 /// What `detect` did.
@@ -73,6 +75,8 @@ pub struct Summary {
     /// hold a disc of that radius and remain.
     pub min_radius_m: Option<f64>,
     pub zones_with_disc: Option<u64>,
+    /// With `--zones`: how many features were written and their inscribed radii.
+    pub zone_features: Option<crate::vector::RadiusDistribution>,
     /// With `--state`: tiles kept from earlier runs and tiles computed now.
     pub tiles_reused: u64,
     pub tiles_computed: u64,
@@ -188,7 +192,11 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         return Err(Error::Input("--threads must be at least 1".into()));
     }
     let out_dir = target_dir(&args.out, "--out")?;
-    for (p, what) in [(&args.summary, "--summary"), (&args.preview, "--preview")] {
+    for (p, what) in [
+        (&args.summary, "--summary"),
+        (&args.preview, "--preview"),
+        (&args.zones, "--zones"),
+    ] {
         if let Some(p) = p {
             target_dir(p, what)?;
             if p == &args.out {
@@ -313,6 +321,25 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             filtered
         }
     };
+    let zones_tmp = args.zones.as_ref().map(|z| {
+        let name = z
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        // Keeps the extension, which picks the OGR driver.
+        z.with_file_name(format!(".landing-sites-{}-{name}", std::process::id()))
+    });
+    let mut zone_features = None;
+    if let (Some(tmp), Some(_)) = (&zones_tmp, &args.zones) {
+        let t = Instant::now();
+        let _ = std::fs::remove_file(tmp);
+        let result = write_zones(&classes_path, tmp, work.path(), grid, cell, &inputs);
+        if result.is_err() {
+            let _ = std::fs::remove_file(tmp);
+        }
+        zone_features = Some(result?);
+        stats.seconds_pass2 += t.elapsed().as_secs_f64();
+    }
     let [nodata, landing, no_landing, object] = stats.class_counts;
     let pixels = (grid.width() * grid.height()) as u64;
     if nodata == pixels {
@@ -373,6 +400,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         warnings,
         min_radius_m: args.min_radius,
         zones_with_disc,
+        zone_features,
         tiles_reused: stats.tiles_reused,
         tiles_computed: stats.tiles_computed,
     };
@@ -384,6 +412,9 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         std::fs::rename(&preview_tmp, p)
             .or_else(|_| std::fs::copy(&preview_tmp, p).map(|_| ()))
             .map_err(|e| Error::io(format!("writing {}", p.display()), e))?;
+    }
+    if let (Some(tmp), Some(z)) = (&zones_tmp, &args.zones) {
+        std::fs::rename(tmp, z).map_err(|e| Error::io(format!("writing {}", z.display()), e))?;
     }
     if let Some(p) = &args.summary {
         let json = serde_json::to_vec_pretty(&summary).expect("summary serialises");
@@ -459,6 +490,47 @@ fn apply_min_radius(
     })?;
     out.close()?;
     Ok((counts, kept))
+}
+
+/// The zones of the class raster at `classes` as polygons with statistics, into `out`.
+fn write_zones(
+    classes: &Path,
+    out: &Path,
+    work: &Path,
+    grid: TileGrid,
+    cell: CellSize,
+    inputs: &GdalInputs,
+) -> Result<crate::vector::RadiusDistribution> {
+    use crate::engine::{Inputs, Model, Reader};
+    let ds = gdal::Dataset::open(classes)
+        .map_err(|e| Error::gdal(format!("opening {}", classes.display()), e))?;
+    let band = ds.rasterband(1).map_err(|e| Error::gdal("class band", e))?;
+    let read = |rect: crate::grid::Rect| -> Result<Vec<u8>> {
+        let b = band
+            .read_as::<u8>(
+                (rect.x as isize, rect.y as isize),
+                (rect.w, rect.h),
+                (rect.w, rect.h),
+                None,
+            )
+            .map_err(|e| Error::gdal("reading classes for --zones", e))?;
+        Ok(b.data().to_vec())
+    };
+    let mut dsm = inputs.reader(Model::Dsm)?;
+    let mut dtm = inputs.reader(Model::Dtm)?;
+    // The zones' slope statistics: Horn slope of the gap-filled DSM, as in pass 1.
+    let slope = |id: crate::grid::TileId| -> Result<Vec<f64>> {
+        let window = grid.window(id);
+        let (pw, ph) = window.padded_size();
+        let (mut s, mut t) = (vec![f64::NAN; pw * ph], vec![f64::NAN; pw * ph]);
+        dsm.read(&window, &mut s)?;
+        dtm.read(&window, &mut t)?;
+        crate::mask::fill_dsm_gaps(&mut s, &t);
+        Ok(crate::slope::slope_degrees(&s, pw, ph, cell))
+    };
+    let zones = crate::zones::zone_stats(grid, cell, read, slope)?;
+    drop(band);
+    crate::vector::write_zones(classes, out, work, &zones, cell.area())
 }
 
 /// What a run with `--state` computed before starting.

@@ -53,6 +53,8 @@ pub mod preview;
 pub mod scene;
 /// Incremental, resumable runs: the state directory.
 pub mod state;
+/// GDAL/OGR output of the zones as polygons with their attributes.
+pub mod vector;
 
 pub use error::{Error, Result};
 pub use params::{CellSize, Connectivity, Method, Order, Params, Quadtree};

@@ -449,6 +449,10 @@ struct DetectCli {
     /// ground fits in it (raster edge and nodata are obstacles); others become class 2
     #[arg(long, value_name = "M", allow_negative_numbers = true)]
     min_radius: Option<f64>,
+    /// Also write the landing zones as polygons with area, centroid, WGS 84 touchdown point,
+    /// slope statistics and inscribed radius (GeoPackage; GeoJSON if the name ends in .geojson)
+    #[arg(long, value_name = "ZONES.gpkg")]
+    zones: Option<PathBuf>,
     /// Keep per-tile results in DIR so a later run recomputes only the tiles whose source files
     /// changed, resumes after a crash, and skips the whole run when nothing changed
     /// (docs/NIGHTLY.md). One run at a time per DIR.
@@ -481,6 +485,7 @@ fn run_detect(c: DetectCli) -> Result<(), landing_sites::Error> {
         progress: Mode::detect(c.quiet),
         state: c.state,
         min_radius: c.min_radius,
+        zones: c.zones,
     };
     match detect(&args)? {
         Report::UpToDate { .. } if !c.quiet => eprintln!(
