@@ -529,7 +529,7 @@ fn write_zones(
         Ok(crate::slope::slope_degrees(&s, pw, ph, cell))
     };
     let zones = crate::zones::zone_stats(grid, cell, read, slope)?;
-    drop(band);
+    drop(ds);
     crate::vector::write_zones(classes, out, work, &zones, cell.area())
 }
 
