@@ -45,6 +45,9 @@ fn components(c: &[u8], w: usize, h: usize) -> Vec<u64> {
     sizes
 }
 
+/// Pixels, inscribed radius, touchdown point: what identifies a zone across runs.
+type ZoneKey = (i64, f64, (f64, f64));
+
 struct Zone {
     pixels: i64,
     area: f64,
@@ -114,7 +117,7 @@ fn zones(path: &Path) -> (Vec<Zone>, gdal::spatial_ref::SpatialRef) {
 fn one_feature_per_landing_component_with_exact_areas_for_every_tile_size() {
     let t = tempfile::tempdir().unwrap();
     let (dsm, dtm) = (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"));
-    let mut previous: Option<Vec<(i64, f64, (f64, f64))>> = None;
+    let mut previous: Option<Vec<ZoneKey>> = None;
     for tile in ["37", "128", "1000"] {
         let out = t.path().join(format!("z{tile}.tif"));
         let gpkg = t.path().join(format!("z{tile}.gpkg"));
@@ -155,7 +158,7 @@ fn one_feature_per_landing_component_with_exact_areas_for_every_tile_size() {
         }
         assert!(srs == gdal::Dataset::open(&dsm).unwrap().spatial_ref().unwrap());
         // The same zones, seams or not.
-        let mut key: Vec<(i64, f64, (f64, f64))> = z
+        let mut key: Vec<ZoneKey> = z
             .iter()
             .map(|z| (z.pixels, z.radius, z.touchdown))
             .collect();
