@@ -552,6 +552,7 @@ fn plan_state(
     cell: CellSize,
     warn: &dyn Fn(&str),
 ) -> Result<StatePlan> {
+    // What the first pass depends on: a change voids the tiles.
     let base = serde_json::to_vec(&(
         crate::VERSION,
         &args.params,
@@ -584,7 +585,13 @@ fn plan_state(
         )?);
     }
     let keys = state::tile_keys(grid, base_key, &sources);
-    let run_key = keys.iter().fold(base_key, |h, k| fnv(h, &k.to_le_bytes()));
+    // What else the published result depends on: a change reruns from the kept tiles.
+    let after =
+        serde_json::to_vec(&(args.min_radius, &args.zones, &args.preview)).expect("serialises");
+    let run_key = fnv(
+        keys.iter().fold(base_key, |h, k| fnv(h, &k.to_le_bytes())),
+        &after,
+    );
     Ok(StatePlan {
         base_key,
         sources,

@@ -334,3 +334,36 @@ fn a_write_error_exits_1_and_keeps_the_previous_output_and_a_usable_state() {
         .collect();
     assert!(stray.is_empty(), "{stray:?}");
 }
+
+#[test]
+fn asking_for_more_outputs_is_not_up_to_date_and_reuses_every_tile() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "37");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    assert!(detect(&sc, &out, Some(&st), &["-q"]).status.success());
+    let zones = t.path().join("zones.gpkg");
+    let sj = t.path().join("s.json");
+    let o = detect(
+        &sc,
+        &out,
+        Some(&st),
+        &[
+            "--zones",
+            s(&zones),
+            "--min-radius",
+            "3",
+            "--summary",
+            s(&sj),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("up to date"));
+    assert!(zones.exists());
+    let j = summary(&sj);
+    assert_eq!(
+        j["tiles_computed"].as_u64(),
+        Some(0),
+        "the first passes are all reused"
+    );
+    assert_eq!(read_u8(&out).2, clean(&sc, &["--min-radius", "3"]));
+}
