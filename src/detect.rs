@@ -333,7 +333,15 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     if let (Some(tmp), Some(_)) = (&zones_tmp, &args.zones) {
         let t = Instant::now();
         let _ = std::fs::remove_file(tmp);
-        let result = write_zones(&classes_path, tmp, work.path(), grid, cell, &inputs);
+        let result = write_zones(
+            &classes_path,
+            tmp,
+            work.path(),
+            grid,
+            cell,
+            &inputs,
+            args.progress,
+        );
         if result.is_err() {
             let _ = std::fs::remove_file(tmp);
         }
@@ -500,22 +508,9 @@ fn write_zones(
     grid: TileGrid,
     cell: CellSize,
     inputs: &GdalInputs,
+    progress: Mode,
 ) -> Result<crate::vector::RadiusDistribution> {
     use crate::engine::{Inputs, Model, Reader};
-    let ds = gdal::Dataset::open(classes)
-        .map_err(|e| Error::gdal(format!("opening {}", classes.display()), e))?;
-    let band = ds.rasterband(1).map_err(|e| Error::gdal("class band", e))?;
-    let read = |rect: crate::grid::Rect| -> Result<Vec<u8>> {
-        let b = band
-            .read_as::<u8>(
-                (rect.x as isize, rect.y as isize),
-                (rect.w, rect.h),
-                (rect.w, rect.h),
-                None,
-            )
-            .map_err(|e| Error::gdal("reading classes for --zones", e))?;
-        Ok(b.data().to_vec())
-    };
     let mut dsm = inputs.reader(Model::Dsm)?;
     let mut dtm = inputs.reader(Model::Dtm)?;
     // The zones' slope statistics: Horn slope of the gap-filled DSM, as in pass 1.
@@ -528,9 +523,7 @@ fn write_zones(
         crate::mask::fill_dsm_gaps(&mut s, &t);
         Ok(crate::slope::slope_degrees(&s, pw, ph, cell))
     };
-    let zones = crate::zones::zone_stats(grid, cell, read, slope)?;
-    drop(ds);
-    crate::vector::write_zones(classes, out, work, &zones, cell.area())
+    crate::vector::write_zones(classes, out, work, cell, grid.tile_size(), slope, progress)
 }
 
 /// What a run with `--state` computed before starting.

@@ -113,22 +113,56 @@ fn core_distances(
     }
 }
 
-/// Statistics of every zone, keyed by first pixel. `read` gives windows of the final class
-/// map; `slope` gives the Horn slope (degrees) of a tile's core pixels.
+/// Statistics of every zone, keyed by first pixel (see [`zone_pass`]; for tests and small
+/// rasters).
 pub fn zone_stats(
+    grid: TileGrid,
+    cell: CellSize,
+    read: impl FnMut(Rect) -> crate::Result<Vec<u8>>,
+    slope: impl FnMut(TileId) -> crate::Result<Vec<f64>>,
+) -> crate::Result<HashMap<(u32, u32), ZoneStats>> {
+    let mut zones = HashMap::new();
+    zone_pass(
+        grid,
+        cell,
+        read,
+        slope,
+        |_, z| {
+            zones.insert(z.first, *z);
+            Ok(())
+        },
+        |_, _| Ok(()),
+    )?;
+    Ok(zones)
+}
+
+/// The zones pass, in bounded memory but for one record per component crossing a seam: every
+/// zone gets an id (1, 2, …) and its statistics go to `emit` once final; then `write_ids`
+/// receives, tile by tile, each pixel's zone id (0 off the zones).
+pub fn zone_pass(
     grid: TileGrid,
     cell: CellSize,
     mut read: impl FnMut(Rect) -> crate::Result<Vec<u8>>,
     mut slope: impl FnMut(TileId) -> crate::Result<Vec<f64>>,
-) -> crate::Result<HashMap<(u32, u32), ZoneStats>> {
+    mut emit: impl FnMut(u32, &ZoneStats) -> crate::Result<()>,
+    mut write_ids: impl FnMut(Rect, &[u32]) -> crate::Result<()>,
+) -> crate::Result<u32> {
     let mut stitcher = Stitcher::new(grid, Connectivity::Eight, None);
-    let mut zones = HashMap::new();
     let mut seam_parts: Vec<ZoneStats> = Vec::new();
-    for id in grid.tiles() {
-        let core = grid.core(id);
-        let classes = read(core)?;
+    // Per tile: the first id of its interior zones, and the first node of its seam labels.
+    let mut first_interior = vec![0u32; grid.len()];
+    let mut first_node = vec![0usize; grid.len()];
+    let mut next_id = 1u32;
+    let landing_labels = |classes: &[u8], core: Rect| {
         let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
-        let labels = label(&mask, core.w, core.h, Connectivity::Eight);
+        label(&mask, core.w, core.h, Connectivity::Eight)
+    };
+    for id in grid.tiles() {
+        let index = grid.index(id);
+        let core = grid.core(id);
+        let labels = landing_labels(&read(core)?, core);
+        first_interior[index] = next_id;
+        first_node[index] = seam_parts.len();
         if labels.count() == 0 {
             stitcher.add(Seams {
                 id,
@@ -159,7 +193,8 @@ pub fn zone_stats(
             let part = part.expect("every label has pixels");
             match seam_of[l + 1] {
                 0 => {
-                    zones.insert(part.first, part);
+                    emit(next_id, &part)?;
+                    next_id += 1;
                 }
                 k => seam_stats[k as usize - 1] = Some(part),
             }
@@ -176,6 +211,7 @@ pub fn zone_stats(
             clear: vec![0; n_seam],
         });
     }
+    // Zones crossing seams: merge their parts, then give each an id, in node order.
     let roots = stitcher.into_roots();
     let mut merged: HashMap<u32, ZoneStats> = HashMap::new();
     for (node, part) in seam_parts.iter().enumerate() {
@@ -184,8 +220,33 @@ pub fn zone_stats(
             .and_modify(|z| z.merge(part))
             .or_insert(*part);
     }
-    for z in merged.into_values() {
-        zones.insert(z.first, z);
+    let mut root_ids: HashMap<u32, u32> = HashMap::new();
+    for &root in &roots {
+        if let std::collections::hash_map::Entry::Vacant(e) = root_ids.entry(root) {
+            e.insert(next_id);
+            emit(next_id, &merged[&root])?;
+            next_id += 1;
+        }
     }
-    Ok(zones)
+    drop(merged);
+    // Ids per pixel, tile by tile, from the same labels.
+    for id in grid.tiles() {
+        let index = grid.index(id);
+        let core = grid.core(id);
+        let labels = landing_labels(&read(core)?, core);
+        let (_, seam_of) = perimeter(&labels);
+        let mut interior = first_interior[index];
+        let ids_of: Vec<u32> = std::iter::once(0)
+            .chain((1..=labels.count()).map(|l| match seam_of[l] {
+                0 => {
+                    interior += 1;
+                    interior - 1
+                }
+                k => root_ids[&roots[first_node[index] + k as usize - 1]],
+            }))
+            .collect();
+        let ids: Vec<u32> = labels.labels.iter().map(|&l| ids_of[l as usize]).collect();
+        write_ids(core, &ids)?;
+    }
+    Ok(next_id - 1)
 }
