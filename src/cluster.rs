@@ -171,21 +171,7 @@ pub fn plan(
     ))
     .expect("serialises");
     let base_key = state::fnv(0, &base);
-    let mut sources = Vec::new();
-    for r in [&d, &t] {
-        let files = if r.sources.is_empty() {
-            state::gdal_file_list(&r.path)?
-        } else {
-            r.sources.clone()
-        };
-        sources.extend(state::sources(
-            &files,
-            &d.geo_transform,
-            grid.width(),
-            grid.height(),
-            st.previous.as_ref(),
-        )?);
-    }
+    let sources = state::input_sources(&d, &t, &grid, st.previous.as_ref())?;
     let keys = state::tile_keys(&grid, base_key, &sources);
     let abs = |r: &RasterInfo| {
         std::fs::canonicalize(&r.path)

@@ -562,21 +562,7 @@ fn plan_state(
             st.clear_tiles()?;
         }
     }
-    let mut sources = Vec::new();
-    for r in [dsm, dtm] {
-        let files = if r.sources.is_empty() {
-            state::gdal_file_list(&r.path)?
-        } else {
-            r.sources.clone()
-        };
-        sources.extend(state::sources(
-            &files,
-            &dsm.geo_transform,
-            grid.width(),
-            grid.height(),
-            st.previous.as_ref(),
-        )?);
-    }
+    let sources = state::input_sources(dsm, dtm, grid, st.previous.as_ref())?;
     let keys = state::tile_keys(grid, base_key, &sources);
     // What else the published result depends on: a change reruns from the kept tiles.
     let after =

@@ -93,6 +93,40 @@ pub fn distance_sq(free: &[bool], w: usize, h: usize, cell: CellSize) -> Vec<f64
     d
 }
 
+/// Squared distances (m²) from the core pixels of `core` to the nearest obstacle (non-landing
+/// pixel), computed on a window of `halo` pixels around the core, clipped to the raster; the
+/// outside of the raster counts as obstacle. Exact for every distance shorter than
+/// `(halo + 1) × the smaller cell side`; longer ones are only known to be at least that.
+pub fn window_distances(
+    grid: &TileGrid,
+    core: Rect,
+    halo: usize,
+    cell: CellSize,
+    read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
+) -> crate::Result<Vec<f64>> {
+    let (x0, y0) = (core.x.saturating_sub(halo), core.y.saturating_sub(halo));
+    let win = Rect {
+        x: x0,
+        y: y0,
+        w: (core.x + core.w + halo).min(grid.width()) - x0,
+        h: (core.y + core.h + halo).min(grid.height()) - y0,
+    };
+    let classes = read(win)?;
+    // One ring of obstacles around the window stands for the outside of the raster.
+    let (pw, ph) = (win.w + 2, win.h + 2);
+    let mut free = vec![false; pw * ph];
+    for y in 0..win.h {
+        for x in 0..win.w {
+            free[(y + 1) * pw + x + 1] = classes[y * win.w + x] == class::LANDING;
+        }
+    }
+    let d2 = distance_sq(&free, pw, ph, cell);
+    let (ox, oy) = (core.x - x0 + 1, core.y - y0 + 1);
+    Ok((0..core.len())
+        .map(|i| d2[(oy + i / core.w) * pw + ox + i % core.w])
+        .collect())
+}
+
 /// Halo in pixels for radius `r` metres.
 pub fn halo(r: f64, cell: CellSize) -> usize {
     (r / cell.dx().min(cell.dy())).ceil() as usize + 1
@@ -118,35 +152,13 @@ pub fn filter(
     let (mut kept, mut removed) = (0u64, 0u64);
     for id in grid.tiles() {
         let core = grid.core(id);
-        let win = Rect {
-            x: core.x.saturating_sub(hpx),
-            y: core.y.saturating_sub(hpx),
-            w: 0,
-            h: 0,
-        };
-        let win = Rect {
-            w: (core.x + core.w + hpx).min(grid.width()) - win.x,
-            h: (core.y + core.h + hpx).min(grid.height()) - win.y,
-            ..win
-        };
-        let classes = read(win)?;
-        // Pad by one obstacle ring where the window meets the raster edge.
-        let (pw, ph) = (win.w + 2, win.h + 2);
-        let mut free = vec![false; pw * ph];
-        for y in 0..win.h {
-            for x in 0..win.w {
-                free[(y + 1) * pw + x + 1] = classes[y * win.w + x] == class::LANDING;
-            }
-        }
-        let d2 = distance_sq(&free, pw, ph, cell);
-        let (ox, oy) = (core.x - win.x + 1, core.y - win.y + 1);
-        let mask: Vec<bool> = (0..core.len())
-            .map(|i| free[(oy + i / core.w) * pw + ox + i % core.w])
-            .collect();
+        let d2 = window_distances(&grid, core, hpx, cell, &mut read)?;
+        // Landing pixels are exactly those at a positive distance from every obstacle.
+        let mask: Vec<bool> = d2.iter().map(|&d| d > 0.0).collect();
         let labels = label(&mask, core.w, core.h, Connectivity::Eight);
         let mut disc = vec![0u64; labels.count()];
         for (i, &l) in labels.labels.iter().enumerate() {
-            if l != 0 && d2[(oy + i / core.w) * pw + ox + i % core.w] >= r2 {
+            if l != 0 && d2[i] >= r2 {
                 disc[l as usize - 1] += 1;
             }
         }

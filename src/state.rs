@@ -259,6 +259,32 @@ pub fn sources(
         .collect()
 }
 
+/// The sources of both models of a run (a mosaic's files, or what GDAL lists for a file or
+/// VRT), with windows on the DSM's grid.
+pub fn input_sources(
+    dsm: &crate::io::RasterInfo,
+    dtm: &crate::io::RasterInfo,
+    grid: &TileGrid,
+    previous: Option<&Manifest>,
+) -> Result<Vec<Source>> {
+    let mut all = Vec::new();
+    for r in [dsm, dtm] {
+        let files = if r.sources.is_empty() {
+            gdal_file_list(&r.path)?
+        } else {
+            r.sources.clone()
+        };
+        all.extend(sources(
+            &files,
+            &dsm.geo_transform,
+            grid.width(),
+            grid.height(),
+            previous,
+        )?);
+    }
+    Ok(all)
+}
+
 /// Each tile's input key: the base key and the fingerprints of the sources its padded window
 /// touches.
 pub fn tile_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64> {

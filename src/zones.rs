@@ -15,7 +15,7 @@ use crate::grid::{Rect, TileGrid, TileId};
 use crate::label::{label, perimeter};
 use crate::mask::class;
 use crate::params::{CellSize, Connectivity};
-use crate::radius::distance_sq;
+use crate::radius::window_distances;
 use crate::stitch::Stitcher;
 use crate::tile::Seams;
 
@@ -72,8 +72,9 @@ impl ZoneStats {
 /// First halo tried, in pixels.
 const FIRST_HALO: usize = 16;
 
-/// Exact squared distances to the nearest obstacle for the core pixels of `core`, reading
-/// windows through `read` with a growing halo.
+/// Exact squared distances to the nearest obstacle for the core pixels of `core`: the halo
+/// doubles until every distance is shorter than what the halo guarantees (or the window is the
+/// whole raster).
 fn core_distances(
     grid: &TileGrid,
     core: Rect,
@@ -83,31 +84,14 @@ fn core_distances(
     let min_cell = cell.dx().min(cell.dy());
     let mut halo = FIRST_HALO;
     loop {
-        let x0 = core.x.saturating_sub(halo);
-        let y0 = core.y.saturating_sub(halo);
-        let win = Rect {
-            x: x0,
-            y: y0,
-            w: (core.x + core.w + halo).min(grid.width()) - x0,
-            h: (core.y + core.h + halo).min(grid.height()) - y0,
-        };
-        let classes = read(win)?;
-        let (pw, ph) = (win.w + 2, win.h + 2);
-        let mut free = vec![false; pw * ph];
-        for y in 0..win.h {
-            for x in 0..win.w {
-                free[(y + 1) * pw + x + 1] = classes[y * win.w + x] == class::LANDING;
-            }
-        }
-        let d2 = distance_sq(&free, pw, ph, cell);
-        let (ox, oy) = (core.x - x0 + 1, core.y - y0 + 1);
-        let out: Vec<f64> = (0..core.len())
-            .map(|i| d2[(oy + i / core.w) * pw + ox + i % core.w])
-            .collect();
-        let whole = win.w == grid.width() && win.h == grid.height();
+        let d2 = window_distances(grid, core, halo, cell, read)?;
+        let whole = core.x <= halo
+            && core.y <= halo
+            && core.x + core.w + halo >= grid.width()
+            && core.y + core.h + halo >= grid.height();
         let limit = ((halo + 1) as f64 * min_cell).powi(2);
-        if whole || out.iter().all(|&d| d.is_infinite() || d < limit) {
-            return Ok(out);
+        if whole || d2.iter().all(|&d| d.is_infinite() || d < limit) {
+            return Ok(d2);
         }
         halo *= 2;
     }
