@@ -479,17 +479,7 @@ fn apply_min_radius(
         metadata,
     )?;
     let mut counts = [0u64; class::COUNT];
-    let read = |rect: crate::grid::Rect| -> Result<Vec<u8>> {
-        let b = band
-            .read_as::<u8>(
-                (rect.x as isize, rect.y as isize),
-                (rect.w, rect.h),
-                (rect.w, rect.h),
-                None,
-            )
-            .map_err(|e| Error::gdal("reading classes for --min-radius", e))?;
-        Ok(b.data().to_vec())
-    };
+    let read = |rect: crate::grid::Rect| crate::io::read_classes(&band, rect, "--min-radius");
     let (kept, _) = crate::radius::filter(grid, cell, r, read, |rect, classes| {
         for &c in classes {
             counts[(c as usize).min(class::COUNT - 1)] += 1;

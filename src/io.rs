@@ -419,6 +419,23 @@ impl engine::Reader for GdalReader {
     }
 }
 
+/// Reads `rect` of a byte band (a class raster); `what` names the purpose in errors.
+pub fn read_classes(
+    band: &gdal::raster::RasterBand,
+    rect: crate::grid::Rect,
+    what: &str,
+) -> Result<Vec<u8>> {
+    let b = band
+        .read_as::<u8>(
+            (rect.x as isize, rect.y as isize),
+            (rect.w, rect.h),
+            (rect.w, rect.h),
+            None,
+        )
+        .map_err(|e| Error::gdal(format!("reading classes for {what}"), e))?;
+    Ok(b.data().to_vec())
+}
+
 /// How a model raster is written: as national LiDAR tiles are (GeoTIFF, DEFLATE with the
 /// floating-point predictor, 512-pixel blocks), nodata −9999.
 pub const MODEL_NODATA: f64 = -9999.0;

@@ -102,17 +102,7 @@ pub fn write_zones(
     let grid = crate::grid::TileGrid::new(w, h, tile)?;
     let bar = crate::progress::Pass::start(progress, "zones", grid.len() as u64);
     let band = src.rasterband(1).map_err(gdal_err("class band"))?;
-    let read = |rect: crate::grid::Rect| -> Result<Vec<u8>> {
-        let b = band
-            .read_as::<u8>(
-                (rect.x as isize, rect.y as isize),
-                (rect.w, rect.h),
-                (rect.w, rect.h),
-                None,
-            )
-            .map_err(gdal_err("reading classes for --zones"))?;
-        Ok(b.data().to_vec())
-    };
+    let read = |rect: crate::grid::Rect| crate::io::read_classes(&band, rect, "--zones");
     // Zone ids per pixel (0 off the zones): the polygonizer's source, mask and value.
     let ids_path = work.join("zone-ids.tif");
     let gtiff = DriverManager::get_driver_by_name("GTiff").map_err(gdal_err("GTiff"))?;
