@@ -94,6 +94,8 @@ impl Pass {
         let secs = self.start.elapsed().as_secs_f64();
         if let Some(b) = &self.bar {
             b.finish();
+            // indicatif leaves the cursor after the finished bar; the next line starts fresh.
+            eprintln!();
         }
         if self.lines.is_some() {
             eprintln!("{}: done, {secs:.1} s", self.name);
