@@ -116,6 +116,9 @@ pub fn cells(
     let tan2_max = tan2_threshold(params);
     let object_height = params.object_height_m();
     let (ex, ey) = (8.0 * cell.dx(), 8.0 * cell.dy());
+    // `slope::horn_tan_sq` written out over row slices: calling it through `window_at` per
+    // pixel made pass 1 of the 72 Mpx benchmark 2.2 s → 2.9 s. The test
+    // `cells_agree_with_the_slope_kernel` keeps the two copies equal.
     let mut out = Vec::with_capacity(w * h);
     for y in 0..h {
         let r0 = &dsm[y * pw..(y + 1) * pw];
@@ -182,6 +185,35 @@ mod tests {
             let deg = g2.sqrt().atan().to_degrees();
             if (deg - 10.0).abs() > 1e-9 {
                 assert_eq!(g2 <= t2, deg <= 10.0, "g2 {g2}");
+            }
+        }
+    }
+
+    #[test]
+    fn cells_agree_with_the_slope_kernel() {
+        use crate::slope::{horn_tan_sq, window_at};
+        let (pw, ph) = (9, 7);
+        // Heights with steps, NaN holes (including the ring) and a 2 m × 0.5 m cell.
+        let dsm: Vec<f64> = (0..pw * ph)
+            .map(|i| if i % 11 == 0 { f64::NAN } else { ((i * 7919) % 13) as f64 * 0.07 })
+            .collect();
+        let dtm: Vec<f64> = dsm.iter().map(|z| z - 0.3).collect();
+        let cell = CellSize::new(2.0, 0.5).unwrap();
+        for max in [1.0, 5.0, 10.0, 30.0] {
+            let p = Params::new(max, 0.5, 100.0, crate::params::Connectivity::Eight, Order::Paper).unwrap();
+            let got = cells(&dsm, &dtm, pw, ph, cell, &p);
+            for y in 0..ph - 2 {
+                for x in 0..pw - 2 {
+                    let win = window_at(&dsm, pw, x, y);
+                    let want = if dtm[(y + 1) * pw + x + 1].is_nan() {
+                        Cell::Nodata
+                    } else if horn_tan_sq(win, cell) <= tan2_threshold(&p) {
+                        Cell::Flat
+                    } else {
+                        Cell::Steep
+                    };
+                    assert_eq!(got[y * (pw - 2) + x], want, "({x},{y}) max {max}");
+                }
             }
         }
     }
