@@ -58,12 +58,6 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
         .map_err(|e| Error::Input(format!("{} is not a valid plan file: {e}", path.display())))
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(format!("writing {}", tmp.display()), e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(format!("writing {}", path.display()), e))
-}
-
 /// The opened inputs, grid and cell size of a plan, checked to be what `plan` saw.
 struct Opened {
     plan: Plan,
@@ -192,11 +186,11 @@ pub fn plan(
         threads,
         out: out.map(|o| std::path::absolute(o).unwrap_or_else(|_| o.to_path_buf())),
     };
-    write_atomic(
+    crate::atomic::write(
         &dir.join("keys.json"),
         &serde_json::to_vec(&keys).expect("serialises"),
     )?;
-    write_atomic(
+    crate::atomic::write(
         &dir.join("plan.json"),
         &serde_json::to_vec_pretty(&plan).expect("serialises"),
     )?;
@@ -271,8 +265,8 @@ pub fn stitch(dir: &Path) -> Result<u64> {
     }
     let table = stitcher.finish(o.cell, &o.plan.params);
     zones += table.zones;
-    write_atomic(&dir.join("seams.bin"), &table.encode())?;
-    write_atomic(&dir.join("zones.json"), zones.to_string().as_bytes())?;
+    crate::atomic::write(&dir.join("seams.bin"), &table.encode())?;
+    crate::atomic::write(&dir.join("zones.json"), zones.to_string().as_bytes())?;
     Ok(zones)
 }
 

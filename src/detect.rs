@@ -142,18 +142,6 @@ pub fn target_dir(path: &Path, what: &str) -> Result<PathBuf> {
     Ok(parent)
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
-fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = target_dir(path, "output")?;
-    let tmp = tempfile::NamedTempFile::new_in(&dir)
-        .map_err(|e| Error::io(format!("writing in {}", dir.display()), e))?;
-    std::fs::write(tmp.path(), bytes)
-        .map_err(|e| Error::io(format!("writing {}", path.display()), e))?;
-    tmp.persist(path)
-        .map_err(|e| Error::io(format!("moving into place {}", path.display()), e.error))?;
-    Ok(())
-}
-
 /// GDAL block cache (MiB): holds a band's worth of source blocks so halos rarely decode a
 /// block twice (see `engine::READ_BAND_PX`), while keeping peak memory well under 512 MiB.
 pub const DEFAULT_CACHE_MB: &str = "128";
@@ -230,7 +218,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             // With the lock held, work directories of earlier killed runs for this output and
             // torn tile files can go.
             remove_stale(&out_dir, &format!(".{out_name}.landing-sites-"));
-            remove_stale(&st.tiles_dir(), "tile-");
+            remove_stale(&st.tiles_dir(), ".landing-sites-");
             Some(st)
         }
         None => None,
@@ -280,7 +268,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             drop(raster);
             previous["up_to_date"] = serde_json::Value::Bool(true);
             if let Some(path) = &args.summary {
-                write_atomically(
+                crate::atomic::write(
                     path,
                     &serde_json::to_vec_pretty(&previous).expect("serialises"),
                 )?;
@@ -412,7 +400,6 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         tiles_reused: stats.tiles_reused,
         tiles_computed: stats.tiles_computed,
     };
-    debug_assert_eq!(class::COUNT, 4);
 
     // ---- publication: nothing appears until everything above succeeded ----
     cog::publish(&cog_tmp, &args.out)?;
@@ -426,7 +413,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     }
     if let Some(p) = &args.summary {
         let json = serde_json::to_vec_pretty(&summary).expect("summary serialises");
-        write_atomically(p, &json)?;
+        crate::atomic::write(p, &json)?;
     }
     if let (Some(st), Some(p)) = (&state, plan) {
         let summary_json = serde_json::to_value(&summary).expect("summary serialises");

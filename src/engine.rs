@@ -548,18 +548,13 @@ impl DirScratch {
 
 impl Scratch for DirScratch {
     fn put(&self, tile_index: usize, fp: &FirstPass) -> Result<()> {
-        let path = self.path(tile_index);
-        let tmp = self.dir.join(format!("tile-{tile_index:08}.bin.tmp"));
         let mut bytes = self
             .keys
             .as_ref()
             .map(|k| k[tile_index].to_le_bytes().to_vec())
             .unwrap_or_default();
         bytes.extend_from_slice(&fp.encode());
-        std::fs::write(&tmp, &bytes)
-            .map_err(|e| Error::io(format!("writing {}", tmp.display()), e))?;
-        std::fs::rename(&tmp, &path)
-            .map_err(|e| Error::io(format!("writing {}", path.display()), e))
+        crate::atomic::write(&self.path(tile_index), &bytes)
     }
     fn get(&self, tile_index: usize) -> Result<FirstPass> {
         let (path, map, skip) = self.load(tile_index)?.ok_or_else(|| {

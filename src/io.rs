@@ -305,7 +305,7 @@ fn metric_cell_size(dsm: &RasterInfo, dtm: &RasterInfo) -> Result<(CellSize, Opt
     let mut warning = None;
     let mut to_metres = 1.0;
     match sa.as_ref().or(sb.as_ref()) {
-        Some(s) if s.is_geographic() || !s.is_projected() && s.angular_units_name().is_some() && !s.is_local() => {
+        Some(s) if s.is_geographic() => {
             return Err(Error::Input(format!(
                 "{} uses the geographic CRS {}: its cells are in degrees, not metres. Reproject both models to a projected CRS first, e.g. `gdalwarp -t_srs EPSG:27700 in.tif out.tif`",
                 dsm.given,

@@ -4,6 +4,8 @@
 //! contract of what each output pixel means. The core (everything above `io`) needs no GDAL
 //! and runs on plain arrays; `io`, `cog`, `preview` and `detect` are the GDAL layer.
 
+/// Files that appear whole or not at all (write, then rename).
+pub mod atomic;
 /// Second pass of one tile: the final classes.
 pub mod classify;
 /// The generic, GDAL-free driver of a run (pass 1, stitch, pass 2) and in-memory backends.

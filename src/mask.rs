@@ -195,12 +195,25 @@ mod tests {
         let (pw, ph) = (9, 7);
         // Heights with steps, NaN holes (including the ring) and a 2 m × 0.5 m cell.
         let dsm: Vec<f64> = (0..pw * ph)
-            .map(|i| if i % 11 == 0 { f64::NAN } else { ((i * 7919) % 13) as f64 * 0.07 })
+            .map(|i| {
+                if i % 11 == 0 {
+                    f64::NAN
+                } else {
+                    ((i * 7919) % 13) as f64 * 0.07
+                }
+            })
             .collect();
         let dtm: Vec<f64> = dsm.iter().map(|z| z - 0.3).collect();
         let cell = CellSize::new(2.0, 0.5).unwrap();
         for max in [1.0, 5.0, 10.0, 30.0] {
-            let p = Params::new(max, 0.5, 100.0, crate::params::Connectivity::Eight, Order::Paper).unwrap();
+            let p = Params::new(
+                max,
+                0.5,
+                100.0,
+                crate::params::Connectivity::Eight,
+                Order::Paper,
+            )
+            .unwrap();
             let got = cells(&dsm, &dtm, pw, ph, cell, &p);
             for y in 0..ph - 2 {
                 for x in 0..pw - 2 {

@@ -164,12 +164,8 @@ impl State {
 
     /// Writes the manifest atomically.
     pub fn save(&self, m: &Manifest) -> Result<()> {
-        let tmp = self.dir.join("manifest.json.tmp");
         let bytes = serde_json::to_vec_pretty(m).expect("manifest serialises");
-        std::fs::write(&tmp, bytes)
-            .map_err(|e| Error::io(format!("writing {}", tmp.display()), e))?;
-        std::fs::rename(&tmp, self.dir.join("manifest.json"))
-            .map_err(|e| Error::io("saving the state manifest", e))
+        crate::atomic::write(&self.dir.join("manifest.json"), &bytes)
     }
 }
 
