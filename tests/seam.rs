@@ -191,17 +191,7 @@ fn quadtree_oracle(
     cell: f64,
 ) -> Vec<u8> {
     let valid: Vec<bool> = dtm.iter().map(|t| !t.is_nan()).collect();
-    let z: Vec<f64> = (0..w * h)
-        .map(|i| {
-            if !valid[i] {
-                f64::NAN
-            } else if dsm[i].is_nan() {
-                dtm[i]
-            } else {
-                dsm[i]
-            }
-        })
-        .collect();
+    let z = common::fill(dsm, dtm);
     let mut level: Vec<Option<f32>> = vec![None; w * h];
     #[allow(clippy::too_many_arguments)]
     fn block(

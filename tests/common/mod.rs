@@ -41,22 +41,28 @@ pub struct Oracle {
     pub slope: Vec<f64>,
 }
 
+/// SPEC step 1's gap fill: a DSM gap takes the DTM value; no DTM, no value (NaN).
+pub fn fill(dsm: &[f64], dtm: &[f64]) -> Vec<f64> {
+    dsm.iter()
+        .zip(dtm)
+        .map(|(&s, &t)| {
+            if t.is_nan() {
+                f64::NAN
+            } else if s.is_nan() {
+                t
+            } else {
+                s
+            }
+        })
+        .collect()
+}
+
 /// SPEC.md, literally, on a whole raster at once: NaN marks nodata in both inputs.
 pub fn oracle(dsm: &[f64], dtm: &[f64], w: usize, h: usize, s: Spec) -> Oracle {
     let n = w * h;
     let valid: Vec<bool> = dtm.iter().map(|t| !t.is_nan()).collect();
     // Step 1: gap fill.
-    let z: Vec<f64> = (0..n)
-        .map(|i| {
-            if !valid[i] {
-                f64::NAN
-            } else if dsm[i].is_nan() {
-                dtm[i]
-            } else {
-                dsm[i]
-            }
-        })
-        .collect();
+    let z = fill(dsm, dtm);
     let object: Vec<bool> = (0..n)
         .map(|i| valid[i] && z[i] - dtm[i] > s.object_height)
         .collect();
