@@ -155,16 +155,7 @@ pub fn plan(
         eprintln!("warning: {w}");
     }
     let grid = TileGrid::new(d.width, d.height, params.tile_for(tile_size))?;
-    let base = serde_json::to_vec(&(
-        crate::VERSION,
-        &params,
-        &grid,
-        d.geo_transform,
-        &d.wkt,
-        cell,
-    ))
-    .expect("serialises");
-    let base_key = state::fnv(0, &base);
+    let base_key = state::base_key(&params, &grid, d.geo_transform, &d.wkt, cell);
     let sources = state::input_sources(&d, &t, &grid, st.previous.as_ref())?;
     let keys = state::tile_keys(&grid, base_key, &sources);
     let abs = |r: &RasterInfo| {

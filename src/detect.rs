@@ -523,16 +523,7 @@ fn plan_state(
     warn: &dyn Fn(&str),
 ) -> Result<StatePlan> {
     // What the first pass depends on: a change voids the tiles.
-    let base = serde_json::to_vec(&(
-        crate::VERSION,
-        &args.params,
-        grid,
-        dsm.geo_transform,
-        &dsm.wkt,
-        cell,
-    ))
-    .expect("serialises");
-    let base_key = fnv(0, &base);
+    let base_key = state::base_key(&args.params, grid, dsm.geo_transform, &dsm.wkt, cell);
     if let Some(prev) = &st.previous {
         if prev.base_key != base_key {
             warn("the state was made with other parameters, another grid or another version of landing-sites: rebuilding it");

@@ -281,6 +281,20 @@ pub fn input_sources(
     Ok(all)
 }
 
+/// What every tile's first pass depends on besides its inputs — version, parameters, grid,
+/// georeferencing, cell size — as one key; tiles made under another base key are void.
+pub fn base_key(
+    params: &crate::params::Params,
+    grid: &TileGrid,
+    gt: [f64; 6],
+    wkt: &Option<String>,
+    cell: crate::params::CellSize,
+) -> u64 {
+    let base =
+        serde_json::to_vec(&(crate::VERSION, params, grid, gt, wkt, cell)).expect("serialises");
+    fnv(0, &base)
+}
+
 /// Each tile's input key: the base key and the fingerprints of the sources its padded window
 /// touches.
 pub fn tile_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64> {
