@@ -359,7 +359,7 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
     dtm_named.given = o.plan.dtm_given.clone();
     let metadata = detect::metadata(&o.plan.params, &dsm_named, &dtm_named, o.cell);
     let classes = work.path().join("classes.tif");
-    let mut full = ClassRaster::create(
+    let mut full = ClassRaster::create_for_cog(
         &classes,
         o.grid.width(),
         o.grid.height(),

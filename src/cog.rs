@@ -43,6 +43,48 @@ pub struct GeoRef {
 /// The intermediate class raster, written one processing tile at a time.
 pub struct ClassRaster {
     ds: Dataset,
+    /// Overview levels written beside each tile ([`ClassRaster::create_for_cog`]): the
+    /// decimation factor and the overview's size.
+    overviews: Vec<(usize, usize, usize)>,
+}
+
+/// The COG's block size, which is also where its overview pyramid stops.
+pub const COG_BLOCK: usize = 512;
+
+/// Overview factors the COG driver would make for a `width × height` raster: halve until
+/// both sides are at most one block (the driver's own rule).
+pub fn overview_factors(width: usize, height: usize) -> Vec<usize> {
+    let (mut w, mut h, mut f) = (width, height, 1);
+    let mut out = vec![];
+    while w > COG_BLOCK || h > COG_BLOCK {
+        f *= 2;
+        w /= 2;
+        h /= 2;
+        out.push(f);
+    }
+    out
+}
+
+/// The full-resolution pixel that overview pixel `i` samples (nearest: the pixel under the
+/// overview pixel's centre, as GDAL's NEAREST resampling picks it).
+#[inline]
+pub fn nearest_source(i: usize, full: usize, overview: usize) -> usize {
+    // floor((i + ½) · full / overview), in integers.
+    let s = ((2 * i as u128 + 1) * full as u128 / (2 * overview as u128)) as usize;
+    s.min(full - 1)
+}
+
+/// The overview pixels whose source lies in `[x0, x1)` of the full resolution.
+pub fn sampled_in(x0: usize, x1: usize, full: usize, overview: usize) -> std::ops::Range<usize> {
+    let first = |x: usize| {
+        // The first overview pixel sampling at or after `x`; `nearest_source` is monotone.
+        let mut i = (x * overview / full).saturating_sub(1);
+        while i < overview && nearest_source(i, full, overview) < x {
+            i += 1;
+        }
+        i
+    };
+    first(x0)..first(x1)
 }
 
 impl ClassRaster {
@@ -98,7 +140,43 @@ impl ClassRaster {
             band.set_description("landing class: 0 nodata, 1 landing, 2 steep or small, 3 object")
                 .map_err(|e| Error::gdal("setting the band description", e))?;
         }
-        Ok(ClassRaster { ds })
+        Ok(ClassRaster {
+            ds,
+            overviews: vec![],
+        })
+    }
+
+    /// Like [`ClassRaster::create`], with the overview pyramid the COG will carry created
+    /// empty and filled as tiles are written (nearest sampling). The COG driver then copies
+    /// the overviews instead of computing them through a temporary file, which took 40 % of
+    /// the COG step (docs/PERFORMANCE.md).
+    pub fn create_for_cog(
+        path: &Path,
+        width: usize,
+        height: usize,
+        tile: usize,
+        georef: &GeoRef,
+        metadata: &[(String, String)],
+    ) -> Result<Self> {
+        let mut r = ClassRaster::create(path, width, height, tile, georef, metadata)?;
+        let factors = overview_factors(width, height);
+        if factors.is_empty() {
+            return Ok(r);
+        }
+        let levels: Vec<i32> = factors.iter().map(|&f| f as i32).collect();
+        r.ds.build_overviews("NONE", &levels, &[])
+            .map_err(|e| Error::gdal("creating the overviews", e))?;
+        let band =
+            r.ds.rasterband(1)
+                .map_err(|e| Error::gdal("output band", e))?;
+        for (k, &f) in factors.iter().enumerate() {
+            let (w, h) = band
+                .overview(k)
+                .map_err(|e| Error::gdal("overview band", e))?
+                .size();
+            r.overviews.push((f, w, h));
+        }
+        Ok(r)
     }
 
     /// Flushes and closes the file.
@@ -121,7 +199,35 @@ impl ClassWriter for ClassRaster {
             (core.w, core.h),
             &mut buf,
         )
-        .map_err(|e| Error::gdal(format!("writing tile at ({}, {})", core.x, core.y), e))
+        .map_err(|e| Error::gdal(format!("writing tile at ({}, {})", core.x, core.y), e))?;
+        let (width, height) = band.size();
+        for (k, &(_, ow, oh)) in self.overviews.iter().enumerate() {
+            let xs = sampled_in(core.x, core.x + core.w, width, ow);
+            let ys = sampled_in(core.y, core.y + core.h, height, oh);
+            if xs.is_empty() || ys.is_empty() {
+                continue;
+            }
+            let sx: Vec<usize> = xs
+                .clone()
+                .map(|i| nearest_source(i, width, ow) - core.x)
+                .collect();
+            let mut data = Vec::with_capacity(xs.len() * ys.len());
+            for j in ys.clone() {
+                let row = &classes[(nearest_source(j, height, oh) - core.y) * core.w..];
+                data.extend(sx.iter().map(|&x| row[x]));
+            }
+            let mut ov = band
+                .overview(k)
+                .map_err(|e| Error::gdal("overview band", e))?;
+            let mut buf = gdal::raster::Buffer::new((xs.len(), ys.len()), data);
+            ov.write(
+                (xs.start as isize, ys.start as isize),
+                (xs.len(), ys.len()),
+                &mut buf,
+            )
+            .map_err(|e| Error::gdal("writing an overview", e))?;
+        }
+        Ok(())
     }
 }
 
@@ -142,14 +248,28 @@ extern "C" fn copy_progress(complete: f64, _msg: *const c_char, arg: *mut c_void
 }
 
 /// Converts the class raster at `src` into a COG at `dst` with GDAL's COG driver: DEFLATE,
-/// 512-pixel blocks, NEAREST overviews down to one block, the colour table, nodata and metadata
-/// carried over. Returns the seconds it took.
+/// 512-pixel blocks, NEAREST overviews down to one block (copied when `src` already has them,
+/// see [`ClassRaster::create_for_cog`]), the colour table, nodata and metadata carried over.
+/// Returns the seconds it took.
 pub fn write_cog(src: &Path, dst: &Path, threads: usize, progress: Mode) -> Result<f64> {
     let source =
         Dataset::open(src).map_err(|e| Error::gdal(format!("opening {}", src.display()), e))?;
     let driver =
         DriverManager::get_driver_by_name("COG").map_err(|e| Error::gdal("COG driver", e))?;
+    let (w, h) = source.raster_size();
+    let has_overviews = source
+        .rasterband(1)
+        .map_err(|e| Error::gdal("class band", e))?
+        .overview_count()
+        .map_err(|e| Error::gdal("overviews", e))?
+        == overview_factors(w, h).len() as i32;
+    let overviews = if has_overviews && h.max(w) > COG_BLOCK {
+        "OVERVIEWS=FORCE_USE_EXISTING"
+    } else {
+        "OVERVIEWS=AUTO"
+    };
     let opts: Vec<CString> = [
+        overviews.to_string(),
         "COMPRESS=DEFLATE".to_string(),
         "LEVEL=1".to_string(),
         "BLOCKSIZE=512".to_string(),

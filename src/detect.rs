@@ -250,7 +250,13 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         metadata.push(("MIN_RADIUS_M".to_string(), r.to_string()));
     }
     let classes_path = work.path().join("classes.tif");
-    let mut raster = ClassRaster::create(
+    // Without --min-radius this raster becomes the COG, so it carries the overviews.
+    let create = if args.min_radius.is_none() {
+        ClassRaster::create_for_cog
+    } else {
+        ClassRaster::create
+    };
+    let mut raster = create(
         &classes_path,
         grid.width(),
         grid.height(),
@@ -457,7 +463,7 @@ fn apply_min_radius(
     let ds = gdal::Dataset::open(src)
         .map_err(|e| Error::gdal(format!("opening {}", src.display()), e))?;
     let band = ds.rasterband(1).map_err(|e| Error::gdal("class band", e))?;
-    let mut out = ClassRaster::create(
+    let mut out = ClassRaster::create_for_cog(
         dst,
         grid.width(),
         grid.height(),

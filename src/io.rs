@@ -8,10 +8,12 @@ use gdal::raster::GdalDataType;
 use gdal::spatial_ref::SpatialRef;
 use gdal::Dataset;
 
+use crate::blocks::BlockCache;
 use crate::engine;
 use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::params::CellSize;
+use crate::tiff::TiffBlocks;
 
 /// File endings taken from a directory of tiles.
 pub const TILE_EXTENSIONS: &[&str] = &[
@@ -339,12 +341,18 @@ pub struct GdalInputs {
     pub dtm: RasterInfo,
 }
 
-/// One reading thread's own dataset of one model.
+/// One reading thread's own dataset of one model: its blocks read directly when the file is a
+/// plain GeoTIFF (`tiff`), else through GDAL's `RasterIO` and block cache.
 pub struct GdalReader {
     ds: Dataset,
+    direct: Option<BlockCache<TiffBlocks>>,
     nodata: Nodata,
     role: &'static str,
 }
+
+/// Decoded blocks one direct reader keeps: two block rows of a reading band
+/// (`engine::READ_BAND_PX`) and its halo columns, 512-pixel Float32 blocks, with room to spare.
+pub const DIRECT_CACHE_BYTES: usize = 48 << 20;
 
 impl engine::Inputs for GdalInputs {
     type Reader<'a> = GdalReader;
@@ -353,13 +361,32 @@ impl engine::Inputs for GdalInputs {
             engine::Model::Dsm => &self.dsm,
             engine::Model::Dtm => &self.dtm,
         };
+        GdalReader::open(r, crate::tiff::direct_reads_enabled())
+    }
+}
+
+impl GdalReader {
+    /// Opens a dataset of its own for `r`; with `direct`, a plain GeoTIFF's blocks are read
+    /// by `tiff` instead of `RasterIO` (same values, faster: see `tiff`).
+    pub fn open(r: &RasterInfo, direct: bool) -> Result<GdalReader> {
         let ds = Dataset::open(&r.path)
             .map_err(|e| Error::gdal(format!("opening {} {}", r.role, r.given), e))?;
+        let direct = match direct {
+            true => TiffBlocks::open(&ds, &r.path, r.nodata)?
+                .map(|t| BlockCache::new(t, DIRECT_CACHE_BYTES)),
+            false => None,
+        };
         Ok(GdalReader {
             ds,
+            direct,
             nodata: r.nodata,
             role: r.role,
         })
+    }
+
+    /// Whether blocks are read directly (`tiff`) rather than by `RasterIO`.
+    pub fn is_direct(&self) -> bool {
+        self.direct.is_some()
     }
 }
 
@@ -405,6 +432,11 @@ fn read_padded(ds: &Dataset, window: &Window, buf: &mut [f64], what: &str) -> Re
 
 impl engine::Reader for GdalReader {
     fn read(&mut self, window: &Window, buf: &mut [f64]) -> Result<()> {
+        if let Some(direct) = &mut self.direct {
+            // Nodata is already NaN in decoded blocks.
+            let (rect, ox, oy) = window.readable();
+            return direct.read_into(rect, buf, window.padded_size().0, ox, oy);
+        }
         read_padded(&self.ds, window, buf, self.role)?;
         // SPEC: a pixel equal to the band's nodata (or NaN) is nodata. Outside-raster pixels are
         // already NaN.

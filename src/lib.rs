@@ -6,6 +6,8 @@
 
 /// Files that appear whole or not at all (write, then rename).
 pub mod atomic;
+/// Decoded source blocks, their cache, and the TIFF floating-point predictor.
+pub mod blocks;
 /// Second pass of one tile: the final classes.
 pub mod classify;
 /// The generic, GDAL-free driver of a run (pass 1, stitch, pass 2) and in-memory backends.
@@ -55,6 +57,8 @@ pub mod preview;
 pub mod scene;
 /// Incremental, resumable runs: the state directory.
 pub mod state;
+/// Direct block reads of plain Float32 GeoTIFFs (offsets, VSI bytes, GDAL's zlib).
+pub mod tiff;
 /// GDAL/OGR output of the zones as polygons with their attributes.
 pub mod vector;
 

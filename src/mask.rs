@@ -115,35 +115,87 @@ pub fn cells(
     let (w, h) = (pw - 2, ph - 2);
     let tan2_max = tan2_threshold(params);
     let object_height = params.object_height_m();
-    let (ex, ey) = (8.0 * cell.dx(), 8.0 * cell.dy());
-    // `slope::horn_tan_sq` written out over row slices: calling it through `window_at` per
-    // pixel made pass 1 of the 72 Mpx benchmark 2.2 s → 2.9 s. The test
-    // `cells_agree_with_the_slope_kernel` keeps the two copies equal.
-    let mut out = Vec::with_capacity(w * h);
-    for y in 0..h {
-        let r0 = &dsm[y * pw..(y + 1) * pw];
-        let r1 = &dsm[(y + 1) * pw..(y + 2) * pw];
-        let r2 = &dsm[(y + 2) * pw..(y + 3) * pw];
-        let t = &dtm[(y + 1) * pw + 1..(y + 1) * pw + 1 + w];
-        out.extend((0..w).map(|x| {
+    let k = Kernel {
+        pw,
+        tan2_max,
+        object_height,
+        ex: 8.0 * cell.dx(),
+        ey: 8.0 * cell.dy(),
+    };
+    let mut codes = vec![0u8; w * h];
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        unsafe { k.rows_avx2(dsm, dtm, &mut codes, w) };
+        return into_cells(codes);
+    }
+    k.rows(dsm, dtm, &mut codes, w);
+    into_cells(codes)
+}
+
+/// Codes `1 + object + 2·flat` (0 = nodata) are exactly the discriminants of [`Cell`].
+fn into_cells(codes: Vec<u8>) -> Vec<Cell> {
+    debug_assert!(codes.iter().all(|&c| c < BY_CODE.len() as u8));
+    let mut codes = std::mem::ManuallyDrop::new(codes);
+    // SAFETY: `Cell` is `repr(u8)` with discriminants 0..=4 and every code is in 0..=4 (made
+    // by `Kernel::row`), so the bytes are valid `Cell`s; same size, alignment and allocation.
+    unsafe {
+        Vec::from_raw_parts(
+            codes.as_mut_ptr().cast::<Cell>(),
+            codes.len(),
+            codes.capacity(),
+        )
+    }
+}
+
+/// Steps 1–3 of one pixel row: `slope::horn_tan_sq` written out over row slices as a loop the
+/// compiler vectorises (calling it through `window_at` per pixel made pass 1 of the 72 Mpx
+/// benchmark 2.2 s → 2.9 s; vectorised with AVX2 it is ~2× faster again). The test
+/// `cells_agree_with_the_slope_kernel` keeps the two copies equal; there is no fused
+/// multiply-add, so every instruction set gives the same bits.
+struct Kernel {
+    pw: usize,
+    tan2_max: f64,
+    object_height: f64,
+    ex: f64,
+    ey: f64,
+}
+
+impl Kernel {
+    #[inline(always)]
+    fn row(&self, dsm: &[f64], dtm: &[f64], y: usize, o: &mut [u8]) {
+        let (pw, w) = (self.pw, o.len());
+        let r0 = &dsm[y * pw..][..w + 2];
+        let r1 = &dsm[(y + 1) * pw..][..w + 2];
+        let r2 = &dsm[(y + 2) * pw..][..w + 2];
+        let t = &dtm[(y + 1) * pw + 1..][..w];
+        for x in 0..w {
             let e = r1[x + 1];
             let v = |z: f64| if z.is_nan() { e } else { z };
             let (a, b, c) = (v(r0[x]), v(r0[x + 1]), v(r0[x + 2]));
             let (d, f) = (v(r1[x]), v(r1[x + 2]));
             let (g, hh, i) = (v(r2[x]), v(r2[x + 1]), v(r2[x + 2]));
-            let dzdx = ((c + 2.0 * f + i) - (a + 2.0 * d + g)) / ex;
-            let dzdy = ((g + 2.0 * hh + i) - (a + 2.0 * b + c)) / ey;
-            let flat = dzdx * dzdx + dzdy * dzdy <= tan2_max;
-            let object = e - t[x] > object_height;
-            let code = if t[x].is_nan() {
-                0
-            } else {
-                1 + object as usize + 2 * flat as usize
-            };
-            BY_CODE[code]
-        }));
+            let dzdx = ((c + 2.0 * f + i) - (a + 2.0 * d + g)) / self.ex;
+            let dzdy = ((g + 2.0 * hh + i) - (a + 2.0 * b + c)) / self.ey;
+            let flat = dzdx * dzdx + dzdy * dzdy <= self.tan2_max;
+            let object = e - t[x] > self.object_height;
+            o[x] = (1 + object as u8 + 2 * flat as u8) * !t[x].is_nan() as u8;
+        }
     }
-    out
+
+    fn rows(&self, dsm: &[f64], dtm: &[f64], codes: &mut [u8], w: usize) {
+        for (y, o) in codes.chunks_exact_mut(w).enumerate() {
+            self.row(dsm, dtm, y, o);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn rows_avx2(&self, dsm: &[f64], dtm: &[f64], codes: &mut [u8], w: usize) {
+        for (y, o) in codes.chunks_exact_mut(w).enumerate() {
+            self.row(dsm, dtm, y, o);
+        }
+    }
 }
 
 #[cfg(test)]

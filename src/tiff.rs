@@ -1,0 +1,259 @@
+//! Direct block reads of plain Float32 GeoTIFFs: block offsets from GDAL's GTiff driver, bytes
+//! through GDAL's virtual file layer, DEFLATE through GDAL's zlib (libdeflate), the predictor
+//! undone in `blocks`.
+//!
+//! Only the layout national LiDAR tiles use is taken this way: GTiff driver, Float32 band 1,
+//! byte order `II`, DEFLATE or no compression, no predictor or the floating-point one, one band
+//! or bands stored separately. Anything else — VRT mosaics included — is read by GDAL's
+//! `RasterIO`, which `io::GdalReader` falls back to; the tests check that the two readers give
+//! the same bits. Set `LANDING_SITES_DIRECT_READ=0` to always use `RasterIO`.
+
+use std::ffi::{CStr, CString};
+use std::path::Path;
+
+use gdal::Dataset;
+
+use crate::blocks::{from_le_bytes, undo_float_predictor, BlockGrid, BlockSource};
+use crate::error::{Error, Result};
+use crate::io::Nodata;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Compression {
+    None,
+    Deflate,
+}
+
+/// One source file's blocks, read through a VSI handle of its own (one per reading thread).
+pub struct TiffBlocks {
+    fp: *mut gdal_sys::VSILFILE,
+    path: String,
+    grid: BlockGrid,
+    compression: Compression,
+    float_predictor: bool,
+    /// Offset and byte count of each block, row-major; `None` for a block never written
+    /// (a sparse file), which reads as nodata (or 0 without nodata), as GDAL reads it.
+    extents: Vec<Option<(u64, usize)>>,
+    nodata: Nodata,
+    compressed: Vec<u8>,
+    raw: Vec<u8>,
+}
+
+// SAFETY: the VSI handle is used only by the thread that owns the `TiffBlocks`.
+unsafe impl Send for TiffBlocks {}
+
+impl Drop for TiffBlocks {
+    fn drop(&mut self) {
+        // SAFETY: `fp` was opened by VSIFOpenL and is closed once.
+        unsafe { gdal_sys::VSIFCloseL(self.fp) };
+    }
+}
+
+/// Whether direct reads are allowed (`LANDING_SITES_DIRECT_READ=0` turns them off).
+pub fn direct_reads_enabled() -> bool {
+    std::env::var("LANDING_SITES_DIRECT_READ").map_or(true, |v| v != "0")
+}
+
+impl TiffBlocks {
+    /// Opens `path` for direct reads of band 1, or `None` when its layout is not one this
+    /// reader takes (then GDAL's `RasterIO` reads it).
+    pub fn open(ds: &Dataset, path: &Path, nodata: Nodata) -> Result<Option<TiffBlocks>> {
+        if ds.driver().short_name() != "GTiff" {
+            return Ok(None);
+        }
+        let band = ds
+            .rasterband(1)
+            .map_err(|e| Error::gdal("band 1".to_string(), e))?;
+        if band.band_type() != gdal::raster::GdalDataType::Float32 {
+            return Ok(None);
+        }
+        let structure = |key: &str| band_or_ds_item(ds, &band, key, "IMAGE_STRUCTURE");
+        let compression = match structure("COMPRESSION").as_deref() {
+            None => Compression::None,
+            Some("DEFLATE") => Compression::Deflate,
+            Some(_) => return Ok(None),
+        };
+        let float_predictor = match structure("PREDICTOR").as_deref() {
+            None | Some("1") => false,
+            Some("3") => true,
+            Some(_) => return Ok(None),
+        };
+        if ds.raster_count() > 1 && structure("INTERLEAVE").as_deref() != Some("BAND") {
+            return Ok(None);
+        }
+        let (width, height) = ds.raster_size();
+        let (block_w, block_h) = band.block_size();
+        let grid = BlockGrid {
+            width,
+            height,
+            block_w,
+            block_h,
+        };
+        let path_s = path.to_string_lossy().to_string();
+        let cpath = CString::new(path_s.clone())
+            .map_err(|_| Error::Input(format!("{path_s}: a path with a NUL byte")))?;
+        // SAFETY: both strings are NUL-terminated and live across the call.
+        let fp = unsafe { gdal_sys::VSIFOpenL(cpath.as_ptr(), c"rb".as_ptr()) };
+        if fp.is_null() {
+            return Ok(None);
+        }
+        let mut reader = TiffBlocks {
+            fp,
+            path: path_s,
+            grid,
+            compression,
+            float_predictor,
+            extents: Vec::new(),
+            nodata,
+            compressed: Vec::new(),
+            raw: Vec::new(),
+        };
+        let mut magic = [0u8; 2];
+        reader.read_at(0, &mut magic)?;
+        if &magic != b"II" {
+            return Ok(None);
+        }
+        // SAFETY: the handle is used only while `band` (and `ds`) are alive, in this function.
+        let c_band = unsafe { band.c_rasterband() };
+        let item = |key: String| -> Option<u64> {
+            let key = CString::new(key).ok()?;
+            // SAFETY: valid band handle and NUL-terminated strings; GDAL owns the result.
+            let p =
+                unsafe { gdal_sys::GDALGetMetadataItem(c_band, key.as_ptr(), c"TIFF".as_ptr()) };
+            if p.is_null() {
+                return None;
+            }
+            // SAFETY: GDAL returns a NUL-terminated string.
+            unsafe { CStr::from_ptr(p) }.to_str().ok()?.parse().ok()
+        };
+        for by in 0..grid.blocks_y() {
+            for bx in 0..grid.blocks_x() {
+                let offset = item(format!("BLOCK_OFFSET_{bx}_{by}"));
+                let size = item(format!("BLOCK_SIZE_{bx}_{by}"));
+                reader.extents.push(match (offset, size) {
+                    (Some(o), Some(s)) if o > 0 && s > 0 => Some((o, s as usize)),
+                    _ => None,
+                });
+            }
+        }
+        Ok(Some(reader))
+    }
+
+    fn read_at(&mut self, offset: u64, buf: &mut [u8]) -> Result<()> {
+        // SAFETY: `fp` is open and `buf` is writable for its length.
+        let got = unsafe {
+            if gdal_sys::VSIFSeekL(self.fp, offset, 0) != 0 {
+                0
+            } else {
+                gdal_sys::VSIFReadL(buf.as_mut_ptr().cast(), 1, buf.len(), self.fp)
+            }
+        };
+        if got != buf.len() {
+            return Err(Error::Runtime(format!(
+                "{}: reading {} bytes at offset {offset} failed (truncated file?)",
+                self.path,
+                buf.len()
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// An IMAGE_STRUCTURE item of the band, or of the dataset when the band has none.
+fn band_or_ds_item(
+    ds: &Dataset,
+    band: &gdal::raster::RasterBand,
+    key: &str,
+    domain: &str,
+) -> Option<String> {
+    use gdal::Metadata;
+    band.metadata_item(key, domain)
+        .or_else(|| ds.metadata_item(key, domain))
+}
+
+impl BlockSource for TiffBlocks {
+    fn grid(&self) -> BlockGrid {
+        self.grid
+    }
+
+    fn decode(&mut self, bx: usize, by: usize, out: &mut Vec<f32>) -> Result<()> {
+        let g = self.grid;
+        out.clear();
+        out.resize(g.block_w * g.block_h, 0.0);
+        let Some((offset, size)) = self.extents[by * g.blocks_x() + bx] else {
+            let fill = if self.nodata.value.is_some() {
+                f32::NAN
+            } else {
+                0.0
+            };
+            out.fill(fill);
+            return Ok(());
+        };
+        // Tiles are stored whole; the last strip of a stripped file may hold only its valid
+        // rows. Either is accepted, as long as the valid rows are there.
+        let row_bytes = g.block_w * 4;
+        let needed = g.valid(bx, by).h * row_bytes;
+        let mut compressed = std::mem::take(&mut self.compressed);
+        let mut raw = std::mem::take(&mut self.raw);
+        raw.resize(g.block_h * row_bytes, 0);
+        let result = (|| {
+            let got = match self.compression {
+                Compression::None => {
+                    let got = size.min(raw.len()) / row_bytes * row_bytes;
+                    if got < needed {
+                        return Err(self.corrupt(bx, by, "is shorter than its block"));
+                    }
+                    self.read_at(offset, &mut raw[..got])?;
+                    got
+                }
+                Compression::Deflate => {
+                    compressed.resize(size, 0);
+                    self.read_at(offset, &mut compressed)?;
+                    let mut got = 0usize;
+                    // SAFETY: both buffers are valid for the lengths passed.
+                    let ok = unsafe {
+                        gdal_sys::CPLZLibInflate(
+                            compressed.as_ptr().cast(),
+                            size,
+                            raw.as_mut_ptr().cast(),
+                            raw.len(),
+                            &mut got,
+                        )
+                    };
+                    if ok.is_null() || got < needed || got % row_bytes != 0 {
+                        return Err(self.corrupt(bx, by, "does not inflate to its block size"));
+                    }
+                    got
+                }
+            };
+            for (y, row) in raw[..got].chunks_exact_mut(row_bytes).enumerate() {
+                let o = &mut out[y * g.block_w..(y + 1) * g.block_w];
+                if self.float_predictor {
+                    undo_float_predictor(row, o);
+                } else {
+                    from_le_bytes(row, o);
+                }
+            }
+            if let Some(nd) = self.nodata.value {
+                let nd = nd as f32;
+                for v in out.iter_mut() {
+                    if *v == nd {
+                        *v = f32::NAN;
+                    }
+                }
+            }
+            Ok(())
+        })();
+        self.compressed = compressed;
+        self.raw = raw;
+        result
+    }
+}
+
+impl TiffBlocks {
+    fn corrupt(&self, bx: usize, by: usize, what: &str) -> Error {
+        Error::Runtime(format!(
+            "{}: block {bx},{by} {what}: the file is damaged",
+            self.path
+        ))
+    }
+}

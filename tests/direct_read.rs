@@ -1,0 +1,365 @@
+//! The direct GeoTIFF reader (`tiff` + `blocks`) against GDAL's own `RasterIO` on the same
+//! files: every window of every tile grid must hold the same bits, for every layout the direct
+//! reader takes, and the layouts it does not take must fall back to `RasterIO`.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{bin, data, read_u8, sh};
+use landing_sites::engine::Reader;
+use landing_sites::grid::TileGrid;
+use landing_sites::io::{resolve, GdalReader};
+
+const W: usize = 301;
+const H: usize = 217;
+const NODATA: f64 = -9999.0;
+
+/// A Float32 raster with relief, noise, NaNs, a block-aligned nodata square and a zero square
+/// (so sparse files have blocks left unwritten), as an uncompressed GeoTIFF.
+fn base(dir: &Path) -> PathBuf {
+    let path = dir.join("base.tif");
+    let mut values = vec![0f32; W * H];
+    let mut seed = 7u64;
+    for y in 0..H {
+        for x in 0..W {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let noise = (seed >> 40) as f32 / (1u64 << 24) as f32;
+            let v = 100.0 + (x as f32 * 0.05).sin() * 20.0 + y as f32 * 0.3 + noise;
+            values[y * W + x] = match (x, y) {
+                (64..=191, 64..=127) => NODATA as f32,
+                (192..=255, 128..=191) => 0.0,
+                _ if (x * 7 + y * 13) % 97 == 0 => f32::NAN,
+                _ => v,
+            };
+        }
+    }
+    let driver = gdal::DriverManager::get_driver_by_name("GTiff").unwrap();
+    let mut ds = driver
+        .create_with_band_type::<f32, _>(&path, W, H, 1)
+        .unwrap();
+    ds.set_geo_transform(&[400000.0, 1.0, 0.0, 300000.0, 0.0, -1.0])
+        .unwrap();
+    let mut band = ds.rasterband(1).unwrap();
+    band.set_no_data_value(Some(NODATA)).unwrap();
+    let mut buf = gdal::raster::Buffer::new((W, H), values);
+    band.write((0, 0), (W, H), &mut buf).unwrap();
+    path
+}
+
+/// Every window of grids with several tile sizes, read both ways, must be bit-identical.
+fn assert_same_windows(path: &Path, expect_direct: bool, what: &str) {
+    let tmp = tempfile::tempdir().unwrap();
+    let info = resolve("DSM", path.to_str().unwrap(), tmp.path()).unwrap();
+    let mut direct = GdalReader::open(&info, true).unwrap();
+    let mut gdal = GdalReader::open(&info, false).unwrap();
+    assert_eq!(
+        direct.is_direct(),
+        expect_direct,
+        "{what}: direct path taken?"
+    );
+    assert!(!gdal.is_direct());
+    for tile in [50, 64, 97, 400] {
+        let grid = TileGrid::new(info.width, info.height, tile).unwrap();
+        for id in grid.reading_order(128) {
+            let window = grid.window(id);
+            let (pw, ph) = window.padded_size();
+            let (mut a, mut b) = (vec![f64::NAN; pw * ph], vec![f64::NAN; pw * ph]);
+            direct.read(&window, &mut a).unwrap();
+            gdal.read(&window, &mut b).unwrap();
+            for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+                assert!(
+                    x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()),
+                    "{what}, tile {tile}, window {id:?}, pixel {i}: direct {x} vs RasterIO {y}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn direct_reads_equal_rasterio_for_every_layout() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = base(tmp.path());
+    let s = src.to_str().unwrap();
+    // (name, gdal_translate arguments, whether the direct reader takes it)
+    let variants: &[(&str, &[&str], bool)] = &[
+        (
+            "national tiles",
+            &[
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "PREDICTOR=3",
+                "-co",
+                "TILED=YES",
+                "-co",
+                "BLOCKXSIZE=64",
+                "-co",
+                "BLOCKYSIZE=64",
+            ],
+            true,
+        ),
+        (
+            "deflate, no predictor",
+            &[
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "TILED=YES",
+                "-co",
+                "BLOCKXSIZE=128",
+                "-co",
+                "BLOCKYSIZE=32",
+            ],
+            true,
+        ),
+        ("uncompressed strips", &["-co", "BLOCKYSIZE=10"], true),
+        (
+            "deflate strips, predictor",
+            &[
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "PREDICTOR=3",
+                "-co",
+                "BLOCKYSIZE=16",
+            ],
+            true,
+        ),
+        (
+            "sparse tiles",
+            &[
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "PREDICTOR=3",
+                "-co",
+                "TILED=YES",
+                "-co",
+                "BLOCKXSIZE=64",
+                "-co",
+                "BLOCKYSIZE=64",
+                "-co",
+                "SPARSE_OK=TRUE",
+            ],
+            true,
+        ),
+        (
+            "sparse tiles, no nodata",
+            &[
+                "-a_nodata",
+                "none",
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "TILED=YES",
+                "-co",
+                "BLOCKXSIZE=64",
+                "-co",
+                "BLOCKYSIZE=64",
+                "-co",
+                "SPARSE_OK=TRUE",
+            ],
+            true,
+        ),
+        (
+            "no nodata",
+            &[
+                "-a_nodata",
+                "none",
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "PREDICTOR=3",
+            ],
+            true,
+        ),
+        (
+            "two bands, band-interleaved",
+            &[
+                "-b",
+                "1",
+                "-b",
+                "1",
+                "-co",
+                "INTERLEAVE=BAND",
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "PREDICTOR=3",
+                "-co",
+                "TILED=YES",
+            ],
+            true,
+        ),
+        (
+            "two bands, pixel-interleaved",
+            &[
+                "-b",
+                "1",
+                "-b",
+                "1",
+                "-co",
+                "INTERLEAVE=PIXEL",
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "PREDICTOR=3",
+                "-co",
+                "TILED=YES",
+            ],
+            false,
+        ),
+        (
+            "big-endian",
+            &[
+                "-co",
+                "ENDIANNESS=BIG",
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "PREDICTOR=3",
+                "-co",
+                "TILED=YES",
+            ],
+            false,
+        ),
+        (
+            "LZW",
+            &[
+                "-co",
+                "COMPRESS=LZW",
+                "-co",
+                "PREDICTOR=3",
+                "-co",
+                "TILED=YES",
+            ],
+            false,
+        ),
+        (
+            "Float64",
+            &[
+                "-ot",
+                "Float64",
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "PREDICTOR=3",
+                "-co",
+                "TILED=YES",
+            ],
+            false,
+        ),
+    ];
+    for (i, (name, args, direct)) in variants.iter().enumerate() {
+        let out = tmp.path().join(format!("v{i}.tif"));
+        let mut a = vec!["-q"];
+        a.extend_from_slice(args);
+        a.extend([s, out.to_str().unwrap()]);
+        sh("gdal_translate", &a);
+        assert_same_windows(&out, *direct, name);
+    }
+    // The real fixtures: uncompressed strips, Float32 and Float64.
+    for f in [
+        "umep_goteborg_kronenhuset/DSM_KRbig.tif",
+        "umep_gvc/DEM_GVC_1m.tif",
+        "umep_athens/DSM.tif",
+    ] {
+        let single = !f.contains("athens");
+        assert_same_windows(&data(f), single, f);
+    }
+}
+
+#[test]
+fn a_truncated_file_is_a_runtime_error_not_garbage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = base(tmp.path());
+    let full = tmp.path().join("full.tif");
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-co",
+            "COMPRESS=DEFLATE",
+            "-co",
+            "PREDICTOR=3",
+            "-co",
+            "TILED=YES",
+            "-co",
+            "BLOCKXSIZE=64",
+            "-co",
+            "BLOCKYSIZE=64",
+            src.to_str().unwrap(),
+            full.to_str().unwrap(),
+        ],
+    );
+    // Cut the file in the middle of its block data; the header and offsets stay readable.
+    let bytes = std::fs::read(&full).unwrap();
+    let cut = tmp.path().join("cut.tif");
+    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let info = resolve("DSM", cut.to_str().unwrap(), tmp.path()).unwrap();
+    let mut r = GdalReader::open(&info, true).unwrap();
+    assert!(r.is_direct());
+    let grid = TileGrid::new(W, H, 400).unwrap();
+    let window = grid.window(grid.id(0));
+    let (pw, ph) = window.padded_size();
+    let err = r.read(&window, &mut vec![0.0; pw * ph]).unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("cut.tif") && (msg.contains("truncated") || msg.contains("damaged")),
+        "{msg}"
+    );
+}
+
+#[test]
+fn detect_gives_the_same_map_with_and_without_direct_reads() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut paths = vec![];
+    for (m, f) in [
+        ("dsm", "umep_goteborg_kronenhuset/DSM_KRbig.tif"),
+        ("dtm", "umep_goteborg_kronenhuset/DEM_KRbig.tif"),
+    ] {
+        let out = tmp.path().join(format!("{m}.tif"));
+        sh(
+            "gdal_translate",
+            &[
+                "-q",
+                "-co",
+                "COMPRESS=DEFLATE",
+                "-co",
+                "PREDICTOR=3",
+                "-co",
+                "TILED=YES",
+                "-co",
+                "BLOCKXSIZE=64",
+                "-co",
+                "BLOCKYSIZE=64",
+                data(f).to_str().unwrap(),
+                out.to_str().unwrap(),
+            ],
+        );
+        paths.push(out);
+    }
+    let mut maps = vec![];
+    for (direct, tile) in [("1", "50"), ("0", "50"), ("1", "1024")] {
+        let out = tmp.path().join(format!("z{direct}{tile}.tif"));
+        let o = std::process::Command::new(bin())
+            .env("LANDING_SITES_DIRECT_READ", direct)
+            .args(["detect", "-q", "--tile-size", tile, "--dsm"])
+            .arg(&paths[0])
+            .arg("--dtm")
+            .arg(&paths[1])
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        maps.push(read_u8(&out));
+    }
+    assert!(maps[0].2.contains(&1), "some landing pixels");
+    assert_eq!(maps[0], maps[1], "direct vs RasterIO");
+    assert_eq!(maps[0], maps[2], "tile sizes");
+}
