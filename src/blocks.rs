@@ -46,91 +46,125 @@ pub trait BlockSource {
     fn decode(&mut self, bx: usize, by: usize, out: &mut Vec<f32>) -> Result<()>;
 }
 
-/// Decoded blocks of one source, least recently used evicted first.
+/// Decoded blocks of one or more sources (the files of a mosaic), least recently used evicted
+/// first, within one budget of bytes.
 ///
 /// A reader always reads the same band of tiles in row order (`TileGrid::reading_order`), so a
 /// window's halo finds the previous tile row's blocks here if the cache holds about two block
 /// rows of the band: each block is then decoded once.
 pub struct BlockCache<S> {
-    source: S,
-    grid: BlockGrid,
-    capacity: usize,
-    blocks: HashMap<(usize, usize), (u64, Vec<f32>)>,
+    sources: Vec<S>,
+    grids: Vec<BlockGrid>,
+    budget: usize,
+    held: usize,
+    blocks: HashMap<(usize, usize, usize), (u64, Vec<f32>)>,
     tick: u64,
     /// Blocks decoded so far (a block decoded twice counts twice).
     pub decoded: u64,
 }
 
 impl<S: BlockSource> BlockCache<S> {
-    /// A cache of at most `bytes` of decoded blocks (at least one block).
-    pub fn new(source: S, bytes: usize) -> BlockCache<S> {
-        let grid = source.grid();
-        let block_bytes = grid.block_w * grid.block_h * 4;
+    /// A cache of at most `bytes` of decoded blocks (always room for one block).
+    pub fn new(sources: Vec<S>, bytes: usize) -> BlockCache<S> {
         BlockCache {
-            source,
-            grid,
-            capacity: (bytes / block_bytes).max(1),
+            grids: sources.iter().map(|s| s.grid()).collect(),
+            sources,
+            budget: bytes,
+            held: 0,
             blocks: HashMap::new(),
             tick: 0,
             decoded: 0,
         }
     }
 
-    /// Copies `rect` of the raster, as f64, into `buf` at `(ox, oy)` of rows `stride` apart.
+    /// A cache of a single source (index 0).
+    pub fn single(source: S, bytes: usize) -> BlockCache<S> {
+        BlockCache::new(vec![source], bytes)
+    }
+
+    /// Number of sources.
+    pub fn sources(&self) -> usize {
+        self.sources.len()
+    }
+
+    pub fn grid(&self, source: usize) -> BlockGrid {
+        self.grids[source]
+    }
+
+    /// Copies `rect` of source `s`, as f64, into `buf` at `(ox, oy)` of rows `stride` apart.
     pub fn read_into(
         &mut self,
+        s: usize,
         rect: Rect,
         buf: &mut [f64],
         stride: usize,
         ox: usize,
         oy: usize,
     ) -> Result<()> {
+        self.read_with(s, rect, |y, x, values| {
+            let at = (oy + y) * stride + ox + x;
+            for (d, &v) in buf[at..at + values.len()].iter_mut().zip(values) {
+                *d = v as f64;
+            }
+        })
+    }
+
+    /// Hands every row segment of `rect` of source `s` to `put(y, x, values)`, with `y` and `x`
+    /// relative to the rect's corner.
+    pub fn read_with(
+        &mut self,
+        s: usize,
+        rect: Rect,
+        mut put: impl FnMut(usize, usize, &[f32]),
+    ) -> Result<()> {
         if rect.w == 0 || rect.h == 0 {
             return Ok(());
         }
-        let g = self.grid;
+        let g = self.grids[s];
         let (bx0, bx1) = (rect.x / g.block_w, (rect.x + rect.w - 1) / g.block_w);
         let (by0, by1) = (rect.y / g.block_h, (rect.y + rect.h - 1) / g.block_h);
         for by in by0..=by1 {
             for bx in bx0..=bx1 {
                 let b = g.valid(bx, by);
-                let block = self.block(bx, by)?;
-                // The intersection of the block with the rect, in raster coordinates.
+                let block = self.block(s, bx, by)?;
+                // The intersection of the block with the rect, in source coordinates.
                 let (x0, x1) = (b.x.max(rect.x), (b.x + b.w).min(rect.x + rect.w));
                 let (y0, y1) = (b.y.max(rect.y), (b.y + b.h).min(rect.y + rect.h));
                 for y in y0..y1 {
                     let src = &block[(y - b.y) * g.block_w + (x0 - b.x)..][..x1 - x0];
-                    let at = (oy + y - rect.y) * stride + ox + (x0 - rect.x);
-                    for (d, &s) in buf[at..at + (x1 - x0)].iter_mut().zip(src) {
-                        *d = s as f64;
-                    }
+                    put(y - rect.y, x0 - rect.x, src);
                 }
             }
         }
         Ok(())
     }
 
-    /// Block `(bx, by)`, decoded now unless cached.
-    fn block(&mut self, bx: usize, by: usize) -> Result<&[f32]> {
+    /// Block `(bx, by)` of source `s`, decoded now unless cached.
+    fn block(&mut self, s: usize, bx: usize, by: usize) -> Result<&[f32]> {
         self.tick += 1;
         let tick = self.tick;
-        if !self.blocks.contains_key(&(bx, by)) {
-            let mut data = if self.blocks.len() >= self.capacity {
+        let key = (s, bx, by);
+        if !self.blocks.contains_key(&key) {
+            let g = self.grids[s];
+            let bytes = g.block_w * g.block_h * 4;
+            let mut data = Vec::new();
+            while !self.blocks.is_empty() && self.held + bytes > self.budget {
                 let oldest = *self
                     .blocks
                     .iter()
                     .min_by_key(|(_, (t, _))| *t)
                     .map(|(k, _)| k)
-                    .expect("a full cache has blocks");
-                self.blocks.remove(&oldest).map(|(_, v)| v).unwrap()
-            } else {
-                Vec::new()
-            };
-            self.source.decode(bx, by, &mut data)?;
+                    .expect("not empty");
+                let (_, v) = self.blocks.remove(&oldest).unwrap();
+                self.held -= v.capacity() * 4;
+                data = v;
+            }
+            self.sources[s].decode(bx, by, &mut data)?;
             self.decoded += 1;
-            self.blocks.insert((bx, by), (tick, data));
+            self.held += data.capacity() * 4;
+            self.blocks.insert(key, (tick, data));
         }
-        let entry = self.blocks.get_mut(&(bx, by)).unwrap();
+        let entry = self.blocks.get_mut(&key).unwrap();
         entry.0 = tick;
         Ok(&entry.1)
     }
@@ -314,12 +348,12 @@ mod tests {
         };
         for cache_blocks in [1, 2, 7, 100] {
             let src = Ramp { grid, decodes: 0 };
-            let mut cache = BlockCache::new(src, cache_blocks * 5 * 4 * 4);
+            let mut cache = BlockCache::single(src, cache_blocks * 5 * 4 * 4);
             for (x, y, w, h) in [(0, 0, 23, 17), (3, 2, 9, 11), (22, 16, 1, 1), (4, 3, 2, 2)] {
                 let rect = Rect { x, y, w, h };
                 let stride = w + 3;
                 let mut buf = vec![f64::NAN; stride * (h + 2)];
-                cache.read_into(rect, &mut buf, stride, 2, 1).unwrap();
+                cache.read_into(0, rect, &mut buf, stride, 2, 1).unwrap();
                 for yy in 0..h + 2 {
                     for xx in 0..stride {
                         let v = buf[yy * stride + xx];
@@ -345,7 +379,7 @@ mod tests {
         };
         let src = Ramp { grid, decodes: 0 };
         // 10 blocks per row; windows of 8 rows with a 1-row halo.
-        let mut cache = BlockCache::new(src, 2 * 10 * 4 * 4 * 4 + 10 * 4 * 4 * 4);
+        let mut cache = BlockCache::single(src, 2 * 10 * 4 * 4 * 4 + 10 * 4 * 4 * 4);
         let mut buf = vec![0.0; 40 * 10];
         for ty in 0..5 {
             let y0 = (ty * 8usize).saturating_sub(1);
@@ -356,9 +390,9 @@ mod tests {
                 w: 40,
                 h: y1 - y0,
             };
-            cache.read_into(rect, &mut buf, 40, 0, 0).unwrap();
+            cache.read_into(0, rect, &mut buf, 40, 0, 0).unwrap();
         }
         assert_eq!(cache.decoded, 100);
-        assert_eq!(cache.source.decodes, 100);
+        assert_eq!(cache.sources[0].decodes, 100);
     }
 }

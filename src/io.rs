@@ -12,8 +12,9 @@ use crate::blocks::BlockCache;
 use crate::engine;
 use crate::error::{Error, Result};
 use crate::grid::Window;
+use crate::mosaic::Mosaic;
 use crate::params::CellSize;
-use crate::tiff::TiffBlocks;
+use crate::tiff::{TiffBlocks, Values};
 
 /// File endings taken from a directory of tiles.
 pub const TILE_EXTENSIONS: &[&str] = &[
@@ -345,9 +346,17 @@ pub struct GdalInputs {
 /// plain GeoTIFF (`tiff`), else through GDAL's `RasterIO` and block cache.
 pub struct GdalReader {
     ds: Dataset,
-    direct: Option<BlockCache<TiffBlocks>>,
+    direct: Option<Direct>,
     nodata: Nodata,
     role: &'static str,
+}
+
+/// How a reader reads without `RasterIO`.
+enum Direct {
+    /// One plain GeoTIFF.
+    File(BlockCache<TiffBlocks>),
+    /// A VRT mosaic of plain GeoTIFFs.
+    Mosaic(Mosaic),
 }
 
 /// Decoded blocks one direct reader keeps: two block rows of a reading band
@@ -372,8 +381,10 @@ impl GdalReader {
         let ds = Dataset::open(&r.path)
             .map_err(|e| Error::gdal(format!("opening {} {}", r.role, r.given), e))?;
         let direct = match direct {
-            true => TiffBlocks::open(&ds, &r.path, r.nodata)?
-                .map(|t| BlockCache::new(t, DIRECT_CACHE_BYTES)),
+            true => match TiffBlocks::open(&ds, &r.path, Values::NodataAsNan, true)? {
+                Some(t) => Some(Direct::File(BlockCache::single(t, DIRECT_CACHE_BYTES))),
+                None => Mosaic::open(&ds, &r.path, DIRECT_CACHE_BYTES)?.map(Direct::Mosaic),
+            },
             false => None,
         };
         Ok(GdalReader {
@@ -384,9 +395,18 @@ impl GdalReader {
         })
     }
 
-    /// Whether blocks are read directly (`tiff`) rather than by `RasterIO`.
+    /// Whether blocks are read directly (`tiff`, `mosaic`) rather than by `RasterIO`.
     pub fn is_direct(&self) -> bool {
         self.direct.is_some()
+    }
+
+    /// Files read directly: 1 for a plain GeoTIFF, the files of a mosaic, 0 for `RasterIO`.
+    pub fn direct_files(&self) -> usize {
+        match &self.direct {
+            None => 0,
+            Some(Direct::File(_)) => 1,
+            Some(Direct::Mosaic(m)) => m.files(),
+        }
     }
 }
 
@@ -432,12 +452,14 @@ fn read_padded(ds: &Dataset, window: &Window, buf: &mut [f64], what: &str) -> Re
 
 impl engine::Reader for GdalReader {
     fn read(&mut self, window: &Window, buf: &mut [f64]) -> Result<()> {
-        if let Some(direct) = &mut self.direct {
+        let (rect, ox, oy) = window.readable();
+        let stride = window.padded_size().0;
+        match &mut self.direct {
             // Nodata is already NaN in decoded blocks.
-            let (rect, ox, oy) = window.readable();
-            return direct.read_into(rect, buf, window.padded_size().0, ox, oy);
+            Some(Direct::File(cache)) => return cache.read_into(0, rect, buf, stride, ox, oy),
+            Some(Direct::Mosaic(m)) => m.read_into(rect, buf, stride, ox, oy)?,
+            None => read_padded(&self.ds, window, buf, self.role)?,
         }
-        read_padded(&self.ds, window, buf, self.role)?;
         // SPEC: a pixel equal to the band's nodata (or NaN) is nodata. Outside-raster pixels are
         // already NaN.
         if self.nodata.value.is_some() {

@@ -51,6 +51,8 @@ pub mod cog;
 pub mod detect;
 /// GDAL inputs: opening, mosaicking, validating and reading windows.
 pub mod io;
+/// VRT mosaics of plain GeoTIFFs read as painted pieces over one block cache.
+pub mod mosaic;
 /// A downsampled PNG preview in the class colours.
 pub mod preview;
 /// Writing synthetic scenes to disk.

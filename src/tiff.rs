@@ -15,7 +15,6 @@ use gdal::Dataset;
 
 use crate::blocks::{from_le_bytes, undo_float_predictor, BlockGrid, BlockSource};
 use crate::error::{Error, Result};
-use crate::io::Nodata;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Compression {
@@ -23,9 +22,22 @@ enum Compression {
     Deflate,
 }
 
+/// What decoded blocks hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Values {
+    /// Nodata as NaN: the file is the whole model.
+    NodataAsNan,
+    /// The stored values, nodata included: the file is one source of a mosaic, whose own rules
+    /// decide what is nodata (`mosaic`).
+    Raw,
+}
+
 /// One source file's blocks, read through a VSI handle of its own (one per reading thread).
 pub struct TiffBlocks {
-    fp: *mut gdal_sys::VSILFILE,
+    /// Kept open for a whole model; opened per block for the many files of a mosaic, so a
+    /// national mosaic does not hold thousands of descriptors.
+    fp: Option<*mut gdal_sys::VSILFILE>,
+    cpath: CString,
     path: String,
     grid: BlockGrid,
     compression: Compression,
@@ -33,9 +45,18 @@ pub struct TiffBlocks {
     /// Offset and byte count of each block, row-major; `None` for a block never written
     /// (a sparse file), which reads as nodata (or 0 without nodata), as GDAL reads it.
     extents: Vec<Option<(u64, usize)>>,
-    nodata: Nodata,
-    compressed: Vec<u8>,
-    raw: Vec<u8>,
+    /// What a never-written block reads as (the band's nodata, or 0), as GDAL reads it.
+    fill: f32,
+    /// Values turned into NaN as blocks are decoded.
+    to_nan: Option<f32>,
+}
+
+thread_local! {
+    /// Compressed and inflated bytes of the block being decoded: one pair per reading thread,
+    /// however many files a mosaic has.
+    static BYTES: std::cell::RefCell<(Vec<u8>, Vec<u8>)> = const {
+        std::cell::RefCell::new((Vec::new(), Vec::new()))
+    };
 }
 
 // SAFETY: the VSI handle is used only by the thread that owns the `TiffBlocks`.
@@ -43,8 +64,10 @@ unsafe impl Send for TiffBlocks {}
 
 impl Drop for TiffBlocks {
     fn drop(&mut self) {
-        // SAFETY: `fp` was opened by VSIFOpenL and is closed once.
-        unsafe { gdal_sys::VSIFCloseL(self.fp) };
+        if let Some(fp) = self.fp.take() {
+            // SAFETY: `fp` was opened by VSIFOpenL and is closed once.
+            unsafe { gdal_sys::VSIFCloseL(fp) };
+        }
     }
 }
 
@@ -54,9 +77,15 @@ pub fn direct_reads_enabled() -> bool {
 }
 
 impl TiffBlocks {
-    /// Opens `path` for direct reads of band 1, or `None` when its layout is not one this
-    /// reader takes (then GDAL's `RasterIO` reads it).
-    pub fn open(ds: &Dataset, path: &Path, nodata: Nodata) -> Result<Option<TiffBlocks>> {
+    /// Opens `path` (already open as `ds`) for direct reads of band 1, or `None` when its
+    /// layout is not one this reader takes (then GDAL's `RasterIO` reads it). With `persistent`
+    /// the file stays open; otherwise it is opened for each block.
+    pub fn open(
+        ds: &Dataset,
+        path: &Path,
+        values: Values,
+        persistent: bool,
+    ) -> Result<Option<TiffBlocks>> {
         if ds.driver().short_name() != "GTiff" {
             return Ok(None);
         }
@@ -91,26 +120,28 @@ impl TiffBlocks {
         let path_s = path.to_string_lossy().to_string();
         let cpath = CString::new(path_s.clone())
             .map_err(|_| Error::Input(format!("{path_s}: a path with a NUL byte")))?;
-        // SAFETY: both strings are NUL-terminated and live across the call.
-        let fp = unsafe { gdal_sys::VSIFOpenL(cpath.as_ptr(), c"rb".as_ptr()) };
-        if fp.is_null() {
-            return Ok(None);
-        }
+        let nodata = band.no_data_value().map(|v| v as f32);
         let mut reader = TiffBlocks {
-            fp,
+            fp: None,
+            cpath,
             path: path_s,
             grid,
             compression,
             float_predictor,
             extents: Vec::new(),
-            nodata,
-            compressed: Vec::new(),
-            raw: Vec::new(),
+            fill: nodata.unwrap_or(0.0),
+            to_nan: match values {
+                Values::NodataAsNan => nodata,
+                Values::Raw => None,
+            },
         };
         let mut magic = [0u8; 2];
-        reader.read_at(0, &mut magic)?;
-        if &magic != b"II" {
-            return Ok(None);
+        match reader.read_at(0, &mut magic) {
+            Ok(()) if &magic == b"II" => {}
+            _ => return Ok(None),
+        }
+        if persistent {
+            reader.fp = Some(reader.handle()?);
         }
         // SAFETY: the handle is used only while `band` (and `ds`) are alive, in this function.
         let c_band = unsafe { band.c_rasterband() };
@@ -138,14 +169,32 @@ impl TiffBlocks {
         Ok(Some(reader))
     }
 
+    fn handle(&self) -> Result<*mut gdal_sys::VSILFILE> {
+        // SAFETY: both strings are NUL-terminated and live across the call.
+        let fp = unsafe { gdal_sys::VSIFOpenL(self.cpath.as_ptr(), c"rb".as_ptr()) };
+        if fp.is_null() {
+            return Err(Error::Runtime(format!("{}: cannot be opened", self.path)));
+        }
+        Ok(fp)
+    }
+
     fn read_at(&mut self, offset: u64, buf: &mut [u8]) -> Result<()> {
-        // SAFETY: `fp` is open and `buf` is writable for its length.
+        let (fp, own) = match self.fp {
+            Some(fp) => (fp, false),
+            None => (self.handle()?, true),
+        };
+        // SAFETY: `fp` is open and `buf` is writable for its length; a handle opened here is
+        // closed here.
         let got = unsafe {
-            if gdal_sys::VSIFSeekL(self.fp, offset, 0) != 0 {
+            let got = if gdal_sys::VSIFSeekL(fp, offset, 0) != 0 {
                 0
             } else {
-                gdal_sys::VSIFReadL(buf.as_mut_ptr().cast(), 1, buf.len(), self.fp)
+                gdal_sys::VSIFReadL(buf.as_mut_ptr().cast(), 1, buf.len(), fp)
+            };
+            if own {
+                gdal_sys::VSIFCloseL(fp);
             }
+            got
         };
         if got != buf.len() {
             return Err(Error::Runtime(format!(
@@ -180,10 +229,9 @@ impl BlockSource for TiffBlocks {
         out.clear();
         out.resize(g.block_w * g.block_h, 0.0);
         let Some((offset, size)) = self.extents[by * g.blocks_x() + bx] else {
-            let fill = if self.nodata.value.is_some() {
-                f32::NAN
-            } else {
-                0.0
+            let fill = match self.to_nan {
+                Some(nd) if nd == self.fill => f32::NAN,
+                _ => self.fill,
             };
             out.fill(fill);
             return Ok(());
@@ -192,8 +240,7 @@ impl BlockSource for TiffBlocks {
         // rows. Either is accepted, as long as the valid rows are there.
         let row_bytes = g.block_w * 4;
         let needed = g.valid(bx, by).h * row_bytes;
-        let mut compressed = std::mem::take(&mut self.compressed);
-        let mut raw = std::mem::take(&mut self.raw);
+        let (mut compressed, mut raw) = BYTES.with(|b| std::mem::take(&mut *b.borrow_mut()));
         raw.resize(g.block_h * row_bytes, 0);
         let result = (|| {
             let got = match self.compression {
@@ -233,8 +280,7 @@ impl BlockSource for TiffBlocks {
                     from_le_bytes(row, o);
                 }
             }
-            if let Some(nd) = self.nodata.value {
-                let nd = nd as f32;
+            if let Some(nd) = self.to_nan {
                 for v in out.iter_mut() {
                     if *v == nd {
                         *v = f32::NAN;
@@ -243,8 +289,7 @@ impl BlockSource for TiffBlocks {
             }
             Ok(())
         })();
-        self.compressed = compressed;
-        self.raw = raw;
+        BYTES.with(|b| *b.borrow_mut() = (compressed, raw));
         result
     }
 }

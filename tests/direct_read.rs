@@ -363,3 +363,185 @@ fn detect_gives_the_same_map_with_and_without_direct_reads() {
     assert_eq!(maps[0], maps[1], "direct vs RasterIO");
     assert_eq!(maps[0], maps[2], "tile sizes");
 }
+
+/// `gdal_translate -srcwin` of the base: one tile of a mosaic, its values raised by `add`
+/// (nodata stays nodata) so that overlapping tiles tell which one painted a pixel.
+fn piece(src: &Path, out: &Path, win: [usize; 4], add: u32) {
+    let w = win.map(|v| v.to_string());
+    let (lo, hi) = (add.to_string(), (add + 1).to_string());
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-srcwin",
+            &w[0],
+            &w[1],
+            &w[2],
+            &w[3],
+            "-scale",
+            "0",
+            "1",
+            &lo,
+            &hi,
+            "-ot",
+            "Float32",
+            "-co",
+            "COMPRESS=DEFLATE",
+            "-co",
+            "PREDICTOR=3",
+            "-co",
+            "TILED=YES",
+            "-co",
+            "BLOCKXSIZE=32",
+            "-co",
+            "BLOCKYSIZE=32",
+            src.to_str().unwrap(),
+            out.to_str().unwrap(),
+        ],
+    );
+}
+
+#[test]
+fn direct_mosaics_equal_rasterio_for_every_vrt_layout() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let src = base(t);
+    let p = |n: &str| t.join(n);
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    // Four tiles with a gap, and two that overlap each other.
+    piece(&src, &p("a.tif"), [0, 0, 160, 120], 0);
+    piece(&src, &p("b.tif"), [160, 0, 141, 120], 0);
+    piece(&src, &p("c.tif"), [0, 120, 150, 97], 0);
+    piece(&src, &p("d.tif"), [100, 60, 150, 100], 1000);
+    piece(&src, &p("e.tif"), [120, 90, 181, 127], 2000);
+    let vrt = |name: &str, extra: &[&str], files: &[&str]| {
+        let mut args = vec!["-q".to_string()];
+        args.extend(extra.iter().map(|a| a.to_string()));
+        args.push(s(&p(name)));
+        args.extend(files.iter().map(|f| s(&p(f))));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        sh("gdalbuildvrt", &args);
+        p(name)
+    };
+    let cases: Vec<(PathBuf, bool, &str)> = vec![
+        (
+            vrt("tiles.vrt", &[], &["a.tif", "b.tif", "c.tif"]),
+            true,
+            "tiles with a gap",
+        ),
+        (
+            vrt("overlap.vrt", &[], &["a.tif", "d.tif", "e.tif", "c.tif"]),
+            true,
+            "overlapping tiles, nodata transparent",
+        ),
+        (
+            vrt("overlap-rev.vrt", &[], &["e.tif", "d.tif", "a.tif"]),
+            true,
+            "overlapping tiles, other order",
+        ),
+        (
+            vrt(
+                "no-srcnodata.vrt",
+                &["-srcnodata", "None"],
+                &["a.tif", "d.tif", "e.tif"],
+            ),
+            true,
+            "sources without <NODATA>",
+        ),
+        (
+            vrt(
+                "no-nodata.vrt",
+                &["-srcnodata", "None", "-vrtnodata", "None"],
+                &["a.tif", "e.tif"],
+            ),
+            true,
+            "no nodata at all: gaps are 0",
+        ),
+        (
+            vrt(
+                "other-nodata.vrt",
+                &["-vrtnodata", "5"],
+                &["a.tif", "e.tif"],
+            ),
+            true,
+            "VRT nodata differs from the sources'",
+        ),
+        (
+            vrt(
+                "extent.vrt",
+                &["-te", "400020", "299800", "400280", "299990"],
+                &["a.tif", "b.tif", "c.tif", "e.tif"],
+            ),
+            true,
+            "VRT extent cuts the sources",
+        ),
+        (
+            vrt("resampled.vrt", &["-tr", "2", "2"], &["a.tif", "b.tif"]),
+            false,
+            "resampled",
+        ),
+    ];
+    for (path, direct, what) in &cases {
+        assert_same_windows(path, *direct, what);
+    }
+    // Nested VRTs: wrappers of each tile behind a mosaic, as the benchmark builds them.
+    for f in ["a", "b", "c"] {
+        sh(
+            "gdal_translate",
+            &[
+                "-q",
+                "-of",
+                "VRT",
+                &s(&p(&format!("{f}.tif"))),
+                &s(&p(&format!("w{f}.vrt"))),
+            ],
+        );
+    }
+    let nested = vrt("nested.vrt", &[], &["wa.vrt", "wb.vrt", "wc.vrt"]);
+    assert_same_windows(&nested, true, "nested VRTs");
+    // A nested mosaic whose sources overlap, referenced with <NODATA>: not flattened.
+    let inner = vrt("inner.vrt", &[], &["a.tif", "d.tif"]);
+    let outer = vrt(
+        "outer.vrt",
+        &[],
+        &[inner.file_name().unwrap().to_str().unwrap(), "c.tif"],
+    );
+    assert_same_windows(&outer, false, "nested overlap under <NODATA>");
+    let plain = vrt(
+        "plain-outer.vrt",
+        &["-srcnodata", "None"],
+        &["inner.vrt", "c.tif"],
+    );
+    assert_same_windows(&plain, true, "nested overlap without <NODATA>");
+    // Scaled sources and sources of other formats are left to GDAL.
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-of",
+            "VRT",
+            "-scale",
+            "0",
+            "200",
+            "0",
+            "100",
+            "-ot",
+            "Float32",
+            &s(&p("a.tif")),
+            &s(&p("scaled.vrt")),
+        ],
+    );
+    assert_same_windows(&p("scaled.vrt"), false, "scaled source");
+    sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-co",
+            "COMPRESS=LZW",
+            &s(&p("b.tif")),
+            &s(&p("b-lzw.tif")),
+        ],
+    );
+    let lzw = vrt("lzw.vrt", &[], &["a.tif", "b-lzw.tif"]);
+    assert_same_windows(&lzw, false, "a source the direct reader does not take");
+}

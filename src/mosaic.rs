@@ -1,0 +1,484 @@
+//! VRT mosaics of plain GeoTIFFs read without GDAL's VRT driver: the VRT's sources become
+//! rectangles painted in order from directly read blocks (`tiff`), with the VRT's own rules.
+//!
+//! National coverage arrives as thousands of tiles behind one VRT; through `RasterIO` every
+//! window then goes through the VRT driver and every source's GDAL dataset and block cache
+//! (measured: 35 % slower per pixel than one file, and more memory). Here all sources of one
+//! reader share one block cache, so memory does not depend on the number of files.
+//!
+//! The rules reproduced, from GDAL's VRT driver: the band starts as its nodata value (0 without
+//! one); sources paint in file order; a `SimpleSource` copies every value; a `ComplexSource`
+//! with `<NODATA>` leaves the pixels equal to it unpainted. Nested VRTs are flattened into the
+//! outer one when that is exact (see [`flatten`]). Anything else — resampling, scaling, LUTs,
+//! masks, other drivers or types — is not taken, and GDAL's `RasterIO` reads the whole mosaic;
+//! `tests/direct_read.rs` checks the two agree bit for bit.
+
+use std::collections::HashMap;
+use std::ffi::{CStr, CString};
+use std::path::{Path, PathBuf};
+
+use gdal::Dataset;
+
+use crate::blocks::BlockCache;
+use crate::error::Result;
+use crate::grid::Rect;
+use crate::tiff::{TiffBlocks, Values};
+
+/// How deep VRTs may nest before the mosaic is left to GDAL.
+const MAX_DEPTH: usize = 8;
+
+/// A rectangle in integer pixel coordinates that may start left of or above the origin.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct IRect {
+    x: i64,
+    y: i64,
+    w: i64,
+    h: i64,
+}
+
+impl IRect {
+    fn intersect(self, o: IRect) -> Option<IRect> {
+        let (x0, y0) = (self.x.max(o.x), self.y.max(o.y));
+        let (x1, y1) = (
+            (self.x + self.w).min(o.x + o.w),
+            (self.y + self.h).min(o.y + o.h),
+        );
+        (x1 > x0 && y1 > y0).then_some(IRect {
+            x: x0,
+            y: y0,
+            w: x1 - x0,
+            h: y1 - y0,
+        })
+    }
+    fn shift(self, dx: i64, dy: i64) -> IRect {
+        IRect {
+            x: self.x + dx,
+            y: self.y + dy,
+            ..self
+        }
+    }
+}
+
+/// What one painted rectangle holds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Paint {
+    /// A VRT's background value.
+    Constant(f32),
+    /// File `file`; mosaic pixel `(x, y)` is its pixel `(x + dx, y + dy)`.
+    File { file: usize, dx: i64, dy: i64 },
+}
+
+/// One rectangle of the mosaic, painted unless its value is one of `skip` (`<NODATA>`s).
+#[derive(Debug, Clone, PartialEq)]
+struct Piece {
+    rect: IRect,
+    paint: Paint,
+    skip: Vec<f32>,
+}
+
+#[inline]
+fn skipped(v: f32, skip: &[f32]) -> bool {
+    skip.iter().any(|&s| v == s || (s.is_nan() && v.is_nan()))
+}
+
+/// A VRT mosaic as painted pieces over a shared block cache.
+pub struct Mosaic {
+    pieces: Vec<Piece>,
+    cache: BlockCache<TiffBlocks>,
+}
+
+impl Mosaic {
+    /// The mosaic `ds` (a VRT at `path`) for direct reads, or `None` when it uses anything
+    /// this reader does not reproduce exactly.
+    pub fn open(ds: &Dataset, path: &Path, cache_bytes: usize) -> Result<Option<Mosaic>> {
+        let mut files = Files::default();
+        let Some(vrt) = Vrt::of(ds, path) else {
+            return Ok(None);
+        };
+        let whole = IRect {
+            x: 0,
+            y: 0,
+            w: vrt.width,
+            h: vrt.height,
+        };
+        let mut pieces = vec![];
+        if !flatten(&vrt, whole, 0, 0, &[], 0, &mut files, &mut pieces)? {
+            return Ok(None);
+        }
+        Ok(Some(Mosaic {
+            pieces,
+            cache: BlockCache::new(files.readers, cache_bytes),
+        }))
+    }
+
+    /// Files the mosaic reads.
+    pub fn files(&self) -> usize {
+        self.cache.sources()
+    }
+
+    /// Paints `rect` of the mosaic, as f64, into `buf` at `(ox, oy)` of rows `stride` apart.
+    /// Values are the mosaic's own (its nodata is not turned into NaN here).
+    pub fn read_into(
+        &mut self,
+        rect: Rect,
+        buf: &mut [f64],
+        stride: usize,
+        ox: usize,
+        oy: usize,
+    ) -> Result<()> {
+        let want = IRect {
+            x: rect.x as i64,
+            y: rect.y as i64,
+            w: rect.w as i64,
+            h: rect.h as i64,
+        };
+        for piece in &self.pieces {
+            let Some(r) = piece.rect.intersect(want) else {
+                continue;
+            };
+            // Where `r` starts in the buffer.
+            let (bx, by) = (ox + (r.x - want.x) as usize, oy + (r.y - want.y) as usize);
+            match piece.paint {
+                Paint::Constant(c) => {
+                    if skipped(c, &piece.skip) {
+                        continue;
+                    }
+                    for y in 0..r.h as usize {
+                        let at = (by + y) * stride + bx;
+                        buf[at..at + r.w as usize].fill(c as f64);
+                    }
+                }
+                Paint::File { file, dx, dy } => {
+                    let src = Rect {
+                        x: (r.x + dx) as usize,
+                        y: (r.y + dy) as usize,
+                        w: r.w as usize,
+                        h: r.h as usize,
+                    };
+                    let skip = &piece.skip;
+                    self.cache.read_with(file, src, |y, x, values| {
+                        let at = (by + y) * stride + bx + x;
+                        let out = &mut buf[at..at + values.len()];
+                        if skip.is_empty() {
+                            for (d, &v) in out.iter_mut().zip(values) {
+                                *d = v as f64;
+                            }
+                        } else {
+                            for (d, &v) in out.iter_mut().zip(values) {
+                                if !skipped(v, skip) {
+                                    *d = v as f64;
+                                }
+                            }
+                        }
+                    })?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The files of a mosaic, each opened once for direct reads.
+#[derive(Default)]
+struct Files {
+    index: HashMap<PathBuf, usize>,
+    readers: Vec<TiffBlocks>,
+}
+
+impl Files {
+    /// The index of the plain GeoTIFF at `path`, or `None` when it is not one.
+    fn get(&mut self, path: &Path, ds: &Dataset) -> Result<Option<usize>> {
+        if let Some(&i) = self.index.get(path) {
+            return Ok(Some(i));
+        }
+        let Some(t) = TiffBlocks::open(ds, path, Values::Raw, false)? else {
+            return Ok(None);
+        };
+        self.readers.push(t);
+        self.index
+            .insert(path.to_path_buf(), self.readers.len() - 1);
+        Ok(Some(self.readers.len() - 1))
+    }
+}
+
+/// One source element of a VRT band, as far as this reader understands it.
+#[derive(Debug)]
+struct Source {
+    path: PathBuf,
+    src: IRect,
+    dst: IRect,
+    nodata: Option<f32>,
+}
+
+/// The parts of a VRT that say how its band 1 is painted.
+#[derive(Debug)]
+struct Vrt {
+    width: i64,
+    height: i64,
+    /// The background: the band's nodata value, or 0.
+    init: f32,
+    sources: Vec<Source>,
+}
+
+impl Vrt {
+    /// Reads the VRT's description from GDAL (`xml:VRT`), or `None` when it is not a plain
+    /// mosaic of unscaled, unresampled sources on band 1 of a Float32 VRT.
+    fn of(ds: &Dataset, path: &Path) -> Option<Vrt> {
+        if ds.driver().short_name() != "VRT" {
+            return None;
+        }
+        let band = ds.rasterband(1).ok()?;
+        if band.band_type() != gdal::raster::GdalDataType::Float32 {
+            return None;
+        }
+        let xml = vrt_xml(ds)?;
+        let root = if xml.name == "VRTDataset" {
+            xml
+        } else {
+            xml.children.into_iter().find(|c| c.name == "VRTDataset")?
+        };
+        let band_el = root
+            .children
+            .iter()
+            .find(|c| c.name == "VRTRasterBand" && c.attr("band").unwrap_or("1") == "1")?;
+        if band_el.attr("subClass").is_some() {
+            return None; // derived or warped bands
+        }
+        let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let mut sources = vec![];
+        for el in &band_el.children {
+            match el.name.as_str() {
+                "SimpleSource" | "ComplexSource" => {
+                    sources.push(Source::of(el, &base, el.name == "ComplexSource")?)
+                }
+                // Band properties that do not change values read as Float64.
+                "NoDataValue" | "ColorInterp" | "Description" | "Metadata" | "Histograms"
+                | "Overview" | "CategoryNames" | "ColorTable" | "UnitType" => {}
+                _ => return None,
+            }
+        }
+        let (w, h) = ds.raster_size();
+        Some(Vrt {
+            width: w as i64,
+            height: h as i64,
+            init: band.no_data_value().map_or(0.0, |v| v as f32),
+            sources,
+        })
+    }
+}
+
+impl Source {
+    fn of(el: &Xml, base: &Path, complex: bool) -> Option<Source> {
+        let mut path = None;
+        let (mut src, mut dst, mut nodata) = (None, None, None);
+        for c in &el.children {
+            match c.name.as_str() {
+                "SourceFilename" => {
+                    let p = PathBuf::from(c.text.trim());
+                    path = Some(match c.attr("relativeToVRT") {
+                        Some("1") => base.join(p),
+                        _ => p,
+                    });
+                }
+                "SourceBand" if c.text.trim() != "1" => return None,
+                "SourceBand" | "SourceProperties" => {}
+                "SrcRect" => src = Some(c.rect()?),
+                "DstRect" => dst = Some(c.rect()?),
+                "NODATA" if complex => nodata = Some(c.text.trim().parse::<f64>().ok()? as f32),
+                // Scaling, LUTs, masks, colour components, open options…: not reproduced.
+                _ => return None,
+            }
+        }
+        let (src, dst) = (src?, dst?);
+        (src.w == dst.w && src.h == dst.h).then_some(Source {
+            path: path?,
+            src,
+            dst,
+            nodata,
+        })
+    }
+}
+
+/// Appends the pieces that paint `vrt` into the mosaic: its pixel `(x, y)` is mosaic pixel
+/// `(x + ox, y + oy)`, only its part `clip` (its own coordinates) shows, and `outer_skip` are
+/// the `<NODATA>`s of the sources that reference it. Returns false when that cannot be done
+/// exactly.
+///
+/// A nested VRT's composite `u` is copied by the outer source unless `u` is an outer
+/// `<NODATA>`. Painting the nested pieces in its place gives the same pixels when the outer
+/// source has no `<NODATA>`, or when the nested background is one of them and the nested
+/// sources do not overlap (then each pixel has one candidate value, and skipping it at either
+/// level leaves what was under it).
+#[allow(clippy::too_many_arguments)]
+fn flatten(
+    vrt: &Vrt,
+    clip: IRect,
+    ox: i64,
+    oy: i64,
+    outer_skip: &[f32],
+    depth: usize,
+    files: &mut Files,
+    pieces: &mut Vec<Piece>,
+) -> Result<bool> {
+    if depth > MAX_DEPTH {
+        return Ok(false);
+    }
+    if !outer_skip.is_empty() {
+        let overlap = vrt.sources.iter().enumerate().any(|(i, a)| {
+            vrt.sources[i + 1..]
+                .iter()
+                .any(|b| a.dst.intersect(b.dst).is_some())
+        });
+        if overlap || !skipped(vrt.init, outer_skip) {
+            return Ok(false);
+        }
+    }
+    pieces.push(Piece {
+        rect: clip.shift(ox, oy),
+        paint: Paint::Constant(vrt.init),
+        skip: outer_skip.to_vec(),
+    });
+    for s in &vrt.sources {
+        let Ok(ds) = Dataset::open(&s.path) else {
+            return Ok(false);
+        };
+        let (sw, sh) = ds.raster_size();
+        // Source pixel = VRT pixel + (dx, dy); only pixels inside the source raster paint.
+        let (dx, dy) = (s.src.x - s.dst.x, s.src.y - s.dst.y);
+        let inside = IRect {
+            x: 0,
+            y: 0,
+            w: sw as i64,
+            h: sh as i64,
+        }
+        .shift(-dx, -dy);
+        let Some(rect) = s.dst.intersect(clip).and_then(|r| r.intersect(inside)) else {
+            continue;
+        };
+        let mut skip = outer_skip.to_vec();
+        skip.extend(s.nodata);
+        if let Some(inner) = Vrt::of(&ds, &s.path) {
+            // The nested VRT shows its part `rect` shifted into its own coordinates.
+            let ok = flatten(
+                &inner,
+                rect.shift(dx, dy),
+                ox - dx,
+                oy - dy,
+                &skip,
+                depth + 1,
+                files,
+                pieces,
+            )?;
+            if !ok {
+                return Ok(false);
+            }
+            continue;
+        }
+        let Some(file) = files.get(&s.path, &ds)? else {
+            return Ok(false);
+        };
+        pieces.push(Piece {
+            rect: rect.shift(ox, oy),
+            paint: Paint::File {
+                file,
+                dx: dx - ox,
+                dy: dy - oy,
+            },
+            skip,
+        });
+    }
+    Ok(true)
+}
+
+/// An XML element: name, attributes, text and child elements.
+#[derive(Debug, Default)]
+struct Xml {
+    name: String,
+    attrs: Vec<(String, String)>,
+    text: String,
+    children: Vec<Xml>,
+}
+
+impl Xml {
+    fn attr(&self, key: &str) -> Option<&str> {
+        self.attrs
+            .iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, v)| v.as_str())
+    }
+    /// `xOff yOff xSize ySize` as whole pixels, or `None` if any is fractional.
+    fn rect(&self) -> Option<IRect> {
+        let v = |k: &str| -> Option<i64> {
+            let f: f64 = self.attr(k)?.parse().ok()?;
+            (f.fract() == 0.0).then_some(f as i64)
+        };
+        Some(IRect {
+            x: v("xOff")?,
+            y: v("yOff")?,
+            w: v("xSize")?,
+            h: v("ySize")?,
+        })
+    }
+}
+
+/// The VRT's own description as GDAL serialises it, parsed by GDAL's XML parser.
+fn vrt_xml(ds: &Dataset) -> Option<Xml> {
+    // SAFETY: valid dataset handle and NUL-terminated domain; GDAL owns the returned list.
+    let list = unsafe { gdal_sys::GDALGetMetadata(ds.c_dataset(), c"xml:VRT".as_ptr()) };
+    if list.is_null() {
+        return None;
+    }
+    // SAFETY: a non-null string list; its first entry is the XML text.
+    let first = unsafe { *list };
+    if first.is_null() {
+        return None;
+    }
+    let text = unsafe { CStr::from_ptr(first) }.to_owned();
+    let text = CString::new(text.to_bytes()).ok()?;
+    // SAFETY: a NUL-terminated string; the tree is converted and destroyed here.
+    let root = unsafe { gdal_sys::CPLParseXMLString(text.as_ptr()) };
+    if root.is_null() {
+        return None;
+    }
+    let mut top = Xml::default();
+    // SAFETY: `root` is a valid tree until destroyed below.
+    unsafe { convert_siblings(root, &mut top) };
+    unsafe { gdal_sys::CPLDestroyXMLNode(root) };
+    top.children.into_iter().find(|c| c.name == "VRTDataset")
+}
+
+/// Converts `node` and its siblings into children of `parent`.
+///
+/// # Safety
+/// `node` is null or a valid CPLXMLNode tree.
+unsafe fn convert_siblings(mut node: *mut gdal_sys::CPLXMLNode, parent: &mut Xml) {
+    use gdal_sys::CPLXMLNodeType::{CXT_Attribute, CXT_Element, CXT_Text};
+    while !node.is_null() {
+        let n = &*node;
+        let value = if n.pszValue.is_null() {
+            String::new()
+        } else {
+            CStr::from_ptr(n.pszValue).to_string_lossy().into_owned()
+        };
+        let kind = n.eType;
+        if kind == CXT_Element {
+            {
+                let mut el = Xml {
+                    name: value,
+                    ..Xml::default()
+                };
+                convert_siblings(n.psChild, &mut el);
+                parent.children.push(el);
+            }
+        } else if kind == CXT_Attribute {
+            {
+                let mut holder = Xml::default();
+                convert_siblings(n.psChild, &mut holder);
+                parent.attrs.push((value, holder.text));
+            }
+        } else if kind == CXT_Text {
+            parent.text.push_str(&value);
+        }
+        node = n.psNext;
+    }
+}
