@@ -43,6 +43,8 @@ pub struct GeoRef {
 /// The intermediate class raster, written one processing tile at a time.
 pub struct ClassRaster {
     ds: Dataset,
+    /// The TIFF block size when one processing tile is exactly one block.
+    block: Option<usize>,
     /// Overview levels written beside each tile ([`ClassRaster::create_for_cog`]): the
     /// decimation factor and the overview's size.
     overviews: Vec<(usize, usize, usize)>,
@@ -142,6 +144,7 @@ impl ClassRaster {
         }
         Ok(ClassRaster {
             ds,
+            block: aligned.then_some(block),
             overviews: vec![],
         })
     }
@@ -193,13 +196,50 @@ impl ClassWriter for ClassRaster {
             .ds
             .rasterband(1)
             .map_err(|e| Error::gdal("output band", e))?;
-        let mut buf = gdal::raster::Buffer::new((core.w, core.h), classes.to_vec());
-        band.write(
-            (core.x as isize, core.y as isize),
-            (core.w, core.h),
-            &mut buf,
-        )
-        .map_err(|e| Error::gdal(format!("writing tile at ({}, {})", core.x, core.y), e))?;
+        match self.block {
+            // One tile is one block: compressed and written now, on this thread while the
+            // workers classify the next tiles, instead of piling up in GDAL's cache until
+            // `close` (which then took 0.2 s at the end of the 72 Mpx benchmark).
+            Some(b) if core.x % b == 0 && core.y % b == 0 && core.w <= b && core.h <= b => {
+                let mut block;
+                let data = if core.w == b && core.h == b {
+                    classes
+                } else {
+                    block = vec![0u8; b * b];
+                    for (row, src) in block.chunks_exact_mut(b).zip(classes.chunks_exact(core.w)) {
+                        row[..core.w].copy_from_slice(src);
+                    }
+                    &block[..]
+                };
+                // SAFETY: `data` holds one whole block of bytes and outlives the call; GDAL
+                // only reads it.
+                let err = unsafe {
+                    gdal_sys::GDALWriteBlock(
+                        band.c_rasterband(),
+                        (core.x / b) as i32,
+                        (core.y / b) as i32,
+                        data.as_ptr() as *mut c_void,
+                    )
+                };
+                if err != gdal_sys::CPLErr::CE_None {
+                    return Err(Error::Runtime(format!(
+                        "writing the tile at ({}, {}) failed: {}",
+                        core.x,
+                        core.y,
+                        last_gdal_message()
+                    )));
+                }
+            }
+            _ => {
+                let mut buf = gdal::raster::Buffer::new((core.w, core.h), classes.to_vec());
+                band.write(
+                    (core.x as isize, core.y as isize),
+                    (core.w, core.h),
+                    &mut buf,
+                )
+                .map_err(|e| Error::gdal(format!("writing tile at ({}, {})", core.x, core.y), e))?;
+            }
+        }
         let (width, height) = band.size();
         for (k, &(_, ow, oh)) in self.overviews.iter().enumerate() {
             let xs = sampled_in(core.x, core.x + core.w, width, ow);

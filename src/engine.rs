@@ -311,10 +311,23 @@ pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
     progress: Mode,
 ) -> Result<([u64; class::COUNT], f64)> {
     let threads = threads.max(1);
-    let pool = compute_pool(threads)?;
-    let pool = &pool;
     let mut counts = [0u64; class::COUNT];
     let bar = Pass::start(progress, "pass 2", tiles.len() as u64);
+    if threads == 1 {
+        // One thread: classify and write in turn, so --threads 1 uses one core (as pass 1).
+        for &index in tiles {
+            let fp = scratch.get(index)?;
+            let done = second_pass(&fp, index, table, params, cell);
+            writer.write(grid.core(grid.id(index)), &done.classes)?;
+            for (total, n) in counts.iter_mut().zip(done.counts) {
+                *total += n;
+            }
+            bar.inc(1);
+        }
+        return Ok((counts, bar.finish()));
+    }
+    let pool = compute_pool(threads)?;
+    let pool = &pool;
     let failure = Failure::default();
     let mut write_result = Ok(());
     std::thread::scope(|s| {

@@ -38,6 +38,19 @@ struct Run {
 /// the previous row it touches (sharing a column, or a corner with 8-connectivity), and a
 /// union-find resolves provisional labels. Runs make flat ground (long runs) cheap.
 pub fn label(mask: &[bool], width: usize, height: usize, conn: Connectivity) -> Labels {
+    label_where(mask, |&m| m, width, height, conn)
+}
+
+/// Labels the pixels of `cells` where `inside` holds: [`label`] without building the mask
+/// first (which took a tenth of the compute threads' time in both passes).
+pub fn label_where<T>(
+    cells: &[T],
+    inside: impl Fn(&T) -> bool,
+    width: usize,
+    height: usize,
+    conn: Connectivity,
+) -> Labels {
+    let mask = cells;
     assert_eq!(mask.len(), width * height, "mask size");
     let reach = u32::from(conn == Connectivity::Eight);
     let mut uf = UnionFind::new();
@@ -50,12 +63,12 @@ pub fn label(mask: &[bool], width: usize, height: usize, conn: Connectivity) -> 
         let mut j = prev.start;
         let mut x = 0;
         while x < width {
-            if !row[x] {
+            if !inside(&row[x]) {
                 x += 1;
                 continue;
             }
             let x0 = x;
-            while x < width && row[x] {
+            while x < width && inside(&row[x]) {
                 x += 1;
             }
             let (x0, x1) = (x0 as u32, x as u32);

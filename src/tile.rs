@@ -7,7 +7,7 @@
 use thiserror::Error;
 
 use crate::grid::{TileId, Window};
-use crate::label::{label, label_levels, perimeter, Labels, Perimeter};
+use crate::label::{label_levels, label_where, perimeter, Labels, Perimeter};
 use crate::mask::{self, Cell};
 use crate::params::{CellSize, Method, Params};
 use crate::quadtree;
@@ -58,8 +58,7 @@ pub fn label_cells(
     let labels = match params.method() {
         Method::Paper => {
             let order = params.order();
-            let mask: Vec<bool> = cells.iter().map(|c| c.labelled(order)).collect();
-            label(&mask, w, h, params.connectivity())
+            label_where(cells, |c| c.labelled(order), w, h, params.connectivity())
         }
         Method::Quadtree(q) => {
             let mask: Vec<bool> = cells.iter().map(|&c| c == Cell::Flat).collect();
