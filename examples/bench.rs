@@ -6,9 +6,11 @@
 //! Creates a DSM/DTM pair with `synth` (rolling landscape; GeoTIFF, DEFLATE, floating-point
 //! predictor, 512×512 blocks, as national tiles are stored), then alternately runs
 //! `gdaldem slope -compute_edges` on the DSM, GDAL decoding both inputs (`gdalinfo -checksum`,
-//! one process per model, in parallel) and `landing-sites detect` with default settings, each
-//! under `/usr/bin/time -v`. Then `detect --threads 1`, and `detect` on a 4×4 VRT mosaic of the
-//! same pair (16× the pixels) for memory flatness. Prints medians and ratios; asserts nothing.
+//! one process per model, in parallel), `landing-sites detect` with default settings and
+//! `detect --threads 1`, each under `/usr/bin/time -v`. Then once `detect` reading through
+//! GDAL's RasterIO instead of the direct GeoTIFF reader, and `detect` on a 4×4 VRT mosaic of
+//! the same pair (16× the pixels) for memory flatness. Prints medians and ratios; asserts
+//! nothing.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -23,9 +25,15 @@ struct Measured {
 
 /// Runs `cmd` under GNU time and reads wall time and peak RSS from its report.
 fn timed(cmd: &[&str]) -> Measured {
+    timed_env(cmd, &[])
+}
+
+/// [`timed`] with extra environment variables.
+fn timed_env(cmd: &[&str], env: &[(&str, &str)]) -> Measured {
     let out = Command::new("/usr/bin/time")
         .arg("-v")
         .args(cmd)
+        .envs(env.iter().copied())
         .output()
         .expect("run /usr/bin/time");
     let err = String::from_utf8_lossy(&out.stderr);
@@ -115,61 +123,35 @@ fn main() {
     let (dsm, dtm) = (scene_dir.join("dsm.tif"), scene_dir.join("dtm.tif"));
     let big = mosaic_16x(&scene_dir, size);
     let s = |p: &Path| p.to_str().unwrap().to_string();
+    let (dsm_s, dtm_s) = (s(&dsm), s(&dtm));
     let out = s(&dir.join("zones.tif"));
     let slope = s(&dir.join("slope.tif"));
     let mpx = (size * size) as f64 / 1e6;
 
-    let (mut gd, mut dec, mut det, mut det_rss) = (vec![], vec![], vec![], vec![]);
+    let detect = |extra: &[&str], env: &[(&str, &str)]| {
+        let mut cmd = vec![
+            bin, "detect", "--dsm", &dsm_s, "--dtm", &dtm_s, "--out", &out, "-q",
+        ];
+        cmd.extend_from_slice(extra);
+        timed_env(&cmd, env)
+    };
+    let (mut gd, mut dec, mut det, mut det_rss, mut one) = (vec![], vec![], vec![], vec![], vec![]);
     for i in 0..runs {
         eprintln!("run {}/{runs}", i + 1);
-        gd.push(timed(&["gdaldem", "slope", "-compute_edges", "-q", &s(&dsm), &slope]).wall);
+        gd.push(timed(&["gdaldem", "slope", "-compute_edges", "-q", &dsm_s, &slope]).wall);
         let script = format!(
-            "gdalinfo -checksum {} >/dev/null & gdalinfo -checksum {} >/dev/null; wait",
-            s(&dsm),
-            s(&dtm)
+            "gdalinfo -checksum {dsm_s} >/dev/null & gdalinfo -checksum {dtm_s} >/dev/null; wait"
         );
         dec.push(timed(&["sh", "-c", &script]).wall);
-        let m = timed(&[
-            bin,
-            "detect",
-            "--dsm",
-            &s(&dsm),
-            "--dtm",
-            &s(&dtm),
-            "--out",
-            &out,
-            "-q",
-        ]);
+        let m = detect(&[], &[]);
         det.push(m.wall);
         det_rss.push(m.rss_mib);
+        one.push(detect(&["--threads", "1"], &[]).wall);
     }
-    let one = timed(&[
-        bin,
-        "detect",
-        "--dsm",
-        &s(&dsm),
-        "--dtm",
-        &s(&dtm),
-        "--out",
-        &out,
-        "-q",
-        "--threads",
-        "1",
-    ]);
+    // Without the direct GeoTIFF reader: what `tiff`/`blocks` buy on this input.
+    let rasterio = detect(&[], &[("LANDING_SITES_DIRECT_READ", "0")]);
     let summary = s(&dir.join("summary.json"));
-    timed(&[
-        bin,
-        "detect",
-        "--dsm",
-        &s(&dsm),
-        "--dtm",
-        &s(&dtm),
-        "--out",
-        &out,
-        "-q",
-        "--summary",
-        &summary,
-    ]);
+    detect(&["--summary", &summary], &[]);
     let big_out = s(&dir.join("zones-16x.tif"));
     let bigm = timed(&[
         bin,
@@ -184,14 +166,14 @@ fn main() {
     ]);
     let _ = std::fs::remove_file(&slope);
 
-    let (g, d, t) = (median(gd), median(dec), median(det.clone()));
+    let (g, d, t, t1) = (median(gd), median(dec), median(det.clone()), median(one));
     let rss = det_rss.iter().cloned().fold(0.0, f64::max);
     println!(
         "| measure ({size}×{size} = {mpx:.1} Mpx, {runs} alternating runs, medians) | value |"
     );
     println!("|---|---|");
     println!("| `gdaldem slope -compute_edges` on the DSM | {g:.2} s |");
-    println!("| GDAL decoding DSM and DTM, one process each, in parallel | {d:.2} s |");
+    println!("| GDAL decoding DSM and DTM (`gdalinfo -checksum`, one process each, in parallel) | {d:.2} s |");
     println!(
         "| `detect` (default settings, 2 threads) | {t:.2} s ({:.1} Mpx/s) |",
         mpx / t
@@ -199,12 +181,15 @@ fn main() {
     println!("| ratio detect / gdaldem | **{:.2}** |", t / g);
     println!("| ratio detect / decode of both inputs | {:.2} |", t / d);
     println!(
-        "| `detect --threads 1` | {:.2} s; speed-up of 2 threads **{:.2}×** |",
-        one.wall,
-        one.wall / t
+        "| `detect --threads 1` | {t1:.2} s; speed-up of 2 threads **{:.2}×** |",
+        t1 / t
+    );
+    println!(
+        "| `detect` reading through GDAL's RasterIO (`LANDING_SITES_DIRECT_READ=0`, one run) | {:.2} s, {:.0} MiB |",
+        rasterio.wall, rasterio.rss_mib
     );
     println!("| peak RSS of detect, {mpx:.0} Mpx | **{rss:.0} MiB** |");
-    println!("| peak RSS of detect, {:.0} Mpx (4×4 VRT mosaic of the same pair) | **{:.0} MiB** ({:+.0} %), {:.1} s |", 16.0 * mpx, bigm.rss_mib, 100.0 * (bigm.rss_mib / rss - 1.0), bigm.wall);
+    println!("| peak RSS of detect, {:.0} Mpx (4×4 VRT mosaic of the same pair) | **{:.0} MiB** ({:+.0} %), {:.1} s ({:.1} Mpx/s) |", 16.0 * mpx, bigm.rss_mib, 100.0 * (bigm.rss_mib / rss - 1.0), bigm.wall, 16.0 * mpx / bigm.wall);
     let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
     println!();
     println!("per pass (one run with --summary): pass 1 (decode, slope, labelling, scratch) {:.2} s, stitch {:.4} s, pass 2 (relabel, classify, write) {:.2} s, COG (copy, overviews) {:.2} s; scratch {:.2} bytes/pixel",

@@ -22,7 +22,7 @@ pub fn second_pass(
     params: &Params,
     cell: CellSize,
 ) -> Classified {
-    let (labels, _, seam_of) = label_cells(&fp.cells, &fp.levels, fp.width, fp.height, params);
+    let (labels, _, seam_of, _) = label_cells(&fp.cells, &fp.levels, fp.width, fp.height, params);
     let large: Vec<bool> = std::iter::once(false)
         .chain((1..=labels.count()).map(|l| match seam_of[l] {
             0 => cell.is_large(labels.sizes[l - 1], params),

@@ -50,6 +50,21 @@ pub struct ClassRaster {
     overviews: Vec<(usize, usize, usize)>,
 }
 
+/// Class rasters up to this many pixels (bytes) stay uncompressed: the file lives only until
+/// the COG is written, mostly in the page cache, and PackBits cost 0.13 s of the 72 Mpx
+/// benchmark's 2.8 (encoding here, decoding in the COG driver). Larger ones — a national run
+/// would need 130 GB — are PackBits-compressed, a few percent of that on class maps.
+pub const RAW_INTERMEDIATE_MAX_PX: usize = 1 << 32;
+
+/// [`RAW_INTERMEDIATE_MAX_PX`], or `LANDING_SITES_RAW_INTERMEDIATE_MAX_PX` when set (the tests
+/// use it to run the compressed path on small rasters).
+fn raw_intermediate_max_px() -> usize {
+    std::env::var("LANDING_SITES_RAW_INTERMEDIATE_MAX_PX")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(RAW_INTERMEDIATE_MAX_PX)
+}
+
 /// The COG's block size, which is also where its overview pyramid stops.
 pub const COG_BLOCK: usize = 512;
 
@@ -91,9 +106,9 @@ pub fn sampled_in(x0: usize, x1: usize, full: usize, overview: usize) -> std::op
 
 impl ClassRaster {
     /// Creates the tiled GeoTIFF at `path`. When the processing tile is a multiple of 16 pixels
-    /// each tile is exactly one TIFF block, so blocks can be compressed once and never rewritten
-    /// (PackBits: run-length coding, nearly free for class maps, which come in runs); otherwise
-    /// (small test tiles) the file is uncompressed and blocks are updated in place.
+    /// each tile is exactly one TIFF block, written once; above [`RAW_INTERMEDIATE_MAX_PX`]
+    /// such blocks are PackBits-compressed (run-length coding, which suits class maps).
+    /// Otherwise (small test tiles) the file is uncompressed and blocks are updated in place.
     pub fn create(
         path: &Path,
         width: usize,
@@ -112,7 +127,7 @@ impl ClassRaster {
             format!("BLOCKYSIZE={block}"),
             "BIGTIFF=IF_SAFER".to_string(),
         ];
-        if aligned {
+        if aligned && width * height > raw_intermediate_max_px() {
             opts.push("COMPRESS=PACKBITS".to_string());
         }
         let opts = RasterCreationOptions::from_iter(opts.iter().map(String::as_str));

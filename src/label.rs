@@ -50,6 +50,19 @@ pub fn label_where<T>(
     height: usize,
     conn: Connectivity,
 ) -> Labels {
+    label_counting(cells, inside, |_| false, width, height, conn).0
+}
+
+/// [`label_where`], also counting the pixels of each component where `counted` holds (at
+/// index `l - 1`), run by run rather than pixel by pixel.
+pub fn label_counting<T>(
+    cells: &[T],
+    inside: impl Fn(&T) -> bool,
+    counted: impl Fn(&T) -> bool,
+    width: usize,
+    height: usize,
+    conn: Connectivity,
+) -> (Labels, Vec<u64>) {
     let mask = cells;
     assert_eq!(mask.len(), width * height, "mask size");
     let reach = u32::from(conn == Connectivity::Eight);
@@ -97,25 +110,31 @@ pub fn label_where<T>(
     // Second pass: final labels numbered by first appearance in the row-major scan.
     let mut final_of_root = vec![0u32; uf.len()];
     let mut sizes: Vec<u64> = Vec::new();
+    let mut counts: Vec<u64> = Vec::new();
     let mut labels = vec![0u32; width * height];
     for y in 0..height {
         for run in &runs[row_start[y]..row_start[y + 1]] {
             let root = uf.find(run.label) as usize;
             if final_of_root[root] == 0 {
                 sizes.push(0);
+                counts.push(0);
                 final_of_root[root] = sizes.len() as u32;
             }
             let l = final_of_root[root];
+            let span = y * width + run.x0 as usize..y * width + run.x1 as usize;
             sizes[l as usize - 1] += u64::from(run.x1 - run.x0);
-            labels[y * width + run.x0 as usize..y * width + run.x1 as usize].fill(l);
+            counts[l as usize - 1] +=
+                cells[span.clone()].iter().filter(|c| counted(c)).count() as u64;
+            labels[span].fill(l);
         }
     }
-    Labels {
+    let labels = Labels {
         width,
         height,
         labels,
         sizes,
-    }
+    };
+    (labels, counts)
 }
 
 /// Labels 4-connected components of `mask` where two neighbours join only when their `levels`

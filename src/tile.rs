@@ -7,7 +7,7 @@
 use thiserror::Error;
 
 use crate::grid::{TileId, Window};
-use crate::label::{label_levels, label_where, perimeter, Labels, Perimeter};
+use crate::label::{label_counting, label_levels, perimeter, Labels, Perimeter};
 use crate::mask::{self, Cell};
 use crate::params::{CellSize, Method, Params};
 use crate::quadtree;
@@ -48,28 +48,38 @@ pub struct FirstPass {
 }
 
 /// Labels the cells of a tile the way both passes must: same mask, same order, same numbers.
+/// Also returns each label's clear flat pixels ([`Cell::is_clear_flat`]) at index `l - 1`.
 pub fn label_cells(
     cells: &[Cell],
     levels: &[f32],
     w: usize,
     h: usize,
     params: &Params,
-) -> (Labels, Perimeter, Vec<u32>) {
-    let labels = match params.method() {
+) -> (Labels, Perimeter, Vec<u32>, Vec<u64>) {
+    let (labels, clear) = match params.method() {
         Method::Paper => {
             let order = params.order();
-            label_where(cells, |c| c.labelled(order), w, h, params.connectivity())
+            let inside = |c: &Cell| c.labelled(order);
+            let conn = params.connectivity();
+            label_counting(cells, inside, |c| c.is_clear_flat(), w, h, conn)
         }
         Method::Quadtree(q) => {
             let mask: Vec<bool> = cells.iter().map(|&c| c == Cell::Flat).collect();
-            label_levels(&mask, levels, q.merge_tolerance_m as f32, w, h)
+            let labels = label_levels(&mask, levels, q.merge_tolerance_m as f32, w, h);
+            let mut clear = vec![0u64; labels.count()];
+            for (&l, c) in labels.labels.iter().zip(cells) {
+                if l != 0 && c.is_clear_flat() {
+                    clear[l as usize - 1] += 1;
+                }
+            }
+            (labels, clear)
         }
     };
     let (mut perim, seam_of) = perimeter(&labels);
     if !levels.is_empty() {
         perim.set_levels(levels, w, h);
     }
-    (labels, perim, seam_of)
+    (labels, perim, seam_of, clear)
 }
 
 /// Runs steps 1–4 on one tile. The DSM buffer is gap-filled in place; the caller may reuse
@@ -85,14 +95,7 @@ pub fn first_pass(input: &mut TileInput, params: &Params, cell: CellSize) -> Fir
         ),
         Method::Quadtree(q) => quadtree::cells(&input.dsm, pw, ph, input.window.core(), &q),
     };
-    let (labels, perim, seam_of) = label_cells(&cells, &levels, w, h, params);
-
-    let mut clear = vec![0u64; labels.count()];
-    for (&l, c) in labels.labels.iter().zip(&cells) {
-        if l != 0 && c.is_clear_flat() {
-            clear[l as usize - 1] += 1;
-        }
-    }
+    let (labels, perim, seam_of, clear) = label_cells(&cells, &levels, w, h, params);
     let n_seam = perim.count as usize;
     let mut seam_sizes = vec![0u64; n_seam];
     let mut seam_clear = vec![0u64; n_seam];

@@ -98,3 +98,41 @@ fn overviews_sample_the_pixel_under_their_centre_for_every_tile_size() {
         }
     }
 }
+
+#[test]
+fn the_compressed_intermediate_gives_the_same_cog() {
+    // Above `cog::RAW_INTERMEDIATE_MAX_PX` the class raster is PackBits-compressed; force that
+    // path on a small scene and compare with the default (uncompressed) one.
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = tmp.path().join("scene");
+    run_ok(&[
+        "synth",
+        "--out",
+        scene.to_str().unwrap(),
+        "--size",
+        "700",
+        "600",
+    ]);
+    let mut got = vec![];
+    for (max, tile) in [("0", "128"), ("0", "1024"), ("100000000000", "128")] {
+        let out = tmp.path().join(format!("z{max}-{tile}.tif"));
+        let o = std::process::Command::new(common::bin())
+            .env("LANDING_SITES_RAW_INTERMEDIATE_MAX_PX", max)
+            .args(["detect", "-q", "--tile-size", tile, "--dsm"])
+            .arg(scene.join("dsm.tif"))
+            .arg("--dtm")
+            .arg(scene.join("dtm.tif"))
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        validate_cog(&out);
+        got.push(levels(&out));
+    }
+    assert_eq!(got[0].len(), 2, "one overview");
+    assert!(
+        got[0] == got[1] && got[0] == got[2],
+        "PackBits vs raw intermediate"
+    );
+}
