@@ -175,7 +175,9 @@ impl<S: BlockSource> BlockCache<S> {
 /// first, and replaced every byte of the plane sequence by its difference from the previous
 /// one (TIFF Technical Note 3); so a running sum restores the planes, and each value is the
 /// big-endian number made of its four plane bytes.
-pub fn undo_float_predictor(row: &mut [u8], out: &mut [f32]) {
+///
+/// Values equal to `nodata` become NaN on the way (pass NaN for none).
+pub fn undo_float_predictor(row: &mut [u8], out: &mut [f32], nodata: f32) {
     let n = out.len();
     assert_eq!(row.len(), 4 * n, "a row of Float32 samples");
     running_sum(row);
@@ -183,7 +185,8 @@ pub fn undo_float_predictor(row: &mut [u8], out: &mut [f32]) {
     let (p1, rest) = rest.split_at(n);
     let (p2, p3) = rest.split_at(n);
     for (x, o) in out.iter_mut().enumerate() {
-        *o = f32::from_bits(u32::from_be_bytes([p0[x], p1[x], p2[x], p3[x]]));
+        let v = f32::from_bits(u32::from_be_bytes([p0[x], p1[x], p2[x], p3[x]]));
+        *o = if v == nodata { f32::NAN } else { v };
     }
 }
 
@@ -235,11 +238,13 @@ fn running_sum_sse2(bytes: &mut [u8]) -> usize {
     whole
 }
 
-/// Values of little-endian Float32 bytes (a TIFF without predictor, byte order `II`).
-pub fn from_le_bytes(bytes: &[u8], out: &mut [f32]) {
+/// Values of little-endian Float32 bytes (a TIFF without predictor, byte order `II`), with
+/// `nodata` as NaN (pass NaN for none).
+pub fn from_le_bytes(bytes: &[u8], out: &mut [f32], nodata: f32) {
     assert_eq!(bytes.len(), 4 * out.len());
     for (o, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
-        *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        let v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        *o = if v == nodata { f32::NAN } else { v };
     }
 }
 
@@ -279,7 +284,7 @@ mod tests {
         ];
         let mut row = encode(&values);
         let mut out = vec![0f32; values.len()];
-        undo_float_predictor(&mut row, &mut out);
+        undo_float_predictor(&mut row, &mut out, f32::NAN);
         for (a, b) in values.iter().zip(&out) {
             assert_eq!(a.to_bits(), b.to_bits());
         }
@@ -310,8 +315,10 @@ mod tests {
         // along the whole sequence: 3f 01 40 80 00 00 00 00.
         let mut row = vec![0x3f, 0x01, 0x40, 0x80, 0x00, 0x00, 0x00, 0x00];
         let mut out = [0f32; 2];
-        undo_float_predictor(&mut row, &mut out);
+        undo_float_predictor(&mut row.clone(), &mut out, f32::NAN);
         assert_eq!(out, [1.0, 2.0]);
+        undo_float_predictor(&mut row, &mut out, 2.0);
+        assert!(out[0] == 1.0 && out[1].is_nan(), "nodata 2.0 becomes NaN");
     }
 
     /// A raster whose value at (x, y) is `x + 1000 y`, cut into blocks; counts decodes.

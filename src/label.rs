@@ -38,53 +38,121 @@ struct Run {
 /// the previous row it touches (sharing a column, or a corner with 8-connectivity), and a
 /// union-find resolves provisional labels. Runs make flat ground (long runs) cheap.
 pub fn label(mask: &[bool], width: usize, height: usize, conn: Connectivity) -> Labels {
-    label_where(mask, |&m| m, width, height, conn)
+    // SAFETY: `bool` is one byte holding 0 or 1.
+    let bytes = unsafe { std::slice::from_raw_parts(mask.as_ptr().cast::<u8>(), mask.len()) };
+    label_counting(
+        bytes,
+        ByteMask::NonZero,
+        ByteMask::Equal(0),
+        width,
+        height,
+        conn,
+    )
+    .0
 }
 
-/// Labels the pixels of `cells` where `inside` holds: [`label`] without building the mask
-/// first (which took a tenth of the compute threads' time in both passes).
-pub fn label_where<T>(
-    cells: &[T],
-    inside: impl Fn(&T) -> bool,
-    width: usize,
-    height: usize,
-    conn: Connectivity,
-) -> Labels {
-    label_counting(cells, inside, |_| false, width, height, conn).0
+/// Which bytes (all below 128) a labelling takes, testable eight at a time in a `u64`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ByteMask {
+    NonZero,
+    AtLeast(u8),
+    Equal(u8),
 }
 
-/// [`label_where`], also counting the pixels of each component where `counted` holds (at
-/// index `l - 1`), run by run rather than pixel by pixel.
-pub fn label_counting<T>(
-    cells: &[T],
-    inside: impl Fn(&T) -> bool,
-    counted: impl Fn(&T) -> bool,
+const LOW7: u64 = 0x7f7f_7f7f_7f7f_7f7f;
+const HIGH: u64 = 0x8080_8080_8080_8080;
+const ONES: u64 = 0x0101_0101_0101_0101;
+
+/// Bit 7 of each byte set where that byte of `x` is not zero (exact, no carries between bytes).
+#[inline]
+fn nonzero_bytes(x: u64) -> u64 {
+    (((x & LOW7) + LOW7) | x) & HIGH
+}
+
+impl ByteMask {
+    #[inline]
+    pub fn test(self, b: u8) -> bool {
+        match self {
+            ByteMask::NonZero => b != 0,
+            ByteMask::AtLeast(k) => b >= k,
+            ByteMask::Equal(k) => b == k,
+        }
+    }
+    /// Bit 7 of each byte of the result set where that byte of `x` is taken.
+    #[inline]
+    fn word(self, x: u64) -> u64 {
+        match self {
+            ByteMask::NonZero => nonzero_bytes(x),
+            // b + (128 − k) reaches bit 7 exactly when b ≥ k, with no carry out for b < 128.
+            ByteMask::AtLeast(k) => (x + (128 - u64::from(k.min(128))) * ONES) & HIGH,
+            ByteMask::Equal(k) => !nonzero_bytes(x ^ (u64::from(k) * ONES)) & HIGH,
+        }
+    }
+}
+
+/// The runs `[x0, x1)` of taken bytes in `row`, found eight bytes at a time: on rough ground
+/// runs are short, and a byte-by-byte scan mispredicts a branch at every run end.
+fn row_runs(row: &[u8], take: ByteMask, out: &mut Vec<(u32, u32)>) {
+    out.clear();
+    let n = row.len();
+    let mut start: Option<usize> = None;
+    let mut x = 0;
+    while x + 8 <= n {
+        let w = u64::from_le_bytes(row[x..x + 8].try_into().expect("8 bytes"));
+        let m = take.word(w);
+        let mut pos = 0; // bytes of this word already handled
+        while pos < 8 {
+            // The next byte at or after `pos` that ends the current state.
+            let flips = if start.is_none() { m } else { !m & HIGH } >> (8 * pos);
+            if flips == 0 {
+                break;
+            }
+            pos += (flips.trailing_zeros() / 8) as usize;
+            match start.take() {
+                None => start = Some(x + pos),
+                Some(s) => out.push((s as u32, (x + pos) as u32)),
+            }
+        }
+        x += 8;
+    }
+    for (i, &b) in row.iter().enumerate().skip(x) {
+        match (start, take.test(b)) {
+            (None, true) => start = Some(i),
+            (Some(s), false) => {
+                out.push((s as u32, i as u32));
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    if let Some(s) = start {
+        out.push((s as u32, n as u32));
+    }
+}
+
+/// Labels the pixels of `bytes` that `take` takes, also counting each component's pixels that
+/// `count` takes (at index `l - 1`), run by run rather than pixel by pixel.
+pub fn label_counting(
+    bytes: &[u8],
+    take: ByteMask,
+    count: ByteMask,
     width: usize,
     height: usize,
     conn: Connectivity,
 ) -> (Labels, Vec<u64>) {
-    let mask = cells;
-    assert_eq!(mask.len(), width * height, "mask size");
+    let cells = bytes;
+    assert_eq!(bytes.len(), width * height, "mask size");
     let reach = u32::from(conn == Connectivity::Eight);
     let mut uf = UnionFind::new();
     let mut runs: Vec<Run> = Vec::new();
     let mut row_start = Vec::with_capacity(height + 1);
+    let mut row_spans = Vec::new();
     for y in 0..height {
-        let row = &mask[y * width..(y + 1) * width];
+        row_runs(&bytes[y * width..(y + 1) * width], take, &mut row_spans);
         let prev = row_start.last().copied().unwrap_or(0)..runs.len();
         row_start.push(runs.len());
         let mut j = prev.start;
-        let mut x = 0;
-        while x < width {
-            if !inside(&row[x]) {
-                x += 1;
-                continue;
-            }
-            let x0 = x;
-            while x < width && inside(&row[x]) {
-                x += 1;
-            }
-            let (x0, x1) = (x0 as u32, x as u32);
+        for &(x0, x1) in &row_spans {
             // Previous-row runs touch [x0, x1) when they overlap [x0 - reach, x1 + reach).
             while j < prev.end && runs[j].x1 + reach <= x0 {
                 j += 1;
@@ -123,8 +191,10 @@ pub fn label_counting<T>(
             let l = final_of_root[root];
             let span = y * width + run.x0 as usize..y * width + run.x1 as usize;
             sizes[l as usize - 1] += u64::from(run.x1 - run.x0);
-            counts[l as usize - 1] +=
-                cells[span.clone()].iter().filter(|c| counted(c)).count() as u64;
+            counts[l as usize - 1] += cells[span.clone()]
+                .iter()
+                .filter(|&&c| count.test(c))
+                .count() as u64;
             labels[span].fill(l);
         }
     }
@@ -260,6 +330,55 @@ pub fn perimeter(labels: &Labels) -> (Perimeter, Vec<u32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn runs_found_eight_at_a_time_equal_a_byte_by_byte_scan() {
+        let mut seed = 99u64;
+        let mut next = |m: u64| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) % m
+        };
+        let masks = [
+            ByteMask::NonZero,
+            ByteMask::AtLeast(3),
+            ByteMask::AtLeast(1),
+            ByteMask::Equal(3),
+            ByteMask::Equal(0),
+        ];
+        let mut got = vec![];
+        for _ in 0..3000 {
+            let n = next(45) as usize;
+            // Long stretches of one value as well as noise: both paths of the word loop.
+            let sticky = next(2) == 0;
+            let mut row = vec![0u8; n];
+            for i in 0..n {
+                row[i] = if sticky && i > 0 && next(5) != 0 {
+                    row[i - 1]
+                } else {
+                    next(5) as u8
+                };
+            }
+            for take in masks {
+                row_runs(&row, take, &mut got);
+                let mut want = vec![];
+                let mut x = 0;
+                while x < n {
+                    if take.test(row[x]) {
+                        let x0 = x;
+                        while x < n && take.test(row[x]) {
+                            x += 1;
+                        }
+                        want.push((x0 as u32, x as u32));
+                    } else {
+                        x += 1;
+                    }
+                }
+                assert_eq!(got, want, "{take:?} on {row:?}");
+            }
+        }
+    }
     use proptest::prelude::*;
 
     /// Brute-force oracle: flood fill from each unvisited mask pixel, in scan order.

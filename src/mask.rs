@@ -133,6 +133,12 @@ pub fn cells(
     into_cells(codes)
 }
 
+/// The cells as their codes (the discriminants), for byte-wise scans such as labelling.
+pub fn cell_bytes(cells: &[Cell]) -> &[u8] {
+    // SAFETY: `Cell` is `repr(u8)`: same size and alignment as `u8`, every value a valid byte.
+    unsafe { std::slice::from_raw_parts(cells.as_ptr().cast::<u8>(), cells.len()) }
+}
+
 /// Codes `1 + object + 2·flat` (0 = nodata) are exactly the discriminants of [`Cell`].
 fn into_cells(codes: Vec<u8>) -> Vec<Cell> {
     debug_assert!(codes.iter().all(|&c| c < BY_CODE.len() as u8));

@@ -226,8 +226,11 @@ impl BlockSource for TiffBlocks {
 
     fn decode(&mut self, bx: usize, by: usize, out: &mut Vec<f32>) -> Result<()> {
         let g = self.grid;
-        out.clear();
-        out.resize(g.block_w * g.block_h, 0.0);
+        // Every value a caller reads is written below: no zeroing of recycled buffers.
+        if out.len() != g.block_w * g.block_h {
+            out.clear();
+            out.resize(g.block_w * g.block_h, 0.0);
+        }
         let Some((offset, size)) = self.extents[by * g.blocks_x() + bx] else {
             let fill = match self.to_nan {
                 Some(nd) if nd == self.fill => f32::NAN,
@@ -272,19 +275,14 @@ impl BlockSource for TiffBlocks {
                     got
                 }
             };
+            // NaN never equals anything, so without nodata nothing is replaced.
+            let nd = self.to_nan.unwrap_or(f32::NAN);
             for (y, row) in raw[..got].chunks_exact_mut(row_bytes).enumerate() {
                 let o = &mut out[y * g.block_w..(y + 1) * g.block_w];
                 if self.float_predictor {
-                    undo_float_predictor(row, o);
+                    undo_float_predictor(row, o, nd);
                 } else {
-                    from_le_bytes(row, o);
-                }
-            }
-            if let Some(nd) = self.to_nan {
-                for v in out.iter_mut() {
-                    if *v == nd {
-                        *v = f32::NAN;
-                    }
+                    from_le_bytes(row, o, nd);
                 }
             }
             Ok(())

@@ -7,9 +7,9 @@
 use thiserror::Error;
 
 use crate::grid::{TileId, Window};
-use crate::label::{label_counting, label_levels, perimeter, Labels, Perimeter};
+use crate::label::{label_counting, label_levels, perimeter, ByteMask, Labels, Perimeter};
 use crate::mask::{self, Cell};
-use crate::params::{CellSize, Method, Params};
+use crate::params::{CellSize, Method, Order, Params};
 use crate::quadtree;
 
 /// A tile's padded DSM and DTM (core + 1-pixel ring), NaN for nodata and outside the raster.
@@ -58,10 +58,14 @@ pub fn label_cells(
 ) -> (Labels, Perimeter, Vec<u32>, Vec<u64>) {
     let (labels, clear) = match params.method() {
         Method::Paper => {
-            let order = params.order();
-            let inside = |c: &Cell| c.labelled(order);
+            // The codes of `Cell`: Flat = 3, FlatObject = 4 (see `Cell::labelled`).
+            let take = match params.order() {
+                Order::Paper => ByteMask::AtLeast(Cell::Flat as u8),
+                Order::Strict => ByteMask::Equal(Cell::Flat as u8),
+            };
+            let clear = ByteMask::Equal(Cell::Flat as u8);
             let conn = params.connectivity();
-            label_counting(cells, inside, |c| c.is_clear_flat(), w, h, conn)
+            label_counting(mask::cell_bytes(cells), take, clear, w, h, conn)
         }
         Method::Quadtree(q) => {
             let mask: Vec<bool> = cells.iter().map(|&c| c == Cell::Flat).collect();
