@@ -202,10 +202,7 @@ pub fn pass1(dir: &Path, shard: usize, progress: Mode) -> Result<(usize, usize)>
         .copied()
         .filter(|&t| scratch.reuse(o.grid.index(t)).is_none())
         .collect();
-    let inputs = GdalInputs {
-        dsm: o.dsm,
-        dtm: o.dtm,
-    };
+    let inputs = GdalInputs::new(o.dsm, o.dtm);
     engine::pass1(
         o.grid,
         &todo,

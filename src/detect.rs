@@ -282,7 +282,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             return Ok(Report::UpToDate { previous });
         }
     }
-    let inputs = GdalInputs { dsm, dtm };
+    let inputs = GdalInputs::new(dsm, dtm);
     let scratch = match (&state, &plan) {
         (Some(st), Some(p)) => DirScratch::with_keys(st.tiles_dir(), p.keys.clone())?,
         _ => DirScratch::new(work.path().join("scratch"))?,

@@ -3,6 +3,7 @@
 
 use std::ffi::{c_void, CString};
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 use gdal::raster::GdalDataType;
 use gdal::spatial_ref::SpatialRef;
@@ -12,7 +13,7 @@ use crate::blocks::BlockCache;
 use crate::engine;
 use crate::error::{Error, Result};
 use crate::grid::Window;
-use crate::mosaic::Mosaic;
+use crate::mosaic::{Mosaic, MosaicPlan};
 use crate::params::CellSize;
 use crate::tiff::{TiffBlocks, Values};
 
@@ -340,12 +341,26 @@ fn metric_cell_size(dsm: &RasterInfo, dtm: &RasterInfo) -> Result<(CellSize, Opt
 pub struct GdalInputs {
     pub dsm: RasterInfo,
     pub dtm: RasterInfo,
+    /// Each model's mosaic plan, worked out by the first reader and cloned by the others
+    /// (working it out opens every file of the mosaic).
+    plans: [Mutex<Option<Option<MosaicPlan>>>; 2],
+}
+
+impl GdalInputs {
+    pub fn new(dsm: RasterInfo, dtm: RasterInfo) -> GdalInputs {
+        GdalInputs {
+            dsm,
+            dtm,
+            plans: Default::default(),
+        }
+    }
 }
 
 /// One reading thread's own dataset of one model: its blocks read directly when the file is a
 /// plain GeoTIFF (`tiff`), else through GDAL's `RasterIO` and block cache.
 pub struct GdalReader {
-    ds: Dataset,
+    /// GDAL's dataset, for readers that use `RasterIO`.
+    ds: Option<Dataset>,
     direct: Option<Direct>,
     nodata: Nodata,
     role: &'static str,
@@ -366,11 +381,11 @@ pub const DIRECT_CACHE_BYTES: usize = 48 << 20;
 impl engine::Inputs for GdalInputs {
     type Reader<'a> = GdalReader;
     fn reader(&self, model: engine::Model) -> Result<GdalReader> {
-        let r = match model {
-            engine::Model::Dsm => &self.dsm,
-            engine::Model::Dtm => &self.dtm,
+        let (r, plan) = match model {
+            engine::Model::Dsm => (&self.dsm, &self.plans[0]),
+            engine::Model::Dtm => (&self.dtm, &self.plans[1]),
         };
-        GdalReader::open(r, crate::tiff::direct_reads_enabled())
+        GdalReader::open_with(r, crate::tiff::direct_reads_enabled(), Some(plan))
     }
 }
 
@@ -378,15 +393,38 @@ impl GdalReader {
     /// Opens a dataset of its own for `r`; with `direct`, a plain GeoTIFF's blocks are read
     /// by `tiff` instead of `RasterIO` (same values, faster: see `tiff`).
     pub fn open(r: &RasterInfo, direct: bool) -> Result<GdalReader> {
+        GdalReader::open_with(r, direct, None)
+    }
+
+    /// [`GdalReader::open`], taking a mosaic's plan from `shared` (or leaving it there).
+    fn open_with(
+        r: &RasterInfo,
+        direct: bool,
+        shared: Option<&Mutex<Option<Option<MosaicPlan>>>>,
+    ) -> Result<GdalReader> {
         let ds = Dataset::open(&r.path)
             .map_err(|e| Error::gdal(format!("opening {} {}", r.role, r.given), e))?;
         let direct = match direct {
             true => match TiffBlocks::open(&ds, &r.path, Values::NodataAsNan, true)? {
                 Some(t) => Some(Direct::File(BlockCache::single(t, DIRECT_CACHE_BYTES))),
-                None => Mosaic::open(&ds, &r.path, DIRECT_CACHE_BYTES)?.map(Direct::Mosaic),
+                None => {
+                    let plan = match shared {
+                        Some(m) => {
+                            let mut slot = m.lock().unwrap_or_else(|p| p.into_inner());
+                            if slot.is_none() {
+                                *slot = Some(MosaicPlan::open(&ds, &r.path)?);
+                            }
+                            slot.clone().flatten()
+                        }
+                        None => MosaicPlan::open(&ds, &r.path)?,
+                    };
+                    plan.map(|p| Direct::Mosaic(Mosaic::new(p, DIRECT_CACHE_BYTES)))
+                }
             },
             false => None,
         };
+        // A direct reader needs GDAL's dataset no more (a national VRT's is large).
+        let ds = if direct.is_some() { None } else { Some(ds) };
         Ok(GdalReader {
             ds,
             direct,
@@ -458,7 +496,13 @@ impl engine::Reader for GdalReader {
             // Nodata is already NaN in decoded blocks.
             Some(Direct::File(cache)) => return cache.read_into(0, rect, buf, stride, ox, oy),
             Some(Direct::Mosaic(m)) => m.read_into(rect, buf, stride, ox, oy)?,
-            None => read_padded(&self.ds, window, buf, self.role)?,
+            None => {
+                let ds = self
+                    .ds
+                    .as_ref()
+                    .expect("a RasterIO reader keeps its dataset");
+                read_padded(ds, window, buf, self.role)?
+            }
         }
         // SPEC: a pixel equal to the band's nodata (or NaN) is nodata. Outside-raster pixels are
         // already NaN.

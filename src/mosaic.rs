@@ -81,16 +81,23 @@ fn skipped(v: f32, skip: &[f32]) -> bool {
     skip.iter().any(|&s| v == s || (s.is_nan() && v.is_nan()))
 }
 
-/// A VRT mosaic as painted pieces over a shared block cache.
-pub struct Mosaic {
+/// Side of the squares pieces are indexed by, so a window looks at the pieces near it only
+/// (a national mosaic has ~10⁵ files).
+const BUCKET_PX: i64 = 2048;
+
+/// What a mosaic paints, worked out once (it opens every file) and cloned for each reader.
+#[derive(Clone)]
+pub struct MosaicPlan {
     pieces: Vec<Piece>,
-    cache: BlockCache<TiffBlocks>,
+    files: Vec<TiffBlocks>,
+    /// Indices of the pieces meeting each `BUCKET_PX` square, in paint order.
+    buckets: HashMap<(i64, i64), Vec<u32>>,
 }
 
-impl Mosaic {
-    /// The mosaic `ds` (a VRT at `path`) for direct reads, or `None` when it uses anything
-    /// this reader does not reproduce exactly.
-    pub fn open(ds: &Dataset, path: &Path, cache_bytes: usize) -> Result<Option<Mosaic>> {
+impl MosaicPlan {
+    /// The plan of the mosaic `ds` (a VRT at `path`), or `None` when it uses anything this
+    /// reader does not reproduce exactly.
+    pub fn open(ds: &Dataset, path: &Path) -> Result<Option<MosaicPlan>> {
         let mut files = Files::default();
         let Some(vrt) = Vrt::of(ds, path) else {
             return Ok(None);
@@ -105,10 +112,55 @@ impl Mosaic {
         if !flatten(&vrt, whole, 0, 0, &[], 0, &mut files, &mut pieces)? {
             return Ok(None);
         }
-        Ok(Some(Mosaic {
+        let mut buckets: HashMap<(i64, i64), Vec<u32>> = HashMap::new();
+        for (i, p) in pieces.iter().enumerate() {
+            for key in bucket_keys(p.rect) {
+                buckets.entry(key).or_default().push(i as u32);
+            }
+        }
+        Ok(Some(MosaicPlan {
             pieces,
-            cache: BlockCache::new(files.readers, cache_bytes),
+            files: files.readers,
+            buckets,
         }))
+    }
+
+    /// Files the mosaic reads.
+    pub fn files(&self) -> usize {
+        self.files.len()
+    }
+}
+
+/// The index squares a rectangle meets.
+fn bucket_keys(r: IRect) -> impl Iterator<Item = (i64, i64)> {
+    let (x0, x1) = (
+        r.x.div_euclid(BUCKET_PX),
+        (r.x + r.w - 1).div_euclid(BUCKET_PX),
+    );
+    let (y0, y1) = (
+        r.y.div_euclid(BUCKET_PX),
+        (r.y + r.h - 1).div_euclid(BUCKET_PX),
+    );
+    (y0..=y1).flat_map(move |y| (x0..=x1).map(move |x| (x, y)))
+}
+
+/// A VRT mosaic as painted pieces over one block cache (one per reader).
+pub struct Mosaic {
+    pieces: Vec<Piece>,
+    buckets: HashMap<(i64, i64), Vec<u32>>,
+    cache: BlockCache<TiffBlocks>,
+    /// Pieces meeting the current window, in paint order (reused).
+    near: Vec<u32>,
+}
+
+impl Mosaic {
+    pub fn new(plan: MosaicPlan, cache_bytes: usize) -> Mosaic {
+        Mosaic {
+            pieces: plan.pieces,
+            buckets: plan.buckets,
+            cache: BlockCache::new(plan.files, cache_bytes),
+            near: Vec::new(),
+        }
     }
 
     /// Files the mosaic reads.
@@ -132,7 +184,16 @@ impl Mosaic {
             w: rect.w as i64,
             h: rect.h as i64,
         };
-        for piece in &self.pieces {
+        self.near.clear();
+        for key in bucket_keys(want) {
+            if let Some(b) = self.buckets.get(&key) {
+                self.near.extend_from_slice(b);
+            }
+        }
+        self.near.sort_unstable();
+        self.near.dedup();
+        for &i in &self.near {
+            let piece = &self.pieces[i as usize];
             let Some(r) = piece.rect.intersect(want) else {
                 continue;
             };

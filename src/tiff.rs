@@ -62,6 +62,23 @@ thread_local! {
 // SAFETY: the VSI handle is used only by the thread that owns the `TiffBlocks`.
 unsafe impl Send for TiffBlocks {}
 
+/// A copy for another reader: same blocks, no open handle (it opens the file per block).
+impl Clone for TiffBlocks {
+    fn clone(&self) -> TiffBlocks {
+        TiffBlocks {
+            fp: None,
+            cpath: self.cpath.clone(),
+            path: self.path.clone(),
+            grid: self.grid,
+            compression: self.compression,
+            float_predictor: self.float_predictor,
+            extents: self.extents.clone(),
+            fill: self.fill,
+            to_nan: self.to_nan,
+        }
+    }
+}
+
 impl Drop for TiffBlocks {
     fn drop(&mut self) {
         if let Some(fp) = self.fp.take() {

@@ -18,17 +18,22 @@ const NODATA: f64 = -9999.0;
 /// A Float32 raster with relief, noise, NaNs, a block-aligned nodata square and a zero square
 /// (so sparse files have blocks left unwritten), as an uncompressed GeoTIFF.
 fn base(dir: &Path) -> PathBuf {
-    let path = dir.join("base.tif");
-    let mut values = vec![0f32; W * H];
+    base_sized(dir, W, H)
+}
+
+/// [`base`] of any size (its squares stay where they are).
+fn base_sized(dir: &Path, w: usize, h: usize) -> PathBuf {
+    let path = dir.join(format!("base-{w}x{h}.tif"));
+    let mut values = vec![0f32; w * h];
     let mut seed = 7u64;
-    for y in 0..H {
-        for x in 0..W {
+    for y in 0..h {
+        for x in 0..w {
             seed = seed
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             let noise = (seed >> 40) as f32 / (1u64 << 24) as f32;
             let v = 100.0 + (x as f32 * 0.05).sin() * 20.0 + y as f32 * 0.3 + noise;
-            values[y * W + x] = match (x, y) {
+            values[y * w + x] = match (x, y) {
                 (64..=191, 64..=127) => NODATA as f32,
                 (192..=255, 128..=191) => 0.0,
                 _ if (x * 7 + y * 13) % 97 == 0 => f32::NAN,
@@ -38,14 +43,14 @@ fn base(dir: &Path) -> PathBuf {
     }
     let driver = gdal::DriverManager::get_driver_by_name("GTiff").unwrap();
     let mut ds = driver
-        .create_with_band_type::<f32, _>(&path, W, H, 1)
+        .create_with_band_type::<f32, _>(&path, w, h, 1)
         .unwrap();
     ds.set_geo_transform(&[400000.0, 1.0, 0.0, 300000.0, 0.0, -1.0])
         .unwrap();
     let mut band = ds.rasterband(1).unwrap();
     band.set_no_data_value(Some(NODATA)).unwrap();
-    let mut buf = gdal::raster::Buffer::new((W, H), values);
-    band.write((0, 0), (W, H), &mut buf).unwrap();
+    let mut buf = gdal::raster::Buffer::new((w, h), values);
+    band.write((0, 0), (w, h), &mut buf).unwrap();
     path
 }
 
@@ -544,4 +549,29 @@ fn direct_mosaics_equal_rasterio_for_every_vrt_layout() {
     );
     let lzw = vrt("lzw.vrt", &[], &["a.tif", "b-lzw.tif"]);
     assert_same_windows(&lzw, false, "a source the direct reader does not take");
+}
+
+#[test]
+fn a_wide_mosaic_of_many_files_paints_across_index_squares() {
+    // Pieces are indexed by 2048-pixel squares: files and windows that straddle them.
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let (w, h) = (4700, 90);
+    let src = base_sized(t, w, h);
+    let mut files = vec![];
+    for (i, x) in (0..w).step_by(470).enumerate() {
+        let f = t.join(format!("t{i}.tif"));
+        piece(&src, &f, [x, 0, 470.min(w - x), h], 0);
+        files.push(f.to_str().unwrap().to_string());
+    }
+    // One more, overlapping a square's edge, painted last with other values.
+    let over = t.join("over.tif");
+    piece(&src, &over, [1900, 10, 300, 60], 3000);
+    files.push(over.to_str().unwrap().to_string());
+    let vrt = t.join("wide.vrt");
+    let mut args = vec!["-q".to_string(), vrt.to_str().unwrap().to_string()];
+    args.extend(files);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    sh("gdalbuildvrt", &args);
+    assert_same_windows(&vrt, true, "wide mosaic");
 }
