@@ -13,7 +13,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
 use crossbeam_channel::{bounded, unbounded, Receiver};
-use rayon::prelude::*;
 
 use crate::classify::{second_pass, Classified};
 use crate::error::{Error, Result};
@@ -271,12 +270,20 @@ pub fn pass1<I: Inputs, S: Scratch + ?Sized>(
         drop(tile_tx);
         let failure = &failure;
         s.spawn(move || {
-            pool.install(|| {
-                tile_rx.into_iter().par_bridge().for_each(|input| {
-                    if !failure.stopped() {
-                        failure.record(compute(input));
-                    }
-                })
+            // One long job per pool thread, each blocking on the channel: idle workers sleep
+            // in `recv` instead of spinning for work (`par_bridge` cost the readers ~10 % of
+            // the CPU on two cores).
+            pool.scope(|sc| {
+                for _ in 0..threads {
+                    let tile_rx = tile_rx.clone();
+                    sc.spawn(move |_| {
+                        for input in tile_rx.iter() {
+                            if !failure.stopped() {
+                                failure.record(compute(input));
+                            }
+                        }
+                    });
+                }
             });
         });
         let mut received = 0;
@@ -330,22 +337,30 @@ pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
     let pool = &pool;
     let failure = Failure::default();
     let mut write_result = Ok(());
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let next = &next;
     std::thread::scope(|s| {
         let (out_tx, out_rx) = bounded::<(Rect, Classified)>(threads);
         let (table, failure) = (&table, &failure);
         s.spawn(move || {
-            pool.install(|| {
-                tiles.iter().copied().par_bridge().for_each(|index| {
-                    if failure.stopped() {
-                        return;
-                    }
-                    let result = scratch.get(index).map(|fp| {
-                        let core = grid.core(grid.id(index));
-                        let done = second_pass(&fp, index, table, params, cell);
-                        let _ = out_tx.send((core, done));
+            // As in pass 1: one job per pool thread, taking the next tile until none is left.
+            pool.scope(|sc| {
+                for _ in 0..threads {
+                    let out_tx = out_tx.clone();
+                    sc.spawn(move |_| {
+                        while let Some(&index) = tiles.get(next.fetch_add(1, Ordering::Relaxed)) {
+                            if failure.stopped() {
+                                return;
+                            }
+                            let result = scratch.get(index).map(|fp| {
+                                let core = grid.core(grid.id(index));
+                                let done = second_pass(&fp, index, table, params, cell);
+                                let _ = out_tx.send((core, done));
+                            });
+                            failure.record(result);
+                        }
                     });
-                    failure.record(result);
-                })
+                }
             });
         });
         for (core, done) in &out_rx {
