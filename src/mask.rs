@@ -261,7 +261,18 @@ mod tests {
                 }
             })
             .collect();
-        let dtm: Vec<f64> = dsm.iter().map(|z| z - 0.3).collect();
+        // The DTM has gaps of its own, and values under the DSM's gaps (which fill from it).
+        let dtm: Vec<f64> = (0..pw * ph)
+            .map(|i| {
+                if i % 7 == 3 {
+                    f64::NAN
+                } else {
+                    ((i * 31) % 5) as f64 * 0.05
+                }
+            })
+            .collect();
+        let mut dsm = dsm;
+        fill_dsm_gaps(&mut dsm, &dtm);
         let cell = CellSize::new(2.0, 0.5).unwrap();
         for max in [1.0, 5.0, 10.0, 30.0] {
             let p = Params::new(
@@ -276,12 +287,15 @@ mod tests {
             for y in 0..ph - 2 {
                 for x in 0..pw - 2 {
                     let win = window_at(&dsm, pw, x, y);
-                    let want = if dtm[(y + 1) * pw + x + 1].is_nan() {
-                        Cell::Nodata
-                    } else if horn_tan_sq(win, cell) <= tan2_threshold(&p) {
-                        Cell::Flat
-                    } else {
-                        Cell::Steep
+                    let k = (y + 1) * pw + x + 1;
+                    let flat = horn_tan_sq(win, cell) <= tan2_threshold(&p);
+                    let object = dsm[k] - dtm[k] > 0.5;
+                    let want = match (dtm[k].is_nan(), flat, object) {
+                        (true, _, _) => Cell::Nodata,
+                        (_, true, true) => Cell::FlatObject,
+                        (_, true, false) => Cell::Flat,
+                        (_, false, true) => Cell::SteepObject,
+                        (_, false, false) => Cell::Steep,
                     };
                     assert_eq!(got[y * (pw - 2) + x], want, "({x},{y}) max {max}");
                 }
