@@ -10,6 +10,7 @@ use std::collections::HashMap;
 
 use crate::error::Result;
 use crate::grid::Rect;
+use crate::sample::Sample;
 
 /// How a raster is cut into blocks (TIFF tiles, or strips of full rows).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -91,12 +92,12 @@ impl<S: BlockSource> BlockCache<S> {
         self.grids[source]
     }
 
-    /// Copies `rect` of source `s`, as f64, into `buf` at `(ox, oy)` of rows `stride` apart.
-    pub fn read_into(
+    /// Copies `rect` of source `s` into `buf` at `(ox, oy)` of rows `stride` apart.
+    pub fn read_into<T: Sample>(
         &mut self,
         s: usize,
         rect: Rect,
-        buf: &mut [f64],
+        buf: &mut [T],
         stride: usize,
         ox: usize,
         oy: usize,
@@ -104,7 +105,7 @@ impl<S: BlockSource> BlockCache<S> {
         self.read_with(s, rect, |y, x, values| {
             let at = (oy + y) * stride + ox + x;
             for (d, &v) in buf[at..at + values.len()].iter_mut().zip(values) {
-                *d = v as f64;
+                *d = T::from_f32(v);
             }
         })
     }

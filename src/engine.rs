@@ -20,6 +20,7 @@ use crate::grid::{Rect, TileGrid, TileId, Window};
 use crate::mask::class;
 use crate::params::{CellSize, Params};
 use crate::progress::{Mode, Pass};
+use crate::sample::Sample;
 use crate::stitch::{SeamTable, Stitcher};
 use crate::tile::{first_pass, FirstPass, TileInput};
 
@@ -33,7 +34,7 @@ pub enum Model {
 /// Reads padded windows of one model (NaN for nodata and outside the raster).
 pub trait Reader {
     /// Fills `buf` (`padded_size` of the window) for `window`.
-    fn read(&mut self, window: &Window, buf: &mut [f64]) -> Result<()>;
+    fn read<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()>;
 }
 
 /// Opens readers. Each reading thread gets its own, and each reader always reads the same
@@ -44,6 +45,10 @@ pub trait Inputs: Sync {
     where
         Self: 'a;
     fn reader(&self, model: Model) -> Result<Self::Reader<'_>>;
+    /// Whether windows may hold `f32` without changing a value (both inputs Float32).
+    fn single_precision(&self) -> bool {
+        false
+    }
 }
 
 /// Where first-pass results wait for the second pass.
@@ -153,8 +158,32 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
 
 /// Pass 1 over `tiles` (in reading order): read, compute, keep the scratch; each tile's seams
 /// and interior zone count are handed to `on_seams` on this thread. Returns its seconds.
+/// Windows hold `f32` when the inputs allow it (`Inputs::single_precision`), else `f64`.
 #[allow(clippy::too_many_arguments)]
 pub fn pass1<I: Inputs, S: Scratch + ?Sized>(
+    grid: TileGrid,
+    tiles: &[TileId],
+    params: &Params,
+    cell: CellSize,
+    inputs: &I,
+    scratch: &S,
+    threads: usize,
+    progress: Mode,
+    on_seams: &mut dyn FnMut(crate::tile::Seams, u64),
+) -> Result<f64> {
+    if inputs.single_precision() {
+        pass1_as::<f32, I, S>(
+            grid, tiles, params, cell, inputs, scratch, threads, progress, on_seams,
+        )
+    } else {
+        pass1_as::<f64, I, S>(
+            grid, tiles, params, cell, inputs, scratch, threads, progress, on_seams,
+        )
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     grid: TileGrid,
     tiles: &[TileId],
     params: &Params,
@@ -177,13 +206,13 @@ pub fn pass1<I: Inputs, S: Scratch + ?Sized>(
     let band_tiles = (READ_BAND_PX / grid.tile_size()).max(1);
     let group_of = |id: TileId| (id.col / band_tiles) % groups;
     // Spare window buffers; as many circulate as windows can be in flight.
-    let (spare_tx, spare_rx) = unbounded::<Vec<f64>>();
+    let (spare_tx, spare_rx) = unbounded::<Vec<T>>();
     let (spare_tx, spare_rx) = (&spare_tx, &spare_rx);
     // Seams are small (a tile's perimeter) and the stitcher is fast: an unbounded channel means
     // a worker never waits on it, so the stitcher can stop listening after a failure.
     let (seam_tx, seam_rx) = unbounded();
     // First pass of one tile: compute, keep the scratch, hand the seams to the stitcher.
-    let compute = |mut input: TileInput| -> Result<()> {
+    let compute = |mut input: TileInput<T>| -> Result<()> {
         let index = grid.index(input.id);
         let fp = first_pass(&mut input, params, cell);
         // Window buffers go back to the readers: steady memory, no page faults.
@@ -195,7 +224,7 @@ pub fn pass1<I: Inputs, S: Scratch + ?Sized>(
     };
     let compute = &compute;
     std::thread::scope(|s| {
-        let (tile_tx, tile_rx) = bounded::<TileInput>(1);
+        let (tile_tx, tile_rx) = bounded::<TileInput<T>>(1);
         for g in 0..groups {
             let mine: Vec<TileId> = order
                 .iter()
@@ -230,8 +259,8 @@ pub fn pass1<I: Inputs, S: Scratch + ?Sized>(
                 continue;
             }
             // Capacity 1: decoding is the slow side, so deeper queues would only hold memory.
-            let (dsm_tx, dsm_rx) = bounded::<Vec<f64>>(1);
-            let (dtm_tx, dtm_rx) = bounded::<Vec<f64>>(1);
+            let (dsm_tx, dsm_rx) = bounded::<Vec<T>>(1);
+            let (dtm_tx, dtm_rx) = bounded::<Vec<T>>(1);
             for (model, tx) in [(Model::Dsm, dsm_tx), (Model::Dtm, dtm_tx)] {
                 let mine = mine.clone();
                 spawn_named(s, format!("reader-{g}-{model:?}"), move || {
@@ -382,15 +411,15 @@ pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
 }
 
 /// Reads a window into a spare buffer when there is one.
-fn read_window<R: Reader>(
+fn read_window<T: Sample, R: Reader>(
     reader: &mut R,
     window: &Window,
-    spare: &Receiver<Vec<f64>>,
-) -> Result<Vec<f64>> {
+    spare: &Receiver<Vec<T>>,
+) -> Result<Vec<T>> {
     let (pw, ph) = window.padded_size();
     let mut buf = spare.try_recv().unwrap_or_default();
-    buf.resize(pw * ph, f64::NAN);
-    window.fill_outside(&mut buf, f64::NAN);
+    buf.resize(pw * ph, T::NAN);
+    window.fill_outside(&mut buf, T::NAN);
     reader.read(window, &mut buf)?;
     Ok(buf)
 }
@@ -467,13 +496,18 @@ pub struct MemoryReader<'a> {
 }
 
 impl Reader for MemoryReader<'_> {
-    fn read(&mut self, window: &Window, buf: &mut [f64]) -> Result<()> {
+    fn read<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
         let (rect, ox, oy) = window.readable();
         let (pw, _) = window.padded_size();
         for r in 0..rect.h {
             let src = (rect.y + r) * self.width + rect.x;
             let dst = (oy + r) * pw + ox;
-            buf[dst..dst + rect.w].copy_from_slice(&self.values[src..src + rect.w]);
+            for (d, &v) in buf[dst..dst + rect.w]
+                .iter_mut()
+                .zip(&self.values[src..src + rect.w])
+            {
+                *d = T::from_f64(v);
+            }
         }
         Ok(())
     }
@@ -633,9 +667,44 @@ pub fn run_in_memory(
     tile: usize,
     threads: usize,
 ) -> Result<(Vec<u8>, RunStats)> {
-    let grid = TileGrid::new(inputs.width, inputs.height, params.tile_for(tile))?;
+    run_inputs_in_memory(
+        inputs,
+        inputs.width,
+        inputs.height,
+        params,
+        cell,
+        tile,
+        threads,
+    )
+}
+
+/// [`MemoryInputs`] read into `f32` windows, the path Float32 rasters take (for tests: the
+/// values should be f32 numbers already).
+pub struct SinglePrecision(pub MemoryInputs);
+
+impl Inputs for SinglePrecision {
+    type Reader<'a> = MemoryReader<'a>;
+    fn reader(&self, model: Model) -> Result<MemoryReader<'_>> {
+        self.0.reader(model)
+    }
+    fn single_precision(&self) -> bool {
+        true
+    }
+}
+
+/// [`run_in_memory`] for any inputs of `width × height`.
+pub fn run_inputs_in_memory<I: Inputs>(
+    inputs: &I,
+    width: usize,
+    height: usize,
+    params: &Params,
+    cell: CellSize,
+    tile: usize,
+    threads: usize,
+) -> Result<(Vec<u8>, RunStats)> {
+    let grid = TileGrid::new(width, height, params.tile_for(tile))?;
     let scratch = MemoryScratch::default();
-    let mut writer = MemoryWriter::new(inputs.width, inputs.height);
+    let mut writer = MemoryWriter::new(width, height);
     let stats = run(
         grid,
         params,

@@ -15,6 +15,7 @@ use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::mosaic::{Mosaic, MosaicPlan};
 use crate::params::CellSize;
+use crate::sample::Sample;
 use crate::tiff::{TiffBlocks, Values};
 
 /// File endings taken from a directory of tiles.
@@ -380,6 +381,11 @@ pub const DIRECT_CACHE_BYTES: usize = 48 << 20;
 
 impl engine::Inputs for GdalInputs {
     type Reader<'a> = GdalReader;
+    fn single_precision(&self) -> bool {
+        // `single` is set for Float32 bands: every value (and the nodata test, made in f32)
+        // is the same in an f32 window.
+        self.dsm.nodata.single && self.dtm.nodata.single
+    }
     fn reader(&self, model: engine::Model) -> Result<GdalReader> {
         let (r, plan) = match model {
             engine::Model::Dsm => (&self.dsm, &self.plans[0]),
@@ -448,8 +454,8 @@ impl GdalReader {
     }
 }
 
-/// Reads `rect` of band 1 straight into the padded buffer at `(ox, oy)`, as f64.
-fn read_padded(ds: &Dataset, window: &Window, buf: &mut [f64], what: &str) -> Result<()> {
+/// Reads `rect` of band 1 straight into the padded buffer at `(ox, oy)`, as `T`.
+fn read_padded<T: Sample>(ds: &Dataset, window: &Window, buf: &mut [T], what: &str) -> Result<()> {
     let (rect, ox, oy) = window.readable();
     let (pw, ph) = window.padded_size();
     assert_eq!(buf.len(), pw * ph);
@@ -469,9 +475,9 @@ fn read_padded(ds: &Dataset, window: &Window, buf: &mut [f64], what: &str) -> Re
             buf.as_mut_ptr().add(oy * pw + ox) as *mut c_void,
             rect.w as i32,
             rect.h as i32,
-            gdal_sys::GDALDataType::GDT_Float64,
-            8,
-            (pw * 8) as i64,
+            T::GDAL_TYPE,
+            std::mem::size_of::<T>() as i64,
+            (pw * std::mem::size_of::<T>()) as i64,
             std::ptr::null_mut(),
         )
     };
@@ -489,7 +495,7 @@ fn read_padded(ds: &Dataset, window: &Window, buf: &mut [f64], what: &str) -> Re
 }
 
 impl engine::Reader for GdalReader {
-    fn read(&mut self, window: &Window, buf: &mut [f64]) -> Result<()> {
+    fn read<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
         let (rect, ox, oy) = window.readable();
         let stride = window.padded_size().0;
         match &mut self.direct {
@@ -508,8 +514,8 @@ impl engine::Reader for GdalReader {
         // already NaN.
         if self.nodata.value.is_some() {
             for v in buf.iter_mut() {
-                if self.nodata.is_nodata(*v) {
-                    *v = f64::NAN;
+                if self.nodata.is_nodata(v.to_f64()) {
+                    *v = T::NAN;
                 }
             }
         }

@@ -30,6 +30,8 @@ pub mod progress;
 pub mod quadtree;
 /// Footprint-aware safety: the minimum-radius filter and its distance transform.
 pub mod radius;
+/// Window sample types (f32 for Float32 inputs, f64 otherwise).
+pub mod sample;
 /// Horn's 3×3 slope kernel.
 pub mod slope;
 /// Global union-find across tile seams.

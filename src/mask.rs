@@ -4,6 +4,7 @@
 //! what the first pass keeps as its per-tile scratch.
 
 use crate::params::{CellSize, Order, Params};
+use crate::sample::Sample;
 
 /// What steps 1–3 say about one pixel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -71,11 +72,11 @@ pub fn final_class(cell: Cell, large: bool) -> u8 {
 
 /// Step 1's gap fill, in place on padded buffers: a DSM gap takes the DTM value; where the DTM
 /// is missing the pixel is invalid and both become NaN.
-pub fn fill_dsm_gaps(dsm: &mut [f64], dtm: &[f64]) {
+pub fn fill_dsm_gaps<T: Sample>(dsm: &mut [T], dtm: &[T]) {
     assert_eq!(dsm.len(), dtm.len());
     for (s, &t) in dsm.iter_mut().zip(dtm) {
         if t.is_nan() {
-            *s = f64::NAN;
+            *s = T::NAN;
         } else if s.is_nan() {
             *s = t;
         }
@@ -100,9 +101,9 @@ pub fn tan2_threshold(params: &Params) -> f64 {
 
 /// Cells of the core of padded `pw × ph` buffers: `dsm` already gap-filled, `dtm` with NaN for
 /// missing pixels.
-pub fn cells(
-    dsm: &[f64],
-    dtm: &[f64],
+pub fn cells<T: Sample>(
+    dsm: &[T],
+    dtm: &[T],
     pw: usize,
     ph: usize,
     cell: CellSize,
@@ -169,27 +170,35 @@ struct Kernel {
 
 impl Kernel {
     #[inline(always)]
-    fn row(&self, dsm: &[f64], dtm: &[f64], y: usize, o: &mut [u8]) {
+    fn row<T: Sample>(&self, dsm: &[T], dtm: &[T], y: usize, o: &mut [u8]) {
         let (pw, w) = (self.pw, o.len());
         let r0 = &dsm[y * pw..][..w + 2];
         let r1 = &dsm[(y + 1) * pw..][..w + 2];
         let r2 = &dsm[(y + 2) * pw..][..w + 2];
         let t = &dtm[(y + 1) * pw + 1..][..w];
         for x in 0..w {
-            let e = r1[x + 1];
-            let v = |z: f64| if z.is_nan() { e } else { z };
+            let e = r1[x + 1].to_f64();
+            let v = |z: T| {
+                let z = z.to_f64();
+                if z.is_nan() {
+                    e
+                } else {
+                    z
+                }
+            };
             let (a, b, c) = (v(r0[x]), v(r0[x + 1]), v(r0[x + 2]));
             let (d, f) = (v(r1[x]), v(r1[x + 2]));
             let (g, hh, i) = (v(r2[x]), v(r2[x + 1]), v(r2[x + 2]));
             let dzdx = ((c + 2.0 * f + i) - (a + 2.0 * d + g)) / self.ex;
             let dzdy = ((g + 2.0 * hh + i) - (a + 2.0 * b + c)) / self.ey;
             let flat = dzdx * dzdx + dzdy * dzdy <= self.tan2_max;
-            let object = e - t[x] > self.object_height;
-            o[x] = (1 + object as u8 + 2 * flat as u8) * !t[x].is_nan() as u8;
+            let t = t[x].to_f64();
+            let object = e - t > self.object_height;
+            o[x] = (1 + object as u8 + 2 * flat as u8) * !t.is_nan() as u8;
         }
     }
 
-    fn rows(&self, dsm: &[f64], dtm: &[f64], codes: &mut [u8], w: usize) {
+    fn rows<T: Sample>(&self, dsm: &[T], dtm: &[T], codes: &mut [u8], w: usize) {
         for (y, o) in codes.chunks_exact_mut(w).enumerate() {
             self.row(dsm, dtm, y, o);
         }
@@ -197,7 +206,7 @@ impl Kernel {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn rows_avx2(&self, dsm: &[f64], dtm: &[f64], codes: &mut [u8], w: usize) {
+    unsafe fn rows_avx2<T: Sample>(&self, dsm: &[T], dtm: &[T], codes: &mut [u8], w: usize) {
         for (y, o) in codes.chunks_exact_mut(w).enumerate() {
             self.row(dsm, dtm, y, o);
         }

@@ -22,6 +22,7 @@ use gdal::Dataset;
 use crate::blocks::BlockCache;
 use crate::error::Result;
 use crate::grid::Rect;
+use crate::sample::Sample;
 use crate::tiff::{TiffBlocks, Values};
 
 /// How deep VRTs may nest before the mosaic is left to GDAL.
@@ -170,10 +171,10 @@ impl Mosaic {
 
     /// Paints `rect` of the mosaic, as f64, into `buf` at `(ox, oy)` of rows `stride` apart.
     /// Values are the mosaic's own (its nodata is not turned into NaN here).
-    pub fn read_into(
+    pub fn read_into<T: Sample>(
         &mut self,
         rect: Rect,
-        buf: &mut [f64],
+        buf: &mut [T],
         stride: usize,
         ox: usize,
         oy: usize,
@@ -206,7 +207,7 @@ impl Mosaic {
                     }
                     for y in 0..r.h as usize {
                         let at = (by + y) * stride + bx;
-                        buf[at..at + r.w as usize].fill(c as f64);
+                        buf[at..at + r.w as usize].fill(T::from_f32(c));
                     }
                 }
                 Paint::File { file, dx, dy } => {
@@ -222,12 +223,12 @@ impl Mosaic {
                         let out = &mut buf[at..at + values.len()];
                         if skip.is_empty() {
                             for (d, &v) in out.iter_mut().zip(values) {
-                                *d = v as f64;
+                                *d = T::from_f32(v);
                             }
                         } else {
                             for (d, &v) in out.iter_mut().zip(values) {
                                 if !skipped(v, skip) {
-                                    *d = v as f64;
+                                    *d = T::from_f32(v);
                                 }
                             }
                         }

@@ -11,17 +11,24 @@
 use crate::grid::Rect;
 use crate::mask::Cell;
 use crate::params::Quadtree;
+use crate::sample::Sample;
 
 /// Cells (`Flat` = candidate block, `Steep` = other valid pixel, `Nodata`) and levels (block
 /// mean, 0 outside candidates) for the core of padded buffers; `dsm` gap-filled, NaN invalid.
-pub fn cells(dsm: &[f64], pw: usize, ph: usize, core: Rect, q: &Quadtree) -> (Vec<Cell>, Vec<f32>) {
+pub fn cells<T: Sample>(
+    dsm: &[T],
+    pw: usize,
+    ph: usize,
+    core: Rect,
+    q: &Quadtree,
+) -> (Vec<Cell>, Vec<f32>) {
     let (w, h) = (pw - 2, ph - 2);
     debug_assert_eq!((core.w, core.h), (w, h));
     debug_assert!(
         core.x % q.max_block == 0 && core.y % q.max_block == 0,
         "tiles align to root blocks"
     );
-    let z = |x: usize, y: usize| dsm[(y + 1) * pw + x + 1];
+    let z = |x: usize, y: usize| dsm[(y + 1) * pw + x + 1].to_f64();
     let mut cells = vec![Cell::Steep; w * h];
     let mut levels = vec![0f32; w * h];
     for (i, c) in cells.iter_mut().enumerate() {

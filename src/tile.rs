@@ -11,14 +11,15 @@ use crate::label::{label_counting, label_levels, perimeter, ByteMask, Labels, Pe
 use crate::mask::{self, Cell};
 use crate::params::{CellSize, Method, Order, Params};
 use crate::quadtree;
+use crate::sample::Sample;
 
 /// A tile's padded DSM and DTM (core + 1-pixel ring), NaN for nodata and outside the raster.
 #[derive(Debug, Clone)]
-pub struct TileInput {
+pub struct TileInput<T = f64> {
     pub id: TileId,
     pub window: Window,
-    pub dsm: Vec<f64>,
-    pub dtm: Vec<f64>,
+    pub dsm: Vec<T>,
+    pub dtm: Vec<T>,
 }
 
 /// What the global stitch needs from a tile: its perimeter and the size of each seam label.
@@ -88,7 +89,11 @@ pub fn label_cells(
 
 /// Runs steps 1–4 on one tile. The DSM buffer is gap-filled in place; the caller may reuse
 /// both buffers afterwards.
-pub fn first_pass(input: &mut TileInput, params: &Params, cell: CellSize) -> FirstPass {
+pub fn first_pass<T: Sample>(
+    input: &mut TileInput<T>,
+    params: &Params,
+    cell: CellSize,
+) -> FirstPass {
     let (pw, ph) = input.window.padded_size();
     let (w, h) = (pw - 2, ph - 2);
     mask::fill_dsm_gaps(&mut input.dsm, &input.dtm);

@@ -4,7 +4,7 @@
 mod common;
 
 use common::{oracle, Spec};
-use landing_sites::engine::{run_in_memory, MemoryInputs};
+use landing_sites::engine::{run_in_memory, run_inputs_in_memory, MemoryInputs, SinglePrecision};
 use landing_sites::{CellSize, Connectivity, Order, Params};
 use proptest::prelude::*;
 
@@ -77,6 +77,40 @@ proptest! {
         let mut counts = [0u64; 4];
         for &c in &want.classes { counts[c as usize] += 1; }
         prop_assert_eq!(stats.class_counts, counts);
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 150, ..ProptestConfig::default() })]
+
+    /// Float32 inputs are read into f32 windows; on values that are f32 numbers the maps and
+    /// counts equal those of f64 windows.
+    #[test]
+    fn f32_windows_equal_f64_windows(
+        (w, h, dsm, dtm) in scene(),
+        tile_choice in 0u8..6,
+        random in 0usize..1000,
+        threads in 1usize..=2,
+        strict in any::<bool>(),
+        quadtree in any::<bool>(),
+    ) {
+        let round = |v: Vec<f64>| -> Vec<f64> { v.into_iter().map(|x| x as f32 as f64).collect() };
+        let (dsm, dtm) = (round(dsm), round(dtm));
+        let tile = tile_for(tile_choice, w, h, random);
+        let order = if strict { Order::Strict } else { Order::Paper };
+        let mut params = Params::new(10.0, 0.5, 12.0, Connectivity::Eight, order).unwrap();
+        if quadtree {
+            let q = landing_sites::Quadtree { max_variance_m2: 0.01, min_block: 1, max_block: 4, merge_tolerance_m: 0.05 };
+            params = params.with_quadtree(q).unwrap();
+        }
+        let cs = CellSize::new(0.5, 0.5).unwrap();
+        let inputs = MemoryInputs { width: w, height: h, dsm, dtm };
+        let (want, want_stats) = run_in_memory(&inputs, &params, cs, tile, threads).unwrap();
+        let single = SinglePrecision(inputs);
+        let (got, stats) = run_inputs_in_memory(&single, w, h, &params, cs, tile, threads).unwrap();
+        prop_assert_eq!(&got, &want);
+        prop_assert_eq!(stats.class_counts, want_stats.class_counts);
+        prop_assert_eq!(stats.zones, want_stats.zones);
     }
 }
 
