@@ -216,6 +216,9 @@ pub fn write_zones(
         // SAFETY: as above.
         unsafe { gdal_sys::OGR_L_CommitTransaction(stats.c_layer()) };
     }
+    // The slope readers (and their block caches) are done: free them before polygonizing,
+    // where the peak memory is.
+    drop(slope);
     ids.flush_cache()
         .map_err(gdal_err("flushing the zone ids"))?;
     // Raw polygons, 8-connected, holes included, each carrying its zone id.
