@@ -278,29 +278,29 @@ fn direct_reads_equal_rasterio_for_every_layout() {
     }
 }
 
+/// `src` stored as national tiles are (DEFLATE, floating-point predictor), in 64-px blocks.
+fn national_tiles(src: &Path, out: &Path) {
+    let co = [
+        "COMPRESS=DEFLATE",
+        "PREDICTOR=3",
+        "TILED=YES",
+        "BLOCKXSIZE=64",
+        "BLOCKYSIZE=64",
+    ];
+    let mut args = vec!["-q"];
+    for c in &co {
+        args.extend(["-co", c]);
+    }
+    args.extend([src.to_str().unwrap(), out.to_str().unwrap()]);
+    sh("gdal_translate", &args);
+}
+
 #[test]
 fn a_truncated_file_is_a_runtime_error_not_garbage() {
     let tmp = tempfile::tempdir().unwrap();
     let src = base(tmp.path());
     let full = tmp.path().join("full.tif");
-    sh(
-        "gdal_translate",
-        &[
-            "-q",
-            "-co",
-            "COMPRESS=DEFLATE",
-            "-co",
-            "PREDICTOR=3",
-            "-co",
-            "TILED=YES",
-            "-co",
-            "BLOCKXSIZE=64",
-            "-co",
-            "BLOCKYSIZE=64",
-            src.to_str().unwrap(),
-            full.to_str().unwrap(),
-        ],
-    );
+    national_tiles(&src, &full);
     // Cut the file in the middle of its block data; the header and offsets stay readable.
     let bytes = std::fs::read(&full).unwrap();
     let cut = tmp.path().join("cut.tif");
@@ -328,24 +328,7 @@ fn detect_gives_the_same_map_with_and_without_direct_reads() {
         ("dtm", "umep_goteborg_kronenhuset/DEM_KRbig.tif"),
     ] {
         let out = tmp.path().join(format!("{m}.tif"));
-        sh(
-            "gdal_translate",
-            &[
-                "-q",
-                "-co",
-                "COMPRESS=DEFLATE",
-                "-co",
-                "PREDICTOR=3",
-                "-co",
-                "TILED=YES",
-                "-co",
-                "BLOCKXSIZE=64",
-                "-co",
-                "BLOCKYSIZE=64",
-                data(f).to_str().unwrap(),
-                out.to_str().unwrap(),
-            ],
-        );
+        national_tiles(&data(f), &out);
         paths.push(out);
     }
     let mut maps = vec![];
