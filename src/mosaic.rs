@@ -169,7 +169,7 @@ impl Mosaic {
         self.cache.sources()
     }
 
-    /// Paints `rect` of the mosaic, as f64, into `buf` at `(ox, oy)` of rows `stride` apart.
+    /// Paints `rect` of the mosaic into `buf` at `(ox, oy)` of rows `stride` apart.
     /// Values are the mosaic's own (its nodata is not turned into NaN here).
     pub fn read_into<T: Sample>(
         &mut self,
