@@ -475,7 +475,11 @@ fn read_padded<T: Sample>(ds: &Dataset, window: &Window, buf: &mut [T], what: &s
             buf.as_mut_ptr().add(oy * pw + ox) as *mut c_void,
             rect.w as i32,
             rect.h as i32,
-            T::GDAL_TYPE,
+            if T::SINGLE {
+                gdal_sys::GDALDataType::GDT_Float32
+            } else {
+                gdal_sys::GDALDataType::GDT_Float64
+            },
             std::mem::size_of::<T>() as i64,
             (pw * std::mem::size_of::<T>()) as i64,
             std::ptr::null_mut(),

@@ -1,8 +1,10 @@
 //! landing-sites: flat, large, unobstructed UAV landing zones from a DSM and a DTM.
 //!
 //! The method is Kakaletsis & Nikolaidis (EUSIPCO 2019 workshop); `docs/SPEC.md` is the
-//! contract of what each output pixel means. The core (everything above `io`) needs no GDAL
-//! and runs on plain arrays; `io`, `cog`, `preview` and `detect` are the GDAL layer.
+//! contract of what each output pixel means. The core — `grid`, `mask`, `slope`, `label`,
+//! `stitch`, `tile`, `classify`, `engine`, `blocks`, `sample` and the other algorithms — needs no
+//! GDAL and runs on plain arrays; `io`, `tiff`, `mosaic`, `cog`, `preview`, `detect`, `vector`,
+//! `state` and `cluster` are the GDAL layer (docs/ARCHITECTURE.md has the table).
 
 /// Files that appear whole or not at all (write, then rename).
 pub mod atomic;

@@ -5,8 +5,8 @@
 /// A window sample.
 pub trait Sample: Copy + Send + Sync + PartialEq + std::fmt::Debug + 'static {
     const NAN: Self;
-    /// GDAL's type of the same width, for `RasterIO` into a window.
-    const GDAL_TYPE: gdal_sys::GDALDataType::Type;
+    /// `f32` (true) or `f64`: the I/O layer picks GDAL's buffer type by it.
+    const SINGLE: bool;
     fn to_f64(self) -> f64;
     fn from_f32(v: f32) -> Self;
     fn from_f64(v: f64) -> Self;
@@ -15,7 +15,7 @@ pub trait Sample: Copy + Send + Sync + PartialEq + std::fmt::Debug + 'static {
 
 impl Sample for f32 {
     const NAN: f32 = f32::NAN;
-    const GDAL_TYPE: gdal_sys::GDALDataType::Type = gdal_sys::GDALDataType::GDT_Float32;
+    const SINGLE: bool = true;
     #[inline(always)]
     fn to_f64(self) -> f64 {
         self as f64
@@ -36,7 +36,7 @@ impl Sample for f32 {
 
 impl Sample for f64 {
     const NAN: f64 = f64::NAN;
-    const GDAL_TYPE: gdal_sys::GDALDataType::Type = gdal_sys::GDALDataType::GDT_Float64;
+    const SINGLE: bool = false;
     #[inline(always)]
     fn to_f64(self) -> f64 {
         self
