@@ -88,10 +88,6 @@ impl<S: BlockSource> BlockCache<S> {
         self.sources.len()
     }
 
-    pub fn grid(&self, source: usize) -> BlockGrid {
-        self.grids[source]
-    }
-
     /// Copies `rect` of source `s` into `buf` at `(ox, oy)` of rows `stride` apart.
     pub fn read_into<T: Sample>(
         &mut self,

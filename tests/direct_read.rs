@@ -54,6 +54,13 @@ fn base_sized(dir: &Path, w: usize, h: usize) -> PathBuf {
     path
 }
 
+/// How many files a direct reader of `path` reads.
+fn direct_files(path: &Path) -> usize {
+    let tmp = tempfile::tempdir().unwrap();
+    let info = resolve("DSM", path.to_str().unwrap(), tmp.path()).unwrap();
+    GdalReader::open(&info, true).unwrap().direct_files()
+}
+
 /// Every window of grids with several tile sizes, read both ways, must be bit-identical.
 fn assert_same_windows(path: &Path, expect_direct: bool, what: &str) {
     let tmp = tempfile::tempdir().unwrap();
@@ -332,6 +339,37 @@ fn direct_mosaics_equal_rasterio_for_every_vrt_layout() {
     }
     let nested = vrt("nested.vrt", &[], &["wa.vrt", "wb.vrt", "wc.vrt"]);
     assert_same_windows(&nested, true, "nested VRTs");
+    assert_eq!(direct_files(&nested), 3, "one file behind each wrapper");
+    // Wrappers of one file, placed side by side (as the benchmark's mosaic): read as one file.
+    let mut same = vec![];
+    for (i, x0) in [400000, 400301].into_iter().enumerate() {
+        let w = p(&format!("same{i}.vrt"));
+        let (x1, y1) = ((x0 + 301).to_string(), (300000 - 217).to_string());
+        sh(
+            "gdal_translate",
+            &[
+                "-q",
+                "-of",
+                "VRT",
+                "-a_ullr",
+                &x0.to_string(),
+                "300000",
+                &x1,
+                &y1,
+                &s(&src),
+                &s(&w),
+            ],
+        );
+        same.push(format!("same{i}.vrt"));
+    }
+    let same: Vec<&str> = same.iter().map(String::as_str).collect();
+    let twice = vrt("twice.vrt", &[], &same);
+    assert_same_windows(&twice, true, "one file twice");
+    assert_eq!(
+        direct_files(&twice),
+        1,
+        "the same file is decoded through one reader"
+    );
     // A nested mosaic whose sources overlap, referenced with <NODATA>: not flattened.
     let inner = vrt("inner.vrt", &[], &["a.tif", "d.tif"]);
     let outer = vrt(
