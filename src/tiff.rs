@@ -4,9 +4,10 @@
 //!
 //! Only the layout national LiDAR tiles use is taken this way: GTiff driver, Float32 band 1,
 //! byte order `II`, DEFLATE or no compression, no predictor or the floating-point one, one band
-//! or bands stored separately. Anything else — VRT mosaics included — is read by GDAL's
-//! `RasterIO`, which `io::GdalReader` falls back to; the tests check that the two readers give
-//! the same bits. Set `LANDING_SITES_DIRECT_READ=0` to always use `RasterIO`.
+//! or bands stored separately. VRT mosaics of such files are read through this too (`mosaic`);
+//! anything else is read by GDAL's `RasterIO`, which `io::GdalReader` falls back to, and
+//! `tests/direct_read.rs` checks that the readers give the same bits. Set
+//! `LANDING_SITES_DIRECT_READ=0` to always use `RasterIO`.
 
 use std::ffi::{CStr, CString};
 use std::path::Path;
