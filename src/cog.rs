@@ -117,6 +117,21 @@ impl ClassRaster {
         georef: &GeoRef,
         metadata: &[(String, String)],
     ) -> Result<Self> {
+        let pack = width * height > raw_intermediate_max_px();
+        ClassRaster::create_packed(path, width, height, tile, georef, metadata, pack)
+    }
+
+    /// [`ClassRaster::create`] with the PackBits choice made by the caller (`pack`; it only
+    /// applies when a tile is one block).
+    fn create_packed(
+        path: &Path,
+        width: usize,
+        height: usize,
+        tile: usize,
+        georef: &GeoRef,
+        metadata: &[(String, String)],
+        pack: bool,
+    ) -> Result<Self> {
         let driver = DriverManager::get_driver_by_name("GTiff")
             .map_err(|e| Error::gdal("GTiff driver", e))?;
         let aligned = tile % 16 == 0 && tile <= 4096;
@@ -127,7 +142,7 @@ impl ClassRaster {
             format!("BLOCKYSIZE={block}"),
             "BIGTIFF=IF_SAFER".to_string(),
         ];
-        if aligned && width * height > raw_intermediate_max_px() {
+        if aligned && pack {
             opts.push("COMPRESS=PACKBITS".to_string());
         }
         let opts = RasterCreationOptions::from_iter(opts.iter().map(String::as_str));
@@ -312,13 +327,14 @@ pub fn write_cog(src: &Path, dst: &Path, threads: usize, progress: Mode) -> Resu
     let driver =
         DriverManager::get_driver_by_name("COG").map_err(|e| Error::gdal("COG driver", e))?;
     let (w, h) = source.raster_size();
-    let has_overviews = source
+    let wanted = overview_factors(w, h).len();
+    let has = source
         .rasterband(1)
         .map_err(|e| Error::gdal("class band", e))?
         .overview_count()
-        .map_err(|e| Error::gdal("overviews", e))?
-        == overview_factors(w, h).len() as i32;
-    let overviews = if has_overviews && h.max(w) > COG_BLOCK {
+        .map_err(|e| Error::gdal("overviews", e))?;
+    // The pyramid `create_for_cog` built, or none to copy (small rasters, other class rasters).
+    let overviews = if wanted > 0 && has == wanted as i32 {
         "OVERVIEWS=FORCE_USE_EXISTING"
     } else {
         "OVERVIEWS=AUTO"
@@ -393,4 +409,55 @@ pub fn write_classes(
 pub fn publish(tmp: &Path, out: &Path) -> Result<()> {
     std::fs::rename(tmp, out)
         .map_err(|e| Error::io(format!("moving the finished file to {}", out.display()), e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn compression(path: &Path) -> Option<String> {
+        Dataset::open(path)
+            .unwrap()
+            .metadata_item("COMPRESSION", "IMAGE_STRUCTURE")
+    }
+
+    #[test]
+    fn class_rasters_are_packed_only_when_asked_and_read_back_the_same() {
+        let dir = tempfile::tempdir().unwrap();
+        let georef = GeoRef {
+            geo_transform: [0.0, 1.0, 0.0, 0.0, 0.0, -1.0],
+            wkt: None,
+        };
+        let (w, h, tile) = (100, 70, 64);
+        let classes: Vec<u8> = (0..w * h).map(|i| ((i / 7) % 4) as u8).collect();
+        for (pack, want) in [(true, Some("PACKBITS")), (false, None)] {
+            let path = dir.path().join(format!("c{pack}.tif"));
+            let mut r = ClassRaster::create_packed(&path, w, h, tile, &georef, &[], pack).unwrap();
+            for (y0, x0) in [(0, 0), (0, 64), (64, 0), (64, 64)] {
+                let core = Rect {
+                    x: x0,
+                    y: y0,
+                    w: tile.min(w - x0),
+                    h: tile.min(h - y0),
+                };
+                let tile_classes: Vec<u8> = (0..core.h)
+                    .flat_map(|y| classes[(y0 + y) * w + x0..][..core.w].to_vec())
+                    .collect();
+                r.write(core, &tile_classes).unwrap();
+            }
+            r.close().unwrap();
+            assert_eq!(compression(&path).as_deref(), want, "pack {pack}");
+            let ds = Dataset::open(&path).unwrap();
+            let band = ds.rasterband(1).unwrap();
+            let got = crate::io::read_classes(&band, Rect { x: 0, y: 0, w, h }, "test").unwrap();
+            assert_eq!(got, classes, "pack {pack}");
+        }
+        // The default threshold keeps small rasters uncompressed.
+        let path = dir.path().join("default.tif");
+        ClassRaster::create(&path, w, h, tile, &georef, &[])
+            .unwrap()
+            .close()
+            .unwrap();
+        assert_eq!(compression(&path), None);
+    }
 }

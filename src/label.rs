@@ -40,15 +40,7 @@ struct Run {
 pub fn label(mask: &[bool], width: usize, height: usize, conn: Connectivity) -> Labels {
     // SAFETY: `bool` is one byte holding 0 or 1.
     let bytes = unsafe { std::slice::from_raw_parts(mask.as_ptr().cast::<u8>(), mask.len()) };
-    label_counting(
-        bytes,
-        ByteMask::NonZero,
-        ByteMask::Equal(0),
-        width,
-        height,
-        conn,
-    )
-    .0
+    label_counting(bytes, ByteMask::NonZero, None, width, height, conn).0
 }
 
 /// Which bytes (all below 128) a labelling takes, testable eight at a time in a `u64`.
@@ -131,16 +123,16 @@ fn row_runs(row: &[u8], take: ByteMask, out: &mut Vec<(u32, u32)>) {
 }
 
 /// Labels the pixels of `bytes` that `take` takes, also counting each component's pixels that
-/// `count` takes (at index `l - 1`), run by run rather than pixel by pixel.
+/// `count` takes (at index `l - 1`; all zero without `count`), run by run rather than pixel by
+/// pixel.
 pub fn label_counting(
     bytes: &[u8],
     take: ByteMask,
-    count: ByteMask,
+    count: Option<ByteMask>,
     width: usize,
     height: usize,
     conn: Connectivity,
 ) -> (Labels, Vec<u64>) {
-    let cells = bytes;
     assert_eq!(bytes.len(), width * height, "mask size");
     let reach = u32::from(conn == Connectivity::Eight);
     let mut uf = UnionFind::new();
@@ -191,10 +183,12 @@ pub fn label_counting(
             let l = final_of_root[root];
             let span = y * width + run.x0 as usize..y * width + run.x1 as usize;
             sizes[l as usize - 1] += u64::from(run.x1 - run.x0);
-            counts[l as usize - 1] += cells[span.clone()]
-                .iter()
-                .filter(|&&c| count.test(c))
-                .count() as u64;
+            if let Some(count) = count {
+                counts[l as usize - 1] += bytes[span.clone()]
+                    .iter()
+                    .filter(|&&c| count.test(c))
+                    .count() as u64;
+            }
             labels[span].fill(l);
         }
     }

@@ -66,7 +66,7 @@ pub fn label_cells(
             };
             let clear = ByteMask::Equal(Cell::Flat as u8);
             let conn = params.connectivity();
-            label_counting(mask::cell_bytes(cells), take, clear, w, h, conn)
+            label_counting(mask::cell_bytes(cells), take, Some(clear), w, h, conn)
         }
         Method::Quadtree(q) => {
             let mask: Vec<bool> = cells.iter().map(|&c| c == Cell::Flat).collect();
