@@ -4,9 +4,9 @@ use std::path::PathBuf;
 
 use thiserror::Error;
 
-use crate::grid::GridError;
-use crate::params::ParamError;
-use crate::tile::DecodeError;
+use crate::algo::grid::GridError;
+use crate::algo::params::ParamError;
+use crate::algo::tile::DecodeError;
 
 #[derive(Debug, Error)]
 pub enum Error {
@@ -19,12 +19,14 @@ pub enum Error {
     /// Inputs or output location the run cannot use; the message says which and why (exit 2).
     #[error("{0}")]
     Input(String),
-    /// GDAL failed while running (exit 1).
+    /// A library underneath (GDAL, OGR) failed while running (exit 1). The source is boxed so
+    /// that this type, shared by the core, names no I/O library: the GDAL layer builds it
+    /// through `Error::gdal` (in `io`).
     #[error("{context}: {source}")]
-    Gdal {
+    Library {
         context: String,
         #[source]
-        source: gdal::errors::GdalError,
+        source: Box<dyn std::error::Error + Send + Sync>,
     },
     /// The filesystem failed while running (exit 1).
     #[error("{context}: {source}")]
@@ -60,12 +62,6 @@ impl Error {
     }
     pub fn io(context: impl Into<String>, source: std::io::Error) -> Self {
         Error::Io {
-            context: context.into(),
-            source,
-        }
-    }
-    pub fn gdal(context: impl Into<String>, source: gdal::errors::GdalError) -> Self {
-        Error::Gdal {
             context: context.into(),
             source,
         }

@@ -8,7 +8,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 use landing_sites::cluster;
 use landing_sites::detect::{detect, DetectArgs, Report};
-use landing_sites::progress::Mode;
+use landing_sites::engine::progress::Mode;
 use landing_sites::{Connectivity, Order, Params, Quadtree};
 
 #[derive(Parser)]
@@ -275,7 +275,7 @@ fn run_synth(c: SynthCli) -> Result<(), landing_sites::Error> {
 }
 
 fn run_eval(c: EvalCli) -> Result<(), landing_sites::Error> {
-    let s = landing_sites::eval::evaluate_files(&c.pred, &c.truth)?;
+    let s = landing_sites::eval::score::evaluate_files(&c.pred, &c.truth)?;
     if c.json {
         println!("{}", serde_json::to_string(&s).expect("serialisable"));
     } else {

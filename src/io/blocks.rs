@@ -8,9 +8,9 @@
 
 use std::collections::HashMap;
 
+use crate::algo::grid::Rect;
+use crate::algo::sample::Sample;
 use crate::error::Result;
-use crate::grid::Rect;
-use crate::sample::Sample;
 
 /// How a raster is cut into blocks (TIFF tiles, or strips of full rows).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

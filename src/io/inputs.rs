@@ -9,14 +9,14 @@ use gdal::raster::GdalDataType;
 use gdal::spatial_ref::SpatialRef;
 use gdal::Dataset;
 
-use crate::blocks::BlockCache;
+use crate::algo::grid::Window;
+use crate::algo::params::CellSize;
+use crate::algo::sample::Sample;
 use crate::engine;
 use crate::error::{Error, Result};
-use crate::grid::Window;
-use crate::mosaic::{Mosaic, MosaicPlan};
-use crate::params::CellSize;
-use crate::sample::Sample;
-use crate::tiff::{TiffBlocks, Values};
+use crate::io::blocks::BlockCache;
+use crate::io::mosaic::{Mosaic, MosaicPlan};
+use crate::io::tiff::{TiffBlocks, Values};
 
 /// File endings taken from a directory of tiles.
 pub const TILE_EXTENSIONS: &[&str] = &[
@@ -391,7 +391,7 @@ impl engine::Inputs for GdalInputs {
             engine::Model::Dsm => (&self.dsm, &self.plans[0]),
             engine::Model::Dtm => (&self.dtm, &self.plans[1]),
         };
-        GdalReader::open_with(r, crate::tiff::direct_reads_enabled(), Some(plan))
+        GdalReader::open_with(r, crate::io::tiff::direct_reads_enabled(), Some(plan))
     }
 }
 
@@ -530,7 +530,7 @@ impl engine::Reader for GdalReader {
 /// Reads `rect` of a byte band (a class raster); `what` names the purpose in errors.
 pub fn read_classes(
     band: &gdal::raster::RasterBand,
-    rect: crate::grid::Rect,
+    rect: crate::algo::grid::Rect,
     what: &str,
 ) -> Result<Vec<u8>> {
     let b = band

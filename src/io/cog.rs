@@ -10,11 +10,11 @@ use gdal::raster::{
 use gdal::spatial_ref::SpatialRef;
 use gdal::{Dataset, DriverManager, Metadata};
 
+use crate::algo::grid::Rect;
+use crate::engine::progress::{Mode, Pass};
 use crate::engine::ClassWriter;
 use crate::error::{Error, Result};
-use crate::grid::Rect;
 use crate::io::last_gdal_message;
-use crate::progress::{Mode, Pass};
 
 /// The colour table of SPEC.md, as RGBA per class value.
 pub const COLOURS: [(u8, [i16; 4]); 4] = [

@@ -3,8 +3,8 @@
 //! A pixel's [`Cell`] is everything the later steps need to know about it, in one byte; it is
 //! what the first pass keeps as its per-tile scratch.
 
-use crate::params::{CellSize, Order, Params};
-use crate::sample::Sample;
+use crate::algo::params::{CellSize, Order, Params};
+use crate::algo::sample::Sample;
 
 /// What steps 1–3 say about one pixel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -258,7 +258,7 @@ mod tests {
 
     #[test]
     fn cells_agree_with_the_slope_kernel() {
-        use crate::slope::{horn_tan_sq, window_at};
+        use crate::algo::slope::{horn_tan_sq, window_at};
         let (pw, ph) = (9, 7);
         // Heights with steps, NaN holes (including the ring) and a 2 m × 0.5 m cell.
         let dsm: Vec<f64> = (0..pw * ph)
@@ -288,7 +288,7 @@ mod tests {
                 max,
                 0.5,
                 100.0,
-                crate::params::Connectivity::Eight,
+                crate::algo::params::Connectivity::Eight,
                 Order::Paper,
             )
             .unwrap();

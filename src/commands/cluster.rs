@@ -15,16 +15,16 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::cog::{self, ClassRaster, GeoRef};
-use crate::detect::{self, target_dir};
+use crate::algo::grid::{Rect, TileGrid, TileId};
+use crate::algo::params::{CellSize, Params};
+use crate::algo::stitch::{SeamTable, Stitcher};
+use crate::commands::detect::{self, target_dir};
+use crate::commands::state;
+use crate::engine::progress::Mode;
 use crate::engine::{self, ClassWriter, DirScratch, Scratch, READ_BAND_PX};
 use crate::error::{Error, Result};
-use crate::grid::{Rect, TileGrid, TileId};
+use crate::io::cog::{self, ClassRaster, GeoRef};
 use crate::io::{self, GdalInputs, RasterInfo};
-use crate::params::{CellSize, Params};
-use crate::progress::Mode;
-use crate::state;
-use crate::stitch::{SeamTable, Stitcher};
 
 /// What `plan` fixes for all later steps.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -177,11 +177,11 @@ pub fn plan(
         threads,
         out: out.map(|o| std::path::absolute(o).unwrap_or_else(|_| o.to_path_buf())),
     };
-    crate::atomic::write(
+    crate::engine::atomic::write(
         &dir.join("keys.json"),
         &serde_json::to_vec(&keys).expect("serialises"),
     )?;
-    crate::atomic::write(
+    crate::engine::atomic::write(
         &dir.join("plan.json"),
         &serde_json::to_vec_pretty(&plan).expect("serialises"),
     )?;
@@ -253,8 +253,8 @@ pub fn stitch(dir: &Path) -> Result<u64> {
     }
     let table = stitcher.finish(o.cell, &o.plan.params);
     zones += table.zones;
-    crate::atomic::write(&dir.join("seams.bin"), &table.encode())?;
-    crate::atomic::write(&dir.join("zones.json"), zones.to_string().as_bytes())?;
+    crate::engine::atomic::write(&dir.join("seams.bin"), &table.encode())?;
+    crate::engine::atomic::write(&dir.join("zones.json"), zones.to_string().as_bytes())?;
     Ok(zones)
 }
 

@@ -14,8 +14,8 @@ use std::path::Path;
 
 use gdal::Dataset;
 
-use crate::blocks::{from_le_bytes, undo_float_predictor, BlockGrid, BlockSource};
 use crate::error::{Error, Result};
+use crate::io::blocks::{from_le_bytes, undo_float_predictor, BlockGrid, BlockSource};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Compression {

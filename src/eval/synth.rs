@@ -7,10 +7,10 @@
 //! noise: slope ≤ max slope, minus the object footprints, 8-connected components of at least the
 //! minimum area.
 
-use crate::label::label;
-use crate::mask::class;
-use crate::params::{CellSize, Connectivity};
-use crate::slope::{horn_tan_sq, window_at};
+use crate::algo::label::label;
+use crate::algo::mask::class;
+use crate::algo::params::{CellSize, Connectivity};
+use crate::algo::slope::{horn_tan_sq, window_at};
 
 /// The kind of terrain.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]

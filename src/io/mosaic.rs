@@ -19,11 +19,11 @@ use std::path::{Path, PathBuf};
 
 use gdal::Dataset;
 
-use crate::blocks::BlockCache;
+use crate::algo::grid::Rect;
+use crate::algo::sample::Sample;
 use crate::error::Result;
-use crate::grid::Rect;
-use crate::sample::Sample;
-use crate::tiff::{TiffBlocks, Values};
+use crate::io::blocks::BlockCache;
+use crate::io::tiff::{TiffBlocks, Values};
 
 /// How deep VRTs may nest before the mosaic is left to GDAL.
 const MAX_DEPTH: usize = 8;

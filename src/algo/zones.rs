@@ -11,13 +11,13 @@
 
 use std::collections::HashMap;
 
-use crate::grid::{Rect, TileGrid, TileId};
-use crate::label::{label, perimeter};
-use crate::mask::class;
-use crate::params::{CellSize, Connectivity};
-use crate::radius::window_distances;
-use crate::stitch::Stitcher;
-use crate::tile::Seams;
+use crate::algo::grid::{Rect, TileGrid, TileId};
+use crate::algo::label::{label, perimeter};
+use crate::algo::mask::class;
+use crate::algo::params::{CellSize, Connectivity};
+use crate::algo::radius::window_distances;
+use crate::algo::stitch::Stitcher;
+use crate::algo::tile::Seams;
 
 /// What is known of one zone (or part of one).
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,11 +1,13 @@
 //! Precision, recall, F1 and IoU of the landing class against a truth, and the confusion matrix
 //! of all classes; read block row by block row, so any raster size fits in memory.
 
-use gdal::Dataset;
-
+use crate::algo::mask::class;
+#[cfg(feature = "gdal")]
 use crate::error::{Error, Result};
+#[cfg(feature = "gdal")]
 use crate::io;
-use crate::mask::class;
+#[cfg(feature = "gdal")]
+use gdal::Dataset;
 
 /// Counts of (truth, prediction) class pairs over all pixels.
 #[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
@@ -76,6 +78,7 @@ impl Confusion {
 }
 
 /// Compares two class rasters on the same grid.
+#[cfg(feature = "gdal")]
 pub fn evaluate_files(pred: &str, truth: &str) -> Result<Scores> {
     let work = tempfile::tempdir().map_err(|e| Error::io("creating a temporary directory", e))?;
     let p = io::resolve("prediction", pred, work.path())?;

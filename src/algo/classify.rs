@@ -1,9 +1,9 @@
 //! The second pass over one tile (SPEC step 5): cells + component sizes → output classes.
 
-use crate::mask::{class, final_class};
-use crate::params::{CellSize, Params};
-use crate::stitch::SeamTable;
-use crate::tile::{label_cells, FirstPass};
+use crate::algo::mask::{class, final_class};
+use crate::algo::params::{CellSize, Params};
+use crate::algo::stitch::SeamTable;
+use crate::algo::tile::{label_cells, FirstPass};
 
 /// Classes of a tile's core (row-major) and how many pixels fell in each class.
 #[derive(Debug, Clone, PartialEq, Eq)]

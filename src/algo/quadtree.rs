@@ -8,10 +8,10 @@
 //! levels differ by at most `merge_tolerance` merge (see `label::label_levels` and the
 //! stitcher's tolerance), and merged regions of at least `min_area` are landing zones.
 
-use crate::grid::Rect;
-use crate::mask::Cell;
-use crate::params::Quadtree;
-use crate::sample::Sample;
+use crate::algo::grid::Rect;
+use crate::algo::mask::Cell;
+use crate::algo::params::Quadtree;
+use crate::algo::sample::Sample;
 
 /// Cells (`Flat` = candidate block, `Steep` = other valid pixel, `Nodata`) and levels (block
 /// mean, 0 outside candidates) for the core of padded buffers; `dsm` gap-filled, NaN invalid.

@@ -18,8 +18,8 @@ use std::os::unix::fs::MetadataExt;
 use std::os::unix::io::AsRawFd;
 use std::path::{Path, PathBuf};
 
+use crate::algo::grid::TileGrid;
 use crate::error::{Error, Result};
-use crate::grid::TileGrid;
 
 /// What identifies a file's content without reading it: size, modification and change times
 /// (the change time moves on every write and cannot be set back by `touch`), inode.
@@ -165,7 +165,7 @@ impl State {
     /// Writes the manifest atomically.
     pub fn save(&self, m: &Manifest) -> Result<()> {
         let bytes = serde_json::to_vec_pretty(m).expect("manifest serialises");
-        crate::atomic::write(&self.dir.join("manifest.json"), &bytes)
+        crate::engine::atomic::write(&self.dir.join("manifest.json"), &bytes)
     }
 }
 
@@ -284,11 +284,11 @@ pub fn input_sources(
 /// What every tile's first pass depends on besides its inputs — version, parameters, grid,
 /// georeferencing, cell size — as one key; tiles made under another base key are void.
 pub fn base_key(
-    params: &crate::params::Params,
+    params: &crate::algo::params::Params,
     grid: &TileGrid,
     gt: [f64; 6],
     wkt: &Option<String>,
-    cell: crate::params::CellSize,
+    cell: crate::algo::params::CellSize,
 ) -> u64 {
     let base =
         serde_json::to_vec(&(crate::VERSION, params, grid, gt, wkt, cell)).expect("serialises");
@@ -313,7 +313,7 @@ pub fn tile_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64>
         let fp = serde_json::to_vec(&(&s.path, &s.fingerprint)).expect("serialises");
         for r in r0..=r1 {
             for c in c0..=c1 {
-                let i = grid.index(crate::grid::TileId { row: r, col: c });
+                let i = grid.index(crate::algo::grid::TileId { row: r, col: c });
                 keys[i] = fnv(keys[i], &fp);
             }
         }

@@ -166,7 +166,10 @@ impl Params {
         match self.method {
             Method::Paper => requested,
             Method::Quadtree(q) => {
-                requested.max(crate::grid::MIN_TILE).div_ceil(q.max_block) * q.max_block
+                requested
+                    .max(crate::algo::grid::MIN_TILE)
+                    .div_ceil(q.max_block)
+                    * q.max_block
             }
         }
     }

@@ -5,8 +5,8 @@ use std::path::Path;
 use gdal::raster::{Buffer, RasterCreationOptions, ResampleAlg};
 use gdal::{Dataset, DriverManager};
 
-use crate::cog::colour_table;
 use crate::error::{Error, Result};
+use crate::io::cog::colour_table;
 
 /// Longest side of a preview, in pixels.
 pub const PREVIEW_MAX_SIDE: usize = 1024;

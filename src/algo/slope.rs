@@ -4,7 +4,7 @@
 //! pixel that is invalid or outside the raster. The edge rule of SPEC.md (a missing neighbour
 //! takes the centre value) is applied inside the kernel, so the caller never special-cases edges.
 
-use crate::params::CellSize;
+use crate::algo::params::CellSize;
 
 /// Slope in degrees at the centre `e` of the window `a b c / d e f / g h i` (row-major),
 /// after replacing NaN neighbours with `e`. The centre itself must be a number.

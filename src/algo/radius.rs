@@ -9,12 +9,12 @@
 //! obstacle nearer than R always lies in the halo, so "distance ≥ R" is decided exactly, and a
 //! zone's verdict crosses tile seams through the same stitcher as the area filter.
 
-use crate::grid::{Rect, TileGrid};
-use crate::label::{label, perimeter};
-use crate::mask::class;
-use crate::params::{CellSize, Connectivity};
-use crate::stitch::Stitcher;
-use crate::tile::Seams;
+use crate::algo::grid::{Rect, TileGrid};
+use crate::algo::label::{label, perimeter};
+use crate::algo::mask::class;
+use crate::algo::params::{CellSize, Connectivity};
+use crate::algo::stitch::Stitcher;
+use crate::algo::tile::Seams;
 
 /// Squared distance transform of one line: `f` holds 0 at obstacles and +∞ elsewhere (or the
 /// squared distances of a previous pass); `s` is the spacing between samples. Lower envelope

@@ -7,16 +7,16 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::cog::{self, ClassRaster, GeoRef};
+use crate::algo::grid::TileGrid;
+use crate::algo::mask::class;
+use crate::algo::params::{CellSize, Params};
+use crate::commands::state::{self, fnv, Fingerprint, Manifest, Published, Source, State};
+use crate::engine::progress::Mode;
 use crate::engine::{self, DirScratch, RunStats};
 use crate::error::{Error, Result};
-use crate::grid::TileGrid;
+use crate::io::cog::{self, ClassRaster, GeoRef};
+use crate::io::preview;
 use crate::io::{self, GdalInputs, Nodata, RasterInfo};
-use crate::mask::class;
-use crate::params::{CellSize, Params};
-use crate::preview;
-use crate::progress::Mode;
-use crate::state::{self, fnv, Fingerprint, Manifest, Published, Source, State};
 
 /// Everything `detect` needs, already parsed.
 #[derive(Debug, Clone)]
@@ -76,7 +76,7 @@ pub struct Summary {
     pub min_radius_m: Option<f64>,
     pub zones_with_disc: Option<u64>,
     /// With `--zones`: how many features were written and their inscribed radii.
-    pub zone_features: Option<crate::vector::RadiusDistribution>,
+    pub zone_features: Option<crate::io::vector::RadiusDistribution>,
     /// With `--state`: tiles kept from earlier runs and tiles computed now.
     pub tiles_reused: u64,
     pub tiles_computed: u64,
@@ -173,7 +173,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         }
     };
     // Everything the user can get wrong is checked before any work is done.
-    if args.tile_size < crate::grid::MIN_TILE || args.tile_size > crate::grid::MAX_TILE {
+    if args.tile_size < crate::algo::grid::MIN_TILE || args.tile_size > crate::algo::grid::MAX_TILE
+    {
         TileGrid::new(1, 1, args.tile_size)?;
     }
     if args.threads == 0 {
@@ -274,7 +275,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             drop(raster);
             previous["up_to_date"] = serde_json::Value::Bool(true);
             if let Some(path) = &args.summary {
-                crate::atomic::write(
+                crate::engine::atomic::write(
                     path,
                     &serde_json::to_vec_pretty(&previous).expect("serialises"),
                 )?;
@@ -419,7 +420,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     }
     if let Some(p) = &args.summary {
         let json = serde_json::to_vec_pretty(&summary).expect("summary serialises");
-        crate::atomic::write(p, &json)?;
+        crate::engine::atomic::write(p, &json)?;
     }
     if let (Some(st), Some(p)) = (&state, plan) {
         let summary_json = serde_json::to_value(&summary).expect("summary serialises");
@@ -441,8 +442,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
 
 fn method_description(p: &Params) -> String {
     match p.method() {
-        crate::params::Method::Paper => "paper".to_string(),
-        crate::params::Method::Quadtree(q) => format!(
+        crate::algo::params::Method::Paper => "paper".to_string(),
+        crate::algo::params::Method::Quadtree(q) => format!(
             "quadtree max_variance_m2={} min_block={} max_block={} merge_tolerance_m={}",
             q.max_variance_m2, q.min_block, q.max_block, q.merge_tolerance_m
         ),
@@ -472,8 +473,8 @@ fn apply_min_radius(
         metadata,
     )?;
     let mut counts = [0u64; class::COUNT];
-    let read = |rect: crate::grid::Rect| crate::io::read_classes(&band, rect, "--min-radius");
-    let (kept, _) = crate::radius::filter(grid, cell, r, read, |rect, classes| {
+    let read = |rect: crate::algo::grid::Rect| crate::io::read_classes(&band, rect, "--min-radius");
+    let (kept, _) = crate::algo::radius::filter(grid, cell, r, read, |rect, classes| {
         for &c in classes {
             counts[(c as usize).min(class::COUNT - 1)] += 1;
         }
@@ -492,21 +493,21 @@ fn write_zones(
     cell: CellSize,
     inputs: &GdalInputs,
     progress: Mode,
-) -> Result<crate::vector::RadiusDistribution> {
+) -> Result<crate::io::vector::RadiusDistribution> {
     use crate::engine::{Inputs, Model, Reader};
     let mut dsm = inputs.reader(Model::Dsm)?;
     let mut dtm = inputs.reader(Model::Dtm)?;
     // The zones' slope statistics: Horn slope of the gap-filled DSM, as in pass 1.
-    let slope = |id: crate::grid::TileId| -> Result<Vec<f64>> {
+    let slope = |id: crate::algo::grid::TileId| -> Result<Vec<f64>> {
         let window = grid.window(id);
         let (pw, ph) = window.padded_size();
         let (mut s, mut t) = (vec![f64::NAN; pw * ph], vec![f64::NAN; pw * ph]);
         dsm.read(&window, &mut s)?;
         dtm.read(&window, &mut t)?;
-        crate::mask::fill_dsm_gaps(&mut s, &t);
-        Ok(crate::slope::slope_degrees(&s, pw, ph, cell))
+        crate::algo::mask::fill_dsm_gaps(&mut s, &t);
+        Ok(crate::algo::slope::slope_degrees(&s, pw, ph, cell))
     };
-    crate::vector::write_zones(classes, out, work, cell, grid.tile_size(), slope, progress)
+    crate::io::vector::write_zones(classes, out, work, cell, grid.tile_size(), slope, progress)
 }
 
 /// What a run with `--state` computed before starting.

@@ -90,19 +90,19 @@ pub fn write_zones(
     classes: &Path,
     out: &Path,
     work: &Path,
-    cell: crate::params::CellSize,
+    cell: crate::algo::params::CellSize,
     tile: usize,
-    mut slope: impl FnMut(crate::grid::TileId) -> Result<Vec<f64>>,
-    progress: crate::progress::Mode,
+    mut slope: impl FnMut(crate::algo::grid::TileId) -> Result<Vec<f64>>,
+    progress: crate::engine::progress::Mode,
 ) -> Result<RadiusDistribution> {
     let src = Dataset::open(classes).map_err(gdal_err("opening the classes"))?;
     let gt = src.geo_transform().map_err(gdal_err("geotransform"))?;
     let srs = src.spatial_ref().ok();
     let (w, h) = src.raster_size();
-    let grid = crate::grid::TileGrid::new(w, h, tile)?;
-    let bar = crate::progress::Pass::start(progress, "zones", grid.len() as u64);
+    let grid = crate::algo::grid::TileGrid::new(w, h, tile)?;
+    let bar = crate::engine::progress::Pass::start(progress, "zones", grid.len() as u64);
     let band = src.rasterband(1).map_err(gdal_err("class band"))?;
-    let read = |rect: crate::grid::Rect| crate::io::read_classes(&band, rect, "--zones");
+    let read = |rect: crate::algo::grid::Rect| crate::io::read_classes(&band, rect, "--zones");
     // Zone ids per pixel (0 off the zones): the polygonizer's source, mask and value.
     let ids_path = work.join("zone-ids.tif");
     let gtiff = DriverManager::get_driver_by_name("GTiff").map_err(gdal_err("GTiff"))?;
@@ -155,7 +155,7 @@ pub fn write_zones(
         // SAFETY: the layer handle lives until the commit below.
         unsafe { gdal_sys::OGR_L_StartTransaction(stats.c_layer()) };
         let mut id_band = ids.rasterband(1).map_err(gdal_err("id band"))?;
-        crate::zones::zone_pass(
+        crate::algo::zones::zone_pass(
             grid,
             cell,
             read,
@@ -260,7 +260,7 @@ pub fn write_zones(
     }
     drop(ids);
     bar.finish();
-    let bar = crate::progress::Pass::start(progress, "polygons", 1);
+    let bar = crate::engine::progress::Pass::start(progress, "polygons", 1);
     raw.execute_sql(
         "CREATE INDEX stats_id ON stats(id)",
         None,

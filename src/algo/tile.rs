@@ -6,12 +6,12 @@
 
 use thiserror::Error;
 
-use crate::grid::{TileId, Window};
-use crate::label::{label_counting, label_levels, perimeter, ByteMask, Labels, Perimeter};
-use crate::mask::{self, Cell};
-use crate::params::{CellSize, Method, Order, Params};
-use crate::quadtree;
-use crate::sample::Sample;
+use crate::algo::grid::{TileId, Window};
+use crate::algo::label::{label_counting, label_levels, perimeter, ByteMask, Labels, Perimeter};
+use crate::algo::mask::{self, Cell};
+use crate::algo::params::{CellSize, Method, Order, Params};
+use crate::algo::quadtree;
+use crate::algo::sample::Sample;
 
 /// A tile's padded DSM and DTM (core + 1-pixel ring), NaN for nodata and outside the raster.
 #[derive(Debug, Clone)]
@@ -288,7 +288,7 @@ impl<'a> Reader<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::grid::TileGrid;
+    use crate::algo::grid::TileGrid;
 
     fn sample() -> FirstPass {
         let g = TileGrid::new(7, 5, 4).unwrap();

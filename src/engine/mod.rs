@@ -8,21 +8,28 @@
 //! Every channel is bounded, so at most a few tiles per thread are in memory whatever the size
 //! of the raster. The output does not depend on the order tiles finish in (SPEC "Seam exactness").
 
+/// Files that appear whole or not at all (write, then rename).
+pub mod atomic;
+/// One run configuration, validated once (grid, parameters, cell size, threads, progress).
+pub mod config;
+/// Progress bars and log lines on stderr.
+pub mod progress;
+
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
 use crossbeam_channel::{bounded, unbounded, Receiver};
 
-use crate::classify::{second_pass, Classified};
+use crate::algo::classify::{second_pass, Classified};
+use crate::algo::grid::{Rect, TileGrid, TileId, Window};
+use crate::algo::mask::class;
+use crate::algo::params::{CellSize, Params};
+use crate::algo::sample::Sample;
+use crate::algo::stitch::{SeamTable, Stitcher};
+use crate::algo::tile::{first_pass, FirstPass, TileInput};
+use crate::engine::progress::{Mode, Pass};
 use crate::error::{Error, Result};
-use crate::grid::{Rect, TileGrid, TileId, Window};
-use crate::mask::class;
-use crate::params::{CellSize, Params};
-use crate::progress::{Mode, Pass};
-use crate::sample::Sample;
-use crate::stitch::{SeamTable, Stitcher};
-use crate::tile::{first_pass, FirstPass, TileInput};
 
 /// Which of the two input models.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -169,7 +176,7 @@ pub fn pass1<I: Inputs, S: Scratch + ?Sized>(
     scratch: &S,
     threads: usize,
     progress: Mode,
-    on_seams: &mut dyn FnMut(crate::tile::Seams, u64),
+    on_seams: &mut dyn FnMut(crate::algo::tile::Seams, u64),
 ) -> Result<f64> {
     if inputs.single_precision() {
         pass1_as::<f32, I, S>(
@@ -192,7 +199,7 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     scratch: &S,
     threads: usize,
     progress: Mode,
-    on_seams: &mut dyn FnMut(crate::tile::Seams, u64),
+    on_seams: &mut dyn FnMut(crate::algo::tile::Seams, u64),
 ) -> Result<f64> {
     let threads = threads.max(1);
     let pool = compute_pool(threads)?;
@@ -540,7 +547,7 @@ impl Scratch for MemoryScratch {
     }
 }
 
-/// Scratch as one small file per tile in a directory, read back through a memory map.
+/// Scratch as one small file per tile in a directory.
 ///
 /// With input keys (`--state`, see `state::tile_keys`) each file starts with its tile's key,
 /// and [`Scratch::reuse`] hands back a tile kept from an earlier run when the key still
@@ -582,29 +589,26 @@ impl DirScratch {
     pub fn dir(&self) -> &Path {
         &self.dir
     }
-    /// Maps a tile's file and returns it with the key prefix checked and stripped; `None` when
-    /// the file is missing or was made from other inputs.
-    fn load(&self, tile_index: usize) -> Result<Option<(PathBuf, memmap2::Mmap, usize)>> {
+    /// Reads a tile's file and returns it with the key prefix checked and its length; `None`
+    /// when the file is missing or was made from other inputs. A plain read, not a memory
+    /// map: the file is a few compressed kilobytes that are decompressed at once anyway.
+    fn load(&self, tile_index: usize) -> Result<Option<(PathBuf, Vec<u8>, usize)>> {
         let path = self.path(tile_index);
-        let file = match std::fs::File::open(&path) {
-            Ok(f) => f,
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(Error::io(format!("opening {}", path.display()), e)),
+            Err(e) => return Err(Error::io(format!("reading {}", path.display()), e)),
         };
-        // SAFETY: tile files are replaced by rename, never rewritten in place, so a mapping
-        // never sees a file change under it.
-        let map = unsafe { memmap2::Mmap::map(&file) }
-            .map_err(|e| Error::io(format!("mapping {}", path.display()), e))?;
         let skip = match &self.keys {
             None => 0,
             Some(keys) => {
-                if map.len() < 8 || map[..8] != keys[tile_index].to_le_bytes() {
+                if bytes.len() < 8 || bytes[..8] != keys[tile_index].to_le_bytes() {
                     return Ok(None);
                 }
                 8
             }
         };
-        Ok(Some((path, map, skip)))
+        Ok(Some((path, bytes, skip)))
     }
 }
 
@@ -616,7 +620,7 @@ impl Scratch for DirScratch {
             .map(|k| k[tile_index].to_le_bytes().to_vec())
             .unwrap_or_default();
         bytes.extend_from_slice(&fp.encode());
-        crate::atomic::write(&self.path(tile_index), &bytes)
+        crate::engine::atomic::write(&self.path(tile_index), &bytes)
     }
     fn get(&self, tile_index: usize) -> Result<FirstPass> {
         let (path, map, skip) = self.load(tile_index)?.ok_or_else(|| {

@@ -2,10 +2,10 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::cog::{self, GeoRef};
 use crate::error::{Error, Result};
+use crate::eval::synth::Scene;
 use crate::io;
-use crate::synth::Scene;
+use crate::io::cog::{self, GeoRef};
 
 /// British National Grid: the scenes stand in for Environment Agency coverage.
 pub const SCENE_EPSG: u32 = 27700;

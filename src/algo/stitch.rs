@@ -6,11 +6,11 @@
 
 use std::collections::HashMap;
 
-use crate::grid::{TileGrid, TileId};
-use crate::label::Perimeter;
-use crate::params::{CellSize, Connectivity, Params};
-use crate::tile::Seams;
-use crate::union_find::UnionFind;
+use crate::algo::grid::{TileGrid, TileId};
+use crate::algo::label::Perimeter;
+use crate::algo::params::{CellSize, Connectivity, Params};
+use crate::algo::tile::Seams;
+use crate::algo::union_find::UnionFind;
 
 const NOT_ARRIVED: u32 = u32::MAX;
 
@@ -271,8 +271,8 @@ impl SeamTable {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::label::Perimeter;
-    use crate::params::Connectivity;
+    use crate::algo::label::Perimeter;
+    use crate::algo::params::Connectivity;
 
     fn seams(id: TileId, t: usize) -> Seams {
         // Every edge pixel is one component: the worst case for what the stitcher holds.
@@ -311,7 +311,7 @@ mod tests {
             0.5,
             8000.0,
             Connectivity::Eight,
-            crate::params::Order::Paper,
+            crate::algo::params::Order::Paper,
         )
         .unwrap();
         let table = st.finish(cell, &params);

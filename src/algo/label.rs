@@ -1,8 +1,8 @@
 //! Connected-component labelling of one tile (SPEC step 4, local part), and the tile's
 //! perimeter: which local components touch each of its four edges.
 
-use crate::params::Connectivity;
-use crate::union_find::UnionFind;
+use crate::algo::params::Connectivity;
+use crate::algo::union_find::UnionFind;
 
 /// Labels of a `w × h` mask: 0 is background, components are `1..=count()` numbered in the
 /// order their first pixel appears in a row-major scan (so labels are deterministic).

@@ -1,0 +1,29 @@
+//! The method's algorithms on plain arrays, with no GDAL and no threads: what a pixel, a window
+//! or a tile becomes. Everything here is testable on in-memory rasters.
+
+/// Second pass of one tile: the final classes.
+pub mod classify;
+/// The tile grid: cores and their halo.
+pub mod grid;
+/// Connected-component labelling of one tile and its perimeter.
+pub mod label;
+/// Per-pixel states: gap fill, objects, flatness; output classes.
+pub mod mask;
+/// Validated parameters (thresholds, connectivity, order) and cell size.
+pub mod params;
+/// The quadtree height-variance comparator's per-tile kernel.
+pub mod quadtree;
+/// Footprint-aware safety: the exact distance transform and the per-tile radius kernel.
+pub mod radius;
+/// Window sample types (f32 for Float32 inputs, f64 otherwise).
+pub mod sample;
+/// Horn's 3×3 slope kernel.
+pub mod slope;
+/// Global union-find across tile seams.
+pub mod stitch;
+/// First pass of one tile and its serialisable result.
+pub mod tile;
+/// Compact disjoint-set forest.
+pub mod union_find;
+/// Landing zones as records: per-zone statistics, inscribed radius, touchdown point.
+pub mod zones;

@@ -1,0 +1,8 @@
+//! The commands a user runs: `detect` on one machine, its `--state`, and the cluster steps.
+
+/// The run spread over machines: plan, pass1, stitch, classify, publish, slurm.
+pub mod cluster;
+/// The `detect` command: inputs → engine → COG, with summary.
+pub mod detect;
+/// Incremental, resumable runs: the state directory.
+pub mod state;

@@ -1,0 +1,27 @@
+//! The GDAL layer: every read and write of a raster or vector file goes through here.
+
+mod inputs;
+pub use inputs::*;
+
+/// Decoded source blocks, their cache, and the TIFF floating-point predictor.
+pub mod blocks;
+/// The class raster, the Cloud-Optimised GeoTIFF, atomic publication.
+pub mod cog;
+/// VRT mosaics of plain GeoTIFFs read as painted pieces over one block cache.
+pub mod mosaic;
+/// A downsampled PNG preview in the class colours.
+pub mod preview;
+/// Direct block reads of plain Float32 GeoTIFFs (offsets, VSI bytes, GDAL's zlib).
+pub mod tiff;
+/// OGR output of the zones as polygons with their attributes.
+pub mod vector;
+
+impl crate::Error {
+    /// A GDAL call failed while running (exit 1).
+    pub fn gdal(context: impl Into<String>, source: gdal::errors::GdalError) -> Self {
+        crate::Error::Library {
+            context: context.into(),
+            source: Box::new(source),
+        }
+    }
+}
