@@ -28,7 +28,19 @@ pub mod commands;
 pub mod io;
 
 pub use algo::params::{CellSize, Connectivity, Method, Order, Params, Quadtree};
-pub use algo::{grid, radius, slope, zones};
+pub use algo::{grid, slope};
+
+/// Footprint-aware safety (`--min-radius`): the distance transform and the tiled filter.
+pub mod radius {
+    pub use crate::algo::radius::*;
+    pub use crate::engine::radius::{filter, filter_on};
+}
+
+/// Landing zones as records: statistics, and the tiled zones pass.
+pub mod zones {
+    pub use crate::algo::zones::*;
+    pub use crate::engine::zones::{zone_pass, zone_stats, Closures, ZoneRun, ZoneSource};
+}
 pub use engine::config::{RunConfig, Threads};
 pub use error::{Error, Result};
 pub use eval::synth;

@@ -8,12 +8,15 @@
 //! (Felzenszwalb–Huttenlocher) over its core plus a halo of `⌈R / cell⌉ + 1` pixels: an
 //! obstacle nearer than R always lies in the halo, so "distance ≥ R" is decided exactly, and a
 //! zone's verdict crosses tile seams through the same stitcher as the area filter.
+//!
+//! The two per-tile kernels are [`disc_tile`] and [`apply_tile`]; `engine::radius` runs them
+//! on the driver.
 
-use crate::algo::grid::{Rect, TileGrid};
+use crate::algo::grid::{Rect, TileGrid, TileId};
 use crate::algo::label::{label, perimeter};
 use crate::algo::mask::class;
 use crate::algo::params::{CellSize, Connectivity};
-use crate::algo::stitch::Stitcher;
+use crate::algo::stitch::SeamTable;
 use crate::algo::tile::Seams;
 
 /// Squared distance transform of one line: `f` holds 0 at obstacles and +∞ elsewhere (or the
@@ -132,87 +135,91 @@ pub fn halo(r: f64, cell: CellSize) -> usize {
     (r / cell.dx().min(cell.dy())).ceil() as usize + 1
 }
 
-/// Applies the radius filter to a class map read through `read` (any window, pixels outside
-/// the raster given as nodata) and written through `write`, tile by tile. Returns the number
-/// of zones kept, and of zones lying inside one tile that were removed (zones crossing seams
-/// are counted only when kept).
-pub fn filter(
-    grid: TileGrid,
+/// What the first radius kernel finds in one tile: for each local label of its landing pixels
+/// whether the component holds a disc (final for interior labels; seam labels are decided by
+/// the stitcher from `seams.clear`, the count of disc pixels), and the interior zones kept
+/// and removed.
+#[derive(Debug, Clone)]
+pub struct DiscTile {
+    pub pass: Vec<bool>,
+    pub seams: Seams,
+    pub kept: u64,
+    pub removed: u64,
+}
+
+/// First radius kernel: the exact distances of tile `id`'s landing pixels (window of
+/// [`halo`] pixels read through `read`), its landing components and which hold a disc of
+/// `min_radius_m`.
+pub fn disc_tile(
+    grid: &TileGrid,
+    id: TileId,
     cell: CellSize,
     min_radius_m: f64,
-    mut read: impl FnMut(Rect) -> crate::Result<Vec<u8>>,
-    mut write: impl FnMut(Rect, &[u8]) -> crate::Result<()>,
-) -> crate::Result<(u64, u64)> {
-    let hpx = halo(min_radius_m, cell);
+    read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
+) -> crate::Result<DiscTile> {
+    let core = grid.core(id);
     let r2 = min_radius_m * min_radius_m;
-    let mut stitcher = Stitcher::new(grid, Connectivity::Eight, None);
-    // Per tile: for each local label whether its component holds a disc (interior ones are
-    // final here; seam ones are decided by the stitcher).
-    let mut local: Vec<Vec<bool>> = Vec::with_capacity(grid.len());
+    let d2 = window_distances(grid, core, halo(min_radius_m, cell), cell, read)?;
+    // Landing pixels are exactly those at a positive distance from every obstacle.
+    let mask: Vec<bool> = d2.iter().map(|&d| d > 0.0).collect();
+    let labels = label(&mask, core.w, core.h, Connectivity::Eight);
+    let mut disc = vec![0u64; labels.count()];
+    for (i, &l) in labels.labels.iter().enumerate() {
+        if l != 0 && d2[i] >= r2 {
+            disc[l as usize - 1] += 1;
+        }
+    }
+    let (perim, seam_of) = perimeter(&labels);
+    let mut sizes = vec![0u64; perim.count as usize];
+    let mut discs = vec![0u64; perim.count as usize];
+    let mut pass = vec![false; labels.count() + 1];
     let (mut kept, mut removed) = (0u64, 0u64);
-    for id in grid.tiles() {
-        let core = grid.core(id);
-        let d2 = window_distances(&grid, core, hpx, cell, &mut read)?;
-        // Landing pixels are exactly those at a positive distance from every obstacle.
-        let mask: Vec<bool> = d2.iter().map(|&d| d > 0.0).collect();
-        let labels = label(&mask, core.w, core.h, Connectivity::Eight);
-        let mut disc = vec![0u64; labels.count()];
-        for (i, &l) in labels.labels.iter().enumerate() {
-            if l != 0 && d2[i] >= r2 {
-                disc[l as usize - 1] += 1;
-            }
-        }
-        let (perim, seam_of) = perimeter(&labels);
-        let mut sizes = vec![0u64; perim.count as usize];
-        let mut discs = vec![0u64; perim.count as usize];
-        let mut pass = vec![false; labels.count() + 1];
-        for l in 1..=labels.count() {
-            match seam_of[l] {
-                0 => {
-                    pass[l] = disc[l - 1] > 0;
-                    if pass[l] {
-                        kept += 1;
-                    } else {
-                        removed += 1;
-                    }
-                }
-                k => {
-                    sizes[k as usize - 1] = labels.sizes[l - 1];
-                    discs[k as usize - 1] = disc[l - 1];
+    for l in 1..=labels.count() {
+        match seam_of[l] {
+            0 => {
+                pass[l] = disc[l - 1] > 0;
+                if pass[l] {
+                    kept += 1;
+                } else {
+                    removed += 1;
                 }
             }
+            k => {
+                sizes[k as usize - 1] = labels.sizes[l - 1];
+                discs[k as usize - 1] = disc[l - 1];
+            }
         }
-        local.push(pass);
-        stitcher.add(Seams {
+    }
+    Ok(DiscTile {
+        pass,
+        seams: Seams {
             id,
             perimeter: perim,
             sizes,
             clear: discs,
-        });
-    }
-    // Seam components: kept when any part holds a disc; counted once, at their root.
-    let table = stitcher.finish_by(|_, discs| (discs > 0, true));
-    for id in grid.tiles() {
-        let core = grid.core(id);
-        let mut classes = read(core)?;
-        let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
-        let labels = label(&mask, core.w, core.h, Connectivity::Eight);
-        let (_, seam_of) = perimeter(&labels);
-        let index = grid.index(id);
-        let pass = &local[index];
-        for (c, &l) in classes.iter_mut().zip(&labels.labels) {
-            if l == 0 {
-                continue;
-            }
-            let ok = match seam_of[l as usize] {
-                0 => pass[l as usize],
-                k => table.is_large(index, k),
-            };
-            if !ok {
-                *c = class::NO_LANDING;
-            }
+        },
+        kept,
+        removed,
+    })
+}
+
+/// Second radius kernel: turns the landing pixels of tile `index` (its core's `classes`) whose
+/// zone holds no disc into class 2. `pass` is the tile's [`DiscTile::pass`]; `table` is the
+/// stitched verdict of seam components (large = holds a disc).
+pub fn apply_tile(classes: &mut [u8], core: Rect, index: usize, pass: &[bool], table: &SeamTable) {
+    let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
+    let labels = label(&mask, core.w, core.h, Connectivity::Eight);
+    let (_, seam_of) = perimeter(&labels);
+    for (c, &l) in classes.iter_mut().zip(&labels.labels) {
+        if l == 0 {
+            continue;
         }
-        write(core, &classes)?;
+        let ok = match seam_of[l as usize] {
+            0 => pass[l as usize],
+            k => table.is_large(index, k),
+        };
+        if !ok {
+            *c = class::NO_LANDING;
+        }
     }
-    Ok((kept + table.zones, removed))
 }

@@ -8,15 +8,15 @@
 //! than the halo, so no obstacle outside it could be nearer. Statistics of zones crossing seams
 //! are merged through the stitcher's union-find. Zones are keyed by their first pixel in a
 //! row-major scan, which is also the top-left corner of their polygon's topmost row.
-
-use std::collections::HashMap;
+//!
+//! The per-tile kernels are [`zone_tile`] and [`zone_ids`]; `engine::zones` runs them on the
+//! driver and joins zones across seams.
 
 use crate::algo::grid::{Rect, TileGrid, TileId};
-use crate::algo::label::{label, perimeter};
+use crate::algo::label::{label, perimeter, Labels};
 use crate::algo::mask::class;
 use crate::algo::params::{CellSize, Connectivity};
 use crate::algo::radius::window_distances;
-use crate::algo::stitch::Stitcher;
 use crate::algo::tile::Seams;
 
 /// What is known of one zone (or part of one).
@@ -97,140 +97,103 @@ fn core_distances(
     }
 }
 
-/// Statistics of every zone, keyed by first pixel (see [`zone_pass`]; for tests and small
-/// rasters).
-pub fn zone_stats(
-    grid: TileGrid,
-    cell: CellSize,
-    read: impl FnMut(Rect) -> crate::Result<Vec<u8>>,
-    slope: impl FnMut(TileId) -> crate::Result<Vec<f64>>,
-) -> crate::Result<HashMap<(u32, u32), ZoneStats>> {
-    let mut zones = HashMap::new();
-    zone_pass(
-        grid,
-        cell,
-        read,
-        slope,
-        |_, z| {
-            zones.insert(z.first, *z);
-            Ok(())
-        },
-        |_, _| Ok(()),
-    )?;
-    Ok(zones)
+/// What the first zones kernel finds in one tile: the statistics of its interior zones (in
+/// label order) and of the parts of zones that touch its edges (in seam-label order), and the
+/// seams the stitcher joins those parts by.
+#[derive(Debug, Clone)]
+pub struct ZoneTile {
+    pub interior: Vec<ZoneStats>,
+    pub seam_parts: Vec<ZoneStats>,
+    pub seams: Seams,
 }
 
-/// The zones pass, in bounded memory but for one record per component crossing a seam: every
-/// zone gets an id (1, 2, …) and its statistics go to `emit` once final; then `write_ids`
-/// receives, tile by tile, each pixel's zone id (0 off the zones).
-pub fn zone_pass(
-    grid: TileGrid,
+/// The landing components of one tile's classes (8-connected).
+pub fn landing_labels(classes: &[u8], core: Rect) -> Labels {
+    let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
+    label(&mask, core.w, core.h, Connectivity::Eight)
+}
+
+/// First zones kernel: the statistics of tile `id`'s zones, from the landing components of
+/// its core (`labels`, see [`landing_labels`]), the slope of its core (`slopes`; unused, and may
+/// be empty, when there is no zone) and its classes with the halo the exact distances need
+/// (`read`).
+pub fn zone_tile(
+    grid: &TileGrid,
+    id: TileId,
     cell: CellSize,
-    mut read: impl FnMut(Rect) -> crate::Result<Vec<u8>>,
-    mut slope: impl FnMut(TileId) -> crate::Result<Vec<f64>>,
-    mut emit: impl FnMut(u32, &ZoneStats) -> crate::Result<()>,
-    mut write_ids: impl FnMut(Rect, &[u32]) -> crate::Result<()>,
-) -> crate::Result<u32> {
-    let mut stitcher = Stitcher::new(grid, Connectivity::Eight, None);
-    let mut seam_parts: Vec<ZoneStats> = Vec::new();
-    // Per tile: the first id of its interior zones, and the first node of its seam labels.
-    let mut first_interior = vec![0u32; grid.len()];
-    let mut first_node = vec![0usize; grid.len()];
-    let mut next_id = 1u32;
-    let landing_labels = |classes: &[u8], core: Rect| {
-        let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
-        label(&mask, core.w, core.h, Connectivity::Eight)
+    labels: &Labels,
+    slopes: &[f64],
+    read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
+) -> crate::Result<ZoneTile> {
+    let core = grid.core(id);
+    let (perim, seam_of) = perimeter(labels);
+    let n_seam = perim.count as usize;
+    let seams = Seams {
+        id,
+        perimeter: perim,
+        sizes: vec![0; n_seam],
+        clear: vec![0; n_seam],
     };
-    for id in grid.tiles() {
-        let index = grid.index(id);
-        let core = grid.core(id);
-        let labels = landing_labels(&read(core)?, core);
-        first_interior[index] = next_id;
-        first_node[index] = seam_parts.len();
-        if labels.count() == 0 {
-            stitcher.add(Seams {
-                id,
-                perimeter: perimeter(&labels).0,
-                sizes: vec![],
-                clear: vec![],
-            });
-            continue;
-        }
-        let d2 = core_distances(&grid, core, cell, &mut read)?;
-        let slopes = slope(id)?;
-        let mut parts: Vec<Option<ZoneStats>> = vec![None; labels.count()];
-        for (i, &l) in labels.labels.iter().enumerate() {
-            if l == 0 {
-                continue;
-            }
-            let (row, col) = ((core.y + i / core.w) as u32, (core.x + i % core.w) as u32);
-            let px = ZoneStats::pixel(row, col, slopes[i], d2[i]);
-            match &mut parts[l as usize - 1] {
-                Some(z) => z.merge(&px),
-                slot => *slot = Some(px),
-            }
-        }
-        let (perim, seam_of) = perimeter(&labels);
-        let n_seam = perim.count as usize;
-        let mut seam_stats = vec![None; n_seam];
-        for (l, part) in parts.into_iter().enumerate() {
-            let part = part.expect("every label has pixels");
-            match seam_of[l + 1] {
-                0 => {
-                    emit(next_id, &part)?;
-                    next_id += 1;
-                }
-                k => seam_stats[k as usize - 1] = Some(part),
-            }
-        }
-        seam_parts.extend(
-            seam_stats
-                .into_iter()
-                .map(|s| s.expect("every seam label has pixels")),
-        );
-        stitcher.add(Seams {
-            id,
-            perimeter: perim,
-            sizes: vec![0; n_seam],
-            clear: vec![0; n_seam],
+    if labels.count() == 0 {
+        return Ok(ZoneTile {
+            interior: vec![],
+            seam_parts: vec![],
+            seams,
         });
     }
-    // Zones crossing seams: merge their parts, then give each an id, in node order.
-    let roots = stitcher.into_roots();
-    let mut merged: HashMap<u32, ZoneStats> = HashMap::new();
-    for (node, part) in seam_parts.iter().enumerate() {
-        merged
-            .entry(roots[node])
-            .and_modify(|z| z.merge(part))
-            .or_insert(*part);
-    }
-    let mut root_ids: HashMap<u32, u32> = HashMap::new();
-    for &root in &roots {
-        if let std::collections::hash_map::Entry::Vacant(e) = root_ids.entry(root) {
-            e.insert(next_id);
-            emit(next_id, &merged[&root])?;
-            next_id += 1;
+    let d2 = core_distances(grid, core, cell, read)?;
+    let mut parts: Vec<Option<ZoneStats>> = vec![None; labels.count()];
+    for (i, &l) in labels.labels.iter().enumerate() {
+        if l == 0 {
+            continue;
+        }
+        let (row, col) = ((core.y + i / core.w) as u32, (core.x + i % core.w) as u32);
+        let px = ZoneStats::pixel(row, col, slopes[i], d2[i]);
+        match &mut parts[l as usize - 1] {
+            Some(z) => z.merge(&px),
+            slot => *slot = Some(px),
         }
     }
-    drop(merged);
-    // Ids per pixel, tile by tile, from the same labels.
-    for id in grid.tiles() {
-        let index = grid.index(id);
-        let core = grid.core(id);
-        let labels = landing_labels(&read(core)?, core);
-        let (_, seam_of) = perimeter(&labels);
-        let mut interior = first_interior[index];
-        let ids_of: Vec<u32> = std::iter::once(0)
-            .chain((1..=labels.count()).map(|l| match seam_of[l] {
-                0 => {
-                    interior += 1;
-                    interior - 1
-                }
-                k => root_ids[&roots[first_node[index] + k as usize - 1]],
-            }))
-            .collect();
-        let ids: Vec<u32> = labels.labels.iter().map(|&l| ids_of[l as usize]).collect();
-        write_ids(core, &ids)?;
+    let mut interior = Vec::new();
+    let mut seam_parts = vec![None; n_seam];
+    for (l, part) in parts.into_iter().enumerate() {
+        let part = part.expect("every label has pixels");
+        match seam_of[l + 1] {
+            0 => interior.push(part),
+            k => seam_parts[k as usize - 1] = Some(part),
+        }
     }
-    Ok(next_id - 1)
+    let seam_parts = seam_parts
+        .into_iter()
+        .map(|s| s.expect("every seam label has pixels"))
+        .collect();
+    Ok(ZoneTile {
+        interior,
+        seam_parts,
+        seams,
+    })
+}
+
+/// Second zones kernel: each core pixel's zone id (0 off the zones). Interior zones of the tile
+/// are numbered from `first_interior` in label order; a seam label `k` (1-based) has the id
+/// `seam_id(k)`.
+pub fn zone_ids(
+    classes: &[u8],
+    core: Rect,
+    first_interior: u32,
+    seam_id: &dyn Fn(u32) -> u32,
+) -> Vec<u32> {
+    let labels = landing_labels(classes, core);
+    let (_, seam_of) = perimeter(&labels);
+    let mut interior = first_interior;
+    let ids_of: Vec<u32> = std::iter::once(0)
+        .chain((1..=labels.count()).map(|l| match seam_of[l] {
+            0 => {
+                interior += 1;
+                interior - 1
+            }
+            k => seam_id(k),
+        }))
+        .collect();
+    labels.labels.iter().map(|&l| ids_of[l as usize]).collect()
 }

@@ -16,10 +16,11 @@
 use std::path::{Path, PathBuf};
 
 use crate::algo::grid::{Rect, TileGrid, TileId};
-use crate::algo::params::{CellSize, Params};
+use crate::algo::params::Params;
 use crate::algo::stitch::{SeamTable, Stitcher};
 use crate::commands::detect::{self, target_dir};
 use crate::commands::state;
+use crate::engine::config::{RunConfig, Threads};
 use crate::engine::progress::Mode;
 use crate::engine::{self, ClassWriter, DirScratch, Scratch, READ_BAND_PX};
 use crate::error::{Error, Result};
@@ -41,7 +42,7 @@ pub struct Plan {
     pub width: usize,
     pub height: usize,
     pub shards: usize,
-    pub threads: usize,
+    pub threads: Threads,
     /// Where `slurm`'s publish job writes when `slurm --out` is not given.
     #[serde(default)]
     pub out: Option<PathBuf>,
@@ -63,13 +64,12 @@ struct Opened {
     plan: Plan,
     dsm: RasterInfo,
     dtm: RasterInfo,
-    grid: TileGrid,
-    cell: CellSize,
+    cfg: RunConfig,
     keys: Vec<u64>,
 }
 
-fn open(dir: &Path, quiet: bool) -> Result<Opened> {
-    detect::configure_gdal(quiet);
+fn open(dir: &Path, progress: Mode) -> Result<Opened> {
+    detect::configure_gdal(progress == Mode::Quiet);
     let plan: Plan = read_json(&dir.join("plan.json"))?;
     let keys: Vec<u64> = read_json(&dir.join("keys.json"))?;
     let inputs = dir.join("inputs");
@@ -82,12 +82,16 @@ fn open(dir: &Path, quiet: bool) -> Result<Opened> {
             dsm.width, dsm.height
         )));
     }
-    let grid = TileGrid::new(
+    let cfg = RunConfig::new(
         plan.width,
         plan.height,
-        plan.params.tile_for(plan.tile_size),
+        plan.params,
+        cell,
+        plan.tile_size,
+        plan.threads,
+        progress,
     )?;
-    if keys.len() != grid.len() {
+    if keys.len() != cfg.grid.len() {
         return Err(Error::Input(format!(
             "{} does not match the plan; plan again",
             dir.join("keys.json").display()
@@ -97,8 +101,7 @@ fn open(dir: &Path, quiet: bool) -> Result<Opened> {
         plan,
         dsm,
         dtm,
-        grid,
-        cell,
+        cfg,
         keys,
     })
 }
@@ -126,23 +129,41 @@ fn check_shard(plan: &Plan, shard: usize) -> Result<()> {
     Ok(())
 }
 
+/// What `plan` is asked for.
+#[derive(Debug, Clone)]
+pub struct PlanRequest<'a> {
+    pub dsm: &'a str,
+    pub dtm: &'a str,
+    /// The shared state directory.
+    pub dir: &'a Path,
+    /// Array tasks for pass1 and classify.
+    pub shards: usize,
+    pub params: Params,
+    pub tile_size: usize,
+    /// Threads per task.
+    pub threads: Threads,
+    /// Where `slurm`'s publish job writes.
+    pub out: Option<&'a Path>,
+    pub quiet: bool,
+}
+
 /// `plan`: resolve and check the inputs, key every tile, fix the shard count.
-#[allow(clippy::too_many_arguments)]
-pub fn plan(
-    dsm: &str,
-    dtm: &str,
-    dir: &Path,
-    shards: usize,
-    params: Params,
-    tile_size: usize,
-    threads: usize,
-    out: Option<&Path>,
-    quiet: bool,
-) -> Result<Plan> {
+pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
+    let PlanRequest {
+        dsm,
+        dtm,
+        dir,
+        shards,
+        params,
+        tile_size,
+        threads,
+        out,
+        quiet,
+    } = *req;
     if shards == 0 {
         return Err(Error::Input("--shards must be at least 1".into()));
     }
-    TileGrid::new(1, 1, tile_size)?;
+    RunConfig::check_tile_size(tile_size)?;
     detect::configure_gdal(quiet);
     let inputs = dir.join("inputs");
     std::fs::create_dir_all(&inputs)
@@ -154,7 +175,8 @@ pub fn plan(
     if let (Some(w), false) = (warning, quiet) {
         eprintln!("warning: {w}");
     }
-    let grid = TileGrid::new(d.width, d.height, params.tile_for(tile_size))?;
+    let mode = if quiet { Mode::Quiet } else { Mode::Lines };
+    let grid = RunConfig::new(d.width, d.height, params, cell, tile_size, threads, mode)?.grid;
     let base_key = state::base_key(&params, &grid, d.geo_transform, &d.wkt, cell);
     let sources = state::input_sources(&d, &t, &grid, st.previous.as_ref())?;
     let keys = state::tile_keys(&grid, base_key, &sources);
@@ -193,43 +215,35 @@ pub fn plan(
 
 /// `pass1 --shard I`: first pass of the shard's tiles not already valid in the state.
 pub fn pass1(dir: &Path, shard: usize, progress: Mode) -> Result<(usize, usize)> {
-    let o = open(dir, progress == Mode::Quiet)?;
+    let o = open(dir, progress)?;
     check_shard(&o.plan, shard)?;
     let scratch = DirScratch::with_keys(dir.join("tiles"), o.keys.clone())?;
-    let mine = shard_tiles(&o.grid, o.plan.shards, shard);
+    let grid = o.cfg.grid;
+    let mine = shard_tiles(&grid, o.plan.shards, shard);
     let todo: Vec<TileId> = mine
         .iter()
         .copied()
-        .filter(|&t| scratch.reuse(o.grid.index(t)).is_none())
+        .filter(|&t| scratch.reuse(grid.index(t)).is_none())
         .collect();
     let inputs = GdalInputs::new(o.dsm, o.dtm);
-    engine::pass1(
-        o.grid,
-        &todo,
-        &o.plan.params,
-        o.cell,
-        &inputs,
-        &scratch,
-        o.plan.threads,
-        progress,
-        &mut |_, _| {},
-    )?;
+    engine::pass1(&o.cfg, &todo, &inputs, &scratch, &mut |_, _| {})?;
     Ok((mine.len() - todo.len(), todo.len()))
 }
 
 /// `stitch`: the global union-find over every tile's seams.
 pub fn stitch(dir: &Path) -> Result<u64> {
-    let o = open(dir, true)?;
+    let o = open(dir, Mode::Quiet)?;
     let scratch = DirScratch::with_keys(dir.join("tiles"), o.keys.clone())?;
+    let (grid, cell) = (o.cfg.grid, o.cfg.cell);
     let mut stitcher = Stitcher::new(
-        o.grid,
+        grid,
         o.plan.params.connectivity(),
         o.plan.params.merge_tolerance(),
     );
     let mut zones = 0;
     let mut missing = Vec::new();
-    for id in o.grid.reading_order(READ_BAND_PX) {
-        match scratch.reuse(o.grid.index(id)) {
+    for id in grid.reading_order(READ_BAND_PX) {
+        match scratch.reuse(grid.index(id)) {
             Some(fp) => {
                 zones += fp.interior_zones;
                 stitcher.add(fp.seams);
@@ -242,7 +256,7 @@ pub fn stitch(dir: &Path) -> Result<u64> {
             .iter()
             .map(|t| {
                 (0..o.plan.shards)
-                    .find(|&i| shard_rows(o.grid.rows(), o.plan.shards, i).contains(&t.row))
+                    .find(|&i| shard_rows(grid.rows(), o.plan.shards, i).contains(&t.row))
                     .unwrap_or(0)
             })
             .collect();
@@ -251,7 +265,7 @@ pub fn stitch(dir: &Path) -> Result<u64> {
             missing.len()
         )));
     }
-    let table = stitcher.finish(o.cell, &o.plan.params);
+    let table = stitcher.finish(cell, &o.plan.params);
     zones += table.zones;
     crate::engine::atomic::write(&dir.join("seams.bin"), &table.encode())?;
     crate::engine::atomic::write(&dir.join("zones.json"), zones.to_string().as_bytes())?;
@@ -282,7 +296,8 @@ fn strip_path(dir: &Path, i: usize) -> PathBuf {
 
 /// `classify --shard I`: second pass of the shard's tiles into its strip.
 pub fn classify(dir: &Path, shard: usize, progress: Mode) -> Result<[u64; 4]> {
-    let o = open(dir, progress == Mode::Quiet)?;
+    let o = open(dir, progress)?;
+    let grid = o.cfg.grid;
     check_shard(&o.plan, shard)?;
     let seams = std::fs::read(dir.join("seams.bin")).map_err(|e| {
         Error::Input(format!(
@@ -294,12 +309,12 @@ pub fn classify(dir: &Path, shard: usize, progress: Mode) -> Result<[u64; 4]> {
         Error::Runtime("seams.bin is corrupt; rerun `landing-sites stitch`".into())
     })?;
     let scratch = DirScratch::with_keys(dir.join("tiles"), o.keys.clone())?;
-    let rows = shard_rows(o.grid.rows(), o.plan.shards, shard);
-    let t = o.grid.tile_size();
-    let (y0, y1) = (rows.start * t, (rows.end * t).min(o.grid.height()));
-    let tiles: Vec<usize> = shard_tiles(&o.grid, o.plan.shards, shard)
+    let rows = shard_rows(grid.rows(), o.plan.shards, shard);
+    let t = grid.tile_size();
+    let (y0, y1) = (rows.start * t, (rows.end * t).min(grid.height()));
+    let tiles: Vec<usize> = shard_tiles(&grid, o.plan.shards, shard)
         .iter()
-        .map(|&id| o.grid.index(id))
+        .map(|&id| grid.index(id))
         .collect();
     std::fs::create_dir_all(dir.join("classes")).map_err(|e| Error::io("creating classes/", e))?;
     let out = strip_path(dir, shard);
@@ -309,19 +324,9 @@ pub fn classify(dir: &Path, shard: usize, progress: Mode) -> Result<[u64; 4]> {
         geo_transform: [gt[0], gt[1], 0.0, gt[3] + y0 as f64 * gt[5], 0.0, gt[5]],
         wkt: o.dsm.wkt.clone().or(o.dtm.wkt.clone()),
     };
-    let raster = ClassRaster::create(&tmp, o.grid.width(), y1 - y0, t, &georef, &[])?;
+    let raster = ClassRaster::create(&tmp, grid.width(), y1 - y0, t, &georef, &[])?;
     let mut w = StripWriter { raster, y0 };
-    let (counts, _) = engine::pass2(
-        o.grid,
-        &tiles,
-        &table,
-        &o.plan.params,
-        o.cell,
-        &scratch,
-        &mut w,
-        o.plan.threads,
-        progress,
-    )?;
+    let (counts, _) = engine::pass2(&o.cfg, &tiles, &table, &scratch, &mut w)?;
     w.raster.close()?;
     std::fs::rename(&tmp, &out).map_err(|e| Error::io(format!("writing {}", out.display()), e))?;
     Ok(counts)
@@ -329,7 +334,8 @@ pub fn classify(dir: &Path, shard: usize, progress: Mode) -> Result<[u64; 4]> {
 
 /// `publish --out`: the strips into one COG, renamed into place when complete.
 pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
-    let o = open(dir, progress == Mode::Quiet)?;
+    let o = open(dir, progress)?;
+    let grid = o.cfg.grid;
     let out_dir = target_dir(out, "--out")?;
     let strips: Vec<PathBuf> = (0..o.plan.shards).map(|i| strip_path(dir, i)).collect();
     if let Some(m) = strips.iter().position(|p| !p.exists()) {
@@ -354,23 +360,23 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
     dsm_named.given = o.plan.dsm_given.clone();
     let mut dtm_named = o.dtm.clone();
     dtm_named.given = o.plan.dtm_given.clone();
-    let metadata = detect::metadata(&o.plan.params, &dsm_named, &dtm_named, o.cell);
+    let metadata = detect::metadata(&o.plan.params, &dsm_named, &dtm_named, o.cfg.cell);
     let classes = work.path().join("classes.tif");
     let mut full = ClassRaster::create_for_cog(
         &classes,
-        o.grid.width(),
-        o.grid.height(),
-        o.grid.tile_size(),
+        grid.width(),
+        grid.height(),
+        grid.tile_size(),
         &georef,
         &metadata,
     )?;
-    let t = o.grid.tile_size();
+    let t = grid.tile_size();
     for (i, p) in strips.iter().enumerate() {
         let ds = gdal::Dataset::open(p)
             .map_err(|e| Error::gdal(format!("opening {}", p.display()), e))?;
         let band = ds.rasterband(1).map_err(|e| Error::gdal("strip band", e))?;
         let (w, h) = band.size();
-        let y0 = shard_rows(o.grid.rows(), o.plan.shards, i).start * t;
+        let y0 = shard_rows(grid.rows(), o.plan.shards, i).start * t;
         let mut y = 0;
         while y < h {
             let n = t.min(h - y);
@@ -391,7 +397,7 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
     }
     full.close()?;
     let tmp = work.path().join("out.tif");
-    cog::write_cog(&classes, &tmp, o.plan.threads, progress)?;
+    cog::write_cog(&classes, &tmp, o.plan.threads.get(), progress)?;
     cog::publish(&tmp, out)
 }
 

@@ -2,7 +2,8 @@
 //! over GDAL inputs, write the COG, and only then make the results appear.
 //!
 //! All temporary files live in one hidden work directory beside `--out`, removed on success and
-//! on failure alike; `--out`, `--summary` and `--preview` each appear by a rename once complete.
+//! on failure alike; `--out`, `--preview`, `--zones` and `--summary` are staged complete beside
+//! their targets and only then renamed into place, together.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -11,6 +12,8 @@ use crate::algo::grid::TileGrid;
 use crate::algo::mask::class;
 use crate::algo::params::{CellSize, Params};
 use crate::commands::state::{self, fnv, Fingerprint, Manifest, Published, Source, State};
+use crate::engine::atomic::Staged;
+use crate::engine::config::{RunConfig, Threads};
 use crate::engine::progress::Mode;
 use crate::engine::{self, DirScratch, RunStats};
 use crate::error::{Error, Result};
@@ -26,7 +29,7 @@ pub struct DetectArgs {
     pub out: PathBuf,
     pub params: Params,
     pub tile_size: usize,
-    pub threads: usize,
+    pub threads: Threads,
     pub summary: Option<PathBuf>,
     pub preview: Option<PathBuf>,
     pub progress: Mode,
@@ -146,8 +149,8 @@ pub fn target_dir(path: &Path, what: &str) -> Result<PathBuf> {
 /// block twice (see `engine::READ_BAND_PX`), while keeping peak memory well under 512 MiB.
 pub const DEFAULT_CACHE_MB: &str = "128";
 
-/// GDAL block cache while writing the COG.
-const COG_CACHE_BYTES: i64 = 48 << 20;
+/// GDAL block cache while writing the COG (MiB).
+const COG_CACHE_MB: &str = "48";
 
 /// Keeps GDAL's block cache bounded (SPEC "Bounded memory") unless the user set it.
 pub fn configure_gdal(quiet: bool) {
@@ -163,69 +166,85 @@ pub fn configure_gdal(quiet: bool) {
     });
 }
 
-/// Runs `detect`. Prints warnings on stderr (unless quiet) and returns the summary.
-pub fn detect(args: &DetectArgs) -> Result<Report> {
-    let started = Instant::now();
-    let quiet = args.progress == Mode::Quiet;
-    let warn = |w: &str| {
-        if !quiet {
-            eprintln!("warning: {w}");
-        }
-    };
-    // Everything the user can get wrong is checked before any work is done.
-    if args.tile_size < crate::algo::grid::MIN_TILE || args.tile_size > crate::algo::grid::MAX_TILE
-    {
-        TileGrid::new(1, 1, args.tile_size)?;
-    }
-    if args.threads == 0 {
-        return Err(Error::Input("--threads must be at least 1".into()));
-    }
-    let out_dir = target_dir(&args.out, "--out")?;
-    for (p, what) in [
-        (&args.summary, "--summary"),
-        (&args.preview, "--preview"),
-        (&args.zones, "--zones"),
-    ] {
-        if let Some(p) = p {
-            target_dir(p, what)?;
-            if p == &args.out {
+impl DetectArgs {
+    /// Everything the user can get wrong in the arguments, checked before any work is done;
+    /// returns the output's directory.
+    fn check(&self) -> Result<PathBuf> {
+        RunConfig::check_tile_size(self.tile_size)?;
+        if let Some(r) = self.min_radius {
+            if !(r.is_finite() && r > 0.0) {
                 return Err(Error::Input(format!(
-                    "{what} and --out are the same file {}",
-                    p.display()
+                    "--min-radius must be a finite number greater than 0, got {r}"
                 )));
             }
         }
+        let out_dir = target_dir(&self.out, "--out")?;
+        for (p, what) in [
+            (&self.summary, "--summary"),
+            (&self.preview, "--preview"),
+            (&self.zones, "--zones"),
+        ] {
+            if let Some(p) = p {
+                target_dir(p, what)?;
+                if p == &self.out {
+                    return Err(Error::Input(format!(
+                        "{what} and --out are the same file {}",
+                        p.display()
+                    )));
+                }
+            }
+        }
+        for given in [&self.dsm, &self.dtm] {
+            let same = std::fs::canonicalize(given)
+                .ok()
+                .zip(std::fs::canonicalize(&self.out).ok());
+            if same.is_some_and(|(a, b)| a == b) {
+                return Err(Error::Input(format!(
+                    "--out {} would overwrite the input {given}",
+                    self.out.display()
+                )));
+            }
+        }
+        Ok(out_dir)
     }
-    for given in [&args.dsm, &args.dtm] {
-        let same = std::fs::canonicalize(given)
-            .ok()
-            .zip(std::fs::canonicalize(&args.out).ok());
-        if same.is_some_and(|(a, b)| a == b) {
-            return Err(Error::Input(format!(
-                "--out {} would overwrite the input {given}",
-                args.out.display()
-            )));
+
+    fn quiet(&self) -> bool {
+        self.progress == Mode::Quiet
+    }
+
+    fn warn(&self, w: &str) {
+        if !self.quiet() {
+            eprintln!("warning: {w}");
         }
     }
-    configure_gdal(quiet);
-    let out_name = args
-        .out
-        .file_name()
+}
+
+/// The file name of `--out`, which names its work directory.
+fn out_name(out: &Path) -> String {
+    out.file_name()
         .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let state = match &args.state {
-        Some(dir) => {
-            let st = State::open(dir)?;
-            // With the lock held, work directories of earlier killed runs for this output and
-            // torn tile files can go.
-            remove_stale(&out_dir, &format!(".{out_name}.landing-sites-"));
-            remove_stale(&st.tiles_dir(), ".landing-sites-");
-            Some(st)
-        }
-        None => None,
+        .unwrap_or_default()
+}
+
+/// Opens the state (`--state`) and, with its lock held, removes what killed runs left.
+fn open_state(args: &DetectArgs, out_dir: &Path) -> Result<Option<State>> {
+    let Some(dir) = &args.state else {
+        return Ok(None);
     };
+    let st = State::open(dir)?;
+    remove_stale(out_dir, &format!(".{}.landing-sites-", out_name(&args.out)));
+    remove_stale(&st.tiles_dir(), ".landing-sites-");
+    Ok(Some(st))
+}
+
+/// Runs `detect`. Prints warnings on stderr (unless quiet) and returns the summary.
+pub fn detect(args: &DetectArgs) -> Result<Report> {
+    let started = Instant::now();
+    let out_dir = args.check()?;
+    configure_gdal(args.quiet());
+    let state = open_state(args, &out_dir)?;
     let work = tempfile::Builder::new()
-        .prefix(&format!(".{out_name}.landing-sites-"))
+        .prefix(&format!(".{}.landing-sites-", out_name(&args.out)))
         .tempdir_in(&out_dir)
         .map_err(|e| {
             Error::Input(format!(
@@ -233,46 +252,29 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
                 out_dir.display()
             ))
         })?;
-
     let dsm = io::resolve("DSM", &args.dsm, work.path())?;
     let dtm = io::resolve("DTM", &args.dtm, work.path())?;
     let (cell, crs_warning) = io::check_pair(&dsm, &dtm)?;
     let mut warnings: Vec<String> = crs_warning.into_iter().collect();
-    warnings.iter().for_each(|w| warn(w));
-    let grid = TileGrid::new(dsm.width, dsm.height, args.params.tile_for(args.tile_size))?;
-
-    // ---- the run ----
-    let georef = GeoRef {
-        geo_transform: dsm.geo_transform,
-        wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
-    };
-    let mut metadata = metadata(&args.params, &dsm, &dtm, cell);
-    if let Some(r) = args.min_radius {
-        metadata.push(("MIN_RADIUS_M".to_string(), r.to_string()));
-    }
-    let classes_path = work.path().join("classes.tif");
-    // Without --min-radius this raster becomes the COG, so it carries the overviews.
-    let create = if args.min_radius.is_none() {
-        ClassRaster::create_for_cog
-    } else {
-        ClassRaster::create
-    };
-    let mut raster = create(
-        &classes_path,
-        grid.width(),
-        grid.height(),
-        grid.tile_size(),
-        &georef,
-        &metadata,
+    warnings.iter().for_each(|w| args.warn(w));
+    let cfg = RunConfig::new(
+        dsm.width,
+        dsm.height,
+        args.params,
+        cell,
+        args.tile_size,
+        args.threads,
+        args.progress,
     )?;
     // With --state: keys of every tile's inputs, and the shortcut when nothing changed.
     let plan = match &state {
-        Some(st) => Some(plan_state(st, args, &dsm, &dtm, &grid, cell, &warn)?),
+        Some(st) => Some(plan_state(st, args, &dsm, &dtm, &cfg.grid, cell, &|w| {
+            args.warn(w)
+        })?),
         None => None,
     };
     if let (Some(st), Some(p)) = (&state, &plan) {
         if let Some(mut previous) = up_to_date(st, &args.out, p.run_key) {
-            drop(raster);
             previous["up_to_date"] = serde_json::Value::Bool(true);
             if let Some(path) = &args.summary {
                 crate::engine::atomic::write(
@@ -284,31 +286,97 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         }
     }
     let inputs = GdalInputs::new(dsm, dtm);
-    let scratch = match (&state, &plan) {
-        (Some(st), Some(p)) => DirScratch::with_keys(st.tiles_dir(), p.keys.clone())?,
-        _ => DirScratch::new(work.path().join("scratch"))?,
-    };
-    let stats: RunStats = engine::run(
-        grid,
-        &args.params,
-        cell,
+    let made = produce(
+        args,
+        &cfg,
         &inputs,
-        &scratch,
-        &mut raster,
-        args.threads,
-        args.progress,
+        work.path(),
+        state.as_ref(),
+        plan.as_ref(),
     )?;
+    let pixels = (cfg.grid.width() * cfg.grid.height()) as u64;
+    if made.stats.class_counts[class::NODATA as usize] == pixels {
+        let w = "every pixel is nodata (the DTM has no valid pixel): the output is all nodata";
+        args.warn(w);
+        warnings.push(w.to_string());
+    }
+    let summary = summarise(args, &cfg, &inputs, &made, warnings, started);
+    publish(args, work.path(), &summary, state.as_ref(), plan)?;
+    drop(work);
+    Ok(Report::Ran(Box::new(summary)))
+}
+
+/// What a run made in its work directory, before publication.
+struct Made {
+    stats: RunStats,
+    scratch_bytes: u64,
+    zones_with_disc: Option<u64>,
+    zone_features: Option<crate::io::vector::RadiusDistribution>,
+    crs: Option<String>,
+    cog_seconds: f64,
+    preview_seconds: f64,
+}
+
+/// Work-directory names of the finished outputs.
+const COG_FILE: &str = "out.tif";
+const PREVIEW_FILE: &str = "preview.png";
+const ZONES_STEM: &str = "zones";
+
+/// The engine, the radius filter, the zones, the COG and the preview, all into `work`.
+fn produce(
+    args: &DetectArgs,
+    cfg: &RunConfig,
+    inputs: &GdalInputs,
+    work: &Path,
+    state: Option<&State>,
+    plan: Option<&StatePlan>,
+) -> Result<Made> {
+    let (dsm, dtm) = (&inputs.dsm, &inputs.dtm);
+    let georef = GeoRef {
+        geo_transform: dsm.geo_transform,
+        wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
+    };
+    let mut metadata = metadata(&args.params, dsm, dtm, cfg.cell);
+    if let Some(r) = args.min_radius {
+        metadata.push(("MIN_RADIUS_M".to_string(), r.to_string()));
+    }
+    let classes_path = work.join("classes.tif");
+    // Without --min-radius this raster becomes the COG, so it carries the overviews.
+    let create = if args.min_radius.is_none() {
+        ClassRaster::create_for_cog
+    } else {
+        ClassRaster::create
+    };
+    let grid = cfg.grid;
+    let mut raster = create(
+        &classes_path,
+        grid.width(),
+        grid.height(),
+        grid.tile_size(),
+        &georef,
+        &metadata,
+    )?;
+    let scratch = match (state, plan) {
+        (Some(st), Some(p)) => DirScratch::with_keys(st.tiles_dir(), p.keys.clone())?,
+        _ => DirScratch::new(work.join("scratch"))?,
+    };
+    let mut stats = engine::run(cfg, inputs, &scratch, &mut raster)?;
     let scratch_bytes = engine::dir_bytes(scratch.dir());
     raster.close()?;
-    let mut stats = stats;
     let mut zones_with_disc = None;
     let classes_path = match args.min_radius {
         None => classes_path,
         Some(r) => {
             let t = Instant::now();
-            let filtered = work.path().join("classes-radius.tif");
-            let (counts, kept) =
-                apply_min_radius(&classes_path, &filtered, grid, cell, r, &georef, &metadata)?;
+            let filtered = work.join("classes-radius.tif");
+            let (counts, kept) = crate::commands::post::apply_min_radius(
+                cfg,
+                &classes_path,
+                &filtered,
+                r,
+                &georef,
+                &metadata,
+            )?;
             let _ = std::fs::remove_file(&classes_path);
             stats.class_counts = counts;
             zones_with_disc = Some(kept);
@@ -316,59 +384,59 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             filtered
         }
     };
-    let zones_tmp = args.zones.as_ref().map(|z| {
-        let name = z
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        // Keeps the extension, which picks the OGR driver.
-        z.with_file_name(format!(".landing-sites-{}-{name}", std::process::id()))
-    });
-    let mut zone_features = None;
-    if let (Some(tmp), Some(_)) = (&zones_tmp, &args.zones) {
-        let t = Instant::now();
-        let _ = std::fs::remove_file(tmp);
-        let result = write_zones(
-            &classes_path,
-            tmp,
-            work.path(),
-            grid,
-            cell,
-            &inputs,
-            args.progress,
-        );
-        if result.is_err() {
-            let _ = std::fs::remove_file(tmp);
+    let zone_features = match &args.zones {
+        Some(z) => {
+            let t = Instant::now();
+            let tmp = work.join(zones_file(z));
+            let d = crate::commands::post::write_zones(cfg, &classes_path, &tmp, work, inputs)?;
+            stats.seconds_pass2 += t.elapsed().as_secs_f64();
+            Some(d)
         }
-        zone_features = Some(result?);
-        stats.seconds_pass2 += t.elapsed().as_secs_f64();
-    }
-    let [nodata, landing, no_landing, object] = stats.class_counts;
-    let pixels = (grid.width() * grid.height()) as u64;
-    if nodata == pixels {
-        let w = "every pixel is nodata (the DTM has no valid pixel): the output is all nodata"
-            .to_string();
-        warn(&w);
-        warnings.push(w);
-    }
-
-    let cog_tmp = work.path().join("out.tif");
+        None => None,
+    };
     // The inputs are closed; the COG copy needs far less cache than reading did, and what it
     // does not get it does not keep.
     if std::env::var_os("GDAL_CACHEMAX").is_none() {
-        // SAFETY: a plain setter of GDAL's global cache size.
-        unsafe { gdal_sys::GDALSetCacheMax64(COG_CACHE_BYTES) };
+        let _ = gdal::config::set_config_option("GDAL_CACHEMAX", COG_CACHE_MB);
     }
-    let cog_seconds = cog::write_cog(&classes_path, &cog_tmp, args.threads, args.progress)?;
+    let cog_tmp = work.join(COG_FILE);
+    let cog_seconds = cog::write_cog(&classes_path, &cog_tmp, cfg.threads.get(), args.progress)?;
     let _ = std::fs::remove_file(&classes_path);
     let t = Instant::now();
-    let preview_tmp = work.path().join("preview.png");
     if args.preview.is_some() {
-        preview::write_preview(&cog_tmp, &preview_tmp)?;
+        preview::write_preview(&cog_tmp, &work.join(PREVIEW_FILE))?;
     }
-    let preview_seconds = t.elapsed().as_secs_f64();
+    Ok(Made {
+        stats,
+        scratch_bytes,
+        zones_with_disc,
+        zone_features,
+        crs: georef.wkt.as_deref().map(io::crs_name),
+        cog_seconds,
+        preview_seconds: t.elapsed().as_secs_f64(),
+    })
+}
 
-    let summary = Summary {
+/// The work-directory name of the zones file: keeps the extension, which picks the driver.
+fn zones_file(z: &Path) -> String {
+    match z.extension() {
+        Some(e) => format!("{ZONES_STEM}.{}", e.to_string_lossy()),
+        None => ZONES_STEM.to_string(),
+    }
+}
+
+/// The summary of a finished run.
+fn summarise(
+    args: &DetectArgs,
+    cfg: &RunConfig,
+    inputs: &GdalInputs,
+    made: &Made,
+    warnings: Vec<String>,
+    started: Instant,
+) -> Summary {
+    let (grid, cell, stats) = (cfg.grid, cfg.cell, &made.stats);
+    let [nodata, landing, no_landing, object] = stats.class_counts;
+    Summary {
         tool: "landing-sites",
         version: crate::VERSION,
         dsm: input_summary(&inputs.dsm),
@@ -376,12 +444,12 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         output: args.out.display().to_string(),
         width: grid.width(),
         height: grid.height(),
-        pixels,
+        pixels: (grid.width() * grid.height()) as u64,
         cell_size_m: cell,
-        crs: georef.wkt.as_deref().map(io::crs_name),
+        crs: made.crs.clone(),
         parameters: args.params,
         tile_size: grid.tile_size(),
-        threads: args.threads,
+        threads: args.threads.get(),
         class_pixels: ClassPixels {
             nodata,
             landing,
@@ -391,39 +459,48 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         landing_zones: stats.zones,
         landing_area_m2: landing as f64 * cell.area(),
         seam_components: stats.seam_components,
-        scratch_bytes,
+        scratch_bytes: made.scratch_bytes,
         seconds: Seconds {
             pass1: stats.seconds_pass1,
             stitch: stats.seconds_stitch,
             pass2: stats.seconds_pass2,
-            cog: cog_seconds,
-            preview: preview_seconds,
+            cog: made.cog_seconds,
+            preview: made.preview_seconds,
             total: started.elapsed().as_secs_f64(),
         },
         warnings,
         min_radius_m: args.min_radius,
-        zones_with_disc,
-        zone_features,
+        zones_with_disc: made.zones_with_disc,
+        zone_features: made.zone_features.clone(),
         tiles_reused: stats.tiles_reused,
         tiles_computed: stats.tiles_computed,
-    };
-
-    // ---- publication: nothing appears until everything above succeeded ----
-    cog::publish(&cog_tmp, &args.out)?;
-    if let Some(p) = &args.preview {
-        std::fs::rename(&preview_tmp, p)
-            .or_else(|_| std::fs::copy(&preview_tmp, p).map(|_| ()))
-            .map_err(|e| Error::io(format!("writing {}", p.display()), e))?;
     }
-    if let (Some(tmp), Some(z)) = (&zones_tmp, &args.zones) {
-        std::fs::rename(tmp, z).map_err(|e| Error::io(format!("writing {}", z.display()), e))?;
+}
+
+/// Publication: every output is staged complete beside its target first, then all are renamed
+/// into place, so a failure before the renames leaves every previous output as it was.
+fn publish(
+    args: &DetectArgs,
+    work: &Path,
+    summary: &Summary,
+    state: Option<&State>,
+    plan: Option<StatePlan>,
+) -> Result<()> {
+    let mut staged = Staged::default();
+    staged.file(&args.out, &work.join(COG_FILE))?;
+    if let Some(p) = &args.preview {
+        staged.file(p, &work.join(PREVIEW_FILE))?;
+    }
+    if let Some(z) = &args.zones {
+        staged.file(z, &work.join(zones_file(z)))?;
     }
     if let Some(p) = &args.summary {
-        let json = serde_json::to_vec_pretty(&summary).expect("summary serialises");
-        crate::engine::atomic::write(p, &json)?;
+        let json = serde_json::to_vec_pretty(summary).expect("summary serialises");
+        staged.bytes(p, &json)?;
     }
-    if let (Some(st), Some(p)) = (&state, plan) {
-        let summary_json = serde_json::to_value(&summary).expect("summary serialises");
+    staged.commit()?;
+    if let (Some(st), Some(p)) = (state, plan) {
+        let summary_json = serde_json::to_value(summary).expect("summary serialises");
         st.save(&Manifest {
             version: crate::VERSION.to_string(),
             base_key: p.base_key,
@@ -436,8 +513,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             }),
         })?;
     }
-    drop(work);
-    Ok(Report::Ran(Box::new(summary)))
+    Ok(())
 }
 
 fn method_description(p: &Params) -> String {
@@ -448,66 +524,6 @@ fn method_description(p: &Params) -> String {
             q.max_variance_m2, q.min_block, q.max_block, q.merge_tolerance_m
         ),
     }
-}
-
-/// Rewrites the class raster `src` into `dst` with the radius filter; returns the pixels per
-/// class and the zones kept.
-fn apply_min_radius(
-    src: &Path,
-    dst: &Path,
-    grid: TileGrid,
-    cell: CellSize,
-    r: f64,
-    georef: &GeoRef,
-    metadata: &[(String, String)],
-) -> Result<([u64; class::COUNT], u64)> {
-    let ds = gdal::Dataset::open(src)
-        .map_err(|e| Error::gdal(format!("opening {}", src.display()), e))?;
-    let band = ds.rasterband(1).map_err(|e| Error::gdal("class band", e))?;
-    let mut out = ClassRaster::create_for_cog(
-        dst,
-        grid.width(),
-        grid.height(),
-        grid.tile_size(),
-        georef,
-        metadata,
-    )?;
-    let mut counts = [0u64; class::COUNT];
-    let read = |rect: crate::algo::grid::Rect| crate::io::read_classes(&band, rect, "--min-radius");
-    let (kept, _) = crate::algo::radius::filter(grid, cell, r, read, |rect, classes| {
-        for &c in classes {
-            counts[(c as usize).min(class::COUNT - 1)] += 1;
-        }
-        engine::ClassWriter::write(&mut out, rect, classes)
-    })?;
-    out.close()?;
-    Ok((counts, kept))
-}
-
-/// The zones of the class raster at `classes` as polygons with statistics, into `out`.
-fn write_zones(
-    classes: &Path,
-    out: &Path,
-    work: &Path,
-    grid: TileGrid,
-    cell: CellSize,
-    inputs: &GdalInputs,
-    progress: Mode,
-) -> Result<crate::io::vector::RadiusDistribution> {
-    use crate::engine::{Inputs, Model, Reader};
-    let mut dsm = inputs.reader(Model::Dsm)?;
-    let mut dtm = inputs.reader(Model::Dtm)?;
-    // The zones' slope statistics: Horn slope of the gap-filled DSM, as in pass 1.
-    let slope = |id: crate::algo::grid::TileId| -> Result<Vec<f64>> {
-        let window = grid.window(id);
-        let (pw, ph) = window.padded_size();
-        let (mut s, mut t) = (vec![f64::NAN; pw * ph], vec![f64::NAN; pw * ph]);
-        dsm.read(&window, &mut s)?;
-        dtm.read(&window, &mut t)?;
-        crate::algo::mask::fill_dsm_gaps(&mut s, &t);
-        Ok(crate::algo::slope::slope_degrees(&s, pw, ph, cell))
-    };
-    crate::io::vector::write_zones(classes, out, work, cell, grid.tile_size(), slope, progress)
 }
 
 /// What a run with `--state` computed before starting.

@@ -4,5 +4,7 @@
 pub mod cluster;
 /// The `detect` command: inputs → engine → COG, with summary.
 pub mod detect;
+/// Steps on the class raster after pass 2: `--min-radius` and `--zones`.
+pub mod post;
 /// Incremental, resumable runs: the state directory.
 pub mod state;

@@ -27,3 +27,96 @@ pub fn write(path: &Path, bytes: &[u8]) -> Result<()> {
         .map_err(|e| Error::io(format!("moving {} into place", path.display()), e.error))?;
     Ok(())
 }
+
+/// Outputs made complete on disk first and renamed into place together at the end, so a
+/// failure before [`Staged::commit`] leaves every previous output untouched: each file is
+/// staged under a temporary name beside its target (a rename never crosses filesystems), and
+/// staged files not committed are removed when this is dropped.
+#[derive(Default)]
+pub struct Staged {
+    files: Vec<(tempfile::TempPath, std::path::PathBuf)>,
+}
+
+impl Staged {
+    fn temp_beside(target: &Path) -> Result<tempfile::NamedTempFile> {
+        let dir = match target.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => Path::new("."),
+        };
+        tempfile::Builder::new()
+            .prefix(".landing-sites-")
+            .suffix(".tmp")
+            .tempfile_in(dir)
+            .map_err(|e| Error::io(format!("writing in {}", dir.display()), e))
+    }
+
+    /// Stages `bytes` as the future content of `target`.
+    pub fn bytes(&mut self, target: &Path, bytes: &[u8]) -> Result<()> {
+        let mut tmp = Self::temp_beside(target)?;
+        tmp.write_all(bytes)
+            .and_then(|_| tmp.as_file().sync_data())
+            .map_err(|e| Error::io(format!("writing {}", target.display()), e))?;
+        self.push(tmp, target);
+        Ok(())
+    }
+
+    /// Stages the finished file `src` (moved, or copied when on another filesystem) as the
+    /// future content of `target`.
+    pub fn file(&mut self, target: &Path, src: &Path) -> Result<()> {
+        let tmp = Self::temp_beside(target)?;
+        if std::fs::rename(src, tmp.path()).is_err() {
+            std::fs::copy(src, tmp.path())
+                .map_err(|e| Error::io(format!("writing {}", target.display()), e))?;
+        }
+        self.push(tmp, target);
+        Ok(())
+    }
+
+    fn push(&mut self, tmp: tempfile::NamedTempFile, target: &Path) {
+        // NamedTempFile is private (0600); an output is not.
+        let _ = std::fs::set_permissions(tmp.path(), std::fs::Permissions::from_mode(0o644));
+        self.files
+            .push((tmp.into_temp_path(), target.to_path_buf()));
+    }
+
+    /// Renames every staged file into place, in the order staged.
+    pub fn commit(self) -> Result<()> {
+        for (tmp, target) in self.files {
+            tmp.persist(&target).map_err(|e| {
+                Error::io(format!("moving {} into place", target.display()), e.error)
+            })?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn staged_outputs_appear_together_or_not_at_all() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a.json"), dir.path().join("b.tif"));
+        std::fs::write(&a, "old a").unwrap();
+        let src = dir.path().join("work-b");
+        std::fs::write(&src, "new b").unwrap();
+        {
+            let mut st = Staged::default();
+            st.bytes(&a, b"new a").unwrap();
+            st.file(&b, &src).unwrap();
+            // Dropped without commit: the old output stays, nothing new appears, no temp left.
+        }
+        assert_eq!(std::fs::read_to_string(&a).unwrap(), "old a");
+        assert!(!b.exists());
+        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(left.len(), 1, "only a.json remains");
+        std::fs::write(&src, "new b").unwrap();
+        let mut st = Staged::default();
+        st.bytes(&a, b"new a").unwrap();
+        st.file(&b, &src).unwrap();
+        st.commit().unwrap();
+        assert_eq!(std::fs::read_to_string(&a).unwrap(), "new a");
+        assert_eq!(std::fs::read_to_string(&b).unwrap(), "new b");
+    }
+}

@@ -27,7 +27,7 @@ impl Threads {
         match NonZeroUsize::new(n) {
             Some(n) if n.get() <= Self::MAX => Ok(Threads(n)),
             _ => Err(Error::Input(format!(
-                "--threads must be from 1 to {}, got {n}",
+                "--threads must be at least 1 and at most {}, got {n}",
                 Self::MAX
             ))),
         }
@@ -41,6 +41,12 @@ impl Threads {
 
     pub fn get(self) -> usize {
         self.0.get()
+    }
+}
+
+impl std::fmt::Display for Threads {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.get())
     }
 }
 

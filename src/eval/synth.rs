@@ -48,6 +48,41 @@ pub struct SynthParams {
     pub truth: bool,
 }
 
+impl SynthParams {
+    /// Checks what a user can get wrong (exit 2): the size (at least 1 px a side, at most
+    /// 4×10⁸ px), the cell size, the tile count for `tiles` files a side, and the truth's
+    /// thresholds, validated as `detect` validates them.
+    pub fn validate(&self, tiles: usize) -> crate::Result<()> {
+        let bad = |m: String| crate::Error::Input(m);
+        let (w, h) = (self.width, self.height);
+        if w == 0 || h == 0 || w.saturating_mul(h) > 400_000_000 {
+            return Err(bad(format!(
+                "--size {w} {h}: each side must be at least 1 and the scene at most 4×10⁸ pixels"
+            )));
+        }
+        if !(self.res.is_finite() && self.res > 0.0) {
+            return Err(bad(format!(
+                "--res must be a finite number greater than 0, got {}",
+                self.res
+            )));
+        }
+        if tiles == 0 || tiles > w.min(h) {
+            return Err(bad(format!(
+                "--tiles must be between 1 and the smaller side ({}), got {tiles}",
+                w.min(h)
+            )));
+        }
+        crate::Params::new(
+            self.max_slope_deg,
+            self.object_height_m,
+            self.min_area_m2,
+            crate::Connectivity::Eight,
+            crate::Order::Strict,
+        )?;
+        Ok(())
+    }
+}
+
 /// A generated scene: NaN marks nodata in the models.
 pub struct Scene {
     pub params: SynthParams,

@@ -544,6 +544,32 @@ pub fn read_classes(
     Ok(b.data().to_vec())
 }
 
+/// A class raster opened by one worker of the radius or zones pass: GDAL datasets are not
+/// shared between threads, so each worker opens its own.
+pub struct ClassFile {
+    ds: Dataset,
+    what: &'static str,
+}
+
+impl ClassFile {
+    /// Opens `path`; `what` names the pass in errors.
+    pub fn open(path: &Path, what: &'static str) -> Result<ClassFile> {
+        let ds = Dataset::open(path)
+            .map_err(|e| Error::gdal(format!("opening the classes for {what}"), e))?;
+        Ok(ClassFile { ds, what })
+    }
+}
+
+impl engine::ClassSource for ClassFile {
+    fn read_classes(&mut self, rect: crate::algo::grid::Rect) -> Result<Vec<u8>> {
+        let band = self
+            .ds
+            .rasterband(1)
+            .map_err(|e| Error::gdal("class band", e))?;
+        read_classes(&band, rect, self.what)
+    }
+}
+
 /// How a model raster is written: as national LiDAR tiles are (GeoTIFF, DEFLATE with the
 /// floating-point predictor, 512-pixel blocks), nodata −9999.
 pub const MODEL_NODATA: f64 = -9999.0;

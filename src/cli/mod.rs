@@ -1,0 +1,348 @@
+//! The command line's types (clap) and their conversion into the library's requests; what
+//! each command prints when it is done. `main.rs` only parses, dispatches and maps errors.
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+mod run;
+pub use run::dispatch;
+
+#[derive(Parser)]
+#[command(
+    name = "landing-sites",
+    version,
+    about = "Find flat, large, unobstructed UAV landing zones in a DSM and a DTM",
+    long_about = "Find flat, large, unobstructed UAV landing zones in a digital surface model (DSM: \
+ground, buildings, trees) and a digital terrain model (DTM: bare ground), after Kakaletsis & \
+Nikolaidis (EUSIPCO 2019). Streams tiles, so rasters of any size run in bounded memory; writes a \
+Cloud-Optimised GeoTIFF.\n\nExit codes: 0 success, 1 failure while running, 2 bad arguments or input."
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Classify every pixel as landing zone, steep-or-small, or object, into a COG
+    #[command(after_long_help = DETECT_EXAMPLES)]
+    Detect(DetectCli),
+    /// Generate a synthetic DSM/DTM scene with its ground truth (the paper's synthetic maps)
+    #[command(after_long_help = SYNTH_HELP)]
+    Synth(SynthCli),
+    /// Score a landing map against a truth: precision, recall, F1, IoU, confusion matrix
+    #[command(after_long_help = EVAL_HELP)]
+    Eval(EvalCli),
+    /// Cluster step 1 of 5: fix inputs, grid, parameters and shard count in a shared directory
+    #[command(after_long_help = CLUSTER_HELP)]
+    Plan(PlanCli),
+    /// Cluster step 2 (array task I): first pass of shard I's tiles
+    Pass1(ShardCli),
+    /// Cluster step 3 (one job): join components across all tile seams
+    Stitch(StateCli),
+    /// Cluster step 4 (array task I): classes of shard I's rows
+    Classify(ShardCli),
+    /// Cluster step 5 (one job): assemble the Cloud-Optimised GeoTIFF
+    Publish(PublishCli),
+    /// Write the four steps as Slurm batch scripts (and submit them with --submit)
+    #[command(after_long_help = CLUSTER_HELP)]
+    Slurm(SlurmCli),
+}
+
+const CLUSTER_HELP: &str = "\
+The cluster steps give the same output as `detect`, pixel for pixel, spread over machines that
+share DIR (and can read the inputs: a shared filesystem, /vsicurl/, /vsis3/):
+
+  landing-sites plan --dsm DSM --dtm DTM --state DIR --shards 4
+  landing-sites slurm --state DIR --out national.tif --submit     # or, by hand:
+  landing-sites pass1 --state DIR --shard I        # I = 0..3, in parallel
+  landing-sites stitch --state DIR
+  landing-sites classify --state DIR --shard I     # I = 0..3, in parallel
+  landing-sites publish --state DIR --out national.tif
+
+Each step can be rerun alone after a failure; pass1 reuses the tiles it already finished.
+See docs/SCALE_OUT.md.";
+
+#[derive(clap::Args)]
+pub struct PlanCli {
+    /// Surface model (same forms as detect --dsm)
+    #[arg(long)]
+    dsm: String,
+    /// Terrain model (same forms as detect --dtm)
+    #[arg(long)]
+    dtm: String,
+    /// The shared state directory
+    #[arg(long, value_name = "DIR")]
+    state: PathBuf,
+    /// Number of shards (array tasks) for pass1 and classify
+    #[arg(long, value_name = "N")]
+    shards: usize,
+    #[command(flatten)]
+    method: MethodCli,
+    /// Processing tile side in pixels
+    #[arg(long, value_name = "PX", default_value_t = 1024)]
+    tile_size: usize,
+    /// Threads per task
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    threads: usize,
+    /// Where `slurm`'s publish job writes the COG [default: DIR/landing-zones.tif]
+    #[arg(long, value_name = "ZONES.tif")]
+    out: Option<PathBuf>,
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+pub struct StateCli {
+    /// The shared state directory made by `plan`
+    #[arg(long, value_name = "DIR")]
+    state: PathBuf,
+}
+
+#[derive(clap::Args)]
+pub struct ShardCli {
+    /// The shared state directory made by `plan`
+    #[arg(long, value_name = "DIR")]
+    state: PathBuf,
+    /// Which shard, 0..N-1 (Slurm: $SLURM_ARRAY_TASK_ID)
+    #[arg(long, value_name = "I")]
+    shard: usize,
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+pub struct PublishCli {
+    /// The shared state directory made by `plan`
+    #[arg(long, value_name = "DIR")]
+    state: PathBuf,
+    /// The Cloud-Optimised GeoTIFF to write (renamed into place when complete)
+    #[arg(long, value_name = "ZONES.tif")]
+    out: PathBuf,
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+pub struct SlurmCli {
+    /// The shared state directory made by `plan`
+    #[arg(long, value_name = "DIR")]
+    state: PathBuf,
+    /// Where the publish job writes the COG [default: plan --out, else DIR/landing-zones.tif]
+    #[arg(long, value_name = "ZONES.tif")]
+    out: Option<PathBuf>,
+    /// Slurm partition for all jobs
+    #[arg(long)]
+    partition: Option<String>,
+    /// Submit the jobs (pass1 array → stitch → classify array → publish, afterok) and print their ids
+    #[arg(long)]
+    submit: bool,
+}
+
+const SYNTH_HELP: &str = "\
+Writes into --out: dsm.tif and dtm.tif (or, with --tiles K, K×K tiles in dsm/ and dtm/ behind
+dsm.vrt and dtm.vrt), truth.tif (classes 0-3 like detect's output) and ground.tif (the clean
+bare ground before noise, on which the truth is defined). GeoTIFF, EPSG:27700, nodata -9999.
+
+Scenes hold multi-scale relief, levelled fields/terraces/car parks, narrow level lanes,
+flat-roofed buildings, tree clusters, 3 cm LiDAR noise on both models, DSM gaps and an
+irregular survey edge. The same seed always gives the same files.
+
+Example:
+  landing-sites synth --out scene --landscape urban --seed 4
+  landing-sites detect --dsm scene/dsm.tif --dtm scene/dtm.tif --out scene/zones.tif
+  landing-sites eval --pred scene/zones.tif --truth scene/truth.tif";
+
+const EVAL_HELP: &str = "\
+Scores count the landing class (1) over pixels that are valid (non-zero) in both rasters:
+precision = TP/(TP+FP), recall = TP/(TP+FN), F1, IoU = TP/(TP+FP+FN). The confusion matrix
+(rows: truth class 0-3, columns: predicted class 0-3) counts every pixel.";
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+pub enum MethodArg {
+    Paper,
+    Quadtree,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum LandscapeArg {
+    Rolling,
+    Mountain,
+    Urban,
+}
+
+#[derive(clap::Args)]
+pub struct SynthCli {
+    /// Output directory (created if missing)
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Width and height in pixels
+    #[arg(long, num_args = 2, value_names = ["W", "H"], default_values_t = [2000, 1500])]
+    size: Vec<usize>,
+    /// Cell size in metres
+    #[arg(long, value_name = "M", default_value_t = 1.0)]
+    res: f64,
+    /// Random seed: the same seed gives the same scene
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    seed: u64,
+    /// Split the DSM and DTM into K×K tile files behind a VRT
+    #[arg(long, value_name = "K", default_value_t = 1)]
+    tiles: usize,
+    /// Kind of terrain
+    #[arg(long, value_enum, default_value = "rolling")]
+    landscape: LandscapeArg,
+    /// Truth: steepest flat ground, degrees
+    #[arg(long, value_name = "DEG", default_value_t = 10.0)]
+    max_slope: f64,
+    /// Truth: smallest landing zone, m²
+    #[arg(long, value_name = "M2", default_value_t = 100.0)]
+    min_area: f64,
+    /// Truth: objects lower than this (m) above ground are not obstacles
+    #[arg(long, value_name = "M", default_value_t = 0.5)]
+    object_height: f64,
+}
+
+#[derive(clap::Args)]
+pub struct EvalCli {
+    /// The landing map to score (detect's output)
+    #[arg(long, value_name = "ZONES.tif")]
+    pred: String,
+    /// The truth on the same grid (e.g. synth's truth.tif)
+    #[arg(long, value_name = "TRUTH.tif")]
+    truth: String,
+    /// Print one JSON object (precision, recall, f1, iou, counts, confusion)
+    #[arg(long)]
+    json: bool,
+}
+
+const DETECT_EXAMPLES: &str = "\
+Output classes (uint8, colour table included):
+  0 nodata (DTM missing)   1 landing zone (blue)   2 too steep or too small (light blue)
+  3 building or vegetation (yellow)
+
+Examples:
+  # one pair of GeoTIFFs, paper defaults
+  landing-sites detect --dsm dsm.tif --dtm dtm.tif --out zones.tif
+
+  # Environment Agency tiles: a directory (or a quoted glob) is mosaicked through a VRT
+  landing-sites detect --dsm 'dsm/*.asc' --dtm dtm/ --out zones.tif --summary zones.json
+
+  # a heavier aircraft: gentler slope, larger clear area, objects removed before measuring area
+  landing-sites detect --dsm dsm.tif --dtm dtm.tif --out zones.tif \\
+      --max-slope 5 --min-area 400 --strict --preview zones.png";
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+pub enum ConnArg {
+    #[value(name = "8")]
+    Eight,
+    #[value(name = "4")]
+    Four,
+}
+
+/// The method and its thresholds, shared by `detect` and `plan`.
+#[derive(clap::Args, Clone)]
+pub struct MethodCli {
+    /// Steepest ground that still counts as flat, in degrees (Horn's slope of the DSM)
+    #[arg(
+        long,
+        value_name = "DEG",
+        default_value_t = 10.0,
+        allow_negative_numbers = true
+    )]
+    max_slope: f64,
+    /// Height above the DTM from which a DSM pixel is an object (building, vegetation), metres
+    #[arg(
+        long,
+        value_name = "M",
+        default_value_t = 0.5,
+        allow_negative_numbers = true
+    )]
+    object_height: f64,
+    /// Smallest flat area that counts as a landing zone, square metres
+    #[arg(
+        long,
+        value_name = "M2",
+        default_value_t = 100.0,
+        allow_negative_numbers = true
+    )]
+    min_area: f64,
+    /// Pixel connectivity of zones: 8 (corners touch) or 4 (edges only)
+    #[arg(long, value_enum, default_value = "8")]
+    connectivity: ConnArg,
+    /// Remove objects before measuring areas, so every zone is at least --min-area of clear
+    /// ground (default: the paper's order, objects cut out after the area filter)
+    #[arg(long)]
+    strict: bool,
+    /// Method: the paper's slope/object/area method, or its quadtree height-variance
+    /// comparator (which ignores objects: classes 0, 1 and 2 only)
+    #[arg(long, value_enum, default_value = "paper")]
+    method: MethodArg,
+    /// Quadtree: largest height variance of a landing block, m² (default: best mean F1 of a
+    /// sweep on synthetic scenes, docs/RESULTS.md)
+    #[arg(
+        long,
+        value_name = "M2",
+        default_value_t = 1.0,
+        allow_negative_numbers = true
+    )]
+    max_variance: f64,
+    /// Quadtree: smallest block side, pixels (a power of two)
+    #[arg(long, value_name = "PX", default_value_t = 4)]
+    min_block: usize,
+    /// Quadtree: root block side, pixels (a power of two; tiles are rounded up to multiples)
+    #[arg(long, value_name = "PX", default_value_t = 64)]
+    max_block: usize,
+    /// Quadtree: neighbouring blocks merge when their mean heights differ by at most this, m
+    #[arg(
+        long,
+        value_name = "M",
+        default_value_t = 0.15,
+        allow_negative_numbers = true
+    )]
+    merge_tolerance: f64,
+}
+
+#[derive(clap::Args)]
+pub struct DetectCli {
+    /// Surface model: a raster file GDAL opens (GeoTIFF, .asc, VRT), a directory of tiles, or a
+    /// quoted glob such as 'tiles/*_DSM_1M.asc'
+    #[arg(long, value_name = "DSM")]
+    dsm: String,
+    /// Terrain model (bare ground) on the same grid as the DSM; same forms as --dsm
+    #[arg(long, value_name = "DTM")]
+    dtm: String,
+    /// Output Cloud-Optimised GeoTIFF; written beside itself and renamed into place when complete
+    #[arg(long, value_name = "ZONES.tif")]
+    out: PathBuf,
+    #[command(flatten)]
+    method: MethodCli,
+    /// Processing tile side in pixels (memory grows with its square; the output does not change)
+    #[arg(long, value_name = "PX", default_value_t = 1024)]
+    tile_size: usize,
+    /// Worker threads [default: all cores]
+    #[arg(long, value_name = "N")]
+    threads: Option<usize>,
+    /// Also write a JSON summary: inputs, grid, parameters, pixels per class, zones, timings
+    #[arg(long, value_name = "SUMMARY.json")]
+    summary: Option<PathBuf>,
+    /// Also write a downsampled PNG preview in the class colours
+    #[arg(long, value_name = "PREVIEW.png")]
+    preview: Option<PathBuf>,
+    /// Footprint-aware safety: a zone counts only if a disc of this radius (metres) of landing
+    /// ground fits in it (raster edge and nodata are obstacles); others become class 2
+    #[arg(long, value_name = "M", allow_negative_numbers = true)]
+    min_radius: Option<f64>,
+    /// Also write the landing zones as polygons with area, centroid, WGS 84 touchdown point,
+    /// slope statistics and inscribed radius (GeoPackage; GeoJSON if the name ends in .geojson)
+    #[arg(long, value_name = "ZONES.gpkg")]
+    zones: Option<PathBuf>,
+    /// Keep per-tile results in DIR so a later run recomputes only the tiles whose source files
+    /// changed, resumes after a crash, and skips the whole run when nothing changed
+    /// (docs/NIGHTLY.md). One run at a time per DIR.
+    #[arg(long, value_name = "DIR")]
+    state: Option<PathBuf>,
+    /// No progress and no warnings on stderr (errors are still reported)
+    #[arg(long, short)]
+    quiet: bool,
+}

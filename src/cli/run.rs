@@ -1,0 +1,213 @@
+//! Each command: its clap arguments converted into the library's request, the call, and the
+//! report a person reads on stderr (or the data a script reads on stdout).
+
+use landing_sites::cluster::{self, PlanRequest};
+use landing_sites::detect::{detect, DetectArgs, Report, Summary};
+use landing_sites::engine::progress::Mode;
+use landing_sites::synth::{generate, Landscape, SynthParams};
+use landing_sites::{Connectivity, Error, Order, Params, Quadtree, Threads};
+
+use super::{
+    Command, ConnArg, DetectCli, EvalCli, LandscapeArg, MethodArg, MethodCli, PlanCli, SynthCli,
+};
+
+/// Runs one parsed command.
+pub fn dispatch(command: Command) -> Result<(), Error> {
+    match command {
+        Command::Detect(c) => run_detect(c),
+        Command::Synth(c) => run_synth(c),
+        Command::Eval(c) => run_eval(c),
+        Command::Plan(c) => run_plan(c),
+        Command::Pass1(c) => {
+            let (reused, computed) = cluster::pass1(&c.state, c.shard, Mode::detect(c.quiet))?;
+            if !c.quiet {
+                eprintln!(
+                    "shard {}: {computed} tiles computed, {reused} already done",
+                    c.shard
+                );
+            }
+            Ok(())
+        }
+        Command::Stitch(c) => {
+            let zones = cluster::stitch(&c.state)?;
+            eprintln!("stitched: {zones} landing zones");
+            Ok(())
+        }
+        Command::Classify(c) => {
+            cluster::classify(&c.state, c.shard, Mode::detect(c.quiet)).map(|_| ())
+        }
+        Command::Publish(c) => cluster::publish(&c.state, &c.out, Mode::detect(c.quiet)),
+        Command::Slurm(c) => {
+            let (out, ids) =
+                cluster::slurm(&c.state, c.out.as_deref(), c.partition.as_deref(), c.submit)?;
+            eprintln!(
+                "wrote {}/slurm/{{pass1,stitch,classify,publish}}.sbatch; publish writes {}",
+                c.state.display(),
+                out.display()
+            );
+            for (step, id) in ["pass1", "stitch", "classify", "publish"].iter().zip(ids) {
+                println!("{step} {id}");
+            }
+            Ok(())
+        }
+    }
+}
+
+impl MethodCli {
+    /// The method and its thresholds, validated by the library.
+    fn params(&self) -> Result<Params, Error> {
+        let connectivity = match self.connectivity {
+            ConnArg::Eight => Connectivity::Eight,
+            ConnArg::Four => Connectivity::Four,
+        };
+        let order = if self.strict {
+            Order::Strict
+        } else {
+            Order::Paper
+        };
+        let params = Params::new(
+            self.max_slope,
+            self.object_height,
+            self.min_area,
+            connectivity,
+            order,
+        )?;
+        if self.method != MethodArg::Quadtree {
+            return Ok(params);
+        }
+        Ok(params.with_quadtree(Quadtree {
+            max_variance_m2: self.max_variance,
+            min_block: self.min_block,
+            max_block: self.max_block,
+            merge_tolerance_m: self.merge_tolerance,
+        })?)
+    }
+}
+
+fn run_detect(c: DetectCli) -> Result<(), Error> {
+    let args = DetectArgs {
+        params: c.method.params()?,
+        threads: match c.threads {
+            Some(n) => Threads::new(n)?,
+            None => Threads::all_cores(),
+        },
+        dsm: c.dsm,
+        dtm: c.dtm,
+        out: c.out,
+        tile_size: c.tile_size,
+        summary: c.summary,
+        preview: c.preview,
+        progress: Mode::detect(c.quiet),
+        state: c.state,
+        min_radius: c.min_radius,
+        zones: c.zones,
+    };
+    let report = detect(&args)?;
+    if !c.quiet {
+        eprintln!("{}", final_line(&args, &report));
+    }
+    Ok(())
+}
+
+/// The line `detect` ends with.
+fn final_line(args: &DetectArgs, report: &Report) -> String {
+    let s: &Summary = match report {
+        Report::UpToDate { .. } => {
+            return format!(
+                "{}: up to date — no input tile and no parameter changed since the run recorded in the state",
+                args.out.display()
+            )
+        }
+        Report::Ran(s) => s,
+    };
+    let reuse = if args.state.is_some() {
+        format!(
+            ", {} tiles reused, {} computed",
+            s.tiles_reused, s.tiles_computed
+        )
+    } else {
+        String::new()
+    };
+    let valid = (s.pixels - s.class_pixels.nodata).max(1) as f64;
+    format!(
+        "{}: {} landing zones, {:.0} m² of landing ground ({:.1} % of valid pixels), {:.1} s{reuse}",
+        args.out.display(),
+        s.landing_zones,
+        s.landing_area_m2,
+        100.0 * s.class_pixels.landing as f64 / valid,
+        s.seconds.total
+    )
+}
+
+fn run_plan(c: PlanCli) -> Result<(), Error> {
+    let p = cluster::plan(&PlanRequest {
+        dsm: &c.dsm,
+        dtm: &c.dtm,
+        dir: &c.state,
+        shards: c.shards,
+        params: c.method.params()?,
+        tile_size: c.tile_size,
+        threads: Threads::new(c.threads)?,
+        out: c.out.as_deref(),
+        quiet: c.quiet,
+    })?;
+    if !c.quiet {
+        eprintln!(
+            "planned {}×{} px in {} shards in {}",
+            p.width,
+            p.height,
+            p.shards,
+            c.state.display()
+        );
+    }
+    Ok(())
+}
+
+fn run_synth(c: SynthCli) -> Result<(), Error> {
+    let p = SynthParams {
+        width: c.size[0],
+        height: c.size[1],
+        res: c.res,
+        seed: c.seed,
+        landscape: match c.landscape {
+            LandscapeArg::Rolling => Landscape::Rolling,
+            LandscapeArg::Mountain => Landscape::Mountain,
+            LandscapeArg::Urban => Landscape::Urban,
+        },
+        max_slope_deg: c.max_slope,
+        min_area_m2: c.min_area,
+        object_height_m: c.object_height,
+        truth: true,
+    };
+    p.validate(c.tiles)?;
+    let files = landing_sites::scene::write_scene(&generate(&p), &c.out, c.tiles)?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&files).expect("serialisable")
+    );
+    Ok(())
+}
+
+fn run_eval(c: EvalCli) -> Result<(), Error> {
+    let s = landing_sites::eval::score::evaluate_files(&c.pred, &c.truth)?;
+    if c.json {
+        println!("{}", serde_json::to_string(&s).expect("serialisable"));
+        return Ok(());
+    }
+    println!(
+        "precision {:.4}  recall {:.4}  F1 {:.4}  IoU {:.4}",
+        s.precision, s.recall, s.f1, s.iou
+    );
+    println!(
+        "TP {}  FP {}  FN {}  over {} pixels valid in both",
+        s.true_positives, s.false_positives, s.false_negatives, s.valid_pixels
+    );
+    println!("confusion (rows truth 0-3, columns prediction 0-3):");
+    for row in &s.confusion.matrix {
+        println!(
+            "  {:>12} {:>12} {:>12} {:>12}",
+            row[0], row[1], row[2], row[3]
+        );
+    }
+    Ok(())
+}

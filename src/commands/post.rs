@@ -1,0 +1,107 @@
+//! The steps of `detect` on the class raster after pass 2: the `--min-radius` filter and the
+//! `--zones` vectors. Both run on the engine's driver, every worker with its own GDAL datasets.
+
+use std::path::Path;
+
+use crate::algo::grid::TileId;
+use crate::algo::mask::class;
+use crate::engine::config::RunConfig;
+use crate::engine::zones::{ZoneRun, ZoneSource};
+use crate::engine::{self, ClassSource, Inputs, Model, Reader};
+use crate::error::Result;
+use crate::io::cog::{ClassRaster, GeoRef};
+use crate::io::{ClassFile, GdalInputs, GdalReader};
+
+/// Rewrites the class raster `src` into `dst` with the radius filter of `min_radius_m`;
+/// returns the pixels per class and the zones kept.
+pub fn apply_min_radius(
+    cfg: &RunConfig,
+    src: &Path,
+    dst: &Path,
+    min_radius_m: f64,
+    georef: &GeoRef,
+    metadata: &[(String, String)],
+) -> Result<([u64; class::COUNT], u64)> {
+    let grid = cfg.grid;
+    let mut out = ClassRaster::create_for_cog(
+        dst,
+        grid.width(),
+        grid.height(),
+        grid.tile_size(),
+        georef,
+        metadata,
+    )?;
+    let mut counts = [0u64; class::COUNT];
+    let open = || ClassFile::open(src, "--min-radius");
+    let (kept, _) = engine::radius::filter_on(
+        grid,
+        cfg.cell,
+        min_radius_m,
+        cfg.threads,
+        cfg.progress,
+        &open,
+        &mut |rect, classes| {
+            for &c in classes {
+                counts[(c as usize).min(class::COUNT - 1)] += 1;
+            }
+            engine::ClassWriter::write(&mut out, rect, classes)
+        },
+    )?;
+    out.close()?;
+    Ok((counts, kept))
+}
+
+/// What a worker of the zones pass reads: its own class raster dataset and DSM/DTM readers.
+struct ZoneReader {
+    classes: ClassFile,
+    dsm: GdalReader,
+    dtm: GdalReader,
+    cfg: RunConfig,
+}
+
+impl ClassSource for ZoneReader {
+    fn read_classes(&mut self, rect: crate::algo::grid::Rect) -> Result<Vec<u8>> {
+        self.classes.read_classes(rect)
+    }
+}
+
+impl ZoneSource for ZoneReader {
+    /// The zones' slope statistics: Horn slope of the gap-filled DSM, as in pass 1.
+    fn slope(&mut self, id: TileId) -> Result<Vec<f64>> {
+        let window = self.cfg.grid.window(id);
+        let (pw, ph) = window.padded_size();
+        let (mut s, mut t) = (vec![f64::NAN; pw * ph], vec![f64::NAN; pw * ph]);
+        self.dsm.read(&window, &mut s)?;
+        self.dtm.read(&window, &mut t)?;
+        crate::algo::mask::fill_dsm_gaps(&mut s, &t);
+        Ok(crate::algo::slope::slope_degrees(&s, pw, ph, self.cfg.cell))
+    }
+}
+
+/// The zones of the class raster at `classes` as polygons with statistics, into `out`.
+pub fn write_zones(
+    cfg: &RunConfig,
+    classes: &Path,
+    out: &Path,
+    work: &Path,
+    inputs: &GdalInputs,
+) -> Result<crate::io::vector::RadiusDistribution> {
+    let open_zones = || {
+        Ok(ZoneReader {
+            classes: ClassFile::open(classes, "--zones")?,
+            dsm: inputs.reader(Model::Dsm)?,
+            dtm: inputs.reader(Model::Dtm)?,
+            cfg: *cfg,
+        })
+    };
+    let open_classes = || ClassFile::open(classes, "--zones");
+    let run = ZoneRun {
+        grid: cfg.grid,
+        cell: cfg.cell,
+        threads: cfg.threads,
+        mode: cfg.progress,
+        open_zones: &open_zones,
+        open_classes: &open_classes,
+    };
+    crate::io::vector::write_zones(classes, out, work, &run)
+}

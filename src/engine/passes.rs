@@ -1,0 +1,256 @@
+//! The method's two passes as kernels on the [`driver`](crate::engine::driver): pass 1 reads
+//! both models and computes each tile's cells, labels and perimeter; the stitch joins seams;
+//! pass 2 classifies each tile from its scratch.
+
+use crossbeam_channel::{bounded, unbounded, Receiver, Sender};
+
+use crate::algo::classify::second_pass;
+use crate::algo::grid::{TileGrid, TileId, Window};
+use crate::algo::mask::class;
+use crate::algo::sample::Sample;
+use crate::algo::stitch::{SeamTable, Stitcher};
+use crate::algo::tile::{first_pass, Seams, TileInput};
+use crate::engine::config::RunConfig;
+use crate::engine::driver::{drive, drive_tiles, Feeder, Progress};
+use crate::engine::{ClassWriter, Inputs, Model, Reader, RunStats, Scratch, READ_BAND_PX};
+use crate::error::Result;
+
+/// Runs pass 1, the stitch and pass 2 over `cfg.grid`.
+pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
+    cfg: &RunConfig,
+    inputs: &I,
+    scratch: &S,
+    writer: &mut W,
+) -> Result<RunStats> {
+    let (grid, params) = (cfg.grid, &cfg.params);
+    let mut stats = RunStats::default();
+    // Tiles kept from an earlier run go straight to the stitcher; the rest are read.
+    let mut order = grid.reading_order(READ_BAND_PX);
+    let mut interior_zones = 0u64;
+    let mut stitcher = Stitcher::new(grid, params.connectivity(), params.merge_tolerance());
+    order.retain(|&id| match scratch.reuse(grid.index(id)) {
+        Some(fp) => {
+            interior_zones += fp.interior_zones;
+            stitcher.add(fp.seams);
+            false
+        }
+        None => true,
+    });
+    stats.tiles_reused = (grid.len() - order.len()) as u64;
+    stats.tiles_computed = order.len() as u64;
+    stats.seconds_pass1 = pass1(cfg, &order, inputs, scratch, &mut |seams, zones| {
+        stitcher.add(seams);
+        interior_zones += zones;
+    })?;
+
+    let t = std::time::Instant::now();
+    stats.seam_components = stitcher.nodes() as u64;
+    let table: SeamTable = stitcher.finish(cfg.cell, params);
+    stats.zones = interior_zones + table.zones;
+    stats.seconds_stitch = t.elapsed().as_secs_f64();
+
+    let all: Vec<usize> = (0..grid.len()).collect();
+    let (counts, secs) = pass2(cfg, &all, &table, scratch, writer)?;
+    stats.class_counts = counts;
+    stats.seconds_pass2 = secs;
+    Ok(stats)
+}
+
+/// Pass 1 over `tiles` (in reading order): read, compute, keep the scratch; each tile's seams
+/// and interior zone count are handed to `on_seams` on this thread. Returns its seconds.
+/// Windows hold `f32` when the inputs allow it (`Inputs::single_precision`), else `f64`.
+pub fn pass1<I: Inputs, S: Scratch + ?Sized>(
+    cfg: &RunConfig,
+    tiles: &[TileId],
+    inputs: &I,
+    scratch: &S,
+    on_seams: &mut dyn FnMut(Seams, u64),
+) -> Result<f64> {
+    if inputs.single_precision() {
+        pass1_as::<f32, I, S>(cfg, tiles, inputs, scratch, on_seams)
+    } else {
+        pass1_as::<f64, I, S>(cfg, tiles, inputs, scratch, on_seams)
+    }
+}
+
+fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
+    cfg: &RunConfig,
+    tiles: &[TileId],
+    inputs: &I,
+    scratch: &S,
+    on_seams: &mut dyn FnMut(Seams, u64),
+) -> Result<f64> {
+    let (grid, params, cell) = (cfg.grid, &cfg.params, cfg.cell);
+    let progress = Progress {
+        mode: cfg.progress,
+        name: "pass 1",
+        total: tiles.len() as u64,
+    };
+    // Spare window buffers; as many circulate as windows can be in flight.
+    let (spare_tx, spare_rx) = unbounded::<Vec<T>>();
+    // The kernel: first pass of one tile, scratch kept, seams handed to the sink.
+    let compute = |mut input: TileInput<T>| -> Result<(Seams, u64)> {
+        let fp = first_pass(&mut input, params, cell);
+        // Window buffers go back to the readers: steady memory, no page faults.
+        let _ = spare_tx.send(input.dsm);
+        let _ = spare_tx.send(input.dtm);
+        scratch.put(grid.index(input.id), &fp)?;
+        Ok((fp.seams, fp.interior_zones))
+    };
+    let mut sink = |(seams, zones)| {
+        on_seams(seams, zones);
+        Ok(())
+    };
+    if cfg.threads.get() == 1 {
+        // One thread: read both models and compute in turn, so --threads 1 uses one core.
+        let indices: Vec<usize> = tiles.iter().map(|&id| grid.index(id)).collect();
+        let open = || Ok((inputs.reader(Model::Dsm)?, inputs.reader(Model::Dtm)?));
+        let kernel = |(dsm, dtm): &mut (I::Reader<'_>, I::Reader<'_>), index| {
+            let id = grid.id(index);
+            let window = grid.window(id);
+            let dsm = read_window(dsm, &window, &spare_rx)?;
+            let dtm = read_window(dtm, &window, &spare_rx)?;
+            compute(TileInput {
+                id,
+                window,
+                dsm,
+                dtm,
+            })
+        };
+        return drive_tiles(
+            cfg.threads,
+            progress,
+            &indices,
+            false,
+            &open,
+            &kernel,
+            &mut sink,
+        );
+    }
+    // Capacity 1: decoding is the slow side, so deeper queues would only hold memory.
+    let (tile_tx, tile_rx) = bounded::<TileInput<T>>(1);
+    let feeders = reading_feeders(cfg, tiles, inputs, &tile_tx, &spare_rx);
+    drop(tile_tx);
+    drive(
+        cfg.threads,
+        progress,
+        tile_rx,
+        feeders,
+        &|| Ok(()),
+        &|_, input| compute(input),
+        &mut sink,
+    )
+}
+
+/// The readers of pass 1 with two or more threads: per band group, a DSM and a DTM thread
+/// (each its own dataset, so a halo finds its block in that dataset's cache) decode in
+/// parallel, and a third zips their windows into tile inputs.
+fn reading_feeders<'a, T: Sample, I: Inputs>(
+    cfg: &RunConfig,
+    tiles: &[TileId],
+    inputs: &'a I,
+    tile_tx: &Sender<TileInput<T>>,
+    spare_rx: &'a Receiver<Vec<T>>,
+) -> Vec<Feeder<'a>> {
+    let grid = cfg.grid;
+    let groups = (cfg.threads.get() / 2).max(1);
+    let band_tiles = (READ_BAND_PX / grid.tile_size()).max(1);
+    let mut feeders: Vec<Feeder<'a>> = Vec::new();
+    for g in 0..groups {
+        let mine: Vec<TileId> = tiles
+            .iter()
+            .copied()
+            .filter(|&id| (id.col / band_tiles) % groups == g)
+            .collect();
+        let (dsm_tx, dsm_rx) = bounded::<Vec<T>>(1);
+        let (dtm_tx, dtm_rx) = bounded::<Vec<T>>(1);
+        for (model, tx) in [(Model::Dsm, dsm_tx), (Model::Dtm, dtm_tx)] {
+            let mine = mine.clone();
+            feeders.push(Box::new(move |failure| {
+                let mut reader = inputs.reader(model)?;
+                for id in mine {
+                    if failure.stopped() {
+                        break;
+                    }
+                    if tx
+                        .send(read_window(&mut reader, &grid.window(id), spare_rx)?)
+                        .is_err()
+                    {
+                        break;
+                    }
+                }
+                Ok(())
+            }));
+        }
+        let tile_tx = tile_tx.clone();
+        feeders.push(Box::new(move |_| {
+            for (id, (dsm, dtm)) in mine.into_iter().zip(dsm_rx.iter().zip(dtm_rx.iter())) {
+                let window = grid.window(id);
+                let input = TileInput {
+                    id,
+                    window,
+                    dsm,
+                    dtm,
+                };
+                if tile_tx.send(input).is_err() {
+                    break;
+                }
+            }
+            Ok(())
+        }));
+    }
+    feeders
+}
+
+/// Pass 2 over `tiles` (indices): classify in parallel, write from this thread. Returns the
+/// pixels per class and its seconds.
+pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
+    cfg: &RunConfig,
+    tiles: &[usize],
+    table: &SeamTable,
+    scratch: &S,
+    writer: &mut W,
+) -> Result<([u64; class::COUNT], f64)> {
+    let (grid, params, cell): (TileGrid, _, _) = (cfg.grid, &cfg.params, cfg.cell);
+    let mut counts = [0u64; class::COUNT];
+    let progress = Progress {
+        mode: cfg.progress,
+        name: "pass 2",
+        total: tiles.len() as u64,
+    };
+    let kernel = |_: &mut (), index: usize| {
+        let fp = scratch.get(index)?;
+        let core = grid.core(grid.id(index));
+        Ok((core, second_pass(&fp, index, table, params, cell)))
+    };
+    let secs = drive_tiles(
+        cfg.threads,
+        progress,
+        tiles,
+        false,
+        &|| Ok(()),
+        &kernel,
+        &mut |(core, done)| {
+            writer.write(core, &done.classes)?;
+            for (total, n) in counts.iter_mut().zip(done.counts) {
+                *total += n;
+            }
+            Ok(())
+        },
+    )?;
+    Ok((counts, secs))
+}
+
+/// Reads a window into a spare buffer when there is one.
+fn read_window<T: Sample, R: Reader>(
+    reader: &mut R,
+    window: &Window,
+    spare: &Receiver<Vec<T>>,
+) -> Result<Vec<T>> {
+    let (pw, ph) = window.padded_size();
+    let mut buf = spare.try_recv().unwrap_or_default();
+    buf.resize(pw * ph, T::NAN);
+    window.fill_outside(&mut buf, T::NAN);
+    reader.read(window, &mut buf)?;
+    Ok(buf)
+}
