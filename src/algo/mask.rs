@@ -204,9 +204,11 @@ impl Kernel {
         }
     }
 
+    /// [`Kernel::rows`] compiled for AVX2 (same operations, no FMA: same bits). Safe to define;
+    /// calling it needs `unsafe` and a CPU with AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn rows_avx2<T: Sample>(&self, dsm: &[T], dtm: &[T], codes: &mut [u8], w: usize) {
+    fn rows_avx2<T: Sample>(&self, dsm: &[T], dtm: &[T], codes: &mut [u8], w: usize) {
         for (y, o) in codes.chunks_exact_mut(w).enumerate() {
             self.row(dsm, dtm, y, o);
         }

@@ -25,7 +25,7 @@ pub fn cells<T: Sample>(
     let (w, h) = (pw - 2, ph - 2);
     debug_assert_eq!((core.w, core.h), (w, h));
     debug_assert!(
-        core.x % q.max_block == 0 && core.y % q.max_block == 0,
+        core.x.is_multiple_of(q.max_block) && core.y.is_multiple_of(q.max_block),
         "tiles align to root blocks"
     );
     let z = |x: usize, y: usize| dsm[(y + 1) * pw + x + 1].to_f64();

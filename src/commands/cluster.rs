@@ -427,6 +427,27 @@ pub fn slurm(
     };
     let sdir = dir.join("slurm");
     std::fs::create_dir_all(sdir.join("logs")).map_err(|e| Error::io("creating slurm/", e))?;
+    let scripts = sbatch_scripts(&plan, &exe, &dir, &out, partition);
+    for (name, text) in &scripts {
+        std::fs::write(sdir.join(format!("{name}.sbatch")), text)
+            .map_err(|e| Error::io(format!("writing {name}.sbatch"), e))?;
+    }
+    if !submit {
+        return Ok((out, Vec::new()));
+    }
+    let names: Vec<&str> = scripts.iter().map(|(n, _)| *n).collect();
+    Ok((out, submit_chain(&sdir, &names)?))
+}
+
+/// The four batch scripts (name, text) of a plan: the two array steps and the two single jobs.
+fn sbatch_scripts(
+    plan: &Plan,
+    exe: &Path,
+    dir: &Path,
+    out: &Path,
+    partition: Option<&str>,
+) -> [(&'static str, String); 4] {
+    let sdir = dir.join("slurm");
     let q = |p: &Path| format!("'{}'", p.display().to_string().replace('\'', "'\\''"));
     let header = |name: &str, array: bool| {
         let mut h = format!(
@@ -447,8 +468,8 @@ pub fn slurm(
         }
         h + "set -euo pipefail\n"
     };
-    let (e, d) = (q(&exe), q(&dir));
-    let scripts = [
+    let (e, d) = (q(exe), q(dir));
+    [
         (
             "pass1",
             format!(
@@ -472,19 +493,17 @@ pub fn slurm(
             format!(
                 "{}exec {e} publish --state {d} --out {}\n",
                 header("publish", false),
-                q(&out)
+                q(out)
             ),
         ),
-    ];
-    for (name, text) in &scripts {
-        std::fs::write(sdir.join(format!("{name}.sbatch")), text)
-            .map_err(|e| Error::io(format!("writing {name}.sbatch"), e))?;
-    }
-    if !submit {
-        return Ok((out, Vec::new()));
-    }
+    ]
+}
+
+/// Submits the scripts `names` in order, each after the previous one succeeded (`afterok`);
+/// returns the job ids.
+fn submit_chain(sdir: &Path, names: &[&str]) -> Result<Vec<String>> {
     let mut ids: Vec<String> = Vec::new();
-    for (name, _) in &scripts {
+    for name in names {
         let mut cmd = std::process::Command::new("sbatch");
         cmd.arg("--parsable");
         if let Some(prev) = ids.last() {
@@ -508,5 +527,5 @@ pub fn slurm(
             .to_string();
         ids.push(id);
     }
-    Ok((out, ids))
+    Ok(ids)
 }

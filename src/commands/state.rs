@@ -15,7 +15,6 @@
 use std::collections::HashMap;
 use std::fs::File;
 use std::os::unix::fs::MetadataExt;
-use std::os::unix::io::AsRawFd;
 use std::path::{Path, PathBuf};
 
 use crate::algo::grid::TileGrid;
@@ -53,15 +52,17 @@ impl Fingerprint {
     fn of_vsi(path: &Path) -> Result<Fingerprint> {
         let c = std::ffi::CString::new(path.to_string_lossy().as_bytes()).expect("no NUL");
         // SAFETY: VSIStatBufL is the platform's `struct stat64` (opaque in the bindings), which
-        // libc describes; VSIStatL fills it; both live across the call.
-        let mut st: libc::stat64 = unsafe { std::mem::zeroed() };
-        if unsafe {
-            gdal_sys::VSIStatL(
+        // libc describes and for which all zeroes is a valid value; VSIStatL fills it; the path
+        // and the buffer live across the call.
+        let (found, st) = unsafe {
+            let mut st: libc::stat64 = std::mem::zeroed();
+            let r = gdal_sys::VSIStatL(
                 c.as_ptr(),
                 &mut st as *mut libc::stat64 as *mut gdal_sys::VSIStatBufL,
-            )
-        } != 0
-        {
+            );
+            (r == 0, st)
+        };
+        if !found {
             return Err(Error::Input(format!("cannot stat {}", path.display())));
         }
         Ok(Fingerprint {
@@ -132,9 +133,9 @@ impl State {
             .write(true)
             .open(&lock_path)
             .map_err(|e| Error::io(format!("opening {}", lock_path.display()), e))?;
-        // SAFETY: flock on a file descriptor we own; the kernel releases it when the process
-        // ends, however it ends (SIGKILL included), so a crash never leaves the state locked.
-        if unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        // An exclusive lock (flock on Linux): the kernel releases it when the process ends,
+        // however it ends (SIGKILL included), so a crash never leaves the state locked.
+        if lock.try_lock().is_err() {
             return Err(Error::Runtime(format!(
                 "another landing-sites run is using the state directory {} (its lock {} is held); wait for it to finish",
                 dir.display(),
@@ -174,26 +175,20 @@ impl State {
 pub fn gdal_file_list(path: &Path) -> Result<Vec<PathBuf>> {
     let ds = gdal::Dataset::open(path)
         .map_err(|e| Error::gdal(format!("opening {}", path.display()), e))?;
-    // SAFETY: GDALGetFileList returns a NULL-terminated string list owned by the caller.
-    let list = unsafe { gdal_sys::GDALGetFileList(ds.c_dataset()) };
     let mut out = Vec::new();
-    if !list.is_null() {
-        let mut i = 0;
-        loop {
-            // SAFETY: entries up to the terminating NULL are valid C strings.
-            let p = unsafe { *list.add(i) };
-            if p.is_null() {
-                break;
+    // SAFETY: GDALGetFileList returns a NULL-terminated list of NUL-terminated strings (or
+    // NULL) that the caller owns: read up to the terminating NULL, then freed once.
+    unsafe {
+        let list = gdal_sys::GDALGetFileList(ds.c_dataset());
+        if !list.is_null() {
+            let mut i = 0;
+            while !(*list.add(i)).is_null() {
+                let name = std::ffi::CStr::from_ptr(*list.add(i)).to_string_lossy();
+                out.push(PathBuf::from(name.into_owned()));
+                i += 1;
             }
-            out.push(PathBuf::from(
-                unsafe { std::ffi::CStr::from_ptr(p) }
-                    .to_string_lossy()
-                    .into_owned(),
-            ));
-            i += 1;
+            gdal_sys::CSLDestroy(list);
         }
-        // SAFETY: frees the list returned above.
-        unsafe { gdal_sys::CSLDestroy(list) };
     }
     Ok(out)
 }

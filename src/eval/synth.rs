@@ -242,19 +242,52 @@ impl Rot {
     }
 }
 
-/// Generates a scene.
+/// How many features at `per_ha` per hectare a scene of `hectares` gets (one random draw).
+fn count(per_ha: f64, hectares: f64, rng: &mut Rng) -> usize {
+    (per_ha * hectares + rng.f()).floor() as usize
+}
+
+/// Generates a scene. The random draws happen in a fixed order (relief, levelled areas, lanes,
+/// buildings, trees, DSM gaps), so the same seed always gives the same scene.
 pub fn generate(p: &SynthParams) -> Scene {
-    let (w, h, res) = (p.width, p.height, p.res);
-    let n = w * h;
+    let n = p.width * p.height;
     let ch = character(p.landscape);
     let mut rng = Rng(p.seed ^ 0x5EED_1A4D_1A6D_0001);
-    let hectares = n as f64 * res * res / 1e4;
-    let count =
-        |per_ha: f64, rng: &mut Rng| -> usize { (per_ha * hectares + rng.f()).floor() as usize };
+    let hectares = n as f64 * p.res * p.res / 1e4;
+    let mut ground = bare_ground(p, &ch, &mut rng, hectares);
+    let above = objects(p, &ch, &mut rng, hectares, &ground);
+    // The truth is computed on exactly the values written to ground.tif.
+    for g in ground.iter_mut() {
+        *g = *g as f32 as f64;
+    }
+    let inside = survey(p);
+    // Truth on the clean bare ground.
+    let truth = if p.truth {
+        truth_classes(&ground, &above, &inside, p)
+    } else {
+        Vec::new()
+    };
+    let (dsm, dtm) = observe(p, &mut rng, hectares, &ground, &above, &inside);
+    let ground = ground
+        .iter()
+        .zip(&inside)
+        .map(|(&g, &i)| if i { g as f32 } else { f32::NAN })
+        .collect();
+    Scene {
+        params: *p,
+        dsm,
+        dtm,
+        truth,
+        ground,
+    }
+}
 
-    // Bare ground: multi-scale relief plus a gentle regional tilt.
+/// Bare ground: multi-scale relief plus a gentle regional tilt, with levelled areas (fields,
+/// terraces, car parks) and lanes at the ground's height at their centre.
+fn bare_ground(p: &SynthParams, ch: &Character, rng: &mut Rng, hectares: f64) -> Vec<f64> {
+    let (w, h, res) = (p.width, p.height, p.res);
     let tilt = (rng.range(-0.01, 0.01), rng.range(-0.01, 0.01));
-    let mut ground: Vec<f64> = (0..n)
+    let mut ground: Vec<f64> = (0..w * h)
         .map(|i| {
             let (x, y) = ((i % w) as f64 * res, (i / w) as f64 * res);
             ch.relief_m * fbm(p.seed, x, y, ch.wavelength_m, ch.octaves)
@@ -263,7 +296,6 @@ pub fn generate(p: &SynthParams) -> Scene {
                 + 100.0
         })
         .collect();
-    // Levelled areas (fields, terraces, car parks) and lanes: level at the ground's centre height.
     let level = |ground: &mut Vec<f64>, rot: &Rot| {
         let (cx, cy) = ((rot.cx as usize).min(w - 1), (rot.cy as usize).min(h - 1));
         let z = ground[cy * w + cx];
@@ -271,19 +303,29 @@ pub fn generate(p: &SynthParams) -> Scene {
             ground[y * w + x] = z;
         }
     };
-    for _ in 0..count(ch.levelled_per_ha, &mut rng) {
-        let rot = Rot::random(&mut rng, w, h, (15.0, 90.0), (12.0, 60.0), res);
+    for _ in 0..count(ch.levelled_per_ha, hectares, rng) {
+        let rot = Rot::random(rng, w, h, (15.0, 90.0), (12.0, 60.0), res);
         level(&mut ground, &rot);
     }
-    for _ in 0..count(ch.lanes_per_ha, &mut rng) {
-        let rot = Rot::random(&mut rng, w, h, (60.0, 300.0), (2.0, 4.0), res);
+    for _ in 0..count(ch.lanes_per_ha, hectares, rng) {
+        let rot = Rot::random(rng, w, h, (60.0, 300.0), (2.0, 4.0), res);
         level(&mut ground, &rot);
     }
+    ground
+}
 
-    // Objects on top: flat-roofed buildings and tree clusters (height above ground).
-    let mut above = vec![0.0f64; n];
-    for _ in 0..count(ch.buildings_per_ha, &mut rng) {
-        let rot = Rot::random(&mut rng, w, h, (8.0, 45.0), (6.0, 25.0), res);
+/// Objects on the ground, as heights above it: flat-roofed buildings and tree clusters.
+fn objects(
+    p: &SynthParams,
+    ch: &Character,
+    rng: &mut Rng,
+    hectares: f64,
+    ground: &[f64],
+) -> Vec<f64> {
+    let (w, h, res) = (p.width, p.height, p.res);
+    let mut above = vec![0.0f64; w * h];
+    for _ in 0..count(ch.buildings_per_ha, hectares, rng) {
+        let rot = Rot::random(rng, w, h, (8.0, 45.0), (6.0, 25.0), res);
         let (cx, cy) = ((rot.cx as usize).min(w - 1), (rot.cy as usize).min(h - 1));
         let roof = ground[cy * w + cx] + rng.range(3.0, 25.0);
         for (x, y) in rot.pixels(w, h) {
@@ -291,7 +333,7 @@ pub fn generate(p: &SynthParams) -> Scene {
             above[i] = above[i].max(roof - ground[i]);
         }
     }
-    for _ in 0..count(ch.tree_clusters_per_ha, &mut rng) {
+    for _ in 0..count(ch.tree_clusters_per_ha, hectares, rng) {
         let (cx, cy) = (rng.range(0.0, w as f64), rng.range(0.0, h as f64));
         let spread = rng.range(5.0, 30.0) / res;
         for _ in 0..(3 + (rng.f() * 25.0) as usize) {
@@ -312,31 +354,33 @@ pub fn generate(p: &SynthParams) -> Scene {
             }
         }
     }
+    above
+}
 
-    // The truth is computed on exactly the values written to ground.tif.
-    for g in ground.iter_mut() {
-        *g = *g as f32 as f64;
-    }
-
-    // The survey: an irregular edge, up to 6 % of the smaller side in from the raster border.
+/// The survey: an irregular edge, up to 6 % of the smaller side in from the raster border.
+fn survey(p: &SynthParams) -> Vec<bool> {
+    let (w, h) = (p.width, p.height);
     let margin = 0.06 * w.min(h) as f64;
-    let inside: Vec<bool> = (0..n)
+    (0..w * h)
         .map(|i| {
             let (x, y) = (i % w, i / w);
             let d = x.min(y).min(w - 1 - x).min(h - 1 - y) as f64;
             let m = margin * value_noise(p.seed ^ 0xED6E, x as f64 / 40.0, y as f64 / 40.0);
             d >= m
         })
-        .collect();
+        .collect()
+}
 
-    // Truth on the clean bare ground.
-    let truth = if p.truth {
-        truth_classes(&ground, &above, &inside, p)
-    } else {
-        Vec::new()
-    };
-
-    // Observed models: LiDAR noise of a few centimetres, DSM gaps, nodata outside the survey.
+/// Observed models: LiDAR noise of a few centimetres, DSM gaps, nodata outside the survey.
+fn observe(
+    p: &SynthParams,
+    rng: &mut Rng,
+    hectares: f64,
+    ground: &[f64],
+    above: &[f64],
+    inside: &[bool],
+) -> (Vec<f32>, Vec<f32>) {
+    let (w, h, n) = (p.width, p.height, p.width * p.height);
     let mut dtm = vec![f32::NAN; n];
     let mut dsm = vec![f32::NAN; n];
     let mut noise = Rng(p.seed ^ 0x0015E);
@@ -346,11 +390,11 @@ pub fn generate(p: &SynthParams) -> Scene {
             dsm[i] = (ground[i] + above[i] + 0.03 * noise.normal()) as f32;
         }
     }
-    for _ in 0..count(0.5, &mut rng) {
+    for _ in 0..count(0.5, hectares, rng) {
         let (cx, cy, r) = (
             rng.range(0.0, w as f64),
             rng.range(0.0, h as f64),
-            rng.range(1.0, 5.0) / res,
+            rng.range(1.0, 5.0) / p.res,
         );
         let ri = r.ceil() as i64;
         for y in (cy as i64 - ri).max(0)..=(cy as i64 + ri).min(h as i64 - 1) {
@@ -361,18 +405,7 @@ pub fn generate(p: &SynthParams) -> Scene {
             }
         }
     }
-    let ground = ground
-        .iter()
-        .zip(&inside)
-        .map(|(&g, &i)| if i { g as f32 } else { f32::NAN })
-        .collect();
-    Scene {
-        params: *p,
-        dsm,
-        dtm,
-        truth,
-        ground,
-    }
+    (dsm, dtm)
 }
 
 /// The truth classes, the paper's procedure on known layers: `ground` (bare ground), `above`

@@ -134,7 +134,7 @@ impl ClassRaster {
     ) -> Result<Self> {
         let driver = DriverManager::get_driver_by_name("GTiff")
             .map_err(|e| Error::gdal("GTiff driver", e))?;
-        let aligned = tile % 16 == 0 && tile <= 4096;
+        let aligned = tile.is_multiple_of(16) && tile <= 4096;
         let block = if aligned { tile } else { 256 };
         let mut opts = vec![
             "TILED=YES".to_string(),
@@ -230,35 +230,26 @@ impl ClassWriter for ClassRaster {
             // One tile is one block: compressed and written now, on this thread while the
             // workers classify the next tiles, instead of piling up in GDAL's cache until
             // `close` (which then took 0.2 s at the end of the 72 Mpx benchmark).
-            Some(b) if core.x % b == 0 && core.y % b == 0 && core.w <= b && core.h <= b => {
-                let mut block;
+            Some(b) if core.x.is_multiple_of(b) && core.y.is_multiple_of(b) && core.w <= b && core.h <= b => {
+                // A whole block of bytes (an edge tile padded with 0, which GDAL never reads
+                // back: it lies outside the raster).
                 let data = if core.w == b && core.h == b {
-                    classes
+                    classes.to_vec()
                 } else {
-                    block = vec![0u8; b * b];
+                    let mut block = vec![0u8; b * b];
                     for (row, src) in block.chunks_exact_mut(b).zip(classes.chunks_exact(core.w)) {
                         row[..core.w].copy_from_slice(src);
                     }
-                    &block[..]
+                    block
                 };
-                // SAFETY: `data` holds one whole block of bytes and outlives the call; GDAL
-                // only reads it.
-                let err = unsafe {
-                    gdal_sys::GDALWriteBlock(
-                        band.c_rasterband(),
-                        (core.x / b) as i32,
-                        (core.y / b) as i32,
-                        data.as_ptr() as *mut c_void,
-                    )
-                };
-                if err != gdal_sys::CPLErr::CE_None {
-                    return Err(Error::Runtime(format!(
-                        "writing the tile at ({}, {}) failed: {}",
-                        core.x,
-                        core.y,
-                        last_gdal_message()
-                    )));
-                }
+                let mut buf = gdal::raster::Buffer::new((b, b), data);
+                band.write_block((core.x / b, core.y / b), &mut buf)
+                    .map_err(|e| {
+                        Error::Runtime(format!(
+                            "writing the tile at ({}, {}) failed: {e}",
+                            core.x, core.y
+                        ))
+                    })?;
             }
             _ => {
                 let mut buf = gdal::raster::Buffer::new((core.w, core.h), classes.to_vec());
@@ -358,9 +349,11 @@ pub fn write_cog(src: &Path, dst: &Path, threads: usize, progress: Mode) -> Resu
         pass: Pass::start(progress, "COG", 100),
         reported: 0,
     };
-    // SAFETY: all pointers outlive the call; the returned dataset is closed right away.
-    let out = unsafe {
-        gdal_sys::GDALCreateCopy(
+    // SAFETY: the driver, the name, the source, the NULL-terminated options (whose strings
+    // live in `opts`) and `state` (the progress callback's argument) all outlive the call; the
+    // returned dataset, when there is one, is closed here, once.
+    let written = unsafe {
+        let out = gdal_sys::GDALCreateCopy(
             driver.c_driver(),
             name.as_ptr(),
             source.c_dataset(),
@@ -368,17 +361,19 @@ pub fn write_cog(src: &Path, dst: &Path, threads: usize, progress: Mode) -> Resu
             ptrs.as_mut_ptr(),
             Some(copy_progress),
             &mut state as *mut CopyProgress as *mut c_void,
-        )
+        );
+        if !out.is_null() {
+            gdal_sys::GDALClose(out);
+        }
+        !out.is_null()
     };
-    if out.is_null() {
+    if !written {
         return Err(Error::Runtime(format!(
             "writing the COG {} failed: {}",
             dst.display(),
             last_gdal_message()
         )));
     }
-    // SAFETY: `out` is a valid dataset handle owned here.
-    unsafe { gdal_sys::GDALClose(out) };
     Ok(state.pass.finish())
 }
 

@@ -14,7 +14,6 @@
 //! `tests/direct_read.rs` checks the two agree bit for bit.
 
 use std::collections::HashMap;
-use std::ffi::{CStr, CString};
 use std::path::{Path, PathBuf};
 
 use gdal::Dataset;
@@ -483,64 +482,32 @@ impl Xml {
     }
 }
 
-/// The VRT's own description as GDAL serialises it, parsed by GDAL's XML parser.
+/// The VRT's own description as GDAL serialises it (its `xml:VRT` metadata), parsed.
 fn vrt_xml(ds: &Dataset) -> Option<Xml> {
-    // SAFETY: valid dataset handle and NUL-terminated domain; GDAL owns the returned list.
-    let list = unsafe { gdal_sys::GDALGetMetadata(ds.c_dataset(), c"xml:VRT".as_ptr()) };
-    if list.is_null() {
-        return None;
-    }
-    // SAFETY: a non-null string list; its first entry is the XML text.
-    let first = unsafe { *list };
-    if first.is_null() {
-        return None;
-    }
-    let text = unsafe { CStr::from_ptr(first) }.to_owned();
-    let text = CString::new(text.to_bytes()).ok()?;
-    // SAFETY: a NUL-terminated string; the tree is converted and destroyed here.
-    let root = unsafe { gdal_sys::CPLParseXMLString(text.as_ptr()) };
-    if root.is_null() {
-        return None;
-    }
-    let mut top = Xml::default();
-    // SAFETY: `root` is a valid tree until destroyed below.
-    unsafe { convert_siblings(root, &mut top) };
-    unsafe { gdal_sys::CPLDestroyXMLNode(root) };
-    top.children.into_iter().find(|c| c.name == "VRTDataset")
+    use gdal::Metadata;
+    let text = ds.metadata_domain("xml:VRT")?.into_iter().next()?;
+    let doc = roxmltree::Document::parse(&text).ok()?;
+    let root = doc.root_element();
+    (root.tag_name().name() == "VRTDataset").then(|| to_xml(root))
 }
 
-/// Converts `node` and its siblings into children of `parent`.
-///
-/// # Safety
-/// `node` is null or a valid CPLXMLNode tree.
-unsafe fn convert_siblings(mut node: *mut gdal_sys::CPLXMLNode, parent: &mut Xml) {
-    use gdal_sys::CPLXMLNodeType::{CXT_Attribute, CXT_Element, CXT_Text};
-    while !node.is_null() {
-        let n = &*node;
-        let value = if n.pszValue.is_null() {
-            String::new()
-        } else {
-            CStr::from_ptr(n.pszValue).to_string_lossy().into_owned()
-        };
-        let kind = n.eType;
-        if kind == CXT_Element {
-            {
-                let mut el = Xml {
-                    name: value,
-                    ..Xml::default()
-                };
-                convert_siblings(n.psChild, &mut el);
-                parent.children.push(el);
-            }
-        } else if kind == CXT_Attribute {
-            {
-                let mut holder = Xml::default();
-                convert_siblings(n.psChild, &mut holder);
-                parent.attrs.push((value, holder.text));
-            }
-        } else if kind == CXT_Text {
-            parent.text.push_str(&value);
-        }
-        node = n.psNext;
+/// One element with its attributes, its own text and its child elements.
+fn to_xml(node: roxmltree::Node<'_, '_>) -> Xml {
+    Xml {
+        name: node.tag_name().name().to_string(),
+        attrs: node
+            .attributes()
+            .map(|a| (a.name().to_string(), a.value().to_string()))
+            .collect(),
+        text: node
+            .children()
+            .filter(|c| c.is_text())
+            .filter_map(|c| c.text())
+            .collect(),
+        children: node
+            .children()
+            .filter(|c| c.is_element())
+            .map(to_xml)
+            .collect(),
     }
 }

@@ -37,7 +37,7 @@ pub enum Values {
 pub struct TiffBlocks {
     /// Kept open for a whole model; opened per block for the many files of a mosaic, so a
     /// national mosaic does not hold thousands of descriptors.
-    fp: Option<*mut gdal_sys::VSILFILE>,
+    fp: Option<VsiFile>,
     cpath: CString,
     path: String,
     grid: BlockGrid,
@@ -60,8 +60,40 @@ thread_local! {
     };
 }
 
-// SAFETY: the VSI handle is used only by the thread that owns the `TiffBlocks`.
-unsafe impl Send for TiffBlocks {}
+/// A file opened read-only through GDAL's virtual file layer (local files, `/vsizip/`,
+/// `/vsicurl/`, …), closed when dropped. The only owner of a VSI handle in the crate.
+pub struct VsiFile(std::ptr::NonNull<gdal_sys::VSILFILE>);
+
+// SAFETY: a VSI handle is not tied to the thread that opened it; `VsiFile` is not `Sync` and
+// every use takes `&mut self`, so one thread at a time uses it.
+unsafe impl Send for VsiFile {}
+
+impl VsiFile {
+    /// Opens `path` for reading; `None` when GDAL cannot.
+    pub fn open(path: &CStr) -> Option<VsiFile> {
+        // SAFETY: both strings are NUL-terminated and live across the call.
+        let fp = unsafe { gdal_sys::VSIFOpenL(path.as_ptr(), c"rb".as_ptr()) };
+        std::ptr::NonNull::new(fp).map(VsiFile)
+    }
+
+    /// Fills `buf` from byte `offset`; false when the file ends first or reading fails.
+    pub fn read_at(&mut self, offset: u64, buf: &mut [u8]) -> bool {
+        // SAFETY: the handle is open (closed only by `drop`) and `buf` is writable for its
+        // whole length.
+        unsafe {
+            gdal_sys::VSIFSeekL(self.0.as_ptr(), offset, 0) == 0
+                && gdal_sys::VSIFReadL(buf.as_mut_ptr().cast(), 1, buf.len(), self.0.as_ptr())
+                    == buf.len()
+        }
+    }
+}
+
+impl Drop for VsiFile {
+    fn drop(&mut self) {
+        // SAFETY: the handle was opened by VSIFOpenL and is closed once, here.
+        unsafe { gdal_sys::VSIFCloseL(self.0.as_ptr()) };
+    }
+}
 
 /// A copy for another reader: same blocks, no open handle (it opens the file per block).
 impl Clone for TiffBlocks {
@@ -76,15 +108,6 @@ impl Clone for TiffBlocks {
             extents: self.extents.clone(),
             fill: self.fill,
             to_nan: self.to_nan,
-        }
-    }
-}
-
-impl Drop for TiffBlocks {
-    fn drop(&mut self) {
-        if let Some(fp) = self.fp.take() {
-            // SAFETY: `fp` was opened by VSIFOpenL and is closed once.
-            unsafe { gdal_sys::VSIFCloseL(fp) };
         }
     }
 }
@@ -161,18 +184,9 @@ impl TiffBlocks {
         if persistent {
             reader.fp = Some(reader.handle()?);
         }
-        // SAFETY: the handle is used only while `band` (and `ds`) are alive, in this function.
-        let c_band = unsafe { band.c_rasterband() };
         let item = |key: String| -> Option<u64> {
-            let key = CString::new(key).ok()?;
-            // SAFETY: valid band handle and NUL-terminated strings; GDAL owns the result.
-            let p =
-                unsafe { gdal_sys::GDALGetMetadataItem(c_band, key.as_ptr(), c"TIFF".as_ptr()) };
-            if p.is_null() {
-                return None;
-            }
-            // SAFETY: GDAL returns a NUL-terminated string.
-            unsafe { CStr::from_ptr(p) }.to_str().ok()?.parse().ok()
+            use gdal::Metadata;
+            band.metadata_item(&key, "TIFF")?.parse().ok()
         };
         for by in 0..grid.blocks_y() {
             for bx in 0..grid.blocks_x() {
@@ -187,34 +201,17 @@ impl TiffBlocks {
         Ok(Some(reader))
     }
 
-    fn handle(&self) -> Result<*mut gdal_sys::VSILFILE> {
-        // SAFETY: both strings are NUL-terminated and live across the call.
-        let fp = unsafe { gdal_sys::VSIFOpenL(self.cpath.as_ptr(), c"rb".as_ptr()) };
-        if fp.is_null() {
-            return Err(Error::Runtime(format!("{}: cannot be opened", self.path)));
-        }
-        Ok(fp)
+    fn handle(&self) -> Result<VsiFile> {
+        VsiFile::open(&self.cpath)
+            .ok_or_else(|| Error::Runtime(format!("{}: cannot be opened", self.path)))
     }
 
     fn read_at(&mut self, offset: u64, buf: &mut [u8]) -> Result<()> {
-        let (fp, own) = match self.fp {
-            Some(fp) => (fp, false),
-            None => (self.handle()?, true),
+        let ok = match &mut self.fp {
+            Some(fp) => fp.read_at(offset, buf),
+            None => self.handle()?.read_at(offset, buf),
         };
-        // SAFETY: `fp` is open and `buf` is writable for its length; a handle opened here is
-        // closed here.
-        let got = unsafe {
-            let got = if gdal_sys::VSIFSeekL(fp, offset, 0) != 0 {
-                0
-            } else {
-                gdal_sys::VSIFReadL(buf.as_mut_ptr().cast(), 1, buf.len(), fp)
-            };
-            if own {
-                gdal_sys::VSIFCloseL(fp);
-            }
-            got
-        };
-        if got != buf.len() {
+        if !ok {
             return Err(Error::Runtime(format!(
                 "{}: reading {} bytes at offset {offset} failed (truncated file?)",
                 self.path,
@@ -287,7 +284,7 @@ impl BlockSource for TiffBlocks {
                             &mut got,
                         )
                     };
-                    if ok.is_null() || got < needed || got % row_bytes != 0 {
+                    if ok.is_null() || got < needed || !got.is_multiple_of(row_bytes) {
                         return Err(self.corrupt(bx, by, "does not inflate to its block size"));
                     }
                     got
