@@ -230,7 +230,12 @@ impl ClassWriter for ClassRaster {
             // One tile is one block: compressed and written now, on this thread while the
             // workers classify the next tiles, instead of piling up in GDAL's cache until
             // `close` (which then took 0.2 s at the end of the 72 Mpx benchmark).
-            Some(b) if core.x.is_multiple_of(b) && core.y.is_multiple_of(b) && core.w <= b && core.h <= b => {
+            Some(b)
+                if core.x.is_multiple_of(b)
+                    && core.y.is_multiple_of(b)
+                    && core.w <= b
+                    && core.h <= b =>
+            {
                 // A whole block of bytes (an edge tile padded with 0, which GDAL never reads
                 // back: it lies outside the raster).
                 let data = if core.w == b && core.h == b {
