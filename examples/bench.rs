@@ -2,6 +2,7 @@
 //!
 //! ```sh
 //! cargo run --release --example bench [-- --size 8485 --runs 3 --dir target/bench]
+//!     [--baseline OTHER-landing-sites-binary]
 //! ```
 //! Creates a DSM/DTM pair with `synth` (rolling landscape; GeoTIFF, DEFLATE, floating-point
 //! predictor, 512×512 blocks, as national tiles are stored), then alternately runs
@@ -9,8 +10,10 @@
 //! one process per model, in parallel), `landing-sites detect` with default settings and
 //! `detect --threads 1`, each under `/usr/bin/time -v`. Then once `detect` reading through
 //! GDAL's RasterIO instead of the direct GeoTIFF reader, and `detect` on a 4×4 VRT mosaic of
-//! the same pair (16× the pixels) for memory flatness. Prints medians and ratios; asserts
-//! nothing.
+//! the same pair (16× the pixels) for memory flatness. `detect --min-radius 4` and
+//! `detect --zones` are alternated with the others. With `--baseline BIN`, `BIN detect` (e.g.
+//! a build of an earlier commit) is alternated too, for a before/after ratio in one run.
+//! Prints medians and ratios; asserts nothing.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -135,7 +138,11 @@ fn main() {
         cmd.extend_from_slice(extra);
         timed_env(&cmd, env)
     };
+    let baseline = arg("--baseline", "");
+    let zones_out = s(&dir.join("zones.gpkg"));
     let (mut gd, mut dec, mut det, mut det_rss, mut one) = (vec![], vec![], vec![], vec![], vec![]);
+    let (mut radius, mut zones, mut zones_rss, mut base, mut base_rss) =
+        (vec![], vec![], vec![], vec![], vec![]);
     for i in 0..runs {
         eprintln!("run {}/{runs}", i + 1);
         gd.push(timed(&["gdaldem", "slope", "-compute_edges", "-q", &dsm_s, &slope]).wall);
@@ -147,6 +154,17 @@ fn main() {
         det.push(m.wall);
         det_rss.push(m.rss_mib);
         one.push(detect(&["--threads", "1"], &[]).wall);
+        radius.push(detect(&["--min-radius", "4"], &[]).wall);
+        let z = detect(&["--zones", &zones_out], &[]);
+        zones.push(z.wall);
+        zones_rss.push(z.rss_mib);
+        if !baseline.is_empty() {
+            let b = timed(&[
+                &baseline, "detect", "--dsm", &dsm_s, "--dtm", &dtm_s, "--out", &out, "-q",
+            ]);
+            base.push(b.wall);
+            base_rss.push(b.rss_mib);
+        }
     }
     // Without the direct GeoTIFF reader: what `tiff`/`blocks` buy on this input.
     let rasterio = detect(&[], &[("LANDING_SITES_DIRECT_READ", "0")]);
@@ -189,6 +207,21 @@ fn main() {
         rasterio.wall, rasterio.rss_mib
     );
     println!("| peak RSS of detect, {mpx:.0} Mpx | **{rss:.0} MiB** |");
+    let (r, z) = (median(radius), median(zones));
+    let zrss = zones_rss.iter().cloned().fold(0.0, f64::max);
+    println!(
+        "| `detect --min-radius 4` | {r:.2} s, **{:.2}×** detect |",
+        r / t
+    );
+    println!(
+        "| `detect --zones` | {z:.2} s, **{:.2}×** detect, peak RSS {zrss:.0} MiB |",
+        z / t
+    );
+    if !base.is_empty() {
+        let b = median(base);
+        let brss = base_rss.iter().cloned().fold(0.0, f64::max);
+        println!("| baseline `{baseline} detect` | {b:.2} s, {brss:.0} MiB; this build / baseline **{:.2}** (time), {:.2} (RSS) |", t / b, rss / brss);
+    }
     println!("| peak RSS of detect, {:.0} Mpx (4×4 VRT mosaic of the same pair) | **{:.0} MiB** ({:+.0} %), {:.1} s ({:.1} Mpx/s) |", 16.0 * mpx, bigm.rss_mib, 100.0 * (bigm.rss_mib / rss - 1.0), bigm.wall, 16.0 * mpx / bigm.wall);
     let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
     println!();

@@ -5,6 +5,6 @@ pub mod cluster;
 /// The `detect` command: inputs → engine → COG, with summary.
 pub mod detect;
 /// Steps on the class raster after pass 2: `--min-radius` and `--zones`.
-pub mod post;
+pub(crate) mod post;
 /// Incremental, resumable runs: the state directory.
-pub mod state;
+pub(crate) mod state;

@@ -4,17 +4,17 @@ mod inputs;
 pub use inputs::*;
 
 /// Decoded source blocks, their cache, and the TIFF floating-point predictor.
-pub mod blocks;
+pub(crate) mod blocks;
 /// The class raster, the Cloud-Optimised GeoTIFF, atomic publication.
 pub mod cog;
 /// VRT mosaics of plain GeoTIFFs read as painted pieces over one block cache.
-pub mod mosaic;
+pub(crate) mod mosaic;
 /// A downsampled PNG preview in the class colours.
-pub mod preview;
+pub(crate) mod preview;
 /// Direct block reads of plain Float32 GeoTIFFs (offsets, VSI bytes, GDAL's zlib).
-pub mod tiff;
+pub(crate) mod tiff;
 /// OGR output of the zones as polygons with their attributes.
-pub mod vector;
+pub(crate) mod vector;
 
 impl crate::Error {
     /// A GDAL call failed while running (exit 1).

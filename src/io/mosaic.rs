@@ -124,11 +124,6 @@ impl MosaicPlan {
             buckets,
         }))
     }
-
-    /// Files the mosaic reads.
-    pub fn files(&self) -> usize {
-        self.files.len()
-    }
 }
 
 /// The index squares a rectangle meets.
