@@ -27,7 +27,7 @@ pub mod commands;
 #[cfg(feature = "gdal")]
 pub mod io;
 
-pub use algo::params::{CellSize, Connectivity, Method, Order, Params, Quadtree};
+pub use algo::params::{CellSize, Connectivity, DsmGaps, Method, Order, Params, Quadtree};
 pub use algo::{grid, slope};
 
 /// Footprint-aware safety (`--min-radius`): the distance transform and the tiled filter.

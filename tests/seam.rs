@@ -4,8 +4,10 @@
 mod common;
 
 use common::{oracle, Spec};
-use landing_sites::engine::{run_in_memory, run_inputs_in_memory, MemoryInputs, SinglePrecision};
-use landing_sites::{CellSize, Connectivity, Order, Params};
+use landing_sites::engine::{
+    run_in_memory, run_inputs_in_memory, Excluding, MemoryInputs, SinglePrecision,
+};
+use landing_sites::{CellSize, Connectivity, DsmGaps, Order, Params};
 use proptest::prelude::*;
 
 /// A random scene: terrain from a few levels (so both flat runs and steep steps occur), objects,
@@ -61,20 +63,22 @@ proptest! {
         strict in any::<bool>(),
         min_area in 1.0f64..40.0,
         cell in prop_oneof![Just(1.0f64), Just(0.5), Just(2.0)],
+        gaps_ground in any::<bool>(),
     ) {
         let tile = tile_for(tile_choice, w, h, random);
         let conn = if four { Connectivity::Four } else { Connectivity::Eight };
         let order = if strict { Order::Strict } else { Order::Paper };
-        let params = Params::new(10.0, 0.5, min_area, conn, order).unwrap();
+        let gaps = if gaps_ground { DsmGaps::Ground } else { DsmGaps::NoSurface };
+        let params = Params::new(10.0, 0.5, min_area, conn, order).unwrap().with_dsm_gaps(gaps);
         let cs = CellSize::new(cell, cell).unwrap();
         let inputs = MemoryInputs { width: w, height: h, dsm: dsm.clone(), dtm: dtm.clone() };
         let (got, stats) = run_in_memory(&inputs, &params, cs, tile, threads).unwrap();
         let want = oracle(&dsm, &dtm, w, h, Spec {
-            dx: cell, dy: cell, min_area, four, strict, ..Spec::default()
+            dx: cell, dy: cell, min_area, four, strict, gaps_ground, ..Spec::default()
         });
         prop_assert_eq!(&got, &want.classes, "tile {} threads {}", tile, threads);
         prop_assert_eq!(stats.zones, want.zones);
-        let mut counts = [0u64; 4];
+        let mut counts = [0u64; 6];
         for &c in &want.classes { counts[c as usize] += 1; }
         prop_assert_eq!(stats.class_counts, counts);
     }
@@ -111,6 +115,44 @@ proptest! {
         prop_assert_eq!(&got, &want);
         prop_assert_eq!(stats.class_counts, want_stats.class_counts);
         prop_assert_eq!(stats.zones, want_stats.zones);
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+    /// Exclusion masks (`--exclude`): excluded pixels are class 5 and split zones, exactly as
+    /// the whole-raster oracle says, for every tile size and thread count.
+    #[test]
+    fn exclusions_are_seam_exact(
+        (w, h, dsm, dtm) in scene(),
+        tile_choice in 0u8..6,
+        random in 0usize..1000,
+        threads in 1usize..=3,
+        strict in any::<bool>(),
+        lines in proptest::collection::vec((0usize..48, any::<bool>()), 0..4),
+    ) {
+        // Excluded rows and columns (roads through fields), plus a scatter.
+        let mut excluded = vec![false; w * h];
+        for (i, e) in excluded.iter_mut().enumerate() {
+            let (x, y) = (i % w, i / w);
+            *e = (i * 7919) % 37 == 0
+                || lines.iter().any(|&(k, row)| if row { y == k % h } else { x == k % w });
+        }
+        let tile = tile_for(tile_choice, w, h, random);
+        let order = if strict { Order::Strict } else { Order::Paper };
+        let params = Params::new(10.0, 0.5, 6.0, Connectivity::Eight, order).unwrap();
+        let cs = CellSize::new(1.0, 1.0).unwrap();
+        let inputs = Excluding {
+            inputs: MemoryInputs { width: w, height: h, dsm: dsm.clone(), dtm: dtm.clone() },
+            excluded: excluded.clone(),
+        };
+        let (got, stats) = run_inputs_in_memory(&inputs, w, h, &params, cs, tile, threads).unwrap();
+        let want = common::oracle_excluding(&dsm, &dtm, &excluded, w, h, Spec {
+            min_area: 6.0, strict, ..Spec::default()
+        });
+        prop_assert_eq!(&got, &want.classes, "tile {} threads {}", tile, threads);
+        prop_assert_eq!(stats.zones, want.zones);
     }
 }
 
@@ -269,8 +311,14 @@ fn quadtree_oracle(
     let tol = q.merge_tolerance_m as f32;
     let mut out = vec![0u8; w * h];
     let mut seen = vec![false; w * h];
+    // SPEC step 1 (default): a DSM gap over valid DTM is class 4 and in no zone.
+    let gap = |i: usize| valid[i] && dsm[i].is_nan();
     for start in 0..w * h {
         if !valid[start] {
+            continue;
+        }
+        if gap(start) {
+            out[start] = 4;
             continue;
         }
         if level[start].is_none() {
@@ -302,7 +350,7 @@ fn quadtree_oracle(
             }
             for n in around {
                 if let (Some(a), Some(b)) = (level[p], level[n]) {
-                    if !seen[n] && (a - b).abs() <= tol {
+                    if !seen[n] && !gap(n) && (a - b).abs() <= tol {
                         seen[n] = true;
                         members.push(n);
                     }

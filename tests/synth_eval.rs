@@ -318,9 +318,10 @@ fn quadtree_ignores_objects_and_the_paper_method_is_more_precise() {
     let p = precision(&t.path().join("paper.tif"), &[]);
     assert!(p >= 0.9 && p > q, "paper {p} quadtree {q}");
     let (_, _, px) = read_u8(&qt);
+    // The quadtree ignores objects (no class 3); DSM gaps are class 4 as for every method.
     assert!(
-        px.iter().all(|&c| c <= 2),
-        "quadtree output has classes 0..=2 only"
+        px.iter().all(|&c| c <= 2 || c == 4),
+        "quadtree output has classes 0, 1, 2 and 4 only"
     );
     assert!(px.contains(&1));
     common::validate_cog(&qt);

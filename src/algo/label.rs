@@ -49,6 +49,8 @@ pub enum ByteMask {
     NonZero,
     AtLeast(u8),
     Equal(u8),
+    /// `lo..=hi`.
+    Between(u8, u8),
 }
 
 const LOW7: u64 = 0x7f7f_7f7f_7f7f_7f7f;
@@ -68,6 +70,7 @@ impl ByteMask {
             ByteMask::NonZero => b != 0,
             ByteMask::AtLeast(k) => b >= k,
             ByteMask::Equal(k) => b == k,
+            ByteMask::Between(lo, hi) => (lo..=hi).contains(&b),
         }
     }
     /// Bit 7 of each byte of the result set where that byte of `x` is taken.
@@ -78,6 +81,9 @@ impl ByteMask {
             // b + (128 − k) reaches bit 7 exactly when b ≥ k, with no carry out for b < 128.
             ByteMask::AtLeast(k) => (x + (128 - u64::from(k.min(128))) * ONES) & HIGH,
             ByteMask::Equal(k) => !nonzero_bytes(x ^ (u64::from(k) * ONES)) & HIGH,
+            ByteMask::Between(lo, hi) => {
+                ByteMask::AtLeast(lo).word(x) & !ByteMask::AtLeast(hi.saturating_add(1)).word(x)
+            }
         }
     }
 }
@@ -340,6 +346,8 @@ mod tests {
             ByteMask::AtLeast(1),
             ByteMask::Equal(3),
             ByteMask::Equal(0),
+            ByteMask::Between(3, 4),
+            ByteMask::Between(1, 1),
         ];
         let mut got = vec![];
         for _ in 0..3000 {
@@ -351,7 +359,7 @@ mod tests {
                 row[i] = if sticky && i > 0 && next(5) != 0 {
                     row[i - 1]
                 } else {
-                    next(5) as u8
+                    next(7) as u8
                 };
             }
             for take in masks {

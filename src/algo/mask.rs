@@ -3,7 +3,7 @@
 //! A pixel's [`Cell`] is everything the later steps need to know about it, in one byte; it is
 //! what the first pass keeps as its per-tile scratch.
 
-use crate::algo::params::{CellSize, Order, Params};
+use crate::algo::params::{CellSize, DsmGaps, Order, Params};
 use crate::algo::sample::Sample;
 
 /// What steps 1–3 say about one pixel.
@@ -20,6 +20,10 @@ pub enum Cell {
     Flat = 3,
     /// Slope within the threshold, object on it.
     FlatObject = 4,
+    /// DTM valid, DSM missing (no LiDAR return), with [`DsmGaps::NoSurface`]: never landing.
+    NoSurface = 5,
+    /// Inside an exclusion layer (`--exclude`): never landing.
+    Excluded = 6,
 }
 
 impl Cell {
@@ -30,6 +34,8 @@ impl Cell {
             2 => Cell::SteepObject,
             3 => Cell::Flat,
             4 => Cell::FlatObject,
+            5 => Cell::NoSurface,
+            6 => Cell::Excluded,
             _ => return None,
         })
     }
@@ -54,8 +60,19 @@ pub mod class {
     pub const LANDING: u8 = 1;
     pub const NO_LANDING: u8 = 2;
     pub const OBJECT: u8 = 3;
+    pub const NO_SURFACE: u8 = 4;
+    pub const EXCLUDED: u8 = 5;
     /// Number of classes, for per-class counts.
-    pub const COUNT: usize = 4;
+    pub const COUNT: usize = 6;
+    /// Each class's name, as metadata, category names and legends show it.
+    pub const NAMES: [&str; COUNT] = [
+        "nodata",
+        "landing",
+        "steep-or-small",
+        "object",
+        "no-surface-data",
+        "excluded",
+    ];
 }
 
 /// The final class of a pixel given its cell and whether its component is large (step 5).
@@ -67,7 +84,39 @@ pub fn final_class(cell: Cell, large: bool) -> u8 {
         Cell::Steep => class::NO_LANDING,
         Cell::Flat if large => class::LANDING,
         Cell::Flat => class::NO_LANDING,
+        Cell::NoSurface => class::NO_SURFACE,
+        Cell::Excluded => class::EXCLUDED,
     }
+}
+
+/// What the kernel cannot see, laid over its cells (SPEC step 1): a core pixel inside an
+/// exclusion layer becomes [`Cell::Excluded`], and, with [`DsmGaps::NoSurface`], one whose DSM
+/// is missing over a valid DTM becomes [`Cell::NoSurface`]. `dsm_gaps` marks the core pixels
+/// whose DSM was missing (before the fill); `excluded` is empty or one flag per core pixel.
+/// Nodata (DTM missing) stays nodata.
+pub fn overlay(cells: &mut [Cell], dsm_gaps: &[bool], excluded: &[bool], params: &Params) {
+    if params.dsm_gaps() == DsmGaps::NoSurface {
+        for (c, &gap) in cells.iter_mut().zip(dsm_gaps) {
+            if gap && *c != Cell::Nodata {
+                *c = Cell::NoSurface;
+            }
+        }
+    }
+    for (c, &ex) in cells.iter_mut().zip(excluded) {
+        if ex && *c != Cell::Nodata {
+            *c = Cell::Excluded;
+        }
+    }
+}
+
+/// The core pixels of a padded `pw × ph` window whose DSM is missing and DTM present.
+pub fn dsm_gaps<T: Sample>(dsm: &[T], dtm: &[T], pw: usize, ph: usize) -> Vec<bool> {
+    let mut gaps = Vec::with_capacity((pw - 2) * (ph - 2));
+    for y in 1..ph - 1 {
+        let (s, t) = (&dsm[y * pw + 1..][..pw - 2], &dtm[y * pw + 1..][..pw - 2]);
+        gaps.extend(s.iter().zip(t).map(|(s, t)| s.is_nan() && !t.is_nan()));
+    }
+    gaps
 }
 
 /// Step 1's gap fill, in place on padded buffers: a DSM gap takes the DTM value; where the DTM

@@ -47,6 +47,26 @@ impl fmt::Display for Order {
     }
 }
 
+/// What a DSM gap over valid DTM (no LiDAR return: mostly water, also glass and dark roofs) is
+/// (SPEC.md step 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DsmGaps {
+    /// Class 4, *no surface data*: never landing, and not part of any zone (the default).
+    NoSurface,
+    /// The paper's rule: the gap takes the DTM's value, as if it were bare ground.
+    Ground,
+}
+
+impl fmt::Display for DsmGaps {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            DsmGaps::NoSurface => "no-surface",
+            DsmGaps::Ground => "ground",
+        })
+    }
+}
+
 /// The quadtree height-variance comparator of the paper (`detect --method quadtree`).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Quadtree {
@@ -96,6 +116,12 @@ pub struct Params {
     connectivity: Connectivity,
     order: Order,
     method: Method,
+    #[serde(default = "no_surface")]
+    dsm_gaps: DsmGaps,
+}
+
+fn no_surface() -> DsmGaps {
+    DsmGaps::NoSurface
 }
 
 fn positive(name: &'static str, value: f64) -> Result<f64, ParamError> {
@@ -126,7 +152,18 @@ impl Params {
             connectivity,
             order,
             method: Method::Paper,
+            dsm_gaps: DsmGaps::NoSurface,
         })
+    }
+
+    /// The same thresholds with another rule for DSM gaps.
+    pub fn with_dsm_gaps(self, dsm_gaps: DsmGaps) -> Self {
+        Params { dsm_gaps, ..self }
+    }
+
+    /// What DSM gaps over valid DTM are.
+    pub fn dsm_gaps(&self) -> DsmGaps {
+        self.dsm_gaps
     }
 
     /// The same thresholds with the quadtree comparator, validated.
@@ -182,7 +219,8 @@ impl Params {
         }
     }
 
-    /// The paper's defaults: 10°, 0.5 m, 100 m², 8-connected, paper order.
+    /// The tool's defaults: 10°, 0.5 m, 100 m², 8-connected, paper order, DSM gaps are
+    /// class 4. (The paper itself fills gaps from the DTM: `.with_dsm_gaps(DsmGaps::Ground)`.)
     pub fn paper_defaults() -> Self {
         Params::new(10.0, 0.5, 100.0, Connectivity::Eight, Order::Paper).expect("valid defaults")
     }

@@ -9,7 +9,7 @@ use thiserror::Error;
 use crate::algo::grid::{TileId, Window};
 use crate::algo::label::{label_counting, label_levels, perimeter, ByteMask, Labels, Perimeter};
 use crate::algo::mask::{self, Cell};
-use crate::algo::params::{CellSize, Method, Order, Params};
+use crate::algo::params::{CellSize, DsmGaps, Method, Order, Params};
 use crate::algo::quadtree;
 use crate::algo::sample::Sample;
 
@@ -20,6 +20,8 @@ pub struct TileInput<T = f64> {
     pub window: Window,
     pub dsm: Vec<T>,
     pub dtm: Vec<T>,
+    /// One flag per core pixel inside an exclusion layer (`--exclude`); empty without layers.
+    pub excluded: Vec<bool>,
 }
 
 /// What the global stitch needs from a tile: its perimeter and the size of each seam label.
@@ -46,6 +48,28 @@ pub struct FirstPass {
     pub cells: Vec<Cell>,
     /// With the quadtree: each pixel's block mean (its merge level); empty otherwise.
     pub levels: Vec<f32>,
+    /// What the input checks need from the tile (see `commands::detect`: swapped models).
+    pub checks: Checks,
+}
+
+/// Per-tile counts behind the swapped-models check, kept with the scratch so a tile reused
+/// from an earlier run still counts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Checks {
+    /// Pixels valid in both models whose DSM lies more than [`BELOW_DTM_M`] below the DTM.
+    pub below_dtm: u64,
+    /// Pixels valid in both models whose DSM lies more than the object height above the DTM.
+    pub above_dtm: u64,
+    /// Pixels valid in both models.
+    pub valid_both: u64,
+}
+
+impl Checks {
+    pub fn add(&mut self, o: &Checks) {
+        self.below_dtm += o.below_dtm;
+        self.above_dtm += o.above_dtm;
+        self.valid_both += o.valid_both;
+    }
 }
 
 /// Labels the cells of a tile the way both passes must: same mask, same order, same numbers.
@@ -61,7 +85,7 @@ pub fn label_cells(
         Method::Paper => {
             // The codes of `Cell`: Flat = 3, FlatObject = 4 (see `Cell::labelled`).
             let take = match params.order() {
-                Order::Paper => ByteMask::AtLeast(Cell::Flat as u8),
+                Order::Paper => ByteMask::Between(Cell::Flat as u8, Cell::FlatObject as u8),
                 Order::Strict => ByteMask::Equal(Cell::Flat as u8),
             };
             let clear = ByteMask::Equal(Cell::Flat as u8);
@@ -96,14 +120,20 @@ pub fn first_pass<T: Sample>(
 ) -> FirstPass {
     let (pw, ph) = input.window.padded_size();
     let (w, h) = (pw - 2, ph - 2);
+    let (below_dtm, valid_both, above_dtm) = swap_counts(input, params);
+    let gaps = match params.dsm_gaps() {
+        DsmGaps::NoSurface => mask::dsm_gaps(&input.dsm, &input.dtm, pw, ph),
+        DsmGaps::Ground => Vec::new(),
+    };
     mask::fill_dsm_gaps(&mut input.dsm, &input.dtm);
-    let (cells, levels) = match params.method() {
+    let (mut cells, levels) = match params.method() {
         Method::Paper => (
             mask::cells(&input.dsm, &input.dtm, pw, ph, cell, params),
             Vec::new(),
         ),
         Method::Quadtree(q) => quadtree::cells(&input.dsm, pw, ph, input.window.core(), &q),
     };
+    mask::overlay(&mut cells, &gaps, &input.excluded, params);
     let (labels, perim, seam_of, clear) = label_cells(&cells, &levels, w, h, params);
     let n_seam = perim.count as usize;
     let mut seam_sizes = vec![0u64; n_seam];
@@ -131,7 +161,37 @@ pub fn first_pass<T: Sample>(
         interior_zones,
         cells,
         levels,
+        checks: Checks {
+            below_dtm,
+            above_dtm,
+            valid_both,
+        },
     }
+}
+
+/// How far below the DTM a DSM pixel must lie to count as "under the ground" in [`Checks`].
+pub const BELOW_DTM_M: f64 = 0.5;
+
+/// The core's pixels valid in both models with DSM < DTM − [`BELOW_DTM_M`], with DSM − DTM >
+/// the object height, and valid in both, before any fill.
+fn swap_counts<T: Sample>(input: &TileInput<T>, params: &Params) -> (u64, u64, u64) {
+    let (pw, ph) = input.window.padded_size();
+    let (mut below, mut valid, mut above) = (0u64, 0u64, 0u64);
+    let object = params.object_height_m();
+    for y in 1..ph - 1 {
+        let s = &input.dsm[y * pw + 1..][..pw - 2];
+        let t = &input.dtm[y * pw + 1..][..pw - 2];
+        for (s, t) in s.iter().zip(t) {
+            let (s, t) = (s.to_f64(), t.to_f64());
+            if s.is_nan() || t.is_nan() {
+                continue;
+            }
+            valid += 1;
+            below += u64::from(s < t - BELOW_DTM_M);
+            above += u64::from(s - t > object);
+        }
+    }
+    (below, valid, above)
 }
 
 #[derive(Debug, Error, PartialEq)]
@@ -144,7 +204,7 @@ pub enum DecodeError {
     Malformed(&'static str),
 }
 
-const MAGIC: &[u8; 8] = b"LSTILE01";
+const MAGIC: &[u8; 8] = b"LSTILE02";
 
 /// FNV-1a: cheap, dependency-free detection of torn or corrupted scratch files.
 fn fnv1a(bytes: &[u8]) -> u64 {
@@ -174,6 +234,13 @@ impl FirstPass {
             b.extend_from_slice(&(v as u64).to_le_bytes());
         }
         b.extend_from_slice(&self.interior_zones.to_le_bytes());
+        for v in [
+            self.checks.below_dtm,
+            self.checks.above_dtm,
+            self.checks.valid_both,
+        ] {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
         for edge in [&p.top, &p.bottom, &p.left, &p.right] {
             for v in edge {
                 b.extend_from_slice(&v.to_le_bytes());
@@ -212,6 +279,11 @@ impl FirstPass {
         let height = r.u64()? as usize;
         let count = r.u64()? as u32;
         let interior_zones = r.u64()?;
+        let checks = Checks {
+            below_dtm: r.u64()?,
+            above_dtm: r.u64()?,
+            valid_both: r.u64()?,
+        };
         let top = r.u32s(width)?;
         let bottom = r.u32s(width)?;
         let left = r.u32s(height)?;
@@ -247,6 +319,7 @@ impl FirstPass {
             interior_zones,
             cells,
             levels,
+            checks,
         };
         if !fp.levels.is_empty() {
             fp.seams.perimeter.set_levels(&fp.levels, width, height);
@@ -304,6 +377,7 @@ mod tests {
                 window,
                 dsm,
                 dtm,
+                excluded: Vec::new(),
             },
             &Params::paper_defaults(),
             CellSize::new(1.0, 1.0).unwrap(),

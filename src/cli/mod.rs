@@ -219,7 +219,8 @@ pub struct EvalCli {
 const DETECT_EXAMPLES: &str = "\
 Output classes (uint8, colour table included):
   0 nodata (DTM missing)   1 landing zone (blue)   2 too steep or too small (light blue)
-  3 building or vegetation (yellow)
+  3 building or vegetation (yellow)   4 no surface data: DSM missing, often water (grey)
+  5 excluded by an --exclude layer (red)
 
 Examples:
   # one pair of GeoTIFFs, paper defaults
@@ -228,9 +229,29 @@ Examples:
   # Environment Agency tiles: a directory (or a quoted glob) is mosaicked through a VRT
   landing-sites detect --dsm 'dsm/*.asc' --dtm dtm/ --out zones.tif --summary zones.json
 
+  # roads and rivers from OS Open Zoomstack / OpenStreetMap kept out, 5 m either side
+  landing-sites detect --dsm dsm.tif --dtm dtm.tif --out zones.tif \\
+      --exclude roads.gpkg --exclude rivers.shp --exclude-buffer 5
+
   # a heavier aircraft: gentler slope, larger clear area, objects removed before measuring area
   landing-sites detect --dsm dsm.tif --dtm dtm.tif --out zones.tif \\
       --max-slope 5 --min-area 400 --strict --preview zones.png";
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+pub enum DsmGapsArg {
+    NoSurface,
+    Ground,
+}
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+pub enum AcceptArg {
+    /// DSM below the DTM over much of the raster
+    SwappedModels,
+    /// tiles of one model's folder or glob overlap
+    OverlappingTiles,
+    /// one model declares a CRS, the other none
+    OneSidedCrs,
+}
 
 #[derive(Clone, Copy, PartialEq, ValueEnum)]
 pub enum ConnArg {
@@ -270,6 +291,11 @@ pub struct MethodCli {
     /// Pixel connectivity of zones: 8 (corners touch) or 4 (edges only)
     #[arg(long, value_enum, default_value = "8")]
     connectivity: ConnArg,
+    /// What a DSM gap over valid DTM is (no LiDAR return: mostly water, also glass and dark
+    /// roofs): no-surface = class 4, never landing; ground = the paper's rule, filled from
+    /// the DTM as bare ground (only when you know your gaps are ground)
+    #[arg(long, value_enum, default_value = "no-surface")]
+    pub dsm_gaps: DsmGapsArg,
     /// Remove objects before measuring areas, so every zone is at least --min-area of clear
     /// ground (default: the paper's order, objects cut out after the area filter)
     #[arg(long)]
@@ -337,6 +363,23 @@ pub struct DetectCli {
     /// slope statistics and inscribed radius (GeoPackage; GeoJSON if the name ends in .geojson)
     #[arg(long, value_name = "ZONES.gpkg")]
     zones: Option<PathBuf>,
+    /// An exclusion layer: any OGR vector (GeoPackage, Shapefile, GeoJSON, FlatGeobuf;
+    /// polygons, lines, points) or a raster mask (non-zero = excluded), in any CRS. Its pixels
+    /// become class 5 before zones are formed. Repeatable
+    #[arg(long, value_name = "PATH")]
+    exclude: Vec<String>,
+    /// Widen every excluded feature by this many metres (e.g. half a road's width plus a margin)
+    #[arg(
+        long,
+        value_name = "M",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    exclude_buffer: f64,
+    /// Go on although an input check failed, and record it in the summary: swapped-models,
+    /// overlapping-tiles, one-sided-crs. Repeatable
+    #[arg(long, value_enum, value_name = "CHECK")]
+    accept: Vec<AcceptArg>,
     /// Keep per-tile results in DIR so a later run recomputes only the tiles whose source files
     /// changed, resumes after a crash, and skips the whole run when nothing changed
     /// (docs/NIGHTLY.md). One run at a time per DIR.

@@ -2,13 +2,14 @@
 //! report a person reads on stderr (or the data a script reads on stdout).
 
 use landing_sites::cluster::{self, PlanRequest};
-use landing_sites::detect::{detect, DetectArgs, Report, Summary};
+use landing_sites::detect::{detect, Accept, DetectArgs, Report, Summary};
 use landing_sites::engine::progress::Mode;
 use landing_sites::synth::{generate, Landscape, SynthParams};
-use landing_sites::{Connectivity, Error, Order, Params, Quadtree, Threads};
+use landing_sites::{Connectivity, DsmGaps, Error, Order, Params, Quadtree, Threads};
 
 use super::{
-    Command, ConnArg, DetectCli, EvalCli, LandscapeArg, MethodArg, MethodCli, PlanCli, SynthCli,
+    AcceptArg, Command, ConnArg, DetectCli, DsmGapsArg, EvalCli, LandscapeArg, MethodArg,
+    MethodCli, PlanCli, SynthCli,
 };
 
 /// Runs one parsed command.
@@ -71,7 +72,11 @@ impl MethodCli {
             self.min_area,
             connectivity,
             order,
-        )?;
+        )?
+        .with_dsm_gaps(match self.dsm_gaps {
+            DsmGapsArg::NoSurface => DsmGaps::NoSurface,
+            DsmGapsArg::Ground => DsmGaps::Ground,
+        });
         if self.method != MethodArg::Quadtree {
             return Ok(params);
         }
@@ -101,6 +106,17 @@ fn run_detect(c: DetectCli) -> Result<(), Error> {
         state: c.state,
         min_radius: c.min_radius,
         zones: c.zones,
+        exclude: c.exclude,
+        exclude_buffer: c.exclude_buffer,
+        accept: c
+            .accept
+            .iter()
+            .map(|a| match a {
+                AcceptArg::SwappedModels => Accept::SwappedModels,
+                AcceptArg::OverlappingTiles => Accept::OverlappingTiles,
+                AcceptArg::OneSidedCrs => Accept::OneSidedCrs,
+            })
+            .collect(),
     };
     let report = detect(&args)?;
     if !c.quiet {

@@ -226,7 +226,7 @@ pub fn pass1(dir: &Path, shard: usize, progress: Mode) -> Result<(usize, usize)>
         .filter(|&t| scratch.reuse(grid.index(t)).is_none())
         .collect();
     let inputs = GdalInputs::new(o.dsm, o.dtm);
-    engine::pass1(&o.cfg, &todo, &inputs, &scratch, &mut |_, _| {})?;
+    engine::pass1(&o.cfg, &todo, &inputs, &scratch, &mut |_, _, _| {})?;
     Ok((mine.len() - todo.len(), todo.len()))
 }
 
@@ -295,7 +295,11 @@ fn strip_path(dir: &Path, i: usize) -> PathBuf {
 }
 
 /// `classify --shard I`: second pass of the shard's tiles into its strip.
-pub fn classify(dir: &Path, shard: usize, progress: Mode) -> Result<[u64; 4]> {
+pub fn classify(
+    dir: &Path,
+    shard: usize,
+    progress: Mode,
+) -> Result<[u64; crate::algo::mask::class::COUNT]> {
     let o = open(dir, progress)?;
     let grid = o.cfg.grid;
     check_shard(&o.plan, shard)?;

@@ -17,7 +17,9 @@ use crate::engine::config::{RunConfig, Threads};
 use crate::engine::progress::Mode;
 use crate::engine::{self, DirScratch, RunStats};
 use crate::error::{Error, Result};
+use crate::io::checks;
 use crate::io::cog::{self, ClassRaster, GeoRef};
+use crate::io::exclude::ExclusionLayers;
 use crate::io::preview;
 use crate::io::{self, GdalInputs, Nodata, RasterInfo};
 
@@ -39,6 +41,35 @@ pub struct DetectArgs {
     pub min_radius: Option<f64>,
     /// `--zones FILE`: the landing zones as polygons (GeoPackage, or GeoJSON by extension).
     pub zones: Option<PathBuf>,
+    /// `--exclude PATH…`: vector layers or raster masks whose pixels can never be landing.
+    pub exclude: Vec<String>,
+    /// `--exclude-buffer M`: every excluded feature widened by this many metres.
+    pub exclude_buffer: f64,
+    /// `--accept CHECK…`: input checks the user overrides (recorded in the summary).
+    pub accept: Vec<Accept>,
+}
+
+/// An input check that refuses a run unless the user accepts it (`--accept`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Accept {
+    /// The pixels say the DSM and the DTM are swapped (see `io::checks::swapped_models`).
+    SwappedModels,
+    /// Tiles of one model's folder or glob overlap (usually: a folder holding both models).
+    OverlappingTiles,
+    /// One model declares a CRS and the other none.
+    OneSidedCrs,
+}
+
+impl Accept {
+    /// The name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Accept::SwappedModels => "swapped-models",
+            Accept::OverlappingTiles => "overlapping-tiles",
+            Accept::OneSidedCrs => "one-sided-crs",
+        }
+    }
 }
 
 /// What `detect` did.
@@ -83,6 +114,19 @@ pub struct Summary {
     /// With `--state`: tiles kept from earlier runs and tiles computed now.
     pub tiles_reused: u64,
     pub tiles_computed: u64,
+    /// `--exclude` layers and `--exclude-buffer`.
+    pub exclude: Vec<String>,
+    pub exclude_buffer_m: f64,
+    /// Input checks the user overrode with `--accept`, each with what it found (empty when it
+    /// found nothing).
+    pub accepted: Vec<Accepted>,
+}
+
+/// A check overridden with `--accept`, and its finding.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Accepted {
+    pub check: Accept,
+    pub finding: Option<String>,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -99,6 +143,10 @@ pub struct ClassPixels {
     pub landing: u64,
     pub no_landing: u64,
     pub object: u64,
+    /// DTM valid, DSM missing (no LiDAR return): never landing (class 4).
+    pub no_surface: u64,
+    /// Inside an `--exclude` layer (class 5).
+    pub excluded: u64,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -208,6 +256,33 @@ impl DetectArgs {
         Ok(out_dir)
     }
 
+    /// An input check's `finding`: refused (exit 2) unless `--accept` names the check, then
+    /// recorded (and warned about).
+    fn check_input(
+        &self,
+        check: Accept,
+        finding: Option<String>,
+        accepted: &mut Vec<Accepted>,
+    ) -> Result<()> {
+        let accept = self.accept.contains(&check);
+        match (&finding, accept) {
+            (Some(f), false) => Err(Error::Input(format!(
+                "{f} (if this is intended: --accept {})",
+                check.name()
+            ))),
+            (Some(f), true) => {
+                self.warn(&format!("accepted: {f}"));
+                accepted.push(Accepted { check, finding });
+                Ok(())
+            }
+            (None, true) => {
+                accepted.push(Accepted { check, finding });
+                Ok(())
+            }
+            (None, false) => Ok(()),
+        }
+    }
+
     fn quiet(&self) -> bool {
         self.progress == Mode::Quiet
     }
@@ -256,7 +331,27 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     let dtm = io::resolve("DTM", &args.dtm, work.path())?;
     let (cell, crs_warning) = io::check_pair(&dsm, &dtm)?;
     let mut warnings: Vec<String> = crs_warning.into_iter().collect();
+    warnings.extend(
+        [&dsm, &dtm]
+            .into_iter()
+            .filter_map(checks::name_says_other_model),
+    );
     warnings.iter().for_each(|w| args.warn(w));
+    let mut accepted = Vec::new();
+    let overlaps = [&dsm, &dtm].into_iter().find_map(|r| {
+        checks::overlapping_sources(r).map(|(a, b)| {
+            format!(
+                "the {} tiles {a} and {b} overlap: is this a folder holding both the DSM and the DTM?",
+                r.role
+            )
+        })
+    });
+    args.check_input(Accept::OverlappingTiles, overlaps, &mut accepted)?;
+    args.check_input(
+        Accept::OneSidedCrs,
+        checks::one_sided_crs(&dsm, &dtm),
+        &mut accepted,
+    )?;
     let cfg = RunConfig::new(
         dsm.width,
         dsm.height,
@@ -285,8 +380,19 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             return Ok(Report::UpToDate { previous });
         }
     }
-    let inputs = GdalInputs::new(dsm, dtm);
-    let made = produce(
+    let mut inputs = GdalInputs::new(dsm, dtm);
+    if !args.exclude.is_empty() {
+        let d = &inputs.dsm;
+        let layers = ExclusionLayers::open(
+            &args.exclude,
+            args.exclude_buffer,
+            d.geo_transform,
+            d.wkt.clone().or_else(|| inputs.dtm.wkt.clone()),
+            (d.width, d.height),
+        )?;
+        inputs = inputs.with_exclusion(layers);
+    }
+    let mut made = produce(
         args,
         &cfg,
         &inputs,
@@ -294,6 +400,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         state.as_ref(),
         plan.as_ref(),
     )?;
+    accepted.append(&mut made.accepted);
+    made.accepted = accepted;
     let pixels = (cfg.grid.width() * cfg.grid.height()) as u64;
     if made.stats.class_counts[class::NODATA as usize] == pixels {
         let w = "every pixel is nodata (the DTM has no valid pixel): the output is all nodata";
@@ -315,6 +423,7 @@ struct Made {
     crs: Option<String>,
     cog_seconds: f64,
     preview_seconds: f64,
+    accepted: Vec<Accepted>,
 }
 
 /// Work-directory names of the finished outputs.
@@ -361,6 +470,9 @@ fn produce(
         _ => DirScratch::new(work.join("scratch"))?,
     };
     let mut stats = engine::run(cfg, inputs, &scratch, &mut raster)?;
+    let mut accepted = Vec::new();
+    let swapped = checks::swapped_models(&stats.checks);
+    args.check_input(Accept::SwappedModels, swapped, &mut accepted)?;
     let scratch_bytes = engine::dir_bytes(scratch.dir());
     raster.close()?;
     let mut zones_with_disc = None;
@@ -414,6 +526,7 @@ fn produce(
         crs: georef.wkt.as_deref().map(io::crs_name),
         cog_seconds,
         preview_seconds: t.elapsed().as_secs_f64(),
+        accepted,
     })
 }
 
@@ -435,7 +548,7 @@ fn summarise(
     started: Instant,
 ) -> Summary {
     let (grid, cell, stats) = (cfg.grid, cfg.cell, &made.stats);
-    let [nodata, landing, no_landing, object] = stats.class_counts;
+    let [nodata, landing, no_landing, object, no_surface, excluded] = stats.class_counts;
     Summary {
         tool: "landing-sites",
         version: crate::VERSION,
@@ -455,6 +568,8 @@ fn summarise(
             landing,
             no_landing,
             object,
+            no_surface,
+            excluded,
         },
         landing_zones: stats.zones,
         landing_area_m2: landing as f64 * cell.area(),
@@ -474,6 +589,9 @@ fn summarise(
         zone_features: made.zone_features.clone(),
         tiles_reused: stats.tiles_reused,
         tiles_computed: stats.tiles_computed,
+        exclude: args.exclude.clone(),
+        exclude_buffer_m: args.exclude_buffer,
+        accepted: made.accepted.clone(),
     }
 }
 
@@ -545,8 +663,16 @@ fn plan_state(
     cell: CellSize,
     warn: &dyn Fn(&str),
 ) -> Result<StatePlan> {
-    // What the first pass depends on: a change voids the tiles.
-    let base_key = state::base_key(&args.params, grid, dsm.geo_transform, &dsm.wkt, cell);
+    // What the first pass depends on: a change voids the tiles. The exclusion layers' files
+    // (every file GDAL reads for each) count: a changed layer reruns every tile.
+    let mut base_key = state::base_key(&args.params, grid, dsm.geo_transform, &dsm.wkt, cell);
+    for layer in &args.exclude {
+        for f in state::gdal_file_list(Path::new(layer))? {
+            let print = serde_json::to_vec(&(&f, Fingerprint::of(&f).ok())).expect("serialises");
+            base_key = fnv(base_key, &print);
+        }
+    }
+    base_key = fnv(base_key, &args.exclude_buffer.to_le_bytes());
     if let Some(prev) = &st.previous {
         if prev.base_key != base_key {
             warn("the state was made with other parameters, another grid or another version of landing-sites: rebuilding it");
@@ -619,11 +745,12 @@ pub fn metadata(
         ("MIN_AREA_M2", p.min_area_m2().to_string()),
         ("CONNECTIVITY", p.connectivity().to_string()),
         ("ORDER", p.order().to_string()),
+        ("DSM_GAPS", p.dsm_gaps().to_string()),
         ("METHOD", method_description(p)),
         ("CELL_SIZE_M", format!("{} {}", cell.dx(), cell.dy())),
         (
             "CLASSES",
-            "0=nodata 1=landing 2=steep-or-small 3=object".to_string(),
+            "0=nodata 1=landing 2=steep-or-small 3=object 4=no-surface-data 5=excluded".to_string(),
         ),
     ]
     .into_iter()

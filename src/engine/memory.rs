@@ -7,7 +7,7 @@ use crate::algo::sample::Sample;
 use crate::engine::config::{RunConfig, Threads};
 use crate::engine::progress::Mode;
 use crate::engine::scratch::MemoryScratch;
-use crate::engine::{ClassWriter, Inputs, Model, Reader, RunStats};
+use crate::engine::{ClassWriter, Exclusion, Inputs, Model, Reader, RunStats};
 use crate::error::Result;
 
 #[derive(Debug, Clone)]
@@ -112,6 +112,41 @@ impl Inputs for SinglePrecision {
     }
     fn single_precision(&self) -> bool {
         true
+    }
+}
+
+/// [`MemoryInputs`] with an exclusion mask (one flag per pixel, row-major), as `--exclude`
+/// layers give it.
+pub struct Excluding {
+    pub inputs: MemoryInputs,
+    pub excluded: Vec<bool>,
+}
+
+struct MaskExclusion<'a> {
+    width: usize,
+    mask: &'a [bool],
+}
+
+impl Exclusion for MaskExclusion<'_> {
+    fn excluded(&mut self, core: Rect) -> Result<Vec<bool>> {
+        let mut out = Vec::with_capacity(core.len());
+        for r in core.y..core.y + core.h {
+            out.extend_from_slice(&self.mask[r * self.width + core.x..][..core.w]);
+        }
+        Ok(out)
+    }
+}
+
+impl Inputs for Excluding {
+    type Reader<'a> = MemoryReader<'a>;
+    fn reader(&self, model: Model) -> Result<MemoryReader<'_>> {
+        self.inputs.reader(model)
+    }
+    fn exclusion(&self) -> Result<Option<Box<dyn Exclusion + '_>>> {
+        Ok(Some(Box::new(MaskExclusion {
+            width: self.inputs.width,
+            mask: &self.excluded,
+        })))
     }
 }
 

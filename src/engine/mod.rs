@@ -30,7 +30,8 @@ pub mod scratch;
 pub mod zones;
 
 pub use memory::{
-    run_in_memory, run_inputs_in_memory, MemoryInputs, MemoryReader, MemoryWriter, SinglePrecision,
+    run_in_memory, run_inputs_in_memory, Excluding, MemoryInputs, MemoryReader, MemoryWriter,
+    SinglePrecision,
 };
 pub use passes::{pass1, pass2, run};
 pub use scratch::{dir_bytes, DirScratch, MemoryScratch};
@@ -74,6 +75,13 @@ impl<S: ClassSource> ClassSource for std::sync::MutexGuard<'_, S> {
     }
 }
 
+/// Which core pixels of a tile the user's exclusion layers cover (`--exclude`). Each worker
+/// of pass 1 holds its own.
+pub trait Exclusion {
+    /// One flag per pixel of `core`, row-major.
+    fn excluded(&mut self, core: Rect) -> Result<Vec<bool>>;
+}
+
 /// Opens readers. Each reading thread gets its own, and each reader always reads the same
 /// band group of tiles: GDAL caches decoded blocks per dataset, so a halo finds its block in
 /// the cache only if the same dataset decoded the neighbouring tile.
@@ -82,6 +90,10 @@ pub trait Inputs: Sync {
     where
         Self: 'a;
     fn reader(&self, model: Model) -> Result<Self::Reader<'_>>;
+    /// A worker's reader of the exclusion layers; `None` when there are none.
+    fn exclusion(&self) -> Result<Option<Box<dyn Exclusion + '_>>> {
+        Ok(None)
+    }
     /// Whether windows may hold `f32` without changing a value (both inputs Float32).
     fn single_precision(&self) -> bool {
         false
@@ -106,7 +118,7 @@ pub trait ClassWriter {
 /// What a run found and how long each pass took.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct RunStats {
-    /// Pixels per output class 0..=3.
+    /// Pixels per output class (`mask::class`).
     pub class_counts: [u64; class::COUNT],
     /// Large flat components that keep at least one landing pixel.
     pub zones: u64,
@@ -118,6 +130,9 @@ pub struct RunStats {
     pub seconds_pass1: f64,
     pub seconds_stitch: f64,
     pub seconds_pass2: f64,
+    /// What the input checks count over the whole raster (swapped models).
+    #[serde(skip)]
+    pub checks: crate::algo::tile::Checks,
 }
 
 /// Width of the vertical bands tiles are read in (see [`crate::algo::grid::TileGrid::reading_order`]). A band's

@@ -9,10 +9,12 @@ use crate::algo::grid::{TileGrid, TileId, Window};
 use crate::algo::mask::class;
 use crate::algo::sample::Sample;
 use crate::algo::stitch::{SeamTable, Stitcher};
-use crate::algo::tile::{first_pass, Seams, TileInput};
+use crate::algo::tile::{first_pass, Checks, Seams, TileInput};
 use crate::engine::config::RunConfig;
 use crate::engine::driver::{drive, drive_tiles, Feeder, Progress};
-use crate::engine::{ClassWriter, Inputs, Model, Reader, RunStats, Scratch, READ_BAND_PX};
+use crate::engine::{
+    ClassWriter, Exclusion, Inputs, Model, Reader, RunStats, Scratch, READ_BAND_PX,
+};
 use crate::error::Result;
 
 /// Runs pass 1, the stitch and pass 2 over `cfg.grid`.
@@ -31,6 +33,7 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     order.retain(|&id| match scratch.reuse(grid.index(id)) {
         Some(fp) => {
             interior_zones += fp.interior_zones;
+            stats.checks.add(&fp.checks);
             stitcher.add(fp.seams);
             false
         }
@@ -38,9 +41,10 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     });
     stats.tiles_reused = (grid.len() - order.len()) as u64;
     stats.tiles_computed = order.len() as u64;
-    stats.seconds_pass1 = pass1(cfg, &order, inputs, scratch, &mut |seams, zones| {
+    stats.seconds_pass1 = pass1(cfg, &order, inputs, scratch, &mut |seams, zones, checks| {
         stitcher.add(seams);
         interior_zones += zones;
+        stats.checks.add(&checks);
     })?;
 
     let t = std::time::Instant::now();
@@ -57,14 +61,14 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
 }
 
 /// Pass 1 over `tiles` (in reading order): read, compute, keep the scratch; each tile's seams
-/// and interior zone count are handed to `on_seams` on this thread. Returns its seconds.
+/// interior zone count and input-check counts are handed to `on_seams` on this thread. Returns its seconds.
 /// Windows hold `f32` when the inputs allow it (`Inputs::single_precision`), else `f64`.
 pub fn pass1<I: Inputs, S: Scratch + ?Sized>(
     cfg: &RunConfig,
     tiles: &[TileId],
     inputs: &I,
     scratch: &S,
-    on_seams: &mut dyn FnMut(Seams, u64),
+    on_seams: &mut dyn FnMut(Seams, u64, Checks),
 ) -> Result<f64> {
     if inputs.single_precision() {
         pass1_as::<f32, I, S>(cfg, tiles, inputs, scratch, on_seams)
@@ -78,7 +82,7 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     tiles: &[TileId],
     inputs: &I,
     scratch: &S,
-    on_seams: &mut dyn FnMut(Seams, u64),
+    on_seams: &mut dyn FnMut(Seams, u64, Checks),
 ) -> Result<f64> {
     let (grid, params, cell) = (cfg.grid, &cfg.params, cfg.cell);
     let progress = Progress {
@@ -89,32 +93,40 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     // Spare window buffers; as many circulate as windows can be in flight.
     let (spare_tx, spare_rx) = unbounded::<Vec<T>>();
     // The kernel: first pass of one tile, scratch kept, seams handed to the sink.
-    let compute = |mut input: TileInput<T>| -> Result<(Seams, u64)> {
+    let compute = |mut input: TileInput<T>| -> Result<(Seams, u64, Checks)> {
         let fp = first_pass(&mut input, params, cell);
         // Window buffers go back to the readers: steady memory, no page faults.
         let _ = spare_tx.send(input.dsm);
         let _ = spare_tx.send(input.dtm);
         scratch.put(grid.index(input.id), &fp)?;
-        Ok((fp.seams, fp.interior_zones))
+        Ok((fp.seams, fp.interior_zones, fp.checks))
     };
-    let mut sink = |(seams, zones)| {
-        on_seams(seams, zones);
+    let mut sink = |(seams, zones, checks)| {
+        on_seams(seams, zones, checks);
         Ok(())
     };
     if cfg.threads.get() == 1 {
         // One thread: read both models and compute in turn, so --threads 1 uses one core.
         let indices: Vec<usize> = tiles.iter().map(|&id| grid.index(id)).collect();
-        let open = || Ok((inputs.reader(Model::Dsm)?, inputs.reader(Model::Dtm)?));
-        let kernel = |(dsm, dtm): &mut (I::Reader<'_>, I::Reader<'_>), index| {
+        let open = || {
+            Ok((
+                inputs.reader(Model::Dsm)?,
+                inputs.reader(Model::Dtm)?,
+                inputs.exclusion()?,
+            ))
+        };
+        let kernel = |(dsm, dtm, ex): &mut Readers<'_, I>, index| {
             let id = grid.id(index);
             let window = grid.window(id);
             let dsm = read_window(dsm, &window, &spare_rx)?;
             let dtm = read_window(dtm, &window, &spare_rx)?;
+            let excluded = excluded(ex, &window)?;
             compute(TileInput {
                 id,
                 window,
                 dsm,
                 dtm,
+                excluded,
             })
         };
         return drive_tiles(
@@ -131,15 +143,34 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     let (tile_tx, tile_rx) = bounded::<TileInput<T>>(1);
     let feeders = reading_feeders(cfg, tiles, inputs, &tile_tx, &spare_rx);
     drop(tile_tx);
+    // The exclusion layers are rasterised by the workers, each with its own datasets.
     drive(
         cfg.threads,
         progress,
         tile_rx,
         feeders,
-        &|| Ok(()),
-        &|_, input| compute(input),
+        &|| inputs.exclusion(),
+        &|ex, mut input: TileInput<T>| {
+            input.excluded = excluded(ex, &input.window)?;
+            compute(input)
+        },
         &mut sink,
     )
+}
+
+/// A single-threaded pass 1 worker's readers: DSM, DTM, exclusion layers.
+type Readers<'a, I> = (
+    <I as Inputs>::Reader<'a>,
+    <I as Inputs>::Reader<'a>,
+    Option<Box<dyn Exclusion + 'a>>,
+);
+
+/// The excluded core pixels of `window` (empty without exclusion layers).
+fn excluded(ex: &mut Option<Box<dyn Exclusion + '_>>, window: &Window) -> Result<Vec<bool>> {
+    match ex {
+        Some(e) => e.excluded(window.core()),
+        None => Ok(Vec::new()),
+    }
 }
 
 /// The readers of pass 1 with two or more threads: per band group, a DSM and a DTM thread
@@ -191,6 +222,7 @@ fn reading_feeders<'a, T: Sample, I: Inputs>(
                     window,
                     dsm,
                     dtm,
+                    excluded: Vec::new(),
                 };
                 if tile_tx.send(input).is_err() {
                     break;

@@ -17,11 +17,13 @@ use crate::error::{Error, Result};
 use crate::io::last_gdal_message;
 
 /// The colour table of SPEC.md, as RGBA per class value.
-pub const COLOURS: [(u8, [i16; 4]); 4] = [
+pub const COLOURS: [(u8, [i16; 4]); 6] = [
     (0, [0, 0, 0, 0]),
     (1, [0, 0, 255, 255]),
     (2, [173, 216, 230, 255]),
     (3, [255, 255, 0, 255]),
+    (4, [128, 128, 128, 255]),
+    (5, [220, 20, 60, 255]),
 ];
 
 /// The SPEC colour table as a GDAL colour table.

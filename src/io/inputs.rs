@@ -345,6 +345,8 @@ pub struct GdalInputs {
     /// Each model's mosaic plan, worked out by the first reader and cloned by the others
     /// (working it out opens every file of the mosaic).
     plans: [Mutex<Option<Option<MosaicPlan>>>; 2],
+    /// The exclusion layers (`--exclude`), rasterised per tile by each worker.
+    exclusion: Option<crate::io::exclude::ExclusionLayers>,
 }
 
 impl GdalInputs {
@@ -353,6 +355,15 @@ impl GdalInputs {
             dsm,
             dtm,
             plans: Default::default(),
+            exclusion: None,
+        }
+    }
+
+    /// The same inputs with exclusion layers.
+    pub fn with_exclusion(self, layers: crate::io::exclude::ExclusionLayers) -> GdalInputs {
+        GdalInputs {
+            exclusion: Some(layers),
+            ..self
         }
     }
 }
@@ -392,6 +403,12 @@ impl engine::Inputs for GdalInputs {
             engine::Model::Dtm => (&self.dtm, &self.plans[1]),
         };
         GdalReader::open_with(r, crate::io::tiff::direct_reads_enabled(), Some(plan))
+    }
+    fn exclusion(&self) -> Result<Option<Box<dyn engine::Exclusion + '_>>> {
+        match &self.exclusion {
+            Some(layers) => Ok(Some(Box::new(layers.reader()?))),
+            None => Ok(None),
+        }
     }
 }
 

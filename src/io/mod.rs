@@ -5,8 +5,12 @@ pub use inputs::*;
 
 /// Decoded source blocks, their cache, and the TIFF floating-point predictor.
 pub(crate) mod blocks;
+/// Checks for wrong-but-plausible inputs (one-sided CRS, overlapping tiles, names, swaps).
+pub mod checks;
 /// The class raster, the Cloud-Optimised GeoTIFF, atomic publication.
 pub mod cog;
+/// Exclusion layers (`--exclude`): vectors and raster masks burnt onto each tile.
+pub mod exclude;
 /// VRT mosaics of plain GeoTIFFs read as painted pieces over one block cache.
 pub(crate) mod mosaic;
 /// A downsampled PNG preview in the class colours.

@@ -16,6 +16,9 @@ pub struct Spec {
     pub min_area: f64,
     pub four: bool,
     pub strict: bool,
+    /// `--dsm-gaps ground`: the paper's fill; otherwise (the default) a DSM gap over valid
+    /// DTM is class 4 and takes no part in zones.
+    pub gaps_ground: bool,
 }
 
 impl Default for Spec {
@@ -28,6 +31,7 @@ impl Default for Spec {
             min_area: 100.0,
             four: false,
             strict: false,
+            gaps_ground: false,
         }
     }
 }
@@ -59,8 +63,25 @@ pub fn fill(dsm: &[f64], dtm: &[f64]) -> Vec<f64> {
 
 /// SPEC.md, literally, on a whole raster at once: NaN marks nodata in both inputs.
 pub fn oracle(dsm: &[f64], dtm: &[f64], w: usize, h: usize, s: Spec) -> Oracle {
+    oracle_excluding(dsm, dtm, &vec![false; w * h], w, h, s)
+}
+
+/// [`oracle`] with an exclusion mask (`--exclude`): excluded valid pixels are class 5 and take
+/// no part in zones.
+pub fn oracle_excluding(
+    dsm: &[f64],
+    dtm: &[f64],
+    excluded: &[bool],
+    w: usize,
+    h: usize,
+    s: Spec,
+) -> Oracle {
     let n = w * h;
     let valid: Vec<bool> = dtm.iter().map(|t| !t.is_nan()).collect();
+    let excluded: Vec<bool> = (0..n).map(|i| valid[i] && excluded[i]).collect();
+    let no_surface: Vec<bool> = (0..n)
+        .map(|i| valid[i] && dsm[i].is_nan() && !s.gaps_ground && !excluded[i])
+        .collect();
     // Step 1: gap fill.
     let z = fill(dsm, dtm);
     let object: Vec<bool> = (0..n)
@@ -100,7 +121,7 @@ pub fn oracle(dsm: &[f64], dtm: &[f64], w: usize, h: usize, s: Spec) -> Oracle {
         .map(|i| valid[i] && slope[i] <= s.max_slope)
         .collect();
     let mask: Vec<bool> = (0..n)
-        .map(|i| flat[i] && !(s.strict && object[i]))
+        .map(|i| flat[i] && !(s.strict && object[i]) && !no_surface[i] && !excluded[i])
         .collect();
     // Step 4: breadth-first flood fill.
     let mut comp = vec![usize::MAX; n];
@@ -152,6 +173,10 @@ pub fn oracle(dsm: &[f64], dtm: &[f64], w: usize, h: usize, s: Spec) -> Oracle {
         .map(|i| {
             if !valid[i] {
                 0
+            } else if excluded[i] {
+                5
+            } else if no_surface[i] {
+                4
             } else if object[i] {
                 3
             } else if flat[i] && large[comp[i]] {

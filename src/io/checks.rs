@@ -1,0 +1,148 @@
+//! Checks for inputs that are wrong but plausible (a map made from them would be confidently
+//! wrong): a DSM with a CRS and a DTM without (or the reverse), a folder or glob whose tiles
+//! overlap (usually a folder holding both models), a file whose name says the other model.
+//! The swapped-models check needs the pixels and is made from pass 1's counts (`detect`).
+
+use std::path::Path;
+
+use crate::io::RasterInfo;
+
+/// The message when exactly one of the models declares a CRS.
+pub fn one_sided_crs(dsm: &RasterInfo, dtm: &RasterInfo) -> Option<String> {
+    let msg = |with: &RasterInfo, without: &RasterInfo| {
+        format!(
+            "the {} {} declares a CRS ({}) but the {} {} declares none: they may not be the same survey",
+            with.role,
+            with.given,
+            crate::io::crs_name(with.wkt.as_deref().unwrap_or_default()),
+            without.role,
+            without.given
+        )
+    };
+    match (&dsm.wkt, &dtm.wkt) {
+        (Some(_), None) => Some(msg(dsm, dtm)),
+        (None, Some(_)) => Some(msg(dtm, dsm)),
+        _ => None,
+    }
+}
+
+/// A warning when the name of what was given for `role` says the other model: `…DTM…` or
+/// `…DEM…` given as the DSM, `…DSM…` given as the DTM.
+pub fn name_says_other_model(r: &RasterInfo) -> Option<String> {
+    let name = Path::new(&r.given)
+        .file_name()
+        .map(|n| n.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_else(|| r.given.to_ascii_lowercase());
+    let has = |t: &str| name.contains(t);
+    let terrain = has("dtm") || has("dem");
+    let surface = has("dsm");
+    let other = match r.role {
+        "DSM" if terrain && !surface => "a terrain model (DTM)",
+        "DTM" if surface && !terrain => "a surface model (DSM)",
+        _ => return None,
+    };
+    Some(format!(
+        "the {} {} is named like {other}: are --dsm and --dtm swapped?",
+        r.role, r.given
+    ))
+}
+
+/// Two source files of a folder or glob mosaic whose footprints overlap, read from the VRT
+/// GDAL's builder wrote (`r.path`), found by a sweep along x; `None` for a single file.
+pub fn overlapping_sources(r: &RasterInfo) -> Option<(String, String)> {
+    if r.files < 2 {
+        return None;
+    }
+    let text = std::fs::read_to_string(&r.path).ok()?;
+    let doc = roxmltree::Document::parse(&text).ok()?;
+    let mut rects: Vec<(f64, f64, f64, f64, String)> = Vec::new();
+    for src in doc.descendants().filter(|n| {
+        n.is_element() && matches!(n.tag_name().name(), "SimpleSource" | "ComplexSource")
+    }) {
+        let child = |name: &str| src.children().find(|c| c.tag_name().name() == name);
+        let (Some(file), Some(dst)) = (child("SourceFilename"), child("DstRect")) else {
+            continue;
+        };
+        let v = |k: &str| dst.attribute(k).and_then(|s| s.parse::<f64>().ok());
+        let (Some(x), Some(y), Some(w), Some(h)) = (v("xOff"), v("yOff"), v("xSize"), v("ySize"))
+        else {
+            continue;
+        };
+        rects.push((
+            x,
+            y,
+            x + w,
+            y + h,
+            file.text().unwrap_or_default().to_string(),
+        ));
+    }
+    rects.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // Half a pixel of tolerance: abutting tiles share an edge, not an area.
+    const TOL: f64 = 0.5;
+    let mut active: Vec<usize> = Vec::new();
+    for i in 0..rects.len() {
+        active.retain(|&j| rects[j].2 > rects[i].0 + TOL);
+        for &j in &active {
+            let (a, b) = (&rects[j], &rects[i]);
+            let dx = a.2.min(b.2) - a.0.max(b.0);
+            let dy = a.3.min(b.3) - a.1.max(b.1);
+            if dx > TOL && dy > TOL {
+                return Some((a.4.clone(), b.4.clone()));
+            }
+        }
+        active.push(i);
+    }
+    None
+}
+
+/// The swapped-models rule: refused when more than [`SWAP_MAX_SHARE`] of the pixels valid in
+/// both models have the DSM more than `tile::BELOW_DTM_M` below the DTM, or more than
+/// [`SWAP_MIN_SHARE`] do and they outnumber the pixels standing above the object height (on a
+/// correct pair objects stand above the ground; on a swapped pair they hang below it).
+/// Returns the message, or `None` when the pair passes.
+pub fn swapped_models(checks: &crate::algo::tile::Checks) -> Option<String> {
+    if checks.valid_both == 0 {
+        return None;
+    }
+    let share = checks.below_dtm as f64 / checks.valid_both as f64;
+    let above = checks.above_dtm as f64 / checks.valid_both as f64;
+    let swapped =
+        share > SWAP_MAX_SHARE || (share > SWAP_MIN_SHARE && checks.below_dtm > checks.above_dtm);
+    swapped.then(|| {
+        format!(
+            "{:.1} % of the pixels valid in both models have the DSM more than {} m below the DTM (and {:.1} % stand above the object height): the DSM and the DTM look swapped — give the surface model (with buildings and trees) as --dsm and the bare ground as --dtm",
+            100.0 * share,
+            crate::algo::tile::BELOW_DTM_M,
+            100.0 * above
+        )
+    })
+}
+
+/// See [`swapped_models`].
+pub const SWAP_MAX_SHARE: f64 = 0.10;
+/// See [`swapped_models`].
+pub const SWAP_MIN_SHARE: f64 = 0.01;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::tile::Checks;
+
+    #[test]
+    fn swapped_rule() {
+        let c = |below, above| Checks {
+            below_dtm: below,
+            above_dtm: above,
+            valid_both: 1000,
+        };
+        assert!(swapped_models(&c(0, 300)).is_none());
+        assert!(swapped_models(&c(9, 0)).is_none(), "under 1 %: noise");
+        assert!(
+            swapped_models(&c(20, 300)).is_none(),
+            "2 % below, 30 % above"
+        );
+        assert!(swapped_models(&c(20, 5)).is_some(), "rural swapped");
+        assert!(swapped_models(&c(490, 600)).is_some(), "over 10 %");
+        assert!(swapped_models(&Checks::default()).is_none());
+    }
+}
