@@ -208,11 +208,14 @@ impl ExclusionLayers {
     }
 }
 
+/// A layer's transformations into the DSM's CRS and back (`None`: already in it).
+type Transforms = (CoordTransform, CoordTransform);
+
 /// One worker's open exclusion layers.
 pub struct LayerReader<'a> {
     layers: &'a ExclusionLayers,
     /// Each vector dataset with, per layer, the transformations to and from the DSM's CRS.
-    vectors: Vec<(Dataset, Vec<Option<(CoordTransform, CoordTransform)>>)>,
+    vectors: Vec<(Dataset, Vec<Option<Transforms>>)>,
     rasters: Vec<(Dataset, bool)>,
 }
 
