@@ -121,7 +121,11 @@ pub fn oracle_excluding(
         .map(|i| valid[i] && slope[i] <= s.max_slope)
         .collect();
     let mask: Vec<bool> = (0..n)
-        .map(|i| flat[i] && !(s.strict && object[i]) && !no_surface[i] && !excluded[i])
+        .map(|i| {
+            let clear_enough = !(s.strict && object[i]);
+            let seen = !no_surface[i] && !excluded[i];
+            flat[i] && clear_enough && seen
+        })
         .collect();
     // Step 4: breadth-first flood fill.
     let mut comp = vec![usize::MAX; n];
