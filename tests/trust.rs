@@ -1,0 +1,606 @@
+//! A map you can trust (SPEC step 1, classes 4 and 5, input checks), end to end on the real
+//! Athens pair: swapped models and mixed folders refused, DSM gaps never landing, exclusion
+//! layers made with OGR (a lake polygon in the DSM's CRS, a road line in WGS 84, raster masks)
+//! kept out for every tile size, and a changed layer rerunning under `--state`.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{data, listing, read, read_u8, run, run_ok, write_like};
+use gdal::spatial_ref::{AxisMappingStrategy, CoordTransform, SpatialRef};
+use gdal::vector::{Geometry, LayerAccess, LayerOptions, OGRwkbGeometryType};
+use gdal::DriverManager;
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn athens() -> (PathBuf, PathBuf) {
+    (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"))
+}
+
+/// Refused with exit 2, `needle` in the message, nothing left in the output's folder.
+fn refused(args: &[&str], out_dir: &Path, needle: &str) -> String {
+    let o = run(args);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+    assert!(err.contains(needle), "expected {needle:?} in {err}");
+    assert!(listing(out_dir).is_empty(), "left {:?}", listing(out_dir));
+    err
+}
+
+fn summary(path: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+}
+
+#[test]
+fn swapped_models_are_refused_unless_accepted() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("o.tif");
+    let args = [
+        "detect",
+        "--dsm",
+        s(&dem),
+        "--dtm",
+        s(&dsm),
+        "--out",
+        s(&out),
+    ];
+    let err = refused(&args, t.path(), "swapped");
+    assert!(err.contains("--accept swapped-models"), "{err}");
+    // The name says it too (a warning).
+    assert!(err.contains("named like"), "{err}");
+    // The right way round passes; accepted, the swapped pair runs and the summary says so.
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "-q",
+    ]);
+    let sum = t.path().join("s.json");
+    let mut a = args.to_vec();
+    a.extend(["--accept", "swapped-models", "--summary", s(&sum), "-q"]);
+    run_ok(&a);
+    let j = summary(&sum);
+    assert_eq!(j["accepted"][0]["check"], "swapped-models", "{j}");
+    assert!(j["accepted"][0]["finding"]
+        .as_str()
+        .unwrap()
+        .contains("swapped"));
+}
+
+#[test]
+fn a_folder_holding_both_models_is_refused_naming_two_files() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let both = t.path().join("tiles");
+    std::fs::create_dir(&both).unwrap();
+    std::fs::copy(&dsm, both.join("athens_dsm.tif")).unwrap();
+    std::fs::copy(&dem, both.join("athens_dtm.tif")).unwrap();
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    let err = refused(
+        &[
+            "detect",
+            "--dsm",
+            s(&both),
+            "--dtm",
+            s(&dem),
+            "--out",
+            s(&out),
+        ],
+        &outs,
+        "overlap",
+    );
+    assert!(
+        err.contains("athens_dsm.tif") && err.contains("athens_dtm.tif"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_crs_on_one_side_only_is_refused() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    // The DTM's values and geotransform without its CRS.
+    let r = read(&dem);
+    let bare = t.path().join("dtm-no-crs.tif");
+    let driver = DriverManager::get_driver_by_name("GTiff").unwrap();
+    let mut ds = driver
+        .create_with_band_type::<f64, _>(&bare, r.w, r.h, 1)
+        .unwrap();
+    ds.set_geo_transform(&r.gt).unwrap();
+    let mut b = ds.rasterband(1).unwrap();
+    let mut buf = gdal::raster::Buffer::new((r.w, r.h), r.values.clone());
+    b.write((0, 0), (r.w, r.h), &mut buf).unwrap();
+    drop(b);
+    drop(ds);
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    refused(
+        &[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&bare),
+            "--out",
+            s(&out),
+        ],
+        &outs,
+        "declares none",
+    );
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&bare),
+        "--out",
+        s(&out),
+        "--accept",
+        "one-sided-crs",
+        "-q",
+    ]);
+}
+
+/// The Athens DSM with a 40 × 30 "lake" of no return on mostly open ground.
+fn with_lake(dir: &Path) -> (PathBuf, Vec<usize>) {
+    let (dsm, _) = athens();
+    let mut r = read(&dsm);
+    let mut lake = Vec::new();
+    for y in 360..390 {
+        for x in 320..360 {
+            r.values[y * r.w + x] = f64::NAN;
+            lake.push(y * r.w + x);
+        }
+    }
+    let path = dir.join("dsm-lake.tif");
+    write_like(&dsm, &path, &r.values, false, -9999.0);
+    (path, lake)
+}
+
+#[test]
+fn dsm_gaps_over_valid_dtm_are_class_4_and_never_landing() {
+    let (_, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let (lake_dsm, lake) = with_lake(t.path());
+    let out = t.path().join("o.tif");
+    let sum = t.path().join("s.json");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&lake_dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "--summary",
+        s(&sum),
+        "-q",
+    ]);
+    let (_, _, c) = read_u8(&out);
+    assert!(
+        lake.iter().all(|&i| c[i] == 4),
+        "every lake pixel is class 4"
+    );
+    assert_eq!(
+        c.iter().filter(|&&v| v == 4).count(),
+        lake.len(),
+        "only gaps are class 4"
+    );
+    let j = summary(&sum);
+    assert_eq!(j["class_pixels"]["no_surface"], lake.len() as u64);
+    assert_eq!(j["parameters"]["dsm_gaps"], "no-surface");
+    // The paper's fill: the lake becomes ground again, some of it landing.
+    let paper = t.path().join("p.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&lake_dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&paper),
+        "--dsm-gaps",
+        "ground",
+        "-q",
+    ]);
+    let (_, _, p) = read_u8(&paper);
+    assert!(!p.contains(&4));
+    assert!(
+        lake.iter().filter(|&&i| p[i] == 1).count() > lake.len() / 4,
+        "filled from a flat DTM, the lake is a landing zone"
+    );
+    // Colour table and metadata name the class.
+    let ds = gdal::Dataset::open(&out).unwrap();
+    let band = ds.rasterband(1).unwrap();
+    let ct = band.color_table().unwrap();
+    let e = ct.entry_as_rgb(4).unwrap();
+    assert_eq!((e.r, e.g, e.b), (128, 128, 128));
+    use gdal::Metadata;
+    assert!(ds
+        .metadata_item("CLASSES", "")
+        .unwrap()
+        .contains("4=no-surface-data"));
+}
+
+/// Geographic coordinates of pixel-space points of a raster with `gt` in `srs`.
+fn world(gt: &[f64; 6], px: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    px.iter()
+        .map(|&(c, r)| (gt[0] + c * gt[1], gt[3] + r * gt[5]))
+        .collect()
+}
+
+/// A GeoPackage with one layer of `geoms` in `srs`.
+fn write_layer(path: &Path, srs: &SpatialRef, geoms: &[Geometry]) {
+    let driver = DriverManager::get_driver_by_name(if s(path).ends_with(".geojson") {
+        "GeoJSON"
+    } else {
+        "GPKG"
+    })
+    .unwrap();
+    let mut ds = driver.create_vector_only(path).unwrap();
+    let layer = ds
+        .create_layer(LayerOptions {
+            name: "features",
+            srs: Some(srs),
+            ty: OGRwkbGeometryType::wkbUnknown,
+            options: None,
+        })
+        .unwrap();
+    for g in geoms {
+        let mut f = gdal::vector::Feature::new(layer.defn()).unwrap();
+        f.set_geometry(g.clone()).unwrap();
+        f.create(&layer).unwrap();
+    }
+}
+
+fn wkt_polygon(pts: &[(f64, f64)]) -> Geometry {
+    let ring: Vec<String> = pts.iter().map(|(x, y)| format!("{x} {y}")).collect();
+    Geometry::from_wkt(&format!("POLYGON (({}))", ring.join(", "))).unwrap()
+}
+
+fn wkt_line(pts: &[(f64, f64)]) -> Geometry {
+    let p: Vec<String> = pts.iter().map(|(x, y)| format!("{x} {y}")).collect();
+    Geometry::from_wkt(&format!("LINESTRING ({})", p.join(", "))).unwrap()
+}
+
+/// Distance from `p` to the polyline `line`.
+fn to_line(p: (f64, f64), line: &[(f64, f64)]) -> f64 {
+    line.windows(2)
+        .map(|w| {
+            let (a, b) = (w[0], w[1]);
+            let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+            let t = (((p.0 - a.0) * dx + (p.1 - a.1) * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0);
+            ((a.0 + t * dx - p.0).powi(2) + (a.1 + t * dy - p.1).powi(2)).sqrt()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+fn inside(p: (f64, f64), poly: &[(f64, f64)]) -> bool {
+    let mut c = false;
+    for i in 0..poly.len() - 1 {
+        let (a, b) = (poly[i], poly[i + 1]);
+        if (a.1 > p.1) != (b.1 > p.1) && p.0 < (b.0 - a.0) * (p.1 - a.1) / (b.1 - a.1) + a.0 {
+            c = !c;
+        }
+    }
+    c
+}
+
+#[test]
+fn polygon_and_line_layers_in_two_crs_are_excluded_for_every_tile_size() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let r = read(&dsm);
+    let ds = gdal::Dataset::open(&dsm).unwrap();
+    let mut srs = ds.spatial_ref().unwrap();
+    srs.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+    // A lake polygon (EPSG:2100, as the DSM) and a road polyline given in WGS 84.
+    let lake = world(
+        &r.gt,
+        &[
+            (30.3, 20.7),
+            (150.2, 35.1),
+            (160.9, 140.4),
+            (60.5, 120.0),
+            (30.3, 20.7),
+        ],
+    );
+    let road = world(
+        &r.gt,
+        &[(0.0, 250.5), (180.3, 200.2), (260.7, 330.9), (399.9, 310.0)],
+    );
+    let lake_path = t.path().join("lake.gpkg");
+    write_layer(&lake_path, &srs, &[wkt_polygon(&lake)]);
+    let mut wgs = SpatialRef::from_epsg(4326).unwrap();
+    wgs.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+    let to_wgs = CoordTransform::new(&srs, &wgs).unwrap();
+    let road_ll: Vec<(f64, f64)> = road
+        .iter()
+        .map(|&(x, y)| {
+            let (mut xs, mut ys, mut zs) = ([x], [y], [0.0]);
+            to_wgs.transform_coords(&mut xs, &mut ys, &mut zs).unwrap();
+            (xs[0], ys[0])
+        })
+        .collect();
+    let road_path = t.path().join("road.geojson");
+    write_layer(&road_path, &wgs, &[wkt_line(&road_ll)]);
+
+    let mut maps = Vec::new();
+    for tile in ["64", "333", "1024"] {
+        let out = t.path().join(format!("o{tile}.tif"));
+        run_ok(&[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dem),
+            "--out",
+            s(&out),
+            "--exclude",
+            s(&lake_path),
+            "--exclude",
+            s(&road_path),
+            "--exclude-buffer",
+            "5",
+            "--tile-size",
+            tile,
+            "--threads",
+            "2",
+            "-q",
+        ]);
+        maps.push(read_u8(&out).2);
+    }
+    assert_eq!(maps[0], maps[1], "tile 64 = tile 333");
+    assert_eq!(maps[0], maps[2], "tile 64 = tile 1024");
+    let c = &maps[0];
+    let (mut in_lake, mut near_road, mut excluded) = (0, 0, 0);
+    let half_diag = 0.5 * 2f64.sqrt();
+    for y in 0..r.h {
+        for x in 0..r.w {
+            let p = (r.gt[0] + (x as f64 + 0.5), r.gt[3] - (y as f64 + 0.5));
+            let (il, d) = (inside(p, &lake), to_line(p, &road));
+            let v = c[y * r.w + x];
+            if il || d <= 5.0 {
+                assert_ne!(
+                    v, 1,
+                    "landing at ({x}, {y}): in lake {il}, {d:.2} m from the road"
+                );
+                assert_eq!(v, 5, "({x}, {y}) is excluded");
+                in_lake += il as usize;
+                near_road += (d <= 5.0) as usize;
+            }
+            if v == 5 {
+                excluded += 1;
+                // Nothing far from the layers is excluded (touching pixels: half a diagonal).
+                let near_lake = il || to_line(p, &lake) <= half_diag + 5.0;
+                assert!(
+                    near_lake || d <= 5.0 + half_diag + 0.1,
+                    "({x}, {y}) excluded"
+                );
+            }
+        }
+    }
+    assert!(in_lake > 5000 && near_road > 3000, "{in_lake} {near_road}");
+    assert!(excluded >= in_lake);
+    // Without the layers, the same places hold landing pixels: the layers did the work.
+    let plain = t.path().join("plain.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&plain),
+        "-q",
+    ]);
+    let (_, _, p) = read_u8(&plain);
+    assert!(!p.contains(&5));
+    let freed = p
+        .iter()
+        .zip(c)
+        .filter(|(a, b)| **a == 1 && **b == 5)
+        .count();
+    assert!(freed > 100, "{freed}");
+}
+
+#[test]
+fn raster_masks_on_the_grid_and_in_another_crs_are_excluded() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let r = read(&dsm);
+    // A mask on the DSM's grid: a 60 × 50 block of 1, the rest 0.
+    let mut m = vec![0.0; r.w * r.h];
+    for y in 200..250 {
+        for x in 250..310 {
+            m[y * r.w + x] = 1.0;
+        }
+    }
+    let mask = t.path().join("mask.tif");
+    write_like(&dsm, &mask, &m, true, -1.0);
+    // The same mask warped to WGS 84 (another grid and CRS).
+    let warped = t.path().join("mask-4326.tif");
+    common::sh(
+        "gdalwarp",
+        &[
+            "-q",
+            "-t_srs",
+            "EPSG:4326",
+            "-r",
+            "near",
+            s(&mask),
+            s(&warped),
+        ],
+    );
+    for (layer, buffer) in [(&mask, "0"), (&mask, "3"), (&warped, "0")] {
+        let maps: Vec<Vec<u8>> = ["50", "1024"]
+            .iter()
+            .map(|tile| {
+                let out = t.path().join(format!("o-{tile}.tif"));
+                run_ok(&[
+                    "detect",
+                    "--dsm",
+                    s(&dsm),
+                    "--dtm",
+                    s(&dem),
+                    "--out",
+                    s(&out),
+                    "--exclude",
+                    s(layer),
+                    "--exclude-buffer",
+                    buffer,
+                    "--tile-size",
+                    tile,
+                    "-q",
+                ]);
+                read_u8(&out).2
+            })
+            .collect();
+        assert_eq!(maps[0], maps[1], "{} buffer {buffer}", layer.display());
+        let c = &maps[0];
+        let b: f64 = buffer.parse().unwrap();
+        for y in 0..r.h {
+            for x in 0..r.w {
+                let v = c[y * r.w + x];
+                // Distance from the pixel centre to the block of mask pixel centres.
+                let dx = (250.0 - x as f64).max(x as f64 - 309.0).max(0.0);
+                let dy = (200.0 - y as f64).max(y as f64 - 249.0).max(0.0);
+                let d = (dx * dx + dy * dy).sqrt();
+                if layer == &mask {
+                    assert_eq!(v == 5, d <= b, "({x}, {y}) d {d} buffer {b}");
+                } else if d > 2.0 {
+                    // Warped twice: allow a pixel or two of resampling at the block's edge.
+                    assert_ne!(v, 5, "({x}, {y})");
+                } else if dx == 0.0 && dy == 0.0 && x > 251 && x < 308 && y > 201 && y < 248 {
+                    assert_eq!(v, 5, "({x}, {y})");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn a_changed_exclusion_layer_reruns_under_state() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let r = read(&dsm);
+    let ds = gdal::Dataset::open(&dsm).unwrap();
+    let srs = ds.spatial_ref().unwrap();
+    let layer = t.path().join("x.gpkg");
+    let sq = |x0: f64| {
+        wkt_polygon(&world(
+            &r.gt,
+            &[
+                (x0, 10.0),
+                (x0 + 50.0, 10.0),
+                (x0 + 50.0, 60.0),
+                (x0, 60.0),
+                (x0, 10.0),
+            ],
+        ))
+    };
+    write_layer(&layer, &srs, &[sq(10.0)]);
+    let state = t.path().join("state");
+    let out = t.path().join("o.tif");
+    let sum = t.path().join("s.json");
+    let args = [
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "--exclude",
+        s(&layer),
+        "--state",
+        s(&state),
+        "--summary",
+        s(&sum),
+        "--tile-size",
+        "100",
+        "-q",
+    ];
+    run_ok(&args);
+    let first = read_u8(&out).2;
+    run_ok(&args);
+    assert_eq!(summary(&sum)["up_to_date"], true, "nothing changed");
+    std::fs::remove_file(&layer).unwrap();
+    write_layer(&layer, &srs, &[sq(200.0)]);
+    run_ok(&args);
+    let j = summary(&sum);
+    assert!(j["tiles_computed"].as_u64().unwrap() > 0, "{j}");
+    let second = read_u8(&out).2;
+    assert_ne!(first, second);
+    // Equal to a clean run with the new layer.
+    let clean = t.path().join("clean.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&clean),
+        "--exclude",
+        s(&layer),
+        "--tile-size",
+        "100",
+        "-q",
+    ]);
+    assert_eq!(second, read_u8(&clean).2);
+}
+
+#[test]
+fn bad_exclusion_arguments_are_refused() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    let junk = t.path().join("junk.txt");
+    std::fs::write(&junk, "not a layer").unwrap();
+    refused(
+        &[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dem),
+            "--out",
+            s(&out),
+            "--exclude",
+            s(&junk),
+        ],
+        &outs,
+        "neither as a vector layer nor as a raster",
+    );
+    refused(
+        &[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dem),
+            "--out",
+            s(&out),
+            "--exclude",
+            s(&dsm),
+            "--exclude-buffer",
+            "-1",
+        ],
+        &outs,
+        "--exclude-buffer",
+    );
+}
