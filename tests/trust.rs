@@ -117,10 +117,11 @@ fn a_crs_on_one_side_only_is_refused() {
         .create_with_band_type::<f64, _>(&bare, r.w, r.h, 1)
         .unwrap();
     ds.set_geo_transform(&r.gt).unwrap();
-    let mut b = ds.rasterband(1).unwrap();
-    let mut buf = gdal::raster::Buffer::new((r.w, r.h), r.values.clone());
-    b.write((0, 0), (r.w, r.h), &mut buf).unwrap();
-    drop(b);
+    {
+        let mut b = ds.rasterband(1).unwrap();
+        let mut buf = gdal::raster::Buffer::new((r.w, r.h), r.values.clone());
+        b.write((0, 0), (r.w, r.h), &mut buf).unwrap();
+    }
     drop(ds);
     let outs = t.path().join("out");
     std::fs::create_dir(&outs).unwrap();
