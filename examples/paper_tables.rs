@@ -23,6 +23,8 @@ struct Scene {
     truth: PathBuf,
     mpx: f64,
     synthetic: bool,
+    /// The synthetic scenes' road centre lines (`synth`'s roads.gpkg).
+    roads: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, Default)]
@@ -33,6 +35,9 @@ struct Score {
     secs_per_mpx: f64,
     /// Share of missed landing pixels (truth 1, predicted otherwise) within 2 pixels of an object.
     misses_near_objects: f64,
+    /// Pixels predicted landing on water (truth 4) and on roads (truth 5).
+    on_water: u64,
+    on_roads: u64,
 }
 
 fn classes(path: &Path) -> (usize, usize, Vec<u8>) {
@@ -113,9 +118,20 @@ fn score(bin: &str, sc: &Scene, dir: &Path, tag: &str, extra: &[&str]) -> Score 
     .unwrap();
     let sm: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
     let misses_near_objects = misses_near_objects(&out, &sc.truth);
+    let (_, _, pred) = classes(&out);
+    let (_, _, truth) = classes(&sc.truth);
+    let on = |k: u8| {
+        pred.iter()
+            .zip(&truth)
+            .filter(|(p, t)| **p == 1 && **t == k)
+            .count() as u64
+    };
+    let (on_water, on_roads) = (on(4), on(5));
     let _ = std::fs::remove_file(&out);
     Score {
         misses_near_objects,
+        on_water,
+        on_roads,
         p: j["precision"].as_f64().unwrap(),
         r: j["recall"].as_f64().unwrap(),
         f1: j["f1"].as_f64().unwrap(),
@@ -207,6 +223,7 @@ fn real_scene(
         truth: truth_path,
         mpx: (w * h) as f64 / 1e6,
         synthetic: false,
+        roads: None,
     }
 }
 
@@ -259,6 +276,7 @@ fn main() {
             truth: d.join("truth.tif"),
             mpx: 3.0,
             synthetic: true,
+            roads: Some(d.join("roads.gpkg")),
         });
     }
     scenes.push(real_scene(
@@ -333,6 +351,45 @@ fn main() {
             sc.name, sc.mpx, paper.p, paper.r, paper.f1, 100.0 * paper.misses_near_objects, strict.p, strict.r, q.p, q.r, q.f1
         );
         times.push((sc.name.clone(), sc.mpx, paper.secs_per_mpx, q.secs_per_mpx));
+    }
+    println!("\n### Water, roads and DSM gaps (synthetic scenes): precision / recall, landing pixels on water / on roads\n");
+    println!(
+        "| variant | {} |",
+        synth_idx
+            .iter()
+            .map(|&i| scenes[i].name.as_str())
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    println!("|---|{}", "---|".repeat(synth_idx.len()));
+    for (name, tag) in [
+        ("the paper's fill (`--dsm-gaps ground`)", "fill"),
+        ("default (DSM gaps are class 4)", "default"),
+        (
+            "default, `--exclude roads.gpkg --exclude-buffer 3`",
+            "roads",
+        ),
+    ] {
+        print!("| {name} |");
+        for &i in &synth_idx {
+            let sc = &scenes[i];
+            let roads = sc
+                .roads
+                .as_ref()
+                .map(|r| s(r).to_string())
+                .unwrap_or_default();
+            let extra: Vec<&str> = match tag {
+                "fill" => vec!["--dsm-gaps", "ground"],
+                "default" => vec![],
+                _ => vec!["--exclude", &roads, "--exclude-buffer", "3"],
+            };
+            let v = score(&bin, sc, &dir, tag, &extra);
+            print!(
+                " {:.3} / {:.3}; {} / {} px |",
+                v.p, v.r, v.on_water, v.on_roads
+            );
+        }
+        println!();
     }
     println!("\nquadtree at --max-variance {} (best mean F1 on the synthetic scenes), --min-block 4 --max-block 64 --merge-tolerance 0.15\n", VARIANCES[best]);
     println!("### The quadtree's variance sweep (F1 / precision per scene)\n");

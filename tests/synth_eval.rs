@@ -78,8 +78,11 @@ fn truth_matches_its_own_definition() {
             },
         );
         let valid: Vec<bool> = ground.values.iter().map(|v| !v.is_nan()).collect();
+        // Objects (3), water (4) and roads (5) are footprints the truth is built from; landing
+        // ground is the rest of the flat ground.
+        let footprint = |c: u8| matches!(c, 3..=5);
         let mask: Vec<bool> = (0..w * h)
-            .map(|i| valid[i] && truth[i] != 3 && o.slope[i] <= max_slope)
+            .map(|i| valid[i] && !footprint(truth[i]) && o.slope[i] <= max_slope)
             .collect();
         let mut comp = vec![usize::MAX; w * h];
         let mut large = Vec::new();
@@ -113,9 +116,9 @@ fn truth_matches_its_own_definition() {
         for i in 0..w * h {
             let want = if !valid[i] {
                 0
-            } else if truth[i] == 3 {
-                objects += 1;
-                3
+            } else if footprint(truth[i]) {
+                objects += usize::from(truth[i] == 3);
+                truth[i]
             } else if mask[i] && large[comp[i]] {
                 1
             } else {
@@ -134,7 +137,70 @@ fn truth_matches_its_own_definition() {
             raised as f64 > 0.95 * objects as f64,
             "{landscape}: {raised} of {objects} object pixels raised"
         );
+        // Water returns nothing: no DSM over a lake, the DTM at the water level.
+        for i in 0..w * h {
+            if truth[i] == 4 {
+                assert!(
+                    dsm.values[i].is_nan() && !dtm.values[i].is_nan(),
+                    "{landscape}: {i}"
+                );
+            }
+        }
+        // Roads: exactly the surveyed, non-water pixels within 3 m of a line of roads.gpkg.
+        let lines = road_lines(&t.path().join("roads.gpkg"));
+        assert!(!lines.is_empty(), "{landscape}: roads");
+        let gt = ground.gt;
+        let mut road_px = 0;
+        for i in 0..w * h {
+            if !valid[i] || truth[i] == 4 {
+                continue;
+            }
+            let p = (
+                gt[0] + ((i % w) as f64 + 0.5) * gt[1],
+                gt[3] + ((i / w) as f64 + 0.5) * gt[5],
+            );
+            let d = lines
+                .iter()
+                .map(|l| distance_to_line(p, l))
+                .fold(f64::INFINITY, f64::min);
+            // Off the exact 3 m line by float rounding only.
+            if (d - 3.0).abs() > 1e-6 {
+                assert_eq!(truth[i] == 5, d < 3.0, "{landscape}: pixel {i} at {d} m");
+            }
+            road_px += usize::from(truth[i] == 5);
+        }
+        assert!(road_px > 100, "{landscape}: {road_px} road pixels");
     }
+}
+
+/// The line strings of a vector file, as coordinate lists.
+fn road_lines(path: &Path) -> Vec<Vec<(f64, f64)>> {
+    use gdal::vector::LayerAccess;
+    let ds = gdal::Dataset::open(path).unwrap();
+    let mut layer = ds.layer(0).unwrap();
+    layer
+        .features()
+        .map(|f| {
+            let g = f.geometry().unwrap();
+            (0..g.point_count())
+                .map(|k| {
+                    let (x, y, _) = g.get_point(k as i32);
+                    (x, y)
+                })
+                .collect()
+        })
+        .collect()
+}
+
+fn distance_to_line(p: (f64, f64), line: &[(f64, f64)]) -> f64 {
+    line.windows(2)
+        .map(|w| {
+            let (a, b) = (w[0], w[1]);
+            let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+            let t = (((p.0 - a.0) * dx + (p.1 - a.1) * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0);
+            ((a.0 + t * dx - p.0).powi(2) + (a.1 + t * dy - p.1).powi(2)).sqrt()
+        })
+        .fold(f64::INFINITY, f64::min)
 }
 
 #[test]

@@ -605,3 +605,83 @@ fn bad_exclusion_arguments_are_refused() {
         "--exclude-buffer",
     );
 }
+
+#[test]
+fn on_a_scene_with_lakes_and_roads_no_landing_pixel_lies_on_water_or_road() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&sc),
+        "--size",
+        "1200",
+        "900",
+        "--landscape",
+        "rolling",
+        "--seed",
+        "3",
+    ]);
+    let (dsm, dtm, truth, roads) = (
+        sc.join("dsm.tif"),
+        sc.join("dtm.tif"),
+        sc.join("truth.tif"),
+        sc.join("roads.gpkg"),
+    );
+    let (_, _, want) = read_u8(&truth);
+    let water = want.iter().filter(|&&c| c == 4).count();
+    let road = want.iter().filter(|&&c| c == 5).count();
+    assert!(water > 1000 && road > 1000, "water {water} road {road}");
+    let detect = |name: &str, extra: &[&str]| -> (Vec<u8>, f64) {
+        let out = t.path().join(name);
+        let mut a = vec![
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&out),
+            "-q",
+        ];
+        a.extend_from_slice(extra);
+        run_ok(&a);
+        let j: serde_json::Value = serde_json::from_slice(
+            &run_ok(&["eval", "--pred", s(&out), "--truth", s(&truth), "--json"]).stdout,
+        )
+        .unwrap();
+        (read_u8(&out).2, j["precision"].as_f64().unwrap())
+    };
+    let on = |map: &[u8], k: u8| {
+        map.iter()
+            .zip(&want)
+            .filter(|(p, t)| **p == 1 && **t == k)
+            .count()
+    };
+    let (fill, p_fill) = detect("fill.tif", &["--dsm-gaps", "ground"]);
+    let (plain, p_plain) = detect("plain.tif", &[]);
+    let (roads_out, p_roads) = detect(
+        "roads.tif",
+        &[
+            "--exclude",
+            s(&roads),
+            "--exclude-buffer",
+            "3",
+            "--tile-size",
+            "333",
+        ],
+    );
+    assert!(on(&fill, 4) > 100, "the paper's fill makes water landing");
+    assert_eq!(on(&plain, 4), 0, "no landing on water by default");
+    assert!(on(&plain, 5) > 100, "roads are flat ground to elevation");
+    assert_eq!(
+        on(&roads_out, 4) + on(&roads_out, 5),
+        0,
+        "none on water or road"
+    );
+    assert!(
+        p_fill < p_plain && p_plain < p_roads,
+        "{p_fill} {p_plain} {p_roads}"
+    );
+    assert!(p_roads >= 0.95, "{p_roads}");
+}

@@ -142,22 +142,27 @@ pub struct SlurmCli {
 
 const SYNTH_HELP: &str = "\
 Writes into --out: dsm.tif and dtm.tif (or, with --tiles K, K×K tiles in dsm/ and dtm/ behind
-dsm.vrt and dtm.vrt), truth.tif (classes 0-3 like detect's output) and ground.tif (the clean
-bare ground before noise, on which the truth is defined). GeoTIFF, EPSG:27700, nodata -9999.
+dsm.vrt and dtm.vrt), truth.tif (classes 0-5 like detect's output), ground.tif (the clean
+bare ground before noise, on which the truth is defined) and roads.gpkg (the roads' centre
+lines; roads are 6 m wide). GeoTIFF, EPSG:27700, nodata -9999.
 
 Scenes hold multi-scale relief, levelled fields/terraces/car parks, narrow level lanes,
-flat-roofed buildings, tree clusters, 3 cm LiDAR noise on both models, DSM gaps and an
-irregular survey edge. The same seed always gives the same files.
+flat-roofed buildings, tree clusters, lakes (flat water: no DSM return, truth class 4), roads
+(truth class 5: give roads.gpkg to detect --exclude with --exclude-buffer 3), 3 cm LiDAR noise
+on both models, DSM gaps and an irregular survey edge. The same seed always gives the same
+files.
 
 Example:
   landing-sites synth --out scene --landscape urban --seed 4
   landing-sites detect --dsm scene/dsm.tif --dtm scene/dtm.tif --out scene/zones.tif
-  landing-sites eval --pred scene/zones.tif --truth scene/truth.tif";
+  landing-sites eval --pred scene/zones.tif --truth scene/truth.tif
+  landing-sites detect --dsm scene/dsm.tif --dtm scene/dtm.tif --out scene/zones-roads.tif \\
+      --exclude scene/roads.gpkg --exclude-buffer 3";
 
 const EVAL_HELP: &str = "\
 Scores count the landing class (1) over pixels that are valid (non-zero) in both rasters:
 precision = TP/(TP+FP), recall = TP/(TP+FN), F1, IoU = TP/(TP+FP+FN). The confusion matrix
-(rows: truth class 0-3, columns: predicted class 0-3) counts every pixel.";
+(rows: truth class 0-5, columns: predicted class 0-5) counts every pixel.";
 
 #[derive(Clone, Copy, PartialEq, ValueEnum)]
 pub enum MethodArg {

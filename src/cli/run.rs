@@ -218,12 +218,10 @@ fn run_eval(c: EvalCli) -> Result<(), Error> {
         "TP {}  FP {}  FN {}  over {} pixels valid in both",
         s.true_positives, s.false_positives, s.false_negatives, s.valid_pixels
     );
-    println!("confusion (rows truth 0-3, columns prediction 0-3):");
+    println!("confusion (rows truth 0-5, columns prediction 0-5):");
     for row in &s.confusion.matrix {
-        println!(
-            "  {:>12} {:>12} {:>12} {:>12}",
-            row[0], row[1], row[2], row[3]
-        );
+        let cells: Vec<String> = row.iter().map(|n| format!("{n:>12}")).collect();
+        println!("  {}", cells.join(" "));
     }
     Ok(())
 }

@@ -19,6 +19,9 @@ pub struct SceneFiles {
     pub truth: Option<PathBuf>,
     /// The clean bare ground (before noise) the truth is defined on.
     pub ground: PathBuf,
+    /// The road centre lines (GeoPackage, EPSG:27700, layer `roads`): give them to `detect`
+    /// as `--exclude roads.gpkg --exclude-buffer 3` (the roads' half width).
+    pub roads: PathBuf,
 }
 
 /// Writes `dsm`, `dtm` (as `k × k` tiles behind a VRT when `tiles > 1`), `truth` and `ground`
@@ -65,7 +68,7 @@ pub fn write_scene(scene: &Scene, dir: &Path, tiles: usize) -> Result<SceneFiles
         ("OBJECT_HEIGHT_M", p.object_height_m.to_string()),
         (
             "TRUTH_DEFINITION",
-            "1 = 8-connected components of (Horn slope of ground.tif <= MAX_SLOPE_DEG and no object) with area >= MIN_AREA_M2; 3 = object footprint (buildings, trees higher than OBJECT_HEIGHT_M); 2 = other surveyed ground; 0 = outside the survey".to_string(),
+            "1 = 8-connected components of (Horn slope of ground.tif <= MAX_SLOPE_DEG and no object, not water, not road) with area >= MIN_AREA_M2; 3 = object footprint (buildings, trees higher than OBJECT_HEIGHT_M); 4 = water (lakes: no DSM return); 5 = road (within 3 m of a centre line in roads.gpkg); 2 = other surveyed ground; 0 = outside the survey".to_string(),
         ),
         ("LANDING_SITES_VERSION", crate::VERSION.to_string()),
     ]
@@ -82,10 +85,42 @@ pub fn write_scene(scene: &Scene, dir: &Path, tiles: usize) -> Result<SceneFiles
         cog::write_classes(&truth, w, h, &georef, &scene.truth, &metadata)?;
         Some(truth)
     };
+    let roads = dir.join("roads.gpkg");
+    write_roads(&roads, scene, gt, &wkt)?;
     Ok(SceneFiles {
         dsm,
         dtm,
         truth,
         ground: ground_path,
+        roads,
     })
+}
+
+/// The scene's road centre lines as a GeoPackage layer in the scene's CRS (replaced whole).
+fn write_roads(path: &Path, scene: &Scene, gt: [f64; 6], wkt: &str) -> Result<()> {
+    use gdal::vector::{Geometry, LayerAccess, LayerOptions, OGRwkbGeometryType};
+    let err = |e| Error::gdal(format!("writing {}", path.display()), e);
+    let _ = std::fs::remove_file(path);
+    let driver = gdal::DriverManager::get_driver_by_name("GPKG").map_err(err)?;
+    let mut ds = driver.create_vector_only(path).map_err(err)?;
+    let srs = gdal::spatial_ref::SpatialRef::from_wkt(wkt).map_err(err)?;
+    let layer = ds
+        .create_layer(LayerOptions {
+            name: "roads",
+            srs: Some(&srs),
+            ty: OGRwkbGeometryType::wkbLineString,
+            options: None,
+        })
+        .map_err(err)?;
+    for line in &scene.roads {
+        let pts: Vec<String> = line
+            .iter()
+            .map(|&(x, y)| format!("{} {}", gt[0] + x * gt[1], gt[3] + y * gt[5]))
+            .collect();
+        let g = Geometry::from_wkt(&format!("LINESTRING ({})", pts.join(", "))).map_err(err)?;
+        let mut f = gdal::vector::Feature::new(layer.defn()).map_err(err)?;
+        f.set_geometry(g).map_err(err)?;
+        f.create(&layer).map_err(err)?;
+    }
+    Ok(())
 }

@@ -12,7 +12,7 @@ use gdal::Dataset;
 /// Counts of (truth, prediction) class pairs over all pixels.
 #[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
 pub struct Confusion {
-    /// `matrix[truth][pred]`, classes 0..=3 (values above 3 are counted as 3).
+    /// `matrix[truth][pred]`, classes 0..=5 (values above 5 are counted as 5).
     pub matrix: [[u64; class::COUNT]; class::COUNT],
 }
 
@@ -33,7 +33,8 @@ pub struct Scores {
 impl Confusion {
     pub fn add(&mut self, truth: &[u8], pred: &[u8]) {
         for (&t, &p) in truth.iter().zip(pred) {
-            self.matrix[(t as usize).min(3)][(p as usize).min(3)] += 1;
+            let last = class::COUNT - 1;
+            self.matrix[(t as usize).min(last)][(p as usize).min(last)] += 1;
         }
     }
 

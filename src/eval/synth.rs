@@ -88,11 +88,18 @@ pub struct Scene {
     pub params: SynthParams,
     pub dsm: Vec<f32>,
     pub dtm: Vec<f32>,
-    /// Classes 0..=3 as in SPEC.md; empty when `params.truth` is false.
+    /// Classes as in SPEC.md (0–3; 4 over lakes, 5 on roads); empty when `params.truth` is
+    /// false.
     pub truth: Vec<u8>,
     /// The clean bare ground the truth is defined on (before noise; NaN outside the survey).
     pub ground: Vec<f32>,
+    /// Road centre lines in pixel coordinates (x right, y down, 0 at the raster's corner);
+    /// every pixel whose centre lies within [`ROAD_HALF_WIDTH_M`] of one is road.
+    pub roads: Vec<Vec<(f64, f64)>>,
 }
+
+/// Half the width of a synthetic road: 3 m, a two-lane rural road.
+pub const ROAD_HALF_WIDTH_M: f64 = 3.0;
 
 /// SplitMix64: tiny, fast and good enough for terrain.
 struct Rng(u64);
@@ -255,7 +262,12 @@ pub fn generate(p: &SynthParams) -> Scene {
     let mut rng = Rng(p.seed ^ 0x5EED_1A4D_1A6D_0001);
     let hectares = n as f64 * p.res * p.res / 1e4;
     let mut ground = bare_ground(p, &ch, &mut rng, hectares);
-    let above = objects(p, &ch, &mut rng, hectares, &ground);
+    let mut above = objects(p, &ch, &mut rng, hectares, &ground);
+    // Water and roads draw from a stream of their own, so the rest of a seed's scene is what it
+    // was before they existed.
+    let mut wr = Rng(p.seed ^ 0x3A7E_40AD_0000_0001);
+    let lake = lakes(p, &mut wr, hectares, &mut ground, &mut above);
+    let (road, roads) = roads(p, &mut wr, hectares, &lake, &mut above);
     // The truth is computed on exactly the values written to ground.tif.
     for g in ground.iter_mut() {
         *g = *g as f32 as f64;
@@ -263,11 +275,28 @@ pub fn generate(p: &SynthParams) -> Scene {
     let inside = survey(p);
     // Truth on the clean bare ground.
     let truth = if p.truth {
-        truth_classes(&ground, &above, &inside, p)
+        let mut t = truth_classes(&ground, &above, &inside, p);
+        for i in 0..t.len() {
+            if inside[i] && road[i] {
+                t[i] = class::EXCLUDED;
+            } else if inside[i] && lake[i] {
+                t[i] = class::NO_SURFACE;
+            }
+        }
+        // Landing zones cut by roads and lakes must still be large on their own.
+        relabel_landing(&mut t, p);
+        t
     } else {
         Vec::new()
     };
-    let (dsm, dtm) = observe(p, &mut rng, hectares, &ground, &above, &inside);
+    let (mut dsm, mut dtm) = observe(p, &mut rng, hectares, &ground, &above, &inside);
+    // Water returns no LiDAR pulse: no DSM; the DTM is the flat water level.
+    for i in 0..lake.len() {
+        if lake[i] && inside[i] {
+            dsm[i] = f32::NAN;
+            dtm[i] = ground[i] as f32;
+        }
+    }
     let ground = ground
         .iter()
         .zip(&inside)
@@ -279,6 +308,115 @@ pub fn generate(p: &SynthParams) -> Scene {
         dtm,
         truth,
         ground,
+        roads,
+    }
+}
+
+/// Lakes: ellipses of flat water (the ground levelled at the centre's height), no objects on
+/// them. Returns the lake mask.
+fn lakes(
+    p: &SynthParams,
+    rng: &mut Rng,
+    hectares: f64,
+    ground: &mut [f64],
+    above: &mut [f64],
+) -> Vec<bool> {
+    let (w, h, res) = (p.width, p.height, p.res);
+    let mut lake = vec![false; w * h];
+    for _ in 0..count(0.02, hectares, rng) {
+        let rot = Rot::random(rng, w, h, (30.0, 120.0), (20.0, 80.0), res);
+        let (cx, cy) = ((rot.cx as usize).min(w - 1), (rot.cy as usize).min(h - 1));
+        let level = ground[cy * w + cx];
+        // The rectangle's inscribed ellipse.
+        for (x, y) in rot.pixels(w, h) {
+            let (dx, dy) = (x as f64 + 0.5 - rot.cx, y as f64 + 0.5 - rot.cy);
+            let u = (dx * rot.cos + dy * rot.sin) / rot.half_l;
+            let v = (-dx * rot.sin + dy * rot.cos) / rot.half_w;
+            if u * u + v * v <= 1.0 {
+                let i = y * w + x;
+                lake[i] = true;
+                ground[i] = level;
+                above[i] = 0.0;
+            }
+        }
+    }
+    lake
+}
+
+/// Roads: polylines across the scene, on the ground as it is (no objects on them, none over
+/// lakes). Returns the road mask and the centre lines in pixel coordinates.
+fn roads(
+    p: &SynthParams,
+    rng: &mut Rng,
+    hectares: f64,
+    lake: &[bool],
+    above: &mut [f64],
+) -> (Vec<bool>, Vec<Vec<(f64, f64)>>) {
+    let (w, h, res) = (p.width, p.height, p.res);
+    let mut road = vec![false; w * h];
+    let mut lines = Vec::new();
+    let hw = ROAD_HALF_WIDTH_M / res;
+    for _ in 0..count(0.01, hectares, rng).max(1) {
+        // From a random point on the left or top edge, heading into the scene, bending.
+        let (mut x, mut y, mut a) = if rng.f() < 0.5 {
+            (0.0, rng.range(0.0, h as f64), rng.range(-0.6, 0.6))
+        } else {
+            (rng.range(0.0, w as f64), 0.0, rng.range(0.97, 2.17))
+        };
+        let mut line = vec![(x, y)];
+        while x >= 0.0 && y >= 0.0 && x <= w as f64 && y <= h as f64 && line.len() < 40 {
+            let step = rng.range(80.0, 300.0) / res;
+            a += rng.range(-0.5, 0.5);
+            x += step * a.cos();
+            y += step * a.sin();
+            line.push((x, y));
+        }
+        for seg in line.windows(2) {
+            mark_segment(&mut road, w, h, seg[0], seg[1], hw);
+        }
+        lines.push(line);
+    }
+    for i in 0..w * h {
+        if lake[i] {
+            road[i] = false;
+        } else if road[i] {
+            above[i] = 0.0;
+        }
+    }
+    (road, lines)
+}
+
+/// Marks the pixels whose centres lie within `hw` pixels of the segment `a`–`b`.
+fn mark_segment(mask: &mut [bool], w: usize, h: usize, a: (f64, f64), b: (f64, f64), hw: f64) {
+    let x0 = (a.0.min(b.0) - hw - 1.0).max(0.0) as usize;
+    let x1 = ((a.0.max(b.0) + hw + 1.0).max(0.0) as usize).min(w);
+    let y0 = (a.1.min(b.1) - hw - 1.0).max(0.0) as usize;
+    let y1 = ((a.1.max(b.1) + hw + 1.0).max(0.0) as usize).min(h);
+    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+    let len2 = (dx * dx + dy * dy).max(f64::MIN_POSITIVE);
+    for y in y0..y1 {
+        for x in x0..x1 {
+            let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+            let t = (((px - a.0) * dx + (py - a.1) * dy) / len2).clamp(0.0, 1.0);
+            let (qx, qy) = (a.0 + t * dx - px, a.1 + t * dy - py);
+            if qx * qx + qy * qy <= hw * hw {
+                mask[y * w + x] = true;
+            }
+        }
+    }
+}
+
+/// After roads and lakes took their pixels out of the truth's landing zones, the pieces left
+/// must be large on their own (8-connected, ≥ the minimum area) to stay landing.
+fn relabel_landing(t: &mut [u8], p: &SynthParams) {
+    let (w, h) = (p.width, p.height);
+    let cell = CellSize::new(p.res, p.res).expect("positive resolution");
+    let mask: Vec<bool> = t.iter().map(|&c| c == class::LANDING).collect();
+    let labels = label(&mask, w, h, Connectivity::Eight);
+    for (c, &l) in t.iter_mut().zip(&labels.labels) {
+        if l != 0 && !cell.is_large_area(labels.sizes[l as usize - 1], p.min_area_m2) {
+            *c = class::NO_LANDING;
+        }
     }
 }
 
