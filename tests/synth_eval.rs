@@ -138,8 +138,8 @@ fn truth_matches_its_own_definition() {
             "{landscape}: {raised} of {objects} object pixels raised"
         );
         // Water returns nothing: no DSM over a lake, the DTM at the water level.
-        for i in 0..w * h {
-            if truth[i] == 4 {
+        for (i, _) in truth.iter().enumerate().filter(|(_, &c)| c == 4) {
+            {
                 assert!(
                     dsm.values[i].is_nan() && !dtm.values[i].is_nan(),
                     "{landscape}: {i}"
