@@ -139,12 +139,10 @@ fn truth_matches_its_own_definition() {
         );
         // Water returns nothing: no DSM over a lake, the DTM at the water level.
         for (i, _) in truth.iter().enumerate().filter(|(_, &c)| c == 4) {
-            {
-                assert!(
-                    dsm.values[i].is_nan() && !dtm.values[i].is_nan(),
-                    "{landscape}: {i}"
-                );
-            }
+            assert!(
+                dsm.values[i].is_nan() && !dtm.values[i].is_nan(),
+                "{landscape}: {i}"
+            );
         }
         // Roads: exactly the surveyed, non-water pixels within 3 m of a line of roads.gpkg.
         let lines = road_lines(&t.path().join("roads.gpkg"));
