@@ -159,7 +159,8 @@ fn a_truncated_file_is_a_runtime_error_not_garbage() {
     std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
     let info = resolve("DSM", cut.to_str().unwrap(), tmp.path()).unwrap();
     let mut r = GdalReader::open(&info, true).unwrap();
-    assert!(r.is_direct());
+    // A block past the end of the file: the direct reader steps aside, GDAL reads and fails.
+    assert!(!r.is_direct());
     let grid = TileGrid::new(W, H, 400).unwrap();
     let window = grid.window(grid.id(0));
     let (pw, ph) = window.padded_size();

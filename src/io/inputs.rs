@@ -480,9 +480,11 @@ fn read_padded<T: Sample>(ds: &Dataset, window: &Window, buf: &mut [T], what: &s
         .rasterband(1)
         .map_err(|e| Error::gdal(what.to_string(), e))?;
     // SAFETY: the destination region (rect.h rows of rect.w values, pw apart, starting at
-    // (ox, oy)) lies inside `buf`, which outlives the call.
+    // (ox, oy)) lies inside `buf`, which outlives the call. The error state reset and read
+    // around it is GDAL's thread-local one.
     let err = unsafe {
-        gdal_sys::GDALRasterIOEx(
+        gdal_sys::CPLErrorReset();
+        let err = gdal_sys::GDALRasterIOEx(
             band.c_rasterband(),
             gdal_sys::GDALRWFlag::GF_Read,
             rect.x as i32,
@@ -500,11 +502,20 @@ fn read_padded<T: Sample>(ds: &Dataset, window: &Window, buf: &mut [T], what: &s
             std::mem::size_of::<T>() as i64,
             (pw * std::mem::size_of::<T>()) as i64,
             std::ptr::null_mut(),
-        )
+        );
+        // A driver may report a damaged block (libtiff's "Decoding error") and still return
+        // CE_None with the block partly filled: that is a failure here, never a map.
+        if err == gdal_sys::CPLErr::CE_None
+            && gdal_sys::CPLGetLastErrorType() >= gdal_sys::CPLErr::CE_Failure
+        {
+            gdal_sys::CPLErr::CE_Failure
+        } else {
+            err
+        }
     };
     if err != gdal_sys::CPLErr::CE_None {
         return Err(Error::Runtime(format!(
-            "{what}: reading pixels {}..{} × {}..{} failed: {}",
+            "{what}: reading pixels {}..{} × {}..{} failed (a damaged or truncated file?): {}",
             rect.x,
             rect.x + rect.w,
             rect.y,
@@ -519,6 +530,9 @@ impl engine::Reader for GdalReader {
     fn read<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
         let (rect, ox, oy) = window.readable();
         let stride = window.padded_size().0;
+        // A block the direct reader cannot decode is a refusal naming the file, never a guess:
+        // GDAL may read such a block (a stream longer than its block, say) into pixels that
+        // are not even the same from one read to the next.
         match &mut self.direct {
             // Nodata is already NaN in decoded blocks.
             Some(Direct::File(cache)) => return cache.read_into(0, rect, buf, stride, ox, oy),

@@ -11,6 +11,8 @@ pub mod checks;
 pub mod cog;
 /// Exclusion layers (`--exclude`): vectors and raster masks burnt onto each tile.
 pub mod exclude;
+/// The first image directory of a TIFF, read from its own bytes (for the direct reader).
+pub(crate) mod ifd;
 /// VRT mosaics of plain GeoTIFFs read as painted pieces over one block cache.
 pub(crate) mod mosaic;
 /// A downsampled PNG preview in the class colours.

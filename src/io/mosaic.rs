@@ -78,7 +78,20 @@ struct Piece {
 
 #[inline]
 fn skipped(v: f32, skip: &[f32]) -> bool {
-    skip.iter().any(|&s| v == s || (s.is_nan() && v.is_nan()))
+    skip.iter().any(|&s| {
+        if s.is_nan() {
+            v.is_nan()
+        } else {
+            !v.is_nan() && are_real_equal(v, s)
+        }
+    })
+}
+
+/// GDAL's `ARE_REAL_EQUAL` (gdal_priv.h), the test its VRT sources make against `<NODATA>`:
+/// equal, or closer than two float epsilons of their sum, so a `<NODATA>` written with a few
+/// digits (−9999.002 for −9999) still matches.
+pub(crate) fn are_real_equal(a: f32, b: f32) -> bool {
+    a == b || (a - b).abs() < f32::EPSILON * (a + b).abs() * 2.0
 }
 
 /// Side of the squares pieces are indexed by, so a window looks at the pieces near it only

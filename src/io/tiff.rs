@@ -76,6 +76,19 @@ impl VsiFile {
         std::ptr::NonNull::new(fp).map(VsiFile)
     }
 
+    /// The file's length in bytes.
+    pub fn len(&mut self) -> Option<u64> {
+        // SAFETY: the handle is open (closed only by `drop`); seeking to the end and asking
+        // for the position only move this handle's cursor.
+        let len = unsafe {
+            if gdal_sys::VSIFSeekL(self.0.as_ptr(), 0, libc::SEEK_END) != 0 {
+                return None;
+            }
+            gdal_sys::VSIFTellL(self.0.as_ptr())
+        };
+        Some(len)
+    }
+
     /// Fills `buf` from byte `offset`; false when the file ends first or reading fails.
     pub fn read_at(&mut self, offset: u64, buf: &mut [u8]) -> bool {
         // SAFETY: the handle is open (closed only by `drop`) and `buf` is writable for its
@@ -85,6 +98,12 @@ impl VsiFile {
                 && gdal_sys::VSIFReadL(buf.as_mut_ptr().cast(), 1, buf.len(), self.0.as_ptr())
                     == buf.len()
         }
+    }
+}
+
+impl crate::io::ifd::ReadAt for VsiFile {
+    fn read_at(&mut self, offset: u64, buf: &mut [u8]) -> bool {
+        VsiFile::read_at(self, offset, buf)
     }
 }
 
@@ -136,20 +155,6 @@ impl TiffBlocks {
         if band.band_type() != gdal::raster::GdalDataType::Float32 {
             return Ok(None);
         }
-        let structure = |key: &str| band_or_ds_item(ds, &band, key, "IMAGE_STRUCTURE");
-        let compression = match structure("COMPRESSION").as_deref() {
-            None => Compression::None,
-            Some("DEFLATE") => Compression::Deflate,
-            Some(_) => return Ok(None),
-        };
-        let float_predictor = match structure("PREDICTOR").as_deref() {
-            None | Some("1") => false,
-            Some("3") => true,
-            Some(_) => return Ok(None),
-        };
-        if ds.raster_count() > 1 && structure("INTERLEAVE").as_deref() != Some("BAND") {
-            return Ok(None);
-        }
         let (width, height) = ds.raster_size();
         let (block_w, block_h) = band.block_size();
         let grid = BlockGrid {
@@ -162,41 +167,28 @@ impl TiffBlocks {
         let cpath = CString::new(path_s.clone())
             .map_err(|_| Error::Input(format!("{path_s}: a path with a NUL byte")))?;
         let nodata = band.no_data_value().map(|v| v as f32);
+        let Some(mut file) = VsiFile::open(&cpath) else {
+            return Ok(None);
+        };
+        let Some(layout) = Layout::of(&mut file, grid, ds.raster_count() as u64) else {
+            return Ok(None);
+        };
         let mut reader = TiffBlocks {
             fp: None,
             cpath,
             path: path_s,
             grid,
-            compression,
-            float_predictor,
-            extents: Vec::new(),
+            compression: layout.compression,
+            float_predictor: layout.float_predictor,
+            extents: layout.extents,
             fill: nodata.unwrap_or(0.0),
             to_nan: match values {
                 Values::NodataAsNan => nodata,
                 Values::Raw => None,
             },
         };
-        let mut magic = [0u8; 2];
-        match reader.read_at(0, &mut magic) {
-            Ok(()) if &magic == b"II" => {}
-            _ => return Ok(None),
-        }
         if persistent {
-            reader.fp = Some(reader.handle()?);
-        }
-        let item = |key: String| -> Option<u64> {
-            use gdal::Metadata;
-            band.metadata_item(&key, "TIFF")?.parse().ok()
-        };
-        for by in 0..grid.blocks_y() {
-            for bx in 0..grid.blocks_x() {
-                let offset = item(format!("BLOCK_OFFSET_{bx}_{by}"));
-                let size = item(format!("BLOCK_SIZE_{bx}_{by}"));
-                reader.extents.push(match (offset, size) {
-                    (Some(o), Some(s)) if o > 0 && s > 0 => Some((o, s as usize)),
-                    _ => None,
-                });
-            }
+            reader.fp = Some(file);
         }
         Ok(Some(reader))
     }
@@ -222,16 +214,69 @@ impl TiffBlocks {
     }
 }
 
-/// An IMAGE_STRUCTURE item of the band, or of the dataset when the band has none.
-fn band_or_ds_item(
-    ds: &Dataset,
-    band: &gdal::raster::RasterBand,
-    key: &str,
-    domain: &str,
-) -> Option<String> {
-    use gdal::Metadata;
-    band.metadata_item(key, domain)
-        .or_else(|| ds.metadata_item(key, domain))
+/// What the file's own tags say about its layout, when it is exactly one the direct reader
+/// decodes: Float32 samples (32 bits, IEEE float), byte order `II`, fill order 1, no
+/// compression or DEFLATE (code 8 — not the legacy 32946, whose predictor GDAL does not
+/// report), no predictor or the floating-point one (3; with DEFLATE only), one band or bands
+/// stored separately, blocks as GDAL reports them, and one offset and one byte count per block,
+/// each block inside the file with a byte count no larger than its block can need. A block with
+/// offset and count both 0 was never written (sparse); any other zero is left to GDAL.
+struct Layout {
+    compression: Compression,
+    float_predictor: bool,
+    extents: Vec<Option<(u64, usize)>>,
+}
+
+impl Layout {
+    fn of(file: &mut VsiFile, grid: BlockGrid, bands: u64) -> Option<Layout> {
+        use crate::io::ifd::Tags;
+        let len = file.len()?;
+        let t = Tags::read(file, len)?;
+        let all = |v: &[u64], want: u64| {
+            v.len() as u64 == t.samples_per_pixel && v.iter().all(|&x| x == want)
+        };
+        let (w, h) = (grid.width as u64, grid.height as u64);
+        let blocks_ok = match t.tile {
+            Some((tw, th)) => (tw, th) == (grid.block_w as u64, grid.block_h as u64),
+            None => grid.block_w as u64 == w && t.rows_per_strip.min(h) == grid.block_h as u64,
+        };
+        let planar_ok = t.samples_per_pixel == 1 || t.planar == 2;
+        if (t.width, t.height) != (w, h)
+            || t.samples_per_pixel != bands
+            || !all(&t.bits_per_sample, 32)
+            || !all(&t.sample_format, 3)
+            || t.fill_order != 1
+            || !planar_ok
+            || !blocks_ok
+        {
+            return None;
+        }
+        let (compression, float_predictor) = match (t.compression, t.predictor) {
+            (1, 1) => (Compression::None, false),
+            (8, 1) => (Compression::Deflate, false),
+            (8, 3) => (Compression::Deflate, true),
+            _ => return None,
+        };
+        let n = (grid.blocks_x() * grid.blocks_y()) as u64;
+        let per_band = if t.planar == 2 { bands } else { 1 };
+        let raw = (grid.block_w * grid.block_h * 4) as u64;
+        // zlib's worst case is a few bytes per 16 KiB stored; raw/64 + 1 KiB is ample.
+        let bound = raw + raw / 64 + 1024;
+        let mut extents = Vec::with_capacity(n as usize);
+        for (offset, count) in t.extents(file, len, n, per_band)? {
+            extents.push(match (offset, count) {
+                (0, 0) => None,
+                (0, _) | (_, 0) => return None,
+                (o, c) if c > bound || o.checked_add(c)? > len => return None,
+                (o, c) => Some((o, c as usize)),
+            });
+        }
+        Some(Layout {
+            compression,
+            float_predictor,
+            extents,
+        })
+    }
 }
 
 impl BlockSource for TiffBlocks {
@@ -259,11 +304,14 @@ impl BlockSource for TiffBlocks {
         let row_bytes = g.block_w * 4;
         let needed = g.valid(bx, by).h * row_bytes;
         let (mut compressed, mut raw) = BYTES.with(|b| std::mem::take(&mut *b.borrow_mut()));
-        raw.resize(g.block_h * row_bytes, 0);
+        // One byte more than a block: a stream that inflates to more than its block does not
+        // belong to this layout (a patched width, say) and is left to GDAL.
+        let block_bytes = g.block_h * row_bytes;
+        raw.resize(block_bytes + 1, 0);
         let result = (|| {
             let got = match self.compression {
                 Compression::None => {
-                    let got = size.min(raw.len()) / row_bytes * row_bytes;
+                    let got = size.min(block_bytes) / row_bytes * row_bytes;
                     if got < needed {
                         return Err(self.corrupt(bx, by, "is shorter than its block"));
                     }
@@ -284,7 +332,11 @@ impl BlockSource for TiffBlocks {
                             &mut got,
                         )
                     };
-                    if ok.is_null() || got < needed || !got.is_multiple_of(row_bytes) {
+                    if ok.is_null()
+                        || got < needed
+                        || got > block_bytes
+                        || !got.is_multiple_of(row_bytes)
+                    {
                         return Err(self.corrupt(bx, by, "does not inflate to its block size"));
                     }
                     got
