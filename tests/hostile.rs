@@ -69,12 +69,13 @@ fn layout(dir: &Path, k: usize) -> Vec<u8> {
 }
 
 /// The first IFD's entries: `(tag, type, count, offset of the entry)`, classic or BigTIFF.
+/// Entries past the end of a truncated file are left out.
 fn entries(b: &[u8]) -> Vec<(u16, u16, u64, usize)> {
     let big = b[2] == 43;
     let u = |o: usize, n: usize| -> u64 {
         let mut v = 0u64;
         for i in (0..n).rev() {
-            v = (v << 8) | b[o + i] as u64;
+            v = (v << 8) | *b.get(o + i).unwrap_or(&0) as u64;
         }
         v
     };
@@ -83,12 +84,11 @@ fn entries(b: &[u8]) -> Vec<(u16, u16, u64, usize)> {
     } else {
         (u(4, 4) as usize, 2, 12, 4)
     };
-    let n = u(ifd, cs) as usize;
+    let n = (u(ifd, cs) as usize).min(b.len() / es);
     (0..n)
-        .map(|i| {
-            let e = ifd + cs + i * es;
-            (u(e, 2) as u16, u(e + 2, 2) as u16, u(e + 4, fs), e)
-        })
+        .map(|i| ifd + cs + i * es)
+        .take_while(|&e| e + es <= b.len())
+        .map(|e| (u(e, 2) as u16, u(e + 2, 2) as u16, u(e + 4, fs), e))
         .collect()
 }
 
@@ -170,7 +170,7 @@ fn apply(b: &mut Vec<u8>, m: &Mutation) {
                 let base = {
                     let mut v = 0usize;
                     for i in (0..f).rev() {
-                        v = (v << 8) | b[at + 4 + f + i] as usize;
+                        v = (v << 8) | *b.get(at + 4 + f + i).unwrap_or(&0) as usize;
                     }
                     v
                 };
@@ -285,6 +285,9 @@ fn same_on_both(path: &Path, work: &Path) -> Result<bool, String> {
         return Ok(false);
     };
     let took = direct.is_direct();
+    if !took {
+        return Ok(false); // Both paths are GDAL's RasterIO: nothing to compare.
+    }
     let grid = TileGrid::new(info.width, info.height, 40).unwrap();
     for id in grid.tiles() {
         let window = grid.window(id);
