@@ -256,6 +256,8 @@ pub enum AcceptArg {
     OverlappingTiles,
     /// one model declares a CRS, the other none
     OneSidedCrs,
+    /// GDAL's VRT builder left tiles of a folder or glob out of the mosaic
+    SkippedTiles,
 }
 
 #[derive(Clone, Copy, PartialEq, ValueEnum)]
@@ -382,7 +384,7 @@ pub struct DetectCli {
     )]
     exclude_buffer: f64,
     /// Go on although an input check failed, and record it in the summary: swapped-models,
-    /// overlapping-tiles, one-sided-crs. Repeatable
+    /// overlapping-tiles, one-sided-crs, skipped-tiles. Repeatable
     #[arg(long, value_enum, value_name = "CHECK")]
     accept: Vec<AcceptArg>,
     /// Keep per-tile results in DIR so a later run recomputes only the tiles whose source files

@@ -115,6 +115,7 @@ fn run_detect(c: DetectCli) -> Result<(), Error> {
                 AcceptArg::SwappedModels => Accept::SwappedModels,
                 AcceptArg::OverlappingTiles => Accept::OverlappingTiles,
                 AcceptArg::OneSidedCrs => Accept::OneSidedCrs,
+                AcceptArg::SkippedTiles => Accept::SkippedTiles,
             })
             .collect(),
     };

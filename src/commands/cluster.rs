@@ -172,6 +172,9 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
     let d = io::resolve("DSM", dsm, &inputs)?;
     let t = io::resolve("DTM", dtm, &inputs)?;
     let (cell, warning) = io::check_pair(&d, &t)?;
+    if let Some(s) = detect::skipped_tiles(&[&d, &t]) {
+        return Err(Error::Input(s));
+    }
     if let (Some(w), false) = (warning, quiet) {
         eprintln!("warning: {w}");
     }
@@ -352,10 +355,9 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let work = tempfile::Builder::new()
-        .prefix(&format!(".{name}.landing-sites-"))
-        .tempdir_in(&out_dir)
-        .map_err(|e| Error::Input(format!("cannot write in {}: {e}", out_dir.display())))?;
+    crate::engine::workdir::sweep(&out_dir);
+    let work =
+        crate::engine::workdir::WorkDir::create(&out_dir, &format!(".{name}.landing-sites-"))?;
     let georef = GeoRef {
         geo_transform: o.dsm.geo_transform,
         wkt: o.dsm.wkt.clone().or(o.dtm.wkt.clone()),

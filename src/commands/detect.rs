@@ -11,10 +11,12 @@ use std::time::Instant;
 use crate::algo::grid::TileGrid;
 use crate::algo::mask::class;
 use crate::algo::params::{CellSize, Params};
+use crate::commands::paths;
 use crate::commands::state::{self, fnv, Fingerprint, Manifest, Published, Source, State};
 use crate::engine::atomic::Staged;
 use crate::engine::config::{RunConfig, Threads};
 use crate::engine::progress::Mode;
+use crate::engine::workdir::{self, WorkDir};
 use crate::engine::{self, DirScratch, RunStats};
 use crate::error::{Error, Result};
 use crate::io::checks;
@@ -59,6 +61,9 @@ pub enum Accept {
     OverlappingTiles,
     /// One model declares a CRS and the other none.
     OneSidedCrs,
+    /// GDAL's VRT builder left tiles of a folder or glob out of the mosaic (a damaged file,
+    /// another CRS or band count): without them their area would be nodata.
+    SkippedTiles,
 }
 
 impl Accept {
@@ -68,6 +73,7 @@ impl Accept {
             Accept::SwappedModels => "swapped-models",
             Accept::OverlappingTiles => "overlapping-tiles",
             Accept::OneSidedCrs => "one-sided-crs",
+            Accept::SkippedTiles => "skipped-tiles",
         }
     }
 }
@@ -135,6 +141,8 @@ pub struct InputSummary {
     pub files: usize,
     pub data_type: String,
     pub nodata: Nodata,
+    /// Tiles left out of a folder or glob mosaic (only with `--accept skipped-tiles`).
+    pub skipped: Vec<crate::io::Skipped>,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -165,6 +173,7 @@ fn input_summary(r: &RasterInfo) -> InputSummary {
         files: r.files,
         data_type: r.data_type.clone(),
         nodata: r.nodata,
+        skipped: r.skipped.clone(),
     }
 }
 
@@ -208,6 +217,9 @@ pub fn configure_gdal(quiet: bool) {
     // GDAL's own errors come back to us as results and are reported once, with context; its
     // warnings are passed on unless --quiet.
     gdal::config::set_error_handler(move |class, _no, msg| {
+        if crate::io::captured(msg) {
+            return;
+        }
         if class == gdal::errors::CplErrType::Warning && !quiet {
             eprintln!("warning: GDAL: {msg}");
         }
@@ -232,28 +244,55 @@ impl DetectArgs {
             (&self.preview, "--preview"),
             (&self.zones, "--zones"),
         ] {
-            if let Some(p) = p {
+            if let Some(p) = p.as_ref().filter(|p| !is_stdout(p)) {
                 target_dir(p, what)?;
-                if p == &self.out {
-                    return Err(Error::Input(format!(
-                        "{what} and --out are the same file {}",
-                        p.display()
-                    )));
-                }
             }
         }
-        for given in [&self.dsm, &self.dtm] {
-            let same = std::fs::canonicalize(given)
-                .ok()
-                .zip(std::fs::canonicalize(&self.out).ok());
-            if same.is_some_and(|(a, b)| a == b) {
-                return Err(Error::Input(format!(
-                    "--out {} would overwrite the input {given}",
-                    self.out.display()
-                )));
-            }
-        }
+        let targets = self.targets()?;
+        paths::distinct(&targets)?;
+        // What can be checked before opening anything: the paths as given.
+        let given: Vec<PathBuf> = [&self.dsm, &self.dtm]
+            .into_iter()
+            .chain(&self.exclude)
+            .map(PathBuf::from)
+            .filter(|p| p.is_file())
+            .collect();
+        let folders: Vec<PathBuf> = [&self.dsm, &self.dtm]
+            .into_iter()
+            .map(PathBuf::from)
+            .filter(|p| p.is_dir())
+            .collect();
+        paths::not_inputs(&targets, &given, &folders)?;
         Ok(out_dir)
+    }
+
+    /// Where each output will land (`--summary -` is standard output: no file).
+    fn targets(&self) -> Result<Vec<paths::Target>> {
+        let mut t = vec![paths::Target::new("--out", &self.out)?];
+        for (p, what) in [
+            (&self.summary, "--summary"),
+            (&self.preview, "--preview"),
+            (&self.zones, "--zones"),
+        ] {
+            if let Some(p) = p.as_ref().filter(|p| !is_stdout(p)) {
+                t.push(paths::Target::new(what, p)?);
+            }
+        }
+        Ok(t)
+    }
+
+    /// Every file GDAL will read — each model's file or mosaic members, a VRT's sources, the
+    /// exclusion layers' files — against the outputs.
+    fn check_outputs_against_inputs(&self, dsm: &RasterInfo, dtm: &RasterInfo) -> Result<()> {
+        let mut inputs: Vec<PathBuf> = Vec::new();
+        for r in [dsm, dtm] {
+            inputs.extend(r.sources.iter().cloned());
+            inputs.extend(state::gdal_file_list(&r.path).unwrap_or_default());
+        }
+        for layer in &self.exclude {
+            inputs.extend(state::gdal_file_list(Path::new(layer)).unwrap_or_default());
+        }
+        paths::not_inputs(&self.targets()?, &inputs, &[])
     }
 
     /// An input check's `finding`: refused (exit 2) unless `--accept` names the check, then
@@ -294,6 +333,38 @@ impl DetectArgs {
     }
 }
 
+/// `-`: standard output (for `--summary`).
+fn is_stdout(p: &Path) -> bool {
+    p.as_os_str() == "-"
+}
+
+fn print_json(json: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    out.write_all(json)
+        .and_then(|_| out.write_all(b"\n"))
+        .and_then(|_| out.flush())
+        .map_err(|e| Error::io("writing the summary to standard output", e))
+}
+
+/// What GDAL's VRT builder left out of the inputs' mosaics, as one finding.
+pub fn skipped_tiles(inputs: &[&RasterInfo]) -> Option<String> {
+    let all: Vec<String> = inputs
+        .iter()
+        .flat_map(|r| {
+            r.skipped.iter().map(move |s| {
+                format!(
+                    "the {} tile {} was left out of the mosaic: {}",
+                    r.role,
+                    s.file.display(),
+                    s.reason
+                )
+            })
+        })
+        .collect();
+    (!all.is_empty()).then(|| all.join("; "))
+}
+
 /// The file name of `--out`, which names its work directory.
 fn out_name(out: &Path) -> String {
     out.file_name()
@@ -301,14 +372,15 @@ fn out_name(out: &Path) -> String {
         .unwrap_or_default()
 }
 
-/// Opens the state (`--state`) and, with its lock held, removes what killed runs left.
-fn open_state(args: &DetectArgs, out_dir: &Path) -> Result<Option<State>> {
+/// Opens the state (`--state`) and, with its lock held, removes the torn tile files killed runs
+/// left in it.
+fn open_state(args: &DetectArgs) -> Result<Option<State>> {
     let Some(dir) = &args.state else {
         return Ok(None);
     };
     let st = State::open(dir)?;
-    remove_stale(out_dir, &format!(".{}.landing-sites-", out_name(&args.out)));
-    remove_stale(&st.tiles_dir(), ".landing-sites-");
+    // With the state's lock held, torn tile files of earlier killed runs can go.
+    remove_stale(&st.tiles_dir(), crate::engine::workdir::TEMP_PREFIX);
     Ok(Some(st))
 }
 
@@ -317,18 +389,20 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     let started = Instant::now();
     let out_dir = args.check()?;
     configure_gdal(args.quiet());
-    let state = open_state(args, &out_dir)?;
-    let work = tempfile::Builder::new()
-        .prefix(&format!(".{}.landing-sites-", out_name(&args.out)))
-        .tempdir_in(&out_dir)
-        .map_err(|e| {
-            Error::Input(format!(
-                "cannot write in the output directory {}: {e}",
-                out_dir.display()
-            ))
-        })?;
+    let state = open_state(args)?;
+    // What killed runs left beside the outputs goes first (never a live run's).
+    for t in args.targets()? {
+        if let Some(d) = t.path.parent() {
+            workdir::sweep(d);
+        }
+    }
+    let work = WorkDir::create(
+        &out_dir,
+        &format!(".{}.landing-sites-", out_name(&args.out)),
+    )?;
     let dsm = io::resolve("DSM", &args.dsm, work.path())?;
     let dtm = io::resolve("DTM", &args.dtm, work.path())?;
+    args.check_outputs_against_inputs(&dsm, &dtm)?;
     let (cell, crs_warning) = io::check_pair(&dsm, &dtm)?;
     let mut warnings: Vec<String> = crs_warning.into_iter().collect();
     warnings.extend(
@@ -347,6 +421,11 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         })
     });
     args.check_input(Accept::OverlappingTiles, overlaps, &mut accepted)?;
+    args.check_input(
+        Accept::SkippedTiles,
+        skipped_tiles(&[&dsm, &dtm]),
+        &mut accepted,
+    )?;
     args.check_input(
         Accept::OneSidedCrs,
         checks::one_sided_crs(&dsm, &dtm),
@@ -371,11 +450,11 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     if let (Some(st), Some(p)) = (&state, &plan) {
         if let Some(mut previous) = up_to_date(st, &args.out, p.run_key) {
             previous["up_to_date"] = serde_json::Value::Bool(true);
-            if let Some(path) = &args.summary {
-                crate::engine::atomic::write(
-                    path,
-                    &serde_json::to_vec_pretty(&previous).expect("serialises"),
-                )?;
+            let json = serde_json::to_vec_pretty(&previous).expect("serialises");
+            match &args.summary {
+                Some(p) if is_stdout(p) => print_json(&json)?,
+                Some(p) => crate::engine::atomic::write(p, &json)?,
+                None => {}
             }
             return Ok(Report::UpToDate { previous });
         }
@@ -604,19 +683,24 @@ fn publish(
     state: Option<&State>,
     plan: Option<StatePlan>,
 ) -> Result<()> {
+    // Renamed onto the files themselves: a symlinked output is written through.
+    let real = |p: &Path| paths::canonical(p);
     let mut staged = Staged::default();
-    staged.file(&args.out, &work.join(COG_FILE))?;
+    staged.file(&real(&args.out), &work.join(COG_FILE))?;
     if let Some(p) = &args.preview {
-        staged.file(p, &work.join(PREVIEW_FILE))?;
+        staged.file(&real(p), &work.join(PREVIEW_FILE))?;
     }
     if let Some(z) = &args.zones {
-        staged.file(z, &work.join(zones_file(z)))?;
+        staged.file(&real(z), &work.join(zones_file(z)))?;
     }
-    if let Some(p) = &args.summary {
-        let json = serde_json::to_vec_pretty(summary).expect("summary serialises");
-        staged.bytes(p, &json)?;
+    let json = serde_json::to_vec_pretty(summary).expect("summary serialises");
+    if let Some(p) = args.summary.as_ref().filter(|p| !is_stdout(p)) {
+        staged.bytes(&real(p), &json)?;
     }
     staged.commit()?;
+    if args.summary.as_ref().is_some_and(|p| is_stdout(p)) {
+        print_json(&json)?;
+    }
     if let (Some(st), Some(p)) = (state, plan) {
         let summary_json = serde_json::to_value(summary).expect("summary serialises");
         st.save(&Manifest {

@@ -4,6 +4,8 @@
 pub mod cluster;
 /// The `detect` command: inputs → engine → COG, with summary.
 pub mod detect;
+/// Output paths against inputs and each other (canonical path, inode, special files).
+pub(crate) mod paths;
 /// Steps on the class raster after pass 2: `--min-radius` and `--zones`.
 pub(crate) mod post;
 /// Incremental, resumable runs: the state directory.

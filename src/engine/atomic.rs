@@ -14,8 +14,9 @@ pub fn write(path: &Path, bytes: &[u8]) -> Result<()> {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
     };
+    let prefix = format!("{}{}-", super::workdir::TEMP_PREFIX, std::process::id());
     let mut tmp = tempfile::Builder::new()
-        .prefix(".landing-sites-")
+        .prefix(&prefix)
         .suffix(".tmp")
         .tempfile_in(dir)
         .map_err(|e| Error::io(format!("writing in {}", dir.display()), e))?;
@@ -43,8 +44,9 @@ impl Staged {
             Some(p) if !p.as_os_str().is_empty() => p,
             _ => Path::new("."),
         };
+        let prefix = format!("{}{}-", super::workdir::TEMP_PREFIX, std::process::id());
         tempfile::Builder::new()
-            .prefix(".landing-sites-")
+            .prefix(&prefix)
             .suffix(".tmp")
             .tempfile_in(dir)
             .map_err(|e| Error::io(format!("writing in {}", dir.display()), e))

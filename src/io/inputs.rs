@@ -44,6 +44,8 @@ pub struct RasterInfo {
     pub nodata: Nodata,
     pub data_type: String,
     pub block: (usize, usize),
+    /// Tiles of a folder or glob that GDAL's VRT builder left out (see `build_vrt`).
+    pub skipped: Vec<Skipped>,
 }
 
 /// SPEC "nodata": the band's nodata value, compared at the band's precision, or NaN.
@@ -103,9 +105,58 @@ fn list_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
     Ok(Some(files))
 }
 
+/// A tile of a folder or glob that GDAL's VRT builder left out of the mosaic, and why.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Skipped {
+    pub file: PathBuf,
+    pub reason: String,
+}
+
 /// Builds a VRT mosaic of `files` at `vrt` with GDAL's own VRT builder (`gdalbuildvrt`), by
-/// file name, so that GDAL opens tiles lazily instead of all at once.
-fn build_vrt(files: &[PathBuf], vrt: &Path) -> Result<()> {
+/// file name, so that GDAL opens tiles lazily instead of all at once. Returns the files the
+/// builder left out (a damaged tile, another CRS or band count), each with GDAL's reason.
+fn build_vrt(files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
+    let (built, messages) = crate::io::capturing(|| build_vrt_raw(files, vrt));
+    built?;
+    let text = std::fs::read_to_string(vrt)
+        .map_err(|e| Error::io(format!("reading {}", vrt.display()), e))?;
+    let dir = vrt.parent().unwrap_or(Path::new("."));
+    let in_vrt: std::collections::HashSet<PathBuf> = roxmltree::Document::parse(&text)
+        .map_err(|e| Error::Runtime(format!("the mosaic VRT GDAL built is not XML: {e}")))?
+        .descendants()
+        .filter(|n| n.tag_name().name() == "SourceFilename")
+        .filter_map(|n| {
+            let name = n.text()?;
+            let p = if n.attribute("relativeToVRT") == Some("1") {
+                dir.join(name)
+            } else {
+                PathBuf::from(name)
+            };
+            Some(std::fs::canonicalize(&p).unwrap_or(p))
+        })
+        .collect();
+    Ok(files
+        .iter()
+        .filter(|f| !in_vrt.contains(&std::fs::canonicalize(f).unwrap_or_else(|_| f.to_path_buf())))
+        .map(|f| {
+            let name = f
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let reason = messages
+                .iter()
+                .find(|m| !name.is_empty() && m.contains(&name))
+                .cloned()
+                .unwrap_or_else(|| "GDAL's VRT builder left it out".to_string());
+            Skipped {
+                file: f.clone(),
+                reason,
+            }
+        })
+        .collect())
+}
+
+fn build_vrt_raw(files: &[PathBuf], vrt: &Path) -> Result<()> {
     // Raw GDAL calls below do not register drivers by themselves as the safe API does.
     gdal::DriverManager::register_all();
     let names: Vec<CString> = files
@@ -155,15 +206,20 @@ pub(crate) fn last_gdal_message() -> String {
     }
 }
 
+/// The largest storage block a model may have: every reader decodes whole blocks, so a file
+/// declaring one huge block would take that much memory per reader.
+pub const MAX_BLOCK_BYTES: u64 = 256 << 20;
+
 /// Opens what the user named for `role`, building a mosaic VRT in `workdir` when it is a
 /// directory or a glob.
 pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<RasterInfo> {
+    let mut skipped = Vec::new();
     let (path, files, sources) = match list_tiles(given)? {
         Some(files) if files.len() == 1 => (files[0].clone(), 1, files),
         Some(files) => {
             let vrt = workdir.join(format!("{}-mosaic.vrt", role.to_ascii_lowercase()));
-            build_vrt(&files, &vrt)?;
-            (vrt, files.len(), files)
+            skipped = build_vrt(&files, &vrt)?;
+            (vrt, files.len() - skipped.len(), files)
         }
         None => {
             let p = PathBuf::from(given);
@@ -195,6 +251,17 @@ pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<Raster
         .rasterband(1)
         .map_err(|e| Error::gdal(format!("{role} band 1"), e))?;
     let data_type = band.band_type();
+    let (bw, bh) = band.block_size();
+    let block_bytes = (bw as u64)
+        .saturating_mul(bh as u64)
+        .saturating_mul(data_type.bytes() as u64);
+    if block_bytes > MAX_BLOCK_BYTES {
+        return Err(Error::Input(format!(
+            "{role} {given} is stored in blocks of {bw} × {bh} pixels ({} MiB each): too large to read in bounded memory (at most {} MiB a block); rewrite it tiled, e.g. `gdal_translate -co TILED=YES in.tif out.tif`",
+            block_bytes >> 20,
+            MAX_BLOCK_BYTES >> 20
+        )));
+    }
     Ok(RasterInfo {
         role,
         given: given.to_string(),
@@ -211,6 +278,7 @@ pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<Raster
         },
         data_type: data_type.name(),
         block: band.block_size(),
+        skipped,
     })
 }
 
@@ -686,7 +754,7 @@ pub fn write_model_tiles(
             files.push(path);
         }
     }
-    build_vrt(&files, vrt)
+    build_vrt(&files, vrt).map(|_| ())
 }
 
 #[cfg(test)]

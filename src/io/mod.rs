@@ -22,6 +22,31 @@ pub(crate) mod tiff;
 /// OGR output of the zones as polygons with their attributes.
 pub(crate) mod vector;
 
+thread_local! {
+    /// GDAL messages gathered on this thread while [`capturing`] runs.
+    static CAPTURED: std::cell::RefCell<Option<Vec<String>>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `f`, gathering the messages GDAL reports on this thread meanwhile (through the error
+/// handler `commands::detect::configure_gdal` installs), e.g. why the VRT builder skipped a file.
+pub fn capturing<T>(f: impl FnOnce() -> T) -> (T, Vec<String>) {
+    CAPTURED.with(|c| *c.borrow_mut() = Some(Vec::new()));
+    let out = f();
+    let messages = CAPTURED.with(|c| c.borrow_mut().take()).unwrap_or_default();
+    (out, messages)
+}
+
+/// Hands a GDAL message to [`capturing`]; false when nothing is capturing on this thread.
+pub fn captured(msg: &str) -> bool {
+    CAPTURED.with(|c| match c.borrow_mut().as_mut() {
+        Some(v) => {
+            v.push(msg.to_string());
+            true
+        }
+        None => false,
+    })
+}
+
 impl crate::Error {
     /// A GDAL call failed while running (exit 1).
     pub fn gdal(context: impl Into<String>, source: gdal::errors::GdalError) -> Self {

@@ -1,0 +1,322 @@
+//! Damaged inputs and careless output paths, end to end: a bad tile in a folder is refused
+//! (exit 2) unless accepted, no output flag can overwrite an input or another output, special
+//! files stay special, symlinks are written through, `--summary -` prints the JSON, absurd
+//! thread counts answer at once, and what a killed run left is swept by the next one.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{data, listing, run, run_ok};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn athens() -> (PathBuf, PathBuf) {
+    (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"))
+}
+
+fn refused(args: &[&str], needle: &str) -> String {
+    let o = run(args);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+    assert!(err.contains(needle), "expected {needle:?} in {err}");
+    err
+}
+
+/// The Athens DSM and DTM cut into 2 × 2 tiles each, in folders `dsm/` and `dtm/`.
+fn tiled(dir: &Path) -> (PathBuf, PathBuf) {
+    let (dsm, dem) = athens();
+    let mut out = Vec::new();
+    for (src, name) in [(&dsm, "dsm"), (&dem, "dtm")] {
+        let d = dir.join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        for (i, (x, y)) in [(0, 0), (200, 0), (0, 200), (200, 200)].iter().enumerate() {
+            common::sh(
+                "gdal_translate",
+                &[
+                    "-q",
+                    "-srcwin",
+                    &x.to_string(),
+                    &y.to_string(),
+                    "200",
+                    "200",
+                    s(src),
+                    s(&d.join(format!("t{i}.tif"))),
+                ],
+            );
+        }
+        out.push(d);
+    }
+    (out[0].clone(), out[1].clone())
+}
+
+#[test]
+fn a_bad_tile_in_a_folder_is_refused_naming_it_unless_accepted() {
+    let t = tempfile::tempdir().unwrap();
+    let (dsm, dtm) = tiled(t.path());
+    // A damaged download: the tile is cut to its first 300 bytes.
+    let bad = dsm.join("t3.tif");
+    let bytes = std::fs::read(&bad).unwrap();
+    std::fs::write(&bad, &bytes[..300]).unwrap();
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    let err = refused(
+        &[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&out),
+            "-q",
+        ],
+        "t3.tif",
+    );
+    assert!(err.contains("left out of the mosaic"), "{err}");
+    assert!(err.contains("--accept skipped-tiles"), "{err}");
+    assert!(listing(&outs).is_empty(), "{:?}", listing(&outs));
+    let sum = outs.join("s.json");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&out),
+        "--accept",
+        "skipped-tiles",
+        "--summary",
+        s(&sum),
+        "-q",
+    ]);
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&sum).unwrap()).unwrap();
+    assert_eq!(j["dsm"]["files"], 3, "{j}");
+    assert!(j["dsm"]["skipped"][0]["file"]
+        .as_str()
+        .unwrap()
+        .ends_with("t3.tif"));
+    assert_eq!(j["accepted"][0]["check"], "skipped-tiles");
+}
+
+#[test]
+fn no_output_can_overwrite_an_input_or_another_output() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    // Copies of the inputs, so a failure could not hurt the fixtures.
+    let (a, b) = (t.path().join("dsm.tif"), t.path().join("dtm.tif"));
+    std::fs::copy(&dsm, &a).unwrap();
+    std::fs::copy(&dem, &b).unwrap();
+    let before = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    let out = t.path().join("o.tif");
+    let base = ["detect", "--dsm", s(&a), "--dtm", s(&b), "--out", s(&out)];
+    let with = |extra: &[&str]| -> Vec<String> {
+        base.iter()
+            .chain(extra)
+            .map(|x| x.to_string())
+            .collect::<Vec<_>>()
+    };
+    let dotted = format!("{}/./o.tif", t.path().display());
+    let link = t.path().join("link-to-dsm.tif");
+    std::os::unix::fs::symlink(&a, &link).unwrap();
+    for (extra, needle) in [
+        (vec!["--summary", s(&a)], "would overwrite the input"),
+        (vec!["--zones", s(&b)], "would overwrite the input"),
+        (vec!["--preview", s(&link)], "would overwrite the input"),
+        (vec!["--summary", &dotted], "are the same file"),
+    ] {
+        let args = with(&extra);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        refused(&args, needle);
+    }
+    // --out inside the DSM's folder would be read as a tile next time.
+    let (tdsm, tdtm) = tiled(&t.path().join("tiles"));
+    refused(
+        &[
+            "detect",
+            "--dsm",
+            s(&tdsm),
+            "--dtm",
+            s(&tdtm),
+            "--out",
+            s(&tdsm.join("zones.tif")),
+        ],
+        "inside the input folder",
+    );
+    // A mosaic member given through a VRT is an input too.
+    let vrt = t.path().join("m.vrt");
+    common::sh("gdalbuildvrt", &["-q", s(&vrt), s(&a)]);
+    refused(
+        &["detect", "--dsm", s(&vrt), "--dtm", s(&b), "--out", s(&a)],
+        "would overwrite the input",
+    );
+    assert_eq!(
+        (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap()),
+        before
+    );
+}
+
+#[test]
+fn special_files_stay_special_symlinks_are_written_through_and_dash_is_stdout() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("o.tif");
+    let err = refused(
+        &[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dem),
+            "--out",
+            s(&out),
+            "--summary",
+            "/dev/null",
+        ],
+        "not a regular file",
+    );
+    assert!(err.contains("--summary -"), "{err}");
+    use std::os::unix::fs::FileTypeExt;
+    assert!(std::fs::metadata("/dev/null")
+        .unwrap()
+        .file_type()
+        .is_char_device());
+    // `--summary -`: the JSON on standard output, nothing else there.
+    let o = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "--summary",
+        "-",
+        "-q",
+    ]);
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["tool"], "landing-sites");
+    assert!(!t.path().join("-").exists());
+    // A symlinked output: the file it points to is replaced, the link stays a link.
+    let real = t.path().join("real.tif");
+    std::fs::write(&real, "old").unwrap();
+    let link = t.path().join("published.tif");
+    std::os::unix::fs::symlink(&real, &link).unwrap();
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&link),
+        "-q",
+    ]);
+    assert!(std::fs::symlink_metadata(&link)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    assert!(std::fs::metadata(&real).unwrap().len() > 1000);
+}
+
+#[test]
+fn absurd_thread_counts_answer_at_once() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("o.tif");
+    for n in ["3000", "0", "18446744073709551615"] {
+        let o = run(&[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dem),
+            "--out",
+            s(&out),
+            "--threads",
+            n,
+        ]);
+        assert_eq!(o.status.code(), Some(2), "--threads {n}");
+    }
+    assert!(listing(t.path()).is_empty());
+}
+
+#[test]
+fn what_a_killed_run_left_is_swept_by_the_next_run() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("o.tif");
+    // A killed run's work directory (its lock file unheld) and a staged file of a dead process.
+    let dead = t.path().join(".o.tif.landing-sites-Xyz123");
+    std::fs::create_dir(&dead).unwrap();
+    std::fs::write(dead.join("lock"), "").unwrap();
+    std::fs::write(dead.join("classes.tif"), vec![0u8; 4096]).unwrap();
+    let staged = t.path().join(".landing-sites-4294967295-abcd.tmp");
+    std::fs::write(&staged, "partial").unwrap();
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "-q",
+    ]);
+    assert_eq!(listing(t.path()), vec!["o.tif".to_string()]);
+}
+
+#[test]
+fn a_file_declaring_huge_blocks_is_refused_promptly() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let tiled = t.path().join("tiled.tif");
+    common::sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-co",
+            "TILED=YES",
+            "-co",
+            "COMPRESS=DEFLATE",
+            s(&dsm),
+            s(&tiled),
+        ],
+    );
+    // Patch TileWidth and TileLength (classic TIFF, SHORT or LONG) to 32768.
+    let mut b = std::fs::read(&tiled).unwrap();
+    let ifd = u32::from_le_bytes(b[4..8].try_into().unwrap()) as usize;
+    let n = u16::from_le_bytes([b[ifd], b[ifd + 1]]) as usize;
+    for i in 0..n {
+        let e = ifd + 2 + i * 12;
+        let tag = u16::from_le_bytes([b[e], b[e + 1]]);
+        if tag == 322 || tag == 323 {
+            b[e + 8..e + 12].copy_from_slice(&0u32.to_le_bytes());
+            b[e + 8..e + 10].copy_from_slice(&32768u16.to_le_bytes());
+        }
+    }
+    let huge = t.path().join("huge.tif");
+    std::fs::write(&huge, &b).unwrap();
+    let out = t.path().join("o.tif");
+    let o = run(&[
+        "detect",
+        "--dsm",
+        s(&huge),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_ne!(o.status.code(), Some(0), "{err}");
+    assert!(
+        o.status.code() == Some(2)
+            && (err.contains("too large") || err.contains("cannot be opened")),
+        "{err}"
+    );
+    assert!(!out.exists());
+}
