@@ -23,12 +23,19 @@ fn main() -> ExitCode {
     limit_malloc_arenas();
     // clap exits with 2 on bad arguments, 0 for --help and --version.
     let cli = cli::Cli::parse();
-    match cli::dispatch(cli.command) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
+    // A panic is a failure while running (exit 1), never a crash code: unwinding has removed
+    // the work directory by the time it is caught (the panic message is printed by the hook).
+    let result = std::panic::catch_unwind(|| cli::dispatch(cli.command));
+    match result {
+        Ok(Ok(())) => ExitCode::SUCCESS,
+        Ok(Err(e)) => {
             // Each error's message already carries its cause.
             eprintln!("error: {e}");
             ExitCode::from(e.exit_code() as u8)
+        }
+        Err(_) => {
+            eprintln!("error: internal error (a panic, reported above); nothing was published");
+            ExitCode::from(1)
         }
     }
 }

@@ -320,3 +320,81 @@ fn a_file_declaring_huge_blocks_is_refused_promptly() {
     );
     assert!(!out.exists());
 }
+
+/// A VRT of `inner` in `n` vertical stripes, each its own source (the same pixels).
+fn nested_vrt(path: &Path, inner: &Path, n: usize, w: usize, h: usize, gt: [f64; 6]) {
+    let mut x = format!(
+        "<VRTDataset rasterXSize=\"{w}\" rasterYSize=\"{h}\">\n  <GeoTransform>{}</GeoTransform>\n  <VRTRasterBand dataType=\"Float32\" band=\"1\">\n    <NoDataValue>-9999</NoDataValue>\n",
+        gt.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(", ")
+    );
+    for i in 0..n {
+        let (x0, x1) = (i * w / n, (i + 1) * w / n);
+        let sw = x1 - x0;
+        x += &format!(
+            "    <SimpleSource><SourceFilename relativeToVRT=\"0\">{}</SourceFilename><SourceBand>1</SourceBand><SrcRect xOff=\"{x0}\" yOff=\"0\" xSize=\"{sw}\" ySize=\"{h}\"/><DstRect xOff=\"{x0}\" yOff=\"0\" xSize=\"{sw}\" ySize=\"{h}\"/></SimpleSource>\n",
+            inner.display()
+        );
+    }
+    x += "  </VRTRasterBand>\n</VRTDataset>\n";
+    std::fs::write(path, x).unwrap();
+}
+
+#[test]
+fn deeply_nested_vrts_are_read_as_gdal_reads_them() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let base = t.path().join("level0.tif");
+    common::sh(
+        "gdal_translate",
+        &[
+            "-q",
+            "-ot",
+            "Float32",
+            "-co",
+            "TILED=YES",
+            "-co",
+            "COMPRESS=DEFLATE",
+            s(&dsm),
+            s(&base),
+        ],
+    );
+    let r = common::read(&base);
+    // 5 sources a level, 9 levels: 5⁹ ≈ 2 million source visits if each is opened anew.
+    let mut inner = base.clone();
+    for level in 1..=9 {
+        let p = t.path().join(format!("level{level}.vrt"));
+        nested_vrt(&p, &inner, 5, r.w, r.h, r.gt);
+        inner = p;
+    }
+    let (a, b) = (t.path().join("a.tif"), t.path().join("b.tif"));
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&inner),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&a),
+        "-q",
+        "--accept",
+        "one-sided-crs",
+    ]);
+    let o = std::process::Command::new(common::bin())
+        .args([
+            "detect",
+            "--dsm",
+            s(&inner),
+            "--dtm",
+            s(&dem),
+            "--out",
+            s(&b),
+            "-q",
+            "--accept",
+            "one-sided-crs",
+        ])
+        .env("LANDING_SITES_DIRECT_READ", "0")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(common::read_u8(&a).2, common::read_u8(&b).2);
+}

@@ -27,6 +27,10 @@ use crate::io::tiff::{TiffBlocks, Values};
 /// How deep VRTs may nest before the mosaic is left to GDAL.
 const MAX_DEPTH: usize = 8;
 
+/// At most this many painted pieces in a directly read mosaic (a national mosaic of 10⁵ tiles
+/// is 10⁵ pieces; see `flatten`).
+const MAX_PIECES: usize = 1 << 20;
+
 /// A rectangle in integer pixel coordinates that may start left of or above the origin.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct IRect {
@@ -247,14 +251,47 @@ impl Mosaic {
     }
 }
 
-/// The files of a mosaic, each opened once for direct reads.
+/// The files of a mosaic, each opened once for direct reads, and every source seen while
+/// flattening, opened and described once however often nested VRTs refer to it.
 #[derive(Default)]
 struct Files {
     index: HashMap<PathBuf, usize>,
     readers: Vec<TiffBlocks>,
+    seen: HashMap<PathBuf, std::rc::Rc<Seen>>,
+}
+
+/// What flattening needs of one source file.
+struct Seen {
+    size: (usize, usize),
+    /// Its description when it is itself a plain VRT.
+    vrt: Option<Vrt>,
+    /// Its direct reader's index when it is a plain GeoTIFF.
+    file: Option<usize>,
 }
 
 impl Files {
+    /// The source at `path`, opened the first time only; `None` when GDAL cannot open it.
+    fn seen(&mut self, path: &Path) -> Result<Option<std::rc::Rc<Seen>>> {
+        if let Some(s) = self.seen.get(path) {
+            return Ok(Some(s.clone()));
+        }
+        let Ok(ds) = Dataset::open(path) else {
+            return Ok(None);
+        };
+        let vrt = Vrt::of(&ds, path);
+        let file = match vrt {
+            Some(_) => None,
+            None => self.get(path, &ds)?,
+        };
+        let s = std::rc::Rc::new(Seen {
+            size: ds.raster_size(),
+            vrt,
+            file,
+        });
+        self.seen.insert(path.to_path_buf(), s.clone());
+        Ok(Some(s))
+    }
+
     /// The index of the plain GeoTIFF at `path`, or `None` when it is not one.
     fn get(&mut self, path: &Path, ds: &Dataset) -> Result<Option<usize>> {
         if let Some(&i) = self.index.get(path) {
@@ -408,10 +445,15 @@ fn flatten(
         skip: outer_skip.to_vec(),
     });
     for s in &vrt.sources {
-        let Ok(ds) = Dataset::open(&s.path) else {
+        // A mosaic that paints more pieces than this is read by GDAL, which evaluates it
+        // lazily (nested VRTs can describe exponentially many pieces in a few kilobytes).
+        if pieces.len() > MAX_PIECES {
+            return Ok(false);
+        }
+        let Some(seen) = files.seen(&s.path)? else {
             return Ok(false);
         };
-        let (sw, sh) = ds.raster_size();
+        let (sw, sh) = seen.size;
         // Source pixel = VRT pixel + (dx, dy); only pixels inside the source raster paint.
         let (dx, dy) = (s.src.x - s.dst.x, s.src.y - s.dst.y);
         let inside = IRect {
@@ -426,10 +468,10 @@ fn flatten(
         };
         let mut skip = outer_skip.to_vec();
         skip.extend(s.nodata);
-        if let Some(inner) = Vrt::of(&ds, &s.path) {
+        if let Some(inner) = &seen.vrt {
             // The nested VRT shows its part `rect` shifted into its own coordinates.
             let ok = flatten(
-                &inner,
+                inner,
                 rect.shift(dx, dy),
                 ox - dx,
                 oy - dy,
@@ -443,7 +485,7 @@ fn flatten(
             }
             continue;
         }
-        let Some(file) = files.get(&s.path, &ds)? else {
+        let Some(file) = seen.file else {
             return Ok(false);
         };
         pieces.push(Piece {
