@@ -59,6 +59,9 @@ pub struct BlockCache<S> {
     budget: usize,
     held: usize,
     blocks: HashMap<(usize, usize, usize), (u64, Vec<f32>)>,
+    /// The cached blocks by last use: eviction takes the first, in O(log n) (a scan of the
+    /// cache made 16-pixel blocks decode 15× slower than GDAL).
+    by_use: std::collections::BTreeMap<u64, (usize, usize, usize)>,
     tick: u64,
     /// Blocks decoded so far (a block decoded twice counts twice).
     pub decoded: u64,
@@ -73,6 +76,7 @@ impl<S: BlockSource> BlockCache<S> {
             budget: bytes,
             held: 0,
             blocks: HashMap::new(),
+            by_use: std::collections::BTreeMap::new(),
             tick: 0,
             decoded: 0,
         }
@@ -145,14 +149,14 @@ impl<S: BlockSource> BlockCache<S> {
             let g = self.grids[s];
             let bytes = g.block_w * g.block_h * 4;
             let mut data = Vec::new();
-            while !self.blocks.is_empty() && self.held + bytes > self.budget {
-                let oldest = *self
+            while self.held + bytes > self.budget {
+                let Some((_, oldest)) = self.by_use.pop_first() else {
+                    break;
+                };
+                let (_, v) = self
                     .blocks
-                    .iter()
-                    .min_by_key(|(_, (t, _))| *t)
-                    .map(|(k, _)| k)
-                    .expect("not empty");
-                let (_, v) = self.blocks.remove(&oldest).unwrap();
+                    .remove(&oldest)
+                    .expect("indexed blocks are cached");
                 self.held -= v.capacity() * 4;
                 data = v;
             }
@@ -160,9 +164,14 @@ impl<S: BlockSource> BlockCache<S> {
             self.decoded += 1;
             self.held += data.capacity() * 4;
             self.blocks.insert(key, (tick, data));
+            self.by_use.insert(tick, key);
         }
-        let entry = self.blocks.get_mut(&key).unwrap();
-        entry.0 = tick;
+        let entry = self.blocks.get_mut(&key).expect("cached above");
+        if entry.0 != tick {
+            self.by_use.remove(&entry.0);
+            self.by_use.insert(tick, key);
+            entry.0 = tick;
+        }
         Ok(&entry.1)
     }
 }
