@@ -231,8 +231,20 @@ pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<Raster
             (p, 1, Vec::new())
         }
     };
-    let ds = Dataset::open(&path)
-        .map_err(|e| Error::Input(format!("{role} {given} cannot be opened as a raster: {e}")))?;
+    let (opened, messages) = crate::io::capturing(|| Dataset::open(&path));
+    let ds = opened.map_err(|e| {
+        // GDAL's own words when it said any; when it said nothing, say what that means.
+        let reason = match messages.last() {
+            Some(m) => m.clone(),
+            None if e.to_string().contains("''") => {
+                "GDAL recognises no raster format in it (damaged, or not a raster)".to_string()
+            }
+            None => e.to_string(),
+        };
+        Error::Input(format!(
+            "{role} {given} cannot be opened as a raster: {reason}"
+        ))
+    })?;
     if ds.raster_count() < 1 {
         return Err(Error::Input(format!("{role} {given} has no raster band")));
     }
