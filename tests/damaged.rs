@@ -398,3 +398,29 @@ fn deeply_nested_vrts_are_read_as_gdal_reads_them() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(common::read_u8(&a).2, common::read_u8(&b).2);
 }
+
+#[test]
+fn a_file_gdal_cannot_read_is_refused_with_a_reason_not_an_empty_message() {
+    let (_, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let junk = t.path().join("dsm.tif");
+    std::fs::write(&junk, "not a raster at all").unwrap();
+    let out = t.path().join("o.tif");
+    let err = refused(
+        &[
+            "detect",
+            "--dsm",
+            s(&junk),
+            "--dtm",
+            s(&dem),
+            "--out",
+            s(&out),
+        ],
+        "cannot be opened as a raster",
+    );
+    assert!(!err.contains("''"), "{err}");
+    assert!(
+        err.contains("no raster format") || err.contains("not recognized"),
+        "{err}"
+    );
+}
