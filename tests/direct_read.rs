@@ -157,15 +157,10 @@ fn a_truncated_file_is_a_runtime_error_not_garbage() {
     let bytes = std::fs::read(&full).unwrap();
     let cut = tmp.path().join("cut.tif");
     std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
-    let info = resolve("DSM", cut.to_str().unwrap(), tmp.path()).unwrap();
-    let mut r = GdalReader::open(&info, true).unwrap();
-    // A block past the end of the file: the direct reader steps aside, GDAL reads and fails.
-    assert!(!r.is_direct());
-    let grid = TileGrid::new(W, H, 400).unwrap();
-    let window = grid.window(grid.id(0));
-    let (pw, ph) = window.padded_size();
-    let err = r.read(&window, &mut vec![0.0; pw * ph]).unwrap_err();
+    // Its block tables point past the end of the file: refused when opened, before any work.
+    let err = resolve("DSM", cut.to_str().unwrap(), tmp.path()).unwrap_err();
     let msg = err.to_string();
+    assert_eq!(err.exit_code(), 2, "{msg}");
     assert!(
         msg.contains("cut.tif") && (msg.contains("truncated") || msg.contains("damaged")),
         "{msg}"

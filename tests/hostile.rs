@@ -438,3 +438,20 @@ fn a_vrt_nodata_written_with_few_digits_matches_as_gdal_matches_it() {
         "read directly, same bits as GDAL"
     );
 }
+
+#[test]
+fn corpus_a_size_claimed_far_beyond_the_block_tables_is_refused_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    for (tag, value) in [(256u16, 1_000_000u64), (257, 1_000_000), (256, 100_000)] {
+        let mut bytes = layout(dir.path(), 0);
+        apply(&mut bytes, &Mutation::Tag { tag, value });
+        let path = dir.path().join("case.tif");
+        std::fs::write(&path, &bytes).unwrap();
+        let err = resolve("DSM", path.to_str().unwrap(), dir.path()).unwrap_err();
+        assert!(
+            err.to_string().contains("damaged"),
+            "{tag} = {value}: {err}"
+        );
+        assert_eq!(err.exit_code(), 2);
+    }
+}

@@ -215,6 +215,11 @@ impl Tags {
         Some(tags)
     }
 
+    /// Whether the block tables sit in their directory entries (a file of one or two blocks).
+    pub fn tables_inline(&self) -> bool {
+        self.offsets.inline || self.counts.inline
+    }
+
     /// Each block's `(offset, byte count)`, for `blocks` blocks: `None` unless both arrays have
     /// exactly `per_band × bands` entries of an integer type and lie inside the file; only the
     /// first `blocks` (band 1's) are returned.

@@ -263,6 +263,11 @@ pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<Raster
         .rasterband(1)
         .map_err(|e| Error::gdal(format!("{role} band 1"), e))?;
     let data_type = band.band_type();
+    // A plain GeoTIFF whose block tables cannot be right is refused now, before any work.
+    if data_type == GdalDataType::Float32 {
+        TiffBlocks::open(&ds, &path, Values::NodataAsNan, false)
+            .map_err(|e| Error::Input(format!("{role} {e}")))?;
+    }
     let (bw, bh) = band.block_size();
     let block_bytes = (bw as u64)
         .saturating_mul(bh as u64)

@@ -170,7 +170,9 @@ impl TiffBlocks {
         let Some(mut file) = VsiFile::open(&cpath) else {
             return Ok(None);
         };
-        let Some(layout) = Layout::of(&mut file, grid, ds.raster_count() as u64) else {
+        let Some(layout) = Layout::of(&mut file, grid, ds.raster_count() as u64)
+            .map_err(|why| Error::Input(format!("{path_s} is damaged: {why}")))?
+        else {
             return Ok(None);
         };
         let mut reader = TiffBlocks {
@@ -228,10 +230,17 @@ struct Layout {
 }
 
 impl Layout {
-    fn of(file: &mut VsiFile, grid: BlockGrid, bands: u64) -> Option<Layout> {
+    /// `Ok(None)`: not a layout this reader takes (GDAL reads it). `Err`: a layout it takes
+    /// whose block tables cannot be right — shorter or longer than the blocks, or pointing past
+    /// the end of the file (a truncated download): refused, not handed on.
+    fn of(file: &mut VsiFile, grid: BlockGrid, bands: u64) -> Result<Option<Layout>, String> {
         use crate::io::ifd::Tags;
-        let len = file.len()?;
-        let t = Tags::read(file, len)?;
+        let Some(len) = file.len() else {
+            return Ok(None);
+        };
+        let Some(t) = Tags::read(file, len) else {
+            return Ok(None);
+        };
         let all = |v: &[u64], want: u64| {
             v.len() as u64 == t.samples_per_pixel && v.iter().all(|&x| x == want)
         };
@@ -249,33 +258,48 @@ impl Layout {
             || !planar_ok
             || !blocks_ok
         {
-            return None;
+            return Ok(None);
         }
         let (compression, float_predictor) = match (t.compression, t.predictor) {
             (1, 1) => (Compression::None, false),
             (8, 1) => (Compression::Deflate, false),
             (8, 3) => (Compression::Deflate, true),
-            _ => return None,
+            _ => return Ok(None),
         };
+        if t.tables_inline() {
+            return Ok(None);
+        }
         let n = (grid.blocks_x() * grid.blocks_y()) as u64;
         let per_band = if t.planar == 2 { bands } else { 1 };
         let raw = (grid.block_w * grid.block_h * 4) as u64;
         // zlib's worst case is a few bytes per 16 KiB stored; raw/64 + 1 KiB is ample.
         let bound = raw + raw / 64 + 1024;
+        let Some(tables) = t.extents(file, len, n, per_band) else {
+            return Err(format!(
+                "its block tables do not hold one entry for each of its {} blocks inside the file",
+                n * per_band
+            ));
+        };
         let mut extents = Vec::with_capacity(n as usize);
-        for (offset, count) in t.extents(file, len, n, per_band)? {
+        for (offset, count) in tables {
             extents.push(match (offset, count) {
                 (0, 0) => None,
-                (0, _) | (_, 0) => return None,
-                (o, c) if c > bound || o.checked_add(c)? > len => return None,
+                (0, _) | (_, 0) => return Ok(None),
+                (o, c) if o.saturating_add(c) > len => {
+                    return Err(format!(
+                        "a block ends at byte {} of a {len}-byte file (truncated?)",
+                        o.saturating_add(c)
+                    ))
+                }
+                (_, c) if c > bound => return Ok(None),
                 (o, c) => Some((o, c as usize)),
             });
         }
-        Some(Layout {
+        Ok(Some(Layout {
             compression,
             float_predictor,
             extents,
-        })
+        }))
     }
 }
 
