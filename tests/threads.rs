@@ -177,3 +177,23 @@ proptest! {
         }
     }
 }
+
+/// One huge flat field: its inscribed radius is past the zones pass's halo cap, so it is
+/// reported as the cap (513 cells), the same for every tile size — and the windows never grow
+/// to the whole raster.
+#[test]
+fn a_field_larger_than_the_halo_cap_reports_the_cap_for_every_tile_size() {
+    let (w, h) = (1300, 1200);
+    let c = vec![1u8; w * h];
+    let cap = landing_sites::zones::radius_cap_m(CellSize::new(1.0, 1.0).unwrap());
+    assert_eq!(cap, 513.0);
+    let mut seen = Vec::new();
+    for (tile, threads) in [(250, 2), (1300, 1), (333, 3)] {
+        let (stats, _) = zones_on(&c, w, h, tile, threads);
+        assert_eq!(stats.len(), 1);
+        let z = stats[0].1;
+        assert_eq!(z.max_d2, cap * cap, "tile {tile}");
+        seen.push((z.touchdown, z.pixels));
+    }
+    assert!(seen.windows(2).all(|p| p[0] == p[1]), "{seen:?}");
+}

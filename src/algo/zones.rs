@@ -72,9 +72,22 @@ impl ZoneStats {
 /// First halo tried, in pixels.
 const FIRST_HALO: usize = 16;
 
-/// Exact squared distances to the nearest obstacle for the core pixels of `core`: the halo
-/// doubles until every distance is shorter than what the halo guarantees (or the window is the
-/// whole raster).
+/// The largest halo the zones pass reads (pixels). Beyond it a distance is known only to be at
+/// least `(MAX_HALO + 1)` cells, and is reported as that bound: memory stays bounded on a
+/// huge flat field (whose window would otherwise grow to the whole raster), and the value is
+/// the same for every tile size.
+pub const MAX_HALO: usize = 512;
+
+/// The inscribed radius (m) up to which zones' radii are exact; larger ones are reported as
+/// this (see [`MAX_HALO`]).
+pub fn radius_cap_m(cell: CellSize) -> f64 {
+    (MAX_HALO + 1) as f64 * cell.dx().min(cell.dy())
+}
+
+/// Squared distances to the nearest obstacle for the core pixels of `core`, exact up to
+/// [`radius_cap_m`] and that bound beyond: the halo doubles from 16 pixels until every
+/// distance is shorter than what the halo guarantees, the window is the whole raster, or the
+/// halo reaches [`MAX_HALO`].
 fn core_distances(
     grid: &TileGrid,
     core: Rect,
@@ -82,18 +95,22 @@ fn core_distances(
     read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
 ) -> crate::Result<Vec<f64>> {
     let min_cell = cell.dx().min(cell.dy());
+    let cap = radius_cap_m(cell).powi(2);
     let mut halo = FIRST_HALO;
     loop {
-        let d2 = window_distances(grid, core, halo, cell, read)?;
+        let mut d2 = window_distances(grid, core, halo, cell, read)?;
         let whole = core.x <= halo
             && core.y <= halo
             && core.x + core.w + halo >= grid.width()
             && core.y + core.h + halo >= grid.height();
         let limit = ((halo + 1) as f64 * min_cell).powi(2);
-        if whole || d2.iter().all(|&d| d.is_infinite() || d < limit) {
+        if whole || halo >= MAX_HALO || d2.iter().all(|&d| d.is_infinite() || d < limit) {
+            // min(exact, cap): a distance at or past the window's guarantee is at least the
+            // cap when the halo is MAX_HALO, and exact otherwise.
+            d2.iter_mut().for_each(|d| *d = d.min(cap));
             return Ok(d2);
         }
-        halo *= 2;
+        halo = (halo * 2).min(MAX_HALO);
     }
 }
 
