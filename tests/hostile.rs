@@ -455,3 +455,160 @@ fn corpus_a_size_claimed_far_beyond_the_block_tables_is_refused_at_once() {
         assert_eq!(err.exit_code(), 2);
     }
 }
+
+/// One source of a generated VRT.
+#[derive(Debug, Clone)]
+struct VrtSource {
+    /// Which tile (0..3), or 4: the nested VRT.
+    file: usize,
+    complex: bool,
+    nodata: Option<f64>,
+    src: (i64, i64, i64, i64),
+    dst: (i64, i64, i64, i64),
+}
+
+fn vrt_source() -> impl Strategy<Value = VrtSource> {
+    let rect = (-20i64..120, -20i64..100, 1i64..160, 1i64..120);
+    let nodata = prop_oneof![
+        Just(None),
+        Just(Some(-9999.0)),
+        Just(Some(-9999.002)),
+        Just(Some(f64::NAN)),
+        Just(Some(0.0)),
+        Just(Some(100.0))
+    ];
+    (
+        0usize..5,
+        any::<bool>(),
+        nodata,
+        rect.clone(),
+        rect,
+        any::<bool>(),
+    )
+        .prop_map(|(file, complex, nodata, src, dst, same)| VrtSource {
+            file,
+            complex,
+            nodata,
+            src,
+            // Mostly unscaled (what the direct reader takes), sometimes resampled.
+            dst: if same {
+                (dst.0, dst.1, src.2, src.3)
+            } else {
+                dst
+            },
+        })
+}
+
+fn vrt_xml(
+    w: usize,
+    h: usize,
+    nodata: Option<f64>,
+    ty: &str,
+    sources: &[VrtSource],
+    files: &[PathBuf],
+) -> String {
+    let mut x = format!(
+        "<VRTDataset rasterXSize=\"{w}\" rasterYSize=\"{h}\"><GeoTransform>400000, 1, 0, 300000, 0, -1</GeoTransform><VRTRasterBand dataType=\"{ty}\" band=\"1\">"
+    );
+    if let Some(nd) = nodata {
+        x += &format!("<NoDataValue>{nd}</NoDataValue>");
+    }
+    for s in sources {
+        let kind = if s.complex {
+            "ComplexSource"
+        } else {
+            "SimpleSource"
+        };
+        x += &format!(
+            "<{kind}><SourceFilename relativeToVRT=\"0\">{}</SourceFilename><SourceBand>1</SourceBand><SrcRect xOff=\"{}\" yOff=\"{}\" xSize=\"{}\" ySize=\"{}\"/><DstRect xOff=\"{}\" yOff=\"{}\" xSize=\"{}\" ySize=\"{}\"/>",
+            files[s.file].display(), s.src.0, s.src.1, s.src.2, s.src.3, s.dst.0, s.dst.1, s.dst.2, s.dst.3
+        );
+        if let (true, Some(nd)) = (s.complex, s.nodata) {
+            x += &format!("<NODATA>{nd}</NODATA>");
+        }
+        x += &format!("</{kind}>");
+    }
+    x + "</VRTRasterBand></VRTDataset>"
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 150, ..ProptestConfig::default() })]
+
+    /// Random VRT mosaics of real-layout tiles and of a nested VRT — gaps, overlaps, sources
+    /// past the edges, `<NODATA>`s written loosely, NaN, resampled sources, Float64 bands —
+    /// read directly or by GDAL, always the same bits.
+    #[test]
+    fn generated_vrt_mosaics_read_the_same_directly_and_through_gdal(
+        outer in proptest::collection::vec(vrt_source(), 1..6),
+        inner in proptest::collection::vec(vrt_source(), 1..4),
+        nodata in prop_oneof![Just(None), Just(Some(-9999.0)), Just(Some(0.0))],
+        ty in prop_oneof![4 => Just("Float32"), 1 => Just("Float64")],
+        size in (40usize..140, 30usize..120),
+    ) {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("hostile");
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut files: Vec<PathBuf> = (0..4)
+            .map(|k| {
+                layout(&dir, k);
+                dir.join(format!("layout-{k}.tif"))
+            })
+            .collect();
+        let case = tempfile::tempdir().unwrap();
+        let nested = case.path().join("nested.vrt");
+        // The nested VRT refers to tiles only (no cycles).
+        let inner: Vec<VrtSource> = inner.into_iter().map(|s| VrtSource { file: s.file % 4, ..s }).collect();
+        std::fs::write(&nested, vrt_xml(W, H, Some(-9999.0), "Float32", &inner, &files)).unwrap();
+        files.push(nested);
+        let top = case.path().join("top.vrt");
+        std::fs::write(&top, vrt_xml(size.0, size.1, nodata, ty, &outer, &files)).unwrap();
+        let r = same_on_both(&top, case.path());
+        prop_assert!(r.is_ok(), "{}", r.unwrap_err());
+    }
+}
+
+/// The generator's plain cases are read directly (about one generated case in seven is: the
+/// rest are resampled or otherwise left to GDAL), so the comparison above is not vacuous.
+#[test]
+fn a_plain_generated_mosaic_with_a_nested_vrt_is_read_directly() {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("hostile");
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut files: Vec<PathBuf> = (0..4)
+        .map(|k| {
+            layout(&dir, k);
+            dir.join(format!("layout-{k}.tif"))
+        })
+        .collect();
+    let case = tempfile::tempdir().unwrap();
+    let src = |file, nodata, dst: (i64, i64)| VrtSource {
+        file,
+        complex: true,
+        nodata,
+        src: (0, 0, 100, 80),
+        dst: (dst.0, dst.1, 100, 80),
+    };
+    let nested = case.path().join("nested.vrt");
+    std::fs::write(
+        &nested,
+        vrt_xml(
+            W,
+            H,
+            Some(-9999.0),
+            "Float32",
+            &[src(1, None, (5, 5))],
+            &files,
+        ),
+    )
+    .unwrap();
+    files.push(nested);
+    let top = case.path().join("top.vrt");
+    let sources = [
+        src(0, Some(-9999.002), (10, 5)),
+        src(4, Some(-9999.0), (40, 30)),
+    ];
+    std::fs::write(
+        &top,
+        vrt_xml(150, 120, Some(-9999.0), "Float32", &sources, &files),
+    )
+    .unwrap();
+    assert_eq!(same_on_both(&top, case.path()), Ok(true));
+}

@@ -263,6 +263,23 @@ impl DetectArgs {
             .filter(|p| p.is_dir())
             .collect();
         paths::not_inputs(&targets, &given, &folders)?;
+        if let Some(st) = &self.state {
+            // The state holds tiles and a manifest: never an input folder, never an output.
+            let dir = paths::canonical(st);
+            if folders.iter().any(|f| paths::canonical(f) == dir) {
+                return Err(Error::Input(format!(
+                    "--state {} is an input folder: give the state a folder of its own",
+                    st.display()
+                )));
+            }
+            if let Some(t) = targets.iter().find(|t| t.path == dir) {
+                return Err(Error::Input(format!(
+                    "--state {} and {} are the same path",
+                    st.display(),
+                    t.what
+                )));
+            }
+        }
         Ok(out_dir)
     }
 
