@@ -420,14 +420,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     let dsm = io::resolve("DSM", &args.dsm, work.path())?;
     let dtm = io::resolve("DTM", &args.dtm, work.path())?;
     args.check_outputs_against_inputs(&dsm, &dtm)?;
-    let (cell, crs_warning) = io::check_pair(&dsm, &dtm)?;
-    let mut warnings: Vec<String> = crs_warning.into_iter().collect();
-    warnings.extend(
-        [&dsm, &dtm]
-            .into_iter()
-            .filter_map(checks::name_says_other_model),
-    );
-    warnings.iter().for_each(|w| args.warn(w));
+    // What the mosaics say first: a skipped or overlapping tile explains a grid mismatch.
     let mut accepted = Vec::new();
     let overlaps = [&dsm, &dtm].into_iter().find_map(|r| {
         checks::overlapping_sources(r).map(|(a, b)| {
@@ -443,6 +436,14 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         skipped_tiles(&[&dsm, &dtm]),
         &mut accepted,
     )?;
+    let (cell, crs_warning) = io::check_pair(&dsm, &dtm)?;
+    let mut warnings: Vec<String> = crs_warning.into_iter().collect();
+    warnings.extend(
+        [&dsm, &dtm]
+            .into_iter()
+            .filter_map(checks::name_says_other_model),
+    );
+    warnings.iter().for_each(|w| args.warn(w));
     args.check_input(
         Accept::OneSidedCrs,
         checks::one_sided_crs(&dsm, &dtm),

@@ -143,8 +143,10 @@ fn build_vrt(files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default();
+            // The builder's last word on the file is its verdict ("… Skipping it").
             let reason = messages
                 .iter()
+                .rev()
                 .find(|m| !name.is_empty() && m.contains(&name))
                 .cloned()
                 .unwrap_or_else(|| "GDAL's VRT builder left it out".to_string());
