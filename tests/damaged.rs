@@ -7,22 +7,10 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{data, listing, run, run_ok};
+use common::{athens, listing, refused_with as refused, run, run_ok};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-fn athens() -> (PathBuf, PathBuf) {
-    (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"))
-}
-
-fn refused(args: &[&str], needle: &str) -> String {
-    let o = run(args);
-    let err = String::from_utf8_lossy(&o.stderr).to_string();
-    assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
-    assert!(err.contains(needle), "expected {needle:?} in {err}");
-    err
 }
 
 /// The Athens DSM and DTM cut into 2 × 2 tiles each, in folders `dsm/` and `dtm/`.

@@ -6,7 +6,7 @@ mod common;
 use std::collections::VecDeque;
 use std::path::Path;
 
-use common::{oracle, read, read_u8, run, run_ok, Spec};
+use common::{distance_to_line, oracle, read, read_u8, run, run_ok, Spec};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -188,17 +188,6 @@ fn road_lines(path: &Path) -> Vec<Vec<(f64, f64)>> {
                 .collect()
         })
         .collect()
-}
-
-fn distance_to_line(p: (f64, f64), line: &[(f64, f64)]) -> f64 {
-    line.windows(2)
-        .map(|w| {
-            let (a, b) = (w[0], w[1]);
-            let (dx, dy) = (b.0 - a.0, b.1 - a.1);
-            let t = (((p.0 - a.0) * dx + (p.1 - a.1) * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0);
-            ((a.0 + t * dx - p.0).powi(2) + (a.1 + t * dy - p.1).powi(2)).sqrt()
-        })
-        .fold(f64::INFINITY, f64::min)
 }
 
 #[test]

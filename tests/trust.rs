@@ -7,7 +7,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{data, listing, read, read_u8, run, run_ok, write_like};
+use common::{athens, distance_to_line, listing, read, read_u8, run_ok, write_like};
 use gdal::spatial_ref::{AxisMappingStrategy, CoordTransform, SpatialRef};
 use gdal::vector::{Geometry, LayerAccess, LayerOptions, OGRwkbGeometryType};
 use gdal::DriverManager;
@@ -16,16 +16,9 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-fn athens() -> (PathBuf, PathBuf) {
-    (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"))
-}
-
 /// Refused with exit 2, `needle` in the message, nothing left in the output's folder.
 fn refused(args: &[&str], out_dir: &Path, needle: &str) -> String {
-    let o = run(args);
-    let err = String::from_utf8_lossy(&o.stderr).to_string();
-    assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
-    assert!(err.contains(needle), "expected {needle:?} in {err}");
+    let err = common::refused_with(args, needle);
     assert!(listing(out_dir).is_empty(), "left {:?}", listing(out_dir));
     err
 }
@@ -275,18 +268,6 @@ fn wkt_line(pts: &[(f64, f64)]) -> Geometry {
     Geometry::from_wkt(&format!("LINESTRING ({})", p.join(", "))).unwrap()
 }
 
-/// Distance from `p` to the polyline `line`.
-fn to_line(p: (f64, f64), line: &[(f64, f64)]) -> f64 {
-    line.windows(2)
-        .map(|w| {
-            let (a, b) = (w[0], w[1]);
-            let (dx, dy) = (b.0 - a.0, b.1 - a.1);
-            let t = (((p.0 - a.0) * dx + (p.1 - a.1) * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0);
-            ((a.0 + t * dx - p.0).powi(2) + (a.1 + t * dy - p.1).powi(2)).sqrt()
-        })
-        .fold(f64::INFINITY, f64::min)
-}
-
 fn inside(p: (f64, f64), poly: &[(f64, f64)]) -> bool {
     let mut c = false;
     for i in 0..poly.len() - 1 {
@@ -370,7 +351,7 @@ fn polygon_and_line_layers_in_two_crs_are_excluded_for_every_tile_size() {
     for y in 0..r.h {
         for x in 0..r.w {
             let p = (r.gt[0] + (x as f64 + 0.5), r.gt[3] - (y as f64 + 0.5));
-            let (il, d) = (inside(p, &lake), to_line(p, &road));
+            let (il, d) = (inside(p, &lake), distance_to_line(p, &road));
             let v = c[y * r.w + x];
             if il || d <= 5.0 {
                 assert_ne!(
@@ -384,7 +365,7 @@ fn polygon_and_line_layers_in_two_crs_are_excluded_for_every_tile_size() {
             if v == 5 {
                 excluded += 1;
                 // Nothing far from the layers is excluded (touching pixels: half a diagonal).
-                let near_lake = il || to_line(p, &lake) <= half_diag + 5.0;
+                let near_lake = il || distance_to_line(p, &lake) <= half_diag + 5.0;
                 assert!(
                     near_lake || d <= 5.0 + half_diag + 0.1,
                     "({x}, {y}) excluded"

@@ -416,3 +416,29 @@ pub fn radius_oracle(classes: &[u8], w: usize, h: usize, dx: f64, dy: f64, r: f6
     }
     out
 }
+
+/// The bundled Athens pair (DSM, DEM).
+pub fn athens() -> (PathBuf, PathBuf) {
+    (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"))
+}
+
+/// Runs the tool expecting exit 2 with `needle` in its message; returns the message.
+pub fn refused_with(args: &[&str], needle: &str) -> String {
+    let o = run(args);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+    assert!(err.contains(needle), "expected {needle:?} in {err}");
+    err
+}
+
+/// Distance from `p` to the polyline `line`.
+pub fn distance_to_line(p: (f64, f64), line: &[(f64, f64)]) -> f64 {
+    line.windows(2)
+        .map(|w| {
+            let (a, b) = (w[0], w[1]);
+            let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+            let t = (((p.0 - a.0) * dx + (p.1 - a.1) * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0);
+            ((a.0 + t * dx - p.0).powi(2) + (a.1 + t * dy - p.1).powi(2)).sqrt()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
