@@ -4,9 +4,33 @@
 
 use std::process::ExitCode;
 
-use clap::Parser;
+use clap::{CommandFactory, FromArgMatches};
 
 mod cli;
+
+/// GDAL's single-dash long options (`-co`, `-a_srs`), spelled as this parser takes them.
+fn gdal_style(args: impl Iterator<Item = String>) -> Vec<String> {
+    args.map(|a| match a.as_str() {
+        "-co" => "--co".to_string(),
+        "-a_srs" => "--a_srs".to_string(),
+        _ => a,
+    })
+    .collect()
+}
+
+/// `--version`: this tool's, and the GDAL and PROJ it runs on.
+fn version() -> &'static str {
+    let gdal = gdal::version::version_info("RELEASE_NAME");
+    // GDAL's build information holds lines such as PROJ_RUNTIME_VERSION=9.1.1.
+    let info = gdal::version::version_info("BUILD_INFO");
+    let proj = info
+        .lines()
+        .find_map(|l| l.strip_prefix("PROJ_RUNTIME_VERSION="))
+        .unwrap_or("unknown")
+        .to_string();
+    let v = format!("{} (GDAL {gdal}, PROJ {proj})", env!("CARGO_PKG_VERSION"));
+    Box::leak(v.into_boxed_str())
+}
 
 /// Tile buffers are allocated by reader threads and freed by compute threads; glibc's default
 /// of one arena per thread then keeps freed memory in arenas nobody reuses. Two arenas keep
@@ -22,7 +46,13 @@ fn limit_malloc_arenas() {
 fn main() -> ExitCode {
     limit_malloc_arenas();
     // clap exits with 2 on bad arguments, 0 for --help and --version.
-    let cli = cli::Cli::parse();
+    let matches = cli::Cli::command()
+        .version(version())
+        .get_matches_from(gdal_style(std::env::args()));
+    let cli = match cli::Cli::from_arg_matches(&matches) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
     // A panic is a failure while running (exit 1), never a crash code: unwinding has removed
     // the work directory by the time it is caught (the panic message is printed by the hook).
     let result = std::panic::catch_unwind(|| cli::dispatch(cli.command));

@@ -27,7 +27,7 @@ pub struct Cli {
 pub enum Command {
     /// Classify every pixel as landing zone, steep-or-small, or object, into a COG
     #[command(after_long_help = DETECT_EXAMPLES)]
-    Detect(DetectCli),
+    Detect(Box<DetectCli>),
     /// Generate a synthetic DSM/DTM scene with its ground truth (the paper's synthetic maps)
     #[command(after_long_help = SYNTH_HELP)]
     Synth(SynthCli),
@@ -387,6 +387,20 @@ pub struct DetectCli {
     /// overlapping-tiles, one-sided-crs, skipped-tiles. Repeatable
     #[arg(long, value_enum, value_name = "CHECK")]
     accept: Vec<AcceptArg>,
+    /// A creation option of GDAL's COG driver, as gdal_translate takes it (COMPRESS=ZSTD,
+    /// LEVEL=9, PREDICTOR=YES, BLOCKSIZE=256, OVERVIEW_RESAMPLING=MODE, …), over this tool's
+    /// defaults (DEFLATE level 1, 512-px blocks, NEAREST overviews). Repeatable; options the
+    /// driver does not take are refused with GDAL's message
+    #[arg(long = "co", value_name = "KEY=VALUE")]
+    co: Vec<String>,
+    /// A GDAL configuration option for this run, as every GDAL program takes it (e.g.
+    /// --config GDAL_CACHEMAX 64, --config AWS_REGION eu-west-2). Repeatable
+    #[arg(long = "config", num_args = 2, value_names = ["KEY", "VALUE"])]
+    config: Vec<String>,
+    /// The CRS of inputs that declare none, as GDAL's -a_srs assigns it (EPSG:27700 for
+    /// Environment Agency .asc tiles shipped without a .prj; a WKT, PROJ string or file too)
+    #[arg(long = "a_srs", value_name = "SRS")]
+    a_srs: Option<String>,
     /// Keep per-tile results in DIR so a later run recomputes only the tiles whose source files
     /// changed, resumes after a crash, and skips the whole run when nothing changed
     /// (docs/NIGHTLY.md). One run at a time per DIR.

@@ -15,7 +15,7 @@ use super::{
 /// Runs one parsed command.
 pub fn dispatch(command: Command) -> Result<(), Error> {
     match command {
-        Command::Detect(c) => run_detect(c),
+        Command::Detect(c) => run_detect(*c),
         Command::Synth(c) => run_synth(c),
         Command::Eval(c) => run_eval(c),
         Command::Plan(c) => run_plan(c),
@@ -90,6 +90,12 @@ impl MethodCli {
 }
 
 fn run_detect(c: DetectCli) -> Result<(), Error> {
+    let pairs: Vec<(String, String)> = c
+        .config
+        .chunks_exact(2)
+        .map(|kv| (kv[0].clone(), kv[1].clone()))
+        .collect();
+    landing_sites::detect::set_config(&pairs)?;
     let args = DetectArgs {
         params: c.method.params()?,
         threads: match c.threads {
@@ -108,6 +114,8 @@ fn run_detect(c: DetectCli) -> Result<(), Error> {
         zones: c.zones,
         exclude: c.exclude,
         exclude_buffer: c.exclude_buffer,
+        creation_options: c.co,
+        assign_srs: c.a_srs,
         accept: c
             .accept
             .iter()

@@ -403,7 +403,7 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
     }
     full.close()?;
     let tmp = work.path().join("out.tif");
-    cog::write_cog(&classes, &tmp, o.plan.threads.get(), progress)?;
+    cog::write_cog(&classes, &tmp, o.plan.threads.get(), &[], progress)?;
     cog::publish(&tmp, out)
 }
 

@@ -49,6 +49,10 @@ pub struct DetectArgs {
     pub exclude_buffer: f64,
     /// `--accept CHECK…`: input checks the user overrides (recorded in the summary).
     pub accept: Vec<Accept>,
+    /// `-co KEY=VALUE…`: the COG driver's creation options, over this tool's defaults.
+    pub creation_options: Vec<String>,
+    /// `-a_srs SRS`: the CRS of inputs that declare none (as GDAL's `-a_srs` assigns it).
+    pub assign_srs: Option<String>,
 }
 
 /// An input check that refuses a run unless the user accepts it (`--accept`).
@@ -211,7 +215,7 @@ const COG_CACHE_MB: &str = "48";
 
 /// Keeps GDAL's block cache bounded (SPEC "Bounded memory") unless the user set it.
 pub fn configure_gdal(quiet: bool) {
-    if std::env::var_os("GDAL_CACHEMAX").is_none() {
+    if !user_set("GDAL_CACHEMAX") {
         let _ = gdal::config::set_config_option("GDAL_CACHEMAX", DEFAULT_CACHE_MB);
     }
     // GDAL's own errors come back to us as results and are reported once, with context; its
@@ -248,6 +252,7 @@ impl DetectArgs {
                 target_dir(p, what)?;
             }
         }
+        crate::io::cog::check_cog_options(&self.creation_options)?;
         let targets = self.targets()?;
         paths::distinct(&targets)?;
         // What can be checked before opening anything: the paths as given.
@@ -350,6 +355,32 @@ impl DetectArgs {
     }
 }
 
+/// Whether the user set GDAL option `key` (in the environment or with `--config`); a value
+/// this tool set itself earlier in the run does not count.
+fn user_set(key: &str) -> bool {
+    std::env::var_os(key).is_some()
+        || USER_CONFIG
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .contains(&key.to_string())
+}
+
+/// The GDAL options given with `--config`, set by [`set_config`].
+static USER_CONFIG: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+
+/// `--config KEY VALUE`, as every GDAL program takes it: set before anything else.
+pub fn set_config(pairs: &[(String, String)]) -> Result<()> {
+    for (k, v) in pairs {
+        gdal::config::set_config_option(k, v)
+            .map_err(|e| Error::Input(format!("--config {k} {v}: {e}")))?;
+        USER_CONFIG
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(k.clone());
+    }
+    Ok(())
+}
+
 /// `-`: standard output (for `--summary`).
 fn is_stdout(p: &Path) -> bool {
     p.as_os_str() == "-"
@@ -404,8 +435,9 @@ fn open_state(args: &DetectArgs) -> Result<Option<State>> {
 /// Runs `detect`. Prints warnings on stderr (unless quiet) and returns the summary.
 pub fn detect(args: &DetectArgs) -> Result<Report> {
     let started = Instant::now();
-    let out_dir = args.check()?;
+    // First: GDAL's messages are then captured or passed on from the first check on.
     configure_gdal(args.quiet());
+    let out_dir = args.check()?;
     let state = open_state(args)?;
     // What killed runs left beside the outputs goes first (never a live run's).
     for t in args.targets()? {
@@ -417,8 +449,14 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         &out_dir,
         &format!(".{}.landing-sites-", out_name(&args.out)),
     )?;
-    let dsm = io::resolve("DSM", &args.dsm, work.path())?;
-    let dtm = io::resolve("DTM", &args.dtm, work.path())?;
+    let mut dsm = io::resolve("DSM", &args.dsm, work.path())?;
+    let mut dtm = io::resolve("DTM", &args.dtm, work.path())?;
+    if let Some(srs) = &args.assign_srs {
+        let wkt = io::srs_wkt(srs)?;
+        for r in [&mut dsm, &mut dtm] {
+            r.wkt.get_or_insert_with(|| wkt.clone());
+        }
+    }
     args.check_outputs_against_inputs(&dsm, &dtm)?;
     // What the mosaics say first: a skipped or overlapping tile explains a grid mismatch.
     let mut accepted = Vec::new();
@@ -605,11 +643,17 @@ fn produce(
     };
     // The inputs are closed; the COG copy needs far less cache than reading did, and what it
     // does not get it does not keep.
-    if std::env::var_os("GDAL_CACHEMAX").is_none() {
+    if !user_set("GDAL_CACHEMAX") {
         let _ = gdal::config::set_config_option("GDAL_CACHEMAX", COG_CACHE_MB);
     }
     let cog_tmp = work.join(COG_FILE);
-    let cog_seconds = cog::write_cog(&classes_path, &cog_tmp, cfg.threads.get(), args.progress)?;
+    let cog_seconds = cog::write_cog(
+        &classes_path,
+        &cog_tmp,
+        cfg.threads.get(),
+        &args.creation_options,
+        args.progress,
+    )?;
     let _ = std::fs::remove_file(&classes_path);
     let t = Instant::now();
     if args.preview.is_some() {

@@ -315,11 +315,73 @@ extern "C" fn copy_progress(complete: f64, _msg: *const c_char, arg: *mut c_void
     1
 }
 
-/// Converts the class raster at `src` into a COG at `dst` with GDAL's COG driver: DEFLATE,
-/// 512-pixel blocks, NEAREST overviews down to one block (copied when `src` already has them,
-/// see [`ClassRaster::create_for_cog`]), the colour table, nodata and metadata carried over.
+/// The COG driver's creation options: this tool's defaults (DEFLATE level 1, 512-pixel blocks,
+/// NEAREST overviews, BigTIFF if needed, `threads` threads), each replaced by a `KEY=VALUE` of
+/// `user` with the same key (`-co`), the rest of `user` appended. A user `COMPRESS` other than
+/// DEFLATE drops the default `LEVEL` (it is DEFLATE's).
+pub fn cog_options(threads: usize, user: &[String]) -> Vec<String> {
+    let key = |o: &str| o.split('=').next().unwrap_or("").to_ascii_uppercase();
+    let user_keys: Vec<String> = user.iter().map(|o| key(o)).collect();
+    let deflate = user
+        .iter()
+        .find(|o| key(o) == "COMPRESS")
+        .is_none_or(|o| o.to_ascii_uppercase().ends_with("=DEFLATE"));
+    let mut out: Vec<String> = [
+        "COMPRESS=DEFLATE".to_string(),
+        "LEVEL=1".to_string(),
+        "BLOCKSIZE=512".to_string(),
+        "OVERVIEW_RESAMPLING=NEAREST".to_string(),
+        "BIGTIFF=IF_SAFER".to_string(),
+        format!("NUM_THREADS={}", threads.max(1)),
+    ]
+    .into_iter()
+    .filter(|o| !user_keys.contains(&key(o)) && (deflate || key(o) != "LEVEL"))
+    .collect();
+    out.extend(user.iter().cloned());
+    out
+}
+
+/// Refuses (exit 2, with GDAL's words) creation options the COG driver does not take.
+pub fn check_cog_options(user: &[String]) -> Result<()> {
+    if user.is_empty() {
+        return Ok(());
+    }
+    if let Some(bad) = user.iter().find(|o| !o.contains('=')) {
+        return Err(Error::Input(format!("-co {bad}: give KEY=VALUE")));
+    }
+    let driver =
+        DriverManager::get_driver_by_name("COG").map_err(|e| Error::gdal("COG driver", e))?;
+    let opts: Vec<CString> = cog_options(1, user)
+        .into_iter()
+        .map(|s| CString::new(s).map_err(|_| Error::Input("-co: a NUL byte".into())))
+        .collect::<Result<_>>()?;
+    let mut ptrs: Vec<*mut c_char> = opts.iter().map(|c| c.as_ptr() as *mut c_char).collect();
+    ptrs.push(std::ptr::null_mut());
+    let (ok, messages) = crate::io::capturing(|| {
+        // SAFETY: a valid driver handle and a NULL-terminated list of NUL-terminated strings
+        // that outlive the call; GDAL only reads them.
+        unsafe { gdal_sys::GDALValidateCreationOptions(driver.c_driver(), ptrs.as_mut_ptr()) }
+    });
+    if ok == 0 {
+        return Err(Error::Input(format!(
+            "-co: GDAL's COG driver refuses the creation options: {}",
+            messages.join("; ")
+        )));
+    }
+    Ok(())
+}
+
+/// Converts the class raster at `src` into a COG at `dst` with GDAL's COG driver, with
+/// [`cog_options`] (`user` from `-co`): overviews copied when `src` already has them (see
+/// [`ClassRaster::create_for_cog`]), the colour table, nodata and metadata carried over.
 /// Returns the seconds it took.
-pub fn write_cog(src: &Path, dst: &Path, threads: usize, progress: Mode) -> Result<f64> {
+pub fn write_cog(
+    src: &Path,
+    dst: &Path,
+    threads: usize,
+    user: &[String],
+    progress: Mode,
+) -> Result<f64> {
     let source =
         Dataset::open(src).map_err(|e| Error::gdal(format!("opening {}", src.display()), e))?;
     let driver =
@@ -337,18 +399,12 @@ pub fn write_cog(src: &Path, dst: &Path, threads: usize, progress: Mode) -> Resu
     } else {
         "OVERVIEWS=AUTO"
     };
-    let opts: Vec<CString> = [
-        overviews.to_string(),
-        "COMPRESS=DEFLATE".to_string(),
-        "LEVEL=1".to_string(),
-        "BLOCKSIZE=512".to_string(),
-        "OVERVIEW_RESAMPLING=NEAREST".to_string(),
-        "BIGTIFF=IF_SAFER".to_string(),
-        format!("NUM_THREADS={}", threads.max(1)),
-    ]
-    .into_iter()
-    .map(|s| CString::new(s).expect("no NUL"))
-    .collect();
+    let mut all = vec![overviews.to_string()];
+    all.extend(cog_options(threads, user));
+    let opts: Vec<CString> = all
+        .into_iter()
+        .map(|s| CString::new(s).expect("checked for NUL by check_cog_options"))
+        .collect();
     let mut ptrs: Vec<*mut c_char> = opts.iter().map(|c| c.as_ptr() as *mut c_char).collect();
     ptrs.push(std::ptr::null_mut());
     let name = CString::new(dst.to_string_lossy().as_bytes()).expect("path without NUL");

@@ -308,6 +308,14 @@ fn fmt_gt(gt: &[f64; 6]) -> String {
     )
 }
 
+/// The WKT of a CRS given as GDAL's `-a_srs` takes it (`EPSG:27700`, a WKT, a PROJ string,
+/// a file): refused (exit 2) when GDAL cannot read it.
+pub fn srs_wkt(srs: &str) -> Result<String> {
+    SpatialRef::from_definition(srs)
+        .and_then(|s| s.to_wkt())
+        .map_err(|e| Error::Input(format!("-a_srs {srs}: not a CRS GDAL knows: {e}")))
+}
+
 pub fn crs_name(wkt: &str) -> String {
     SpatialRef::from_wkt(wkt)
         .ok()

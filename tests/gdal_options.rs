@@ -1,0 +1,154 @@
+//! Speaking GDAL (part of issue 14): `-co` creation options for the COG, `--config` options,
+//! `-a_srs` for inputs without a CRS, and `--version` naming GDAL and PROJ.
+
+mod common;
+
+use std::path::Path;
+
+use common::{data, refused_with, run_ok, validate_cog};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn creation_options_reach_the_cog_driver_and_bad_ones_are_refused_with_its_words() {
+    let (dsm, dem) = common::athens();
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("z.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "-q",
+        "-co",
+        "COMPRESS=ZSTD",
+        "-co",
+        "LEVEL=9",
+    ]);
+    validate_cog(&out);
+    use gdal::Metadata;
+    let ds = gdal::Dataset::open(&out).unwrap();
+    assert_eq!(
+        ds.metadata_item("COMPRESSION", "IMAGE_STRUCTURE")
+            .as_deref(),
+        Some("ZSTD")
+    );
+    // The same pixels as with the defaults.
+    let plain = t.path().join("plain.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&plain),
+        "-q",
+    ]);
+    assert_eq!(common::read_u8(&out).2, common::read_u8(&plain).2);
+    let bad = t.path().join("bad.tif");
+    for (co, needle) in [
+        ("COMPRESS=BOGUS", "BOGUS"),
+        ("NOT_AN_OPTION=1", "NOT_AN_OPTION"),
+        ("LEVEL", "KEY=VALUE"),
+    ] {
+        let err = refused_with(
+            &[
+                "detect",
+                "--dsm",
+                s(&dsm),
+                "--dtm",
+                s(&dem),
+                "--out",
+                s(&bad),
+                "-co",
+                co,
+            ],
+            needle,
+        );
+        assert!(err.contains("-co"), "{err}");
+    }
+    assert!(!bad.exists());
+}
+
+#[test]
+fn config_options_are_taken_as_gdal_programs_take_them() {
+    let (dsm, dem) = common::athens();
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("z.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "-q",
+        "--config",
+        "GDAL_CACHEMAX",
+        "64",
+        "--config",
+        "GDAL_NUM_THREADS",
+        "1",
+    ]);
+    validate_cog(&out);
+}
+
+#[test]
+fn a_srs_gives_prj_less_ascii_tiles_their_crs() {
+    let asc = data("ea_tl35ne_dsm/tl3555_DSM_1M.asc");
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("z.tif");
+    let sum = t.path().join("s.json");
+    // The DSM stands in for the DTM too (there is no DTM tile): flat roofs and ground alike.
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&asc),
+        "--dtm",
+        s(&asc),
+        "--out",
+        s(&out),
+        "-q",
+        "-a_srs",
+        "EPSG:27700",
+        "--summary",
+        s(&sum),
+    ]);
+    let ds = gdal::Dataset::open(&out).unwrap();
+    let srs = ds.spatial_ref().unwrap();
+    assert_eq!(srs.auth_code().unwrap(), 27700);
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&sum).unwrap()).unwrap();
+    assert!(j["warnings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|w| !w.as_str().unwrap().contains("declares a CRS")));
+    refused_with(
+        &[
+            "detect",
+            "--dsm",
+            s(&asc),
+            "--dtm",
+            s(&asc),
+            "--out",
+            s(&out),
+            "-a_srs",
+            "EPSG:99999999",
+        ],
+        "-a_srs",
+    );
+}
+
+#[test]
+fn version_names_gdal_and_proj() {
+    let o = run_ok(&["--version"]);
+    let v = String::from_utf8_lossy(&o.stdout);
+    assert!(v.contains("GDAL 3.") && v.contains("PROJ "), "{v}");
+}
