@@ -152,3 +152,48 @@ fn version_names_gdal_and_proj() {
     let v = String::from_utf8_lossy(&o.stdout);
     assert!(v.contains("GDAL 3.") && v.contains("PROJ "), "{v}");
 }
+
+#[test]
+fn a_zip_of_ascii_tiles_is_a_folder_and_equals_the_unzipped_one() {
+    let t = tempfile::tempdir().unwrap();
+    let folder = t.path().join("tiles");
+    std::fs::create_dir(&folder).unwrap();
+    for f in ["tl3555_DSM_1M.asc", "tl3556_DSM_1M.asc"] {
+        std::fs::copy(data(&format!("ea_tl35ne_dsm/{f}")), folder.join(f)).unwrap();
+    }
+    let zip = t.path().join("ea.zip");
+    common::sh(
+        "/usr/bin/python3",
+        &[
+            "-c",
+            "import sys, zipfile, pathlib; z = zipfile.ZipFile(sys.argv[1], 'w', zipfile.ZIP_DEFLATED); [z.write(p, p.name) for p in sorted(pathlib.Path(sys.argv[2]).glob('*.asc'))]; z.close()",
+            s(&zip),
+            s(&folder),
+        ],
+    );
+    let as_folder = format!("/vsizip/{}", zip.display());
+    let as_glob = format!("/vsizip/{}/*.asc", zip.display());
+    let mut maps = Vec::new();
+    for (i, given) in [folder.to_str().unwrap(), &as_folder, &as_glob]
+        .iter()
+        .enumerate()
+    {
+        let out = t.path().join(format!("o{i}.tif"));
+        run_ok(&[
+            "detect",
+            "--dsm",
+            given,
+            "--dtm",
+            given,
+            "--out",
+            s(&out),
+            "-q",
+            "-a_srs",
+            "EPSG:27700",
+        ]);
+        maps.push(common::read_u8(&out).2);
+    }
+    assert_eq!(maps[0], maps[1], "/vsizip/… as a folder");
+    assert_eq!(maps[0], maps[2], "a glob inside the zip");
+    assert_eq!(maps[0].len(), 1000 * 2000);
+}

@@ -74,6 +74,9 @@ fn has_glob_chars(s: &str) -> bool {
 
 /// The files a directory or glob names, sorted (so a mosaic is the same on every run).
 fn list_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
+    if given.starts_with("/vsi") {
+        return list_vsi_tiles(given);
+    }
     let p = Path::new(given);
     let mut files: Vec<PathBuf> = if p.is_dir() {
         std::fs::read_dir(p)
@@ -95,6 +98,62 @@ fn list_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
     } else {
         return Ok(None);
     };
+    if files.is_empty() {
+        return Err(Error::Input(format!(
+            "{given} names no raster files (looked for *.{})",
+            TILE_EXTENSIONS.join(", *.")
+        )));
+    }
+    files.sort();
+    Ok(Some(files))
+}
+
+fn is_tile_name(name: &str) -> bool {
+    Path::new(name)
+        .extension()
+        .and_then(|x| x.to_str())
+        .is_some_and(|x| TILE_EXTENSIONS.contains(&x.to_ascii_lowercase().as_str()))
+}
+
+/// [`list_tiles`] in GDAL's virtual file systems (`/vsizip/tiles.zip`, `/vsitar/…`,
+/// `/vsis3/bucket/prefix/`, …): a folder there is listed with `VSIReadDir` (an archive is a
+/// folder), a glob matches the names of its folder's listing. `None` for a single file.
+fn list_vsi_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
+    let trimmed = given.trim_end_matches('/');
+    let (dir, pattern) = if has_glob_chars(trimmed) {
+        let (d, pat) = trimmed.rsplit_once('/').unwrap_or(("", trimmed));
+        if has_glob_chars(d) {
+            return Err(Error::Input(format!(
+                "{given}: a glob in a virtual file system may only match file names, not folders"
+            )));
+        }
+        let pat = glob::Pattern::new(pat)
+            .map_err(|e| Error::Input(format!("bad glob pattern {given}: {e}")))?;
+        (d.to_string(), Some(pat))
+    } else {
+        (trimmed.to_string(), None)
+    };
+    let Ok(names) = gdal::vsi::read_dir(&dir, false) else {
+        // Not a folder GDAL can list: a single file (or nothing), opened as such.
+        return match pattern {
+            Some(_) => Err(Error::Input(format!(
+                "{given}: the folder {dir} cannot be listed"
+            ))),
+            None => Ok(None),
+        };
+    };
+    if pattern.is_none() && names.is_empty() {
+        return Ok(None);
+    }
+    let mut files: Vec<PathBuf> = names
+        .iter()
+        .filter_map(|n| n.to_str())
+        .filter(|n| match &pattern {
+            Some(p) => p.matches(n),
+            None => is_tile_name(n),
+        })
+        .map(|n| PathBuf::from(format!("{dir}/{n}")))
+        .collect();
     if files.is_empty() {
         return Err(Error::Input(format!(
             "{given} names no raster files (looked for *.{})",
