@@ -218,7 +218,8 @@ fn output_is_a_valid_cog_with_georeferencing_colours_and_metadata() {
         "256",
     ]);
     validate_cog(&out);
-    // Nothing but the three outputs (and the inputs) is left in the directory.
+    // Nothing but the three outputs, the COG's class names (GDAL's side file) and the inputs
+    // is left in the directory.
     assert_eq!(
         listing(dir.path()),
         [
@@ -226,7 +227,8 @@ fn output_is_a_valid_cog_with_georeferencing_colours_and_metadata() {
             "dtm.tif",
             "preview.png",
             "summary.json",
-            "zones.tif"
+            "zones.tif",
+            "zones.tif.aux.xml"
         ]
     );
 

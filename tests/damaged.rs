@@ -255,7 +255,10 @@ fn what_a_killed_run_left_is_swept_by_the_next_run() {
         s(&out),
         "-q",
     ]);
-    assert_eq!(listing(t.path()), vec!["o.tif".to_string()]);
+    assert_eq!(
+        listing(t.path()),
+        vec!["o.tif".to_string(), "o.tif.aux.xml".to_string()]
+    );
 }
 
 #[test]

@@ -197,3 +197,30 @@ fn a_zip_of_ascii_tiles_is_a_folder_and_equals_the_unzipped_one() {
     assert_eq!(maps[0], maps[2], "a glob inside the zip");
     assert_eq!(maps[0].len(), 1000 * 2000);
 }
+
+#[test]
+fn the_classes_have_names_gdal_reports() {
+    let (dsm, dem) = common::athens();
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("z.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "-q",
+    ]);
+    let o = std::process::Command::new("gdalinfo")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let info = String::from_utf8_lossy(&o.stdout);
+    assert!(info.contains("Categories:"), "{info}");
+    for (k, name) in [(1, "landing"), (4, "no-surface-data"), (5, "excluded")] {
+        assert!(info.contains(&format!("{k}: {name}")), "{info}");
+    }
+    validate_cog(&out);
+}

@@ -133,7 +133,17 @@ fn unchanged_rerun_is_skipped_and_changed_tiles_alone_are_recomputed() {
     }
     assert_eq!(
         listing(t.path()),
-        ["c0.json", "c1.json", "c2.json", "out.tif", "s1.json", "s2.json", "scene", "state"]
+        [
+            "c0.json",
+            "c1.json",
+            "c2.json",
+            "out.tif",
+            "out.tif.aux.xml",
+            "s1.json",
+            "s2.json",
+            "scene",
+            "state"
+        ]
     );
 }
 

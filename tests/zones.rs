@@ -208,7 +208,7 @@ fn with_min_radius_every_zone_holds_the_disc_and_geojson_works() {
     let names: Vec<String> = common::listing(t.path());
     assert_eq!(
         names,
-        ["s.json", "z.geojson", "z.tif"],
+        ["s.json", "z.geojson", "z.tif", "z.tif.aux.xml"],
         "no temporary files left"
     );
     let o = run(&[

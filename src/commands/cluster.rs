@@ -404,6 +404,7 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
     full.close()?;
     let tmp = work.path().join("out.tif");
     cog::write_cog(&classes, &tmp, o.plan.threads.get(), &[], progress)?;
+    cog::name_classes(&tmp)?;
     cog::publish(&tmp, out)
 }
 

@@ -655,6 +655,7 @@ fn produce(
         args.progress,
     )?;
     let _ = std::fs::remove_file(&classes_path);
+    cog::name_classes(&cog_tmp)?;
     let t = Instant::now();
     if args.preview.is_some() {
         preview::write_preview(&cog_tmp, &work.join(PREVIEW_FILE))?;
@@ -749,6 +750,12 @@ fn publish(
     let real = |p: &Path| paths::canonical(p);
     let mut staged = Staged::default();
     staged.file(&real(&args.out), &work.join(COG_FILE))?;
+    // The class names GDAL keeps beside the COG (see `cog::name_classes`).
+    let aux = work.join(format!("{COG_FILE}.aux.xml"));
+    if aux.exists() {
+        let out = real(&args.out);
+        staged.file(Path::new(&format!("{}.aux.xml", out.display())), &aux)?;
+    }
     if let Some(p) = &args.preview {
         staged.file(&real(p), &work.join(PREVIEW_FILE))?;
     }

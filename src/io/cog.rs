@@ -341,6 +341,35 @@ pub fn cog_options(threads: usize, user: &[String]) -> Vec<String> {
     out
 }
 
+/// Names the classes of the COG at `path` (category names: `gdalinfo` lists them, QGIS shows
+/// them as the legend). A GeoTIFF keeps them in GDAL's side file `PATH.aux.xml`, written when
+/// the dataset closes; returns that file's path when GDAL wrote it.
+pub fn name_classes(path: &Path) -> Result<Option<std::path::PathBuf>> {
+    let names: Vec<CString> = crate::algo::mask::class::NAMES
+        .iter()
+        .map(|n| CString::new(*n).expect("no NUL"))
+        .collect();
+    let mut ptrs: Vec<*mut c_char> = names.iter().map(|c| c.as_ptr() as *mut c_char).collect();
+    ptrs.push(std::ptr::null_mut());
+    {
+        let ds = Dataset::open(path)
+            .map_err(|e| Error::gdal(format!("opening {}", path.display()), e))?;
+        let band = ds.rasterband(1).map_err(|e| Error::gdal("class band", e))?;
+        // SAFETY: a valid band handle (`band` and `ds` are alive) and a NULL-terminated list of
+        // NUL-terminated strings that outlive the call; GDAL copies them.
+        let err =
+            unsafe { gdal_sys::GDALSetRasterCategoryNames(band.c_rasterband(), ptrs.as_mut_ptr()) };
+        if err != gdal_sys::CPLErr::CE_None {
+            return Err(Error::Runtime(format!(
+                "naming the classes failed: {}",
+                last_gdal_message()
+            )));
+        }
+    }
+    let aux = std::path::PathBuf::from(format!("{}.aux.xml", path.display()));
+    Ok(aux.exists().then_some(aux))
+}
+
 /// Refuses (exit 2, with GDAL's words) creation options the COG driver does not take.
 pub fn check_cog_options(user: &[String]) -> Result<()> {
     if user.is_empty() {
@@ -465,6 +494,12 @@ pub fn write_classes(
 
 /// Makes `tmp` appear at `out` in one step (same directory, so `rename` is atomic).
 pub fn publish(tmp: &Path, out: &Path) -> Result<()> {
+    // The class names' side file first: the COG appears last, with its names already there.
+    let aux = |p: &Path| std::path::PathBuf::from(format!("{}.aux.xml", p.display()));
+    if aux(tmp).exists() {
+        std::fs::rename(aux(tmp), aux(out))
+            .map_err(|e| Error::io(format!("moving {}", aux(out).display()), e))?;
+    }
     std::fs::rename(tmp, out)
         .map_err(|e| Error::io(format!("moving the finished file to {}", out.display()), e))
 }
