@@ -48,6 +48,9 @@ pub enum Error {
     /// A worker thread went away (exit 1).
     #[error("internal error: {0}")]
     Internal(String),
+    /// Stopped by a signal (SIGINT, SIGTERM): exit 128 + the signal, as shells report it.
+    #[error("interrupted by signal {0}: stopped cleanly, nothing was published")]
+    Interrupted(i32),
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
@@ -57,6 +60,7 @@ impl Error {
     pub fn exit_code(&self) -> i32 {
         match self {
             Error::Param(_) | Error::Grid(_) | Error::Input(_) => 2,
+            Error::Interrupted(sig) => 128 + sig,
             _ => 1,
         }
     }

@@ -43,8 +43,28 @@ fn limit_malloc_arenas() {
     }
 }
 
+extern "C" fn on_signal(sig: libc::c_int) {
+    landing_sites::engine::interrupt::request(sig);
+}
+
+/// SIGINT and SIGTERM stop the run cleanly (see `engine::interrupt`); a second one ends the
+/// process at once (the handler is installed once, with SA_RESETHAND).
+fn stop_cleanly_on_signals() {
+    for sig in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: a zeroed sigaction is valid; the handler only stores to an atomic, which is
+        // async-signal-safe; called before any thread starts.
+        unsafe {
+            let mut sa: libc::sigaction = std::mem::zeroed();
+            sa.sa_sigaction = on_signal as *const () as usize;
+            sa.sa_flags = libc::SA_RESETHAND;
+            libc::sigaction(sig, &sa, std::ptr::null_mut());
+        }
+    }
+}
+
 fn main() -> ExitCode {
     limit_malloc_arenas();
+    stop_cleanly_on_signals();
     // clap exits with 2 on bad arguments, 0 for --help and --version.
     let matches = cli::Cli::command()
         .version(version())

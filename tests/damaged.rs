@@ -415,3 +415,64 @@ fn a_file_gdal_cannot_read_is_refused_with_a_reason_not_an_empty_message() {
         "{err}"
     );
 }
+
+#[test]
+fn sigterm_mid_run_stops_cleanly_leaving_the_old_output_and_no_work_folder() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("sc");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&sc),
+        "--size",
+        "3000",
+        "2500",
+        "--seed",
+        "3",
+    ]);
+    let (dsm, dtm) = (sc.join("dsm.tif"), sc.join("dtm.tif"));
+    let out = t.path().join("o.tif");
+    let args = [
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&out),
+        "--threads",
+        "1",
+        "--tile-size",
+        "256",
+        "-q",
+    ];
+    run_ok(&args);
+    let before = std::fs::read(&out).unwrap();
+    let mut child = std::process::Command::new(common::bin())
+        .args(args)
+        .spawn()
+        .unwrap();
+    // Signal as soon as the run's work folder exists.
+    let work_exists = || {
+        std::fs::read_dir(t.path()).unwrap().flatten().any(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with(".o.tif.landing-sites-")
+        })
+    };
+    while !work_exists() {
+        if child.try_wait().unwrap().is_some() {
+            panic!("the run ended before it could be signalled");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    common::sh("kill", &["-TERM", &child.id().to_string()]);
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(128 + 15), "{status:?}");
+    assert!(!work_exists(), "{:?}", listing(t.path()));
+    assert_eq!(
+        std::fs::read(&out).unwrap(),
+        before,
+        "the old output is intact"
+    );
+}

@@ -544,6 +544,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         warnings.push(w.to_string());
     }
     let summary = summarise(args, &cfg, &inputs, &made, warnings, started);
+    // The last point to stop at: after it, the outputs are renamed into place.
+    crate::engine::interrupt::check()?;
     publish(args, work.path(), &summary, state.as_ref(), plan)?;
     drop(work);
     Ok(Report::Ran(Box::new(summary)))

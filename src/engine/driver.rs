@@ -130,6 +130,7 @@ where
                                 if failure.stopped() {
                                     break;
                                 }
+                                crate::engine::interrupt::check()?;
                                 let out = kernel(&mut state, item)?;
                                 if out_tx.send(out).is_err() {
                                     break;
@@ -189,6 +190,7 @@ where
         failure.guard("the tile loop", || {
             let mut state = open()?;
             for &index in tiles {
+                crate::engine::interrupt::check()?;
                 sink(kernel(&mut state, index)?)?;
                 bar.inc(1);
             }

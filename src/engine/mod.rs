@@ -16,6 +16,8 @@ pub mod atomic;
 pub mod config;
 /// The one tiled driver: workers with their own state, feeders, a sink, first error, panics.
 pub mod driver;
+/// Stopping cleanly on SIGINT/SIGTERM: the flag the driver and the COG copy look at.
+pub mod interrupt;
 /// The engine on plain arrays: in-memory inputs, writer and runs (tests, small rasters).
 pub mod memory;
 /// Pass 1 (read, slope, masks, labels, perimeters) and pass 2 (classes) on the driver.

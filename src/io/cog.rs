@@ -312,7 +312,8 @@ extern "C" fn copy_progress(complete: f64, _msg: *const c_char, arg: *mut c_void
         p.pass.inc(now - p.reported);
         p.reported = now;
     }
-    1
+    // 0 stops the copy: a SIGINT/SIGTERM arrived (see `engine::interrupt`).
+    c_int::from(crate::engine::interrupt::requested().is_none())
 }
 
 /// The COG driver's creation options: this tool's defaults (DEFLATE level 1, 512-pixel blocks,
@@ -459,6 +460,7 @@ pub fn write_cog(
         }
         !out.is_null()
     };
+    crate::engine::interrupt::check()?;
     if !written {
         return Err(Error::Runtime(format!(
             "writing the COG {} failed: {}",
