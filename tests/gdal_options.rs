@@ -224,3 +224,59 @@ fn the_classes_have_names_gdal_reports() {
     }
     validate_cog(&out);
 }
+
+#[test]
+fn metadata_is_true_for_the_method_that_ran_and_creation_options_rerun_a_state() {
+    use gdal::Metadata;
+    let (dsm, dem) = common::athens();
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("q.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "-q",
+        "--method",
+        "quadtree",
+    ]);
+    let ds = gdal::Dataset::open(&out).unwrap();
+    assert!(ds
+        .metadata_item("LANDING_SITES_METHOD", "")
+        .unwrap()
+        .contains("quadtree"));
+    assert!(ds.metadata_item("MAX_SLOPE_DEG", "").is_none());
+    assert!(ds.metadata_item("OBJECT_HEIGHT_M", "").is_none());
+    // With --state, another -co is another output: not "up to date".
+    let state = t.path().join("state");
+    let (o2, sum) = (t.path().join("o.tif"), t.path().join("s.json"));
+    let base = [
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&o2),
+        "-q",
+        "--state",
+        s(&state),
+        "--summary",
+        s(&sum),
+    ];
+    run_ok(&base);
+    let mut zstd = base.to_vec();
+    zstd.extend(["-co", "COMPRESS=ZSTD"]);
+    run_ok(&zstd);
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&sum).unwrap()).unwrap();
+    assert!(j.get("up_to_date").is_none(), "{j}");
+    let ds = gdal::Dataset::open(&o2).unwrap();
+    assert_eq!(
+        ds.metadata_item("COMPRESSION", "IMAGE_STRUCTURE")
+            .as_deref(),
+        Some("ZSTD")
+    );
+}

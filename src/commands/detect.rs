@@ -837,8 +837,13 @@ fn plan_state(
     let sources = state::input_sources(dsm, dtm, grid, st.previous.as_ref())?;
     let keys = state::tile_keys(grid, base_key, &sources);
     // What else the published result depends on: a change reruns from the kept tiles.
-    let after =
-        serde_json::to_vec(&(args.min_radius, &args.zones, &args.preview)).expect("serialises");
+    let after = serde_json::to_vec(&(
+        args.min_radius,
+        &args.zones,
+        &args.preview,
+        &args.creation_options,
+    ))
+    .expect("serialises");
     let run_key = fnv(
         keys.iter().fold(base_key, |h, k| fnv(h, &k.to_le_bytes())),
         &after,
@@ -887,19 +892,29 @@ pub fn metadata(
     dtm: &RasterInfo,
     cell: CellSize,
 ) -> Vec<(String, String)> {
+    // Only what the method that ran uses: the quadtree ignores slope, objects and order.
+    let method: Vec<(&str, String)> = match p.method() {
+        crate::algo::params::Method::Paper => vec![
+            (
+                "LANDING_SITES_METHOD",
+                "Kakaletsis & Nikolaidis (EUSIPCO 2019), Horn slope".to_string(),
+            ),
+            ("MAX_SLOPE_DEG", p.max_slope_deg().to_string()),
+            ("OBJECT_HEIGHT_M", p.object_height_m().to_string()),
+            ("ORDER", p.order().to_string()),
+        ],
+        crate::algo::params::Method::Quadtree(_) => vec![(
+            "LANDING_SITES_METHOD",
+            "quadtree height-variance comparator (as in Kakaletsis & Nikolaidis, EUSIPCO 2019)"
+                .to_string(),
+        )],
+    };
     [
         ("LANDING_SITES_VERSION", crate::VERSION.to_string()),
-        (
-            "LANDING_SITES_METHOD",
-            "Kakaletsis & Nikolaidis (EUSIPCO 2019), Horn slope".to_string(),
-        ),
         ("DSM", dsm.given.clone()),
         ("DTM", dtm.given.clone()),
-        ("MAX_SLOPE_DEG", p.max_slope_deg().to_string()),
-        ("OBJECT_HEIGHT_M", p.object_height_m().to_string()),
         ("MIN_AREA_M2", p.min_area_m2().to_string()),
         ("CONNECTIVITY", p.connectivity().to_string()),
-        ("ORDER", p.order().to_string()),
         ("DSM_GAPS", p.dsm_gaps().to_string()),
         ("METHOD", method_description(p)),
         ("CELL_SIZE_M", format!("{} {}", cell.dx(), cell.dy())),
@@ -908,6 +923,8 @@ pub fn metadata(
             "0=nodata 1=landing 2=steep-or-small 3=object 4=no-surface-data 5=excluded".to_string(),
         ),
     ]
+    .into_iter()
+    .chain(method)
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
     .collect()
