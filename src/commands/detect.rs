@@ -925,7 +925,6 @@ pub fn metadata(
     ]
     .into_iter()
     .chain(method)
-    .into_iter()
     .map(|(k, v)| (k.to_string(), v))
     .collect()
 }
