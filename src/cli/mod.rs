@@ -89,6 +89,7 @@ pub struct PlanCli {
     /// Where `slurm`'s publish job writes the COG [default: DIR/landing-zones.tif]
     #[arg(long, value_name = "ZONES.tif")]
     out: Option<PathBuf>,
+    /// No progress and no warnings on stderr (errors are still reported)
     #[arg(long, short)]
     quiet: bool,
 }
@@ -108,6 +109,7 @@ pub struct ShardCli {
     /// Which shard, 0..N-1 (Slurm: $SLURM_ARRAY_TASK_ID)
     #[arg(long, value_name = "I")]
     shard: usize,
+    /// No progress and no warnings on stderr (errors are still reported)
     #[arg(long, short)]
     quiet: bool,
 }
@@ -120,6 +122,7 @@ pub struct PublishCli {
     /// The Cloud-Optimised GeoTIFF to write (renamed into place when complete)
     #[arg(long, value_name = "ZONES.tif")]
     out: PathBuf,
+    /// No progress and no warnings on stderr (errors are still reported)
     #[arg(long, short)]
     quiet: bool,
 }
