@@ -8,8 +8,10 @@ use thiserror::Error;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum Connectivity {
     /// Edge neighbours only (N, S, E, W).
+    #[serde(rename = "4")]
     Four,
     /// Edge and corner neighbours (the default, as in the paper).
+    #[serde(rename = "8")]
     Eight,
 }
 
@@ -31,6 +33,7 @@ impl fmt::Display for Connectivity {
 
 /// When objects are removed relative to the connected-component step (SPEC.md, step 4/5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Order {
     /// The paper's order: label `flat`, filter by area, then cut objects out.
     Paper,
@@ -82,6 +85,7 @@ pub struct Quadtree {
 
 /// Which method classifies the pixels.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Method {
     /// Kakaletsis & Nikolaidis: slope, objects, connected components (SPEC.md).
     Paper,

@@ -94,8 +94,13 @@ pub enum Report {
 /// The JSON written by `--summary`.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Summary {
+    /// The version of this document's layout (docs/USAGE.md, "Summary"): `landing-sites.summary/N`.
+    pub schema: &'static str,
     pub tool: &'static str,
     pub version: &'static str,
+    /// When the run started and ended (UTC, RFC 3339).
+    pub started_at: String,
+    pub finished_at: String,
     pub dsm: InputSummary,
     pub dtm: InputSummary,
     pub output: String,
@@ -167,8 +172,37 @@ pub struct Seconds {
     pub stitch: f64,
     pub pass2: f64,
     pub cog: f64,
-    pub preview: f64,
+    /// Only when `--preview` ran.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub preview: Option<f64>,
     pub total: f64,
+}
+
+/// The summary's layout version (bumped when a field changes meaning or goes).
+pub const SUMMARY_SCHEMA: &str = "landing-sites.summary/2";
+
+/// `t` as an RFC 3339 UTC timestamp (`2026-12-15T07:31:04Z`).
+fn rfc3339(t: std::time::SystemTime) -> String {
+    let secs = t
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs()) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
 }
 
 fn input_summary(r: &RasterInfo) -> InputSummary {
@@ -379,6 +413,17 @@ pub fn set_config(pairs: &[(String, String)]) -> Result<()> {
             .push(k.clone());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn rfc3339_by_hand_matches_known_dates() {
+        let at = |s: u64| super::rfc3339(std::time::UNIX_EPOCH + std::time::Duration::from_secs(s));
+        assert_eq!(at(0), "1970-01-01T00:00:00Z");
+        assert_eq!(at(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(at(1_797_312_664), "2026-12-15T05:31:04Z");
+    }
 }
 
 /// `-`: standard output (for `--summary`).
@@ -694,8 +739,11 @@ fn summarise(
     let (grid, cell, stats) = (cfg.grid, cfg.cell, &made.stats);
     let [nodata, landing, no_landing, object, no_surface, excluded] = stats.class_counts;
     Summary {
+        schema: SUMMARY_SCHEMA,
         tool: "landing-sites",
         version: crate::VERSION,
+        started_at: rfc3339(std::time::SystemTime::now() - started.elapsed()),
+        finished_at: rfc3339(std::time::SystemTime::now()),
         dsm: input_summary(&inputs.dsm),
         dtm: input_summary(&inputs.dtm),
         output: args.out.display().to_string(),
@@ -724,7 +772,7 @@ fn summarise(
             stitch: stats.seconds_stitch,
             pass2: stats.seconds_pass2,
             cog: made.cog_seconds,
-            preview: made.preview_seconds,
+            preview: args.preview.as_ref().map(|_| made.preview_seconds),
             total: started.elapsed().as_secs_f64(),
         },
         warnings,
