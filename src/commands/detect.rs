@@ -415,17 +415,6 @@ pub fn set_config(pairs: &[(String, String)]) -> Result<()> {
     Ok(())
 }
 
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn rfc3339_by_hand_matches_known_dates() {
-        let at = |s: u64| super::rfc3339(std::time::UNIX_EPOCH + std::time::Duration::from_secs(s));
-        assert_eq!(at(0), "1970-01-01T00:00:00Z");
-        assert_eq!(at(951_782_400), "2000-02-29T00:00:00Z");
-        assert_eq!(at(1_797_312_664), "2026-12-15T05:31:04Z");
-    }
-}
-
 /// `-`: standard output (for `--summary`).
 fn is_stdout(p: &Path) -> bool {
     p.as_os_str() == "-"
@@ -975,4 +964,15 @@ pub fn metadata(
     .chain(method)
     .map(|(k, v)| (k.to_string(), v))
     .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn rfc3339_by_hand_matches_known_dates() {
+        let at = |s: u64| super::rfc3339(std::time::UNIX_EPOCH + std::time::Duration::from_secs(s));
+        assert_eq!(at(0), "1970-01-01T00:00:00Z");
+        assert_eq!(at(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(at(1_797_312_664), "2026-12-15T05:31:04Z");
+    }
 }
