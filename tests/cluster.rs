@@ -442,3 +442,50 @@ fn inputs_read_through_vsicurl_from_a_local_server_give_the_same_output() {
     steps_by_hand(&st, 2, &out);
     assert_eq!(read_u8(&out).2, local);
 }
+
+#[test]
+fn slurm_scripts_carry_time_memory_account_and_any_sbatch_option() {
+    let (dsm, dem) = common::athens();
+    let t = tempfile::tempdir().unwrap();
+    let st = t.path().join("state");
+    run_ok(&[
+        "plan",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--state",
+        s(&st),
+        "--shards",
+        "2",
+        "-q",
+    ]);
+    run_ok(&[
+        "slurm",
+        "--state",
+        s(&st),
+        "--time",
+        "01:30:00",
+        "--mem",
+        "2G",
+        "--account",
+        "geo",
+        "--partition",
+        "short",
+        "--sbatch-arg=--qos=normal",
+    ]);
+    for step in ["pass1", "stitch", "classify", "publish"] {
+        let script = std::fs::read_to_string(st.join(format!("slurm/{step}.sbatch"))).unwrap();
+        for line in [
+            "#SBATCH --time=01:30:00",
+            "#SBATCH --mem=2G",
+            "#SBATCH --account=geo",
+            "#SBATCH --partition=short",
+            "#SBATCH --qos=normal",
+        ] {
+            assert!(script.contains(line), "{step}: {line} in\n{script}");
+        }
+    }
+    let o = run(&["slurm", "--state", s(&st), "--sbatch-arg", "qos normal"]);
+    assert_eq!(o.status.code(), Some(2));
+}

@@ -138,6 +138,23 @@ pub struct SlurmCli {
     /// Slurm partition for all jobs
     #[arg(long)]
     partition: Option<String>,
+    /// Wall-clock limit of each job (sbatch --time), e.g. 02:00:00
+    #[arg(long, value_name = "TIME")]
+    time: Option<String>,
+    /// Memory of each job (sbatch --mem), e.g. 4G
+    #[arg(long, value_name = "MEM")]
+    mem: Option<String>,
+    /// Account the jobs are charged to (sbatch --account)
+    #[arg(long, value_name = "ACCOUNT")]
+    account: Option<String>,
+    /// Any other sbatch option for every job, as --name=value (e.g. --sbatch-arg=--qos=long).
+    /// Repeatable
+    #[arg(
+        long = "sbatch-arg",
+        value_name = "--NAME=VALUE",
+        allow_hyphen_values = true
+    )]
+    sbatch_arg: Vec<String>,
     /// Submit the jobs (pass1 array → stitch → classify array → publish, afterok) and print their ids
     #[arg(long)]
     submit: bool,

@@ -39,8 +39,17 @@ pub fn dispatch(command: Command) -> Result<(), Error> {
         }
         Command::Publish(c) => cluster::publish(&c.state, &c.out, Mode::detect(c.quiet)),
         Command::Slurm(c) => {
-            let (out, ids) =
-                cluster::slurm(&c.state, c.out.as_deref(), c.partition.as_deref(), c.submit)?;
+            let mut sbatch: Vec<String> = [
+                ("partition", &c.partition),
+                ("time", &c.time),
+                ("mem", &c.mem),
+                ("account", &c.account),
+            ]
+            .into_iter()
+            .filter_map(|(k, v)| v.as_ref().map(|v| format!("--{k}={v}")))
+            .collect();
+            sbatch.extend(c.sbatch_arg.iter().cloned());
+            let (out, ids) = cluster::slurm(&c.state, c.out.as_deref(), &sbatch, c.submit)?;
             eprintln!(
                 "wrote {}/slurm/{{pass1,stitch,classify,publish}}.sbatch; publish writes {}",
                 c.state.display(),

@@ -408,15 +408,23 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
     cog::publish(&tmp, out)
 }
 
-/// `slurm`: writes the four sbatch scripts into `DIR/slurm/` and, with `submit`, submits them
+/// `slurm`: writes the four sbatch scripts into `DIR/slurm/` (each with the `#SBATCH` lines of
+/// `sbatch`, e.g. `--partition=x`, `--time=02:00:00`) and, with `submit`, submits them
 /// chained by `afterok` dependencies; returns where publish writes and the job ids when
 /// submitted. Without `out`, publish writes to `plan --out`, else to `DIR/landing-zones.tif`.
 pub fn slurm(
     dir: &Path,
     out: Option<&Path>,
-    partition: Option<&str>,
+    sbatch: &[String],
     submit: bool,
 ) -> Result<(PathBuf, Vec<String>)> {
+    for a in sbatch {
+        if !a.starts_with("--") || a.contains('\n') {
+            return Err(Error::Input(format!(
+                "{a:?}: give sbatch options as --name=value (e.g. --time=02:00:00)"
+            )));
+        }
+    }
     let plan: Plan = read_json(&dir.join("plan.json"))?;
     let out = out
         .map(Path::to_path_buf)
@@ -434,7 +442,7 @@ pub fn slurm(
     };
     let sdir = dir.join("slurm");
     std::fs::create_dir_all(sdir.join("logs")).map_err(|e| Error::io("creating slurm/", e))?;
-    let scripts = sbatch_scripts(&plan, &exe, &dir, &out, partition);
+    let scripts = sbatch_scripts(&plan, &exe, &dir, &out, sbatch);
     for (name, text) in &scripts {
         std::fs::write(sdir.join(format!("{name}.sbatch")), text)
             .map_err(|e| Error::io(format!("writing {name}.sbatch"), e))?;
@@ -452,7 +460,7 @@ fn sbatch_scripts(
     exe: &Path,
     dir: &Path,
     out: &Path,
-    partition: Option<&str>,
+    sbatch: &[String],
 ) -> [(&'static str, String); 4] {
     let sdir = dir.join("slurm");
     let q = |p: &Path| format!("'{}'", p.display().to_string().replace('\'', "'\\''"));
@@ -470,8 +478,8 @@ fn sbatch_scripts(
         } else {
             h += &format!("#SBATCH --output={}/logs/{name}.log\n", sdir.display());
         }
-        if let Some(p) = partition {
-            h += &format!("#SBATCH --partition={p}\n");
+        for a in sbatch {
+            h += &format!("#SBATCH {a}\n");
         }
         h + "set -euo pipefail\n"
     };
