@@ -1,5 +1,6 @@
 //! The `landing-sites` command line: parses arguments, runs the command, and maps errors to
-//! exit codes (0 success, 1 failure while running, 2 bad arguments or bad input). The argument
+//! exit codes (0 success, 1 failure while running, 2 bad arguments or bad input, 128 + signal
+//! when stopped by SIGINT/SIGTERM). The argument
 //! types and what each command prints live in `cli`.
 
 use std::process::ExitCode;

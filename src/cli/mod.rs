@@ -16,7 +16,7 @@ pub use run::dispatch;
     long_about = "Find flat, large, unobstructed UAV landing zones in a digital surface model (DSM: \
 ground, buildings, trees) and a digital terrain model (DTM: bare ground), after Kakaletsis & \
 Nikolaidis (EUSIPCO 2019). Streams tiles, so rasters of any size run in bounded memory; writes a \
-Cloud-Optimised GeoTIFF.\n\nExit codes: 0 success, 1 failure while running, 2 bad arguments or input."
+Cloud-Optimised GeoTIFF.\n\nExit codes: 0 success, 1 failure while running, 2 bad arguments or input, 130/143 stopped by SIGINT/SIGTERM (nothing published)."
 )]
 pub struct Cli {
     #[command(subcommand)]
