@@ -280,3 +280,22 @@ fn metadata_is_true_for_the_method_that_ran_and_creation_options_rerun_a_state()
         Some("ZSTD")
     );
 }
+
+#[test]
+fn shell_completions_and_a_man_page_come_from_the_cli_itself() {
+    for shell in ["bash", "zsh", "fish"] {
+        let o = run_ok(&["completions", shell]);
+        let text = String::from_utf8_lossy(&o.stdout);
+        assert!(
+            text.contains("landing-sites") && text.contains("exclude-buffer"),
+            "{shell}"
+        );
+    }
+    let o = run_ok(&["man"]);
+    let roff = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        roff.starts_with(".ie") || roff.contains(".TH landing-sites 1"),
+        "{roff}"
+    );
+    assert!(roff.contains("detect"));
+}

@@ -48,6 +48,16 @@ pub enum Command {
     /// Write the four steps as Slurm batch scripts (and submit them with --submit)
     #[command(after_long_help = CLUSTER_HELP)]
     Slurm(SlurmCli),
+    /// Print a shell completion script (e.g. `landing-sites completions bash >
+    /// /etc/bash_completion.d/landing-sites`)
+    Completions {
+        /// The shell
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
+    },
+    /// Print the manual page (roff; e.g. `landing-sites man > landing-sites.1 && man
+    /// ./landing-sites.1`)
+    Man,
 }
 
 const CLUSTER_HELP: &str = "\

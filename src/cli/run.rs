@@ -15,6 +15,17 @@ use super::{
 /// Runs one parsed command.
 pub fn dispatch(command: Command) -> Result<(), Error> {
     match command {
+        Command::Completions { shell } => {
+            let mut cmd = <super::Cli as clap::CommandFactory>::command();
+            clap_complete::generate(shell, &mut cmd, "landing-sites", &mut std::io::stdout());
+            Ok(())
+        }
+        Command::Man => {
+            let cmd = <super::Cli as clap::CommandFactory>::command();
+            clap_mangen::Man::new(cmd)
+                .render(&mut std::io::stdout())
+                .map_err(|e| Error::io("writing the manual page", e))
+        }
         Command::Detect(c) => run_detect(*c),
         Command::Synth(c) => run_synth(c),
         Command::Eval(c) => run_eval(c),
