@@ -305,8 +305,7 @@ fn a_file_declaring_huge_blocks_is_refused_promptly() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_ne!(o.status.code(), Some(0), "{err}");
     assert!(
-        o.status.code() == Some(2)
-            && (err.contains("too large") || err.contains("cannot be opened")),
+        o.status.code() == Some(2) && err.contains("too large"),
         "{err}"
     );
     assert!(!out.exists());
