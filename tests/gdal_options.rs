@@ -299,3 +299,33 @@ fn shell_completions_and_a_man_page_come_from_the_cli_itself() {
     );
     assert!(roff.contains("detect"));
 }
+
+#[test]
+fn a_srs_never_overrides_a_declared_crs_and_says_so() {
+    let (dsm, dem) = common::athens();
+    let t = tempfile::tempdir().unwrap();
+    let (out, sum) = (t.path().join("z.tif"), t.path().join("s.json"));
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "-q",
+        "-a_srs",
+        "EPSG:27700",
+        "--summary",
+        s(&sum),
+    ]);
+    let srs = gdal::Dataset::open(&out).unwrap().spatial_ref().unwrap();
+    assert_eq!(srs.auth_code().unwrap(), 2100);
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&sum).unwrap()).unwrap();
+    assert!(
+        j["warnings"]
+            .to_string()
+            .contains("applies only to inputs without a CRS"),
+        "{j}"
+    );
+}

@@ -485,10 +485,21 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     )?;
     let mut dsm = io::resolve("DSM", &args.dsm, work.path())?;
     let mut dtm = io::resolve("DTM", &args.dtm, work.path())?;
+    let mut srs_warnings = Vec::new();
     if let Some(srs) = &args.assign_srs {
         let wkt = io::srs_wkt(srs)?;
         for r in [&mut dsm, &mut dtm] {
-            r.wkt.get_or_insert_with(|| wkt.clone());
+            match &r.wkt {
+                // As documented, -a_srs is for inputs without a CRS: a declared one is kept.
+                Some(own) if own != &wkt => srs_warnings.push(format!(
+                    "the {} {} declares {}: -a_srs {srs} applies only to inputs without a CRS",
+                    r.role,
+                    r.given,
+                    io::crs_name(own)
+                )),
+                Some(_) => {}
+                None => r.wkt = Some(wkt.clone()),
+            }
         }
     }
     args.check_outputs_against_inputs(&dsm, &dtm)?;
@@ -509,7 +520,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         &mut accepted,
     )?;
     let (cell, crs_warning) = io::check_pair(&dsm, &dtm)?;
-    let mut warnings: Vec<String> = crs_warning.into_iter().collect();
+    let mut warnings: Vec<String> = crs_warning.into_iter().chain(srs_warnings).collect();
     warnings.extend(
         [&dsm, &dtm]
             .into_iter()
@@ -902,8 +913,8 @@ fn up_to_date(st: &State, out: &Path, run_key: u64) -> Option<serde_json::Value>
         .then(|| p.summary.clone().unwrap_or_default())
 }
 
-/// Removes entries of `dir` whose names start with `prefix` and that a killed run left:
-/// directories (work directories) and `*.tmp` files.
+/// Removes entries of `dir` whose names start with `prefix` that a killed run left (used on
+/// the state's tile folder, under the state's lock): directories and `*.tmp` files.
 fn remove_stale(dir: &Path, prefix: &str) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
