@@ -429,6 +429,29 @@ fn print_json(json: &[u8]) -> Result<()> {
         .map_err(|e| Error::io("writing the summary to standard output", e))
 }
 
+/// `-a_srs`: the CRS of the inputs that declare none. As documented, a declared CRS is kept;
+/// returns a warning for each input that declares another one.
+fn assign_srs(srs: Option<&str>, inputs: [&mut RasterInfo; 2]) -> Result<Vec<String>> {
+    let Some(srs) = srs else {
+        return Ok(Vec::new());
+    };
+    let wkt = io::srs_wkt(srs)?;
+    let mut warnings = Vec::new();
+    for r in inputs {
+        match &r.wkt {
+            Some(own) if own != &wkt => warnings.push(format!(
+                "the {} {} declares {}: -a_srs {srs} applies only to inputs without a CRS",
+                r.role,
+                r.given,
+                io::crs_name(own)
+            )),
+            Some(_) => {}
+            None => r.wkt = Some(wkt.clone()),
+        }
+    }
+    Ok(warnings)
+}
+
 /// What GDAL's VRT builder left out of the inputs' mosaics, as one finding.
 pub fn skipped_tiles(inputs: &[&RasterInfo]) -> Option<String> {
     let all: Vec<String> = inputs
@@ -485,23 +508,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     )?;
     let mut dsm = io::resolve("DSM", &args.dsm, work.path())?;
     let mut dtm = io::resolve("DTM", &args.dtm, work.path())?;
-    let mut srs_warnings = Vec::new();
-    if let Some(srs) = &args.assign_srs {
-        let wkt = io::srs_wkt(srs)?;
-        for r in [&mut dsm, &mut dtm] {
-            match &r.wkt {
-                // As documented, -a_srs is for inputs without a CRS: a declared one is kept.
-                Some(own) if own != &wkt => srs_warnings.push(format!(
-                    "the {} {} declares {}: -a_srs {srs} applies only to inputs without a CRS",
-                    r.role,
-                    r.given,
-                    io::crs_name(own)
-                )),
-                Some(_) => {}
-                None => r.wkt = Some(wkt.clone()),
-            }
-        }
-    }
+    let srs_warnings = assign_srs(args.assign_srs.as_deref(), [&mut dsm, &mut dtm])?;
     args.check_outputs_against_inputs(&dsm, &dtm)?;
     // What the mosaics say first: a skipped or overlapping tile explains a grid mismatch.
     let mut accepted = Vec::new();
