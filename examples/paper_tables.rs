@@ -109,6 +109,10 @@ fn score(bin: &str, sc: &Scene, dir: &Path, tag: &str, extra: &[&str]) -> Score 
         "--summary",
         s(&summary),
     ];
+    // The paper's order unless the row says otherwise: these tables reproduce the paper.
+    if !extra.contains(&"--order") {
+        args.extend_from_slice(&["--order", "paper"]);
+    }
     args.extend_from_slice(extra);
     run(bin, &args);
     let j: serde_json::Value = serde_json::from_str(&run(
@@ -344,7 +348,7 @@ fn main() {
     let mut times = Vec::new();
     for (i, sc) in scenes.iter().enumerate() {
         let paper = score(&bin, sc, &dir, "paper", &[]);
-        let strict = score(&bin, sc, &dir, "strict", &["--strict"]);
+        let strict = score(&bin, sc, &dir, "strict", &["--order", "strict"]);
         let q = sweep[best][i];
         println!(
             "| {} | {:.2} Mpx | **{:.3}** | {:.3} | {:.3} | {:.1} % | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
@@ -409,11 +413,14 @@ fn main() {
     println!("\n### Order and footprint: precision / recall of the landing class\n");
     let variants: [(&str, &[&str]); 6] = [
         ("paper order", &[]),
-        ("strict order", &["--strict"]),
+        ("strict order", &["--order", "strict"]),
         ("paper, --min-radius 2", &["--min-radius", "2"]),
         ("paper, --min-radius 4", &["--min-radius", "4"]),
         ("paper, --min-radius 8", &["--min-radius", "8"]),
-        ("strict, --min-radius 4", &["--strict", "--min-radius", "4"]),
+        (
+            "strict, --min-radius 4",
+            &["--order", "strict", "--min-radius", "4"],
+        ),
     ];
     print!("| variant |");
     for sc in &scenes {

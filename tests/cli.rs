@@ -92,9 +92,7 @@ fn athens_float64_matches_the_oracle_for_every_tile_size_and_order() {
                 "--threads",
                 if tile == "97" { "1" } else { "2" },
             ];
-            if strict {
-                extra.push("--strict");
-            }
+            extra.extend(["--order", if strict { "strict" } else { "paper" }]);
             check_against_oracle(
                 &dsm,
                 &dtm,
@@ -772,7 +770,7 @@ fn help_explains_the_options() {
     let text = String::from_utf8_lossy(&o.stdout);
     for word in [
         "--max-slope",
-        "--strict",
+        "--order",
         "--tile-size",
         "--summary",
         "--preview",

@@ -75,7 +75,7 @@ fn shards_by_hand_equal_single_machine_detect() {
     let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
     for (shards, tile, extra) in [
         (1, "200", vec![]),
-        (3, "128", vec!["--strict"]),
+        (3, "128", vec!["--order", "paper"]),
         (4, "100", vec!["--connectivity", "4"]),
     ] {
         let want = detect_classes(

@@ -9,6 +9,8 @@ pub mod grid;
 pub mod label;
 /// Per-pixel states: gap fill, objects, flatness; output classes.
 pub mod mask;
+/// Zone outlines along pixel edges: tracing per tile, joining across seams, valid polygons.
+pub mod outline;
 /// Validated parameters (thresholds, connectivity, order) and cell size.
 pub mod params;
 /// The quadtree height-variance comparator's per-tile kernel.

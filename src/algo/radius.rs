@@ -3,7 +3,7 @@
 //!
 //! Distances are Euclidean, in metres, from a landing pixel's centre to the nearest centre of a
 //! non-landing pixel; the raster edge and nodata are obstacles (pixels outside the raster count
-//! as non-landing). A zone (an 8-connected component of landing pixels in the final map) passes
+//! as non-landing). A zone (a component of landing pixels in the final map, at `--connectivity`) passes
 //! when some pixel has distance ≥ R. Each tile computes an exact distance transform
 //! (Felzenszwalb–Huttenlocher) over its core plus a halo of `⌈R / cell⌉ + 1` pixels: an
 //! obstacle nearer than R always lies in the halo, so "distance ≥ R" is decided exactly, and a
@@ -154,6 +154,7 @@ pub fn disc_tile(
     grid: &TileGrid,
     id: TileId,
     cell: CellSize,
+    conn: Connectivity,
     min_radius_m: f64,
     read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
 ) -> crate::Result<DiscTile> {
@@ -162,7 +163,7 @@ pub fn disc_tile(
     let d2 = window_distances(grid, core, halo(min_radius_m, cell), cell, read)?;
     // Landing pixels are exactly those at a positive distance from every obstacle.
     let mask: Vec<bool> = d2.iter().map(|&d| d > 0.0).collect();
-    let labels = label(&mask, core.w, core.h, Connectivity::Eight);
+    let labels = label(&mask, core.w, core.h, conn);
     let mut disc = vec![0u64; labels.count()];
     for (i, &l) in labels.labels.iter().enumerate() {
         if l != 0 && d2[i] >= r2 {
@@ -206,9 +207,16 @@ pub fn disc_tile(
 /// Second radius kernel: turns the landing pixels of tile `index` (its core's `classes`) whose
 /// zone holds no disc into class 2. `pass` is the tile's [`DiscTile::pass`]; `table` is the
 /// stitched verdict of seam components (large = holds a disc).
-pub fn apply_tile(classes: &mut [u8], core: Rect, index: usize, pass: &[bool], table: &SeamTable) {
+pub fn apply_tile(
+    classes: &mut [u8],
+    core: Rect,
+    conn: Connectivity,
+    index: usize,
+    pass: &[bool],
+    table: &SeamTable,
+) {
     let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
-    let labels = label(&mask, core.w, core.h, Connectivity::Eight);
+    let labels = label(&mask, core.w, core.h, conn);
     let (_, seam_of) = perimeter(&labels);
     for (c, &l) in classes.iter_mut().zip(&labels.labels) {
         if l == 0 {

@@ -1,20 +1,21 @@
-//! Landing zones as features (`detect --zones`): per zone — an 8-connected component of
-//! landing pixels in the final map, across tile seams — its area, centroid, slope statistics,
-//! inscribed radius and touchdown point (the centre of the largest disc of landing pixels).
+//! Landing zones as features (`detect --zones`): per zone — a connected component (at
+//! `--connectivity`) of landing pixels in the final map, across tile seams — its area,
+//! centroid, slope statistics, inscribed radius, touchdown point (the centre of the largest
+//! disc of landing pixels) and outline (`outline`).
 //!
 //! The inscribed radius is the largest distance from a zone pixel's centre to the nearest
-//! non-landing pixel centre (raster edge and nodata are obstacles), computed exactly per tile:
-//! the tile is read with a halo, and the halo is doubled until every distance found is shorter
-//! than the halo, so no obstacle outside it could be nearer. Statistics of zones crossing seams
-//! are merged through the stitcher's union-find. Zones are keyed by their first pixel in a
-//! row-major scan, which is also the top-left corner of their polygon's topmost row.
+//! non-landing pixel centre (raster edge and nodata are obstacles), computed exactly per tile
+//! from a window around it (see `core_distances`). Statistics and outlines of zones crossing
+//! seams are merged through the stitcher's union-find. Zones are keyed by their first pixel
+//! in a row-major scan.
 //!
-//! The per-tile kernels are [`zone_tile`] and [`zone_ids`]; `engine::zones` runs them on the
-//! driver and joins zones across seams.
+//! The per-tile kernel is [`zone_tile`]; `engine::zones` runs it on the driver and joins zones
+//! across seams.
 
 use crate::algo::grid::{Rect, TileGrid, TileId};
-use crate::algo::label::{label, perimeter, Labels};
+use crate::algo::label::{label, perimeter};
 use crate::algo::mask::class;
+use crate::algo::outline::{polygons, trace_tile, Outline, Polygon};
 use crate::algo::params::{CellSize, Connectivity};
 use crate::algo::radius::window_distances;
 use crate::algo::tile::Seams;
@@ -85,18 +86,22 @@ pub fn radius_cap_m(cell: CellSize) -> f64 {
 }
 
 /// Squared distances to the nearest obstacle for the core pixels of `core`, exact up to
-/// [`radius_cap_m`] and that bound beyond: the halo doubles from 16 pixels until every
-/// distance is shorter than what the halo guarantees, the window is the whole raster, or the
-/// halo reaches [`MAX_HALO`].
+/// [`radius_cap_m`] and that bound beyond. A window's distances are never shorter than the
+/// true ones (it sees fewer obstacles), so after a first try with a 16-pixel halo the longest
+/// finite distance found is a halo that makes every distance exact; only pixels that saw no
+/// obstacle at all double the halo. Stops at the whole raster or [`MAX_HALO`]. `hint` is the
+/// halo to try first (the one the previous tile needed: neighbours need similar ones); it is
+/// set to the halo that sufficed. The distances do not depend on it.
 fn core_distances(
     grid: &TileGrid,
     core: Rect,
     cell: CellSize,
+    hint: &mut usize,
     read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
 ) -> crate::Result<Vec<f64>> {
     let min_cell = cell.dx().min(cell.dy());
     let cap = radius_cap_m(cell).powi(2);
-    let mut halo = FIRST_HALO;
+    let mut halo = (*hint).clamp(FIRST_HALO, MAX_HALO);
     loop {
         let mut d2 = window_distances(grid, core, halo, cell, read)?;
         let whole = core.x <= halo
@@ -104,46 +109,107 @@ fn core_distances(
             && core.x + core.w + halo >= grid.width()
             && core.y + core.h + halo >= grid.height();
         let limit = ((halo + 1) as f64 * min_cell).powi(2);
-        if whole || halo >= MAX_HALO || d2.iter().all(|&d| d.is_infinite() || d < limit) {
+        let (mut longest, mut unseen) = (0.0f64, false);
+        for &d in &d2 {
+            if d.is_infinite() {
+                unseen = true;
+            } else if d >= limit {
+                longest = longest.max(d);
+            }
+        }
+        if whole || halo >= MAX_HALO || (longest == 0.0 && !unseen) {
             // min(exact, cap): a distance at or past the window's guarantee is at least the
             // cap when the halo is MAX_HALO, and exact otherwise.
             d2.iter_mut().for_each(|d| *d = d.min(cap));
+            *hint = halo;
             return Ok(d2);
         }
-        halo = (halo * 2).min(MAX_HALO);
+        let needed = (longest.sqrt() / min_cell).ceil() as usize + 1;
+        halo = if unseen { halo * 2 } else { needed }
+            .max(needed)
+            .max(halo + 1)
+            .min(MAX_HALO);
     }
 }
 
-/// What the first zones kernel finds in one tile: the statistics of its interior zones (in
-/// label order) and of the parts of zones that touch its edges (in seam-label order), and the
-/// seams the stitcher joins those parts by.
+/// A part of a zone that crosses the tile's edges: its statistics and its outline so far.
+#[derive(Debug, Clone)]
+pub struct ZonePart {
+    pub stats: ZoneStats,
+    pub outline: Outline,
+}
+
+/// What the zones kernel finds in one tile: its interior zones, complete (statistics and
+/// polygons, in label order), the parts of zones that touch its edges (in seam-label order),
+/// and the seams the stitcher joins those parts by.
 #[derive(Debug, Clone)]
 pub struct ZoneTile {
-    pub interior: Vec<ZoneStats>,
-    pub seam_parts: Vec<ZoneStats>,
+    pub interior: Vec<(ZoneStats, Vec<Polygon>)>,
+    pub seam_parts: Vec<ZonePart>,
     pub seams: Seams,
 }
 
-/// The landing components of one tile's classes (8-connected).
-pub fn landing_labels(classes: &[u8], core: Rect) -> Labels {
-    let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
-    label(&mask, core.w, core.h, Connectivity::Eight)
+/// The zone mask (landing pixels) of `core` and a one-pixel halo, false outside the raster:
+/// `(core.w + 2) × (core.h + 2)`.
+pub fn padded_landing(
+    grid: &TileGrid,
+    core: Rect,
+    read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
+) -> crate::Result<Vec<bool>> {
+    let (x0, y0) = (core.x.saturating_sub(1), core.y.saturating_sub(1));
+    let win = Rect {
+        x: x0,
+        y: y0,
+        w: (core.x + core.w + 1).min(grid.width()) - x0,
+        h: (core.y + core.h + 1).min(grid.height()) - y0,
+    };
+    let classes = read(win)?;
+    let pw = core.w + 2;
+    let mut padded = vec![false; pw * (core.h + 2)];
+    let (ox, oy) = (x0 + 1 - core.x, y0 + 1 - core.y);
+    for y in 0..win.h {
+        for x in 0..win.w {
+            padded[(y + oy) * pw + x + ox] = classes[y * win.w + x] == class::LANDING;
+        }
+    }
+    Ok(padded)
 }
 
-/// First zones kernel: the statistics of tile `id`'s zones, from the landing components of
-/// its core (`labels`, see [`landing_labels`]), the slope of its core (`slopes`; unused, and may
-/// be empty, when there is no zone) and its classes with the halo the exact distances need
-/// (`read`).
+/// The core of a padded mask.
+fn core_of(padded: &[bool], core: Rect) -> Vec<bool> {
+    let pw = core.w + 2;
+    (0..core.h)
+        .flat_map(|y| {
+            padded[(y + 1) * pw + 1..(y + 1) * pw + 1 + core.w]
+                .iter()
+                .copied()
+        })
+        .collect()
+}
+
+/// What the zones kernel reads: classes of any window, and the slope of a tile's core.
+pub trait ZoneInput {
+    fn classes(&mut self, rect: Rect) -> crate::Result<Vec<u8>>;
+    fn slope(&mut self, id: TileId) -> crate::Result<Vec<f64>>;
+    /// Where this worker keeps the halo hint of the exact distances (see `core_distances`).
+    fn halo_hint(&mut self) -> &mut usize;
+}
+
+/// The zones kernel: the statistics and outlines of tile `id`'s zones (components of landing
+/// pixels at `conn`), from its classes with the halo the exact distances need and the slope
+/// of its core (read only when the tile has a zone).
 pub fn zone_tile(
     grid: &TileGrid,
     id: TileId,
     cell: CellSize,
-    labels: &Labels,
-    slopes: &[f64],
-    read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
+    conn: Connectivity,
+    src: &mut dyn ZoneInput,
 ) -> crate::Result<ZoneTile> {
     let core = grid.core(id);
-    let (perim, seam_of) = perimeter(labels);
+    let read = &mut |r| src.classes(r);
+    let padded = padded_landing(grid, core, read)?;
+    let labels = label(&core_of(&padded, core), core.w, core.h, conn);
+    let (perim, seam_of) = perimeter(&labels);
     let n_seam = perim.count as usize;
     let seams = Seams {
         id,
@@ -158,7 +224,11 @@ pub fn zone_tile(
             seams,
         });
     }
-    let d2 = core_distances(grid, core, cell, read)?;
+    let mut hint = *src.halo_hint();
+    let read = &mut |r| src.classes(r);
+    let d2 = core_distances(grid, core, cell, &mut hint, read)?;
+    *src.halo_hint() = hint;
+    let slopes = src.slope(id)?;
     let mut parts: Vec<Option<ZoneStats>> = vec![None; labels.count()];
     for (i, &l) in labels.labels.iter().enumerate() {
         if l == 0 {
@@ -171,13 +241,14 @@ pub fn zone_tile(
             slot => *slot = Some(px),
         }
     }
+    let outlines = trace_tile(&padded, core, &labels);
     let mut interior = Vec::new();
     let mut seam_parts = vec![None; n_seam];
-    for (l, part) in parts.into_iter().enumerate() {
-        let part = part.expect("every label has pixels");
+    for (l, (part, outline)) in parts.into_iter().zip(outlines).enumerate() {
+        let stats = part.expect("every label has pixels");
         match seam_of[l + 1] {
-            0 => interior.push(part),
-            k => seam_parts[k as usize - 1] = Some(part),
+            0 => interior.push((stats, polygons(outline.rings))),
+            k => seam_parts[k as usize - 1] = Some(ZonePart { stats, outline }),
         }
     }
     let seam_parts = seam_parts
@@ -189,28 +260,4 @@ pub fn zone_tile(
         seam_parts,
         seams,
     })
-}
-
-/// Second zones kernel: each core pixel's zone id (0 off the zones). Interior zones of the tile
-/// are numbered from `first_interior` in label order; a seam label `k` (1-based) has the id
-/// `seam_id(k)`.
-pub fn zone_ids(
-    classes: &[u8],
-    core: Rect,
-    first_interior: u32,
-    seam_id: &dyn Fn(u32) -> u32,
-) -> Vec<u32> {
-    let labels = landing_labels(classes, core);
-    let (_, seam_of) = perimeter(&labels);
-    let mut interior = first_interior;
-    let ids_of: Vec<u32> = std::iter::once(0)
-        .chain((1..=labels.count()).map(|l| match seam_of[l] {
-            0 => {
-                interior += 1;
-                interior - 1
-            }
-            k => seam_id(k),
-        }))
-        .collect();
-    labels.labels.iter().map(|&l| ids_of[l as usize]).collect()
 }

@@ -270,7 +270,7 @@ Examples:
 
   # a heavier aircraft: gentler slope, larger clear area, objects removed before measuring area
   landing-sites detect --dsm dsm.tif --dtm dtm.tif --out zones.tif \\
-      --max-slope 5 --min-area 400 --strict --preview zones.png";
+      --max-slope 5 --min-area 400 --order paper --preview zones.png";
 
 #[derive(Clone, Copy, PartialEq, ValueEnum)]
 pub enum DsmGapsArg {
@@ -288,6 +288,12 @@ pub enum AcceptArg {
     OneSidedCrs,
     /// GDAL's VRT builder left tiles of a folder or glob out of the mosaic
     SkippedTiles,
+}
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+pub enum OrderArg {
+    Strict,
+    Paper,
 }
 
 #[derive(Clone, Copy, PartialEq, ValueEnum)]
@@ -333,10 +339,11 @@ pub struct MethodCli {
     /// the DTM as bare ground (only when you know your gaps are ground)
     #[arg(long, value_enum, default_value = "no-surface")]
     pub dsm_gaps: DsmGapsArg,
-    /// Remove objects before measuring areas, so every zone is at least --min-area of clear
-    /// ground (default: the paper's order, objects cut out after the area filter)
-    #[arg(long)]
-    strict: bool,
+    /// When objects are cut out: strict = before measuring areas, so every zone is at least
+    /// --min-area of clear ground; paper = after the area filter, as the paper does (zones may
+    /// then be smaller than --min-area)
+    #[arg(long, value_enum, default_value = "strict")]
+    order: OrderArg,
     /// Method: the paper's slope/object/area method, or its quadtree height-variance
     /// comparator (which ignores objects: classes 0, 1 and 2 only)
     #[arg(long, value_enum, default_value = "paper")]

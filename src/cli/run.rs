@@ -9,7 +9,7 @@ use landing_sites::{Connectivity, DsmGaps, Error, Order, Params, Quadtree, Threa
 
 use super::{
     AcceptArg, Command, ConnArg, DetectCli, DsmGapsArg, EvalCli, LandscapeArg, MethodArg,
-    MethodCli, PlanCli, SynthCli,
+    MethodCli, OrderArg, PlanCli, SynthCli,
 };
 
 /// Runs one parsed command.
@@ -81,10 +81,9 @@ impl MethodCli {
             ConnArg::Eight => Connectivity::Eight,
             ConnArg::Four => Connectivity::Four,
         };
-        let order = if self.strict {
-            Order::Strict
-        } else {
-            Order::Paper
+        let order = match self.order {
+            OrderArg::Strict => Order::Strict,
+            OrderArg::Paper => Order::Paper,
         };
         let params = Params::new(
             self.max_slope,

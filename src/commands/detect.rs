@@ -689,7 +689,14 @@ fn produce(
         Some(z) => {
             let t = Instant::now();
             let tmp = work.join(zones_file(z));
-            let d = crate::commands::post::write_zones(cfg, &classes_path, &tmp, work, inputs)?;
+            let d = crate::commands::post::write_zones(
+                cfg,
+                &classes_path,
+                &tmp,
+                inputs,
+                &georef,
+                &metadata,
+            )?;
             stats.seconds_pass2 += t.elapsed().as_secs_f64();
             Some(d)
         }

@@ -36,6 +36,7 @@ pub fn apply_min_radius(
     let (kept, _) = engine::radius::filter_on(
         grid,
         cfg.cell,
+        cfg.params.connectivity(),
         min_radius_m,
         cfg.threads,
         cfg.progress,
@@ -66,25 +67,31 @@ impl ClassSource for ZoneReader {
 }
 
 impl ZoneSource for ZoneReader {
-    /// The zones' slope statistics: Horn slope of the gap-filled DSM, as in pass 1.
+    /// The zones' slope statistics: Horn slope of the gap-filled DSM, as in pass 1 (the DTM is
+    /// read only when the DSM window has a gap to fill).
     fn slope(&mut self, id: TileId) -> Result<Vec<f64>> {
         let window = self.cfg.grid.window(id);
         let (pw, ph) = window.padded_size();
-        let (mut s, mut t) = (vec![f64::NAN; pw * ph], vec![f64::NAN; pw * ph]);
+        let mut s = vec![f64::NAN; pw * ph];
         self.dsm.read(&window, &mut s)?;
-        self.dtm.read(&window, &mut t)?;
-        crate::algo::mask::fill_dsm_gaps(&mut s, &t);
+        if s.iter().any(|v| v.is_nan()) {
+            let mut t = vec![f64::NAN; pw * ph];
+            self.dtm.read(&window, &mut t)?;
+            crate::algo::mask::fill_dsm_gaps(&mut s, &t);
+        }
         Ok(crate::algo::slope::slope_degrees(&s, pw, ph, self.cfg.cell))
     }
 }
 
-/// The zones of the class raster at `classes` as polygons with statistics, into `out`.
+/// The zones of the class raster at `classes` as features with statistics, into `out` (its
+/// extension names the format), placed by `georef`, with `metadata` on its layers.
 pub fn write_zones(
     cfg: &RunConfig,
     classes: &Path,
     out: &Path,
-    work: &Path,
     inputs: &GdalInputs,
+    georef: &GeoRef,
+    metadata: &[(String, String)],
 ) -> Result<crate::io::vector::RadiusDistribution> {
     let open_zones = || {
         Ok(ZoneReader {
@@ -94,14 +101,26 @@ pub fn write_zones(
             cfg: *cfg,
         })
     };
-    let open_classes = || ClassFile::open(classes, "--zones");
     let run = ZoneRun {
         grid: cfg.grid,
         cell: cfg.cell,
+        connectivity: cfg.params.connectivity(),
         threads: cfg.threads,
         mode: cfg.progress,
         open_zones: &open_zones,
-        open_classes: &open_classes,
     };
-    crate::io::vector::write_zones(classes, out, work, &run)
+    let srs = match &georef.wkt {
+        Some(w) => Some(
+            gdal::spatial_ref::SpatialRef::from_wkt(w)
+                .map_err(|e| crate::error::Error::gdal("the output CRS".to_string(), e))?,
+        ),
+        None => None,
+    };
+    let output = crate::io::vector::ZonesOutput {
+        path: out,
+        geo_transform: georef.geo_transform,
+        srs: srs.as_ref(),
+        metadata,
+    };
+    crate::io::vector::write_zones(&output, &run)
 }

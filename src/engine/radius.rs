@@ -22,6 +22,7 @@ use crate::error::Result;
 pub fn filter_on<W: ClassSource>(
     grid: TileGrid,
     cell: CellSize,
+    conn: Connectivity,
     min_radius_m: f64,
     threads: Threads,
     mode: Mode,
@@ -29,11 +30,11 @@ pub fn filter_on<W: ClassSource>(
     write: &mut dyn FnMut(Rect, &[u8]) -> Result<()>,
 ) -> Result<(u64, u64)> {
     let all: Vec<usize> = (0..grid.len()).collect();
-    let mut stitcher = Stitcher::new(grid, Connectivity::Eight, None);
+    let mut stitcher = Stitcher::new(grid, conn, None);
     let mut local: Vec<Vec<bool>> = vec![Vec::new(); grid.len()];
     let (mut kept, mut removed) = (0u64, 0u64);
     let discs = |src: &mut W, index: usize| {
-        radius::disc_tile(&grid, grid.id(index), cell, min_radius_m, &mut |r| {
+        radius::disc_tile(&grid, grid.id(index), cell, conn, min_radius_m, &mut |r| {
             src.read_classes(r)
         })
     };
@@ -63,7 +64,7 @@ pub fn filter_on<W: ClassSource>(
     let apply = |src: &mut W, index: usize| {
         let core = grid.core(grid.id(index));
         let mut classes = src.read_classes(core)?;
-        radius::apply_tile(&mut classes, core, index, &local[index], table);
+        radius::apply_tile(&mut classes, core, conn, index, &local[index], table);
         Ok((core, classes))
     };
     drive_tiles(
@@ -78,7 +79,7 @@ pub fn filter_on<W: ClassSource>(
     Ok((kept + table.zones, removed))
 }
 
-/// [`filter_on`] with one reader on one thread (tests, small rasters).
+/// [`filter_on`] with one reader on one thread, 8-connected zones (tests, small rasters).
 pub fn filter(
     grid: TileGrid,
     cell: CellSize,
@@ -91,6 +92,7 @@ pub fn filter(
     filter_on(
         grid,
         cell,
+        Connectivity::Eight,
         min_radius_m,
         Threads::ONE,
         Mode::Quiet,

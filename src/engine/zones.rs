@@ -1,9 +1,10 @@
-//! `--zones` on the driver: the first kernel ([`zones::zone_tile`]) gives each tile's zone
-//! statistics, the stitcher joins the parts of zones crossing seams, and the second kernel
-//! ([`zones::zone_ids`]) writes every pixel's zone id. Both run on every thread.
+//! `--zones` on the driver: the kernel ([`zones::zone_tile`]) gives each tile's zones —
+//! complete for zones inside the tile (statistics and polygons, built on the worker), in
+//! parts for zones crossing its edges — and the stitcher joins the parts across seams, whose
+//! outline pieces are then closed into rings (`outline::close_chains`). One pass, every thread.
 //!
 //! Ids are numbered in a fixed order whatever the thread count: interior zones tile by tile in
-//! grid order, then zones crossing seams in the stitcher's node order. The first pass therefore
+//! grid order, then zones crossing seams in the stitcher's node order. The pass therefore
 //! delivers its tiles to the sink in grid order (the driver's reorder buffer holds only zone
 //! records, not pixels).
 
@@ -11,14 +12,15 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 
 use crate::algo::grid::{Rect, TileGrid, TileId};
+use crate::algo::outline::{close_chains, polygons, Outline, Polygon};
 use crate::algo::params::{CellSize, Connectivity};
 use crate::algo::stitch::Stitcher;
-use crate::algo::zones::{self, ZoneStats, ZoneTile};
+use crate::algo::zones::{self, ZonePart, ZoneStats, ZoneTile};
 use crate::engine::config::Threads;
 use crate::engine::driver::{drive_tiles, Progress};
 use crate::engine::progress::Mode;
 use crate::engine::ClassSource;
-use crate::error::Result;
+use crate::error::{Error, Result};
 
 /// What a worker of the first zones pass reads: the classes and the slope of a tile's core.
 pub trait ZoneSource: ClassSource {
@@ -28,6 +30,24 @@ pub trait ZoneSource: ClassSource {
 impl<Z: ZoneSource> ZoneSource for std::sync::MutexGuard<'_, Z> {
     fn slope(&mut self, id: TileId) -> Result<Vec<f64>> {
         (**self).slope(id)
+    }
+}
+
+/// A worker of the zones pass: its [`ZoneSource`] and the halo hint of its last tile.
+struct Worker<Z> {
+    src: Z,
+    hint: usize,
+}
+
+impl<Z: ZoneSource> zones::ZoneInput for Worker<Z> {
+    fn classes(&mut self, rect: Rect) -> Result<Vec<u8>> {
+        self.src.read_classes(rect)
+    }
+    fn slope(&mut self, id: TileId) -> Result<Vec<f64>> {
+        self.src.slope(id)
+    }
+    fn halo_hint(&mut self) -> &mut usize {
+        &mut self.hint
     }
 }
 
@@ -57,65 +77,62 @@ where
 }
 
 /// Where the zones pass runs and what each of its workers reads.
-pub struct ZoneRun<'a, Z, C> {
+pub struct ZoneRun<'a, Z> {
     pub grid: TileGrid,
     pub cell: CellSize,
+    /// The connectivity of zones (`--connectivity`).
+    pub connectivity: Connectivity,
     pub threads: Threads,
     pub mode: Mode,
-    /// A first-pass worker's source (classes and slope).
+    /// A worker's source (classes and slope).
     pub open_zones: &'a (dyn Fn() -> Result<Z> + Sync),
-    /// A second-pass worker's source (classes only).
-    pub open_classes: &'a (dyn Fn() -> Result<C> + Sync),
 }
 
-/// The zones pass, in bounded memory but for one record per component crossing a seam: every
-/// zone gets an id (1, 2, …) and its statistics go to `emit` once final; then `write_ids`
-/// receives, tile by tile, each pixel's zone id (0 off the zones). Returns the zone count.
-pub fn zone_pass<Z: ZoneSource, C: ClassSource>(
-    run: &ZoneRun<'_, Z, C>,
-    emit: &mut dyn FnMut(u32, &ZoneStats) -> Result<()>,
-    write_ids: &mut dyn FnMut(Rect, &[u32]) -> Result<()>,
+/// One finished zone: its id (1, 2, …), statistics and polygons (pixel corners).
+pub struct Zone<'a> {
+    pub id: u32,
+    pub stats: &'a ZoneStats,
+    pub polygons: &'a [Polygon],
+}
+
+/// The zones pass, in bounded memory but for the parts of zones crossing seams (statistics and
+/// outline pieces): every zone gets an id (1, 2, …) and goes to `emit` once complete, in id
+/// order. Returns the zone count.
+pub fn zone_pass<Z: ZoneSource>(
+    run: &ZoneRun<'_, Z>,
+    emit: &mut dyn FnMut(Zone<'_>) -> Result<()>,
 ) -> Result<u32> {
-    let (grid, cell) = (run.grid, run.cell);
+    let (grid, cell, conn) = (run.grid, run.cell, run.connectivity);
     let all: Vec<usize> = (0..grid.len()).collect();
-    let mut stitcher = Stitcher::new(grid, Connectivity::Eight, None);
-    let mut seam_parts: Vec<ZoneStats> = Vec::new();
-    // Per tile: the first id of its interior zones, and the first node of its seam labels.
-    let mut first_interior = vec![0u32; grid.len()];
-    let mut first_node = vec![0usize; grid.len()];
+    let mut stitcher = Stitcher::new(grid, conn, None);
+    let mut seam_parts: Vec<ZonePart> = Vec::new();
     let mut next_id = 1u32;
-    let stats = |src: &mut Z, index: usize| {
-        let id = grid.id(index);
-        let core = grid.core(id);
-        let labels = zones::landing_labels(&src.read_classes(core)?, core);
-        // The slope is read only for tiles with zones.
-        let slopes = if labels.count() > 0 {
-            src.slope(id)?
-        } else {
-            Vec::new()
-        };
-        zones::zone_tile(&grid, id, cell, &labels, &slopes, &mut |r| {
-            src.read_classes(r)
+    let kernel =
+        |w: &mut Worker<Z>, index: usize| zones::zone_tile(&grid, grid.id(index), cell, conn, w);
+    let open = || {
+        Ok(Worker {
+            src: (run.open_zones)()?,
+            hint: 0,
         })
-    };
-    let progress = |name| Progress {
-        mode: run.mode,
-        name,
-        total: 0,
     };
     drive_tiles(
         run.threads,
-        progress("zones"),
+        Progress {
+            mode: run.mode,
+            name: "zones",
+            total: 0,
+        },
         &all,
         true,
-        run.open_zones,
-        &stats,
+        &open,
+        &kernel,
         &mut |t: ZoneTile| {
-            let index = grid.index(t.seams.id);
-            first_interior[index] = next_id;
-            first_node[index] = seam_parts.len();
-            for z in &t.interior {
-                emit(next_id, z)?;
+            for (stats, polygons) in &t.interior {
+                emit(Zone {
+                    id: next_id,
+                    stats,
+                    polygons,
+                })?;
                 next_id += 1;
             }
             seam_parts.extend(t.seam_parts);
@@ -123,45 +140,46 @@ pub fn zone_pass<Z: ZoneSource, C: ClassSource>(
             Ok(())
         },
     )?;
-    // Zones crossing seams: merge their parts, then give each an id, in node order.
+    // Zones crossing seams, in the order of their first node: parts merged, outlines joined.
     let roots = stitcher.into_roots();
-    let mut merged: HashMap<u32, ZoneStats> = HashMap::new();
-    for (node, part) in seam_parts.iter().enumerate() {
-        merged
-            .entry(roots[node])
-            .and_modify(|z| z.merge(part))
-            .or_insert(*part);
+    let mut groups: HashMap<u32, Vec<usize>> = HashMap::new();
+    let mut order = Vec::new();
+    for (node, &root) in roots.iter().enumerate() {
+        groups
+            .entry(root)
+            .or_insert_with(|| {
+                order.push(root);
+                Vec::new()
+            })
+            .push(node);
     }
-    let mut root_ids: HashMap<u32, u32> = HashMap::new();
-    for &root in &roots {
-        if let std::collections::hash_map::Entry::Vacant(e) = root_ids.entry(root) {
-            e.insert(next_id);
-            emit(next_id, &merged[&root])?;
-            next_id += 1;
+    let mut parts: Vec<Option<ZonePart>> = seam_parts.into_iter().map(Some).collect();
+    for root in order {
+        let mut stats: Option<ZoneStats> = None;
+        let mut outline = Outline::default();
+        for &node in &groups[&root] {
+            let p = parts[node].take().expect("each node in one group");
+            match &mut stats {
+                Some(s) => s.merge(&p.stats),
+                None => stats = Some(p.stats),
+            }
+            outline.append(p.outline);
         }
+        let stats = stats.expect("a group has a node");
+        let mut rings = outline.rings;
+        rings.extend(close_chains(outline.chains).ok_or_else(|| {
+            Error::Internal(format!(
+                "the outline of the zone at row {}, column {} does not close",
+                stats.first.0, stats.first.1
+            ))
+        })?);
+        emit(Zone {
+            id: next_id,
+            stats: &stats,
+            polygons: &polygons(rings),
+        })?;
+        next_id += 1;
     }
-    drop(merged);
-    // Ids per pixel, tile by tile, from the same labels.
-    let (roots, root_ids, first_interior, first_node) =
-        (&roots, &root_ids, &first_interior, &first_node);
-    let ids = |src: &mut C, index: usize| {
-        let core = grid.core(grid.id(index));
-        let classes = src.read_classes(core)?;
-        let seam_id = |k: u32| root_ids[&roots[first_node[index] + k as usize - 1]];
-        Ok((
-            core,
-            zones::zone_ids(&classes, core, first_interior[index], &seam_id),
-        ))
-    };
-    drive_tiles(
-        run.threads,
-        progress("zone ids"),
-        &all,
-        false,
-        run.open_classes,
-        &ids,
-        &mut |(core, ids)| write_ids(core, &ids),
-    )?;
     Ok(next_id - 1)
 }
 
@@ -180,16 +198,15 @@ pub fn zone_stats(
         &ZoneRun {
             grid,
             cell,
+            connectivity: Connectivity::Eight,
             threads: Threads::ONE,
             mode: Mode::Quiet,
             open_zones: &open,
-            open_classes: &open,
         },
-        &mut |_, z| {
-            zones.insert(z.first, *z);
+        &mut |z| {
+            zones.insert(z.stats.first, *z.stats);
             Ok(())
         },
-        &mut |_, _| Ok(()),
     )?;
     Ok(zones)
 }
