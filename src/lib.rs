@@ -39,7 +39,9 @@ pub mod radius {
 /// Landing zones as records: statistics, and the tiled zones pass.
 pub mod zones {
     pub use crate::algo::zones::*;
-    pub use crate::engine::zones::{zone_pass, zone_stats, Closures, ZoneRun, ZoneSource};
+    pub use crate::engine::zones::{
+        count_zones, zone_pass, zone_stats, Closures, Zone, ZoneRun, ZoneSource,
+    };
 }
 pub use engine::config::{RunConfig, Threads};
 pub use error::{Error, Result};

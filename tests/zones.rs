@@ -1,12 +1,18 @@
-//! `detect --zones`: one polygon per 8-connected landing component of the output, with exact
-//! areas, the input CRS and typed attributes, the same for every tile size.
+//! `detect --zones`: one valid (GEOS) MultiPolygon per landing component of the output at
+//! `--connectivity`, with exact areas, the input CRS and typed attributes, the same for every
+//! tile size; feature count = components of class 1 in the COG = the summary's count = the
+//! touchdown points; GeoJSON (RFC 7946) and FlatGeobuf read back through OGR.
 
 mod common;
 
 use std::path::Path;
 
+use common::zones::{components as components_at, zones_on};
 use common::{data, read_u8, run, run_ok};
-use gdal::vector::{FieldValue, LayerAccess, OGRFieldType};
+use gdal::vector::{FieldValue, Geometry, LayerAccess, OGRFieldType};
+use landing_sites::algo::outline::to_wkb;
+use landing_sites::Connectivity;
+use proptest::prelude::*;
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -90,6 +96,7 @@ fn zones(path: &Path) -> (Vec<Zone>, gdal::spatial_ref::SpatialRef) {
     ] {
         assert!(types.iter().any(|(n, _)| n == name), "field {name}");
     }
+
     let mut out = vec![];
     for f in layer.features() {
         let real = |n: &str| match f.field(f.field_index(n).unwrap()).unwrap() {
@@ -101,6 +108,12 @@ fn zones(path: &Path) -> (Vec<Zone>, gdal::spatial_ref::SpatialRef) {
             Some(FieldValue::IntegerValue(v)) => i64::from(v),
             other => panic!("pixels: {other:?}"),
         };
+        let g = f.geometry().unwrap();
+        assert!(
+            g.is_valid(),
+            "feature {pixels} px is not valid: {}",
+            g.wkt().unwrap()
+        );
         out.push(Zone {
             pixels,
             area: real("area_m2"),
@@ -189,6 +202,8 @@ fn with_min_radius_every_zone_holds_the_disc_and_geojson_works() {
         s(&gj),
         "--min-radius",
         "4",
+        "--order",
+        "paper",
         "--tile-size",
         "64",
         "-q",
@@ -224,4 +239,247 @@ fn with_min_radius_every_zone_holds_the_disc_and_geojson_works() {
     ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(!t.path().join("q.tif").exists());
+}
+
+/// Random class maps dense in corner touches, holes and holes in holes.
+fn speckled() -> impl Strategy<Value = (usize, usize, Vec<u8>)> {
+    (1usize..36, 1usize..36).prop_flat_map(|(w, h)| {
+        (
+            Just(w),
+            Just(h),
+            proptest::collection::vec(prop_oneof![3 => Just(1u8), 2 => Just(2u8)], w * h),
+        )
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+    /// GEOS (through OGR) finds every zone valid, of its pixels' exact area, on a map with a
+    /// north-up or a south-up geotransform, for any tile size and connectivity.
+    #[test]
+    fn every_zone_is_a_valid_multipolygon_of_exact_area(
+        (w, h, c) in speckled(), tile in 3usize..20, four in any::<bool>(), south_up in any::<bool>()
+    ) {
+        let conn = if four { Connectivity::Four } else { Connectivity::Eight };
+        let zones = zones_on(&c, w, h, tile, 1, conn);
+        prop_assert_eq!(zones.len(), components_at(&c, w, h, conn).1);
+        let gt = if south_up {
+            [1000.0, 2.0, 0.0, 500.0, 0.0, 2.0]
+        } else {
+            [1000.0, 2.0, 0.0, 500.0, 0.0, -2.0]
+        };
+        for (id, z, polys) in &zones {
+            let g = Geometry::from_wkb(&to_wkb(polys, &gt)).unwrap();
+            prop_assert!(g.is_valid(), "zone {}: {}", id, g.wkt().unwrap());
+            prop_assert_eq!(g.geometry_count(), polys.len());
+            prop_assert!((g.area() - 4.0 * z.pixels as f64).abs() < 1e-9);
+            // RFC 7946's winding: shells counter-clockwise on the map.
+            for i in 0..g.geometry_count() {
+                let ring = g.get_geometry(i);
+                let ring = ring.get_geometry(0);
+                let shell: Vec<(f64, f64)> = (0..ring.point_count() as i32)
+                    .map(|k| { let p = ring.get_point(k); (p.0, p.1) })
+                    .collect();
+                let a2: f64 = shell.windows(2).map(|p| p[0].0 * p[1].1 - p[1].0 * p[0].1).sum();
+                prop_assert!(a2 > 0.0, "zone {}: a clockwise shell", id);
+            }
+        }
+    }
+}
+
+fn summary_of(path: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+}
+
+/// On a synthetic town (corner touches, yards, seams every 97 px): for each order and
+/// connectivity, features = components of class 1 in the COG = the summary's count = touchdown
+/// points, each point inside its zone, every feature valid.
+#[test]
+fn one_definition_of_a_zone_in_map_file_and_summary() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&sc),
+        "--size",
+        "700",
+        "500",
+        "--seed",
+        "7",
+        "--landscape",
+        "urban",
+    ]);
+    for (order, conn) in [
+        ("strict", "8"),
+        ("paper", "8"),
+        ("strict", "4"),
+        ("paper", "4"),
+    ] {
+        let out = t.path().join(format!("{order}{conn}.tif"));
+        let gpkg = t.path().join(format!("{order}{conn}.gpkg"));
+        let sum = t.path().join(format!("{order}{conn}.json"));
+        let o = run_ok(&[
+            "detect",
+            "--dsm",
+            s(&sc.join("dsm.tif")),
+            "--dtm",
+            s(&sc.join("dtm.tif")),
+            "--out",
+            s(&out),
+            "--zones",
+            s(&gpkg),
+            "--summary",
+            s(&sum),
+            "--order",
+            order,
+            "--connectivity",
+            conn,
+            "--tile-size",
+            "97",
+        ]);
+        let (w, h, c) = read_u8(&out);
+        let want = components_at(
+            &c,
+            w,
+            h,
+            if conn == "4" {
+                Connectivity::Four
+            } else {
+                Connectivity::Eight
+            },
+        )
+        .1;
+        let (z, _) = zones(&gpkg);
+        assert_eq!(
+            z.len(),
+            want,
+            "{order} {conn}: features = components of class 1"
+        );
+        assert_eq!(
+            summary_of(&sum)["landing_zones"].as_u64(),
+            Some(want as u64)
+        );
+        let line = String::from_utf8_lossy(&o.stderr);
+        assert!(line.contains(&format!(": {want} landing zones")), "{line}");
+        let ds = gdal::Dataset::open(&gpkg).unwrap();
+        let mut points = ds.layer_by_name("touchdown").unwrap();
+        assert_eq!(points.feature_count() as usize, want);
+        let mut polys = ds.layer_by_name("landing_zones").unwrap();
+        let shapes: std::collections::HashMap<i64, Geometry> = polys
+            .features()
+            .map(|f| {
+                (
+                    f.field_as_integer64(f.field_index("id").unwrap())
+                        .unwrap()
+                        .unwrap(),
+                    f.geometry().unwrap().clone(),
+                )
+            })
+            .collect();
+        for p in points.features() {
+            let id = p
+                .field_as_integer64(p.field_index("id").unwrap())
+                .unwrap()
+                .unwrap();
+            assert!(
+                shapes[&id].contains(p.geometry().unwrap()),
+                "touchdown {id} inside its zone"
+            );
+        }
+        if order == "strict" {
+            let (zz, _) = zones(&gpkg);
+            assert!(
+                zz.iter().all(|z| z.area >= 100.0),
+                "strict: every zone meets --min-area"
+            );
+        }
+        // Without --zones the summary still counts the map's components.
+        let sum2 = t.path().join(format!("{order}{conn}-plain.json"));
+        run_ok(&[
+            "detect",
+            "--dsm",
+            s(&sc.join("dsm.tif")),
+            "--dtm",
+            s(&sc.join("dtm.tif")),
+            "--out",
+            s(&t.path().join("plain.tif")),
+            "--summary",
+            s(&sum2),
+            "-q",
+            "--order",
+            order,
+            "--connectivity",
+            conn,
+            "--tile-size",
+            "97",
+        ]);
+        assert_eq!(
+            summary_of(&sum2)["landing_zones"].as_u64(),
+            Some(want as u64),
+            "{order} {conn}"
+        );
+    }
+}
+
+/// GeoJSON is RFC 7946 (WGS 84, no `crs` member) and FlatGeobuf reads back with the same
+/// zones as the GeoPackage; any other extension is refused before any work, with the list.
+#[test]
+fn formats_follow_the_extension() {
+    let t = tempfile::tempdir().unwrap();
+    let (dsm, dtm) = (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"));
+    let mut areas = vec![];
+    for ext in ["gpkg", "geojson", "fgb"] {
+        let z = t.path().join(format!("z.{ext}"));
+        run_ok(&[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&t.path().join(format!("{ext}.tif"))),
+            "--zones",
+            s(&z),
+            "-q",
+        ]);
+        let (zs, srs) = zones(&z);
+        let mut a: Vec<i64> = zs.iter().map(|z| z.pixels).collect();
+        a.sort();
+        areas.push(a);
+        if ext == "geojson" {
+            let text = std::fs::read_to_string(&z).unwrap();
+            let j: serde_json::Value = serde_json::from_str(&text).unwrap();
+            assert!(j.get("crs").is_none(), "RFC 7946 has no crs member");
+            assert!(srs.is_geographic(), "WGS 84 longitude/latitude");
+            // The first position, whatever the nesting (GDAL writes one-part zones as Polygon).
+            let mut c = &j["features"][0]["geometry"]["coordinates"];
+            while c[0].is_array() {
+                c = &c[0];
+            }
+            assert!(
+                (23.0..24.5).contains(&c[0].as_f64().unwrap()),
+                "longitude first: {c}"
+            );
+        }
+    }
+    assert!(areas.windows(2).all(|p| p[0] == p[1]));
+    let bad = t.path().join("z.shp");
+    let msg = common::refused_with(
+        &[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&t.path().join("x.tif")),
+            "--zones",
+            s(&bad),
+        ],
+        ".fgb",
+    );
+    assert!(msg.contains(".gpkg") && msg.contains(".geojson"), "{msg}");
+    assert!(!t.path().join("x.tif").exists() && !bad.exists());
 }

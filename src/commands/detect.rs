@@ -113,15 +113,16 @@ pub struct Summary {
     pub tile_size: usize,
     pub threads: usize,
     pub class_pixels: ClassPixels,
-    /// Connected flat components that pass the area filter and keep at least one landing pixel.
+    /// Landing zones: connected components (at `--connectivity`) of the landing class in the
+    /// published map — the features `--zones` writes.
     pub landing_zones: u64,
     pub landing_area_m2: f64,
     pub seam_components: u64,
     pub scratch_bytes: u64,
     pub seconds: Seconds,
     pub warnings: Vec<String>,
-    /// With `--min-radius`: the radius, and the zones (8-connected landing components) that
-    /// hold a disc of that radius and remain.
+    /// With `--min-radius`: the radius, and the zones that hold a disc of that radius and
+    /// remain (equal to `landing_zones`).
     pub min_radius_m: Option<f64>,
     pub zones_with_disc: Option<u64>,
     /// With `--zones`: how many features were written and their inscribed radii.
@@ -284,6 +285,15 @@ impl DetectArgs {
         ] {
             if let Some(p) = p.as_ref().filter(|p| !is_stdout(p)) {
                 target_dir(p, what)?;
+            }
+        }
+        if let Some(z) = &self.zones {
+            if crate::io::vector::ZonesFormat::for_path(z).is_none() {
+                return Err(Error::Input(format!(
+                    "--zones {}: the extension names the format; use one of {}",
+                    z.display(),
+                    crate::io::vector::ZONES_EXTENSIONS
+                )));
             }
         }
         crate::io::cog::check_cog_options(&self.creation_options)?;
@@ -568,6 +578,18 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         }
     }
     let mut inputs = GdalInputs::new(dsm, dtm);
+    let geojson = args
+        .zones
+        .as_deref()
+        .and_then(crate::io::vector::ZonesFormat::for_path)
+        == Some(crate::io::vector::ZonesFormat::GeoJson);
+    if geojson && inputs.dsm.wkt.is_none() && inputs.dtm.wkt.is_none() {
+        return Err(Error::Input(
+            "--zones *.geojson is RFC 7946 GeoJSON, in WGS 84, and the inputs declare no CRS \
+             to transform from: give theirs with -a_srs, or write .gpkg or .fgb"
+                .into(),
+        ));
+    }
     if !args.exclude.is_empty() {
         let d = &inputs.dsm;
         let layers = ExclusionLayers::open(
@@ -605,6 +627,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
 
 /// What a run made in its work directory, before publication.
 struct Made {
+    /// Components of the landing class in the published map (at `--connectivity`).
+    zones: u64,
     stats: RunStats,
     scratch_bytes: u64,
     zones_with_disc: Option<u64>,
@@ -702,6 +726,25 @@ fn produce(
         }
         None => None,
     };
+    let zones = match (&zone_features, zones_with_disc) {
+        (Some(d), _) => d.zones,
+        (None, Some(kept)) => kept,
+        // Strict order: the zones are the components that passed the area filter.
+        (None, None)
+            if args.params.order() == crate::Order::Strict
+                && args.params.method() == crate::Method::Paper =>
+        {
+            stats.zones
+        }
+        // Otherwise objects (or the quadtree's blocks) may split them: count the map's.
+        (None, None) => crate::engine::zones::count_zones(
+            grid,
+            args.params.connectivity(),
+            cfg.threads,
+            cfg.progress,
+            &|| crate::io::ClassFile::open(&classes_path, "counting zones"),
+        )?,
+    };
     // The inputs are closed; the COG copy needs far less cache than reading did, and what it
     // does not get it does not keep.
     if !user_set("GDAL_CACHEMAX") {
@@ -722,6 +765,7 @@ fn produce(
         preview::write_preview(&cog_tmp, &work.join(PREVIEW_FILE))?;
     }
     Ok(Made {
+        zones,
         stats,
         scratch_bytes,
         zones_with_disc,
@@ -777,7 +821,7 @@ fn summarise(
             no_surface,
             excluded,
         },
-        landing_zones: stats.zones,
+        landing_zones: made.zones,
         landing_area_m2: landing as f64 * cell.area(),
         seam_components: stats.seam_components,
         scratch_bytes: made.scratch_bytes,

@@ -210,3 +210,60 @@ pub fn zone_stats(
     )?;
     Ok(zones)
 }
+
+/// The number of zones (components of landing pixels at `conn`) of a class map, without their
+/// statistics: labels per tile, seams stitched. What the summary reports when no other pass
+/// has counted the zones of the published map.
+pub fn count_zones<C: ClassSource>(
+    grid: TileGrid,
+    conn: Connectivity,
+    threads: Threads,
+    mode: Mode,
+    open: &(dyn Fn() -> Result<C> + Sync),
+) -> Result<u64> {
+    let all: Vec<usize> = (0..grid.len()).collect();
+    let mut stitcher = Stitcher::new(grid, conn, None);
+    let mut interior = 0u64;
+    let kernel = |src: &mut C, index: usize| {
+        let id = grid.id(index);
+        let core = grid.core(id);
+        let mask: Vec<bool> = src
+            .read_classes(core)?
+            .iter()
+            .map(|&c| c == crate::algo::mask::class::LANDING)
+            .collect();
+        let labels = crate::algo::label::label(&mask, core.w, core.h, conn);
+        let (perimeter, _) = crate::algo::label::perimeter(&labels);
+        let n_seam = perimeter.count as usize;
+        Ok((
+            labels.count() as u64 - n_seam as u64,
+            crate::algo::tile::Seams {
+                id,
+                perimeter,
+                sizes: vec![0; n_seam],
+                clear: vec![0; n_seam],
+            },
+        ))
+    };
+    drive_tiles(
+        threads,
+        Progress {
+            mode,
+            name: "zone count",
+            total: 0,
+        },
+        &all,
+        false,
+        open,
+        &kernel,
+        &mut |(n, seams)| {
+            interior += n;
+            stitcher.add(seams);
+            Ok(())
+        },
+    )?;
+    let mut roots = stitcher.into_roots();
+    roots.sort_unstable();
+    roots.dedup();
+    Ok(interior + roots.len() as u64)
+}

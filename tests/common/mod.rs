@@ -442,3 +442,123 @@ pub fn distance_to_line(p: (f64, f64), line: &[(f64, f64)]) -> f64 {
         })
         .fold(f64::INFINITY, f64::min)
 }
+
+/// The zones pass on in-memory class maps (engine level, no GDAL), and its oracles.
+pub mod zones {
+    use landing_sites::algo::outline::Polygon;
+    use landing_sites::grid::{Rect, TileGrid, TileId};
+    use landing_sites::zones::{zone_pass, Closures, ZoneRun, ZoneStats};
+    use landing_sites::{CellSize, Connectivity, Threads};
+
+    pub type Read<'a> = Box<dyn FnMut(Rect) -> landing_sites::Result<Vec<u8>> + Send + 'a>;
+
+    /// A reader of `classes` (row-major, `w` wide) for one worker.
+    pub fn reader(classes: &[u8], w: usize) -> Read<'_> {
+        Box::new(move |rect: Rect| {
+            Ok((rect.y..rect.y + rect.h)
+                .flat_map(|y| classes[y * w + rect.x..y * w + rect.x + rect.w].to_vec())
+                .collect())
+        })
+    }
+
+    pub fn quiet() -> landing_sites::engine::progress::Mode {
+        landing_sites::engine::progress::Mode::Quiet
+    }
+
+    /// Every zone in id order: id, statistics, polygons (pixel corners), at `conn`.
+    pub type Zones = Vec<(u32, ZoneStats, Vec<Polygon>)>;
+
+    pub fn zones_on(
+        c: &[u8],
+        w: usize,
+        h: usize,
+        tile: usize,
+        threads: usize,
+        conn: Connectivity,
+    ) -> Zones {
+        let grid = TileGrid::new(w, h, tile).unwrap();
+        let slope: Vec<f64> = (0..w * h).map(|i| ((i * 37) % 23) as f64 * 0.5).collect();
+        let slope = &slope;
+        let open_zones = || {
+            Ok(Closures {
+                read: reader(c, w),
+                slope: move |id: TileId| -> landing_sites::Result<Vec<f64>> {
+                    let r = grid.core(id);
+                    Ok((r.y..r.y + r.h)
+                        .flat_map(|y| slope[y * w + r.x..y * w + r.x + r.w].to_vec())
+                        .collect())
+                },
+            })
+        };
+        let run = ZoneRun {
+            grid,
+            cell: CellSize::new(1.0, 1.0).unwrap(),
+            connectivity: conn,
+            threads: Threads::new(threads).unwrap(),
+            mode: quiet(),
+            open_zones: &open_zones,
+        };
+        let mut zones = Vec::new();
+        zone_pass(&run, &mut |z| {
+            zones.push((z.id, *z.stats, z.polygons.to_vec()));
+            Ok(())
+        })
+        .unwrap();
+        zones
+    }
+
+    /// Whether pixel centre `(x + ½, y + ½)` is inside the polygons (even-odd over all rings).
+    pub fn covers(polys: &[Polygon], x: usize, y: usize) -> bool {
+        let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+        let mut inside = false;
+        for ring in polys
+            .iter()
+            .flat_map(|p| std::iter::once(&p.outer).chain(&p.holes))
+        {
+            for i in 0..ring.len() {
+                let (a, b) = (ring[i], ring[(i + 1) % ring.len()]);
+                let (ax, ay, by) = (a.0 as f64, a.1 as f64, b.1 as f64);
+                if a.0 == b.0 && ax > px && (ay < py) != (by < py) {
+                    inside = !inside;
+                }
+            }
+        }
+        inside
+    }
+
+    /// Connected components of class 1 at `conn` by flood fill: each pixel's component (0 off
+    /// the landing class, else 1..=n) and n.
+    pub fn components(c: &[u8], w: usize, h: usize, conn: Connectivity) -> (Vec<usize>, usize) {
+        let mut seen = vec![0usize; w * h];
+        let mut n = 0;
+        for start in 0..w * h {
+            if c[start] != 1 || seen[start] != 0 {
+                continue;
+            }
+            n += 1;
+            let mut stack = vec![start];
+            seen[start] = n;
+            while let Some(i) = stack.pop() {
+                let (x, y) = ((i % w) as i64, (i / w) as i64);
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        let (nx, ny) = (x + dx, y + dy);
+                        let diagonal = dx != 0 && dy != 0;
+                        if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                            continue;
+                        }
+                        if diagonal && conn == Connectivity::Four {
+                            continue;
+                        }
+                        let j = ny as usize * w + nx as usize;
+                        if c[j] == 1 && seen[j] == 0 {
+                            seen[j] = n;
+                            stack.push(j);
+                        }
+                    }
+                }
+            }
+        }
+        (seen, n)
+    }
+}
