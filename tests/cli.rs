@@ -30,6 +30,10 @@ fn check_against_oracle(
         s(&out),
         "--quiet",
     ];
+    // The oracle's order unless the caller says it.
+    if !extra.contains(&"--order") {
+        args.extend(["--order", if spec.strict { "strict" } else { "paper" }]);
+    }
     args.extend_from_slice(extra);
     let o = run_ok(&args);
     let (a, b) = (read(dsm), read(dtm));
@@ -254,7 +258,11 @@ fn output_is_a_valid_cog_with_georeferencing_colours_and_metadata() {
     use gdal::Metadata;
     assert_eq!(ds.metadata_item("MAX_SLOPE_DEG", "").as_deref(), Some("10"));
     assert_eq!(ds.metadata_item("MIN_AREA_M2", "").as_deref(), Some("100"));
-    assert_eq!(ds.metadata_item("ORDER", "").as_deref(), Some("paper"));
+    assert_eq!(
+        ds.metadata_item("ORDER", "").as_deref(),
+        Some("strict"),
+        "the default order"
+    );
     assert_eq!(
         ds.metadata_item("LANDING_SITES_VERSION", "").as_deref(),
         Some(env!("CARGO_PKG_VERSION"))
@@ -368,7 +376,10 @@ fn a_directory_or_glob_mosaic_equals_one_merged_file() {
     let (whole, _) = check_against_oracle(
         &merged,
         &dtm_merged,
-        Spec::default(),
+        Spec {
+            strict: true,
+            ..Spec::default()
+        },
         &["--tile-size", "300"],
     );
     for (dsm, tile) in [

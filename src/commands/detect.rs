@@ -287,15 +287,6 @@ impl DetectArgs {
                 target_dir(p, what)?;
             }
         }
-        if let Some(z) = &self.zones {
-            if crate::io::vector::ZonesFormat::for_path(z).is_none() {
-                return Err(Error::Input(format!(
-                    "--zones {}: the extension names the format; use one of {}",
-                    z.display(),
-                    crate::io::vector::ZONES_EXTENSIONS
-                )));
-            }
-        }
         crate::io::cog::check_cog_options(&self.creation_options)?;
         let targets = self.targets()?;
         paths::distinct(&targets)?;
@@ -312,6 +303,15 @@ impl DetectArgs {
             .filter(|p| p.is_dir())
             .collect();
         paths::not_inputs(&targets, &given, &folders)?;
+        if let Some(z) = &self.zones {
+            if crate::io::vector::ZonesFormat::for_path(z).is_none() {
+                return Err(Error::Input(format!(
+                    "--zones {}: the extension names the format; use one of {}",
+                    z.display(),
+                    crate::io::vector::ZONES_EXTENSIONS
+                )));
+            }
+        }
         if let Some(st) = &self.state {
             // The state holds tiles and a manifest: never an input folder, never an output.
             let dir = paths::canonical(st);
