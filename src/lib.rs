@@ -33,7 +33,7 @@ pub use algo::{grid, slope};
 /// Footprint-aware safety (`--min-radius`): the distance transform and the tiled filter.
 pub mod radius {
     pub use crate::algo::radius::*;
-    pub use crate::engine::radius::{filter, filter_on};
+    pub use crate::engine::radius::{filter, filter_on, RadiusRun};
 }
 
 /// Landing zones as records: statistics, and the tiled zones pass.

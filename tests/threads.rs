@@ -3,7 +3,7 @@
 //! sizes and thread counts. Zone ids must not depend on the order tiles finish in.
 
 use landing_sites::grid::TileGrid;
-use landing_sites::radius::filter_on;
+use landing_sites::radius::{filter_on, RadiusRun};
 use landing_sites::{CellSize, Connectivity, Threads};
 use proptest::prelude::*;
 
@@ -30,13 +30,15 @@ fn radius_on(c: &[u8], w: usize, h: usize, tile: usize, r: f64, threads: usize) 
     let mut out = vec![u8::MAX; w * h];
     let open = || Ok(reader(c, w));
     filter_on(
-        grid,
-        cell,
-        landing_sites::Connectivity::Eight,
-        r,
-        Threads::new(threads).unwrap(),
-        quiet(),
-        &open,
+        &RadiusRun {
+            grid,
+            cell,
+            connectivity: Connectivity::Eight,
+            min_radius_m: r,
+            threads: Threads::new(threads).unwrap(),
+            mode: quiet(),
+            open: &open,
+        },
         &mut |rect, got| {
             for y in 0..rect.h {
                 out[(rect.y + y) * w + rect.x..(rect.y + y) * w + rect.x + rect.w]
@@ -71,7 +73,7 @@ proptest! {
         let whole = zones_on(&c, w, h, w.max(h), 1, conn);
         let key = |z: &Zones| {
             let mut k: Vec<_> = z.iter().map(|(_, s, p)| (s.first, s.pixels, p.clone())).collect();
-            k.sort_by(|a, b| a.0.cmp(&b.0));
+            k.sort_by_key(|a| a.0);
             k
         };
         prop_assert_eq!(key(&many), key(&whole));

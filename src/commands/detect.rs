@@ -578,18 +578,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         }
     }
     let mut inputs = GdalInputs::new(dsm, dtm);
-    let geojson = args
-        .zones
-        .as_deref()
-        .and_then(crate::io::vector::ZonesFormat::for_path)
-        == Some(crate::io::vector::ZonesFormat::GeoJson);
-    if geojson && inputs.dsm.wkt.is_none() && inputs.dtm.wkt.is_none() {
-        return Err(Error::Input(
-            "--zones *.geojson is RFC 7946 GeoJSON, in WGS 84, and the inputs declare no CRS \
-             to transform from: give theirs with -a_srs, or write .gpkg or .fgb"
-                .into(),
-        ));
-    }
+    geojson_has_crs(args, &inputs)?;
     if !args.exclude.is_empty() {
         let d = &inputs.dsm;
         let layers = ExclusionLayers::open(
@@ -726,25 +715,14 @@ fn produce(
         }
         None => None,
     };
-    let zones = match (&zone_features, zones_with_disc) {
-        (Some(d), _) => d.zones,
-        (None, Some(kept)) => kept,
-        // Strict order: the zones are the components that passed the area filter.
-        (None, None)
-            if args.params.order() == crate::Order::Strict
-                && args.params.method() == crate::Method::Paper =>
-        {
-            stats.zones
-        }
-        // Otherwise objects (or the quadtree's blocks) may split them: count the map's.
-        (None, None) => crate::engine::zones::count_zones(
-            grid,
-            args.params.connectivity(),
-            cfg.threads,
-            cfg.progress,
-            &|| crate::io::ClassFile::open(&classes_path, "counting zones"),
-        )?,
-    };
+    let zones = published_zones(
+        args,
+        cfg,
+        &classes_path,
+        zone_features.as_ref().map(|d| d.zones),
+        zones_with_disc,
+        stats.zones,
+    )?;
     // The inputs are closed; the COG copy needs far less cache than reading did, and what it
     // does not get it does not keep.
     if !user_set("GDAL_CACHEMAX") {
@@ -775,6 +753,54 @@ fn produce(
         preview_seconds: t.elapsed().as_secs_f64(),
         accepted,
     })
+}
+
+/// The zones of the published map (components of class 1 at `--connectivity`): counted by the
+/// zones pass or the radius filter when they ran, equal to the area filter's components in
+/// strict order, else counted on the map.
+fn published_zones(
+    args: &DetectArgs,
+    cfg: &RunConfig,
+    classes_path: &Path,
+    zone_features: Option<u64>,
+    zones_with_disc: Option<u64>,
+    components: u64,
+) -> Result<u64> {
+    Ok(match (zone_features, zones_with_disc) {
+        (Some(n), _) | (None, Some(n)) => n,
+        // Strict order: the zones are the components that passed the area filter.
+        (None, None)
+            if args.params.order() == crate::Order::Strict
+                && args.params.method() == crate::Method::Paper =>
+        {
+            components
+        }
+        // Otherwise objects (or the quadtree's blocks) may split them: count the map's.
+        (None, None) => crate::engine::zones::count_zones(
+            cfg.grid,
+            args.params.connectivity(),
+            cfg.threads,
+            cfg.progress,
+            &|| crate::io::ClassFile::open(classes_path, "counting zones"),
+        )?,
+    })
+}
+
+/// RFC 7946 GeoJSON is WGS 84: `--zones *.geojson` needs inputs with a CRS.
+fn geojson_has_crs(args: &DetectArgs, inputs: &GdalInputs) -> Result<()> {
+    let geojson = args
+        .zones
+        .as_deref()
+        .and_then(crate::io::vector::ZonesFormat::for_path)
+        == Some(crate::io::vector::ZonesFormat::GeoJson);
+    if geojson && inputs.dsm.wkt.is_none() && inputs.dtm.wkt.is_none() {
+        return Err(Error::Input(
+            "--zones *.geojson is RFC 7946 GeoJSON, in WGS 84, and the inputs declare no CRS \
+             to transform from: give theirs with -a_srs, or write .gpkg or .fgb"
+                .into(),
+        ));
+    }
+    Ok(())
 }
 
 /// The work-directory name of the zones file: keeps the extension, which picks the driver.

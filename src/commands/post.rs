@@ -34,13 +34,15 @@ pub fn apply_min_radius(
     let mut counts = [0u64; class::COUNT];
     let open = || ClassFile::open(src, "--min-radius");
     let (kept, _) = engine::radius::filter_on(
-        grid,
-        cfg.cell,
-        cfg.params.connectivity(),
-        min_radius_m,
-        cfg.threads,
-        cfg.progress,
-        &open,
+        &engine::radius::RadiusRun {
+            grid,
+            cell: cfg.cell,
+            connectivity: cfg.params.connectivity(),
+            min_radius_m,
+            threads: cfg.threads,
+            mode: cfg.progress,
+            open: &open,
+        },
         &mut |rect, classes| {
             for &c in classes {
                 counts[(c as usize).min(class::COUNT - 1)] += 1;

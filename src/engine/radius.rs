@@ -15,20 +15,29 @@ use crate::engine::progress::Mode;
 use crate::engine::ClassSource;
 use crate::error::Result;
 
+/// Where the radius filter runs and what each worker reads.
+pub struct RadiusRun<'a, W> {
+    pub grid: TileGrid,
+    pub cell: CellSize,
+    /// The connectivity of zones (`--connectivity`).
+    pub connectivity: Connectivity,
+    pub min_radius_m: f64,
+    pub threads: Threads,
+    pub mode: Mode,
+    /// A worker's class reader.
+    pub open: &'a (dyn Fn() -> Result<W> + Sync),
+}
+
 /// Applies the radius filter to a class map read through the workers' sources (`open` gives
 /// each worker one) and written through `write` on this thread. Returns the number of zones
 /// kept, and of zones lying inside one tile that were removed (zones crossing seams are counted
 /// only when kept).
 pub fn filter_on<W: ClassSource>(
-    grid: TileGrid,
-    cell: CellSize,
-    conn: Connectivity,
-    min_radius_m: f64,
-    threads: Threads,
-    mode: Mode,
-    open: &(dyn Fn() -> Result<W> + Sync),
+    run: &RadiusRun<'_, W>,
     write: &mut dyn FnMut(Rect, &[u8]) -> Result<()>,
 ) -> Result<(u64, u64)> {
+    let (grid, cell, conn, min_radius_m) = (run.grid, run.cell, run.connectivity, run.min_radius_m);
+    let (threads, mode, open) = (run.threads, run.mode, run.open);
     let all: Vec<usize> = (0..grid.len()).collect();
     let mut stitcher = Stitcher::new(grid, conn, None);
     let mut local: Vec<Vec<bool>> = vec![Vec::new(); grid.len()];
@@ -90,13 +99,15 @@ pub fn filter(
     let read = Mutex::new(read);
     let open = || Ok(read.lock().unwrap_or_else(|p| p.into_inner()));
     filter_on(
-        grid,
-        cell,
-        Connectivity::Eight,
-        min_radius_m,
-        Threads::ONE,
-        Mode::Quiet,
-        &open,
+        &RadiusRun {
+            grid,
+            cell,
+            connectivity: Connectivity::Eight,
+            min_radius_m,
+            threads: Threads::ONE,
+            mode: Mode::Quiet,
+            open: &open,
+        },
         &mut write,
     )
 }

@@ -170,7 +170,6 @@ pub fn write_zones<Z: ZoneSource>(
     zl.create_defn_fields(&FIELDS)
         .map_err(gdal_err("zone fields"))?;
     set_layer_metadata(&mut zl, out.metadata)?;
-    drop(zl);
     if format == ZonesFormat::GeoPackage {
         let mut tl = ds
             .create_layer(LayerOptions {
