@@ -366,6 +366,18 @@ fn one_definition_of_a_zone_in_map_file_and_summary() {
         let ds = gdal::Dataset::open(&gpkg).unwrap();
         let mut points = ds.layer_by_name("touchdown").unwrap();
         assert_eq!(points.feature_count() as usize, want);
+        {
+            use gdal::Metadata;
+            assert_eq!(points.metadata_item("ORDER", "").as_deref(), Some(order));
+            assert_eq!(
+                points.metadata_item("CONNECTIVITY", "").as_deref(),
+                Some(conn)
+            );
+            assert!(
+                points.metadata_item("MIN_AREA_M2", "").is_some(),
+                "parameters with units"
+            );
+        }
         let mut polys = ds.layer_by_name("landing_zones").unwrap();
         let shapes: std::collections::HashMap<i64, Geometry> = polys
             .features()
