@@ -70,7 +70,7 @@ proptest! {
         let many = zones_on(&c, w, h, tile, threads, conn);
         prop_assert_eq!(&many, &one, "ids, statistics and polygons");
         // Other tiles, same zones (as a set: ids follow the tiles).
-        let whole = zones_on(&c, w, h, w.max(h), 1, conn);
+        let whole = zones_on(&c, w, h, w.max(h).max(3), 1, conn);
         let key = |z: &Zones| {
             let mut k: Vec<_> = z.iter().map(|(_, s, p)| (s.first, s.pixels, p.clone())).collect();
             k.sort_by_key(|a| a.0);
