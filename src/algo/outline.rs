@@ -72,11 +72,6 @@ impl Outline {
         self.rings.extend(o.rings);
         self.chains.extend(o.chains);
     }
-    /// Vertices held (for memory accounting).
-    pub fn vertices(&self) -> usize {
-        self.rings.iter().map(Vec::len).sum::<usize>()
-            + self.chains.iter().map(|c| c.pts.len()).sum::<usize>()
-    }
 }
 
 /// One polygon of a zone, in pixel corners: a shell and its holes (rings not closed: the last
@@ -479,14 +474,11 @@ pub fn to_wkb(polys: &[Polygon], gt: &[f64; 6]) -> Vec<u8> {
         u32le(&mut b, 3);
         u32le(&mut b, 1 + p.holes.len() as u32);
         for ring in std::iter::once(&p.outer).chain(&p.holes) {
-            u32le(&mut b, ring.len() as u32 + 1);
-            let mut pts: Vec<Pt> = ring.clone();
-            pts.push(ring[0]);
-            if reverse {
-                pts.reverse();
-            }
-            for q in pts {
-                let (x, y) = at(q);
+            // Closed: the first vertex again at the end (reversed: the same ring backwards).
+            let n = ring.len();
+            u32le(&mut b, n as u32 + 1);
+            for i in 0..=n {
+                let (x, y) = at(ring[if reverse { (n - i) % n } else { i % n }]);
                 b.extend_from_slice(&x.to_le_bytes());
                 b.extend_from_slice(&y.to_le_bytes());
             }

@@ -86,12 +86,11 @@ pub fn radius_cap_m(cell: CellSize) -> f64 {
 }
 
 /// Squared distances to the nearest obstacle for the core pixels of `core`, exact up to
-/// [`radius_cap_m`] and that bound beyond. A window's distances are never shorter than the
-/// true ones (it sees fewer obstacles), so after a first try with a 16-pixel halo the longest
-/// finite distance found is a halo that makes every distance exact; only pixels that saw no
-/// obstacle at all double the halo. Stops at the whole raster or [`MAX_HALO`]. `hint` is the
-/// halo to try first (the one the previous tile needed: neighbours need similar ones); it is
-/// set to the halo that sufficed. The distances do not depend on it.
+/// [`radius_cap_m`] and that bound beyond. A window's distance is exact when it is shorter than
+/// what the halo guarantees (`window_distances`); until every one is, the halo doubles, up to
+/// the whole raster or [`MAX_HALO`]. `hint` is the halo to try first (the one the worker's
+/// previous tile needed: neighbours need similar ones, and most tiles then take one window
+/// instead of several); it is set to the halo that sufficed. The distances do not depend on it.
 fn core_distances(
     grid: &TileGrid,
     core: Rect,
@@ -109,26 +108,14 @@ fn core_distances(
             && core.x + core.w + halo >= grid.width()
             && core.y + core.h + halo >= grid.height();
         let limit = ((halo + 1) as f64 * min_cell).powi(2);
-        let (mut longest, mut unseen) = (0.0f64, false);
-        for &d in &d2 {
-            if d.is_infinite() {
-                unseen = true;
-            } else if d >= limit {
-                longest = longest.max(d);
-            }
-        }
-        if whole || halo >= MAX_HALO || (longest == 0.0 && !unseen) {
+        if whole || halo >= MAX_HALO || d2.iter().all(|&d| d < limit) {
             // min(exact, cap): a distance at or past the window's guarantee is at least the
             // cap when the halo is MAX_HALO, and exact otherwise.
             d2.iter_mut().for_each(|d| *d = d.min(cap));
             *hint = halo;
             return Ok(d2);
         }
-        let needed = (longest.sqrt() / min_cell).ceil() as usize + 1;
-        halo = if unseen { halo * 2 } else { needed }
-            .max(needed)
-            .max(halo + 1)
-            .min(MAX_HALO);
+        halo = (halo * 2).min(MAX_HALO);
     }
 }
 
@@ -191,19 +178,19 @@ fn core_of(padded: &[bool], core: Rect) -> Vec<bool> {
 pub trait ZoneInput {
     fn classes(&mut self, rect: Rect) -> crate::Result<Vec<u8>>;
     fn slope(&mut self, id: TileId) -> crate::Result<Vec<f64>>;
-    /// Where this worker keeps the halo hint of the exact distances (see `core_distances`).
-    fn halo_hint(&mut self) -> &mut usize;
 }
 
 /// The zones kernel: the statistics and outlines of tile `id`'s zones (components of landing
 /// pixels at `conn`), from its classes with the halo the exact distances need and the slope
-/// of its core (read only when the tile has a zone).
+/// of its core (read only when the tile has a zone). `halo_hint` is the worker's: the halo its
+/// previous tile needed (see `core_distances`).
 pub fn zone_tile(
     grid: &TileGrid,
     id: TileId,
     cell: CellSize,
     conn: Connectivity,
     src: &mut dyn ZoneInput,
+    halo_hint: &mut usize,
 ) -> crate::Result<ZoneTile> {
     let core = grid.core(id);
     let read = &mut |r| src.classes(r);
@@ -224,10 +211,7 @@ pub fn zone_tile(
             seams,
         });
     }
-    let mut hint = *src.halo_hint();
-    let read = &mut |r| src.classes(r);
-    let d2 = core_distances(grid, core, cell, &mut hint, read)?;
-    *src.halo_hint() = hint;
+    let d2 = core_distances(grid, core, cell, halo_hint, read)?;
     let slopes = src.slope(id)?;
     let mut parts: Vec<Option<ZoneStats>> = vec![None; labels.count()];
     for (i, &l) in labels.labels.iter().enumerate() {

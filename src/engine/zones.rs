@@ -12,9 +12,12 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 
 use crate::algo::grid::{Rect, TileGrid, TileId};
+use crate::algo::label::{label_counting, perimeter, ByteMask};
+use crate::algo::mask::class;
 use crate::algo::outline::{close_chains, polygons, Outline, Polygon};
 use crate::algo::params::{CellSize, Connectivity};
 use crate::algo::stitch::Stitcher;
+use crate::algo::tile::Seams;
 use crate::algo::zones::{self, ZonePart, ZoneStats, ZoneTile};
 use crate::engine::config::Threads;
 use crate::engine::driver::{drive_tiles, Progress};
@@ -33,21 +36,21 @@ impl<Z: ZoneSource> ZoneSource for std::sync::MutexGuard<'_, Z> {
     }
 }
 
-/// A worker of the zones pass: its [`ZoneSource`] and the halo hint of its last tile.
+/// A worker of the zones pass: its [`ZoneSource`] and the halo its last tile needed.
 struct Worker<Z> {
-    src: Z,
+    src: AsInput<Z>,
     hint: usize,
 }
 
-impl<Z: ZoneSource> zones::ZoneInput for Worker<Z> {
+/// A [`ZoneSource`] as the kernel's input.
+struct AsInput<Z>(Z);
+
+impl<Z: ZoneSource> zones::ZoneInput for AsInput<Z> {
     fn classes(&mut self, rect: Rect) -> Result<Vec<u8>> {
-        self.src.read_classes(rect)
+        self.0.read_classes(rect)
     }
     fn slope(&mut self, id: TileId) -> Result<Vec<f64>> {
-        self.src.slope(id)
-    }
-    fn halo_hint(&mut self) -> &mut usize {
-        &mut self.hint
+        self.0.slope(id)
     }
 }
 
@@ -107,11 +110,12 @@ pub fn zone_pass<Z: ZoneSource>(
     let mut stitcher = Stitcher::new(grid, conn, None);
     let mut seam_parts: Vec<ZonePart> = Vec::new();
     let mut next_id = 1u32;
-    let kernel =
-        |w: &mut Worker<Z>, index: usize| zones::zone_tile(&grid, grid.id(index), cell, conn, w);
+    let kernel = |w: &mut Worker<Z>, index: usize| {
+        zones::zone_tile(&grid, grid.id(index), cell, conn, &mut w.src, &mut w.hint)
+    };
     let open = || {
         Ok(Worker {
-            src: (run.open_zones)()?,
+            src: AsInput((run.open_zones)()?),
             hint: 0,
         })
     };
@@ -227,17 +231,20 @@ pub fn count_zones<C: ClassSource>(
     let kernel = |src: &mut C, index: usize| {
         let id = grid.id(index);
         let core = grid.core(id);
-        let mask: Vec<bool> = src
-            .read_classes(core)?
-            .iter()
-            .map(|&c| c == crate::algo::mask::class::LANDING)
-            .collect();
-        let labels = crate::algo::label::label(&mask, core.w, core.h, conn);
-        let (perimeter, _) = crate::algo::label::perimeter(&labels);
+        let landing = ByteMask::Equal(class::LANDING);
+        let (labels, _) = label_counting(
+            &src.read_classes(core)?,
+            landing,
+            None,
+            core.w,
+            core.h,
+            conn,
+        );
+        let (perimeter, _) = perimeter(&labels);
         let n_seam = perimeter.count as usize;
         Ok((
             labels.count() as u64 - n_seam as u64,
-            crate::algo::tile::Seams {
+            Seams {
                 id,
                 perimeter,
                 sizes: vec![0; n_seam],
@@ -262,8 +269,6 @@ pub fn count_zones<C: ClassSource>(
             Ok(())
         },
     )?;
-    let mut roots = stitcher.into_roots();
-    roots.sort_unstable();
-    roots.dedup();
-    Ok(interior + roots.len() as u64)
+    // Every component crossing a seam counts once, at its root.
+    Ok(interior + stitcher.finish_by(|_, _| (true, true)).zones)
 }

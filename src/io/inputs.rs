@@ -78,16 +78,11 @@ fn list_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
         return list_vsi_tiles(given);
     }
     let p = Path::new(given);
-    let mut files: Vec<PathBuf> = if p.is_dir() {
+    let files: Vec<PathBuf> = if p.is_dir() {
         std::fs::read_dir(p)
             .map_err(|e| Error::Input(format!("cannot list directory {given}: {e}")))?
             .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|f| {
-                f.is_file()
-                    && f.extension()
-                        .and_then(|x| x.to_str())
-                        .is_some_and(|x| TILE_EXTENSIONS.contains(&x.to_ascii_lowercase().as_str()))
-            })
+            .filter(|f| f.is_file() && is_tile_name(f))
             .collect()
     } else if has_glob_chars(given) && !p.exists() {
         glob::glob(given)
@@ -98,6 +93,11 @@ fn list_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
     } else {
         return Ok(None);
     };
+    sorted_tiles(given, files)
+}
+
+/// The tiles a listing found, sorted (so a mosaic is the same on every run); none is an error.
+fn sorted_tiles(given: &str, mut files: Vec<PathBuf>) -> Result<Option<Vec<PathBuf>>> {
     if files.is_empty() {
         return Err(Error::Input(format!(
             "{given} names no raster files (looked for *.{})",
@@ -108,8 +108,8 @@ fn list_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
     Ok(Some(files))
 }
 
-fn is_tile_name(name: &str) -> bool {
-    Path::new(name)
+fn is_tile_name(name: impl AsRef<Path>) -> bool {
+    name.as_ref()
         .extension()
         .and_then(|x| x.to_str())
         .is_some_and(|x| TILE_EXTENSIONS.contains(&x.to_ascii_lowercase().as_str()))
@@ -145,7 +145,7 @@ fn list_vsi_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
     if pattern.is_none() && names.is_empty() {
         return Ok(None);
     }
-    let mut files: Vec<PathBuf> = names
+    let files: Vec<PathBuf> = names
         .iter()
         .filter_map(|n| n.to_str())
         .filter(|n| match &pattern {
@@ -154,14 +154,7 @@ fn list_vsi_tiles(given: &str) -> Result<Option<Vec<PathBuf>>> {
         })
         .map(|n| PathBuf::from(format!("{dir}/{n}")))
         .collect();
-    if files.is_empty() {
-        return Err(Error::Input(format!(
-            "{given} names no raster files (looked for *.{})",
-            TILE_EXTENSIONS.join(", *.")
-        )));
-    }
-    files.sort();
-    Ok(Some(files))
+    sorted_tiles(given, files)
 }
 
 /// A tile of a folder or glob that GDAL's VRT builder left out of the mosaic, and why.
