@@ -495,3 +495,29 @@ fn formats_follow_the_extension() {
     assert!(msg.contains(".gpkg") && msg.contains(".geojson"), "{msg}");
     assert!(!t.path().join("x.tif").exists() && !bad.exists());
 }
+
+/// RFC 7946 GeoJSON needs a CRS to transform from: EA tiles without `.prj` are refused (exit
+/// 2, nothing written) until `-a_srs` gives theirs.
+#[test]
+fn geojson_of_inputs_without_a_crs_is_refused_until_a_srs() {
+    let t = tempfile::tempdir().unwrap();
+    let tiles = data("ea_tl35ne_dsm");
+    let (out, z) = (t.path().join("o.tif"), t.path().join("z.geojson"));
+    let args = [
+        "detect",
+        "--dsm",
+        s(&tiles),
+        "--dtm",
+        s(&tiles),
+        "--out",
+        s(&out),
+        "--zones",
+        s(&z),
+        "-q",
+    ];
+    common::refused_with(&args, "-a_srs");
+    assert!(common::listing(t.path()).is_empty(), "nothing written");
+    run_ok(&[&args[..], &["-a_srs", "EPSG:27700"]].concat());
+    let (zs, srs) = zones(&z);
+    assert!(!zs.is_empty() && srs.is_geographic());
+}
