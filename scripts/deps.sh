@@ -2,8 +2,8 @@
 # Installs what landing-sites needs to build and test, only when it is missing:
 # GDAL's headers and library (libgdal-dev), its command-line tools (gdal-bin: gdaldem,
 # gdalbuildvrt, gdal_translate, used by the tests and the benchmark), Debian's Python GDAL
-# bindings (python3-gdal: the COG validator and gdal_calc.py), pkg-config, and Slurm with munge
-# for the cluster tests.
+# bindings (python3-gdal: the COG validator and gdal_calc.py), pkg-config, Slurm with munge
+# for the cluster tests, and PostgreSQL 15 with PostGIS 3 for the serving tests.
 set -euo pipefail
 
 missing=()
@@ -16,6 +16,9 @@ command -v slurmctld >/dev/null || missing+=(slurmctld)
 command -v slurmd >/dev/null || missing+=(slurmd)
 command -v sbatch >/dev/null || missing+=(slurm-client)
 command -v munged >/dev/null || missing+=(munge)
+# The serving tests start a real PostgreSQL with PostGIS in a temporary folder (tests/pg/start.sh).
+[ -x /usr/lib/postgresql/15/bin/initdb ] || missing+=(postgresql-15)
+[ -f /usr/share/postgresql/15/extension/postgis.control ] || missing+=(postgresql-15-postgis-3)
 command -v cargo >/dev/null || { echo "cargo is missing: install Rust (https://rustup.rs) first" >&2; exit 1; }
 
 if [ ${#missing[@]} -gt 0 ]; then

@@ -69,19 +69,22 @@ proptest! {
         let one = zones_on(&c, w, h, tile, 1, conn);
         let many = zones_on(&c, w, h, tile, threads, conn);
         prop_assert_eq!(&many, &one, "ids, statistics and polygons");
-        // Other tiles, same zones (as a set: ids follow the tiles).
+        // Other tiles, same zones with the same ids (emitted in another order).
         let whole = zones_on(&c, w, h, w.max(h).max(3), 1, conn);
         let key = |z: &Zones| {
-            let mut k: Vec<_> = z.iter().map(|(_, s, p)| (s.first, s.pixels, p.clone())).collect();
+            let mut k: Vec<_> = z.iter().map(|(id, s, p)| (*id, s.pixels, p.clone())).collect();
             k.sort_by_key(|a| a.0);
             k
         };
         prop_assert_eq!(key(&many), key(&whole));
-        // One zone per landing component, 1..=n, whose polygons cover exactly its pixels.
+        // One zone per landing component, named by its first pixel (1 + row × w + column),
+        // whose polygons cover exactly its pixels.
         let (comp, n) = components(&c, w, h, conn);
         prop_assert_eq!(many.len(), n);
-        for (k, (id, z, polys)) in many.iter().enumerate() {
-            prop_assert_eq!(*id as usize, k + 1);
+        for (id, z, polys) in many.iter() {
+            prop_assert!(comp[(*id - 1) as usize] != 0, "zone {} names a landing pixel", id);
+            let first = (0..w * h).find(|&i| comp[i] == comp[(*id - 1) as usize]).unwrap();
+            prop_assert_eq!(*id as usize, first + 1, "the id is the first pixel");
             let (r, col) = (z.first.0 as usize, z.first.1 as usize);
             let own = comp[r * w + col];
             for y in 0..h {

@@ -48,6 +48,9 @@ pub enum Command {
     /// Write the four steps as Slurm batch scripts (and submit them with --submit)
     #[command(after_long_help = CLUSTER_HELP)]
     Slurm(SlurmCli),
+    /// The landing zones nearest a position, from the zones file or database (spatial index)
+    #[command(after_long_help = NEAREST_HELP)]
+    Nearest(NearestCli),
     /// Print a shell completion script (e.g. `landing-sites completions bash >
     /// /etc/bash_completion.d/landing-sites`)
     Completions {
@@ -168,6 +171,77 @@ pub struct SlurmCli {
     /// Submit the jobs (pass1 array → stitch → classify array → publish, afterok) and print their ids
     #[arg(long)]
     submit: bool,
+}
+
+const NEAREST_HELP: &str = "\
+Reads only features near the position, through the layer's spatial index (GeoPackage R-tree,
+FlatGeobuf packed R-tree, PostGIS GiST), widening the search until k zones are found or
+--max-distance is reached. Distances are straight lines in the zones' projected CRS, in metres
+(a --lonlat position is first transformed into that CRS); bearings are grid bearings, degrees
+clockwise from the CRS's north. Equal distances: the smaller id first.
+
+Prints a GeoJSON FeatureCollection (RFC 7946: points in WGS 84; null geometry when the zones
+have no CRS) sorted by distance; each feature's properties: id, distance_m, bearing_deg,
+inscribed_radius_m, area_m2, lon, lat, x, y (x, y in the zones' CRS).
+
+Examples:
+  landing-sites nearest --zones zones.gpkg --lonlat -1.2577,51.7520 -k 3 --min-radius 4
+  landing-sites nearest --zones zones.fgb --at 451234,206789 --max-distance 2000 --format text
+  landing-sites nearest --zones 'PG:dbname=geo host=/run/postgresql' --lonlat -1.25,51.75
+
+Exit codes: 0 answered (also when no zone qualifies: an empty collection), 2 bad arguments,
+an unreadable zones file, or a layer without a spatial index.";
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+pub enum NearestFormat {
+    /// GeoJSON FeatureCollection (RFC 7946)
+    Geojson,
+    /// One line per zone, for people
+    Text,
+}
+
+/// A coordinate pair written `A,B`.
+fn pair(s: &str) -> Result<(f64, f64), String> {
+    let (a, b) = s
+        .split_once(',')
+        .ok_or_else(|| format!("expected two numbers as A,B, got {s:?}"))?;
+    let num = |t: &str| {
+        t.trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| format!("{t:?} is not a finite number"))
+    };
+    Ok((num(a)?, num(b)?))
+}
+
+#[derive(clap::Args)]
+#[command(group = clap::ArgGroup::new("position").required(true).args(["at", "lonlat"]))]
+pub struct NearestCli {
+    /// The zones: a GeoPackage or FlatGeobuf written by detect --zones, or a PG:"…" connection
+    #[arg(long, value_name = "ZONES")]
+    pub zones: String,
+    /// Position in the zones' CRS, as X,Y (e.g. 451234.5,206789)
+    #[arg(long, value_name = "X,Y", value_parser = pair, allow_hyphen_values = true)]
+    pub at: Option<(f64, f64)>,
+    /// Position in WGS 84 as LON,LAT (e.g. -1.2577,51.7520)
+    #[arg(long, value_name = "LON,LAT", value_parser = pair, allow_hyphen_values = true)]
+    pub lonlat: Option<(f64, f64)>,
+    /// How many zones, nearest first
+    #[arg(short, value_name = "N", default_value_t = 5)]
+    pub k: usize,
+    /// Only zones that hold a disc of this radius, metres (the aircraft's footprint)
+    #[arg(long, value_name = "M")]
+    pub min_radius: Option<f64>,
+    /// Only zones of at least this area, m²
+    #[arg(long, value_name = "M2")]
+    pub min_area: Option<f64>,
+    /// Only zones within this distance, metres
+    #[arg(long, value_name = "M")]
+    pub max_distance: Option<f64>,
+    /// Output: geojson (for programs) or text (for people)
+    #[arg(long, value_enum, default_value = "geojson")]
+    pub format: NearestFormat,
 }
 
 const SYNTH_HELP: &str = "\

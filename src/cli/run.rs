@@ -27,6 +27,7 @@ pub fn dispatch(command: Command) -> Result<(), Error> {
                 .map_err(|e| Error::io("writing the manual page", e))
         }
         Command::Detect(c) => run_detect(*c),
+        Command::Nearest(c) => run_nearest(c),
         Command::Synth(c) => run_synth(c),
         Command::Eval(c) => run_eval(c),
         Command::Plan(c) => run_plan(c),
@@ -252,4 +253,53 @@ fn run_eval(c: EvalCli) -> Result<(), Error> {
         println!("  {}", cells.join(" "));
     }
     Ok(())
+}
+
+fn run_nearest(c: super::NearestCli) -> Result<(), Error> {
+    use landing_sites::io::nearest::{Query, ZonesIndex};
+    for (v, what) in [
+        (c.min_radius, "--min-radius"),
+        (c.min_area, "--min-area"),
+        (c.max_distance, "--max-distance"),
+    ] {
+        if let Some(v) = v.filter(|v| !(v.is_finite() && *v >= 0.0)) {
+            return Err(Error::Input(format!(
+                "{what} must be a finite number of at least 0, got {v}"
+            )));
+        }
+    }
+    if c.k == 0 {
+        return Err(Error::Input("-k must be at least 1".into()));
+    }
+    let index = ZonesIndex::open(&c.zones)?;
+    let (x, y) = match (c.at, c.lonlat) {
+        (Some(p), _) => p,
+        (None, Some((lon, lat))) => {
+            if !(-180.0..=180.0).contains(&lon) || !(-90.0..=90.0).contains(&lat) {
+                return Err(Error::Input(format!(
+                    "--lonlat {lon},{lat}: longitude must be in [-180, 180], latitude in [-90, 90]"
+                )));
+            }
+            index.from_lonlat(lon, lat)?
+        }
+        (None, None) => unreachable!("clap requires a position"),
+    };
+    let hits = index.nearest(&Query {
+        x,
+        y,
+        k: c.k,
+        min_radius_m: c.min_radius,
+        min_area_m2: c.min_area,
+        max_distance_m: c.max_distance,
+    })?;
+    let text = match c.format {
+        super::NearestFormat::Geojson => {
+            let doc = landing_sites::io::nearest::feature_collection(&hits);
+            serde_json::to_string_pretty(&doc).expect("JSON serialises")
+        }
+        super::NearestFormat::Text => landing_sites::io::nearest::text(&hits),
+    };
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{text}").map_err(|e| Error::io("writing to standard output", e))
 }

@@ -22,6 +22,7 @@ use crate::error::{Error, Result};
 use crate::io::checks;
 use crate::io::cog::{self, ClassRaster, GeoRef};
 use crate::io::exclude::ExclusionLayers;
+use crate::io::postgis;
 use crate::io::preview;
 use crate::io::{self, GdalInputs, Nodata, RasterInfo};
 
@@ -127,6 +128,9 @@ pub struct Summary {
     pub zones_with_disc: Option<u64>,
     /// With `--zones`: how many features were written and their inscribed radii.
     pub zone_features: Option<crate::io::vector::RadiusDistribution>,
+    /// With `--zones PG:…`: the rows the update kept, deleted and inserted.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub postgis: Option<crate::io::postgis::PgUpdate>,
     /// With `--state`: tiles kept from earlier runs and tiles computed now.
     pub tiles_reused: u64,
     pub tiles_computed: u64,
@@ -283,7 +287,10 @@ impl DetectArgs {
             (&self.preview, "--preview"),
             (&self.zones, "--zones"),
         ] {
-            if let Some(p) = p.as_ref().filter(|p| !is_stdout(p)) {
+            if let Some(p) = p
+                .as_ref()
+                .filter(|p| !is_stdout(p) && !postgis::is_postgis(p))
+            {
                 target_dir(p, what)?;
             }
         }
@@ -303,7 +310,10 @@ impl DetectArgs {
             .filter(|p| p.is_dir())
             .collect();
         paths::not_inputs(&targets, &given, &folders)?;
-        if let Some(z) = &self.zones {
+        if let Some(z) = self.zones.as_ref().filter(|z| postgis::is_postgis(z)) {
+            // A connection that fails is the user's to fix, before any work.
+            postgis::open(&z.to_string_lossy())?;
+        } else if let Some(z) = &self.zones {
             if crate::io::vector::ZonesFormat::for_path(z).is_none() {
                 return Err(Error::Input(format!(
                     "--zones {}: the extension names the format; use one of {}",
@@ -340,7 +350,10 @@ impl DetectArgs {
             (&self.preview, "--preview"),
             (&self.zones, "--zones"),
         ] {
-            if let Some(p) = p.as_ref().filter(|p| !is_stdout(p)) {
+            if let Some(p) = p
+                .as_ref()
+                .filter(|p| !is_stdout(p) && !postgis::is_postgis(p))
+            {
                 t.push(paths::Target::new(what, p)?);
             }
         }
@@ -606,9 +619,17 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         args.warn(w);
         warnings.push(w.to_string());
     }
-    let summary = summarise(args, &cfg, &inputs, &made, warnings, started);
+    let mut summary = summarise(args, &cfg, &inputs, &made, warnings, started);
     // The last point to stop at: after it, the outputs are renamed into place.
     crate::engine::interrupt::check()?;
+    // PostGIS first: its one transaction is what is most likely to fail (then nothing at all
+    // is published); the renames after it are on local files already checked.
+    if let Some(conn) = args.zones.as_deref().filter(|z| postgis::is_postgis(z)) {
+        let conn = conn.to_string_lossy();
+        let metadata = run_metadata(args, &inputs, cfg.cell);
+        let staged = work.path().join(zones_file(Path::new(&*conn)));
+        summary.postgis = Some(postgis::update(&conn, &staged, &metadata)?);
+    }
     publish(args, work.path(), &summary, state.as_ref(), plan)?;
     drop(work);
     Ok(Report::Ran(Box::new(summary)))
@@ -647,10 +668,7 @@ fn produce(
         geo_transform: dsm.geo_transform,
         wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
     };
-    let mut metadata = metadata(&args.params, dsm, dtm, cfg.cell);
-    if let Some(r) = args.min_radius {
-        metadata.push(("MIN_RADIUS_M".to_string(), r.to_string()));
-    }
+    let metadata = run_metadata(args, inputs, cfg.cell);
     let classes_path = work.join("classes.tif");
     // Without --min-radius this raster becomes the COG, so it carries the overviews.
     let create = if args.min_radius.is_none() {
@@ -755,6 +773,16 @@ fn produce(
     })
 }
 
+/// What every output records of the run (the COG's metadata, the zones' layer metadata, the
+/// PostGIS metadata table): the parameters, with units in the names.
+fn run_metadata(args: &DetectArgs, inputs: &GdalInputs, cell: CellSize) -> Vec<(String, String)> {
+    let mut m = metadata(&args.params, &inputs.dsm, &inputs.dtm, cell);
+    if let Some(r) = args.min_radius {
+        m.push(("MIN_RADIUS_M".to_string(), r.to_string()));
+    }
+    m
+}
+
 /// The zones of the published map (components of class 1 at `--connectivity`): counted by the
 /// zones pass or the radius filter when they ran, equal to the area filter's components in
 /// strict order, else counted on the map.
@@ -805,6 +833,9 @@ fn geojson_has_crs(args: &DetectArgs, inputs: &GdalInputs) -> Result<()> {
 
 /// The work-directory name of the zones file: keeps the extension, which picks the driver.
 fn zones_file(z: &Path) -> String {
+    if postgis::is_postgis(z) {
+        return format!("{ZONES_STEM}.gpkg");
+    }
     match z.extension() {
         Some(e) => format!("{ZONES_STEM}.{}", e.to_string_lossy()),
         None => ZONES_STEM.to_string(),
@@ -863,6 +894,7 @@ fn summarise(
         min_radius_m: args.min_radius,
         zones_with_disc: made.zones_with_disc,
         zone_features: made.zone_features.clone(),
+        postgis: None,
         tiles_reused: stats.tiles_reused,
         tiles_computed: stats.tiles_computed,
         exclude: args.exclude.clone(),
@@ -893,7 +925,7 @@ fn publish(
     if let Some(p) = &args.preview {
         staged.file(&real(p), &work.join(PREVIEW_FILE))?;
     }
-    if let Some(z) = &args.zones {
+    if let Some(z) = args.zones.as_ref().filter(|z| !postgis::is_postgis(z)) {
         staged.file(&real(z), &work.join(zones_file(z)))?;
     }
     let json = serde_json::to_vec_pretty(summary).expect("summary serialises");

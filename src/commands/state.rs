@@ -100,15 +100,7 @@ pub struct Manifest {
     pub published: Option<Published>,
 }
 
-/// FNV-1a over bytes, chained.
-pub fn fnv(seed: u64, bytes: &[u8]) -> u64 {
-    let mut h = seed ^ 0xcbf29ce484222325;
-    for &b in bytes {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    h
-}
+pub use crate::io::fnv;
 
 /// An open, locked state directory.
 pub struct State {

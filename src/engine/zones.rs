@@ -3,10 +3,11 @@
 //! parts for zones crossing its edges — and the stitcher joins the parts across seams, whose
 //! outline pieces are then closed into rings (`outline::close_chains`). One pass, every thread.
 //!
-//! Ids are numbered in a fixed order whatever the thread count: interior zones tile by tile in
-//! grid order, then zones crossing seams in the stitcher's node order. The pass therefore
+//! A zone's id is its first pixel ([`zone_id`]), so ids do not depend on tiles or threads.
+//! Zones are emitted in a fixed order whatever the thread count — interior zones tile by tile
+//! in grid order, then zones crossing seams in the stitcher's node order — so the pass
 //! delivers its tiles to the sink in grid order (the driver's reorder buffer holds only zone
-//! records, not pixels).
+//! records, not pixels) and the file written is the same on every run.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -91,25 +92,34 @@ pub struct ZoneRun<'a, Z> {
     pub open_zones: &'a (dyn Fn() -> Result<Z> + Sync),
 }
 
-/// One finished zone: its id (1, 2, …), statistics and polygons (pixel corners).
+/// One finished zone: its id, statistics and polygons (pixel corners).
 pub struct Zone<'a> {
-    pub id: u32,
+    /// `1 + row × width + column` of the zone's first pixel in row-major order: the same for
+    /// every tile size and thread count, and from night to night for a zone that did not
+    /// change (a service may keep it as a reference; see [`zone_id`]).
+    pub id: u64,
     pub stats: &'a ZoneStats,
     pub polygons: &'a [Polygon],
 }
 
+/// A zone's id from its first pixel `(row, col)` on a raster `width` pixels wide.
+pub fn zone_id(first: (u32, u32), width: usize) -> u64 {
+    1 + first.0 as u64 * width as u64 + first.1 as u64
+}
+
 /// The zones pass, in bounded memory but for the parts of zones crossing seams (statistics and
-/// outline pieces): every zone gets an id (1, 2, …) and goes to `emit` once complete, in id
-/// order. Returns the zone count.
+/// outline pieces): every zone goes to `emit` once complete — interior zones tile by tile in
+/// grid order, then zones crossing seams. Returns the zone count.
 pub fn zone_pass<Z: ZoneSource>(
     run: &ZoneRun<'_, Z>,
     emit: &mut dyn FnMut(Zone<'_>) -> Result<()>,
-) -> Result<u32> {
+) -> Result<u64> {
     let (grid, cell, conn) = (run.grid, run.cell, run.connectivity);
     let all: Vec<usize> = (0..grid.len()).collect();
     let mut stitcher = Stitcher::new(grid, conn, None);
     let mut seam_parts: Vec<ZonePart> = Vec::new();
-    let mut next_id = 1u32;
+    let mut count = 0u64;
+    let width = grid.width();
     let kernel = |w: &mut Worker<Z>, index: usize| {
         zones::zone_tile(&grid, grid.id(index), cell, conn, &mut w.src, &mut w.hint)
     };
@@ -133,11 +143,11 @@ pub fn zone_pass<Z: ZoneSource>(
         &mut |t: ZoneTile| {
             for (stats, polygons) in &t.interior {
                 emit(Zone {
-                    id: next_id,
+                    id: zone_id(stats.first, width),
                     stats,
                     polygons,
                 })?;
-                next_id += 1;
+                count += 1;
             }
             seam_parts.extend(t.seam_parts);
             stitcher.add(t.seams);
@@ -178,13 +188,13 @@ pub fn zone_pass<Z: ZoneSource>(
             ))
         })?);
         emit(Zone {
-            id: next_id,
+            id: zone_id(stats.first, width),
             stats: &stats,
             polygons: &polygons(rings),
         })?;
-        next_id += 1;
+        count += 1;
     }
-    Ok(next_id - 1)
+    Ok(count)
 }
 
 /// Statistics of every zone, keyed by first pixel (see [`zone_pass`]; one thread, for tests

@@ -15,12 +15,27 @@ pub mod exclude;
 pub(crate) mod ifd;
 /// VRT mosaics of plain GeoTIFFs read as painted pieces over one block cache.
 pub(crate) mod mosaic;
+/// `nearest`: the k nearest touchdown points through a layer's spatial index.
+pub mod nearest;
+/// The zones in PostGIS: tables, indexes, and the nightly update in one transaction.
+pub mod postgis;
 /// A downsampled PNG preview in the class colours.
 pub(crate) mod preview;
 /// Direct block reads of plain Float32 GeoTIFFs (offsets, VSI bytes, GDAL's zlib).
 pub(crate) mod tiff;
 /// OGR output of the zones as polygons with their attributes.
 pub(crate) mod vector;
+
+/// FNV-1a over bytes, chained: a hash that stays the same across Rust versions and platforms
+/// (state keys, zone content keys).
+pub fn fnv(seed: u64, bytes: &[u8]) -> u64 {
+    let mut h = seed ^ 0xcbf29ce484222325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
 
 thread_local! {
     /// GDAL messages gathered on this thread while [`capturing`] runs.

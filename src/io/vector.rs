@@ -1,7 +1,7 @@
 //! GDAL/OGR output of `detect --zones`: one MultiPolygon per landing zone (exact pixel
 //! boundaries, holes kept, valid by construction: `algo::outline`) with the statistics of
 //! `zones`, and in a GeoPackage a second layer of touchdown points. Features are written as the
-//! zones pass finishes them, in id order, straight into the output file.
+//! zones pass finishes them, in a fixed order, straight into the output file.
 
 use std::path::Path;
 
@@ -267,7 +267,7 @@ fn write_features<Z: ZoneSource>(
         let radius = z.inscribed_radius_m();
         radii.push(radius);
         let area = z.pixels as f64 * cell_area;
-        let id = Some(FieldValue::Integer64Value(i64::from(zone.id)));
+        let id = Some(FieldValue::Integer64Value(zone.id as i64));
         let values = [
             id.clone(),
             Some(FieldValue::RealValue(area)),

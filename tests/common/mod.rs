@@ -465,8 +465,8 @@ pub mod zones {
         landing_sites::engine::progress::Mode::Quiet
     }
 
-    /// Every zone in id order: id, statistics, polygons (pixel corners), at `conn`.
-    pub type Zones = Vec<(u32, ZoneStats, Vec<Polygon>)>;
+    /// Every zone in the order the pass emits them: id, statistics, polygons (pixel corners).
+    pub type Zones = Vec<(u64, ZoneStats, Vec<Polygon>)>;
 
     pub fn zones_on(
         c: &[u8],
