@@ -169,7 +169,7 @@ fn asks(points: &[Point], n: usize, seed: u64) -> Vec<Ask> {
             let mut x = x0 - 0.2 * w + 1.4 * w * next();
             let mut y = y0 - 0.2 * h + 1.4 * h * next();
             if i % 3 == 0 {
-                (x, y) = (x.round(), y.round());
+                (x, y) = ((x / 10.0).round() * 10.0, (y / 10.0).round() * 10.0);
             }
             Ask {
                 x,
@@ -198,7 +198,7 @@ fn same_answer(zones: &str, points: &[Point], q: &Ask) {
     }
 }
 
-/// `n` touchdown points on a 1 m lattice (so many distances tie), written by ogr2ogr into a
+/// `n` touchdown points on a 10 m lattice (so many distances tie), written by ogr2ogr into a
 /// GeoPackage `touchdown` layer with its R-tree: input made by GDAL, not by the tool.
 fn lattice_points(dir: &Path, n: usize) -> PathBuf {
     let csv = dir.join("points.csv");
@@ -208,8 +208,8 @@ fn lattice_points(dir: &Path, n: usize) -> PathBuf {
         r = r
             .wrapping_mul(6364136223846793005)
             .wrapping_add(1442695040888963407);
-        let x = 400_000 + (r >> 40) as i64 % 3000;
-        let y = 200_000 + (r >> 20) as i64 % 2000;
+        let x = 400_000 + 10 * ((r >> 40) as i64 % 300);
+        let y = 200_000 + 10 * ((r >> 20) as i64 % 200);
         let radius = ((r >> 8) % 20) as f64 * 0.5;
         let area = ((r >> 16) % 400) as f64 + 1.0;
         text += &format!("{},{x},{y},{radius},{area},,\n", 10 * i + 3);
@@ -251,28 +251,15 @@ fn nearest_equals_brute_force_on_a_geopackage_with_ties() {
     }
     // A position on a point: distance 0, that point first.
     let p = points[17];
-    let got = nearest(
-        s(&gpkg),
-        &Ask {
-            x: p.x,
-            y: p.y,
-            k: 3,
-            ..Default::default()
-        },
-    );
-    assert_eq!(got[0].1, 0.0);
-    assert_eq!(
-        got,
-        brute(
-            &points,
-            &Ask {
-                x: p.x,
-                y: p.y,
-                k: 3,
-                ..Default::default()
-            }
-        )
-    );
+    let on = Ask {
+        x: p.x,
+        y: p.y,
+        k: 3,
+        ..Default::default()
+    };
+    let got = nearest(s(&gpkg), &on);
+    assert_eq!((got[0].0, got[0].1), (p.id, 0.0));
+    same_answer(s(&gpkg), &points, &on);
 }
 
 #[test]
@@ -624,26 +611,63 @@ fn postgis_holds_the_zones_of_the_geopackage_and_nearest_reads_it() {
     for q in asks(&points, 12, 9) {
         same_answer(&pg.conn(), &points, &q);
     }
-    // The KNN query of docs/SERVING.md gives the same order too.
-    let p = points[5];
-    let knn = pg.query(&format!(
-        "SELECT id FROM touchdown ORDER BY geom <-> ST_SetSRID(ST_MakePoint({}, {}), ST_SRID(geom)), id LIMIT 5",
-        p.x + 3.0,
-        p.y - 7.0
-    ));
-    let want: Vec<String> = brute(
-        &points,
-        &Ask {
-            x: p.x + 3.0,
-            y: p.y - 7.0,
-            k: 5,
-            ..Default::default()
-        },
-    )
-    .iter()
-    .map(|h| h.0.to_string())
-    .collect();
-    assert_eq!(knn.lines().collect::<Vec<_>>(), want);
+    // The exact KNN statement of docs/SERVING.md, read from the page, on points with ties.
+    let doc =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/SERVING.md"))
+            .unwrap();
+    let statement = doc
+        .split("-- nearest: exact\n")
+        .nth(1)
+        .and_then(|rest| rest.split("```").next())
+        .expect("docs/SERVING.md holds the nearest statement");
+    pg.query("CREATE SCHEMA lattice");
+    let lattice = lattice_points(t.path(), 3000);
+    sh(
+        "ogr2ogr",
+        &[
+            "-f",
+            "PostgreSQL",
+            &pg.conn(),
+            s(&lattice),
+            "-nln",
+            "lattice.touchdown",
+            "-lco",
+            "GEOMETRY_NAME=geom",
+        ],
+    );
+    let lattice_points = all_points(s(&lattice));
+    for q in asks(&lattice_points, 20, 3) {
+        let r = q.min_radius.unwrap_or(0.0);
+        let got = pg.query(&format!(
+            "{} EXECUTE nearest({}, {}, {r}, {});",
+            statement.replace("FROM touchdown", "FROM lattice.touchdown"),
+            q.x,
+            q.y,
+            q.k
+        ));
+        // Rows (id|distance|…), not psql's command tags.
+        let got: Vec<i64> = got
+            .lines()
+            .filter(|l| l.contains('|'))
+            .map(|l| {
+                l.split('|')
+                    .next()
+                    .unwrap()
+                    .parse()
+                    .unwrap_or_else(|_| panic!("{l:?}"))
+            })
+            .collect();
+        let want = brute(
+            &lattice_points,
+            &Ask {
+                min_radius: Some(r),
+                min_area: None,
+                max_distance: None,
+                ..q
+            },
+        );
+        assert_eq!(got, want.iter().map(|h| h.0).collect::<Vec<_>>(), "{q:?}");
+    }
     // A connection that fails is refused before any work, nothing written.
     let out = t.path().join("never.tif");
     let bad = format!(

@@ -478,8 +478,10 @@ pub struct DetectCli {
     #[arg(long, value_name = "M", allow_negative_numbers = true)]
     min_radius: Option<f64>,
     /// Also write the landing zones as polygons with area, centroid, WGS 84 touchdown point,
-    /// slope statistics and inscribed radius (GeoPackage; GeoJSON if the name ends in .geojson)
-    #[arg(long, value_name = "ZONES.gpkg")]
+    /// slope statistics and inscribed radius: .gpkg (with a touchdown layer), .geojson
+    /// (RFC 7946), .fgb, or a PostGIS database as PG:"dbname=… host=…" (updated in one
+    /// transaction; see docs/SERVING.md)
+    #[arg(long, value_name = "ZONES.gpkg|PG:…")]
     zones: Option<PathBuf>,
     /// An exclusion layer: any OGR vector (GeoPackage, Shapefile, GeoJSON, FlatGeobuf;
     /// polygons, lines, points) or a raster mask (non-zero = excluded), in any CRS. Its pixels

@@ -624,12 +624,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     crate::engine::interrupt::check()?;
     // PostGIS first: its one transaction is what is most likely to fail (then nothing at all
     // is published); the renames after it are on local files already checked.
-    if let Some(conn) = args.zones.as_deref().filter(|z| postgis::is_postgis(z)) {
-        let conn = conn.to_string_lossy();
-        let metadata = run_metadata(args, &inputs, cfg.cell);
-        let staged = work.path().join(zones_file(Path::new(&*conn)));
-        summary.postgis = Some(postgis::update(&conn, &staged, &metadata)?);
-    }
+    summary.postgis = update_postgis(args, &inputs, cfg.cell, work.path())?;
     publish(args, work.path(), &summary, state.as_ref(), plan)?;
     drop(work);
     Ok(Report::Ran(Box::new(summary)))
@@ -771,6 +766,21 @@ fn produce(
         preview_seconds: t.elapsed().as_secs_f64(),
         accepted,
     })
+}
+
+/// With `--zones PG:…`: the staged zones into the database, in one transaction.
+fn update_postgis(
+    args: &DetectArgs,
+    inputs: &GdalInputs,
+    cell: CellSize,
+    work: &Path,
+) -> Result<Option<postgis::PgUpdate>> {
+    let Some(conn) = args.zones.as_deref().filter(|z| postgis::is_postgis(z)) else {
+        return Ok(None);
+    };
+    let staged = work.join(zones_file(conn));
+    let metadata = run_metadata(args, inputs, cell);
+    postgis::update(&conn.to_string_lossy(), &staged, &metadata).map(Some)
 }
 
 /// What every output records of the run (the COG's metadata, the zones' layer metadata, the
