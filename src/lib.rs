@@ -40,7 +40,8 @@ pub mod radius {
 pub mod zones {
     pub use crate::algo::zones::*;
     pub use crate::engine::zones::{
-        count_zones, zone_pass, zone_stats, Closures, Zone, ZoneRun, ZoneSource,
+        count_zones, zone_id, zone_pass, zone_stats, ClassKeys, Closures, KeyedWriter, Zone,
+        ZoneReuse, ZoneRun, ZoneSource, ZoneStore,
     };
 }
 pub use engine::config::{RunConfig, Threads};

@@ -377,3 +377,90 @@ fn asking_for_more_outputs_is_not_up_to_date_and_reuses_every_tile() {
     );
     assert_eq!(read_u8(&out).2, clean(&sc, &["--min-radius", "3"]));
 }
+
+/// Every feature of a zones GeoPackage as text (id, attributes, geometry WKT), sorted: two
+/// files hold the same zones exactly when these are equal.
+fn zone_features(path: &Path) -> Vec<String> {
+    use gdal::vector::LayerAccess;
+    let ds = gdal::Dataset::open(path).unwrap();
+    let mut out = Vec::new();
+    for name in ["landing_zones", "touchdown"] {
+        let mut l = ds.layer_by_name(name).unwrap();
+        for f in l.features() {
+            let fields: Vec<String> = (0..f.field_count())
+                .map(|i| format!("{:?}", f.field(i).unwrap()))
+                .collect();
+            out.push(format!(
+                "{name} {} {}",
+                fields.join(","),
+                f.geometry().unwrap().wkt().unwrap()
+            ));
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn kept_zones_rebuild_only_changed_tiles_and_equal_a_clean_run() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "31");
+    let (out, st, z) = (
+        t.path().join("out.tif"),
+        t.path().join("state"),
+        t.path().join("zones.gpkg"),
+    );
+    let zones = ["--zones", s(&z), "--min-area", "4", "-q"];
+    let clean_zones = |sc: &Path| {
+        let d = tempfile::tempdir().unwrap();
+        let cz = d.path().join("clean.gpkg");
+        let o = detect(
+            sc,
+            &d.path().join("c.tif"),
+            None,
+            &["--zones", s(&cz), "--min-area", "4", "-q"],
+        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        zone_features(&cz)
+    };
+    let j0 = t.path().join("z0.json");
+    let mut a: Vec<&str> = zones.to_vec();
+    a.extend(["--summary", s(&j0)]);
+    assert!(detect(&sc, &out, Some(&st), &a).status.success());
+    let first = summary(&j0);
+    assert_eq!(first["zone_tiles_reused"].as_u64(), Some(0));
+    let total = first["tiles_computed"].as_u64().unwrap();
+    let n = zone_features(&z).len();
+    assert!(n > 20, "{n} features");
+    // A corner tile, a platform across a seam (zones merge), a wall (zones split), a building
+    // on flat ground at a tile corner (a zone shrinks, another appears elsewhere).
+    let changes: [(&str, &str); 4] = [
+        ("dsm_0_0.tif", "np.where((y < 40) & (x < 40), a + 3.0, a)"),
+        (
+            "dtm_1_1.tif",
+            "np.where((y > 100) & (y < 160) & (x > 330), 120.0, a)",
+        ),
+        ("dsm_1_1.tif", "np.where((x > 180) & (x < 183), a + 5.0, a)"),
+        ("dsm_2_2.tif", "np.where((y < 12) & (x < 12), a + 8.0, a)"),
+    ];
+    for (i, (tile, expr)) in changes.iter().enumerate() {
+        edit(&sc.join(&tile[..3]).join(tile), expr);
+        if tile.starts_with("dtm_1_1") {
+            edit(
+                &sc.join("dsm").join("dsm_1_1.tif"),
+                "np.where((y > 100) & (y < 160) & (x > 330), 120.0, a)",
+            );
+        }
+        let sj = t.path().join(format!("z{}.json", i + 1));
+        let mut a: Vec<&str> = zones.to_vec();
+        a.extend(["--summary", s(&sj)]);
+        let o = detect(&sc, &out, Some(&st), &a);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let reused = summary(&sj)["zone_tiles_reused"].as_u64().unwrap();
+        assert!(
+            reused > total / 2 && reused < total,
+            "change {i}: {reused} of {total} zone tiles reused"
+        );
+        assert_eq!(zone_features(&z), clean_zones(&sc), "change {i}");
+    }
+}

@@ -9,7 +9,7 @@ use proptest::prelude::*;
 
 mod common;
 use common::radius_oracle as oracle;
-use common::zones::{components, covers, quiet, reader, zones_on, Zones};
+use common::zones::{components, covers, quiet, reader, zones_kept, zones_on, MemoryStore, Zones};
 
 fn classes() -> impl Strategy<Value = (usize, usize, Vec<u8>)> {
     (1usize..40, 1usize..40).prop_flat_map(|(w, h)| {
@@ -93,6 +93,45 @@ proptest! {
                 }
             }
         }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// Kept zones (`--state`): after random edits — single pixels, blocks on seams and at
+    /// corners, which merge, split, create and remove zones — a run reusing the zones kept from
+    /// the first equals a clean run on the edited map, for every tile size and thread count;
+    /// an unchanged map reuses every tile, and new input keys (a changed DSM) none.
+    #[test]
+    fn kept_zones_after_edits_equal_a_clean_run(
+        (w, h, c) in classes(), tile in 3usize..30, threads in 1usize..4, four in any::<bool>(),
+        edits in prop::collection::vec((0usize..1000, 0usize..1000, 0usize..6, 0u8..3), 1..6),
+        block in 1usize..12,
+    ) {
+        let conn = if four { Connectivity::Four } else { Connectivity::Eight };
+        let store = MemoryStore::default();
+        let first = zones_kept(&c, w, h, tile, threads, conn, Some((&store, 7, block))).0;
+        let sorted = |mut z: Zones| { z.sort_by_key(|a| a.0); z };
+        let (again, reused) = zones_kept(&c, w, h, tile, threads, conn, Some((&store, 7, block)));
+        let tiles = w.div_ceil(tile) * h.div_ceil(tile);
+        prop_assert_eq!(reused as usize, tiles, "nothing changed: every tile reused");
+        prop_assert_eq!(sorted(again), sorted(first.clone()));
+        let mut edited = c.clone();
+        for (x, y, size, value) in edits {
+            let (x0, y0) = (x % w, y % h);
+            for yy in y0..(y0 + size).min(h) {
+                for xx in x0..(x0 + size).min(w) {
+                    edited[yy * w + xx] = [1u8, 2, 3][value as usize];
+                }
+            }
+        }
+        let (kept, _) = zones_kept(&edited, w, h, tile, threads, conn, Some((&store, 7, block)));
+        let clean = zones_on(&edited, w, h, tile, 1, conn);
+        prop_assert_eq!(sorted(kept), sorted(clean.clone()));
+        let (other_inputs, reused) = zones_kept(&edited, w, h, tile, threads, conn, Some((&store, 8, block)));
+        prop_assert_eq!(reused, 0, "new input keys: every tile recomputed");
+        prop_assert_eq!(sorted(other_inputs), sorted(clean));
     }
 }
 

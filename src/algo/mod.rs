@@ -27,5 +27,7 @@ pub mod stitch;
 pub mod tile;
 /// Compact disjoint-set forest.
 pub mod union_find;
+/// A tile's zones as bytes and back (kept in the `--state` between runs).
+pub mod zone_codec;
 /// Landing zones as records: per-zone statistics, inscribed radius, touchdown point.
 pub mod zones;

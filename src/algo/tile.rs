@@ -207,8 +207,14 @@ pub enum DecodeError {
 const MAGIC: &[u8; 8] = b"LSTILE02";
 
 /// FNV-1a: cheap, dependency-free detection of torn or corrupted scratch files.
-fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf29ce484222325;
+pub(crate) fn fnv1a(bytes: &[u8]) -> u64 {
+    fnv(0, bytes)
+}
+
+/// FNV-1a over bytes, chained from `seed`: a hash that stays the same across Rust versions and
+/// platforms (state keys, zone content keys, scratch checksums).
+pub fn fnv(seed: u64, bytes: &[u8]) -> u64 {
+    let mut h = seed ^ 0xcbf29ce484222325;
     for &b in bytes {
         h ^= u64::from(b);
         h = h.wrapping_mul(0x100000001b3);
@@ -328,29 +334,30 @@ impl FirstPass {
     }
 }
 
-struct Reader<'a> {
-    b: &'a [u8],
-    at: usize,
+/// Little-endian fields read from a decoded scratch body (shared with `zone_codec`).
+pub(crate) struct Reader<'a> {
+    pub(crate) b: &'a [u8],
+    pub(crate) at: usize,
 }
 
 impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], DecodeError> {
+    pub(crate) fn take(&mut self, n: usize) -> Result<&'a [u8], DecodeError> {
         let end = self.at.checked_add(n).filter(|&e| e <= self.b.len());
         let end = end.ok_or(DecodeError::Malformed("truncated"))?;
         let s = &self.b[self.at..end];
         self.at = end;
         Ok(s)
     }
-    fn u64(&mut self) -> Result<u64, DecodeError> {
+    pub(crate) fn u64(&mut self) -> Result<u64, DecodeError> {
         Ok(u64::from_le_bytes(self.take(8)?.try_into().unwrap()))
     }
-    fn u32s(&mut self, n: usize) -> Result<Vec<u32>, DecodeError> {
+    pub(crate) fn u32s(&mut self, n: usize) -> Result<Vec<u32>, DecodeError> {
         let s = self.take(n.checked_mul(4).ok_or(DecodeError::Malformed("size"))?)?;
         Ok(s.chunks_exact(4)
             .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
             .collect())
     }
-    fn u64s(&mut self, n: usize) -> Result<Vec<u64>, DecodeError> {
+    pub(crate) fn u64s(&mut self, n: usize) -> Result<Vec<u64>, DecodeError> {
         let s = self.take(n.checked_mul(8).ok_or(DecodeError::Malformed("size"))?)?;
         Ok(s.chunks_exact(8)
             .map(|c| u64::from_le_bytes(c.try_into().unwrap()))

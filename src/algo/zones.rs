@@ -120,7 +120,7 @@ fn core_distances(
 }
 
 /// A part of a zone that crosses the tile's edges: its statistics and its outline so far.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ZonePart {
     pub stats: ZoneStats,
     pub outline: Outline,
@@ -129,7 +129,7 @@ pub struct ZonePart {
 /// What the zones kernel finds in one tile: its interior zones, complete (statistics and
 /// polygons, in label order), the parts of zones that touch its edges (in seam-label order),
 /// and the seams the stitcher joins those parts by.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ZoneTile {
     pub interior: Vec<(ZoneStats, Vec<Polygon>)>,
     pub seam_parts: Vec<ZonePart>,

@@ -128,6 +128,9 @@ pub struct Summary {
     pub zones_with_disc: Option<u64>,
     /// With `--zones`: how many features were written and their inscribed radii.
     pub zone_features: Option<crate::io::vector::RadiusDistribution>,
+    /// With `--state` and `--zones`: tiles whose kept zones were reused (not recomputed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub zone_tiles_reused: Option<u64>,
     /// With `--zones PG:…`: the rows the update kept, deleted and inserted.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub postgis: Option<crate::io::postgis::PgUpdate>,
@@ -638,6 +641,7 @@ struct Made {
     scratch_bytes: u64,
     zones_with_disc: Option<u64>,
     zone_features: Option<crate::io::vector::RadiusDistribution>,
+    zone_tiles_reused: Option<u64>,
     crs: Option<String>,
     cog_seconds: f64,
     preview_seconds: f64,
@@ -684,7 +688,9 @@ fn produce(
         (Some(st), Some(p)) => DirScratch::with_keys(st.tiles_dir(), p.keys.clone())?,
         _ => DirScratch::new(work.join("scratch"))?,
     };
-    let mut stats = engine::run(cfg, inputs, &scratch, &mut raster)?;
+    // With --state and --zones: each tile's final classes hashed, to check kept zones by.
+    let keys = plan.is_some() && args.zones.is_some();
+    let (mut stats, mut class_keys) = run_engine(cfg, inputs, &scratch, &mut raster, keys)?;
     let mut accepted = Vec::new();
     let swapped = checks::swapped_models(&stats.checks);
     args.check_input(Accept::SwappedModels, swapped, &mut accepted)?;
@@ -703,6 +709,7 @@ fn produce(
                 r,
                 &georef,
                 &metadata,
+                class_keys.as_mut(),
             )?;
             let _ = std::fs::remove_file(&classes_path);
             stats.class_counts = counts;
@@ -711,23 +718,16 @@ fn produce(
             filtered
         }
     };
-    let zone_features = match &args.zones {
-        Some(z) => {
-            let t = Instant::now();
-            let tmp = work.join(zones_file(z));
-            let d = crate::commands::post::write_zones(
-                cfg,
-                &classes_path,
-                &tmp,
-                inputs,
-                &georef,
-                &metadata,
-            )?;
-            stats.seconds_pass2 += t.elapsed().as_secs_f64();
-            Some(d)
-        }
-        None => None,
-    };
+    let t = Instant::now();
+    let (zone_features, zone_tiles_reused) = zones_step(
+        args,
+        cfg,
+        inputs,
+        (work, &classes_path),
+        (state, plan, class_keys.as_ref()),
+        (&georef, &metadata),
+    )?;
+    stats.seconds_pass2 += t.elapsed().as_secs_f64();
     let zones = published_zones(
         args,
         cfg,
@@ -761,11 +761,68 @@ fn produce(
         scratch_bytes,
         zones_with_disc,
         zone_features,
+        zone_tiles_reused,
         crs: georef.wkt.as_deref().map(io::crs_name),
         cog_seconds,
         preview_seconds: t.elapsed().as_secs_f64(),
         accepted,
     })
+}
+
+/// Passes 1 and 2 into `raster`; with `keys`, each tile's classes hashed on the way
+/// (`engine::zones::ClassKeys`).
+fn run_engine(
+    cfg: &RunConfig,
+    inputs: &GdalInputs,
+    scratch: &DirScratch,
+    raster: &mut ClassRaster,
+    keys: bool,
+) -> Result<(RunStats, Option<crate::engine::zones::ClassKeys>)> {
+    if !keys {
+        return Ok((engine::run(cfg, inputs, scratch, raster)?, None));
+    }
+    let mut keys = crate::engine::zones::ClassKeys::new(cfg.grid);
+    let writer = &mut crate::engine::zones::KeyedWriter {
+        inner: raster,
+        keys: &mut keys,
+    };
+    Ok((engine::run(cfg, inputs, scratch, writer)?, Some(keys)))
+}
+
+/// `--zones`: the zones of the class raster at `classes` into the work directory; with
+/// `--state`, tiles whose kept zones are still valid are reused. Returns the radii written and
+/// the tiles reused (with `--state`).
+fn zones_step(
+    args: &DetectArgs,
+    cfg: &RunConfig,
+    inputs: &GdalInputs,
+    (work, classes): (&Path, &Path),
+    (state, plan, class_keys): (
+        Option<&State>,
+        Option<&StatePlan>,
+        Option<&crate::engine::zones::ClassKeys>,
+    ),
+    place: (&GeoRef, &[(String, String)]),
+) -> Result<(Option<crate::io::vector::RadiusDistribution>, Option<u64>)> {
+    let Some(z) = &args.zones else {
+        return Ok((None, None));
+    };
+    let store = match state {
+        Some(st) => Some(state::ZoneFiles::new(st.zones_dir())?),
+        None => None,
+    };
+    let reuse = match (&store, plan, class_keys) {
+        (Some(store), Some(p), Some(k)) => Some(crate::engine::zones::ZoneReuse {
+            input_keys: &p.keys,
+            class_keys: k,
+            store,
+            reused: Default::default(),
+        }),
+        _ => None,
+    };
+    let tmp = work.join(zones_file(z));
+    let (d, reused) = crate::commands::post::write_zones(cfg, classes, &tmp, inputs, place, reuse)?;
+    Ok((Some(d), reused))
 }
 
 /// With `--zones PG:…`: the staged zones into the database, in one transaction.
@@ -904,6 +961,7 @@ fn summarise(
         min_radius_m: args.min_radius,
         zones_with_disc: made.zones_with_disc,
         zone_features: made.zone_features.clone(),
+        zone_tiles_reused: made.zone_tiles_reused,
         postgis: None,
         tiles_reused: stats.tiles_reused,
         tiles_computed: stats.tiles_computed,

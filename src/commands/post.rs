@@ -6,7 +6,7 @@ use std::path::Path;
 use crate::algo::grid::TileId;
 use crate::algo::mask::class;
 use crate::engine::config::RunConfig;
-use crate::engine::zones::{ZoneRun, ZoneSource};
+use crate::engine::zones::{ClassKeys, ZoneReuse, ZoneRun, ZoneSource};
 use crate::engine::{self, ClassSource, Inputs, Model, Reader};
 use crate::error::Result;
 use crate::io::cog::{ClassRaster, GeoRef};
@@ -21,6 +21,7 @@ pub fn apply_min_radius(
     min_radius_m: f64,
     georef: &GeoRef,
     metadata: &[(String, String)],
+    mut keys: Option<&mut ClassKeys>,
 ) -> Result<([u64; class::COUNT], u64)> {
     let grid = cfg.grid;
     let mut out = ClassRaster::create_for_cog(
@@ -46,6 +47,9 @@ pub fn apply_min_radius(
         &mut |rect, classes| {
             for &c in classes {
                 counts[(c as usize).min(class::COUNT - 1)] += 1;
+            }
+            if let Some(k) = keys.as_deref_mut() {
+                k.record(rect, classes);
             }
             engine::ClassWriter::write(&mut out, rect, classes)
         },
@@ -86,15 +90,17 @@ impl ZoneSource for ZoneReader {
 }
 
 /// The zones of the class raster at `classes` as features with statistics, into `out` (its
-/// extension names the format), placed by `georef`, with `metadata` on its layers.
+/// extension names the format), placed by `georef`, with `metadata` on its layers; with
+/// `reuse` (`--state`), tiles whose zones were kept and are still valid are not recomputed.
+/// Returns the radii written and the tiles reused.
 pub fn write_zones(
     cfg: &RunConfig,
     classes: &Path,
     out: &Path,
     inputs: &GdalInputs,
-    georef: &GeoRef,
-    metadata: &[(String, String)],
-) -> Result<crate::io::vector::RadiusDistribution> {
+    (georef, metadata): (&GeoRef, &[(String, String)]),
+    reuse: Option<ZoneReuse<'_>>,
+) -> Result<(crate::io::vector::RadiusDistribution, Option<u64>)> {
     let open_zones = || {
         Ok(ZoneReader {
             classes: ClassFile::open(classes, "--zones")?,
@@ -110,6 +116,7 @@ pub fn write_zones(
         threads: cfg.threads,
         mode: cfg.progress,
         open_zones: &open_zones,
+        reuse,
     };
     let srs = match &georef.wkt {
         Some(w) => Some(
@@ -124,5 +131,7 @@ pub fn write_zones(
         srs: srs.as_ref(),
         metadata,
     };
-    crate::io::vector::write_zones(&output, &run)
+    let radii = crate::io::vector::write_zones(&output, &run)?;
+    let reused = run.reuse.map(|r| r.reused.into_inner());
+    Ok((radii, reused))
 }

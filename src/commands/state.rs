@@ -17,7 +17,7 @@ use std::fs::File;
 use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
 
-use crate::algo::grid::TileGrid;
+use crate::algo::grid::{Rect, TileGrid};
 use crate::error::{Error, Result};
 
 /// What identifies a file's content without reading it: size, modification and change times
@@ -148,11 +148,19 @@ impl State {
         self.dir.join("tiles")
     }
 
-    /// Removes every tile (the parameters, grid or version changed).
+    /// Where each tile's zones are kept (`--zones`), see [`ZoneFiles`].
+    pub fn zones_dir(&self) -> PathBuf {
+        self.dir.join("zones")
+    }
+
+    /// Removes every tile and every kept zone (the parameters, grid or version changed).
     pub fn clear_tiles(&self) -> Result<()> {
-        let d = self.tiles_dir();
-        let _ = std::fs::remove_dir_all(&d);
-        std::fs::create_dir_all(&d).map_err(|e| Error::io(format!("recreating {}", d.display()), e))
+        for d in [self.tiles_dir(), self.zones_dir()] {
+            let _ = std::fs::remove_dir_all(&d);
+            std::fs::create_dir_all(&d)
+                .map_err(|e| Error::io(format!("recreating {}", d.display()), e))?;
+        }
+        Ok(())
     }
 
     /// Writes the manifest atomically.
@@ -306,4 +314,56 @@ pub fn tile_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64>
         }
     }
     keys
+}
+
+/// Each tile's zones in a folder of the state, one file a tile: the class window they were
+/// computed from, their key (`engine::zones::ZoneReuse`), and the zones (`algo::zone_codec`).
+/// Written atomically; a file that does not read back intact is recomputed.
+pub struct ZoneFiles {
+    dir: PathBuf,
+}
+
+impl ZoneFiles {
+    pub fn new(dir: PathBuf) -> Result<ZoneFiles> {
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| Error::io(format!("creating {}", dir.display()), e))?;
+        Ok(ZoneFiles { dir })
+    }
+    fn path(&self, tile_index: usize) -> PathBuf {
+        self.dir.join(format!("zones-{tile_index:08}.bin"))
+    }
+}
+
+impl crate::engine::zones::ZoneStore for ZoneFiles {
+    fn get(&self, tile_index: usize) -> Option<(Rect, u64, crate::algo::zones::ZoneTile)> {
+        let bytes = std::fs::read(self.path(tile_index)).ok()?;
+        let head: Vec<u64> = bytes
+            .get(..40)?
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        let depends = Rect {
+            x: head[0] as usize,
+            y: head[1] as usize,
+            w: head[2] as usize,
+            h: head[3] as usize,
+        };
+        let zones = crate::algo::zone_codec::decode(&bytes[40..]).ok()?;
+        (depends.w > 0 && depends.h > 0).then_some((depends, head[4], zones))
+    }
+    fn put(
+        &self,
+        tile_index: usize,
+        depends: Rect,
+        key: u64,
+        zones: &crate::algo::zones::ZoneTile,
+    ) -> Result<()> {
+        let mut bytes = Vec::new();
+        for v in [depends.x, depends.y, depends.w, depends.h] {
+            bytes.extend_from_slice(&(v as u64).to_le_bytes());
+        }
+        bytes.extend_from_slice(&key.to_le_bytes());
+        bytes.extend_from_slice(&crate::algo::zone_codec::encode(zones));
+        crate::engine::atomic::write(&self.path(tile_index), &bytes)
+    }
 }

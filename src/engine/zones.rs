@@ -10,6 +10,7 @@
 //! records, not pixels) and the file written is the same on every run.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
 use crate::algo::grid::{Rect, TileGrid, TileId};
@@ -18,7 +19,7 @@ use crate::algo::mask::class;
 use crate::algo::outline::{close_chains, polygons, Outline, Polygon};
 use crate::algo::params::{CellSize, Connectivity};
 use crate::algo::stitch::Stitcher;
-use crate::algo::tile::Seams;
+use crate::algo::tile::{fnv, Seams};
 use crate::algo::zones::{self, ZonePart, ZoneStats, ZoneTile};
 use crate::engine::config::Threads;
 use crate::engine::driver::{drive_tiles, Progress};
@@ -43,11 +44,21 @@ struct Worker<Z> {
     hint: usize,
 }
 
-/// A [`ZoneSource`] as the kernel's input.
-struct AsInput<Z>(Z);
+/// A [`ZoneSource`] as the kernel's input, remembering the widest class window read since
+/// [`AsInput::widest`] was last taken (what the tile's result depends on).
+struct AsInput<Z>(Z, Option<Rect>);
+
+impl<Z> AsInput<Z> {
+    fn widest(&mut self) -> Option<Rect> {
+        self.1.take()
+    }
+}
 
 impl<Z: ZoneSource> zones::ZoneInput for AsInput<Z> {
     fn classes(&mut self, rect: Rect) -> Result<Vec<u8>> {
+        if self.1.is_none_or(|w| rect.w * rect.h > w.w * w.h) {
+            self.1 = Some(rect);
+        }
         self.0.read_classes(rect)
     }
     fn slope(&mut self, id: TileId) -> Result<Vec<f64>> {
@@ -90,6 +101,125 @@ pub struct ZoneRun<'a, Z> {
     pub mode: Mode,
     /// A worker's source (classes and slope).
     pub open_zones: &'a (dyn Fn() -> Result<Z> + Sync),
+    /// Zones kept from an earlier run (`--state`), or `None`.
+    pub reuse: Option<ZoneReuse<'a>>,
+}
+
+/// Where a tile's zones are kept between runs.
+pub trait ZoneStore: Sync {
+    /// The tile's kept zones: the class window they were computed from, their key and the
+    /// zones; `None` when there are none or they do not read back intact.
+    fn get(&self, tile_index: usize) -> Option<(Rect, u64, ZoneTile)>;
+    fn put(&self, tile_index: usize, depends: Rect, key: u64, zones: &ZoneTile) -> Result<()>;
+}
+
+/// Reuse of kept zones (`--state`). A tile's zones are a function of its slope (its inputs'
+/// key, which covers the parameters) and of the classes in the window its kernel read, so
+/// they are reused when the tile's input key and the class keys of every tile that window
+/// touches are those they were computed from; otherwise they are recomputed and kept.
+pub struct ZoneReuse<'a> {
+    /// Each tile's input key (`commands::state::tile_keys`).
+    pub input_keys: &'a [u64],
+    /// Hashes of the published classes (see [`ClassKeys`]).
+    pub class_keys: &'a ClassKeys,
+    pub store: &'a dyn ZoneStore,
+    /// Tiles whose kept zones were reused (counted by the pass).
+    pub reused: AtomicU64,
+}
+
+impl ZoneReuse<'_> {
+    /// The key of tile `index`'s zones computed from the classes in `depends`.
+    fn key(&self, index: usize, depends: Rect) -> u64 {
+        let mut h = fnv(self.input_keys[index], &[0]);
+        for v in [depends.x, depends.y, depends.w, depends.h] {
+            h = fnv(h, &(v as u64).to_le_bytes());
+        }
+        self.class_keys.fold(h, depends)
+    }
+}
+
+/// Side of the blocks whose classes are hashed: a change invalidates the kept zones of the
+/// tiles whose windows reach its blocks, not of every tile near it. 8 bytes per 128 × 128
+/// pixels: 49 MB for England at 1 m.
+pub const KEY_BLOCK: usize = 128;
+
+/// A hash of each block (up to [`KEY_BLOCK`] pixels square, aligned to its tile's core) of
+/// each tile's classes, taken as the pass that writes the final classes hands them to its
+/// writer (pass 2, or the radius filter): what kept zones are checked against.
+pub struct ClassKeys {
+    grid: TileGrid,
+    block: usize,
+    /// Per tile, its blocks' keys in row-major order.
+    keys: Vec<Vec<u64>>,
+}
+
+impl ClassKeys {
+    pub fn new(grid: TileGrid) -> ClassKeys {
+        ClassKeys::with_block(grid, KEY_BLOCK)
+    }
+    /// Keys over blocks of `block` pixels (tests use small ones).
+    pub fn with_block(grid: TileGrid, block: usize) -> ClassKeys {
+        ClassKeys {
+            grid,
+            block: block.max(1),
+            keys: vec![Vec::new(); grid.len()],
+        }
+    }
+    /// Records the classes of the tile whose core is `core`.
+    pub fn record(&mut self, core: Rect, classes: &[u8]) {
+        let ts = self.grid.tile_size();
+        let i = self.grid.index(TileId {
+            row: core.y / ts,
+            col: core.x / ts,
+        });
+        let (bw, bh) = (core.w.div_ceil(self.block), core.h.div_ceil(self.block));
+        let mut keys = vec![0u64; bw * bh];
+        for y in 0..core.h {
+            let row = &classes[y * core.w..(y + 1) * core.w];
+            for (bx, piece) in row.chunks(self.block).enumerate() {
+                let k = &mut keys[(y / self.block) * bw + bx];
+                *k = fnv(*k, piece);
+            }
+        }
+        self.keys[i] = keys;
+    }
+    /// `h` chained with the keys of every block that `rect` touches.
+    fn fold(&self, mut h: u64, rect: Rect) -> u64 {
+        let ts = self.grid.tile_size();
+        for row in rect.y / ts..=(rect.y + rect.h - 1) / ts {
+            for col in rect.x / ts..=(rect.x + rect.w - 1) / ts {
+                let id = TileId { row, col };
+                let core = self.grid.core(id);
+                let keys = &self.keys[self.grid.index(id)];
+                let bw = core.w.div_ceil(self.block);
+                // The blocks of this core that `rect` overlaps.
+                let x0 = rect.x.max(core.x) - core.x;
+                let x1 = (rect.x + rect.w).min(core.x + core.w) - core.x;
+                let y0 = rect.y.max(core.y) - core.y;
+                let y1 = (rect.y + rect.h).min(core.y + core.h) - core.y;
+                for by in y0 / self.block..=(y1 - 1) / self.block {
+                    for bx in x0 / self.block..=(x1 - 1) / self.block {
+                        let k = keys.get(by * bw + bx).copied().unwrap_or(0);
+                        h = fnv(h, &k.to_le_bytes());
+                    }
+                }
+            }
+        }
+        h
+    }
+}
+
+/// A class writer that also records each tile's [`ClassKeys`].
+pub struct KeyedWriter<'a, W> {
+    pub inner: &'a mut W,
+    pub keys: &'a mut ClassKeys,
+}
+
+impl<W: crate::engine::ClassWriter> crate::engine::ClassWriter for KeyedWriter<'_, W> {
+    fn write(&mut self, core: Rect, classes: &[u8]) -> Result<()> {
+        self.keys.record(core, classes);
+        self.inner.write(core, classes)
+    }
 }
 
 /// One finished zone: its id, statistics and polygons (pixel corners).
@@ -121,11 +251,30 @@ pub fn zone_pass<Z: ZoneSource>(
     let mut count = 0u64;
     let width = grid.width();
     let kernel = |w: &mut Worker<Z>, index: usize| {
-        zones::zone_tile(&grid, grid.id(index), cell, conn, &mut w.src, &mut w.hint)
+        if let Some(r) = &run.reuse {
+            if let Some((depends, key, zones)) = r.store.get(index) {
+                if key == r.key(index, depends) {
+                    r.reused.fetch_add(1, Ordering::Relaxed);
+                    return Ok(zones);
+                }
+                // Stale: the halo it needed is the best first guess for this tile.
+                let core = grid.core(grid.id(index));
+                w.hint = (core.x - depends.x)
+                    .max(core.y - depends.y)
+                    .max(depends.x + depends.w - (core.x + core.w))
+                    .max(depends.y + depends.h - (core.y + core.h));
+            }
+        }
+        w.src.widest();
+        let t = zones::zone_tile(&grid, grid.id(index), cell, conn, &mut w.src, &mut w.hint)?;
+        if let (Some(r), Some(depends)) = (&run.reuse, w.src.widest()) {
+            r.store.put(index, depends, r.key(index, depends), &t)?;
+        }
+        Ok(t)
     };
     let open = || {
         Ok(Worker {
-            src: AsInput((run.open_zones)()?),
+            src: AsInput((run.open_zones)()?, None),
             hint: 0,
         })
     };
@@ -216,6 +365,7 @@ pub fn zone_stats(
             threads: Threads::ONE,
             mode: Mode::Quiet,
             open_zones: &open,
+            reuse: None,
         },
         &mut |z| {
             zones.insert(z.stats.first, *z.stats);

@@ -26,16 +26,7 @@ pub(crate) mod tiff;
 /// OGR output of the zones as polygons with their attributes.
 pub(crate) mod vector;
 
-/// FNV-1a over bytes, chained: a hash that stays the same across Rust versions and platforms
-/// (state keys, zone content keys).
-pub fn fnv(seed: u64, bytes: &[u8]) -> u64 {
-    let mut h = seed ^ 0xcbf29ce484222325;
-    for &b in bytes {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    h
-}
+pub use crate::algo::tile::fnv;
 
 thread_local! {
     /// GDAL messages gathered on this thread while [`capturing`] runs.

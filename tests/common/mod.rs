@@ -447,7 +447,9 @@ pub fn distance_to_line(p: (f64, f64), line: &[(f64, f64)]) -> f64 {
 pub mod zones {
     use landing_sites::algo::outline::Polygon;
     use landing_sites::grid::{Rect, TileGrid, TileId};
-    use landing_sites::zones::{zone_pass, Closures, ZoneRun, ZoneStats};
+    use landing_sites::zones::{
+        zone_pass, ClassKeys, Closures, ZoneReuse, ZoneRun, ZoneStats, ZoneStore, ZoneTile,
+    };
     use landing_sites::{CellSize, Connectivity, Threads};
 
     pub type Read<'a> = Box<dyn FnMut(Rect) -> landing_sites::Result<Vec<u8>> + Send + 'a>;
@@ -476,6 +478,37 @@ pub mod zones {
         threads: usize,
         conn: Connectivity,
     ) -> Zones {
+        zones_kept(c, w, h, tile, threads, conn, None).0
+    }
+
+    /// Zones kept in memory between runs (`--state`'s store, without files).
+    #[derive(Default)]
+    pub struct MemoryStore(
+        std::sync::Mutex<std::collections::HashMap<usize, (Rect, u64, ZoneTile)>>,
+    );
+
+    impl ZoneStore for MemoryStore {
+        fn get(&self, i: usize) -> Option<(Rect, u64, ZoneTile)> {
+            self.0.lock().unwrap().get(&i).cloned()
+        }
+        fn put(&self, i: usize, d: Rect, k: u64, z: &ZoneTile) -> landing_sites::Result<()> {
+            self.0.lock().unwrap().insert(i, (d, k, z.clone()));
+            Ok(())
+        }
+    }
+
+    /// [`zones_on`], reusing the zones kept in `store` (with every tile's input key
+    /// `input_key`, classes hashed over `block`-pixel blocks); returns the zones and the tiles
+    /// reused.
+    pub fn zones_kept(
+        c: &[u8],
+        w: usize,
+        h: usize,
+        tile: usize,
+        threads: usize,
+        conn: Connectivity,
+        store: Option<(&MemoryStore, u64, usize)>,
+    ) -> (Zones, u64) {
         let grid = TileGrid::new(w, h, tile).unwrap();
         let slope: Vec<f64> = (0..w * h).map(|i| ((i * 37) % 23) as f64 * 0.5).collect();
         let slope = &slope;
@@ -490,6 +523,13 @@ pub mod zones {
                 },
             })
         };
+        // The class keys as pass 2 would record them, tile by tile.
+        let mut keys = ClassKeys::with_block(grid, store.map_or(1, |s| s.2));
+        for id in grid.tiles() {
+            let r = grid.core(id);
+            keys.record(r, &reader(c, w)(r).unwrap());
+        }
+        let input_keys = vec![store.map_or(0, |s| s.1); grid.len()];
         let run = ZoneRun {
             grid,
             cell: CellSize::new(1.0, 1.0).unwrap(),
@@ -497,6 +537,12 @@ pub mod zones {
             threads: Threads::new(threads).unwrap(),
             mode: quiet(),
             open_zones: &open_zones,
+            reuse: store.map(|(s, _, _)| ZoneReuse {
+                input_keys: &input_keys,
+                class_keys: &keys,
+                store: s,
+                reused: Default::default(),
+            }),
         };
         let mut zones = Vec::new();
         zone_pass(&run, &mut |z| {
@@ -504,7 +550,8 @@ pub mod zones {
             Ok(())
         })
         .unwrap();
-        zones
+        let reused = run.reuse.map_or(0, |r| r.reused.into_inner());
+        (zones, reused)
     }
 
     /// Whether pixel centre `(x + ½, y + ½)` is inside the polygons (even-odd over all rings).
