@@ -13,6 +13,8 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
+use rayon::prelude::*;
+
 use crate::algo::grid::{Rect, TileGrid, TileId};
 use crate::algo::label::{label_counting, perimeter, ByteMask};
 use crate::algo::mask::class;
@@ -317,33 +319,62 @@ pub fn zone_pass<Z: ZoneSource>(
             .push(node);
     }
     let mut parts: Vec<Option<ZonePart>> = seam_parts.into_iter().map(Some).collect();
-    for root in order {
-        let mut stats: Option<ZoneStats> = None;
-        let mut outline = Outline::default();
-        for &node in &groups[&root] {
-            let p = parts[node].take().expect("each node in one group");
-            match &mut stats {
-                Some(s) => s.merge(&p.stats),
-                None => stats = Some(p.stats),
+    let merged: Vec<(ZoneStats, Outline)> = order
+        .iter()
+        .map(|root| {
+            let mut stats: Option<ZoneStats> = None;
+            let mut outline = Outline::default();
+            for &node in &groups[root] {
+                let p = parts[node].take().expect("each node in one group");
+                match &mut stats {
+                    Some(s) => s.merge(&p.stats),
+                    None => stats = Some(p.stats),
+                }
+                outline.append(p.outline);
             }
-            outline.append(p.outline);
+            (stats.expect("a group has a node"), outline)
+        })
+        .collect();
+    // Their outlines closed and cut into polygons on every thread, a batch at a time (the
+    // largest zones are these), then emitted in order.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(run.threads.get())
+        .build()
+        .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
+    let mut merged = merged.into_iter();
+    loop {
+        let batch: Vec<(ZoneStats, Outline)> = merged.by_ref().take(SEAM_BATCH).collect();
+        if batch.is_empty() {
+            break;
         }
-        let stats = stats.expect("a group has a node");
-        let mut rings = outline.rings;
-        rings.extend(close_chains(outline.chains).ok_or_else(|| {
-            Error::Internal(format!(
-                "the outline of the zone at row {}, column {} does not close",
-                stats.first.0, stats.first.1
-            ))
-        })?);
-        emit(Zone {
-            id: zone_id(stats.first, width),
-            stats: &stats,
-            polygons: &polygons(rings),
-        })?;
-        count += 1;
+        let built: Vec<Result<(ZoneStats, Vec<Polygon>)>> =
+            pool.install(|| batch.into_par_iter().map(seam_polygons).collect());
+        for b in built {
+            let (stats, polys) = b?;
+            emit(Zone {
+                id: zone_id(stats.first, width),
+                stats: &stats,
+                polygons: &polys,
+            })?;
+            count += 1;
+        }
     }
     Ok(count)
+}
+
+/// Seam zones built in parallel at a time.
+const SEAM_BATCH: usize = 64;
+
+/// A zone crossing seams, its pieces merged: its chains closed into rings, then polygons.
+fn seam_polygons((stats, outline): (ZoneStats, Outline)) -> Result<(ZoneStats, Vec<Polygon>)> {
+    let mut rings = outline.rings;
+    rings.extend(close_chains(outline.chains).ok_or_else(|| {
+        Error::Internal(format!(
+            "the outline of the zone at row {}, column {} does not close",
+            stats.first.0, stats.first.1
+        ))
+    })?);
+    Ok((stats, polygons(rings)))
 }
 
 /// Statistics of every zone, keyed by first pixel (see [`zone_pass`]; one thread, for tests
