@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
-use common::{bin, listing, read_u8, run, run_ok, sh};
+use common::{bin, listing, read_u8, run, run_ok, sh, zone_features};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -376,29 +376,6 @@ fn asking_for_more_outputs_is_not_up_to_date_and_reuses_every_tile() {
         "the first passes are all reused"
     );
     assert_eq!(read_u8(&out).2, clean(&sc, &["--min-radius", "3"]));
-}
-
-/// Every feature of a zones GeoPackage as text (id, attributes, geometry WKT), sorted: two
-/// files hold the same zones exactly when these are equal.
-fn zone_features(path: &Path) -> Vec<String> {
-    use gdal::vector::LayerAccess;
-    let ds = gdal::Dataset::open(path).unwrap();
-    let mut out = Vec::new();
-    for name in ["landing_zones", "touchdown"] {
-        let mut l = ds.layer_by_name(name).unwrap();
-        for f in l.features() {
-            let fields: Vec<String> = (0..f.field_count())
-                .map(|i| format!("{:?}", f.field(i).unwrap()))
-                .collect();
-            out.push(format!(
-                "{name} {} {}",
-                fields.join(","),
-                f.geometry().unwrap().wkt().unwrap()
-            ));
-        }
-    }
-    out.sort();
-    out
 }
 
 #[test]

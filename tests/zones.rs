@@ -521,3 +521,65 @@ fn geojson_of_inputs_without_a_crs_is_refused_until_a_srs() {
     let (zs, srs) = zones(&z);
     assert!(!zs.is_empty() && srs.is_geographic());
 }
+
+/// Pass 1 keeps each component's slope sums for the zones pass (no second DSM decode): the
+/// zones — statistics bit for bit, geometry, touchdown layer — are those of the pass that
+/// recomputes the slope pixel by pixel, on real data and on a synthetic town, in strict order
+/// with and without --min-radius and exclusions; in paper order, where zones are not pass 1's
+/// components, the kept sums are not used.
+#[test]
+fn zones_from_kept_slopes_equal_zones_from_the_dsm() {
+    let t = tempfile::tempdir().unwrap();
+    let (adsm, adtm) = common::athens();
+    let town = t.path().join("town");
+    run_ok(&[
+        "synth",
+        "--out",
+        town.to_str().unwrap(),
+        "--size",
+        "700",
+        "600",
+        "--landscape",
+        "urban",
+        "--seed",
+        "3",
+    ]);
+    let (tdsm, tdtm) = (town.join("dsm.tif"), town.join("dtm.tif"));
+    let roads = town.join("roads.gpkg");
+    let cases: Vec<(&Path, &Path, Vec<&str>)> = vec![
+        (&adsm, &adtm, vec![]),
+        (&adsm, &adtm, vec!["--min-radius", "3"]),
+        (&tdsm, &tdtm, vec!["--tile-size", "128"]),
+        (
+            &tdsm,
+            &tdtm,
+            vec!["--tile-size", "96", "--exclude", roads.to_str().unwrap()],
+        ),
+        (&tdsm, &tdtm, vec!["--order", "paper", "--tile-size", "128"]),
+    ];
+    for (i, (dsm, dtm, extra)) in cases.iter().enumerate() {
+        let mut out = Vec::new();
+        for mode in ["kept", "pixel"] {
+            let z = t.path().join(format!("z{i}-{mode}.gpkg"));
+            let mut c = std::process::Command::new(common::bin());
+            c.args([
+                "detect",
+                "--dsm",
+                dsm.to_str().unwrap(),
+                "--dtm",
+                dtm.to_str().unwrap(),
+            ])
+            .args(["--out", t.path().join("o.tif").to_str().unwrap()])
+            .args(["--zones", z.to_str().unwrap(), "--min-area", "30", "-q"])
+            .args(extra);
+            if mode == "pixel" {
+                c.env("LANDING_SITES_ZONE_SLOPES", "pixel");
+            }
+            let o = c.output().unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            out.push(common::zone_features(&z));
+        }
+        assert!(out[0].len() > 4, "case {i}: {} features", out[0].len());
+        assert_eq!(out[0], out[1], "case {i}: {extra:?}");
+    }
+}

@@ -115,19 +115,57 @@ pub fn window_distances(
         h: (core.y + core.h + halo).min(grid.height()) - y0,
     };
     let classes = read(win)?;
-    // One ring of obstacles around the window stands for the outside of the raster.
-    let (pw, ph) = (win.w + 2, win.h + 2);
-    let mut free = vec![false; pw * ph];
-    for y in 0..win.h {
-        for x in 0..win.w {
-            free[(y + 1) * pw + x + 1] = classes[y * win.w + x] == class::LANDING;
+    Ok(core_distances_in(&classes, win, core, cell))
+}
+
+/// [`distance_sq`] of the landing pixels of `classes` (the window `win`, with a ring of
+/// obstacles around it for the outside), for the pixels of `core` only, value for value. The
+/// first (vertical) pass of a binary image is the distance to the nearest obstacle in the
+/// column, found by one sweep down and one up over the rows in memory order; the second
+/// (horizontal) pass, the exact lower envelope of [`edt_1d`], runs only over the core's rows.
+fn core_distances_in(classes: &[u8], win: Rect, core: Rect, cell: CellSize) -> Vec<f64> {
+    let (w, h) = (win.w, win.h);
+    let (ox, oy) = (core.x - win.x, core.y - win.y);
+    // Pixels from each core-row pixel up to the nearest obstacle in its column (the ring row
+    // above the window is one), then the smaller of that and the distance down.
+    let mut up = vec![0u32; w];
+    let mut near = vec![0u32; w * core.h];
+    for y in 0..oy + core.h {
+        let row = &classes[y * w..(y + 1) * w];
+        for (u, &c) in up.iter_mut().zip(row) {
+            *u = if c == class::LANDING { *u + 1 } else { 0 };
+        }
+        if y >= oy {
+            near[(y - oy) * w..(y - oy + 1) * w].copy_from_slice(&up);
         }
     }
-    let d2 = distance_sq(&free, pw, ph, cell);
-    let (ox, oy) = (core.x - x0 + 1, core.y - y0 + 1);
-    Ok((0..core.len())
-        .map(|i| d2[(oy + i / core.w) * pw + ox + i % core.w])
-        .collect())
+    let mut down = vec![0u32; w];
+    for y in (oy..h).rev() {
+        let row = &classes[y * w..(y + 1) * w];
+        for (d, &c) in down.iter_mut().zip(row) {
+            *d = if c == class::LANDING { *d + 1 } else { 0 };
+        }
+        if y < oy + core.h {
+            let n = &mut near[(y - oy) * w..(y - oy + 1) * w];
+            for (n, &d) in n.iter_mut().zip(&down) {
+                *n = (*n).min(d);
+            }
+        }
+    }
+    // `distance_sq`'s first pass writes ((i − p) · dy)² + 0 for the nearest obstacle p.
+    let (mut v, mut z) = (Vec::new(), Vec::new());
+    let mut f = vec![0.0; w + 2];
+    let mut out = vec![0.0; w + 2];
+    let mut d2 = Vec::with_capacity(core.w * core.h);
+    for r in 0..core.h {
+        for (fx, &n) in f[1..=w].iter_mut().zip(&near[r * w..(r + 1) * w]) {
+            let d = n as f64 * cell.dy();
+            *fx = d * d;
+        }
+        edt_1d(&f, cell.dx(), &mut out, &mut v, &mut z);
+        d2.extend_from_slice(&out[ox + 1..ox + 1 + core.w]);
+    }
+    d2
 }
 
 /// Halo in pixels for radius `r` metres.
@@ -228,6 +266,57 @@ pub fn apply_tile(
         };
         if !ok {
             *c = class::NO_LANDING;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// The reference: `distance_sq` over the whole padded window, then the core cut out.
+    fn reference(classes: &[u8], win: Rect, core: Rect, cell: CellSize) -> Vec<f64> {
+        let (pw, ph) = (win.w + 2, win.h + 2);
+        let mut free = vec![false; pw * ph];
+        for y in 0..win.h {
+            for x in 0..win.w {
+                free[(y + 1) * pw + x + 1] = classes[y * win.w + x] == class::LANDING;
+            }
+        }
+        let d2 = distance_sq(&free, pw, ph, cell);
+        let (ox, oy) = (core.x - win.x + 1, core.y - win.y + 1);
+        (0..core.len())
+            .map(|i| d2[(oy + i / core.w) * pw + ox + i % core.w])
+            .collect()
+    }
+
+    proptest! {
+        #[test]
+        fn core_distances_equal_the_whole_window_transform(
+            w in 1usize..40, h in 1usize..40, seed in any::<u64>(), density in 1u64..10,
+            cx in 0usize..40, cy in 0usize..40, cw in 1usize..40, ch in 1usize..40,
+            dx in 0.25f64..3.0, dy in 0.25f64..3.0,
+        ) {
+            let mut r = seed | 1;
+            let classes: Vec<u8> = (0..w * h)
+                .map(|_| {
+                    r ^= r << 13;
+                    r ^= r >> 7;
+                    r ^= r << 17;
+                    if r % 10 < density { 2 } else { 1 }
+                })
+                .collect();
+            let win = Rect { x: 5, y: 9, w, h };
+            let (cx, cy) = (cx % w, cy % h);
+            let core = Rect { x: 5 + cx, y: 9 + cy, w: cw.min(w - cx), h: ch.min(h - cy) };
+            let cell = CellSize::new(dx, dy).unwrap();
+            let got = core_distances_in(&classes, win, core, cell);
+            let want = reference(&classes, win, core, cell);
+            prop_assert_eq!(got.len(), want.len());
+            for (g, w) in got.iter().zip(&want) {
+                prop_assert_eq!(g.to_bits(), w.to_bits());
+            }
         }
     }
 }

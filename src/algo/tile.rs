@@ -50,6 +50,11 @@ pub struct FirstPass {
     pub levels: Vec<f32>,
     /// What the input checks need from the tile (see `commands::detect`: swapped models).
     pub checks: Checks,
+    /// When asked for ([`first_pass_with`]): per label `l` at index `l - 1`, the sum and the
+    /// maximum of the Horn slope (degrees) of its pixels, summed in row-major order — what
+    /// the zones pass needs of the slope, so that it need not decode the DSM again. `None`
+    /// when not computed.
+    pub zone_slopes: Option<Vec<(f64, f64)>>,
 }
 
 /// Per-tile counts behind the swapped-models check, kept with the scratch so a tile reused
@@ -118,6 +123,17 @@ pub fn first_pass<T: Sample>(
     params: &Params,
     cell: CellSize,
 ) -> FirstPass {
+    first_pass_with(input, params, cell, false)
+}
+
+/// [`first_pass`], with each label's slope sum and maximum when `zone_slopes` (and the
+/// labels are the zones' components: the paper's method in strict order).
+pub fn first_pass_with<T: Sample>(
+    input: &mut TileInput<T>,
+    params: &Params,
+    cell: CellSize,
+    zone_slopes: bool,
+) -> FirstPass {
     let (pw, ph) = input.window.padded_size();
     let (w, h) = (pw - 2, ph - 2);
     let (below_dtm, valid_both, above_dtm) = swap_counts(input, params);
@@ -135,6 +151,9 @@ pub fn first_pass<T: Sample>(
     };
     mask::overlay(&mut cells, &gaps, &input.excluded, params);
     let (labels, perim, seam_of, clear) = label_cells(&cells, &levels, w, h, params);
+    let strict_paper = params.method() == Method::Paper && params.order() == Order::Strict;
+    let zone_slopes =
+        (zone_slopes && strict_paper).then(|| label_slopes(&input.dsm, pw, &labels, cell));
     let n_seam = perim.count as usize;
     let mut seam_sizes = vec![0u64; n_seam];
     let mut seam_clear = vec![0u64; n_seam];
@@ -166,7 +185,52 @@ pub fn first_pass<T: Sample>(
             above_dtm,
             valid_both,
         },
+        zone_slopes,
     }
+}
+
+/// Per label, the sum (row-major order) and maximum of the Horn slope in degrees of its
+/// pixels, on the gap-filled padded DSM `dsm` (`pw` wide): the values and the order of
+/// `slope::slope_degrees` summed pixel by pixel.
+fn label_slopes<T: Sample>(
+    dsm: &[T],
+    pw: usize,
+    labels: &Labels,
+    cell: CellSize,
+) -> Vec<(f64, f64)> {
+    let mut out: Vec<Option<(f64, f64)>> = vec![None; labels.count()];
+    let w = labels.width;
+    for (i, &l) in labels.labels.iter().enumerate() {
+        if l == 0 {
+            continue;
+        }
+        let (x, y) = (i % w, i / w);
+        let r = |dy: usize, dx: usize| dsm[(y + dy) * pw + x + dx].to_f64();
+        let win = [
+            r(0, 0),
+            r(0, 1),
+            r(0, 2),
+            r(1, 0),
+            r(1, 1),
+            r(1, 2),
+            r(2, 0),
+            r(2, 1),
+            r(2, 2),
+        ];
+        let s = if win[4].is_nan() {
+            f64::NAN
+        } else {
+            crate::algo::slope::horn_slope_deg(win, cell)
+        };
+        match &mut out[l as usize - 1] {
+            Some((sum, max)) => {
+                *sum += s;
+                *max = max.max(s);
+            }
+            slot => *slot = Some((s, s)),
+        }
+    }
+    out.into_iter().map(|v| v.unwrap_or((0.0, 0.0))).collect()
 }
 
 /// How far below the DTM a DSM pixel must lie to count as "under the ground" in [`Checks`].
@@ -204,7 +268,7 @@ pub enum DecodeError {
     Malformed(&'static str),
 }
 
-const MAGIC: &[u8; 8] = b"LSTILE02";
+const MAGIC: &[u8; 8] = b"LSTILE03";
 
 /// FNV-1a: cheap, dependency-free detection of torn or corrupted scratch files.
 pub(crate) fn fnv1a(bytes: &[u8]) -> u64 {
@@ -260,6 +324,17 @@ impl FirstPass {
         for v in &self.levels {
             b.extend_from_slice(&v.to_le_bytes());
         }
+        // 0: no zone slopes; n + 1: n labels' (sum, max).
+        match &self.zone_slopes {
+            None => b.extend_from_slice(&0u64.to_le_bytes()),
+            Some(z) => {
+                b.extend_from_slice(&(z.len() as u64 + 1).to_le_bytes());
+                for (sum, max) in z {
+                    b.extend_from_slice(&sum.to_bits().to_le_bytes());
+                    b.extend_from_slice(&max.to_bits().to_le_bytes());
+                }
+            }
+        }
         let body = lz4_flex::compress_prepend_size(&b);
         let mut out = Vec::with_capacity(16 + body.len());
         out.extend_from_slice(MAGIC);
@@ -303,6 +378,21 @@ impl FirstPass {
             .collect::<Result<Vec<_>, _>>()?;
         let n_levels = r.u64()? as usize;
         let levels = r.u32s(n_levels)?.into_iter().map(f32::from_bits).collect();
+        let zone_slopes = match r.u64()? {
+            0 => None,
+            n => {
+                let v = r.u64s(
+                    ((n - 1) as usize)
+                        .checked_mul(2)
+                        .ok_or(DecodeError::Malformed("size"))?,
+                )?;
+                Some(
+                    v.chunks_exact(2)
+                        .map(|c| (f64::from_bits(c[0]), f64::from_bits(c[1])))
+                        .collect(),
+                )
+            }
+        };
         if r.at != b.len() {
             return Err(DecodeError::Malformed("trailing bytes"));
         }
@@ -326,6 +416,7 @@ impl FirstPass {
             cells,
             levels,
             checks,
+            zone_slopes,
         };
         if !fp.levels.is_empty() {
             fp.seams.perimeter.set_levels(&fp.levels, width, height);

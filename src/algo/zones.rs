@@ -13,7 +13,7 @@
 //! across seams.
 
 use crate::algo::grid::{Rect, TileGrid, TileId};
-use crate::algo::label::{label, perimeter};
+use crate::algo::label::{label, perimeter, Labels};
 use crate::algo::mask::class;
 use crate::algo::outline::{polygons, trace_tile, Outline, Polygon};
 use crate::algo::params::{CellSize, Connectivity};
@@ -178,6 +178,22 @@ fn core_of(padded: &[bool], core: Rect) -> Vec<bool> {
 pub trait ZoneInput {
     fn classes(&mut self, rect: Rect) -> crate::Result<Vec<u8>>;
     fn slope(&mut self, id: TileId) -> crate::Result<Vec<f64>>;
+    /// The slope as pass 1 kept it, per pass-1 label, when the source has it (then
+    /// [`ZoneInput::slope`] is not called).
+    fn label_slopes(&mut self, id: TileId) -> crate::Result<Option<LabelSlopes>> {
+        let _ = id;
+        Ok(None)
+    }
+}
+
+/// Pass 1's labels of a tile's core and each label's slope sum and maximum
+/// (`algo::tile::FirstPass::zone_slopes`). In strict order each zone's part in a tile is one
+/// pass-1 label, pixel for pixel, so these give the zones' slope statistics exactly as the
+/// pixel-by-pixel sums would.
+#[derive(Debug, Clone)]
+pub struct LabelSlopes {
+    pub labels: Labels,
+    pub slopes: Vec<(f64, f64)>,
 }
 
 /// The zones kernel: the statistics and outlines of tile `id`'s zones (components of landing
@@ -212,17 +228,35 @@ pub fn zone_tile(
         });
     }
     let d2 = core_distances(grid, core, cell, halo_hint, read)?;
-    let slopes = src.slope(id)?;
+    let kept = src.label_slopes(id)?;
+    let slopes = match kept {
+        Some(_) => Vec::new(),
+        None => src.slope(id)?,
+    };
     let mut parts: Vec<Option<ZoneStats>> = vec![None; labels.count()];
     for (i, &l) in labels.labels.iter().enumerate() {
         if l == 0 {
             continue;
         }
         let (row, col) = ((core.y + i / core.w) as u32, (core.x + i % core.w) as u32);
-        let px = ZoneStats::pixel(row, col, slopes[i], d2[i]);
+        let px = ZoneStats::pixel(row, col, slopes.get(i).copied().unwrap_or(0.0), d2[i]);
         match &mut parts[l as usize - 1] {
             Some(z) => z.merge(&px),
             slot => *slot = Some(px),
+        }
+    }
+    if let Some(k) = &kept {
+        for part in parts.iter_mut().flatten() {
+            let i = (part.first.0 as usize - core.y) * core.w + (part.first.1 as usize - core.x);
+            let l = k.labels.labels.get(i).copied().unwrap_or(0) as usize;
+            // The same pixels, or the kept slopes do not describe this zone.
+            if l == 0 || k.labels.sizes[l - 1] != part.pixels {
+                return Err(crate::Error::Internal(format!(
+                    "tile {id:?}: the zone at row {}, column {} is not a component of pass 1",
+                    part.first.0, part.first.1
+                )));
+            }
+            (part.slope_sum, part.slope_max) = k.slopes[l - 1];
         }
     }
     let outlines = trace_tile(&padded, core, &labels);

@@ -565,7 +565,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         checks::one_sided_crs(&dsm, &dtm),
         &mut accepted,
     )?;
-    let cfg = RunConfig::new(
+    let mut cfg = RunConfig::new(
         dsm.width,
         dsm.height,
         args.params,
@@ -574,6 +574,9 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         args.threads,
         args.progress,
     )?;
+    // Pass 1 keeps the zones' slope sums (=pixel: the per-pixel reference of the tests).
+    cfg.zone_slopes = args.zones.is_some()
+        && std::env::var("LANDING_SITES_ZONE_SLOPES").as_deref() != Ok("pixel");
     // With --state: keys of every tile's inputs, and the shortcut when nothing changed.
     let plan = match &state {
         Some(st) => Some(plan_state(st, args, &dsm, &dtm, &cfg.grid, cell, &|w| {
@@ -726,6 +729,7 @@ fn produce(
         (work, &classes_path),
         (state, plan, class_keys.as_ref()),
         (&georef, &metadata),
+        &scratch,
     )?;
     stats.seconds_pass2 += t.elapsed().as_secs_f64();
     let zones = published_zones(
@@ -803,6 +807,7 @@ fn zones_step(
         Option<&crate::engine::zones::ClassKeys>,
     ),
     place: (&GeoRef, &[(String, String)]),
+    scratch: &dyn crate::engine::Scratch,
 ) -> Result<(Option<crate::io::vector::RadiusDistribution>, Option<u64>)> {
     let Some(z) = &args.zones else {
         return Ok((None, None));
@@ -821,7 +826,14 @@ fn zones_step(
         _ => None,
     };
     let tmp = work.join(zones_file(z));
-    let (d, reused) = crate::commands::post::write_zones(cfg, classes, &tmp, inputs, place, reuse)?;
+    let (d, reused) = crate::commands::post::write_zones(
+        cfg,
+        classes,
+        &tmp,
+        inputs,
+        place,
+        (reuse, Some(scratch)),
+    )?;
     Ok((Some(d), reused))
 }
 

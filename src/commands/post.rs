@@ -5,9 +5,11 @@ use std::path::Path;
 
 use crate::algo::grid::TileId;
 use crate::algo::mask::class;
+use crate::algo::tile::label_cells;
+use crate::algo::zones::LabelSlopes;
 use crate::engine::config::RunConfig;
 use crate::engine::zones::{ClassKeys, ZoneReuse, ZoneRun, ZoneSource};
-use crate::engine::{self, ClassSource, Inputs, Model, Reader};
+use crate::engine::{self, ClassSource, Inputs, Model, Reader, Scratch};
 use crate::error::Result;
 use crate::io::cog::{ClassRaster, GeoRef};
 use crate::io::{ClassFile, GdalInputs, GdalReader};
@@ -58,21 +60,36 @@ pub fn apply_min_radius(
     Ok((counts, kept))
 }
 
-/// What a worker of the zones pass reads: its own class raster dataset and DSM/DTM readers.
-struct ZoneReader {
+/// What a worker of the zones pass reads: its own class raster dataset and DSM/DTM readers,
+/// and pass 1's scratch when it kept the zone slopes.
+struct ZoneReader<'a> {
     classes: ClassFile,
     dsm: GdalReader,
     dtm: GdalReader,
     cfg: RunConfig,
+    scratch: Option<&'a dyn Scratch>,
 }
 
-impl ClassSource for ZoneReader {
+impl ClassSource for ZoneReader<'_> {
     fn read_classes(&mut self, rect: crate::algo::grid::Rect) -> Result<Vec<u8>> {
         self.classes.read_classes(rect)
     }
 }
 
-impl ZoneSource for ZoneReader {
+impl ZoneSource for ZoneReader<'_> {
+    /// Pass 1's labels and their slope sums, from the scratch (no DSM read).
+    fn label_slopes(&mut self, id: TileId) -> Result<Option<LabelSlopes>> {
+        let Some(scratch) = self.scratch else {
+            return Ok(None);
+        };
+        let fp = scratch.get(self.cfg.grid.index(id))?;
+        let Some(slopes) = fp.zone_slopes else {
+            return Ok(None);
+        };
+        let (labels, ..) =
+            label_cells(&fp.cells, &fp.levels, fp.width, fp.height, &self.cfg.params);
+        Ok(Some(LabelSlopes { labels, slopes }))
+    }
     /// The zones' slope statistics: Horn slope of the gap-filled DSM, as in pass 1 (the DTM is
     /// read only when the DSM window has a gap to fill).
     fn slope(&mut self, id: TileId) -> Result<Vec<f64>> {
@@ -99,14 +116,16 @@ pub fn write_zones(
     out: &Path,
     inputs: &GdalInputs,
     (georef, metadata): (&GeoRef, &[(String, String)]),
-    reuse: Option<ZoneReuse<'_>>,
+    (reuse, scratch): (Option<ZoneReuse<'_>>, Option<&dyn Scratch>),
 ) -> Result<(crate::io::vector::RadiusDistribution, Option<u64>)> {
+    let scratch = scratch.filter(|_| cfg.keeps_zone_slopes());
     let open_zones = || {
         Ok(ZoneReader {
             classes: ClassFile::open(classes, "--zones")?,
             dsm: inputs.reader(Model::Dsm)?,
             dtm: inputs.reader(Model::Dtm)?,
             cfg: *cfg,
+            scratch,
         })
     };
     let run = ZoneRun {

@@ -71,9 +71,21 @@ pub struct RunConfig {
     pub cell: CellSize,
     pub threads: Threads,
     pub progress: Mode,
+    /// Keep each label's slope sum and maximum in pass 1's scratch, for the zones pass
+    /// (`algo::tile::first_pass_with`); set by `detect --zones` in strict order.
+    pub zone_slopes: bool,
 }
 
 impl RunConfig {
+    /// Whether pass 1 keeps the zone slopes: asked for, and the zones are pass 1's components
+    /// (the paper's method in strict order).
+    pub fn keeps_zone_slopes(&self) -> bool {
+        use crate::algo::params::{Method, Order};
+        self.zone_slopes
+            && self.params.method() == Method::Paper
+            && self.params.order() == Order::Strict
+    }
+
     /// The configuration of a `width × height` raster processed in tiles of `tile_size`
     /// pixels (rounded up for the quadtree, see [`Params::tile_for`]).
     pub fn new(
@@ -91,6 +103,7 @@ impl RunConfig {
             cell,
             threads,
             progress,
+            zone_slopes: false,
         })
     }
 

@@ -9,7 +9,7 @@ use crate::algo::grid::{TileGrid, TileId, Window};
 use crate::algo::mask::class;
 use crate::algo::sample::Sample;
 use crate::algo::stitch::{SeamTable, Stitcher};
-use crate::algo::tile::{first_pass, Checks, Seams, TileInput};
+use crate::algo::tile::{first_pass_with, Checks, Seams, TileInput};
 use crate::engine::config::RunConfig;
 use crate::engine::driver::{drive, drive_tiles, Feeder, Progress};
 use crate::engine::{
@@ -30,6 +30,8 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     let mut order = grid.reading_order(READ_BAND_PX);
     let mut interior_zones = 0u64;
     let mut stitcher = Stitcher::new(grid, params.connectivity(), params.merge_tolerance());
+    // (A kept tile without zone slopes is still reused: the zones pass then takes its slope
+    // from the DSM, to the same values.)
     order.retain(|&id| match scratch.reuse(grid.index(id)) {
         Some(fp) => {
             interior_zones += fp.interior_zones;
@@ -94,7 +96,7 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     let (spare_tx, spare_rx) = unbounded::<Vec<T>>();
     // The kernel: first pass of one tile, scratch kept, seams handed to the sink.
     let compute = |mut input: TileInput<T>| -> Result<(Seams, u64, Checks)> {
-        let fp = first_pass(&mut input, params, cell);
+        let fp = first_pass_with(&mut input, params, cell, cfg.keeps_zone_slopes());
         // Window buffers go back to the readers: steady memory, no page faults.
         let _ = spare_tx.send(input.dsm);
         let _ = spare_tx.send(input.dtm);

@@ -29,14 +29,22 @@ use crate::engine::progress::Mode;
 use crate::engine::ClassSource;
 use crate::error::{Error, Result};
 
-/// What a worker of the first zones pass reads: the classes and the slope of a tile's core.
+/// What a worker of the first zones pass reads: the classes and the slope of a tile's core
+/// (or, when pass 1 kept them, its labels' slope sums: see [`zones::LabelSlopes`]).
 pub trait ZoneSource: ClassSource {
     fn slope(&mut self, id: TileId) -> Result<Vec<f64>>;
+    fn label_slopes(&mut self, id: TileId) -> Result<Option<zones::LabelSlopes>> {
+        let _ = id;
+        Ok(None)
+    }
 }
 
 impl<Z: ZoneSource> ZoneSource for std::sync::MutexGuard<'_, Z> {
     fn slope(&mut self, id: TileId) -> Result<Vec<f64>> {
         (**self).slope(id)
+    }
+    fn label_slopes(&mut self, id: TileId) -> Result<Option<zones::LabelSlopes>> {
+        (**self).label_slopes(id)
     }
 }
 
@@ -65,6 +73,9 @@ impl<Z: ZoneSource> zones::ZoneInput for AsInput<Z> {
     }
     fn slope(&mut self, id: TileId) -> Result<Vec<f64>> {
         self.0.slope(id)
+    }
+    fn label_slopes(&mut self, id: TileId) -> Result<Option<zones::LabelSlopes>> {
+        self.0.label_slopes(id)
     }
 }
 

@@ -431,6 +431,29 @@ pub fn refused_with(args: &[&str], needle: &str) -> String {
     err
 }
 
+/// Every feature of a zones GeoPackage as text (id, attributes, geometry WKT), sorted: two
+/// files hold the same zones exactly when these are equal.
+pub fn zone_features(path: &Path) -> Vec<String> {
+    use gdal::vector::LayerAccess;
+    let ds = gdal::Dataset::open(path).unwrap();
+    let mut out = Vec::new();
+    for name in ["landing_zones", "touchdown"] {
+        let mut l = ds.layer_by_name(name).unwrap();
+        for f in l.features() {
+            let fields: Vec<String> = (0..f.field_count())
+                .map(|i| format!("{:?}", f.field(i).unwrap()))
+                .collect();
+            out.push(format!(
+                "{name} {} {}",
+                fields.join(","),
+                f.geometry().unwrap().wkt().unwrap()
+            ));
+        }
+    }
+    out.sort();
+    out
+}
+
 /// Distance from `p` to the polyline `line`.
 pub fn distance_to_line(p: (f64, f64), line: &[(f64, f64)]) -> f64 {
     line.windows(2)
