@@ -16,7 +16,9 @@
 //! Output is canonical — corners only, each ring starting at its first vertex in row-major
 //! order, polygons and holes sorted — so a zone's geometry is the same for every tile size.
 
-use std::collections::HashMap;
+// Vertices are hashed by the million in big zones: a fast hash, not SipHash (no untrusted
+// keys here).
+use rustc_hash::FxHashMap as HashMap;
 
 use crate::algo::grid::Rect;
 use crate::algo::label::Labels;
@@ -281,7 +283,7 @@ fn corners_only(ring: &[Pt]) -> Vec<Pt> {
 
 /// Cuts a ring at every vertex it passes twice into simple rings.
 fn split_simple(ring: Vec<Pt>) -> Vec<Vec<Pt>> {
-    let mut seen: HashMap<Pt, usize> = HashMap::new();
+    let mut seen: HashMap<Pt, usize> = HashMap::default();
     let mut stack: Vec<Pt> = Vec::with_capacity(ring.len());
     let mut out = Vec::new();
     for p in ring {
