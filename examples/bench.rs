@@ -182,6 +182,21 @@ fn main() {
         &big_out,
         "-q",
     ]);
+    // The same mosaic with --zones: memory flat with 16× the zones and seams?
+    let big_zones = s(&dir.join("zones-16x.gpkg"));
+    let bigz = timed(&[
+        bin,
+        "detect",
+        "--dsm",
+        &s(&big.0),
+        "--dtm",
+        &s(&big.1),
+        "--out",
+        &big_out,
+        "--zones",
+        &big_zones,
+        "-q",
+    ]);
     let _ = std::fs::remove_file(&slope);
 
     let (g, d, t, t1) = (median(gd), median(dec), median(det.clone()), median(one));
@@ -223,12 +238,14 @@ fn main() {
         println!("| baseline `{baseline} detect` | {b:.2} s, {brss:.0} MiB; this build / baseline **{:.2}** (time), {:.2} (RSS) |", t / b, rss / brss);
     }
     println!("| peak RSS of detect, {:.0} Mpx (4×4 VRT mosaic of the same pair) | **{:.0} MiB** ({:+.0} %), {:.1} s ({:.1} Mpx/s) |", 16.0 * mpx, bigm.rss_mib, 100.0 * (bigm.rss_mib / rss - 1.0), bigm.wall, 16.0 * mpx / bigm.wall);
+    println!("| peak RSS of detect --zones, {:.0} Mpx (the same mosaic) | **{:.0} MiB** ({:+.0} % of the {mpx:.0} Mpx run), {:.1} s ({:.1} Mpx/s) |", 16.0 * mpx, bigz.rss_mib, 100.0 * (bigz.rss_mib / zrss - 1.0), bigz.wall, 16.0 * mpx / bigz.wall);
     let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
     println!();
     println!("per pass (one run with --summary): pass 1 (decode, slope, labelling, scratch) {:.2} s, stitch {:.4} s, pass 2 (relabel, classify, write) {:.2} s, COG (copy, overviews) {:.2} s; scratch {:.2} bytes/pixel",
         j["seconds"]["pass1"].as_f64().unwrap(), j["seconds"]["stitch"].as_f64().unwrap(), j["seconds"]["pass2"].as_f64().unwrap(), j["seconds"]["cog"].as_f64().unwrap(),
         j["scratch_bytes"].as_f64().unwrap() / (size * size) as f64);
     println!("all times in seconds of wall clock; England at 1 m (1.3e11 px) at {:.1} Mpx/s: {:.1} h on this machine", mpx / t, 1.3e11 / (mpx / t * 1e6) / 3600.0);
+    println!("with --zones at {:.1} Mpx/s: {:.1} h (at the mosaic's {:.1} Mpx/s: {:.1} h)", mpx / z, 1.3e11 / (mpx / z * 1e6) / 3600.0, 16.0 * mpx / bigz.wall, 1.3e11 / (16.0 * mpx / bigz.wall * 1e6) / 3600.0);
 }
 
 /// A 4×4 mosaic of the same pair: 16 wrapper VRTs, each shifted, behind one VRT per model.
