@@ -245,7 +245,13 @@ fn main() {
         j["seconds"]["pass1"].as_f64().unwrap(), j["seconds"]["stitch"].as_f64().unwrap(), j["seconds"]["pass2"].as_f64().unwrap(), j["seconds"]["cog"].as_f64().unwrap(),
         j["scratch_bytes"].as_f64().unwrap() / (size * size) as f64);
     println!("all times in seconds of wall clock; England at 1 m (1.3e11 px) at {:.1} Mpx/s: {:.1} h on this machine", mpx / t, 1.3e11 / (mpx / t * 1e6) / 3600.0);
-    println!("with --zones at {:.1} Mpx/s: {:.1} h (at the mosaic's {:.1} Mpx/s: {:.1} h)", mpx / z, 1.3e11 / (mpx / z * 1e6) / 3600.0, 16.0 * mpx / bigz.wall, 1.3e11 / (16.0 * mpx / bigz.wall * 1e6) / 3600.0);
+    println!(
+        "with --zones at {:.1} Mpx/s: {:.1} h (at the mosaic's {:.1} Mpx/s: {:.1} h)",
+        mpx / z,
+        1.3e11 / (mpx / z * 1e6) / 3600.0,
+        16.0 * mpx / bigz.wall,
+        1.3e11 / (16.0 * mpx / bigz.wall * 1e6) / 3600.0
+    );
 }
 
 /// A 4×4 mosaic of the same pair: 16 wrapper VRTs, each shifted, behind one VRT per model.

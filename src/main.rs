@@ -63,6 +63,35 @@ fn stop_cleanly_on_signals() {
     }
 }
 
+/// `-v`: info lines, `-vv`: debug lines and GDAL's debug output; RFC 3339 UTC timestamps when
+/// stderr is a log rather than a terminal (as the progress lines have).
+fn init_logging(verbose: u8) {
+    use std::io::{IsTerminal, Write};
+    let level = match verbose {
+        0 => log::LevelFilter::Warn,
+        1 => log::LevelFilter::Info,
+        _ => log::LevelFilter::Debug,
+    };
+    let terminal = std::io::stderr().is_terminal();
+    env_logger::Builder::new()
+        .filter_level(level)
+        .format(move |buf, record| {
+            let level = record.level().to_string().to_lowercase();
+            if terminal {
+                writeln!(buf, "{level}: {}", record.args())
+            } else {
+                let now = landing_sites::engine::progress::rfc3339(std::time::SystemTime::now());
+                writeln!(buf, "{now} {level}: {}", record.args())
+            }
+        })
+        .init();
+    if verbose >= 2 {
+        // GDAL emits its debug messages only with CPL_DEBUG; they reach the log through the
+        // error handler (`detect::configure_gdal`).
+        let _ = gdal::config::set_config_option("CPL_DEBUG", "ON");
+    }
+}
+
 fn main() -> ExitCode {
     limit_malloc_arenas();
     stop_cleanly_on_signals();
@@ -74,6 +103,7 @@ fn main() -> ExitCode {
         Ok(c) => c,
         Err(e) => e.exit(),
     };
+    init_logging(cli.verbose);
     // A panic is a failure while running (exit 1), never a crash code: unwinding has removed
     // the work directory by the time it is caught (the panic message is printed by the hook).
     let result = std::panic::catch_unwind(|| cli::dispatch(cli.command));

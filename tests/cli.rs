@@ -855,3 +855,79 @@ fn min_radius_keeps_exactly_the_zones_that_hold_a_disc_for_every_tile_size() {
     ]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+/// `-v` says what each step did, `-vv` adds GDAL's own debug messages; in a log (stderr not a
+/// terminal, as here) every progress and log line starts with an RFC 3339 UTC timestamp.
+#[test]
+fn verbose_logs_are_timestamped_and_vv_passes_gdal_debug_through() {
+    let t = tempfile::tempdir().unwrap();
+    let (dsm, dtm) = common::athens();
+    let out = t.path().join("o.tif");
+    let stamped = |l: &str| {
+        let b = l.as_bytes();
+        l.len() > 21 && b[4] == b'-' && b[10] == b'T' && b[19] == b'Z' && b[20] == b' '
+    };
+    let quiet = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&out),
+    ]);
+    let quiet = String::from_utf8_lossy(&quiet.stderr).to_string();
+    assert!(!quiet.contains("info:"), "{quiet}");
+    let v = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&out),
+        "-v",
+    ]);
+    let v = String::from_utf8_lossy(&v.stderr).to_string();
+    for want in [
+        "info: DSM: ",
+        "info: grid: 400 × 400 px",
+        "info: published ",
+        "pass 1: done, 1/1 tiles",
+    ] {
+        assert!(v.contains(want), "{want:?} in {v}");
+    }
+    // Every line but the final summary line is timestamped.
+    let lines: Vec<&str> = v.lines().collect();
+    assert!(lines[..lines.len() - 1].iter().all(|l| stamped(l)), "{v}");
+    assert!(!v.contains("debug:"), "{v}");
+    let vv = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&out),
+        "-vv",
+    ]);
+    let vv = String::from_utf8_lossy(&vv.stderr).to_string();
+    assert!(
+        vv.contains("debug: GDAL: GDALOpen("),
+        "GDAL's CPL_DEBUG output: {vv}"
+    );
+    // synth reports its steps too.
+    let sy = run_ok(&[
+        "synth",
+        "--out",
+        s(&t.path().join("sc")),
+        "--size",
+        "200",
+        "150",
+    ]);
+    let sy = String::from_utf8_lossy(&sy.stderr).to_string();
+    assert!(
+        sy.contains("synth: generating 200 × 150 px") && sy.contains("synth: done, 2/2 steps"),
+        "{sy}"
+    );
+}

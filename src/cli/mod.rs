@@ -21,6 +21,11 @@ Cloud-Optimised GeoTIFF.\n\nExit codes: 0 success, 1 failure while running, 2 ba
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
+    /// More log lines on stderr: -v what each step did (inputs, grid, tiles, outputs, timings),
+    /// -vv also debugging detail and GDAL's own debug messages (CPL_DEBUG). Timestamped when
+    /// stderr is not a terminal
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
 }
 
 #[derive(Subcommand)]

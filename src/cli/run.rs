@@ -225,7 +225,15 @@ fn run_synth(c: SynthCli) -> Result<(), Error> {
         truth: true,
     };
     p.validate(c.tiles)?;
-    let files = landing_sites::scene::write_scene(&generate(&p), &c.out, c.tiles)?;
+    use landing_sites::engine::progress::{Pass, Unit};
+    let pass = Pass::start(Mode::detect(false), "synth", 2, Unit::Steps);
+    pass.step(&format!("generating {} × {} px", p.width, p.height));
+    let scene = generate(&p);
+    pass.inc(1);
+    pass.step(&format!("writing {}", c.out.display()));
+    let files = landing_sites::scene::write_scene(&scene, &c.out, c.tiles)?;
+    pass.inc(1);
+    pass.finish();
     println!(
         "{}",
         serde_json::to_string_pretty(&files).expect("serialisable")

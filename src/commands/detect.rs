@@ -190,28 +190,7 @@ pub struct Seconds {
 pub const SUMMARY_SCHEMA: &str = "landing-sites.summary/2";
 
 /// `t` as an RFC 3339 UTC timestamp (`2026-12-15T07:31:04Z`).
-fn rfc3339(t: std::time::SystemTime) -> String {
-    let secs = t
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs()) as i64;
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!(
-        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
-        rem / 3600,
-        rem % 3600 / 60,
-        rem % 60
-    )
-}
+use crate::engine::progress::rfc3339;
 
 fn input_summary(r: &RasterInfo) -> InputSummary {
     InputSummary {
@@ -268,6 +247,9 @@ pub fn configure_gdal(quiet: bool) {
         }
         if class == gdal::errors::CplErrType::Warning && !quiet {
             eprintln!("warning: GDAL: {msg}");
+        }
+        if class == gdal::errors::CplErrType::Debug {
+            log::debug!("{msg}");
         }
     });
 }
@@ -565,18 +547,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         checks::one_sided_crs(&dsm, &dtm),
         &mut accepted,
     )?;
-    let mut cfg = RunConfig::new(
-        dsm.width,
-        dsm.height,
-        args.params,
-        cell,
-        args.tile_size,
-        args.threads,
-        args.progress,
-    )?;
-    // Pass 1 keeps the zones' slope sums (=pixel: the per-pixel reference of the tests).
-    cfg.zone_slopes = args.zones.is_some()
-        && std::env::var("LANDING_SITES_ZONE_SLOPES").as_deref() != Ok("pixel");
+    let cfg = run_config(args, &dsm, &dtm, cell)?;
     // With --state: keys of every tile's inputs, and the shortcut when nothing changed.
     let plan = match &state {
         Some(st) => Some(plan_state(st, args, &dsm, &dtm, &cfg.grid, cell, &|w| {
@@ -826,6 +797,7 @@ fn zones_step(
         _ => None,
     };
     let tmp = work.join(zones_file(z));
+    log::info!("zones: into {}", tmp.display());
     let (d, reused) = crate::commands::post::write_zones(
         cfg,
         classes,
@@ -834,6 +806,13 @@ fn zones_step(
         place,
         (reuse, Some(scratch)),
     )?;
+    log::info!(
+        "zones: {} written{}",
+        d.zones,
+        reused.map_or(String::new(), |r| format!(
+            ", {r} tiles' zones kept from the state"
+        ))
+    );
     Ok((Some(d), reused))
 }
 
@@ -849,7 +828,62 @@ fn update_postgis(
     };
     let staged = work.join(zones_file(conn));
     let metadata = run_metadata(args, inputs, cell);
-    postgis::update(&conn.to_string_lossy(), &staged, &metadata).map(Some)
+    let u = postgis::update(&conn.to_string_lossy(), &staged, &metadata)?;
+    log::info!(
+        "PostGIS: {} zone rows kept, {} deleted, {} inserted, committed",
+        u.kept,
+        u.deleted,
+        u.inserted
+    );
+    Ok(Some(u))
+}
+
+/// The run's configuration, and what `-v` says of the inputs and the grid.
+fn run_config(
+    args: &DetectArgs,
+    dsm: &RasterInfo,
+    dtm: &RasterInfo,
+    cell: CellSize,
+) -> Result<RunConfig> {
+    let mut cfg = RunConfig::new(
+        dsm.width,
+        dsm.height,
+        args.params,
+        cell,
+        args.tile_size,
+        args.threads,
+        args.progress,
+    )?;
+    // Pass 1 keeps the zones' slope sums (=pixel: the per-pixel reference of the tests).
+    cfg.zone_slopes = args.zones.is_some()
+        && std::env::var("LANDING_SITES_ZONE_SLOPES").as_deref() != Ok("pixel");
+    for r in [dsm, dtm] {
+        log::info!(
+            "{}: {} ({} file{}), {} × {} px, {}, nodata {}, {}",
+            r.role,
+            r.path.display(),
+            r.files,
+            if r.files == 1 { "" } else { "s" },
+            r.width,
+            r.height,
+            r.data_type,
+            r.nodata.value.map_or("none".to_string(), |v| v.to_string()),
+            r.wkt.as_deref().map_or("no CRS".to_string(), io::crs_name)
+        );
+    }
+    let g = cfg.grid;
+    log::info!(
+        "grid: {} × {} px of {} × {} m in {} tiles of {} px, {} threads",
+        g.width(),
+        g.height(),
+        cell.dx(),
+        cell.dy(),
+        g.len(),
+        g.tile_size(),
+        cfg.threads.get()
+    );
+    log::debug!("parameters: {:?}", args.params);
+    Ok(cfg)
 }
 
 /// What every output records of the run (the COG's metadata, the zones' layer metadata, the
@@ -1013,6 +1047,7 @@ fn publish(
         staged.bytes(&real(p), &json)?;
     }
     staged.commit()?;
+    log::info!("published {}", args.out.display());
     if args.summary.as_ref().is_some_and(|p| is_stdout(p)) {
         print_json(&json)?;
     }
@@ -1171,15 +1206,4 @@ pub fn metadata(
     .chain(method)
     .map(|(k, v)| (k.to_string(), v))
     .collect()
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn rfc3339_by_hand_matches_known_dates() {
-        let at = |s: u64| super::rfc3339(std::time::UNIX_EPOCH + std::time::Duration::from_secs(s));
-        assert_eq!(at(0), "1970-01-01T00:00:00Z");
-        assert_eq!(at(951_782_400), "2000-02-29T00:00:00Z");
-        assert_eq!(at(1_797_312_664), "2026-12-15T05:31:04Z");
-    }
 }

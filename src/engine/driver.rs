@@ -19,7 +19,7 @@ use std::sync::Mutex;
 use crossbeam_channel::{bounded, unbounded, Receiver};
 
 use crate::engine::config::Threads;
-use crate::engine::progress::{Mode, Pass};
+use crate::engine::progress::{Mode, Pass, Unit};
 use crate::error::{Error, Result};
 
 /// The first error of any thread of a pass, and a flag that tells the others to stop.
@@ -75,6 +75,8 @@ pub struct Progress {
     pub mode: Mode,
     pub name: &'static str,
     pub total: u64,
+    /// Pixels of all the pass's tiles (for the rate shown).
+    pub pixels: u64,
 }
 
 /// Runs `kernel` on every item of `items` on `threads` workers, each with the state `open`
@@ -102,7 +104,14 @@ where
         .thread_name(|i| format!("compute-{i}"))
         .build()
         .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
-    let bar = Pass::start(progress.mode, progress.name, progress.total);
+    let bar = Pass::start(
+        progress.mode,
+        progress.name,
+        progress.total,
+        Unit::Tiles {
+            pixels: progress.pixels,
+        },
+    );
     let failure = Failure::default();
     let failure = &failure;
     std::thread::scope(|s| {
@@ -185,7 +194,14 @@ where
         ..progress
     };
     if threads.get() == 1 {
-        let bar = Pass::start(progress.mode, progress.name, progress.total);
+        let bar = Pass::start(
+            progress.mode,
+            progress.name,
+            progress.total,
+            Unit::Tiles {
+                pixels: progress.pixels,
+            },
+        );
         let failure = Failure::default();
         failure.guard("the tile loop", || {
             let mut state = open()?;
@@ -239,6 +255,7 @@ mod tests {
             mode: Mode::Quiet,
             name,
             total: 0,
+            pixels: 0,
         }
     }
 

@@ -43,6 +43,11 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     });
     stats.tiles_reused = (grid.len() - order.len()) as u64;
     stats.tiles_computed = order.len() as u64;
+    log::info!(
+        "pass 1: {} tiles to compute, {} kept from an earlier run",
+        stats.tiles_computed,
+        stats.tiles_reused
+    );
     stats.seconds_pass1 = pass1(cfg, &order, inputs, scratch, &mut |seams, zones, checks| {
         stitcher.add(seams);
         interior_zones += zones;
@@ -54,6 +59,11 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     let table: SeamTable = stitcher.finish(cfg.cell, params);
     stats.zones = interior_zones + table.zones;
     stats.seconds_stitch = t.elapsed().as_secs_f64();
+    log::info!(
+        "stitch: {} seam components; {} large flat components",
+        stats.seam_components,
+        stats.zones
+    );
 
     let all: Vec<usize> = (0..grid.len()).collect();
     let (counts, secs) = pass2(cfg, &all, &table, scratch, writer)?;
@@ -91,6 +101,7 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
         mode: cfg.progress,
         name: "pass 1",
         total: tiles.len() as u64,
+        pixels: tiles.iter().map(|&id| grid.core(id).len() as u64).sum(),
     };
     // Spare window buffers; as many circulate as windows can be in flight.
     let (spare_tx, spare_rx) = unbounded::<Vec<T>>();
@@ -251,6 +262,10 @@ pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
         mode: cfg.progress,
         name: "pass 2",
         total: tiles.len() as u64,
+        pixels: tiles
+            .iter()
+            .map(|&i| grid.core(grid.id(i)).len() as u64)
+            .sum(),
     };
     let kernel = |_: &mut (), index: usize| {
         let fp = scratch.get(index)?;

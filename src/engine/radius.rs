@@ -51,6 +51,7 @@ pub fn filter_on<W: ClassSource>(
         mode,
         name,
         total: 0,
+        pixels: (grid.width() * grid.height()) as u64,
     };
     drive_tiles(
         threads,

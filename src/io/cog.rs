@@ -439,7 +439,7 @@ pub fn write_cog(
     ptrs.push(std::ptr::null_mut());
     let name = CString::new(dst.to_string_lossy().as_bytes()).expect("path without NUL");
     let mut state = CopyProgress {
-        pass: Pass::start(progress, "COG", 100),
+        pass: Pass::start(progress, "COG", 100, crate::engine::progress::Unit::Percent),
         reported: 0,
     };
     // SAFETY: the driver, the name, the source, the NULL-terminated options (whose strings
