@@ -228,6 +228,8 @@ fn output_is_a_valid_cog_with_georeferencing_colours_and_metadata() {
             "dsm.tif",
             "dtm.tif",
             "preview.png",
+            "preview.png.aux.xml",
+            "preview.wld",
             "summary.json",
             "zones.tif",
             "zones.tif.aux.xml"
@@ -282,11 +284,49 @@ fn output_is_a_valid_cog_with_georeferencing_colours_and_metadata() {
     for k in ["pass1", "stitch", "pass2", "cog", "total"] {
         assert!(j["seconds"][k].as_f64().is_some(), "seconds.{k}");
     }
-    // The preview is a paletted PNG no larger than the raster.
+    // The preview: an RGBA PNG whose map part GDAL (reading the world file and the CRS in its
+    // side file) places exactly on the COG, pixel for pixel in the class colours, with a title
+    // above and the legend's swatches below.
     let p = gdal::Dataset::open(&preview).unwrap();
     assert_eq!(p.driver().short_name(), "PNG");
-    assert_eq!(p.raster_size(), (800, 800));
-    assert!(p.rasterband(1).unwrap().color_table().is_some());
+    assert_eq!(p.raster_count(), 4);
+    let (pw, phh) = p.raster_size();
+    assert!(pw >= 800 && phh > 800, "{pw} × {phh}");
+    assert!(p.spatial_ref().unwrap() == ds.spatial_ref().unwrap());
+    let (pg, cg) = (p.geo_transform().unwrap(), ds.geo_transform().unwrap());
+    assert_eq!((pg[0], pg[1], pg[5]), (cg[0], cg[1], cg[5]));
+    let title_rows = (cg[3] - pg[3]) / pg[5];
+    assert!(
+        title_rows > 0.0 && title_rows.fract() == 0.0,
+        "{title_rows}"
+    );
+    let top = title_rows as usize;
+    let rgba: Vec<Vec<u8>> = (1..=4)
+        .map(|b| {
+            p.rasterband(b)
+                .unwrap()
+                .read_as::<u8>((0, 0), (pw, phh), (pw, phh), None)
+                .unwrap()
+                .data()
+                .to_vec()
+        })
+        .collect();
+    let at = |x: usize, y: usize| [0, 1, 2, 3].map(|b| rgba[b][y * pw + x]);
+    let colour = |v: u8| {
+        let e = ct.entry_as_rgb(v as usize).unwrap();
+        [e.r as u8, e.g as u8, e.b as u8, e.a as u8]
+    };
+    for y in 0..800 {
+        for x in 0..800 {
+            assert_eq!(at(x, top + y), colour(px[y * 800 + x]), "map pixel {x},{y}");
+        }
+    }
+    let swatch = (top + 800..phh).any(|y| (0..pw).any(|x| at(x, y) == colour(1)));
+    assert!(swatch, "the legend shows the landing colour below the map");
+    assert!(
+        (0..top).all(|y| (0..pw).all(|x| at(x, y)[3] == 255)),
+        "an opaque title band"
+    );
     // Progress went to stderr as plain lines (stderr is not a terminal here).
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(

@@ -475,7 +475,8 @@ pub struct DetectCli {
     /// Also write a JSON summary: inputs, grid, parameters, pixels per class, zones, timings
     #[arg(long, value_name = "SUMMARY.json")]
     summary: Option<PathBuf>,
-    /// Also write a downsampled PNG preview in the class colours
+    /// Also write a PNG preview: the map in the class colours with a title, scale bar and
+    /// legend, and a world file (FILE.wld) beside it
     #[arg(long, value_name = "PREVIEW.png")]
     preview: Option<PathBuf>,
     /// Footprint-aware safety: a zone counts only if a disc of this radius (metres) of landing

@@ -728,7 +728,11 @@ fn produce(
     cog::name_classes(&cog_tmp)?;
     let t = Instant::now();
     if args.preview.is_some() {
-        preview::write_preview(&cog_tmp, &work.join(PREVIEW_FILE))?;
+        let text = preview::PreviewText {
+            title: preview_title(args, cfg.cell),
+            counts: stats.class_counts,
+        };
+        preview::write_preview(&cog_tmp, &work.join(PREVIEW_FILE), &text)?;
     }
     Ok(Made {
         zones,
@@ -886,6 +890,34 @@ fn run_config(
     Ok(cfg)
 }
 
+/// The preview's title: the parameters that decide what is landing.
+fn preview_title(args: &DetectArgs, cell: CellSize) -> String {
+    let p = &args.params;
+    let mut t = format!(
+        "landing-sites {}: slope <= {}°, area >= {} m², objects > {} m, {} order, {}-connected, cell {} m",
+        crate::VERSION,
+        p.max_slope_deg(),
+        p.min_area_m2(),
+        p.object_height_m(),
+        match p.order() {
+            crate::Order::Strict => "strict",
+            crate::Order::Paper => "paper",
+        },
+        match p.connectivity() {
+            crate::Connectivity::Eight => 8,
+            crate::Connectivity::Four => 4,
+        },
+        cell.dx()
+    );
+    if let Some(r) = args.min_radius {
+        t.push_str(&format!(", disc >= {r} m"));
+    }
+    if let crate::Method::Quadtree(_) = p.method() {
+        t.push_str(", quadtree method");
+    }
+    t
+}
+
 /// What every output records of the run (the COG's metadata, the zones' layer metadata, the
 /// PostGIS metadata table): the parameters, with units in the names.
 fn run_metadata(args: &DetectArgs, inputs: &GdalInputs, cell: CellSize) -> Vec<(String, String)> {
@@ -1037,7 +1069,19 @@ fn publish(
         staged.file(Path::new(&format!("{}.aux.xml", out.display())), &aux)?;
     }
     if let Some(p) = &args.preview {
-        staged.file(&real(p), &work.join(PREVIEW_FILE))?;
+        let png = work.join(PREVIEW_FILE);
+        staged.file(&real(p), &png)?;
+        // Its world file and GDAL's side file with the CRS, beside it.
+        let (wld, aux) = (
+            png.with_extension("wld"),
+            work.join(format!("{PREVIEW_FILE}.aux.xml")),
+        );
+        if wld.exists() {
+            staged.file(&real(p).with_extension("wld"), &wld)?;
+        }
+        if aux.exists() {
+            staged.file(Path::new(&format!("{}.aux.xml", real(p).display())), &aux)?;
+        }
     }
     if let Some(z) = args.zones.as_ref().filter(|z| !postgis::is_postgis(z)) {
         staged.file(&real(z), &work.join(zones_file(z)))?;
