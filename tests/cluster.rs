@@ -489,3 +489,127 @@ fn slurm_scripts_carry_time_memory_account_and_any_sbatch_option() {
     let o = run(&["slurm", "--state", s(&st), "--sbatch-arg", "qos normal"]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+/// `plan` takes every detect option that changes the output: exclusion layers (pass 1), the
+/// radius filter, zones, preview, summary and COG creation options (publish). The cluster's
+/// COG, zones and class counts equal single-machine detect with the same options.
+#[test]
+fn plan_carries_every_output_option_to_the_steps() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path());
+    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
+    let roads = sc.join("roads.gpkg");
+    let opts = [
+        "--tile-size",
+        "128",
+        "--min-radius",
+        "2",
+        "--exclude",
+        s(&roads),
+        "--exclude-buffer",
+        "3",
+        "--min-area",
+        "40",
+    ];
+    let single = t.path().join("single");
+    std::fs::create_dir_all(&single).unwrap();
+    let (sz, sj, so) = (
+        single.join("z.gpkg"),
+        single.join("s.json"),
+        single.join("o.tif"),
+    );
+    let mut a = vec!["detect", "--dsm", s(&dsm), "--dtm", s(&dtm)];
+    a.extend([
+        "--out",
+        s(&so),
+        "--zones",
+        s(&sz),
+        "--summary",
+        s(&sj),
+        "-q",
+    ]);
+    a.extend(opts);
+    run_ok(&a);
+    let st = t.path().join("state");
+    let cl = t.path().join("cluster");
+    std::fs::create_dir_all(&cl).unwrap();
+    let (cz, cj, cp, co) = (
+        cl.join("z.gpkg"),
+        cl.join("s.json"),
+        cl.join("p.png"),
+        cl.join("o.tif"),
+    );
+    let mut a = vec![
+        "plan",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--state",
+        s(&st),
+        "--shards",
+        "3",
+    ];
+    a.extend([
+        "--zones",
+        s(&cz),
+        "--summary",
+        s(&cj),
+        "--preview",
+        s(&cp),
+        "-q",
+    ]);
+    a.extend(["-co", "COMPRESS=ZSTD"]);
+    a.extend(opts);
+    run_ok(&a);
+    steps_by_hand(&st, 3, &co);
+    assert_eq!(read_u8(&co).2, read_u8(&so).2, "classes");
+    validate_cog(&co);
+    let ds = gdal::Dataset::open(&co).unwrap();
+    use gdal::Metadata;
+    assert_eq!(
+        ds.metadata_item("COMPRESSION", "IMAGE_STRUCTURE")
+            .as_deref(),
+        Some("ZSTD")
+    );
+    assert_eq!(
+        common::zone_features(&cz),
+        common::zone_features(&sz),
+        "zones"
+    );
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let (j1, j2) = (read(&sj), read(&cj));
+    assert_eq!(j2["class_pixels"], j1["class_pixels"]);
+    assert_eq!(j2["landing_zones"], j1["landing_zones"]);
+    assert!(
+        j1["class_pixels"]["excluded"].as_u64().unwrap() > 0,
+        "the roads are class 5"
+    );
+    assert!(
+        cp.exists() && cl.join("p.wld").exists(),
+        "the preview and its world file"
+    );
+    // Bad options are refused by plan, before any step runs.
+    let (st2, shp) = (t.path().join("st2"), t.path().join("z.shp"));
+    let o = run(&[
+        "plan",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--state",
+        s(&st2),
+        "--shards",
+        "2",
+        "--zones",
+        s(&shp),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

@@ -107,6 +107,10 @@ pub struct PlanCli {
     /// Where `slurm`'s publish job writes the COG [default: DIR/landing-zones.tif]
     #[arg(long, value_name = "ZONES.tif")]
     out: Option<PathBuf>,
+    /// What `publish` writes besides the COG, and the exclusion layers pass 1 burns in: as
+    /// for detect
+    #[command(flatten)]
+    outputs: OutputsCli,
     /// No progress and no warnings on stderr (errors are still reported)
     #[arg(long, short)]
     quiet: bool,
@@ -452,6 +456,47 @@ pub struct MethodCli {
     merge_tolerance: f64,
 }
 
+/// The options that change what a run publishes, shared by `detect` and `plan`.
+#[derive(clap::Args)]
+pub struct OutputsCli {
+    /// Also write a JSON summary: inputs, grid, parameters, pixels per class, zones, timings
+    #[arg(long, value_name = "SUMMARY.json")]
+    pub summary: Option<PathBuf>,
+    /// Also write a PNG preview: the map in the class colours with a title, scale bar and
+    /// legend, and a world file (FILE.wld) beside it
+    #[arg(long, value_name = "PREVIEW.png")]
+    pub preview: Option<PathBuf>,
+    /// Footprint-aware safety: a zone counts only if a disc of this radius (metres) of landing
+    /// ground fits in it (raster edge and nodata are obstacles); others become class 2
+    #[arg(long, value_name = "M", allow_negative_numbers = true)]
+    pub min_radius: Option<f64>,
+    /// Also write the landing zones as polygons with area, centroid, WGS 84 touchdown point,
+    /// slope statistics and inscribed radius: .gpkg (with a touchdown layer), .geojson
+    /// (RFC 7946), .fgb, or a PostGIS database as PG:"dbname=… host=…" (updated in one
+    /// transaction; see docs/SERVING.md)
+    #[arg(long, value_name = "ZONES.gpkg|PG:…")]
+    pub zones: Option<PathBuf>,
+    /// An exclusion layer: any OGR vector (GeoPackage, Shapefile, GeoJSON, FlatGeobuf;
+    /// polygons, lines, points) or a raster mask (non-zero = excluded), in any CRS. Its pixels
+    /// become class 5 before zones are formed. Repeatable
+    #[arg(long, value_name = "PATH")]
+    pub exclude: Vec<String>,
+    /// Widen every excluded feature by this many metres (e.g. half a road's width plus a margin)
+    #[arg(
+        long,
+        value_name = "M",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub exclude_buffer: f64,
+    /// A creation option of GDAL's COG driver, as gdal_translate takes it (COMPRESS=ZSTD,
+    /// LEVEL=9, PREDICTOR=YES, BLOCKSIZE=256, OVERVIEW_RESAMPLING=MODE, …), over this tool's
+    /// defaults (DEFLATE level 1, 512-px blocks, NEAREST overviews). Repeatable; options the
+    /// driver does not take are refused with GDAL's message
+    #[arg(long = "co", value_name = "KEY=VALUE")]
+    pub co: Vec<String>,
+}
+
 #[derive(clap::Args)]
 pub struct DetectCli {
     /// Surface model: a raster file GDAL opens (GeoTIFF, .asc, VRT), a directory of tiles, or a
@@ -472,46 +517,12 @@ pub struct DetectCli {
     /// Worker threads [default: all cores]
     #[arg(long, value_name = "N")]
     threads: Option<usize>,
-    /// Also write a JSON summary: inputs, grid, parameters, pixels per class, zones, timings
-    #[arg(long, value_name = "SUMMARY.json")]
-    summary: Option<PathBuf>,
-    /// Also write a PNG preview: the map in the class colours with a title, scale bar and
-    /// legend, and a world file (FILE.wld) beside it
-    #[arg(long, value_name = "PREVIEW.png")]
-    preview: Option<PathBuf>,
-    /// Footprint-aware safety: a zone counts only if a disc of this radius (metres) of landing
-    /// ground fits in it (raster edge and nodata are obstacles); others become class 2
-    #[arg(long, value_name = "M", allow_negative_numbers = true)]
-    min_radius: Option<f64>,
-    /// Also write the landing zones as polygons with area, centroid, WGS 84 touchdown point,
-    /// slope statistics and inscribed radius: .gpkg (with a touchdown layer), .geojson
-    /// (RFC 7946), .fgb, or a PostGIS database as PG:"dbname=… host=…" (updated in one
-    /// transaction; see docs/SERVING.md)
-    #[arg(long, value_name = "ZONES.gpkg|PG:…")]
-    zones: Option<PathBuf>,
-    /// An exclusion layer: any OGR vector (GeoPackage, Shapefile, GeoJSON, FlatGeobuf;
-    /// polygons, lines, points) or a raster mask (non-zero = excluded), in any CRS. Its pixels
-    /// become class 5 before zones are formed. Repeatable
-    #[arg(long, value_name = "PATH")]
-    exclude: Vec<String>,
-    /// Widen every excluded feature by this many metres (e.g. half a road's width plus a margin)
-    #[arg(
-        long,
-        value_name = "M",
-        default_value_t = 0.0,
-        allow_negative_numbers = true
-    )]
-    exclude_buffer: f64,
+    #[command(flatten)]
+    outputs: OutputsCli,
     /// Go on although an input check failed, and record it in the summary: swapped-models,
     /// overlapping-tiles, one-sided-crs, skipped-tiles. Repeatable
     #[arg(long, value_enum, value_name = "CHECK")]
     accept: Vec<AcceptArg>,
-    /// A creation option of GDAL's COG driver, as gdal_translate takes it (COMPRESS=ZSTD,
-    /// LEVEL=9, PREDICTOR=YES, BLOCKSIZE=256, OVERVIEW_RESAMPLING=MODE, …), over this tool's
-    /// defaults (DEFLATE level 1, 512-px blocks, NEAREST overviews). Repeatable; options the
-    /// driver does not take are refused with GDAL's message
-    #[arg(long = "co", value_name = "KEY=VALUE")]
-    co: Vec<String>,
     /// A GDAL configuration option for this run, as every GDAL program takes it (e.g.
     /// --config GDAL_CACHEMAX 64, --config AWS_REGION eu-west-2). Repeatable
     #[arg(long = "config", num_args = 2, value_names = ["KEY", "VALUE"])]

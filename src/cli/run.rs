@@ -126,15 +126,15 @@ fn run_detect(c: DetectCli) -> Result<(), Error> {
         dtm: c.dtm,
         out: c.out,
         tile_size: c.tile_size,
-        summary: c.summary,
-        preview: c.preview,
+        summary: c.outputs.summary,
+        preview: c.outputs.preview,
         progress: Mode::detect(c.quiet),
         state: c.state,
-        min_radius: c.min_radius,
-        zones: c.zones,
-        exclude: c.exclude,
-        exclude_buffer: c.exclude_buffer,
-        creation_options: c.co,
+        min_radius: c.outputs.min_radius,
+        zones: c.outputs.zones,
+        exclude: c.outputs.exclude,
+        exclude_buffer: c.outputs.exclude_buffer,
+        creation_options: c.outputs.co,
         assign_srs: c.a_srs,
         accept: c
             .accept
@@ -195,6 +195,15 @@ fn run_plan(c: PlanCli) -> Result<(), Error> {
         threads: Threads::new(c.threads)?,
         out: c.out.as_deref(),
         quiet: c.quiet,
+        outputs: cluster::PlanOutputs {
+            summary: c.outputs.summary,
+            preview: c.outputs.preview,
+            min_radius_m: c.outputs.min_radius,
+            zones: c.outputs.zones,
+            exclude: c.outputs.exclude,
+            exclude_buffer_m: c.outputs.exclude_buffer,
+            creation_options: c.outputs.co,
+        },
     })?;
     if !c.quiet {
         eprintln!(

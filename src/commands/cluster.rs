@@ -46,6 +46,97 @@ pub struct Plan {
     /// Where `slurm`'s publish job writes when `slurm --out` is not given.
     #[serde(default)]
     pub out: Option<PathBuf>,
+    /// What `publish` writes besides the COG, and the exclusion layers of pass 1.
+    #[serde(default)]
+    pub outputs: PlanOutputs,
+}
+
+/// The `detect` options that change the published result, fixed by `plan` for every step:
+/// exclusion layers (pass 1), the radius filter, zones, summary, preview and COG creation
+/// options (`publish`).
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct PlanOutputs {
+    #[serde(default)]
+    pub summary: Option<PathBuf>,
+    #[serde(default)]
+    pub preview: Option<PathBuf>,
+    #[serde(default)]
+    pub min_radius_m: Option<f64>,
+    #[serde(default)]
+    pub zones: Option<PathBuf>,
+    #[serde(default)]
+    pub exclude: Vec<String>,
+    #[serde(default)]
+    pub exclude_buffer_m: f64,
+    #[serde(default)]
+    pub creation_options: Vec<String>,
+}
+
+impl PlanOutputs {
+    /// Everything that can be checked before any work, as `detect` checks it; paths made
+    /// absolute (the steps run elsewhere).
+    fn checked(mut self, d: &RasterInfo, t: &RasterInfo) -> Result<PlanOutputs> {
+        if let Some(r) = self.min_radius_m {
+            if !(r.is_finite() && r > 0.0) {
+                return Err(Error::Input(format!(
+                    "--min-radius must be a finite number greater than 0, got {r}"
+                )));
+            }
+        }
+        cog::check_cog_options(&self.creation_options)?;
+        let abs = |p: &Path| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+        for (p, what) in [
+            (&mut self.summary, "--summary"),
+            (&mut self.preview, "--preview"),
+        ] {
+            if let Some(x) = p {
+                target_dir(x, what)?;
+                *x = abs(x);
+            }
+        }
+        if let Some(z) = &mut self.zones {
+            if crate::io::postgis::is_postgis(z) {
+                crate::io::postgis::open(&z.to_string_lossy())?;
+            } else {
+                if crate::io::vector::ZonesFormat::for_path(z).is_none() {
+                    return Err(Error::Input(format!(
+                        "--zones {}: the extension names the format; use one of {}",
+                        z.display(),
+                        crate::io::vector::ZONES_EXTENSIONS
+                    )));
+                }
+                target_dir(z, "--zones")?;
+                *z = abs(z);
+            }
+        }
+        for layer in &mut self.exclude {
+            let p = Path::new(layer.as_str());
+            if p.exists() {
+                *layer = abs(p).display().to_string();
+            }
+        }
+        self.exclusion(d, t)?;
+        Ok(self)
+    }
+
+    /// The exclusion layers opened on the inputs' grid, if any.
+    fn exclusion(
+        &self,
+        d: &RasterInfo,
+        t: &RasterInfo,
+    ) -> Result<Option<crate::io::exclude::ExclusionLayers>> {
+        if self.exclude.is_empty() {
+            return Ok(None);
+        }
+        crate::io::exclude::ExclusionLayers::open(
+            &self.exclude,
+            self.exclude_buffer_m,
+            d.geo_transform,
+            d.wkt.clone().or_else(|| t.wkt.clone()),
+            (d.width, d.height),
+        )
+        .map(Some)
+    }
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
@@ -145,6 +236,7 @@ pub struct PlanRequest<'a> {
     /// Where `slurm`'s publish job writes.
     pub out: Option<&'a Path>,
     pub quiet: bool,
+    pub outputs: PlanOutputs,
 }
 
 /// `plan`: resolve and check the inputs, key every tile, fix the shard count.
@@ -159,6 +251,7 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
         threads,
         out,
         quiet,
+        ref outputs,
     } = *req;
     if shards == 0 {
         return Err(Error::Input("--shards must be at least 1".into()));
@@ -180,7 +273,17 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
     }
     let mode = if quiet { Mode::Quiet } else { Mode::Lines };
     let grid = RunConfig::new(d.width, d.height, params, cell, tile_size, threads, mode)?.grid;
-    let base_key = state::base_key(&params, &grid, d.geo_transform, &d.wkt, cell);
+    let outputs = outputs.clone().checked(&d, &t)?;
+    let mut base_key = state::base_key(&params, &grid, d.geo_transform, &d.wkt, cell);
+    // The exclusion layers' files count, as in detect: a changed layer reruns every tile.
+    for layer in &outputs.exclude {
+        for f in state::gdal_file_list(Path::new(layer))? {
+            let print =
+                serde_json::to_vec(&(&f, state::Fingerprint::of(&f).ok())).expect("serialises");
+            base_key = state::fnv(base_key, &print);
+        }
+    }
+    base_key = state::fnv(base_key, &outputs.exclude_buffer_m.to_le_bytes());
     let sources = state::input_sources(&d, &t, &grid, st.previous.as_ref())?;
     let keys = state::tile_keys(&grid, base_key, &sources);
     let abs = |r: &RasterInfo| {
@@ -201,6 +304,7 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
         shards: shards.min(grid.rows()),
         threads,
         out: out.map(|o| std::path::absolute(o).unwrap_or_else(|_| o.to_path_buf())),
+        outputs,
     };
     crate::engine::atomic::write(
         &dir.join("keys.json"),
@@ -228,7 +332,11 @@ pub fn pass1(dir: &Path, shard: usize, progress: Mode) -> Result<(usize, usize)>
         .copied()
         .filter(|&t| scratch.reuse(grid.index(t)).is_none())
         .collect();
-    let inputs = GdalInputs::new(o.dsm, o.dtm);
+    let exclusion = o.plan.outputs.exclusion(&o.dsm, &o.dtm)?;
+    let mut inputs = GdalInputs::new(o.dsm, o.dtm);
+    if let Some(layers) = exclusion {
+        inputs = inputs.with_exclusion(layers);
+    }
     engine::pass1(&o.cfg, &todo, &inputs, &scratch, &mut |_, _, _| {})?;
     Ok((mine.len() - todo.len(), todo.len()))
 }
@@ -339,10 +447,12 @@ pub fn classify(
     Ok(counts)
 }
 
-/// `publish --out`: the strips into one COG, renamed into place when complete.
+/// `publish --out`: the strips into one class raster, then what `plan` asked for — the radius
+/// filter, the zones, the COG, the preview, the summary — in a work directory beside `--out`,
+/// and all renamed into place together (a PostGIS target updated in one transaction first),
+/// as `detect` publishes.
 pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
     let o = open(dir, progress)?;
-    let grid = o.cfg.grid;
     let out_dir = target_dir(out, "--out")?;
     let strips: Vec<PathBuf> = (0..o.plan.shards).map(|i| strip_path(dir, i)).collect();
     if let Some(m) = strips.iter().position(|p| !p.exists()) {
@@ -366,16 +476,67 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
     dsm_named.given = o.plan.dsm_given.clone();
     let mut dtm_named = o.dtm.clone();
     dtm_named.given = o.plan.dtm_given.clone();
-    let metadata = detect::metadata(&o.plan.params, &dsm_named, &dtm_named, o.cfg.cell);
+    let mut metadata = detect::metadata(&o.plan.params, &dsm_named, &dtm_named, o.cfg.cell);
+    if let Some(r) = o.plan.outputs.min_radius_m {
+        metadata.push(("MIN_RADIUS_M".to_string(), r.to_string()));
+    }
     let classes = work.path().join("classes.tif");
-    let mut full = ClassRaster::create_for_cog(
-        &classes,
+    let counts = assemble(&o, &strips, &classes, &georef, &metadata)?;
+    let made = post_steps(&o, work.path(), &classes, counts, (&georef, &metadata))?;
+    let tmp = work.path().join("out.tif");
+    cog::write_cog(
+        &made.classes,
+        &tmp,
+        o.plan.threads.get(),
+        &o.plan.outputs.creation_options,
+        progress,
+    )?;
+    cog::name_classes(&tmp)?;
+    let outs = &o.plan.outputs;
+    if outs.preview.is_some() {
+        let text = crate::io::preview::PreviewText {
+            title: detect::preview_title(&o.plan.params, outs.min_radius_m, o.cfg.cell),
+            counts: made.counts,
+        };
+        crate::io::preview::write_preview(&tmp, &work.path().join("preview.png"), &text)?;
+    }
+    if let Some(z) = outs
+        .zones
+        .as_ref()
+        .filter(|z| crate::io::postgis::is_postgis(z))
+    {
+        let staged = work.path().join(detect::zones_file(z));
+        crate::io::postgis::update(&z.to_string_lossy(), &staged, &metadata)?;
+    }
+    stage_all(&o, out, work.path(), &made)
+}
+
+/// The classes of every strip copied into one raster at `classes`; returns the pixels per
+/// class.
+fn assemble(
+    o: &Opened,
+    strips: &[PathBuf],
+    classes: &Path,
+    georef: &GeoRef,
+    metadata: &[(String, String)],
+) -> Result<[u64; crate::algo::mask::class::COUNT]> {
+    use crate::algo::mask::class;
+    let grid = o.cfg.grid;
+    // The COG's overviews are built as tiles are written, unless the radius filter rewrites it.
+    let create = if o.plan.outputs.min_radius_m.is_none() {
+        ClassRaster::create_for_cog
+    } else {
+        ClassRaster::create
+    };
+    let mut full = create(
+        classes,
         grid.width(),
         grid.height(),
         grid.tile_size(),
-        &georef,
-        &metadata,
+        georef,
+        metadata,
     )?;
+    let mut counts = [0u64; class::COUNT];
     let t = grid.tile_size();
     for (i, p) in strips.iter().enumerate() {
         let ds = gdal::Dataset::open(p)
@@ -389,23 +550,145 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
             let buf = band
                 .read_as::<u8>((0, y as isize), (w, n), (w, n), None)
                 .map_err(|e| Error::gdal(format!("reading {}", p.display()), e))?;
-            full.write(
-                Rect {
-                    x: 0,
-                    y: y0 + y,
-                    w,
-                    h: n,
-                },
-                buf.data(),
-            )?;
+            for &c in buf.data() {
+                counts[(c as usize).min(class::COUNT - 1)] += 1;
+            }
+            let rect = Rect {
+                x: 0,
+                y: y0 + y,
+                w,
+                h: n,
+            };
+            full.write(rect, buf.data())?;
             y += n;
         }
     }
     full.close()?;
-    let tmp = work.path().join("out.tif");
-    cog::write_cog(&classes, &tmp, o.plan.threads.get(), &[], progress)?;
-    cog::name_classes(&tmp)?;
-    cog::publish(&tmp, out)
+    Ok(counts)
+}
+
+/// What `publish` made in its work directory besides the COG.
+struct Published {
+    /// The class raster the COG is copied from (after the radius filter, if any).
+    classes: PathBuf,
+    counts: [u64; crate::algo::mask::class::COUNT],
+    landing_zones: u64,
+    zone_features: Option<crate::io::vector::RadiusDistribution>,
+}
+
+/// The radius filter and the zones on the assembled classes, as `detect` runs them.
+fn post_steps(
+    o: &Opened,
+    work: &Path,
+    classes: &Path,
+    mut counts: [u64; crate::algo::mask::class::COUNT],
+    place: (&GeoRef, &[(String, String)]),
+) -> Result<Published> {
+    let outs = &o.plan.outputs;
+    let mut classes = classes.to_path_buf();
+    let mut kept = None;
+    if let Some(r) = outs.min_radius_m {
+        let filtered = work.join("classes-radius.tif");
+        let (c, k) = crate::commands::post::apply_min_radius(
+            &o.cfg, &classes, &filtered, r, place.0, place.1, None,
+        )?;
+        let _ = std::fs::remove_file(&classes);
+        (classes, counts, kept) = (filtered, c, Some(k));
+    }
+    let zone_features = match &outs.zones {
+        Some(z) => {
+            let inputs = GdalInputs::new(o.dsm.clone(), o.dtm.clone());
+            let tmp = work.join(detect::zones_file(z));
+            let (d, _) = crate::commands::post::write_zones(
+                &o.cfg,
+                &classes,
+                &tmp,
+                &inputs,
+                place,
+                (None, None),
+            )?;
+            Some(d)
+        }
+        None => None,
+    };
+    let landing_zones = match (zone_features.as_ref().map(|d| d.zones), kept) {
+        (Some(n), _) | (None, Some(n)) => n,
+        (None, None) => {
+            let path = classes.clone();
+            crate::engine::zones::count_zones(
+                o.cfg.grid,
+                o.plan.params.connectivity(),
+                o.plan.threads,
+                o.cfg.progress,
+                &|| io::ClassFile::open(&path, "counting zones"),
+            )?
+        }
+    };
+    Ok(Published {
+        classes,
+        counts,
+        landing_zones,
+        zone_features,
+    })
+}
+
+/// Stages every output beside its target, then renames all into place.
+fn stage_all(o: &Opened, out: &Path, work: &Path, made: &Published) -> Result<()> {
+    use crate::engine::atomic::Staged;
+    let outs = &o.plan.outputs;
+    let mut staged = Staged::default();
+    staged.file(out, &work.join("out.tif"))?;
+    let aux = work.join("out.tif.aux.xml");
+    if aux.exists() {
+        staged.file(Path::new(&format!("{}.aux.xml", out.display())), &aux)?;
+    }
+    if let Some(p) = &outs.preview {
+        let png = work.join("preview.png");
+        staged.file(p, &png)?;
+        if png.with_extension("wld").exists() {
+            staged.file(&p.with_extension("wld"), &png.with_extension("wld"))?;
+        }
+        let paux = work.join("preview.png.aux.xml");
+        if paux.exists() {
+            staged.file(Path::new(&format!("{}.aux.xml", p.display())), &paux)?;
+        }
+    }
+    if let Some(z) = outs
+        .zones
+        .as_ref()
+        .filter(|z| !crate::io::postgis::is_postgis(z))
+    {
+        staged.file(z, &work.join(detect::zones_file(z)))?;
+    }
+    if let Some(p) = &outs.summary {
+        let [nodata, landing, no_landing, object, no_surface, excluded] = made.counts;
+        let j = serde_json::json!({
+            "schema": "landing-sites.cluster-summary/1",
+            "tool": "landing-sites",
+            "version": crate::VERSION,
+            "finished_at": crate::engine::progress::rfc3339(std::time::SystemTime::now()),
+            "dsm": o.plan.dsm_given,
+            "dtm": o.plan.dtm_given,
+            "output": out.display().to_string(),
+            "width": o.cfg.grid.width(),
+            "height": o.cfg.grid.height(),
+            "shards": o.plan.shards,
+            "parameters": o.plan.params,
+            "class_pixels": {"nodata": nodata, "landing": landing, "no_landing": no_landing,
+                "object": object, "no_surface": no_surface, "excluded": excluded},
+            "landing_zones": made.landing_zones,
+            "landing_area_m2": landing as f64 * o.cfg.cell.area(),
+            "min_radius_m": outs.min_radius_m,
+            "zone_features": made.zone_features,
+            "exclude": outs.exclude,
+            "exclude_buffer_m": outs.exclude_buffer_m,
+        });
+        staged.bytes(
+            p,
+            &serde_json::to_vec_pretty(&j).expect("summary serialises"),
+        )?;
+    }
+    staged.commit()
 }
 
 /// `slurm`: writes the four sbatch scripts into `DIR/slurm/` (each with the `#SBATCH` lines of

@@ -729,7 +729,7 @@ fn produce(
     let t = Instant::now();
     if args.preview.is_some() {
         let text = preview::PreviewText {
-            title: preview_title(args, cfg.cell),
+            title: preview_title(&args.params, args.min_radius, cfg.cell),
             counts: stats.class_counts,
         };
         preview::write_preview(&cog_tmp, &work.join(PREVIEW_FILE), &text)?;
@@ -891,8 +891,7 @@ fn run_config(
 }
 
 /// The preview's title: the parameters that decide what is landing.
-fn preview_title(args: &DetectArgs, cell: CellSize) -> String {
-    let p = &args.params;
+pub(crate) fn preview_title(p: &Params, min_radius: Option<f64>, cell: CellSize) -> String {
     let mut t = format!(
         "landing-sites {}: slope <= {}°, area >= {} m², objects > {} m, {} order, {}-connected, cell {} m",
         crate::VERSION,
@@ -909,7 +908,7 @@ fn preview_title(args: &DetectArgs, cell: CellSize) -> String {
         },
         cell.dx()
     );
-    if let Some(r) = args.min_radius {
+    if let Some(r) = min_radius {
         t.push_str(&format!(", disc >= {r} m"));
     }
     if let crate::Method::Quadtree(_) = p.method() {
@@ -977,7 +976,7 @@ fn geojson_has_crs(args: &DetectArgs, inputs: &GdalInputs) -> Result<()> {
 }
 
 /// The work-directory name of the zones file: keeps the extension, which picks the driver.
-fn zones_file(z: &Path) -> String {
+pub(crate) fn zones_file(z: &Path) -> String {
     if postgis::is_postgis(z) {
         return format!("{ZONES_STEM}.gpkg");
     }
