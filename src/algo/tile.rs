@@ -270,6 +270,28 @@ pub enum DecodeError {
 
 const MAGIC: &[u8; 8] = b"LSTILE03";
 
+/// `magic, checksum, lz4(payload)`: how scratch files are stored.
+pub(crate) fn seal(magic: &[u8; 8], payload: &[u8]) -> Vec<u8> {
+    let body = lz4_flex::compress_prepend_size(payload);
+    let mut out = Vec::with_capacity(16 + body.len());
+    out.extend_from_slice(magic);
+    out.extend_from_slice(&fnv1a(&body).to_le_bytes());
+    out.extend_from_slice(&body);
+    out
+}
+
+/// The payload of [`seal`]'s bytes, or what is wrong with them.
+pub(crate) fn unseal(magic: &[u8; 8], bytes: &[u8]) -> Result<Vec<u8>, DecodeError> {
+    if bytes.len() < 16 || &bytes[..8] != magic {
+        return Err(DecodeError::Magic);
+    }
+    let body = &bytes[16..];
+    if fnv1a(body).to_le_bytes() != bytes[8..16] {
+        return Err(DecodeError::Checksum);
+    }
+    lz4_flex::decompress_size_prepended(body).map_err(|_| DecodeError::Malformed("lz4"))
+}
+
 /// FNV-1a: cheap, dependency-free detection of torn or corrupted scratch files.
 pub(crate) fn fnv1a(bytes: &[u8]) -> u64 {
     fnv(0, bytes)
@@ -335,24 +357,11 @@ impl FirstPass {
                 }
             }
         }
-        let body = lz4_flex::compress_prepend_size(&b);
-        let mut out = Vec::with_capacity(16 + body.len());
-        out.extend_from_slice(MAGIC);
-        out.extend_from_slice(&fnv1a(&body).to_le_bytes());
-        out.extend_from_slice(&body);
-        out
+        seal(MAGIC, &b)
     }
 
     pub fn decode(bytes: &[u8]) -> Result<FirstPass, DecodeError> {
-        if bytes.len() < 16 || &bytes[..8] != MAGIC {
-            return Err(DecodeError::Magic);
-        }
-        let body = &bytes[16..];
-        if fnv1a(body).to_le_bytes() != bytes[8..16] {
-            return Err(DecodeError::Checksum);
-        }
-        let b =
-            lz4_flex::decompress_size_prepended(body).map_err(|_| DecodeError::Malformed("lz4"))?;
+        let b = unseal(MAGIC, bytes)?;
         let mut r = Reader { b: &b, at: 0 };
         let row = r.u64()? as usize;
         let col = r.u64()? as usize;

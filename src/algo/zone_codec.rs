@@ -5,7 +5,7 @@
 use crate::algo::grid::TileId;
 use crate::algo::label::Perimeter;
 use crate::algo::outline::{Chain, Dir, Outline, Polygon, Pt};
-use crate::algo::tile::{fnv1a, DecodeError, Reader, Seams};
+use crate::algo::tile::{seal, unseal, DecodeError, Reader, Seams};
 use crate::algo::zones::{ZonePart, ZoneStats, ZoneTile};
 
 const MAGIC: &[u8; 8] = b"LSZONE01";
@@ -132,24 +132,12 @@ pub fn encode(t: &ZoneTile) -> Vec<u8> {
     ] {
         w.u32s(edge);
     }
-    let body = lz4_flex::compress_prepend_size(&w.0);
-    let mut out = Vec::with_capacity(16 + body.len());
-    out.extend_from_slice(MAGIC);
-    out.extend_from_slice(&fnv1a(&body).to_le_bytes());
-    out.extend_from_slice(&body);
-    out
+    seal(MAGIC, &w.0)
 }
 
 /// The tile back from [`encode`]'s bytes; any damage is an error.
 pub fn decode(bytes: &[u8]) -> Result<ZoneTile, DecodeError> {
-    if bytes.len() < 16 || &bytes[..8] != MAGIC {
-        return Err(DecodeError::Magic);
-    }
-    let body = &bytes[16..];
-    if fnv1a(body).to_le_bytes() != bytes[8..16] {
-        return Err(DecodeError::Checksum);
-    }
-    let b = lz4_flex::decompress_size_prepended(body).map_err(|_| DecodeError::Malformed("lz4"))?;
+    let b = unseal(MAGIC, bytes)?;
     let mut r = Reader { b: &b, at: 0 };
     let mut interior = Vec::new();
     for _ in 0..r.len()? {

@@ -79,6 +79,19 @@ pub struct Progress {
     pub pixels: u64,
 }
 
+impl Progress {
+    fn pass(&self) -> Pass {
+        Pass::start(
+            self.mode,
+            self.name,
+            self.total,
+            Unit::Tiles {
+                pixels: self.pixels,
+            },
+        )
+    }
+}
+
 /// Runs `kernel` on every item of `items` on `threads` workers, each with the state `open`
 /// gives it, while `feeders` (which fill `items`) run on threads of their own; `sink` receives
 /// every result on the calling thread, in the order they finish. Returns the pass's seconds.
@@ -104,14 +117,7 @@ where
         .thread_name(|i| format!("compute-{i}"))
         .build()
         .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
-    let bar = Pass::start(
-        progress.mode,
-        progress.name,
-        progress.total,
-        Unit::Tiles {
-            pixels: progress.pixels,
-        },
-    );
+    let bar = progress.pass();
     let failure = Failure::default();
     let failure = &failure;
     std::thread::scope(|s| {
@@ -194,14 +200,7 @@ where
         ..progress
     };
     if threads.get() == 1 {
-        let bar = Pass::start(
-            progress.mode,
-            progress.name,
-            progress.total,
-            Unit::Tiles {
-                pixels: progress.pixels,
-            },
-        );
+        let bar = progress.pass();
         let failure = Failure::default();
         failure.guard("the tile loop", || {
             let mut state = open()?;
