@@ -144,6 +144,45 @@ fn a_srs_gives_prj_less_ascii_tiles_their_crs() {
         ],
         "-a_srs",
     );
+    // The cluster steps take it too: plan fixes it, every step applies it.
+    let st = t.path().join("state");
+    let cout = t.path().join("c.tif");
+    run_ok(&[
+        "plan",
+        "--dsm",
+        s(&asc),
+        "--dtm",
+        s(&asc),
+        "--state",
+        s(&st),
+        "--shards",
+        "2",
+        "--tile-size",
+        "256",
+        "-a_srs",
+        "EPSG:27700",
+        "-q",
+    ]);
+    for step in ["pass1", "stitch", "classify", "publish"] {
+        let shards: &[&str] = if step == "pass1" || step == "classify" {
+            &["0", "1"]
+        } else {
+            &[""]
+        };
+        for sh in shards {
+            let mut a = vec![step, "--state", s(&st)];
+            if !sh.is_empty() {
+                a.extend(["--shard", sh]);
+            }
+            if step == "publish" {
+                a.extend(["--out", s(&cout)]);
+            }
+            run_ok(&a);
+        }
+    }
+    let c = gdal::Dataset::open(&cout).unwrap();
+    assert_eq!(c.spatial_ref().unwrap().auth_code().unwrap(), 27700);
+    assert_eq!(common::read_u8(&cout).2, common::read_u8(&out).2);
 }
 
 #[test]
@@ -222,6 +261,27 @@ fn the_classes_have_names_gdal_reports() {
     for (k, name) in [(1, "landing"), (4, "no-surface-data"), (5, "excluded")] {
         assert!(info.contains(&format!("{k}: {name}")), "{info}");
     }
+    // A raster attribute table too, read back by Debian's Python GDAL: value, name, colour.
+    let script = format!(
+        "from osgeo import gdal\nd = gdal.Open('{}')\nr = d.GetRasterBand(1).GetDefaultRAT()\n\
+         print(r.GetRowCount(), [r.GetNameOfCol(i) for i in range(r.GetColumnCount())])\n\
+         for i in range(r.GetRowCount()): print(r.GetValueAsInt(i, 0), r.GetValueAsString(i, 1), \
+         [r.GetValueAsInt(i, c) for c in range(2, 6)])",
+        s(&out)
+    );
+    let o = std::process::Command::new("/usr/bin/python3")
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    let rat = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut lines = rat.lines();
+    assert_eq!(
+        lines.next(),
+        Some("6 ['Value', 'Class', 'Red', 'Green', 'Blue', 'Alpha']"),
+        "{rat}"
+    );
+    assert_eq!(lines.nth(1), Some("1 landing [0, 0, 255, 255]"), "{rat}");
     validate_cog(&out);
 }
 

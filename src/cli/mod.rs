@@ -111,6 +111,9 @@ pub struct PlanCli {
     /// for detect
     #[command(flatten)]
     outputs: OutputsCli,
+    /// The CRS of inputs that declare none (as detect -a_srs)
+    #[arg(long = "a_srs", value_name = "SRS")]
+    a_srs: Option<String>,
     /// No progress and no warnings on stderr (errors are still reported)
     #[arg(long, short)]
     quiet: bool,

@@ -203,6 +203,7 @@ fn run_plan(c: PlanCli) -> Result<(), Error> {
             exclude: c.outputs.exclude,
             exclude_buffer_m: c.outputs.exclude_buffer,
             creation_options: c.outputs.co,
+            assign_srs: c.a_srs,
         },
     })?;
     if !c.quiet {

@@ -70,6 +70,9 @@ pub struct PlanOutputs {
     pub exclude_buffer_m: f64,
     #[serde(default)]
     pub creation_options: Vec<String>,
+    /// `-a_srs`: the CRS of inputs that declare none.
+    #[serde(default)]
+    pub assign_srs: Option<String>,
 }
 
 impl PlanOutputs {
@@ -164,8 +167,9 @@ fn open(dir: &Path, progress: Mode) -> Result<Opened> {
     let plan: Plan = read_json(&dir.join("plan.json"))?;
     let keys: Vec<u64> = read_json(&dir.join("keys.json"))?;
     let inputs = dir.join("inputs");
-    let dsm = io::resolve("DSM", &plan.dsm, &inputs)?;
-    let dtm = io::resolve("DTM", &plan.dtm, &inputs)?;
+    let mut dsm = io::resolve("DSM", &plan.dsm, &inputs)?;
+    let mut dtm = io::resolve("DTM", &plan.dtm, &inputs)?;
+    detect::assign_srs(plan.outputs.assign_srs.as_deref(), [&mut dsm, &mut dtm])?;
     let (cell, _) = io::check_pair(&dsm, &dtm)?;
     if (dsm.width, dsm.height) != (plan.width, plan.height) {
         return Err(Error::Input(format!(
@@ -262,8 +266,13 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
     std::fs::create_dir_all(&inputs)
         .map_err(|e| Error::Input(format!("cannot create {}: {e}", inputs.display())))?;
     let st = state::State::open(dir)?;
-    let d = io::resolve("DSM", dsm, &inputs)?;
-    let t = io::resolve("DTM", dtm, &inputs)?;
+    let mut d = io::resolve("DSM", dsm, &inputs)?;
+    let mut t = io::resolve("DTM", dtm, &inputs)?;
+    for w in detect::assign_srs(outputs.assign_srs.as_deref(), [&mut d, &mut t])? {
+        if !quiet {
+            eprintln!("warning: {w}");
+        }
+    }
     let (cell, warning) = io::check_pair(&d, &t)?;
     if let Some(s) = detect::skipped_tiles(&[&d, &t]) {
         return Err(Error::Input(s));

@@ -439,7 +439,7 @@ fn print_json(json: &[u8]) -> Result<()> {
 
 /// `-a_srs`: the CRS of the inputs that declare none. As documented, a declared CRS is kept;
 /// returns a warning for each input that declares another one.
-fn assign_srs(srs: Option<&str>, inputs: [&mut RasterInfo; 2]) -> Result<Vec<String>> {
+pub(crate) fn assign_srs(srs: Option<&str>, inputs: [&mut RasterInfo; 2]) -> Result<Vec<String>> {
     let Some(srs) = srs else {
         return Ok(Vec::new());
     };

@@ -171,8 +171,11 @@ impl ClassRaster {
             band.set_color_table(&colour_table());
             band.set_color_interpretation(ColorInterpretation::PaletteIndex)
                 .map_err(|e| Error::gdal("setting the colour interpretation", e))?;
-            band.set_description("landing class: 0 nodata, 1 landing, 2 steep or small, 3 object")
-                .map_err(|e| Error::gdal("setting the band description", e))?;
+            band.set_description(
+                "landing class: 0 nodata, 1 landing, 2 steep or small, 3 object, \
+                 4 no surface data, 5 excluded",
+            )
+            .map_err(|e| Error::gdal("setting the band description", e))?;
         }
         Ok(ClassRaster {
             ds,
@@ -342,7 +345,58 @@ pub fn cog_options(threads: usize, user: &[String]) -> Vec<String> {
     out
 }
 
-/// Names the classes of the COG at `path` (category names: `gdalinfo` lists them, QGIS shows
+/// A raster attribute table on the class band (kept by GDAL beside the COG, as the category
+/// names are): per class its value, name and colour — what QGIS offers as a legend.
+fn set_rat(band: &gdal::raster::RasterBand<'_>) -> Result<()> {
+    use gdal_sys::{GDALRATFieldType as T, GDALRATFieldUsage as U};
+    let cols: [(&str, T::Type, U::Type); 6] = [
+        ("Value", T::GFT_Integer, U::GFU_MinMax),
+        ("Class", T::GFT_String, U::GFU_Name),
+        ("Red", T::GFT_Integer, U::GFU_Red),
+        ("Green", T::GFT_Integer, U::GFU_Green),
+        ("Blue", T::GFT_Integer, U::GFU_Blue),
+        ("Alpha", T::GFT_Integer, U::GFU_Alpha),
+    ];
+    let names: Vec<CString> = cols
+        .iter()
+        .map(|c| CString::new(c.0).expect("no NUL"))
+        .chain(
+            crate::algo::mask::class::NAMES
+                .iter()
+                .map(|n| CString::new(*n).expect("no NUL")),
+        )
+        .collect();
+    // SAFETY: the table is created, filled within its declared columns and rows (6 × 6),
+    // handed to the band (GDAL copies it) and destroyed here, once; every string is
+    // NUL-terminated and outlives the calls; `band` is alive.
+    let err = unsafe {
+        let rat = gdal_sys::GDALCreateRasterAttributeTable();
+        for (i, (_, t, u)) in cols.iter().enumerate() {
+            gdal_sys::GDALRATCreateColumn(rat, names[i].as_ptr(), *t, *u);
+        }
+        gdal_sys::GDALRATSetRowCount(rat, COLOURS.len() as i32);
+        for (row, (v, rgba)) in COLOURS.iter().enumerate() {
+            let row = row as i32;
+            gdal_sys::GDALRATSetValueAsInt(rat, row, 0, i32::from(*v));
+            gdal_sys::GDALRATSetValueAsString(rat, row, 1, names[6 + row as usize].as_ptr());
+            for (k, c) in rgba.iter().enumerate() {
+                gdal_sys::GDALRATSetValueAsInt(rat, row, 2 + k as i32, i32::from(*c));
+            }
+        }
+        let err = gdal_sys::GDALSetDefaultRAT(band.c_rasterband(), rat);
+        gdal_sys::GDALDestroyRasterAttributeTable(rat);
+        err
+    };
+    if err != gdal_sys::CPLErr::CE_None {
+        return Err(Error::Runtime(format!(
+            "writing the class table failed: {}",
+            last_gdal_message()
+        )));
+    }
+    Ok(())
+}
+
+/// Names the classes of the COG at `path` (category names and a raster attribute table: `gdalinfo` lists them, QGIS shows
 /// them as the legend). A GeoTIFF keeps them in GDAL's side file `PATH.aux.xml`, written when
 /// the dataset closes; returns that file's path when GDAL wrote it.
 pub fn name_classes(path: &Path) -> Result<Option<std::path::PathBuf>> {
@@ -366,6 +420,7 @@ pub fn name_classes(path: &Path) -> Result<Option<std::path::PathBuf>> {
                 last_gdal_message()
             )));
         }
+        set_rat(&band)?;
     }
     let aux = std::path::PathBuf::from(format!("{}.aux.xml", path.display()));
     Ok(aux.exists().then_some(aux))
