@@ -440,4 +440,32 @@ fn kept_zones_rebuild_only_changed_tiles_and_equal_a_clean_run() {
         );
         assert_eq!(zone_features(&z), clean_zones(&sc), "change {i}");
     }
+    // Damaged kept zones — a garbage header (window, key), a torn body — are recomputed,
+    // never trusted and never a crash.
+    let mut files: Vec<PathBuf> = std::fs::read_dir(st.join("zones"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    files.sort();
+    for (k, f) in files.iter().enumerate() {
+        let mut b = std::fs::read(f).unwrap();
+        if k % 2 == 0 {
+            b[..40].iter_mut().for_each(|x| *x = 0xFF);
+        } else {
+            let n = b.len();
+            b.truncate(n / 2);
+        }
+        std::fs::write(f, b).unwrap();
+    }
+    edit(
+        &sc.join("dsm").join("dsm_0_2.tif"),
+        "np.where((y < 30) & (x > 350), a + 4.0, a)",
+    );
+    let sj = t.path().join("damaged.json");
+    let mut a: Vec<&str> = zones.to_vec();
+    a.extend(["--summary", s(&sj)]);
+    let o = detect(&sc, &out, Some(&st), &a);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(summary(&sj)["zone_tiles_reused"].as_u64(), Some(0));
+    assert_eq!(zone_features(&z), clean_zones(&sc), "after damage");
 }

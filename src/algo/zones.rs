@@ -250,13 +250,16 @@ pub fn zone_tile(
             let i = (part.first.0 as usize - core.y) * core.w + (part.first.1 as usize - core.x);
             let l = k.labels.labels.get(i).copied().unwrap_or(0) as usize;
             // The same pixels, or the kept slopes do not describe this zone.
-            if l == 0 || k.labels.sizes[l - 1] != part.pixels {
+            let kept = (l > 0 && k.labels.sizes.get(l - 1) == Some(&part.pixels))
+                .then(|| k.slopes.get(l - 1))
+                .flatten();
+            let Some(&(sum, max)) = kept else {
                 return Err(crate::Error::Internal(format!(
                     "tile {id:?}: the zone at row {}, column {} is not a component of pass 1",
                     part.first.0, part.first.1
                 )));
-            }
-            (part.slope_sum, part.slope_max) = k.slopes[l - 1];
+            };
+            (part.slope_sum, part.slope_max) = (sum, max);
         }
     }
     let outlines = trace_tile(&padded, core, &labels);

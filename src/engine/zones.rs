@@ -257,34 +257,13 @@ pub fn zone_pass<Z: ZoneSource>(
     run: &ZoneRun<'_, Z>,
     emit: &mut dyn FnMut(Zone<'_>) -> Result<()>,
 ) -> Result<u64> {
-    let (grid, cell, conn) = (run.grid, run.cell, run.connectivity);
+    let (grid, conn) = (run.grid, run.connectivity);
     let all: Vec<usize> = (0..grid.len()).collect();
     let mut stitcher = Stitcher::new(grid, conn, None);
     let mut seam_parts: Vec<ZonePart> = Vec::new();
     let mut count = 0u64;
     let width = grid.width();
-    let kernel = |w: &mut Worker<Z>, index: usize| {
-        if let Some(r) = &run.reuse {
-            if let Some((depends, key, zones)) = r.store.get(index) {
-                if key == r.key(index, depends) {
-                    r.reused.fetch_add(1, Ordering::Relaxed);
-                    return Ok(zones);
-                }
-                // Stale: the halo it needed is the best first guess for this tile.
-                let core = grid.core(grid.id(index));
-                w.hint = (core.x - depends.x)
-                    .max(core.y - depends.y)
-                    .max(depends.x + depends.w - (core.x + core.w))
-                    .max(depends.y + depends.h - (core.y + core.h));
-            }
-        }
-        w.src.widest();
-        let t = zones::zone_tile(&grid, grid.id(index), cell, conn, &mut w.src, &mut w.hint)?;
-        if let (Some(r), Some(depends)) = (&run.reuse, w.src.widest()) {
-            r.store.put(index, depends, r.key(index, depends), &t)?;
-        }
-        Ok(t)
-    };
+    let kernel = |w: &mut Worker<Z>, index: usize| tile_zones(run, w, index);
     let open = || {
         Ok(Worker {
             src: AsInput((run.open_zones)()?, None),
@@ -372,6 +351,43 @@ pub fn zone_pass<Z: ZoneSource>(
         }
     }
     Ok(count)
+}
+
+/// One tile's zones: kept ones when still valid (`run.reuse`), else computed (and kept).
+fn tile_zones<Z: ZoneSource>(
+    run: &ZoneRun<'_, Z>,
+    w: &mut Worker<Z>,
+    index: usize,
+) -> Result<ZoneTile> {
+    let grid = run.grid;
+    if let Some(r) = &run.reuse {
+        // A window outside the raster (a damaged header) is stale, not a crash.
+        let inside = |d: &Rect| {
+            d.w > 0
+                && d.h > 0
+                && d.x.saturating_add(d.w) <= grid.width()
+                && d.y.saturating_add(d.h) <= grid.height()
+        };
+        if let Some((depends, key, zones)) = r.store.get(index).filter(|e| inside(&e.0)) {
+            if key == r.key(index, depends) {
+                r.reused.fetch_add(1, Ordering::Relaxed);
+                return Ok(zones);
+            }
+            // Stale: the halo it needed is the best first guess for this tile.
+            let core = grid.core(grid.id(index));
+            w.hint = (core.x.saturating_sub(depends.x))
+                .max(core.y.saturating_sub(depends.y))
+                .max((depends.x + depends.w).saturating_sub(core.x + core.w))
+                .max((depends.y + depends.h).saturating_sub(core.y + core.h));
+        }
+    }
+    w.src.widest();
+    let (cell, conn) = (run.cell, run.connectivity);
+    let t = zones::zone_tile(&grid, grid.id(index), cell, conn, &mut w.src, &mut w.hint)?;
+    if let (Some(r), Some(depends)) = (&run.reuse, w.src.widest()) {
+        r.store.put(index, depends, r.key(index, depends), &t)?;
+    }
+    Ok(t)
 }
 
 /// Seam zones built in parallel at a time.
