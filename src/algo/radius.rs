@@ -107,15 +107,20 @@ pub fn window_distances(
     cell: CellSize,
     read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
 ) -> crate::Result<Vec<f64>> {
+    let win = window_of(grid, core, halo);
+    let classes = read(win)?;
+    Ok(core_distances_in(&classes, win, core, cell))
+}
+
+/// `core` and `halo` pixels around it, clipped to the raster.
+fn window_of(grid: &TileGrid, core: Rect, halo: usize) -> Rect {
     let (x0, y0) = (core.x.saturating_sub(halo), core.y.saturating_sub(halo));
-    let win = Rect {
+    Rect {
         x: x0,
         y: y0,
         w: (core.x + core.w + halo).min(grid.width()) - x0,
         h: (core.y + core.h + halo).min(grid.height()) - y0,
-    };
-    let classes = read(win)?;
-    Ok(core_distances_in(&classes, win, core, cell))
+    }
 }
 
 /// [`distance_sq`] of the landing pixels of `classes` (the window `win`, with a ring of
@@ -124,10 +129,31 @@ pub fn window_distances(
 /// column, found by one sweep down and one up over the rows in memory order; the second
 /// (horizontal) pass, the exact lower envelope of [`edt_1d`], runs only over the core's rows.
 fn core_distances_in(classes: &[u8], win: Rect, core: Rect, cell: CellSize) -> Vec<f64> {
+    let w = win.w;
+    let ox = core.x - win.x;
+    let near = vertical_near(classes, win, core);
+    // `distance_sq`'s first pass writes ((i − p) · dy)² + 0 for the nearest obstacle p.
+    let (mut v, mut z) = (Vec::new(), Vec::new());
+    let mut f = vec![0.0; w + 2];
+    let mut out = vec![0.0; w + 2];
+    let mut d2 = Vec::with_capacity(core.w * core.h);
+    for r in 0..core.h {
+        for (fx, &n) in f[1..=w].iter_mut().zip(&near[r * w..(r + 1) * w]) {
+            let d = n as f64 * cell.dy();
+            *fx = d * d;
+        }
+        edt_1d(&f, cell.dx(), &mut out, &mut v, &mut z);
+        d2.extend_from_slice(&out[ox + 1..ox + 1 + core.w]);
+    }
+    d2
+}
+
+/// For each pixel of `core`'s rows across the whole window `win`: how many pixels up or down
+/// its column the nearest obstacle is (the ring of obstacles around the window counts; 0 on an
+/// obstacle). One sweep down and one up over the rows, in memory order.
+fn vertical_near(classes: &[u8], win: Rect, core: Rect) -> Vec<u32> {
     let (w, h) = (win.w, win.h);
-    let (ox, oy) = (core.x - win.x, core.y - win.y);
-    // Pixels from each core-row pixel up to the nearest obstacle in its column (the ring row
-    // above the window is one), then the smaller of that and the distance down.
+    let oy = core.y - win.y;
     let mut up = vec![0u32; w];
     let mut near = vec![0u32; w * core.h];
     for y in 0..oy + core.h {
@@ -152,20 +178,47 @@ fn core_distances_in(classes: &[u8], win: Rect, core: Rect, cell: CellSize) -> V
             }
         }
     }
-    // `distance_sq`'s first pass writes ((i − p) · dy)² + 0 for the nearest obstacle p.
-    let (mut v, mut z) = (Vec::new(), Vec::new());
-    let mut f = vec![0.0; w + 2];
-    let mut out = vec![0.0; w + 2];
-    let mut d2 = Vec::with_capacity(core.w * core.h);
-    for r in 0..core.h {
-        for (fx, &n) in f[1..=w].iter_mut().zip(&near[r * w..(r + 1) * w]) {
-            let d = n as f64 * cell.dy();
-            *fx = d * d;
+    near
+}
+
+/// Whether each pixel of `core` holds a disc of squared radius `r2` (m²): it is landing and no
+/// obstacle lies nearer than the radius, exactly `core_distances_in(…) ≥ r2` (the same
+/// expressions, `(k·dx)² + (v·dy)²`), without the distance transform: for each column offset
+/// `k` within the radius, the nearest obstacle of that column must be at least the smallest
+/// whole number of rows `T_k` that keeps it outside — integer comparisons along the row.
+fn core_discs_in(classes: &[u8], win: Rect, core: Rect, cell: CellSize, r2: f64) -> Vec<bool> {
+    let w = win.w;
+    let (ox, oy) = (core.x - win.x, core.y - win.y);
+    let near = vertical_near(classes, win, core);
+    let d2 = |k: usize, v: u32| {
+        let (a, b) = (k as f64 * cell.dx(), v as f64 * cell.dy());
+        a * a + b * b
+    };
+    // Column offsets whose obstacles can be nearer than the radius, and their thresholds.
+    let mut need: Vec<u32> = Vec::new();
+    while d2(need.len(), 0) < r2 {
+        let k = need.len();
+        let mut t = 0u32;
+        while d2(k, t) < r2 {
+            t += 1;
         }
-        edt_1d(&f, cell.dx(), &mut out, &mut v, &mut z);
-        d2.extend_from_slice(&out[ox + 1..ox + 1 + core.w]);
+        need.push(t);
     }
-    d2
+    let kmax = need.len().saturating_sub(1);
+    let mut out = Vec::with_capacity(core.w * core.h);
+    for r in 0..core.h {
+        let row = &near[r * w..(r + 1) * w];
+        for x in ox..ox + core.w {
+            let landing = classes[(oy + r) * w + x] == class::LANDING;
+            // The ring of obstacles around the window: a column offset beyond it fails.
+            let fits = landing
+                && x >= kmax
+                && x + kmax < w
+                && (0..=kmax).all(|k| row[x - k] >= need[k] && row[x + k] >= need[k]);
+            out.push(fits);
+        }
+    }
+    out
 }
 
 /// Halo in pixels for radius `r` metres.
@@ -198,13 +251,17 @@ pub fn disc_tile(
 ) -> crate::Result<DiscTile> {
     let core = grid.core(id);
     let r2 = min_radius_m * min_radius_m;
-    let d2 = window_distances(grid, core, halo(min_radius_m, cell), cell, read)?;
-    // Landing pixels are exactly those at a positive distance from every obstacle.
-    let mask: Vec<bool> = d2.iter().map(|&d| d > 0.0).collect();
+    let win = window_of(grid, core, halo(min_radius_m, cell));
+    let classes = read(win)?;
+    let fits = core_discs_in(&classes, win, core, cell, r2);
+    let (ox, oy) = (core.x - win.x, core.y - win.y);
+    let mask: Vec<bool> = (0..core.len())
+        .map(|i| classes[(oy + i / core.w) * win.w + ox + i % core.w] == class::LANDING)
+        .collect();
     let labels = label(&mask, core.w, core.h, conn);
     let mut disc = vec![0u64; labels.count()];
     for (i, &l) in labels.labels.iter().enumerate() {
-        if l != 0 && d2[i] >= r2 {
+        if l != 0 && fits[i] {
             disc[l as usize - 1] += 1;
         }
     }
@@ -292,6 +349,32 @@ mod tests {
     }
 
     proptest! {
+        /// The disc test without a distance transform says what the transform's distances say.
+        #[test]
+        fn discs_equal_distances_at_least_the_radius(
+            w in 1usize..40, h in 1usize..40, seed in any::<u64>(), density in 0u64..6,
+            cx in 0usize..40, cy in 0usize..40, cw in 1usize..40, ch in 1usize..40,
+            dx in 0.25f64..3.0, dy in 0.25f64..3.0, r in 0.1f64..9.0,
+        ) {
+            let mut s = seed | 1;
+            let classes: Vec<u8> = (0..w * h)
+                .map(|_| {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    if s % 20 < density { 2 } else { 1 }
+                })
+                .collect();
+            let win = Rect { x: 3, y: 2, w, h };
+            let (cx, cy) = (cx % w, cy % h);
+            let core = Rect { x: 3 + cx, y: 2 + cy, w: cw.min(w - cx), h: ch.min(h - cy) };
+            let cell = CellSize::new(dx, dy).unwrap();
+            let got = core_discs_in(&classes, win, core, cell, r * r);
+            let d2 = core_distances_in(&classes, win, core, cell);
+            let want: Vec<bool> = d2.iter().map(|&d| d > 0.0 && d >= r * r).collect();
+            prop_assert_eq!(got, want);
+        }
+
         #[test]
         fn core_distances_equal_the_whole_window_transform(
             w in 1usize..40, h in 1usize..40, seed in any::<u64>(), density in 1u64..10,
