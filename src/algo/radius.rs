@@ -205,18 +205,26 @@ fn core_discs_in(classes: &[u8], win: Rect, core: Rect, cell: CellSize, r2: f64)
         need.push(t);
     }
     let kmax = need.len().saturating_sub(1);
+    // Pixels whose offsets stay inside the window; the others meet the ring of obstacles.
+    let lo = ox.max(kmax).min(ox + core.w);
+    let hi = (ox + core.w).min(w.saturating_sub(kmax)).max(lo);
     let mut out = Vec::with_capacity(core.w * core.h);
+    let mut fit = vec![false; core.w];
     for r in 0..core.h {
         let row = &near[r * w..(r + 1) * w];
-        for x in ox..ox + core.w {
-            let landing = classes[(oy + r) * w + x] == class::LANDING;
-            // The ring of obstacles around the window: a column offset beyond it fails.
-            let fits = landing
-                && x >= kmax
-                && x + kmax < w
-                && (0..=kmax).all(|k| row[x - k] >= need[k] && row[x + k] >= need[k]);
-            out.push(fits);
+        let cls = &classes[(oy + r) * w..(oy + r + 1) * w];
+        for (f, x) in fit.iter_mut().zip(ox..) {
+            *f = x >= lo && x < hi && cls[x] == class::LANDING;
         }
+        // One pass per column offset over the row, in slices (no index checks inside).
+        let span = &mut fit[lo - ox..hi - ox];
+        for (k, &t) in need.iter().enumerate().filter(|_| hi > lo) {
+            let (left, right) = (&row[lo - k..hi - k], &row[lo + k..hi + k]);
+            for ((f, &a), &b) in span.iter_mut().zip(left).zip(right) {
+                *f &= (a >= t) & (b >= t);
+            }
+        }
+        out.extend_from_slice(&fit);
     }
     out
 }
