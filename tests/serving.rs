@@ -357,6 +357,34 @@ fn nearest_refuses_a_layer_without_an_index_and_bad_arguments() {
         ],
         "cannot open",
     );
+    // A `touchdown` layer that holds no points (here the zone polygons) is not touchdown
+    // points: refused, never measured from some vertex.
+    let (gpkg, bad) = (t.path().join("z.gpkg"), t.path().join("bad.gpkg"));
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&t.path().join("y.tif")),
+        "--zones",
+        s(&gpkg),
+        "-q",
+    ]);
+    sh(
+        "ogr2ogr",
+        &[
+            "-f",
+            "GPKG",
+            s(&bad),
+            s(&gpkg),
+            "landing_zones",
+            "-nln",
+            "touchdown",
+        ],
+    );
+    refused_with(&["nearest", "--zones", s(&bad), "--at", "0,0"], "not zones");
     let o = run(&["nearest", "--zones", s(&gj), "--at", "1;2"]);
     assert_eq!(o.status.code(), Some(2));
     let o = run(&["nearest", "--zones", s(&gj)]);

@@ -155,11 +155,19 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 
 /// The opened inputs, grid and cell size of a plan, checked to be what `plan` saw.
 struct Opened {
+    dir: PathBuf,
     plan: Plan,
     dsm: RasterInfo,
     dtm: RasterInfo,
     cfg: RunConfig,
     keys: Vec<u64>,
+}
+
+impl Opened {
+    /// The first passes of every tile, kept under the plan's input keys.
+    fn tiles(&self) -> Result<DirScratch> {
+        DirScratch::with_keys(self.dir.join("tiles"), self.keys.clone())
+    }
 }
 
 fn open(dir: &Path, progress: Mode) -> Result<Opened> {
@@ -177,7 +185,7 @@ fn open(dir: &Path, progress: Mode) -> Result<Opened> {
             dsm.width, dsm.height
         )));
     }
-    let cfg = RunConfig::new(
+    let mut cfg = RunConfig::new(
         plan.width,
         plan.height,
         plan.params,
@@ -186,6 +194,9 @@ fn open(dir: &Path, progress: Mode) -> Result<Opened> {
         plan.threads,
         progress,
     )?;
+    // With --zones, pass 1 keeps the zones' slope sums, so that publish need not decode the
+    // DSM again on its one machine.
+    cfg.zone_slopes = plan.outputs.zones.is_some();
     if keys.len() != cfg.grid.len() {
         return Err(Error::Input(format!(
             "{} does not match the plan; plan again",
@@ -193,6 +204,7 @@ fn open(dir: &Path, progress: Mode) -> Result<Opened> {
         )));
     }
     Ok(Opened {
+        dir: dir.to_path_buf(),
         plan,
         dsm,
         dtm,
@@ -333,7 +345,7 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
 pub fn pass1(dir: &Path, shard: usize, progress: Mode) -> Result<(usize, usize)> {
     let o = open(dir, progress)?;
     check_shard(&o.plan, shard)?;
-    let scratch = DirScratch::with_keys(dir.join("tiles"), o.keys.clone())?;
+    let scratch = o.tiles()?;
     let grid = o.cfg.grid;
     let mine = shard_tiles(&grid, o.plan.shards, shard);
     let todo: Vec<TileId> = mine
@@ -353,7 +365,7 @@ pub fn pass1(dir: &Path, shard: usize, progress: Mode) -> Result<(usize, usize)>
 /// `stitch`: the global union-find over every tile's seams.
 pub fn stitch(dir: &Path) -> Result<u64> {
     let o = open(dir, Mode::Quiet)?;
-    let scratch = DirScratch::with_keys(dir.join("tiles"), o.keys.clone())?;
+    let scratch = o.tiles()?;
     let (grid, cell) = (o.cfg.grid, o.cfg.cell);
     let mut stitcher = Stitcher::new(
         grid,
@@ -432,7 +444,7 @@ pub fn classify(
     let table = SeamTable::decode(&seams).ok_or_else(|| {
         Error::Runtime("seams.bin is corrupt; rerun `landing-sites stitch`".into())
     })?;
-    let scratch = DirScratch::with_keys(dir.join("tiles"), o.keys.clone())?;
+    let scratch = o.tiles()?;
     let rows = shard_rows(grid.rows(), o.plan.shards, shard);
     let t = grid.tile_size();
     let (y0, y1) = (rows.start * t, (rows.end * t).min(grid.height()));
@@ -608,13 +620,14 @@ fn post_steps(
         Some(z) => {
             let inputs = GdalInputs::new(o.dsm.clone(), o.dtm.clone());
             let tmp = work.join(detect::zones_file(z));
+            let scratch = o.tiles()?;
             let (d, _) = crate::commands::post::write_zones(
                 &o.cfg,
                 &classes,
                 &tmp,
                 &inputs,
                 place,
-                (None, None),
+                (None, Some(&scratch)),
             )?;
             Some(d)
         }

@@ -64,8 +64,10 @@ pub fn apply_min_radius(
 /// and pass 1's scratch when it kept the zone slopes.
 struct ZoneReader<'a> {
     classes: ClassFile,
-    dsm: GdalReader,
-    dtm: GdalReader,
+    /// Opened on the first tile whose slope pass 1 did not keep (a national mosaic's readers
+    /// open every file's block table: not for nothing).
+    models: Option<(GdalReader, GdalReader)>,
+    inputs: &'a GdalInputs,
     cfg: RunConfig,
     scratch: Option<&'a dyn Scratch>,
 }
@@ -95,11 +97,16 @@ impl ZoneSource for ZoneReader<'_> {
     fn slope(&mut self, id: TileId) -> Result<Vec<f64>> {
         let window = self.cfg.grid.window(id);
         let (pw, ph) = window.padded_size();
+        if self.models.is_none() {
+            let dsm = self.inputs.reader(Model::Dsm)?;
+            self.models = Some((dsm, self.inputs.reader(Model::Dtm)?));
+        }
+        let (dsm, dtm) = self.models.as_mut().expect("just opened");
         let mut s = vec![f64::NAN; pw * ph];
-        self.dsm.read(&window, &mut s)?;
+        dsm.read(&window, &mut s)?;
         if s.iter().any(|v| v.is_nan()) {
             let mut t = vec![f64::NAN; pw * ph];
-            self.dtm.read(&window, &mut t)?;
+            dtm.read(&window, &mut t)?;
             crate::algo::mask::fill_dsm_gaps(&mut s, &t);
         }
         Ok(crate::algo::slope::slope_degrees(&s, pw, ph, self.cfg.cell))
@@ -122,8 +129,8 @@ pub fn write_zones(
     let open_zones = || {
         Ok(ZoneReader {
             classes: ClassFile::open(classes, "--zones")?,
-            dsm: inputs.reader(Model::Dsm)?,
-            dtm: inputs.reader(Model::Dtm)?,
+            models: None,
+            inputs,
             cfg: *cfg,
             scratch,
         })

@@ -111,6 +111,18 @@ impl ZonesIndex {
         };
         let layer = layer.expect("a layer was found");
         let l = ds.layer_by_name(&layer).map_err(gdal_err("zones layer"))?;
+        if matches!(point, PointFrom::Geometry) {
+            let ty = l
+                .defn()
+                .geom_fields()
+                .next()
+                .map(|g| g.field_type())
+                .unwrap_or(gdal::vector::OGRwkbGeometryType::wkbUnknown);
+            // Z/M variants of Point included.
+            if flat_type(ty) != gdal::vector::OGRwkbGeometryType::wkbPoint {
+                return Err(not_zones(&shown));
+            }
+        }
         if !l.has_capability(LayerCaps::OLCFastSpatialFilter) {
             return Err(Error::Input(format!(
                 "--zones {shown}: layer {layer} has no spatial index, so every query would \
@@ -328,6 +340,15 @@ impl ZonesIndex {
             q.max_distance_m.unwrap_or(f64::INFINITY),
             q.k,
         ))
+    }
+}
+
+/// The 2-D type of an OGR geometry type (Point for Point Z, Point M, Point ZM).
+fn flat_type(ty: gdal::vector::OGRwkbGeometryType::Type) -> gdal::vector::OGRwkbGeometryType::Type {
+    use gdal::vector::OGRwkbGeometryType as G;
+    match ty {
+        G::wkbPoint | G::wkbPoint25D | G::wkbPointM | G::wkbPointZM => G::wkbPoint,
+        other => other,
     }
 }
 

@@ -289,13 +289,14 @@ pub fn update(conn: &str, staged: &Path, metadata: &[(String, String)]) -> Resul
         .map_err(gdal_err("starting a transaction"))?;
     if fresh {
         create_tables(&mut txn, &src)?;
-        sql(
-            &txn,
-            &format!(
-                "CREATE TABLE IF NOT EXISTS {METADATA_TABLE} (key text PRIMARY KEY, value text NOT NULL)"
-            ),
-        )?;
     }
+    // Also when only the metadata table was dropped.
+    sql(
+        &txn,
+        &format!(
+            "CREATE TABLE IF NOT EXISTS {METADATA_TABLE} (key text PRIMARY KEY, value text NOT NULL)"
+        ),
+    )?;
     let new = staged_keys(&src)?;
     let old = if fresh {
         HashMap::new()
