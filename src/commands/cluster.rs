@@ -659,21 +659,9 @@ fn stage_all(o: &Opened, out: &Path, work: &Path, made: &Published) -> Result<()
     use crate::engine::atomic::Staged;
     let outs = &o.plan.outputs;
     let mut staged = Staged::default();
-    staged.file(out, &work.join("out.tif"))?;
-    let aux = work.join("out.tif.aux.xml");
-    if aux.exists() {
-        staged.file(Path::new(&format!("{}.aux.xml", out.display())), &aux)?;
-    }
+    detect::stage_with_sides(&mut staged, out, &work.join("out.tif"))?;
     if let Some(p) = &outs.preview {
-        let png = work.join("preview.png");
-        staged.file(p, &png)?;
-        if png.with_extension("wld").exists() {
-            staged.file(&p.with_extension("wld"), &png.with_extension("wld"))?;
-        }
-        let paux = work.join("preview.png.aux.xml");
-        if paux.exists() {
-            staged.file(Path::new(&format!("{}.aux.xml", p.display())), &paux)?;
-        }
+        detect::stage_with_sides(&mut staged, p, &work.join("preview.png"))?;
     }
     if let Some(z) = outs
         .zones

@@ -1060,27 +1060,11 @@ fn publish(
     // Renamed onto the files themselves: a symlinked output is written through.
     let real = |p: &Path| paths::canonical(p);
     let mut staged = Staged::default();
-    staged.file(&real(&args.out), &work.join(COG_FILE))?;
-    // The class names GDAL keeps beside the COG (see `cog::name_classes`).
-    let aux = work.join(format!("{COG_FILE}.aux.xml"));
-    if aux.exists() {
-        let out = real(&args.out);
-        staged.file(Path::new(&format!("{}.aux.xml", out.display())), &aux)?;
-    }
+    // With the class names GDAL keeps beside the COG (see `cog::name_classes`), and the
+    // preview's world file and CRS.
+    stage_with_sides(&mut staged, &real(&args.out), &work.join(COG_FILE))?;
     if let Some(p) = &args.preview {
-        let png = work.join(PREVIEW_FILE);
-        staged.file(&real(p), &png)?;
-        // Its world file and GDAL's side file with the CRS, beside it.
-        let (wld, aux) = (
-            png.with_extension("wld"),
-            work.join(format!("{PREVIEW_FILE}.aux.xml")),
-        );
-        if wld.exists() {
-            staged.file(&real(p).with_extension("wld"), &wld)?;
-        }
-        if aux.exists() {
-            staged.file(Path::new(&format!("{}.aux.xml", real(p).display())), &aux)?;
-        }
+        stage_with_sides(&mut staged, &real(p), &work.join(PREVIEW_FILE))?;
     }
     if let Some(z) = args.zones.as_ref().filter(|z| !postgis::is_postgis(z)) {
         staged.file(&real(z), &work.join(zones_file(z)))?;
@@ -1107,6 +1091,21 @@ fn publish(
                 summary: Some(summary_json),
             }),
         })?;
+    }
+    Ok(())
+}
+
+/// Stages `src` as `target` with the side files GDAL wrote beside it — `SRC.aux.xml` (class
+/// names, a PNG's CRS) and a PNG's world file `SRC.wld` — beside the target.
+pub(crate) fn stage_with_sides(staged: &mut Staged, target: &Path, src: &Path) -> Result<()> {
+    staged.file(target, src)?;
+    let aux = PathBuf::from(format!("{}.aux.xml", src.display()));
+    if aux.exists() {
+        staged.file(Path::new(&format!("{}.aux.xml", target.display())), &aux)?;
+    }
+    let wld = src.with_extension("wld");
+    if wld.exists() {
+        staged.file(&target.with_extension("wld"), &wld)?;
     }
     Ok(())
 }
