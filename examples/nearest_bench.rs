@@ -162,7 +162,12 @@ fn main() {
         "ratio: the index answers {:.0}x faster than the scan",
         scan_ms / per_query_ms
     );
-    // The whole command, as a script would call it.
+    // The whole command, as a script would call it (built as bench.rs builds it).
+    let built = std::process::Command::new("cargo")
+        .args(["build", "--release", "--quiet", "--bin", "landing-sites"])
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
     let exe = std::env::current_exe().unwrap();
     let bin = exe
         .parent()
@@ -170,7 +175,7 @@ fn main() {
         .parent()
         .unwrap()
         .join("landing-sites");
-    if bin.exists() {
+    if built && bin.exists() {
         let t = Instant::now();
         for q in qs.iter().take(20) {
             let o = std::process::Command::new(&bin)
@@ -186,7 +191,7 @@ fn main() {
         );
     } else {
         println!(
-            "({} not built: cargo build --release first for the command's timing)",
+            "({} could not be built: no timing of the command)",
             bin.display()
         );
     }

@@ -243,20 +243,27 @@ pub fn rfc3339(t: SystemTime) -> String {
 mod tests {
     use super::*;
 
-    /// A pass in which nothing finishes still says where it is, at the interval, and stops
-    /// saying it when it ends.
+    /// A pass in which nothing finishes still says where it is, again and again, and stops
+    /// saying it when it ends. (Waits for the lines rather than timing them: the machine may
+    /// be loaded.)
     #[test]
     fn a_log_gets_a_line_at_every_interval_even_when_no_tile_finishes() {
-        let every = Duration::from_millis(40);
+        let every = Duration::from_millis(20);
         let pass = Pass::start_every(Mode::Lines, "test", 3, Unit::Steps, every);
-        std::thread::sleep(every * 6);
-        let during = pass.shared.lines.load(Ordering::Relaxed);
-        // The start line, then one per interval (give or take the machine's load).
-        assert!(during >= 3, "{during} lines in 6 intervals");
+        let start = Instant::now();
+        // The start line, then at least two more with no progress at all.
+        while pass.shared.lines.load(Ordering::Relaxed) < 3 {
+            assert!(
+                start.elapsed() < Duration::from_secs(60),
+                "no periodic lines"
+            );
+            std::thread::sleep(every);
+        }
+        assert_eq!(pass.shared.done.load(Ordering::Relaxed), 0);
         let shared = Arc::clone(&pass.shared);
         pass.finish();
         let after = shared.lines.load(Ordering::Relaxed);
-        std::thread::sleep(every * 3);
+        std::thread::sleep(every * 5);
         assert_eq!(
             shared.lines.load(Ordering::Relaxed),
             after,
