@@ -332,6 +332,8 @@ pub fn zone_pass<Z: ZoneSource>(
         .num_threads(run.threads.get())
         .build()
         .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
+    let (t, seam_zones) = (std::time::Instant::now(), merged.len());
+    let mut writing = std::time::Duration::ZERO;
     let mut merged = merged.into_iter();
     loop {
         let batch: Vec<(ZoneStats, Outline)> = merged.by_ref().take(SEAM_BATCH).collect();
@@ -342,14 +344,21 @@ pub fn zone_pass<Z: ZoneSource>(
             pool.install(|| batch.into_par_iter().map(seam_polygons).collect());
         for b in built {
             let (stats, polys) = b?;
+            let w = std::time::Instant::now();
             emit(Zone {
                 id: zone_id(stats.first, width),
                 stats: &stats,
                 polygons: &polys,
             })?;
+            writing += w.elapsed();
             count += 1;
         }
     }
+    log::info!(
+        "zones: {seam_zones} zones across seams in {:.2} s, of which {:.2} s writing them",
+        t.elapsed().as_secs_f64(),
+        writing.as_secs_f64()
+    );
     Ok(count)
 }
 
@@ -395,6 +404,7 @@ const SEAM_BATCH: usize = 64;
 
 /// A zone crossing seams, its pieces merged: its chains closed into rings, then polygons.
 fn seam_polygons((stats, outline): (ZoneStats, Outline)) -> Result<(ZoneStats, Vec<Polygon>)> {
+    let t = std::time::Instant::now();
     let mut rings = outline.rings;
     rings.extend(close_chains(outline.chains).ok_or_else(|| {
         Error::Internal(format!(
@@ -402,8 +412,24 @@ fn seam_polygons((stats, outline): (ZoneStats, Outline)) -> Result<(ZoneStats, V
             stats.first.0, stats.first.1
         ))
     })?);
-    Ok((stats, polygons(rings)))
+    let n_rings = rings.len();
+    let polys = polygons(rings);
+    if stats.pixels >= BIG_ZONE_PX {
+        log::info!(
+            "zones: the zone at row {}, column {}: {} px across seams, {n_rings} rings, {} \
+             polygons, joined and cut in {:.2} s",
+            stats.first.0,
+            stats.first.1,
+            stats.pixels,
+            polys.len(),
+            t.elapsed().as_secs_f64()
+        );
+    }
+    Ok((stats, polys))
 }
+
+/// Zones at least this large are reported one by one at `-v` (they dominate the seam step).
+const BIG_ZONE_PX: u64 = 1_000_000;
 
 /// Statistics of every zone, keyed by first pixel (see [`zone_pass`]; one thread, for tests
 /// and small rasters).
