@@ -612,4 +612,22 @@ fn plan_carries_every_output_option_to_the_steps() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+    // An output that is an input is refused too, as detect refuses it.
+    let tile = dsm.join("dsm_0_0.tif");
+    let o = run(&[
+        "plan",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--state",
+        s(&st2),
+        "--shards",
+        "2",
+        "--preview",
+        s(&tile),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("input"), "{err}");
 }

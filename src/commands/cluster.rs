@@ -122,6 +122,40 @@ impl PlanOutputs {
         Ok(self)
     }
 
+    /// Refuses outputs that are one another or an input file (each model's files, the
+    /// exclusion layers' files) or lie in an input folder, as `detect` does.
+    fn refuse_overwrites(&self, out: Option<&Path>, d: &RasterInfo, t: &RasterInfo) -> Result<()> {
+        use crate::commands::paths;
+        let mut targets = Vec::new();
+        if let Some(o) = out {
+            targets.push(paths::Target::new("--out", o)?);
+        }
+        for (p, what) in [
+            (&self.summary, "--summary"),
+            (&self.preview, "--preview"),
+            (&self.zones, "--zones"),
+        ] {
+            if let Some(p) = p.as_ref().filter(|p| !crate::io::postgis::is_postgis(p)) {
+                targets.push(paths::Target::new(what, p)?);
+            }
+        }
+        paths::distinct(&targets)?;
+        let mut inputs: Vec<PathBuf> = Vec::new();
+        for r in [d, t] {
+            inputs.extend(r.sources.iter().cloned());
+            inputs.extend(state::gdal_file_list(&r.path).unwrap_or_default());
+        }
+        for layer in &self.exclude {
+            inputs.extend(state::gdal_file_list(Path::new(layer)).unwrap_or_default());
+        }
+        let folders: Vec<PathBuf> = [&d.given, &t.given]
+            .into_iter()
+            .map(PathBuf::from)
+            .filter(|p| p.is_dir())
+            .collect();
+        paths::not_inputs(&targets, &inputs, &folders)
+    }
+
     /// The exclusion layers opened on the inputs' grid, if any.
     fn exclusion(
         &self,
@@ -295,6 +329,7 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
     let mode = if quiet { Mode::Quiet } else { Mode::Lines };
     let grid = RunConfig::new(d.width, d.height, params, cell, tile_size, threads, mode)?.grid;
     let outputs = outputs.clone().checked(&d, &t)?;
+    outputs.refuse_overwrites(out, &d, &t)?;
     let mut base_key = state::base_key(&params, &grid, d.geo_transform, &d.wkt, cell);
     // The exclusion layers' files count, as in detect: a changed layer reruns every tile.
     for layer in &outputs.exclude {
@@ -475,6 +510,9 @@ pub fn classify(
 pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
     let o = open(dir, progress)?;
     let out_dir = target_dir(out, "--out")?;
+    let (mut d, mut t) = (o.dsm.clone(), o.dtm.clone());
+    (d.given, t.given) = (o.plan.dsm_given.clone(), o.plan.dtm_given.clone());
+    o.plan.outputs.refuse_overwrites(Some(out), &d, &t)?;
     let strips: Vec<PathBuf> = (0..o.plan.shards).map(|i| strip_path(dir, i)).collect();
     if let Some(m) = strips.iter().position(|p| !p.exists()) {
         return Err(Error::Runtime(format!(
