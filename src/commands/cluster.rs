@@ -671,19 +671,23 @@ fn post_steps(
         }
         None => None,
     };
-    let landing_zones = match (zone_features.as_ref().map(|d| d.zones), kept) {
-        (Some(n), _) | (None, Some(n)) => n,
-        (None, None) => {
-            let path = classes.clone();
-            crate::engine::zones::count_zones(
-                o.cfg.grid,
-                o.plan.params.connectivity(),
-                o.plan.threads,
-                o.cfg.progress,
-                &|| io::ClassFile::open(&path, "counting zones"),
-            )?
-        }
-    };
+    // The stitch's count of large components (the zones in strict order), as it wrote it.
+    let components: u64 = std::fs::read_to_string(o.dir.join("zones.json"))
+        .ok()
+        .and_then(|t| t.trim().parse().ok())
+        .ok_or_else(|| {
+            Error::Input(format!(
+                "no stitch result in {} (run `landing-sites stitch`)",
+                o.dir.display()
+            ))
+        })?;
+    let landing_zones = detect::published_zones(
+        &o.cfg,
+        &classes,
+        zone_features.as_ref().map(|d| d.zones),
+        kept,
+        components,
+    )?;
     Ok(Published {
         classes,
         counts,

@@ -704,7 +704,6 @@ fn produce(
     )?;
     stats.seconds_pass2 += t.elapsed().as_secs_f64();
     let zones = published_zones(
-        args,
         cfg,
         &classes_path,
         zone_features.as_ref().map(|d| d.zones),
@@ -930,8 +929,7 @@ fn run_metadata(args: &DetectArgs, inputs: &GdalInputs, cell: CellSize) -> Vec<(
 /// The zones of the published map (components of class 1 at `--connectivity`): counted by the
 /// zones pass or the radius filter when they ran, equal to the area filter's components in
 /// strict order, else counted on the map.
-fn published_zones(
-    args: &DetectArgs,
+pub(crate) fn published_zones(
     cfg: &RunConfig,
     classes_path: &Path,
     zone_features: Option<u64>,
@@ -942,15 +940,15 @@ fn published_zones(
         (Some(n), _) | (None, Some(n)) => n,
         // Strict order: the zones are the components that passed the area filter.
         (None, None)
-            if args.params.order() == crate::Order::Strict
-                && args.params.method() == crate::Method::Paper =>
+            if cfg.params.order() == crate::Order::Strict
+                && cfg.params.method() == crate::Method::Paper =>
         {
             components
         }
         // Otherwise objects (or the quadtree's blocks) may split them: count the map's.
         (None, None) => crate::engine::zones::count_zones(
             cfg.grid,
-            args.params.connectivity(),
+            cfg.params.connectivity(),
             cfg.threads,
             cfg.progress,
             &|| crate::io::ClassFile::open(classes_path, "counting zones"),
