@@ -158,29 +158,30 @@ pub fn cells<T: Sample>(
     cell: CellSize,
     params: &Params,
 ) -> Vec<Cell> {
-    assert!(
-        dsm.len() == pw * ph && dtm.len() == pw * ph,
-        "padded buffer size"
-    );
+    let k = Kernel::new(dsm, dtm, pw, ph, cell, params);
     let (w, h) = (pw - 2, ph - 2);
-    let tan2_max = tan2_threshold(params);
-    let object_height = params.object_height_m();
-    let k = Kernel {
-        pw,
-        tan2_max,
-        object_height,
-        ex: 8.0 * cell.dx(),
-        ey: 8.0 * cell.dy(),
-    };
     let mut codes = vec![0u8; w * h];
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, checked just above.
-        unsafe { k.rows_avx2(dsm, dtm, &mut codes, w) };
-        return into_cells(codes);
-    }
-    k.rows(dsm, dtm, &mut codes, w);
+    k.run::<T, false>(dsm, dtm, &mut codes, &mut [], w);
     into_cells(codes)
+}
+
+/// [`cells`] and the slope in degrees of every core pixel, row-major (the values of
+/// `slope::slope_degrees`, bit for bit: the same expressions, NaN where the centre is), from
+/// the gradients the flatness test computes anyway.
+pub fn cells_and_slopes<T: Sample>(
+    dsm: &[T],
+    dtm: &[T],
+    pw: usize,
+    ph: usize,
+    cell: CellSize,
+    params: &Params,
+) -> (Vec<Cell>, Vec<f64>) {
+    let k = Kernel::new(dsm, dtm, pw, ph, cell, params);
+    let (w, h) = (pw - 2, ph - 2);
+    let mut codes = vec![0u8; w * h];
+    let mut degrees = vec![0.0; w * h];
+    k.run::<T, true>(dsm, dtm, &mut codes, &mut degrees, w);
+    (into_cells(codes), degrees)
 }
 
 /// The cells as their codes (the discriminants), for byte-wise scans such as labelling.
@@ -218,13 +219,61 @@ struct Kernel {
 }
 
 impl Kernel {
+    fn new<T: Sample>(
+        dsm: &[T],
+        dtm: &[T],
+        pw: usize,
+        ph: usize,
+        cell: CellSize,
+        params: &Params,
+    ) -> Kernel {
+        assert!(
+            dsm.len() == pw * ph && dtm.len() == pw * ph,
+            "padded buffer size"
+        );
+        Kernel {
+            pw,
+            tan2_max: tan2_threshold(params),
+            object_height: params.object_height_m(),
+            ex: 8.0 * cell.dx(),
+            ey: 8.0 * cell.dy(),
+        }
+    }
+
+    /// Every row, with AVX2 when the CPU has it. With `SLOPES`, `degrees` (as long as `codes`)
+    /// receives each pixel's slope in degrees.
+    fn run<T: Sample, const SLOPES: bool>(
+        &self,
+        dsm: &[T],
+        dtm: &[T],
+        codes: &mut [u8],
+        degrees: &mut [f64],
+        w: usize,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            unsafe { self.rows_avx2::<T, SLOPES>(dsm, dtm, codes, degrees, w) };
+            return;
+        }
+        self.rows::<T, SLOPES>(dsm, dtm, codes, degrees, w);
+    }
+
     #[inline(always)]
-    fn row<T: Sample>(&self, dsm: &[T], dtm: &[T], y: usize, o: &mut [u8]) {
+    fn row<T: Sample, const SLOPES: bool>(
+        &self,
+        dsm: &[T],
+        dtm: &[T],
+        y: usize,
+        o: &mut [u8],
+        deg: &mut [f64],
+    ) {
         let (pw, w) = (self.pw, o.len());
         let r0 = &dsm[y * pw..][..w + 2];
         let r1 = &dsm[(y + 1) * pw..][..w + 2];
         let r2 = &dsm[(y + 2) * pw..][..w + 2];
         let t = &dtm[(y + 1) * pw + 1..][..w];
+        let deg = if SLOPES { &mut deg[..w] } else { deg };
         for x in 0..w {
             let e = r1[x + 1].to_f64();
             let v = |z: T| {
@@ -240,16 +289,34 @@ impl Kernel {
             let (g, hh, i) = (v(r2[x]), v(r2[x + 1]), v(r2[x + 2]));
             let dzdx = ((c + 2.0 * f + i) - (a + 2.0 * d + g)) / self.ex;
             let dzdy = ((g + 2.0 * hh + i) - (a + 2.0 * b + c)) / self.ey;
-            let flat = dzdx * dzdx + dzdy * dzdy <= self.tan2_max;
+            let g2 = dzdx * dzdx + dzdy * dzdy;
+            let flat = g2 <= self.tan2_max;
             let t = t[x].to_f64();
             let object = e - t > self.object_height;
             o[x] = (1 + object as u8 + 2 * flat as u8) * !t.is_nan() as u8;
+            if SLOPES {
+                let s = crate::algo::slope::degrees_of_tan_sq(g2);
+                deg[x] = if e.is_nan() { f64::NAN } else { s };
+            }
         }
     }
 
-    fn rows<T: Sample>(&self, dsm: &[T], dtm: &[T], codes: &mut [u8], w: usize) {
+    #[inline(always)]
+    fn rows<T: Sample, const SLOPES: bool>(
+        &self,
+        dsm: &[T],
+        dtm: &[T],
+        codes: &mut [u8],
+        degrees: &mut [f64],
+        w: usize,
+    ) {
         for (y, o) in codes.chunks_exact_mut(w).enumerate() {
-            self.row(dsm, dtm, y, o);
+            let deg = if SLOPES {
+                &mut degrees[y * w..(y + 1) * w]
+            } else {
+                &mut []
+            };
+            self.row::<T, SLOPES>(dsm, dtm, y, o, deg);
         }
     }
 
@@ -257,10 +324,15 @@ impl Kernel {
     /// calling it needs `unsafe` and a CPU with AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn rows_avx2<T: Sample>(&self, dsm: &[T], dtm: &[T], codes: &mut [u8], w: usize) {
-        for (y, o) in codes.chunks_exact_mut(w).enumerate() {
-            self.row(dsm, dtm, y, o);
-        }
+    fn rows_avx2<T: Sample, const SLOPES: bool>(
+        &self,
+        dsm: &[T],
+        dtm: &[T],
+        codes: &mut [u8],
+        degrees: &mut [f64],
+        w: usize,
+    ) {
+        self.rows::<T, SLOPES>(dsm, dtm, codes, degrees, w);
     }
 }
 

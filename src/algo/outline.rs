@@ -155,26 +155,8 @@ pub fn trace_tile(padded: &[bool], core: Rect, labels: &Labels) -> Vec<Outline> 
     let mut out = vec![Outline::default(); labels.count()];
     // Edges of the core's pixels not yet traced: 4 bits per vertex of the core.
     let vw = core.w + 1;
-    let mut todo = vec![0u8; vw * (core.h + 1)];
+    let mut todo = boundary_edges(padded, core);
     let vidx = |(x, y): (i64, i64)| (y as usize - core.y) * vw + (x as usize - core.x);
-    for ly in 0..core.h {
-        for lx in 0..core.w {
-            if labels.labels[ly * core.w + lx] == 0 {
-                continue;
-            }
-            let (x, y) = ((core.x + lx) as i64, (core.y + ly) as i64);
-            for (v, d) in [
-                ((x, y), Dir::E),
-                ((x + 1, y), Dir::S),
-                ((x + 1, y + 1), Dir::W),
-                ((x, y + 1), Dir::N),
-            ] {
-                if m.edge(v, d).1 {
-                    todo[vidx(v)] |= 1 << d as u8;
-                }
-            }
-        }
-    }
     // Walks from edge (v, d), clearing edges, until the ring closes or leaves the tile.
     let walk = |v0: (i64, i64), d0: Dir, todo: &mut Vec<u8>| -> (Vec<Pt>, Option<Dir>) {
         let pt = |v: (i64, i64)| (v.0 as u32, v.1 as u32);
@@ -207,6 +189,9 @@ pub fn trace_tile(padded: &[bool], core: Rect, labels: &Labels) -> Vec<Outline> 
     };
     for pass in 0..2 {
         for i in 0..todo.len() {
+            if todo[i] == 0 {
+                continue;
+            }
             let v = ((core.x + i % vw) as i64, (core.y + i / vw) as i64);
             if pass == 0 && !on_border(v) {
                 continue;
@@ -228,6 +213,41 @@ pub fn trace_tile(padded: &[bool], core: Rect, labels: &Labels) -> Vec<Outline> 
         }
     }
     out
+}
+
+/// The boundary edges of the core's zone pixels, as 4 bits (one per [`Dir`]) at the vertex
+/// each edge starts from, `(core.w + 1) × (core.h + 1)`: a pixel's top edge runs east from its
+/// top-left corner when the pixel above is not in the zone, its right edge south from its
+/// top-right corner, its bottom edge west from its bottom-right corner, its left edge north
+/// from its bottom-left corner. Row slices of the padded mask, no per-pixel calls (this was
+/// most of the tracing time on tiles that are nearly all zone).
+fn boundary_edges(padded: &[bool], core: Rect) -> Vec<u8> {
+    let (pw, vw) = (core.w + 2, core.w + 1);
+    let mut todo = vec![0u8; vw * (core.h + 1)];
+    let (e, s, w, n) = (
+        1u8 << Dir::E as u8,
+        1u8 << Dir::S as u8,
+        1u8 << Dir::W as u8,
+        1u8 << Dir::N as u8,
+    );
+    for y in 0..core.h {
+        let row = &padded[(y + 1) * pw..(y + 2) * pw];
+        let up = &padded[y * pw + 1..(y + 1) * pw - 1];
+        let down = &padded[(y + 2) * pw + 1..(y + 3) * pw - 1];
+        let (mid, left, right) = (&row[1..pw - 1], &row[..pw - 2], &row[2..]);
+        let (top, bottom) = todo.split_at_mut((y + 1) * vw);
+        let (top, bottom) = (&mut top[y * vw..], &mut bottom[..vw]);
+        for x in 0..core.w {
+            let m = mid[x];
+            // Vertex x of this row: top edges east; vertex x + 1: right edges south.
+            top[x] |= e * u8::from(m & !up[x]);
+            top[x + 1] |= s * u8::from(m & !right[x]);
+            // Vertex x + 1 of the next row: bottom edges west; vertex x: left edges north.
+            bottom[x + 1] |= w * u8::from(m & !down[x]);
+            bottom[x] |= n * u8::from(m & !left[x]);
+        }
+    }
+    todo
 }
 
 /// Joins the chains of one zone (from all its tiles) into closed rings: a chain is followed by
@@ -327,17 +347,27 @@ fn canonical(mut ring: Vec<Pt>) -> Vec<Pt> {
 
 /// For each hole, the ring whose edge a ray from the hole's rightmost vertical edge, going
 /// right through zone pixels, crosses first: a ring of the same 4-connected piece, either its
-/// shell or a hole reaching further right. One sweep over the rows, the vertical edges that
-/// span the current row kept ordered by column.
+/// shell or a hole reaching further right. Only downward edges (zone to their west) can be
+/// the first such edge: a ray through zone pixels leaves them there. One sweep over the rows
+/// in counting-sort order, the downward edges spanning the current row kept in a bitset of
+/// columns (two never share a column and a row); linear in the edges and the zone's rows.
 fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
-    // Vertical edges: (first row, end row, column, ring).
-    let mut edges: Vec<(u32, u32, u32, usize)> = Vec::new();
+    let pts = || rings.iter().flat_map(|r| r.iter());
+    let (Some(c0), Some(r0)) = (pts().map(|p| p.0).min(), pts().map(|p| p.1).min()) else {
+        return vec![usize::MAX; holes.len()];
+    };
+    let (c1, r1) = (
+        pts().map(|p| p.0).max().unwrap_or(c0),
+        pts().map(|p| p.1).max().unwrap_or(r0),
+    );
+    // Downward edges: (first row, end row, column, ring), rows and columns from the corner.
+    let mut edges: Vec<(u32, u32, u32, u32)> = Vec::new();
     for (ri, r) in rings.iter().enumerate() {
         let n = r.len();
         for i in 0..n {
             let (a, b) = (r[i], r[(i + 1) % n]);
-            if a.0 == b.0 {
-                edges.push((a.1.min(b.1), a.1.max(b.1), a.0, ri));
+            if a.0 == b.0 && b.1 > a.1 {
+                edges.push((a.1 - r0, b.1 - r0, a.0 - c0, ri as u32));
             }
         }
     }
@@ -352,40 +382,115 @@ fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
                 .map(|i| (r[i].0, r[i].1.min(r[(i + 1) % n].1)))
                 .max()
                 .expect("a closed pixel ring has a vertical edge");
-            (row, x, h)
+            (row - r0, x - c0, h)
         })
         .collect();
     probes.sort_unstable();
-    let mut starts: Vec<usize> = (0..edges.len()).collect();
-    starts.sort_unstable_by_key(|&e| edges[e].0);
-    let mut ends = starts.clone();
-    ends.sort_unstable_by_key(|&e| edges[e].1);
-    // Edges spanning the current row, by column (two never share a column and a row).
-    let mut active: std::collections::BTreeMap<u32, usize> = Default::default();
+    let rows = (r1 - r0) as usize + 1;
+    let starts = by_row(&edges, rows, |e| e.0);
+    let ends = by_row(&edges, rows, |e| e.1);
+    let mut active = Columns::new((c1 - c0) as usize + 1);
+    let mut at_column = vec![u32::MAX; (c1 - c0) as usize + 1];
     let (mut si, mut ei) = (0, 0);
     let mut found = vec![usize::MAX; rings.len()];
     for (row, x, h) in probes {
-        while ei < ends.len() && edges[ends[ei]].1 <= row {
-            let e = edges[ends[ei]];
-            if active.get(&e.2) == Some(&ends[ei]) {
-                active.remove(&e.2);
+        while ei < ends.len() && edges[ends[ei] as usize].1 <= row {
+            let e = edges[ends[ei] as usize];
+            if at_column[e.2 as usize] == ends[ei] {
+                active.clear(e.2 as usize);
+                at_column[e.2 as usize] = u32::MAX;
             }
             ei += 1;
         }
-        while si < starts.len() && edges[starts[si]].0 <= row {
-            let e = edges[starts[si]];
+        while si < starts.len() && edges[starts[si] as usize].0 <= row {
+            let e = edges[starts[si] as usize];
             if e.1 > row {
-                active.insert(e.2, starts[si]);
+                active.set(e.2 as usize);
+                at_column[e.2 as usize] = starts[si];
             }
             si += 1;
         }
-        let (_, &e) = active
-            .range(x + 1..)
-            .next()
+        let col = active
+            .next_after(x as usize)
             .expect("a hole has its zone's pixels to its right");
-        found[h] = edges[e].3;
+        found[h] = edges[at_column[col] as usize].3 as usize;
     }
     holes.iter().map(|&h| found[h]).collect()
+}
+
+/// Indices of `edges` ordered by `key` (a row below `rows`), by counting sort.
+fn by_row(
+    edges: &[(u32, u32, u32, u32)],
+    rows: usize,
+    key: impl Fn(&(u32, u32, u32, u32)) -> u32,
+) -> Vec<u32> {
+    let mut at = vec![0u32; rows + 2];
+    for e in edges {
+        at[key(e) as usize + 1] += 1;
+    }
+    for i in 1..at.len() {
+        at[i] += at[i - 1];
+    }
+    let mut out = vec![0u32; edges.len()];
+    for (i, e) in edges.iter().enumerate() {
+        let k = key(e) as usize;
+        out[at[k] as usize] = i as u32;
+        at[k] += 1;
+    }
+    out
+}
+
+/// A set of columns with "the next member after `x`" in a few word scans: one bit per column
+/// and one summary bit per 64-column word.
+struct Columns {
+    bits: Vec<u64>,
+    summary: Vec<u64>,
+}
+
+impl Columns {
+    fn new(n: usize) -> Columns {
+        let words = n.div_ceil(64);
+        Columns {
+            bits: vec![0; words],
+            summary: vec![0; words.div_ceil(64)],
+        }
+    }
+    fn set(&mut self, i: usize) {
+        self.bits[i / 64] |= 1 << (i % 64);
+        self.summary[i / 4096] |= 1 << (i / 64 % 64);
+    }
+    fn clear(&mut self, i: usize) {
+        self.bits[i / 64] &= !(1 << (i % 64));
+        if self.bits[i / 64] == 0 {
+            self.summary[i / 4096] &= !(1 << (i / 64 % 64));
+        }
+    }
+    /// The least member greater than `x`.
+    fn next_after(&self, x: usize) -> Option<usize> {
+        let i = x + 1;
+        let w = i / 64;
+        if w >= self.bits.len() {
+            return None;
+        }
+        let here = self.bits[w] & (!0u64 << (i % 64));
+        if here != 0 {
+            return Some(w * 64 + here.trailing_zeros() as usize);
+        }
+        // The next non-empty word after `w`, through the summary.
+        let j = w + 1;
+        let mut s = j / 64;
+        let mut mask = !0u64 << (j % 64);
+        while s < self.summary.len() {
+            let m = self.summary[s] & mask;
+            if m != 0 {
+                let word = s * 64 + m.trailing_zeros() as usize;
+                return Some(word * 64 + self.bits[word].trailing_zeros() as usize);
+            }
+            s += 1;
+            mask = !0;
+        }
+        None
+    }
 }
 
 /// The polygons of one zone from all its closed rings (as traced or joined): rings cut into
@@ -622,5 +727,101 @@ mod tests {
         }
         let rings = close_chains(chains).unwrap();
         assert_eq!(polygons(rings), full[0]);
+    }
+
+    /// The first vertical edge of any ring to the right of each hole's probe, by looking at
+    /// every edge.
+    fn brute_first_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
+        let mut all = vec![];
+        for (ri, r) in rings.iter().enumerate() {
+            let n = r.len();
+            for i in 0..n {
+                let (a, b) = (r[i], r[(i + 1) % n]);
+                if a.0 == b.0 {
+                    all.push((a.1.min(b.1), a.1.max(b.1), a.0, ri));
+                }
+            }
+        }
+        holes
+            .iter()
+            .map(|&h| {
+                let r = rings[h];
+                let n = r.len();
+                let (x, row) = (0..n)
+                    .filter(|&i| r[i].0 == r[(i + 1) % n].0)
+                    .map(|i| (r[i].0, r[i].1.min(r[(i + 1) % n].1)))
+                    .max()
+                    .unwrap();
+                all.iter()
+                    .filter(|e| e.0 <= row && row < e.1 && e.2 > x)
+                    .min_by_key(|e| e.2)
+                    .unwrap()
+                    .3
+            })
+            .collect()
+    }
+
+    proptest::proptest! {
+        /// The sweep finds, for every hole of every zone of random masks, the ring that
+        /// looking at every edge finds.
+        #[test]
+        fn first_ring_right_equals_brute_force(
+            (w, h) in proptest::prop_oneof![(1usize..30, 1usize..30), (60usize..300, 1usize..8)],
+            seed in proptest::prelude::any::<u64>(),
+            density in 2u64..9, four in proptest::prelude::any::<bool>(),
+        ) {
+            let mut s = seed | 1;
+            let m: Vec<bool> = (0..w * h)
+                .map(|_| {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    s % 10 < density
+                })
+                .collect();
+            let conn = if four { Connectivity::Four } else { Connectivity::Eight };
+            let labels = label(&m, w, h, conn);
+            let mut padded = vec![false; (w + 2) * (h + 2)];
+            for y in 0..h {
+                for x in 0..w {
+                    padded[(y + 1) * (w + 2) + x + 1] = m[y * w + x];
+                }
+            }
+            let core = Rect { x: 0, y: 0, w, h };
+            for o in trace_tile(&padded, core, &labels) {
+                let simple: Vec<Vec<Pt>> = o
+                    .rings
+                    .into_iter()
+                    .flat_map(|r| split_simple(corners_only(&r)))
+                    .collect();
+                let rings: Vec<&[Pt]> = simple.iter().map(Vec::as_slice).collect();
+                let holes: Vec<usize> = (0..rings.len()).filter(|&i| area2(rings[i]) < 0).collect();
+                proptest::prop_assert_eq!(
+                    first_ring_right(&rings, &holes),
+                    brute_first_right(&rings, &holes)
+                );
+            }
+        }
+
+        /// The column set answers "next member after x" as an ordered set does, across words
+        /// and summary words.
+        #[test]
+        fn columns_answer_as_an_ordered_set(
+            n in 1usize..20_000,
+            ops in proptest::collection::vec((proptest::prelude::any::<bool>(), 0usize..20_000, 0usize..20_000), 1..400),
+        ) {
+            let mut c = Columns::new(n);
+            let mut set = std::collections::BTreeSet::new();
+            for (insert, i, q) in ops {
+                let (i, q) = (i % n, q % n);
+                if insert {
+                    c.set(i);
+                    set.insert(i);
+                } else if set.remove(&i) {
+                    c.clear(i);
+                }
+                proptest::prop_assert_eq!(c.next_after(q), set.range(q + 1..).next().copied());
+            }
+        }
     }
 }

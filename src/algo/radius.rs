@@ -96,20 +96,127 @@ pub fn distance_sq(free: &[bool], w: usize, h: usize, cell: CellSize) -> Vec<f64
     d
 }
 
-/// Squared distances (m²) from the core pixels of `core` to the nearest obstacle (non-landing
-/// pixel), computed on a window of `halo` pixels around the core, clipped to the raster; the
-/// outside of the raster counts as obstacle. Exact for every distance shorter than
+/// Each zone's largest squared distance (m²) from a pixel centre to the nearest obstacle
+/// (non-landing pixel), capped at `cap`, and the first core pixel (row-major index in `core`)
+/// where it is reached, for the zones `labels` of `core` (`core.w × core.h`, 0 outside every
+/// zone, labels `1..=count`), on a window of `halo` pixels around the core clipped to the
+/// raster; the outside of the raster counts as obstacle. Exact for every maximum shorter than
 /// `(halo + 1) × the smaller cell side`; longer ones are only known to be at least that.
-pub fn window_distances(
+#[allow(clippy::too_many_arguments)]
+pub fn window_zone_maxima(
     grid: &TileGrid,
     core: Rect,
     halo: usize,
     cell: CellSize,
+    labels: &[u32],
+    count: usize,
+    cap: f64,
     read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
-) -> crate::Result<Vec<f64>> {
+) -> crate::Result<Vec<(f64, usize)>> {
     let win = window_of(grid, core, halo);
     let classes = read(win)?;
-    Ok(core_distances_in(&classes, win, core, cell))
+    Ok(zone_maxima_in(
+        &classes,
+        win,
+        core,
+        cell,
+        (labels, count),
+        cap,
+    ))
+}
+
+/// [`window_zone_maxima`] on the window `win` of `classes`: for each zone, the maximum over its
+/// pixels of `min(d², cap)` with `d²` what [`core_distances_in`] gives (`(k·dx)² + (v·dy)²` for
+/// the nearest obstacle `v` rows away in the column `k` columns away, the ring around the
+/// window included), ties to the first pixel — without computing `d²` at every pixel. Branch
+/// and bound: a pixel's distances to the nearest obstacle along its column and along its row
+/// bound its `d²` from above; only a pixel whose bound beats its zone's best so far is
+/// evaluated, column offset by offset, and the evaluation stops as soon as it cannot beat it.
+/// On a tile of large fields most pixels are never evaluated.
+fn zone_maxima_in(
+    classes: &[u8],
+    win: Rect,
+    core: Rect,
+    cell: CellSize,
+    (labels, count): (&[u32], usize),
+    cap: f64,
+) -> Vec<(f64, usize)> {
+    let w = win.w;
+    let (ox, oy) = (core.x - win.x, core.y - win.y);
+    let (dx, dy) = (cell.dx(), cell.dy());
+    let near = vertical_near(classes, win, core);
+    let mut best = vec![(f64::NEG_INFINITY, usize::MAX); count];
+    let mut across = vec![0u32; w];
+    for r in 0..core.h {
+        let lab = &labels[r * core.w..(r + 1) * core.w];
+        if lab.iter().all(|&l| l == 0) {
+            continue;
+        }
+        let cls = &classes[(oy + r) * w..(oy + r + 1) * w];
+        let column = &near[r * w..(r + 1) * w];
+        row_near(cls, &mut across);
+        for (c, &l) in lab.iter().enumerate() {
+            if l == 0 {
+                continue;
+            }
+            let x = ox + c;
+            let (v, h) = (column[x] as f64 * dy, across[x] as f64 * dx);
+            let b = &mut best[l as usize - 1];
+            if (v * v).min(h * h).min(cap) <= b.0 {
+                continue;
+            }
+            let d2 = exact_at(column, x, cell, b.0, cap).min(cap);
+            if d2 > b.0 {
+                *b = (d2, r * core.w + c);
+            }
+        }
+    }
+    best
+}
+
+/// For each pixel of a row of classes: how many pixels left or right the nearest obstacle is
+/// (the ring around the window counts; 0 on an obstacle).
+fn row_near(cls: &[u8], out: &mut [u32]) {
+    let mut run = 0u32;
+    for (o, &c) in out.iter_mut().zip(cls) {
+        run = if c == class::LANDING { run + 1 } else { 0 };
+        *o = run;
+    }
+    run = 0;
+    for (o, &c) in out.iter_mut().zip(cls).rev() {
+        run = if c == class::LANDING { run + 1 } else { 0 };
+        *o = (*o).min(run);
+    }
+}
+
+/// `d²` at column `x` of a row whose pixels' nearest obstacles up or down their columns are
+/// `column` (rows): the least `(k·dx)² + (column[x ± k]·dy)²`, the ring at columns −1 and
+/// `column.len()` included. Stops once no further column can bring it below `floor` or `cap`,
+/// or below what it has (then the value is exact); a value returned at or below `floor` may
+/// be larger than `d²`, which is then at or below `floor` too.
+fn exact_at(column: &[u32], x: usize, cell: CellSize, floor: f64, cap: f64) -> f64 {
+    let (dx, dy) = (cell.dx(), cell.dy());
+    let w = column.len();
+    let f = |q: usize| {
+        let b = column[q] as f64 * dy;
+        b * b
+    };
+    let ring = (x + 1).min(w - x) as f64 * dx;
+    let mut m = f(x).min(ring * ring);
+    for k in 1..w {
+        let a = k as f64 * dx;
+        let a2 = a * a;
+        if a2 >= m || a2 >= cap || m <= floor {
+            break;
+        }
+        if k <= x {
+            m = m.min(a2 + f(x - k));
+        }
+        if x + k < w {
+            m = m.min(a2 + f(x + k));
+        }
+    }
+    m
 }
 
 /// `core` and `halo` pixels around it, clipped to the raster.
@@ -128,6 +235,8 @@ fn window_of(grid: &TileGrid, core: Rect, halo: usize) -> Rect {
 /// first (vertical) pass of a binary image is the distance to the nearest obstacle in the
 /// column, found by one sweep down and one up over the rows in memory order; the second
 /// (horizontal) pass, the exact lower envelope of [`edt_1d`], runs only over the core's rows.
+/// The tests' reference for [`zone_maxima_in`] and [`core_discs_in`].
+#[cfg(test)]
 fn core_distances_in(classes: &[u8], win: Rect, core: Rect, cell: CellSize) -> Vec<f64> {
     let w = win.w;
     let ox = core.x - win.x;
@@ -338,6 +447,7 @@ pub fn apply_tile(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::algo::label::Labels;
     use proptest::prelude::*;
 
     /// The reference: `distance_sq` over the whole padded window, then the core cut out.
@@ -356,7 +466,89 @@ mod tests {
             .collect()
     }
 
+    /// Brute force: each core pixel's least squared distance to every obstacle of the window
+    /// and of the ring around it, then each zone's maximum of `min(d², cap)`, first pixel on ties.
+    fn brute_maxima(
+        classes: &[u8],
+        win: Rect,
+        core: Rect,
+        cell: CellSize,
+        labels: &Labels,
+        cap: f64,
+    ) -> Vec<(f64, usize)> {
+        let (w, h) = (win.w as i64, win.h as i64);
+        let obstacle = |x: i64, y: i64| {
+            x < 0 || y < 0 || x >= w || y >= h || classes[(y * w + x) as usize] != class::LANDING
+        };
+        let obstacles: Vec<(i64, i64)> = (-1..=h)
+            .flat_map(|y| (-1..=w).map(move |x| (x, y)))
+            .filter(|&(x, y)| obstacle(x, y))
+            .collect();
+        let mut best = vec![(f64::NEG_INFINITY, usize::MAX); labels.count()];
+        for (i, &l) in labels.labels.iter().enumerate() {
+            if l == 0 {
+                continue;
+            }
+            let x = (core.x - win.x + i % core.w) as i64;
+            let y = (core.y - win.y + i / core.w) as i64;
+            let d2 = obstacles
+                .iter()
+                .map(|&(ox, oy)| {
+                    let a = (ox - x).unsigned_abs() as f64 * cell.dx();
+                    let b = (oy - y).unsigned_abs() as f64 * cell.dy();
+                    a * a + b * b
+                })
+                .fold(f64::INFINITY, f64::min)
+                .min(cap);
+            let b = &mut best[l as usize - 1];
+            if d2 > b.0 {
+                *b = (d2, i);
+            }
+        }
+        best
+    }
+
     proptest! {
+        /// The zones' largest distances by branch and bound are the brute-force maxima, value
+        /// for value, and where they are reached.
+        #[test]
+        fn zone_maxima_equal_brute_force(
+            w in 1usize..36, h in 1usize..36, seed in any::<u64>(), density in 0u64..8,
+            cx in 0usize..36, cy in 0usize..36, cw in 1usize..36, ch in 1usize..36,
+            dx in 0.25f64..3.0, dy in 0.25f64..3.0, cap in prop::option::of(0.5f64..40.0),
+            four in any::<bool>(),
+        ) {
+            let mut s = seed | 1;
+            let classes: Vec<u8> = (0..w * h)
+                .map(|_| {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    if s % 40 < density { 2 } else { 1 }
+                })
+                .collect();
+            let win = Rect { x: 4, y: 7, w, h };
+            let (cx, cy) = (cx % w, cy % h);
+            let core = Rect { x: 4 + cx, y: 7 + cy, w: cw.min(w - cx), h: ch.min(h - cy) };
+            let cell = CellSize::new(dx, dy).unwrap();
+            let mask: Vec<bool> = (0..core.len())
+                .map(|i| {
+                    let (x, y) = (cx + i % core.w, cy + i / core.w);
+                    classes[y * w + x] == class::LANDING
+                })
+                .collect();
+            let conn = if four { Connectivity::Four } else { Connectivity::Eight };
+            let labels = label(&mask, core.w, core.h, conn);
+            let cap = cap.map_or(f64::INFINITY, |c| c * c);
+            let got = zone_maxima_in(&classes, win, core, cell, (&labels.labels, labels.count()), cap);
+            let want = brute_maxima(&classes, win, core, cell, &labels, cap);
+            prop_assert_eq!(got.len(), want.len());
+            for (g, w) in got.iter().zip(&want) {
+                prop_assert_eq!(g.0.to_bits(), w.0.to_bits());
+                prop_assert_eq!(g.1, w.1);
+            }
+        }
+
         /// The disc test without a distance transform says what the transform's distances say.
         #[test]
         fn discs_equal_distances_at_least_the_radius(

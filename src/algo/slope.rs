@@ -10,7 +10,68 @@ use crate::algo::params::CellSize;
 /// after replacing NaN neighbours with `e`. The centre itself must be a number.
 #[inline]
 pub fn horn_slope_deg(w: [f64; 9], cell: CellSize) -> f64 {
-    horn_tan_sq(w, cell).sqrt().atan().to_degrees()
+    degrees_of_tan_sq(horn_tan_sq(w, cell))
+}
+
+/// The slope in degrees whose squared tangent is `t2` (≥ 0, or NaN): `atan(√t2)` in degrees,
+/// by [`atan_nonneg`], the one arctangent every slope in degrees goes through.
+#[inline(always)]
+pub fn degrees_of_tan_sq(t2: f64) -> f64 {
+    atan_nonneg(t2.sqrt()).to_degrees()
+}
+
+/// `atan(x)` for `x ≥ 0` (NaN gives NaN, +∞ gives π/2), from selects, divisions and
+/// multiplications only, so that a loop over a row of pixels vectorises (the library's `atan`
+/// is a call per pixel; in pass 1 with `--zones` it was a third of the slope sums' cost). It is
+/// Cephes' method (S. L. Moshier): reduce to `[0, 0.66]` by `atan x = π/2 − atan(1/x)` above
+/// `tan(3π/8)` and `atan x = π/4 + atan((x−1)/(x+1))` above 0.66, then
+/// `atan t = t + t·z·P(z)/Q(z)`, `z = t²`; within 2 ulp of the library's `atan`
+/// (`atan_nonneg_matches_the_library`). No fused multiply-add: every instruction set gives the
+/// same bits.
+#[inline(always)]
+pub fn atan_nonneg(x: f64) -> f64 {
+    const T3P8: f64 = 2.414_213_562_373_095; // tan(3π/8) = 1 + √2
+    const MOREBITS: f64 = 6.123_233_995_736_766e-17; // π/2 − FRAC_PI_2
+    let big = x > T3P8;
+    let mid = x > 0.66;
+    let num = if big {
+        -1.0
+    } else if mid {
+        x - 1.0
+    } else {
+        x
+    };
+    let den = if big {
+        x
+    } else if mid {
+        x + 1.0
+    } else {
+        1.0
+    };
+    let t = num / den;
+    let (base, more) = if big {
+        (std::f64::consts::FRAC_PI_2, MOREBITS)
+    } else if mid {
+        (std::f64::consts::FRAC_PI_4, 0.5 * MOREBITS)
+    } else {
+        (0.0, 0.0)
+    };
+    let z = t * t;
+    let p = (((-8.750_608_600_031_904e-1 * z - 1.615_753_718_733_365e1) * z
+        - 7.500_855_792_314_705e1)
+        * z
+        - 1.228_866_684_490_136_2e2)
+        * z
+        - 6.485_021_904_942_025e1;
+    let q = ((((z + 2.485_846_490_142_306_3e1) * z + 1.650_270_098_316_988_5e2) * z
+        + 4.328_810_604_912_903e2)
+        * z
+        + 4.853_903_996_359_137e2)
+        * z
+        + 1.945_506_571_482_614e2;
+    let r = t * z * (p / q) + t;
+    // +∞: t = −1/∞ = −0, and the sum is π/2 exactly as the library gives.
+    base + (r + more)
 }
 
 /// `tan²(slope)`: the squared gradient magnitude, with the same neighbour rule.
@@ -68,6 +129,24 @@ mod tests {
 
     fn cell(d: f64) -> CellSize {
         CellSize::new(d, d).unwrap()
+    }
+
+    #[test]
+    fn atan_nonneg_matches_the_library() {
+        // Uniform over the three ranges and their borders, and log-spaced over 20 decades.
+        let uniform = (0..300_000).map(|i| i as f64 * 1e-5);
+        let logs = (0..200_000).map(|i| 10f64.powf(-10.0 + i as f64 * 1e-4));
+        let mut worst = 0.0f64;
+        for x in uniform.chain(logs) {
+            let (ours, lib) = (atan_nonneg(x), x.atan());
+            let ulps = (ours - lib).abs() / (lib.abs() * f64::EPSILON).max(f64::MIN_POSITIVE);
+            worst = worst.max(ulps);
+        }
+        assert!(worst <= 2.0, "{worst} ulp");
+        assert_eq!(atan_nonneg(0.0), 0.0);
+        assert_eq!(atan_nonneg(f64::INFINITY), std::f64::consts::FRAC_PI_2);
+        assert!(atan_nonneg(f64::NAN).is_nan());
+        assert_eq!(atan_nonneg(1.0), std::f64::consts::FRAC_PI_4);
     }
 
     #[test]

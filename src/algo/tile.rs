@@ -142,18 +142,26 @@ pub fn first_pass_with<T: Sample>(
         DsmGaps::Ground => Vec::new(),
     };
     mask::fill_dsm_gaps(&mut input.dsm, &input.dtm);
-    let (mut cells, levels) = match params.method() {
+    let strict_paper = params.method() == Method::Paper && params.order() == Order::Strict;
+    let (mut cells, levels, degrees) = match params.method() {
+        Method::Paper if zone_slopes && strict_paper => {
+            let (cells, degrees) =
+                mask::cells_and_slopes(&input.dsm, &input.dtm, pw, ph, cell, params);
+            (cells, Vec::new(), Some(degrees))
+        }
         Method::Paper => (
             mask::cells(&input.dsm, &input.dtm, pw, ph, cell, params),
             Vec::new(),
+            None,
         ),
-        Method::Quadtree(q) => quadtree::cells(&input.dsm, pw, ph, input.window.core(), &q),
+        Method::Quadtree(q) => {
+            let (cells, levels) = quadtree::cells(&input.dsm, pw, ph, input.window.core(), &q);
+            (cells, levels, None)
+        }
     };
     mask::overlay(&mut cells, &gaps, &input.excluded, params);
     let (labels, perim, seam_of, clear) = label_cells(&cells, &levels, w, h, params);
-    let strict_paper = params.method() == Method::Paper && params.order() == Order::Strict;
-    let zone_slopes =
-        (zone_slopes && strict_paper).then(|| label_slopes(&input.dsm, pw, &labels, cell));
+    let zone_slopes = degrees.map(|d| label_slopes(&d, &labels));
     let n_seam = perim.count as usize;
     let mut seam_sizes = vec![0u64; n_seam];
     let mut seam_clear = vec![0u64; n_seam];
@@ -190,38 +198,14 @@ pub fn first_pass_with<T: Sample>(
 }
 
 /// Per label, the sum (row-major order) and maximum of the Horn slope in degrees of its
-/// pixels, on the gap-filled padded DSM `dsm` (`pw` wide): the values and the order of
-/// `slope::slope_degrees` summed pixel by pixel.
-fn label_slopes<T: Sample>(
-    dsm: &[T],
-    pw: usize,
-    labels: &Labels,
-    cell: CellSize,
-) -> Vec<(f64, f64)> {
+/// pixels, from the slope of every core pixel (`mask::cells_and_slopes`): the values and the
+/// order of `slope::slope_degrees` summed pixel by pixel.
+fn label_slopes(degrees: &[f64], labels: &Labels) -> Vec<(f64, f64)> {
     let mut out: Vec<Option<(f64, f64)>> = vec![None; labels.count()];
-    let w = labels.width;
-    for (i, &l) in labels.labels.iter().enumerate() {
+    for (&l, &s) in labels.labels.iter().zip(degrees) {
         if l == 0 {
             continue;
         }
-        let (x, y) = (i % w, i / w);
-        let r = |dy: usize, dx: usize| dsm[(y + dy) * pw + x + dx].to_f64();
-        let win = [
-            r(0, 0),
-            r(0, 1),
-            r(0, 2),
-            r(1, 0),
-            r(1, 1),
-            r(1, 2),
-            r(2, 0),
-            r(2, 1),
-            r(2, 2),
-        ];
-        let s = if win[4].is_nan() {
-            f64::NAN
-        } else {
-            crate::algo::slope::horn_slope_deg(win, cell)
-        };
         match &mut out[l as usize - 1] {
             Some((sum, max)) => {
                 *sum += s;

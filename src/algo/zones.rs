@@ -5,7 +5,7 @@
 //!
 //! The inscribed radius is the largest distance from a zone pixel's centre to the nearest
 //! non-landing pixel centre (raster edge and nodata are obstacles), computed exactly per tile
-//! from a window around it (see `core_distances`). Statistics and outlines of zones crossing
+//! from a window around it (see `zone_maxima`). Statistics and outlines of zones crossing
 //! seams are merged through the stitcher's union-find. Zones are keyed by their first pixel
 //! in a row-major scan.
 //!
@@ -17,7 +17,7 @@ use crate::algo::label::{label, perimeter, Labels};
 use crate::algo::mask::class;
 use crate::algo::outline::{polygons, trace_tile, Outline, Polygon};
 use crate::algo::params::{CellSize, Connectivity};
-use crate::algo::radius::window_distances;
+use crate::algo::radius::window_zone_maxima;
 use crate::algo::tile::Seams;
 
 /// What is known of one zone (or part of one).
@@ -85,35 +85,36 @@ pub fn radius_cap_m(cell: CellSize) -> f64 {
     (MAX_HALO + 1) as f64 * cell.dx().min(cell.dy())
 }
 
-/// Squared distances to the nearest obstacle for the core pixels of `core`, exact up to
-/// [`radius_cap_m`] and that bound beyond. A window's distance is exact when it is shorter than
-/// what the halo guarantees (`window_distances`); until every one is, the halo doubles, up to
-/// the whole raster or [`MAX_HALO`]. `hint` is the halo to try first (the one the worker's
-/// previous tile needed: neighbours need similar ones, and most tiles then take one window
-/// instead of several); it is set to the halo that sufficed. The distances do not depend on it.
-fn core_distances(
+/// Each zone's largest squared distance to an obstacle and the first core pixel (row-major
+/// index) where it is reached, for the zones `labels` of `core`; exact up to [`radius_cap_m`]
+/// and that bound beyond. A window's maximum is exact when it is shorter than what the halo
+/// guarantees (`window_zone_maxima`); until every one is, the halo doubles, up to the whole
+/// raster or [`MAX_HALO`]. `hint` is the halo to try first (the one the worker's previous
+/// tile needed: neighbours need similar ones, and most tiles then take one window instead of
+/// several); it is set to the halo that sufficed. The maxima do not depend on it.
+fn zone_maxima(
     grid: &TileGrid,
     core: Rect,
     cell: CellSize,
+    labels: &Labels,
     hint: &mut usize,
     read: &mut dyn FnMut(Rect) -> crate::Result<Vec<u8>>,
-) -> crate::Result<Vec<f64>> {
+) -> crate::Result<Vec<(f64, usize)>> {
     let min_cell = cell.dx().min(cell.dy());
     let cap = radius_cap_m(cell).powi(2);
     let mut halo = (*hint).clamp(FIRST_HALO, MAX_HALO);
     loop {
-        let mut d2 = window_distances(grid, core, halo, cell, read)?;
+        let (lab, n) = (&labels.labels[..], labels.count());
+        let maxima = window_zone_maxima(grid, core, halo, cell, lab, n, cap, read)?;
         let whole = core.x <= halo
             && core.y <= halo
             && core.x + core.w + halo >= grid.width()
             && core.y + core.h + halo >= grid.height();
         let limit = ((halo + 1) as f64 * min_cell).powi(2);
-        if whole || halo >= MAX_HALO || d2.iter().all(|&d| d < limit) {
-            // min(exact, cap): a distance at or past the window's guarantee is at least the
-            // cap when the halo is MAX_HALO, and exact otherwise.
-            d2.iter_mut().for_each(|d| *d = d.min(cap));
+        // At MAX_HALO the limit is the cap: a maximum at the cap is at least the cap.
+        if whole || halo >= MAX_HALO || maxima.iter().all(|&(d, _)| d < limit) {
             *hint = halo;
-            return Ok(d2);
+            return Ok(maxima);
         }
         halo = (halo * 2).min(MAX_HALO);
     }
@@ -196,10 +197,49 @@ pub struct LabelSlopes {
     pub slopes: Vec<(f64, f64)>,
 }
 
+/// Each label's statistics in `core`: pixel count, first pixel, centroid sums and slope sums
+/// (row-major order, as merging pixel by pixel would add them; `slopes` empty: zero, to be
+/// filled from pass 1), and its largest distance from `maxima`.
+fn part_stats(
+    labels: &Labels,
+    core: Rect,
+    slopes: &[f64],
+    maxima: &[(f64, usize)],
+) -> Vec<ZoneStats> {
+    let mut parts: Vec<Option<ZoneStats>> = vec![None; labels.count()];
+    for (i, &l) in labels.labels.iter().enumerate() {
+        if l == 0 {
+            continue;
+        }
+        let (row, col) = ((core.y + i / core.w) as u32, (core.x + i % core.w) as u32);
+        let slope = slopes.get(i).copied().unwrap_or(0.0);
+        match &mut parts[l as usize - 1] {
+            Some(z) => {
+                z.pixels += 1;
+                z.sum_col += col as f64;
+                z.sum_row += row as f64;
+                z.slope_sum += slope;
+                z.slope_max = z.slope_max.max(slope);
+            }
+            slot => *slot = Some(ZoneStats::pixel(row, col, slope, 0.0)),
+        }
+    }
+    parts
+        .into_iter()
+        .zip(maxima)
+        .map(|(p, &(d2, at))| {
+            let mut p = p.expect("every label has pixels");
+            p.max_d2 = d2;
+            p.touchdown = ((core.y + at / core.w) as u32, (core.x + at % core.w) as u32);
+            p
+        })
+        .collect()
+}
+
 /// The zones kernel: the statistics and outlines of tile `id`'s zones (components of landing
 /// pixels at `conn`), from its classes with the halo the exact distances need and the slope
 /// of its core (read only when the tile has a zone). `halo_hint` is the worker's: the halo its
-/// previous tile needed (see `core_distances`).
+/// previous tile needed (see `zone_maxima`).
 pub fn zone_tile(
     grid: &TileGrid,
     id: TileId,
@@ -227,26 +267,15 @@ pub fn zone_tile(
             seams,
         });
     }
-    let d2 = core_distances(grid, core, cell, halo_hint, read)?;
+    let maxima = zone_maxima(grid, core, cell, &labels, halo_hint, read)?;
     let kept = src.label_slopes(id)?;
     let slopes = match kept {
         Some(_) => Vec::new(),
         None => src.slope(id)?,
     };
-    let mut parts: Vec<Option<ZoneStats>> = vec![None; labels.count()];
-    for (i, &l) in labels.labels.iter().enumerate() {
-        if l == 0 {
-            continue;
-        }
-        let (row, col) = ((core.y + i / core.w) as u32, (core.x + i % core.w) as u32);
-        let px = ZoneStats::pixel(row, col, slopes.get(i).copied().unwrap_or(0.0), d2[i]);
-        match &mut parts[l as usize - 1] {
-            Some(z) => z.merge(&px),
-            slot => *slot = Some(px),
-        }
-    }
+    let mut parts = part_stats(&labels, core, &slopes, &maxima);
     if let Some(k) = &kept {
-        for part in parts.iter_mut().flatten() {
+        for part in parts.iter_mut() {
             let i = (part.first.0 as usize - core.y) * core.w + (part.first.1 as usize - core.x);
             let l = k.labels.labels.get(i).copied().unwrap_or(0) as usize;
             // The same pixels, or the kept slopes do not describe this zone.
@@ -265,8 +294,7 @@ pub fn zone_tile(
     let outlines = trace_tile(&padded, core, &labels);
     let mut interior = Vec::new();
     let mut seam_parts = vec![None; n_seam];
-    for (l, (part, outline)) in parts.into_iter().zip(outlines).enumerate() {
-        let stats = part.expect("every label has pixels");
+    for (l, (stats, outline)) in parts.into_iter().zip(outlines).enumerate() {
         match seam_of[l + 1] {
             0 => interior.push((stats, polygons(outline.rings))),
             k => seam_parts[k as usize - 1] = Some(ZonePart { stats, outline }),
