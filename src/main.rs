@@ -42,6 +42,17 @@ fn limit_malloc_arenas() {
     unsafe {
         libc::mallopt(libc::M_ARENA_MAX, 2);
     }
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    landing_sites::engine::set_memory_release(trim_heap);
+}
+
+/// Gives the pages of freed memory back to the system, those between live blocks included.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn trim_heap() {
+    // SAFETY: malloc_trim only releases free memory the allocator holds; any thread may call it.
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }
 
 extern "C" fn on_signal(sig: libc::c_int) {

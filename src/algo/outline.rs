@@ -84,6 +84,13 @@ pub struct Polygon {
     pub holes: Vec<Vec<Pt>>,
 }
 
+impl Polygon {
+    /// The shell, then the holes.
+    pub fn rings(&self) -> impl Iterator<Item = &Vec<Pt>> {
+        std::iter::once(&self.outer).chain(&self.holes)
+    }
+}
+
 /// The zone mask of a tile's core and a one-pixel halo, `(core.w + 2) × (core.h + 2)`
 /// (false outside the raster), and the core's zone labels.
 struct TileMask<'a> {
@@ -571,7 +578,12 @@ pub fn to_wkb(polys: &[Polygon], gt: &[f64; 6]) -> Vec<u8> {
     };
     // Pixel shells are clockwise on a map whose rows go down (negative determinant).
     let reverse = gt[1] * gt[5] - gt[2] * gt[4] < 0.0;
-    let mut b = Vec::new();
+    // Sized exactly: a zone of millions of vertices is not copied as the buffer grows.
+    let size: usize = 9 + polys
+        .iter()
+        .map(|p| 9 + p.rings().map(|r| 4 + 16 * (r.len() + 1)).sum::<usize>())
+        .sum::<usize>();
+    let mut b = Vec::with_capacity(size);
     let u32le = |b: &mut Vec<u8>, v: u32| b.extend_from_slice(&v.to_le_bytes());
     b.push(1);
     u32le(&mut b, 6);
@@ -580,7 +592,7 @@ pub fn to_wkb(polys: &[Polygon], gt: &[f64; 6]) -> Vec<u8> {
         b.push(1);
         u32le(&mut b, 3);
         u32le(&mut b, 1 + p.holes.len() as u32);
-        for ring in std::iter::once(&p.outer).chain(&p.holes) {
+        for ring in p.rings() {
             // Closed: the first vertex again at the end (reversed: the same ring backwards).
             let n = ring.len();
             u32le(&mut b, n as u32 + 1);
@@ -591,6 +603,7 @@ pub fn to_wkb(polys: &[Polygon], gt: &[f64; 6]) -> Vec<u8> {
             }
         }
     }
+    debug_assert_eq!(b.len(), size);
     b
 }
 

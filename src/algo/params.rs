@@ -223,8 +223,10 @@ impl Params {
         }
     }
 
-    /// The tool's defaults: 10°, 0.5 m, 100 m², 8-connected, paper order, DSM gaps are
-    /// class 4. (The paper itself fills gaps from the DTM: `.with_dsm_gaps(DsmGaps::Ground)`.)
+    /// The paper's parameters: 10°, 0.5 m, 100 m², 8-connected, in the paper's order; DSM
+    /// gaps are class 4 (the paper itself fills them from the DTM:
+    /// `.with_dsm_gaps(DsmGaps::Ground)`). The command line's defaults are these in strict
+    /// order.
     pub fn paper_defaults() -> Self {
         Params::new(10.0, 0.5, 100.0, Connectivity::Eight, Order::Paper).expect("valid defaults")
     }

@@ -50,11 +50,22 @@ pub struct FirstPass {
     pub levels: Vec<f32>,
     /// What the input checks need from the tile (see `commands::detect`: swapped models).
     pub checks: Checks,
-    /// When asked for ([`first_pass_with`]): per label `l` at index `l - 1`, the sum and the
-    /// maximum of the Horn slope (degrees) of its pixels, summed in row-major order — what
-    /// the zones pass needs of the slope, so that it need not decode the DSM again. `None`
-    /// when not computed.
-    pub zone_slopes: Option<Vec<(f64, f64)>>,
+    /// When asked for ([`first_pass_with`]): per label, in the order of their first pixels,
+    /// where it starts, its size, and the sum and maximum of the Horn slope (degrees) of its
+    /// pixels, summed in row-major order — what the zones pass needs of the slope, so that it
+    /// need neither decode the DSM again nor label the tile a second time. `None` when not
+    /// computed.
+    pub zone_slopes: Option<Vec<ZoneSlope>>,
+}
+
+/// One pass-1 component's slope statistics (see [`FirstPass::zone_slopes`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ZoneSlope {
+    /// Its first pixel, as a row-major index into the tile's core.
+    pub first: u32,
+    pub pixels: u32,
+    pub sum: f64,
+    pub max: f64,
 }
 
 /// Per-tile counts behind the swapped-models check, kept with the scratch so a tile reused
@@ -197,24 +208,34 @@ pub fn first_pass_with<T: Sample>(
     }
 }
 
-/// Per label, the sum (row-major order) and maximum of the Horn slope in degrees of its
-/// pixels, from the slope of every core pixel (`mask::cells_and_slopes`): the values and the
-/// order of `slope::slope_degrees` summed pixel by pixel.
-fn label_slopes(degrees: &[f64], labels: &Labels) -> Vec<(f64, f64)> {
-    let mut out: Vec<Option<(f64, f64)>> = vec![None; labels.count()];
-    for (&l, &s) in labels.labels.iter().zip(degrees) {
+/// Per label, its first pixel, size, and the sum (row-major order) and maximum of the Horn
+/// slope in degrees of its pixels, from the slope of every core pixel
+/// (`mask::cells_and_slopes`): the values and the order of `slope::slope_degrees` summed
+/// pixel by pixel. Sorted by first pixel.
+fn label_slopes(degrees: &[f64], labels: &Labels) -> Vec<ZoneSlope> {
+    let mut out: Vec<ZoneSlope> = Vec::with_capacity(labels.count());
+    let mut at = vec![u32::MAX; labels.count()];
+    for (i, (&l, &s)) in labels.labels.iter().zip(degrees).enumerate() {
         if l == 0 {
             continue;
         }
-        match &mut out[l as usize - 1] {
-            Some((sum, max)) => {
-                *sum += s;
-                *max = max.max(s);
-            }
-            slot => *slot = Some((s, s)),
+        let slot = &mut at[l as usize - 1];
+        if *slot == u32::MAX {
+            *slot = out.len() as u32;
+            out.push(ZoneSlope {
+                first: i as u32,
+                pixels: 1,
+                sum: s,
+                max: s,
+            });
+        } else {
+            let z = &mut out[*slot as usize];
+            z.pixels += 1;
+            z.sum += s;
+            z.max = z.max.max(s);
         }
     }
-    out.into_iter().map(|v| v.unwrap_or((0.0, 0.0))).collect()
+    out
 }
 
 /// How far below the DTM a DSM pixel must lie to count as "under the ground" in [`Checks`].
@@ -252,7 +273,9 @@ pub enum DecodeError {
     Malformed(&'static str),
 }
 
-const MAGIC: &[u8; 8] = b"LSTILE03";
+/// 04: slope sums through `slope::atan_nonneg`, with first pixels and sizes (tiles kept by an
+/// older build are recomputed).
+const MAGIC: &[u8; 8] = b"LSTILE04";
 
 /// `magic, checksum, lz4(payload)`: how scratch files are stored.
 pub(crate) fn seal(magic: &[u8; 8], payload: &[u8]) -> Vec<u8> {
@@ -330,14 +353,16 @@ impl FirstPass {
         for v in &self.levels {
             b.extend_from_slice(&v.to_le_bytes());
         }
-        // 0: no zone slopes; n + 1: n labels' (sum, max).
+        // 0: no zone slopes; n + 1: n labels' (first, pixels, sum, max).
         match &self.zone_slopes {
             None => b.extend_from_slice(&0u64.to_le_bytes()),
             Some(z) => {
                 b.extend_from_slice(&(z.len() as u64 + 1).to_le_bytes());
-                for (sum, max) in z {
-                    b.extend_from_slice(&sum.to_bits().to_le_bytes());
-                    b.extend_from_slice(&max.to_bits().to_le_bytes());
+                for v in z {
+                    let at = u64::from(v.first) | u64::from(v.pixels) << 32;
+                    b.extend_from_slice(&at.to_le_bytes());
+                    b.extend_from_slice(&v.sum.to_bits().to_le_bytes());
+                    b.extend_from_slice(&v.max.to_bits().to_le_bytes());
                 }
             }
         }
@@ -376,12 +401,17 @@ impl FirstPass {
             n => {
                 let v = r.u64s(
                     ((n - 1) as usize)
-                        .checked_mul(2)
+                        .checked_mul(3)
                         .ok_or(DecodeError::Malformed("size"))?,
                 )?;
                 Some(
-                    v.chunks_exact(2)
-                        .map(|c| (f64::from_bits(c[0]), f64::from_bits(c[1])))
+                    v.chunks_exact(3)
+                        .map(|c| ZoneSlope {
+                            first: c[0] as u32,
+                            pixels: (c[0] >> 32) as u32,
+                            sum: f64::from_bits(c[1]),
+                            max: f64::from_bits(c[2]),
+                        })
                         .collect(),
                 )
             }
@@ -455,6 +485,10 @@ mod tests {
     use crate::algo::grid::TileGrid;
 
     fn sample() -> FirstPass {
+        sample_with(false)
+    }
+
+    fn sample_with(zone_slopes: bool) -> FirstPass {
         let g = TileGrid::new(7, 5, 4).unwrap();
         let id = TileId { row: 1, col: 0 };
         let window = g.window(id);
@@ -462,7 +496,7 @@ mod tests {
         let mut dsm: Vec<f64> = (0..pw * ph).map(|i| ((i * 37) % 11) as f64 * 0.1).collect();
         let dtm = dsm.clone();
         dsm[5] = f64::NAN;
-        first_pass(
+        first_pass_with(
             &mut TileInput {
                 id,
                 window,
@@ -470,15 +504,19 @@ mod tests {
                 dtm,
                 excluded: Vec::new(),
             },
-            &Params::paper_defaults(),
+            &Params::new(10.0, 0.5, 100.0, crate::Connectivity::Eight, Order::Strict).unwrap(),
             CellSize::new(1.0, 1.0).unwrap(),
+            zone_slopes,
         )
     }
 
     #[test]
     fn encode_decode_round_trips() {
-        let fp = sample();
-        assert_eq!(FirstPass::decode(&fp.encode()).unwrap(), fp);
+        for zone_slopes in [false, true] {
+            let fp = sample_with(zone_slopes);
+            assert_eq!(fp.zone_slopes.is_some(), zone_slopes);
+            assert_eq!(FirstPass::decode(&fp.encode()).unwrap(), fp);
+        }
     }
 
     #[test]

@@ -187,15 +187,11 @@ pub trait ZoneInput {
     }
 }
 
-/// Pass 1's labels of a tile's core and each label's slope sum and maximum
-/// (`algo::tile::FirstPass::zone_slopes`). In strict order each zone's part in a tile is one
-/// pass-1 label, pixel for pixel, so these give the zones' slope statistics exactly as the
-/// pixel-by-pixel sums would.
-#[derive(Debug, Clone)]
-pub struct LabelSlopes {
-    pub labels: Labels,
-    pub slopes: Vec<(f64, f64)>,
-}
+/// Pass 1's components of a tile's core with their slope sums and maxima, sorted by first
+/// pixel (`algo::tile::FirstPass::zone_slopes`). In strict order each zone's part in a tile is
+/// one pass-1 component, pixel for pixel, so these give the zones' slope statistics exactly as
+/// the pixel-by-pixel sums would; a part is found by its first pixel and checked by its size.
+pub type LabelSlopes = Vec<crate::algo::tile::ZoneSlope>;
 
 /// Each label's statistics in `core`: pixel count, first pixel, centroid sums and slope sums
 /// (row-major order, as merging pixel by pixel would add them; `slopes` empty: zero, to be
@@ -277,12 +273,13 @@ pub fn zone_tile(
     if let Some(k) = &kept {
         for part in parts.iter_mut() {
             let i = (part.first.0 as usize - core.y) * core.w + (part.first.1 as usize - core.x);
-            let l = k.labels.labels.get(i).copied().unwrap_or(0) as usize;
             // The same pixels, or the kept slopes do not describe this zone.
-            let kept = (l > 0 && k.labels.sizes.get(l - 1) == Some(&part.pixels))
-                .then(|| k.slopes.get(l - 1))
-                .flatten();
-            let Some(&(sum, max)) = kept else {
+            let kept = k
+                .binary_search_by_key(&(i as u64), |z| u64::from(z.first))
+                .ok()
+                .map(|j| k[j])
+                .filter(|z| u64::from(z.pixels) == part.pixels);
+            let Some(crate::algo::tile::ZoneSlope { sum, max, .. }) = kept else {
                 return Err(crate::Error::Internal(format!(
                     "tile {id:?}: the zone at row {}, column {} is not a component of pass 1",
                     part.first.0, part.first.1

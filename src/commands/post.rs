@@ -5,7 +5,6 @@ use std::path::Path;
 
 use crate::algo::grid::TileId;
 use crate::algo::mask::class;
-use crate::algo::tile::label_cells;
 use crate::algo::zones::LabelSlopes;
 use crate::engine::config::RunConfig;
 use crate::engine::zones::{ClassKeys, ZoneReuse, ZoneRun, ZoneSource};
@@ -79,18 +78,13 @@ impl ClassSource for ZoneReader<'_> {
 }
 
 impl ZoneSource for ZoneReader<'_> {
-    /// Pass 1's labels and their slope sums, from the scratch (no DSM read).
+    /// Pass 1's components and their slope sums, from the scratch (no DSM read).
     fn label_slopes(&mut self, id: TileId) -> Result<Option<LabelSlopes>> {
         let Some(scratch) = self.scratch else {
             return Ok(None);
         };
         let fp = scratch.get(self.cfg.grid.index(id))?;
-        let Some(slopes) = fp.zone_slopes else {
-            return Ok(None);
-        };
-        let (labels, ..) =
-            label_cells(&fp.cells, &fp.levels, fp.width, fp.height, &self.cfg.params);
-        Ok(Some(LabelSlopes { labels, slopes }))
+        Ok(fp.zone_slopes)
     }
     /// The zones' slope statistics: Horn slope of the gap-filled DSM, as in pass 1 (the DTM is
     /// read only when the DSM window has a gap to fill).

@@ -33,6 +33,24 @@ pub mod workdir;
 /// The `--zones` statistics and zone ids as two kernels on the driver.
 pub mod zones;
 
+/// What returns freed memory to the system between the big steps of a run, when the binary
+/// sets one ([`set_memory_release`]; glibc's `malloc_trim`). Without it, glibc kept the tile
+/// pass's freed buffers, scattered between live ones, while the zones' seam step allocated
+/// its own: peak RSS of the same `--zones` run varied by 100 MiB from run to run.
+static MEMORY_RELEASE: std::sync::OnceLock<fn()> = std::sync::OnceLock::new();
+
+/// Sets the function [`release_memory`] calls (once; later calls are ignored).
+pub fn set_memory_release(release: fn()) {
+    let _ = MEMORY_RELEASE.set(release);
+}
+
+/// Returns freed memory to the system, if the binary said how.
+pub fn release_memory() {
+    if let Some(release) = MEMORY_RELEASE.get() {
+        release();
+    }
+}
+
 pub use memory::{
     run_in_memory, run_inputs_in_memory, Excluding, MemoryInputs, MemoryReader, MemoryWriter,
     SinglePrecision,

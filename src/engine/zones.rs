@@ -297,6 +297,7 @@ pub fn zone_pass<Z: ZoneSource>(
         },
     )?;
     // Zones crossing seams, in the order of their first node: parts merged, outlines joined.
+    crate::engine::release_memory();
     let roots = stitcher.into_roots();
     let mut groups: HashMap<u32, Vec<usize>> = HashMap::new();
     let mut order = Vec::new();

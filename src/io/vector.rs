@@ -323,7 +323,17 @@ fn write_feature(
 ) -> Result<()> {
     let mut f = gdal::vector::Feature::new(layer.defn()).map_err(gdal_err("feature"))?;
     if let Some(g) = geometry {
-        f.set_geometry(g).map_err(gdal_err("zone geometry"))?;
+        // The feature takes the geometry itself: the crate's `set_geometry` copies it, which
+        // for the largest zones (millions of vertices) cost as much time and memory again.
+        // SAFETY: `into_c_geometry` gives up ownership of a valid geometry handle and
+        // OGR_F_SetGeometryDirectly takes it (the feature frees it), on success or failure.
+        let err =
+            unsafe { gdal_sys::OGR_F_SetGeometryDirectly(f.c_feature(), g.into_c_geometry()) };
+        if err != gdal_sys::OGRErr::OGRERR_NONE {
+            return Err(Error::Runtime(format!(
+                "zone geometry: OGR_F_SetGeometryDirectly failed ({err})"
+            )));
+        }
     }
     for (i, v) in values.iter().enumerate() {
         match v {
