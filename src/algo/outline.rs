@@ -505,14 +505,27 @@ impl Columns {
 /// its own 4-connected piece (found by rays through the piece's pixels, `first_ring_right`).
 /// Canonical order: polygons by their shell's first vertex, holes likewise.
 pub fn polygons(rings: Vec<Vec<Pt>>) -> Vec<Polygon> {
-    let mut polys: Vec<Polygon> = Vec::new();
-    let mut holes: Vec<Vec<Pt>> = Vec::new();
-    for r in rings
+    assemble(simple_rings(rings))
+}
+
+/// Closed rings (as traced or joined) cut at every vertex they pass twice into simple rings,
+/// corners only, each starting at its first vertex in row-major order: the part of
+/// [`polygons`] that needs no other ring (the zones kernel does it for a tile's closed rings
+/// of zones crossing seams, on every thread, so that the seam step does not).
+pub fn simple_rings(rings: Vec<Vec<Pt>>) -> Vec<Vec<Pt>> {
+    rings
         .into_iter()
         .flat_map(|r| split_simple(corners_only(&r)))
-    {
+        .map(canonical)
+        .collect()
+}
+
+/// [`polygons`] of rings that [`simple_rings`] made.
+pub fn assemble(simple: Vec<Vec<Pt>>) -> Vec<Polygon> {
+    let mut polys: Vec<Polygon> = Vec::new();
+    let mut holes: Vec<Vec<Pt>> = Vec::new();
+    for r in simple {
         let a = area2(&r);
-        let r = canonical(r);
         if a > 0 {
             polys.push(Polygon {
                 outer: r,

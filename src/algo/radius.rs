@@ -146,7 +146,7 @@ fn zone_maxima_in(
     let (dx, dy) = (cell.dx(), cell.dy());
     let near = vertical_near(classes, win, core);
     let mut best = vec![(f64::NEG_INFINITY, usize::MAX); count];
-    let mut across = vec![0u32; w];
+    let mut across = vec![0u32; core.w];
     for r in 0..core.h {
         let lab = &labels[r * core.w..(r + 1) * core.w];
         if lab.iter().all(|&l| l == 0) {
@@ -154,13 +154,13 @@ fn zone_maxima_in(
         }
         let cls = &classes[(oy + r) * w..(oy + r + 1) * w];
         let column = &near[r * w..(r + 1) * w];
-        row_near(cls, &mut across);
+        row_near(cls, (ox, core.w), &mut across);
         for (c, &l) in lab.iter().enumerate() {
             if l == 0 {
                 continue;
             }
             let x = ox + c;
-            let (v, h) = (column[x] as f64 * dy, across[x] as f64 * dx);
+            let (v, h) = (column[x] as f64 * dy, across[c] as f64 * dx);
             let b = &mut best[l as usize - 1];
             if (v * v).min(h * h).min(cap) <= b.0 {
                 continue;
@@ -174,16 +174,18 @@ fn zone_maxima_in(
     best
 }
 
-/// For each pixel of a row of classes: how many pixels left or right the nearest obstacle is
-/// (the ring around the window counts; 0 on an obstacle).
-fn row_near(cls: &[u8], out: &mut [u32]) {
-    let mut run = 0u32;
-    for (o, &c) in out.iter_mut().zip(cls) {
+/// For the pixels `ox..ox + n` of a row of classes: how many pixels left or right the nearest
+/// obstacle is (the ring around the window counts; 0 on an obstacle). Outside that span only
+/// the landing run touching it is walked.
+fn row_near(cls: &[u8], (ox, n): (usize, usize), out: &mut [u32]) {
+    let landing = |c: &&u8| **c == class::LANDING;
+    let mut run = cls[..ox].iter().rev().take_while(landing).count() as u32;
+    for (o, &c) in out.iter_mut().zip(&cls[ox..ox + n]) {
         run = if c == class::LANDING { run + 1 } else { 0 };
         *o = run;
     }
-    run = 0;
-    for (o, &c) in out.iter_mut().zip(cls).rev() {
+    run = cls[ox + n..].iter().take_while(landing).count() as u32;
+    for (o, &c) in out.iter_mut().zip(&cls[ox..ox + n]).rev() {
         run = if c == class::LANDING { run + 1 } else { 0 };
         *o = (*o).min(run);
     }
@@ -264,14 +266,14 @@ fn vertical_near(classes: &[u8], win: Rect, core: Rect) -> Vec<u32> {
     let (w, h) = (win.w, win.h);
     let oy = core.y - win.y;
     let mut up = vec![0u32; w];
-    let mut near = vec![0u32; w * core.h];
+    let mut near = Vec::with_capacity(w * core.h);
     for y in 0..oy + core.h {
         let row = &classes[y * w..(y + 1) * w];
         for (u, &c) in up.iter_mut().zip(row) {
             *u = if c == class::LANDING { *u + 1 } else { 0 };
         }
         if y >= oy {
-            near[(y - oy) * w..(y - oy + 1) * w].copy_from_slice(&up);
+            near.extend_from_slice(&up);
         }
     }
     let mut down = vec![0u32; w];

@@ -213,28 +213,32 @@ pub fn first_pass_with<T: Sample>(
 /// (`mask::cells_and_slopes`): the values and the order of `slope::slope_degrees` summed
 /// pixel by pixel. Sorted by first pixel.
 fn label_slopes(degrees: &[f64], labels: &Labels) -> Vec<ZoneSlope> {
-    let mut out: Vec<ZoneSlope> = Vec::with_capacity(labels.count());
-    let mut at = vec![u32::MAX; labels.count()];
+    let mut out = vec![
+        ZoneSlope {
+            first: u32::MAX,
+            pixels: 0,
+            sum: 0.0,
+            max: f64::NEG_INFINITY,
+        };
+        labels.count()
+    ];
     for (i, (&l, &s)) in labels.labels.iter().zip(degrees).enumerate() {
         if l == 0 {
             continue;
         }
-        let slot = &mut at[l as usize - 1];
-        if *slot == u32::MAX {
-            *slot = out.len() as u32;
-            out.push(ZoneSlope {
-                first: i as u32,
-                pixels: 1,
-                sum: s,
-                max: s,
-            });
-        } else {
-            let z = &mut out[*slot as usize];
-            z.pixels += 1;
-            z.sum += s;
-            z.max = z.max.max(s);
+        // 0 + s = s and max(−∞, s) = s: the first pixel's value exactly, as a running sum
+        // started from it would have (a labelled pixel's slope is a number).
+        let z = &mut out[l as usize - 1];
+        if z.pixels == 0 {
+            z.first = i as u32;
         }
+        z.pixels += 1;
+        z.sum += s;
+        z.max = z.max.max(s);
     }
+    // Labels are numbered in the order of their first pixels already; sorting keeps the
+    // lookup right if that ever changes.
+    out.sort_by_key(|z| z.first);
     out
 }
 

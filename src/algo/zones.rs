@@ -15,7 +15,7 @@
 use crate::algo::grid::{Rect, TileGrid, TileId};
 use crate::algo::label::{label, perimeter, Labels};
 use crate::algo::mask::class;
-use crate::algo::outline::{polygons, trace_tile, Outline, Polygon};
+use crate::algo::outline::{polygons, simple_rings, trace_tile, Outline, Polygon};
 use crate::algo::params::{CellSize, Connectivity};
 use crate::algo::radius::window_zone_maxima;
 use crate::algo::tile::Seams;
@@ -120,7 +120,8 @@ fn zone_maxima(
     }
 }
 
-/// A part of a zone that crosses the tile's edges: its statistics and its outline so far.
+/// A part of a zone that crosses the tile's edges: its statistics and its outline so far (its
+/// closed rings already simple: `outline::simple_rings`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ZonePart {
     pub stats: ZoneStats,
@@ -294,7 +295,13 @@ pub fn zone_tile(
     for (l, (stats, outline)) in parts.into_iter().zip(outlines).enumerate() {
         match seam_of[l + 1] {
             0 => interior.push((stats, polygons(outline.rings))),
-            k => seam_parts[k as usize - 1] = Some(ZonePart { stats, outline }),
+            k => {
+                let outline = Outline {
+                    rings: simple_rings(outline.rings),
+                    chains: outline.chains,
+                };
+                seam_parts[k as usize - 1] = Some(ZonePart { stats, outline });
+            }
         }
     }
     let seam_parts = seam_parts

@@ -548,7 +548,7 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
         &tmp,
         o.plan.threads.get(),
         &o.plan.outputs.creation_options,
-        progress,
+        (progress, None),
     )?;
     cog::name_classes(&tmp)?;
     let outs = &o.plan.outputs;
@@ -665,7 +665,7 @@ fn post_steps(
                 &tmp,
                 &inputs,
                 place,
-                (None, Some(&scratch)),
+                (None, Some(&scratch), None),
             )?;
             Some(d)
         }

@@ -6,6 +6,7 @@
 //! their targets and only then renamed into place, together.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use crate::algo::grid::TileGrid;
@@ -692,36 +693,47 @@ fn produce(
             filtered
         }
     };
-    let t = Instant::now();
-    let (zone_features, zone_tiles_reused) = zones_step(
-        args,
-        cfg,
-        inputs,
-        (work, &classes_path),
-        (state, plan, class_keys.as_ref()),
-        (&georef, &metadata),
-        &scratch,
-    )?;
-    stats.seconds_pass2 += t.elapsed().as_secs_f64();
-    let zones = published_zones(
-        cfg,
-        &classes_path,
-        zone_features.as_ref().map(|d| d.zones),
-        zones_with_disc,
-        stats.zones,
-    )?;
     // The inputs are closed; the COG copy needs far less cache than reading did, and what it
     // does not get it does not keep.
     if !user_set("GDAL_CACHEMAX") {
         let _ = gdal::config::set_config_option("GDAL_CACHEMAX", COG_CACHE_MB);
     }
     let cog_tmp = work.join(COG_FILE);
-    let cog_seconds = cog::write_cog(
+    let cog = |stop: Option<&AtomicBool>| {
+        cog::write_cog(
+            &classes_path,
+            &cog_tmp,
+            cfg.threads.get(),
+            &args.creation_options,
+            (args.progress, stop),
+        )
+    };
+    let mut zone_seconds = 0.0;
+    let mut zones = |tiles_done: Option<&(dyn Fn() + Sync)>| {
+        let t = Instant::now();
+        let made = zones_step(
+            args,
+            cfg,
+            inputs,
+            (work, &classes_path),
+            (state, plan, class_keys.as_ref()),
+            (&georef, &metadata),
+            (&scratch, tiles_done),
+        );
+        zone_seconds = t.elapsed().as_secs_f64();
+        made
+    };
+    let ((zone_features, zone_tiles_reused), cog_seconds) = match args.zones {
+        Some(_) => beside_zones(zones, &cog)?,
+        None => (zones(None)?, cog(None)?),
+    };
+    stats.seconds_pass2 += zone_seconds;
+    let zones = published_zones(
+        cfg,
         &classes_path,
-        &cog_tmp,
-        cfg.threads.get(),
-        &args.creation_options,
-        args.progress,
+        zone_features.as_ref().map(|d| d.zones),
+        zones_with_disc,
+        stats.zones,
     )?;
     let _ = std::fs::remove_file(&classes_path);
     cog::name_classes(&cog_tmp)?;
@@ -744,6 +756,39 @@ fn produce(
         cog_seconds,
         preview_seconds: t.elapsed().as_secs_f64(),
         accepted,
+    })
+}
+
+/// The zones, and the COG written on a thread of its own from the moment the zones' tiles are
+/// done: the seam step that follows runs on fewer threads than the tiles did (the largest
+/// zone on one), and the two read the same final class raster and write different files.
+/// When the zones fail, the copy is stopped and their error returned.
+fn beside_zones<Z>(
+    zones: impl FnOnce(Option<&(dyn Fn() + Sync)>) -> Result<Z>,
+    cog: &(dyn Fn(Option<&AtomicBool>) -> Result<f64> + Sync),
+) -> Result<(Z, f64)> {
+    let stop = AtomicBool::new(false);
+    let (start, started) = crossbeam_channel::bounded::<()>(1);
+    std::thread::scope(|s| {
+        let copy = s.spawn(|| started.recv().ok().map(|()| cog(Some(&stop))));
+        let tiles_done = move || {
+            let _ = start.try_send(());
+        };
+        let z = zones(Some(&tiles_done));
+        drop(tiles_done);
+        if z.is_err() {
+            stop.store(true, Ordering::Relaxed);
+        }
+        let c = copy
+            .join()
+            .map_err(|_| Error::Internal("the COG thread panicked".into()))?;
+        let z = z?;
+        // Not started: the zones finished without reaching their seam step.
+        let seconds = match c {
+            Some(c) => c?,
+            None => cog(None)?,
+        };
+        Ok((z, seconds))
     })
 }
 
@@ -781,7 +826,7 @@ fn zones_step(
         Option<&crate::engine::zones::ClassKeys>,
     ),
     place: (&GeoRef, &[(String, String)]),
-    scratch: &dyn crate::engine::Scratch,
+    (scratch, tiles_done): (&dyn crate::engine::Scratch, Option<&(dyn Fn() + Sync)>),
 ) -> Result<(Option<crate::io::vector::RadiusDistribution>, Option<u64>)> {
     let Some(z) = &args.zones else {
         return Ok((None, None));
@@ -807,7 +852,7 @@ fn zones_step(
         &tmp,
         inputs,
         place,
-        (reuse, Some(scratch)),
+        (reuse, Some(scratch), tiles_done),
     )?;
     log::info!(
         "zones: {} written{}",

@@ -117,7 +117,11 @@ pub fn write_zones(
     out: &Path,
     inputs: &GdalInputs,
     (georef, metadata): (&GeoRef, &[(String, String)]),
-    (reuse, scratch): (Option<ZoneReuse<'_>>, Option<&dyn Scratch>),
+    (reuse, scratch, tiles_done): (
+        Option<ZoneReuse<'_>>,
+        Option<&dyn Scratch>,
+        crate::engine::zones::TilesDone<'_>,
+    ),
 ) -> Result<(crate::io::vector::RadiusDistribution, Option<u64>)> {
     let scratch = scratch.filter(|_| cfg.keeps_zone_slopes());
     let open_zones = || {
@@ -137,6 +141,7 @@ pub fn write_zones(
         mode: cfg.progress,
         open_zones: &open_zones,
         reuse,
+        tiles_done,
     };
     let srs = match &georef.wkt {
         Some(w) => Some(

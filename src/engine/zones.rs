@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use crate::algo::grid::{Rect, TileGrid, TileId};
 use crate::algo::label::{label_counting, perimeter, ByteMask};
 use crate::algo::mask::class;
-use crate::algo::outline::{close_chains, polygons, Outline, Polygon};
+use crate::algo::outline::{assemble, close_chains, simple_rings, Outline, Polygon};
 use crate::algo::params::{CellSize, Connectivity};
 use crate::algo::stitch::Stitcher;
 use crate::algo::tile::{fnv, Seams};
@@ -116,7 +116,13 @@ pub struct ZoneRun<'a, Z> {
     pub open_zones: &'a (dyn Fn() -> Result<Z> + Sync),
     /// Zones kept from an earlier run (`--state`), or `None`.
     pub reuse: Option<ZoneReuse<'a>>,
+    /// Called once when every tile is done, before the zones crossing seams are joined on
+    /// fewer threads than the tiles used (`detect` starts writing the COG then).
+    pub tiles_done: TilesDone<'a>,
 }
+
+/// What [`ZoneRun::tiles_done`] holds.
+pub type TilesDone<'a> = Option<&'a (dyn Fn() + Sync)>;
 
 /// Where a tile's zones are kept between runs.
 pub trait ZoneStore: Sync {
@@ -298,6 +304,9 @@ pub fn zone_pass<Z: ZoneSource>(
     )?;
     // Zones crossing seams, in the order of their first node: parts merged, outlines joined.
     crate::engine::release_memory();
+    if let Some(done) = run.tiles_done {
+        done();
+    }
     let roots = stitcher.into_roots();
     let mut groups: HashMap<u32, Vec<usize>> = HashMap::new();
     let mut order = Vec::new();
@@ -406,15 +415,18 @@ const SEAM_BATCH: usize = 64;
 /// A zone crossing seams, its pieces merged: its chains closed into rings, then polygons.
 fn seam_polygons((stats, outline): (ZoneStats, Outline)) -> Result<(ZoneStats, Vec<Polygon>)> {
     let t = std::time::Instant::now();
+    // The tiles' closed rings are simple already; the joined ones are cut here.
     let mut rings = outline.rings;
-    rings.extend(close_chains(outline.chains).ok_or_else(|| {
-        Error::Internal(format!(
-            "the outline of the zone at row {}, column {} does not close",
-            stats.first.0, stats.first.1
-        ))
-    })?);
+    rings.extend(simple_rings(close_chains(outline.chains).ok_or_else(
+        || {
+            Error::Internal(format!(
+                "the outline of the zone at row {}, column {} does not close",
+                stats.first.0, stats.first.1
+            ))
+        },
+    )?));
     let n_rings = rings.len();
-    let polys = polygons(rings);
+    let polys = assemble(rings);
     if stats.pixels >= BIG_ZONE_PX {
         log::info!(
             "zones: the zone at row {}, column {}: {} px across seams, {n_rings} rings, {} \
@@ -452,6 +464,7 @@ pub fn zone_stats(
             mode: Mode::Quiet,
             open_zones: &open,
             reuse: None,
+            tiles_done: None,
         },
         &mut |z| {
             zones.insert(z.stats.first, *z.stats);

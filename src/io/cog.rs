@@ -302,9 +302,11 @@ impl ClassWriter for ClassRaster {
     }
 }
 
-struct CopyProgress {
+struct CopyProgress<'a> {
     pass: Pass,
     reported: u64,
+    /// Set when the work this copy runs beside failed.
+    stop: Option<&'a std::sync::atomic::AtomicBool>,
 }
 
 extern "C" fn copy_progress(complete: f64, _msg: *const c_char, arg: *mut c_void) -> c_int {
@@ -315,8 +317,12 @@ extern "C" fn copy_progress(complete: f64, _msg: *const c_char, arg: *mut c_void
         p.pass.inc(now - p.reported);
         p.reported = now;
     }
-    // 0 stops the copy: a SIGINT/SIGTERM arrived (see `engine::interrupt`).
-    c_int::from(crate::engine::interrupt::requested().is_none())
+    // 0 stops the copy: a SIGINT/SIGTERM arrived (see `engine::interrupt`), or the work it
+    // runs beside failed.
+    let stopped = p
+        .stop
+        .is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed));
+    c_int::from(crate::engine::interrupt::requested().is_none() && !stopped)
 }
 
 /// The COG driver's creation options: this tool's defaults (DEFLATE level 1, 512-pixel blocks,
@@ -459,13 +465,13 @@ pub fn check_cog_options(user: &[String]) -> Result<()> {
 /// Converts the class raster at `src` into a COG at `dst` with GDAL's COG driver, with
 /// [`cog_options`] (`user` from `-co`): overviews copied when `src` already has them (see
 /// [`ClassRaster::create_for_cog`]), the colour table, nodata and metadata carried over.
-/// Returns the seconds it took.
+/// `stop`, when set during the copy, abandons it (an error). Returns the seconds it took.
 pub fn write_cog(
     src: &Path,
     dst: &Path,
     threads: usize,
     user: &[String],
-    progress: Mode,
+    (progress, stop): (Mode, Option<&std::sync::atomic::AtomicBool>),
 ) -> Result<f64> {
     let source =
         Dataset::open(src).map_err(|e| Error::gdal(format!("opening {}", src.display()), e))?;
@@ -496,6 +502,7 @@ pub fn write_cog(
     let mut state = CopyProgress {
         pass: Pass::start(progress, "COG", 100, crate::engine::progress::Unit::Percent),
         reported: 0,
+        stop,
     };
     // SAFETY: the driver, the name, the source, the NULL-terminated options (whose strings
     // live in `opts`) and `state` (the progress callback's argument) all outlive the call; the

@@ -553,6 +553,10 @@ pub mod zones {
             keys.record(r, &reader(c, w)(r).unwrap());
         }
         let input_keys = vec![store.map_or(0, |s| s.1); grid.len()];
+        let done = std::sync::atomic::AtomicUsize::new(0);
+        let tiles_done = || {
+            done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        };
         let run = ZoneRun {
             grid,
             cell: CellSize::new(1.0, 1.0).unwrap(),
@@ -566,6 +570,7 @@ pub mod zones {
                 store: s,
                 reused: Default::default(),
             }),
+            tiles_done: Some(&tiles_done),
         };
         let mut zones = Vec::new();
         zone_pass(&run, &mut |z| {
@@ -573,6 +578,8 @@ pub mod zones {
             Ok(())
         })
         .unwrap();
+        let done = done.load(std::sync::atomic::Ordering::Relaxed);
+        assert_eq!(done, 1, "tiles_done is called once, after the tiles");
         let reused = run.reuse.map_or(0, |r| r.reused.into_inner());
         (zones, reused)
     }
