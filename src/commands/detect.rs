@@ -699,11 +699,13 @@ fn produce(
         let _ = gdal::config::set_config_option("GDAL_CACHEMAX", COG_CACHE_MB);
     }
     let cog_tmp = work.join(COG_FILE);
+    // Beside the zones (`stop` given) the copy compresses on one thread: it has the core the
+    // seam step leaves idle, not the seam step's.
     let cog = |stop: Option<&AtomicBool>| {
         cog::write_cog(
             &classes_path,
             &cog_tmp,
-            cfg.threads.get(),
+            if stop.is_some() { 1 } else { cfg.threads.get() },
             &args.creation_options,
             (args.progress, stop),
         )
