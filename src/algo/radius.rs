@@ -4,10 +4,13 @@
 //! Distances are Euclidean, in metres, from a landing pixel's centre to the nearest centre of a
 //! non-landing pixel; the raster edge and nodata are obstacles (pixels outside the raster count
 //! as non-landing). A zone (a component of landing pixels in the final map, at `--connectivity`) passes
-//! when some pixel has distance ≥ R. Each tile computes an exact distance transform
-//! (Felzenszwalb–Huttenlocher) over its core plus a halo of `⌈R / cell⌉ + 1` pixels: an
-//! obstacle nearer than R always lies in the halo, so "distance ≥ R" is decided exactly, and a
-//! zone's verdict crosses tile seams through the same stitcher as the area filter.
+//! when some pixel has distance ≥ R. Each tile decides "distance ≥ R" exactly on its core plus
+//! a halo of `⌈R / cell⌉ + 1` pixels (an obstacle nearer than R always lies in the halo) from
+//! each column's nearest obstacle up or down, compared with whole-number thresholds
+//! (`core_discs_in`), and a zone's verdict crosses tile seams through the same stitcher as the
+//! area filter. The zones' inscribed radii (`window_zone_maxima`) use the same column
+//! distances, by branch and bound. The exact distance transform (Felzenszwalb–Huttenlocher,
+//! [`distance_sq`]) remains for the exclusion layers' buffers and as the tests' reference.
 //!
 //! The two per-tile kernels are [`disc_tile`] and [`apply_tile`]; `engine::radius` runs them
 //! on the driver.

@@ -693,23 +693,8 @@ fn produce(
             filtered
         }
     };
-    // The inputs are closed; the COG copy needs far less cache than reading did, and what it
-    // does not get it does not keep.
-    if !user_set("GDAL_CACHEMAX") {
-        let _ = gdal::config::set_config_option("GDAL_CACHEMAX", COG_CACHE_MB);
-    }
     let cog_tmp = work.join(COG_FILE);
-    // Beside the zones (`stop` given) the copy compresses on one thread: it has the core the
-    // seam step leaves idle, not the seam step's.
-    let cog = |stop: Option<&AtomicBool>| {
-        cog::write_cog(
-            &classes_path,
-            &cog_tmp,
-            if stop.is_some() { 1 } else { cfg.threads.get() },
-            &args.creation_options,
-            (args.progress, stop),
-        )
-    };
+    let cog = cog_writer(args, cfg, &classes_path, &cog_tmp);
     let mut zone_seconds = 0.0;
     let mut zones = |tiles_done: Option<&(dyn Fn() + Sync)>| {
         let t = Instant::now();
@@ -759,6 +744,27 @@ fn produce(
         preview_seconds: t.elapsed().as_secs_f64(),
         accepted,
     })
+}
+
+/// The COG copy of the class raster `src` into `dst`; given a stop flag it runs beside the
+/// zones and compresses on one thread (it has the core the seam step leaves idle, not the seam
+/// step's).
+fn cog_writer<'a>(
+    args: &'a DetectArgs,
+    cfg: &'a RunConfig,
+    src: &'a Path,
+    dst: &'a Path,
+) -> impl Fn(Option<&AtomicBool>) -> Result<f64> + Sync + 'a {
+    // The inputs are closed; the COG copy needs far less cache than reading did, and what it
+    // does not get it does not keep.
+    if !user_set("GDAL_CACHEMAX") {
+        let _ = gdal::config::set_config_option("GDAL_CACHEMAX", COG_CACHE_MB);
+    }
+    move |stop: Option<&AtomicBool>| {
+        let threads = if stop.is_some() { 1 } else { cfg.threads.get() };
+        let (co, mode) = (&args.creation_options, args.progress);
+        cog::write_cog(src, dst, threads, co, (mode, stop))
+    }
 }
 
 /// The zones, and the COG written on a thread of its own from the moment the zones' tiles are
