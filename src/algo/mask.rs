@@ -132,15 +132,6 @@ pub fn fill_dsm_gaps<T: Sample>(dsm: &mut [T], dtm: &[T]) {
     }
 }
 
-/// Cells by code `1 + object + 2·flat` (0 = nodata), so the kernel loop stays branch-free.
-const BY_CODE: [Cell; 5] = [
-    Cell::Nodata,
-    Cell::Steep,
-    Cell::SteepObject,
-    Cell::Flat,
-    Cell::FlatObject,
-];
-
 /// `tan²` of the slope threshold: `slope <= max` exactly when `tan²(slope) <= tan²(max)`, since
 /// tan is increasing on [0°, 90°). Comparing squared gradients avoids an `atan` and a `sqrt`
 /// per pixel; the two tests can differ only for a slope within float rounding of the threshold.
@@ -190,12 +181,23 @@ pub fn cell_bytes(cells: &[Cell]) -> &[u8] {
     unsafe { std::slice::from_raw_parts(cells.as_ptr().cast::<u8>(), cells.len()) }
 }
 
+/// Cells from their codes (the discriminants, as [`cell_bytes`] gives them), e.g. read back
+/// from a scratch file; `None` if a byte is not a cell. One vectorised check and no copy
+/// (a per-byte conversion was a tenth of a nightly rerun).
+pub fn cells_from_codes(codes: Vec<u8>) -> Option<Vec<Cell>> {
+    codes
+        .iter()
+        .fold(true, |ok, &c| ok & (c <= Cell::Excluded as u8))
+        .then(|| into_cells(codes))
+}
+
 /// Codes `1 + object + 2·flat` (0 = nodata) are exactly the discriminants of [`Cell`].
 fn into_cells(codes: Vec<u8>) -> Vec<Cell> {
-    debug_assert!(codes.iter().all(|&c| c < BY_CODE.len() as u8));
+    debug_assert!(codes.iter().all(|&c| c <= Cell::Excluded as u8));
     let mut codes = std::mem::ManuallyDrop::new(codes);
-    // SAFETY: `Cell` is `repr(u8)` with discriminants 0..=4 and every code is in 0..=4 (made
-    // by `Kernel::row`), so the bytes are valid `Cell`s; same size, alignment and allocation.
+    // SAFETY: `Cell` is `repr(u8)` with discriminants 0..=6 and every code is in 0..=6 (made
+    // by `Kernel::row`, 0..=4, or checked by `cells_from_codes`), so the bytes are valid
+    // `Cell`s; same size, alignment and allocation.
     unsafe {
         Vec::from_raw_parts(
             codes.as_mut_ptr().cast::<Cell>(),
@@ -339,6 +341,18 @@ impl Kernel {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cells_from_codes_takes_every_cell_and_refuses_other_bytes() {
+        let all: Vec<u8> = (0..=6).collect();
+        let cells = cells_from_codes(all.clone()).unwrap();
+        assert_eq!(cell_bytes(&cells), &all[..]);
+        for (c, &b) in cells.iter().zip(&all) {
+            assert_eq!(Some(*c), Cell::from_u8(b));
+        }
+        assert!(cells_from_codes(vec![3, 7, 1]).is_none());
+        assert!(cells_from_codes(vec![255]).is_none());
+    }
 
     #[test]
     fn fill_takes_dtm_and_invalidates_missing_dtm() {

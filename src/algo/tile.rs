@@ -393,11 +393,8 @@ impl FirstPass {
         let right = r.u32s(height)?;
         let sizes = r.u64s(count as usize)?;
         let clear = r.u64s(count as usize)?;
-        let cells = r
-            .take(width * height)?
-            .iter()
-            .map(|&v| Cell::from_u8(v).ok_or(DecodeError::Malformed("cell value")))
-            .collect::<Result<Vec<_>, _>>()?;
+        let cells = crate::algo::mask::cells_from_codes(r.take(width * height)?.to_vec())
+            .ok_or(DecodeError::Malformed("cell value"))?;
         let n_levels = r.u64()? as usize;
         let levels = r.u32s(n_levels)?.into_iter().map(f32::from_bits).collect();
         let zone_slopes = match r.u64()? {
