@@ -225,7 +225,7 @@ fn exact_at(column: &[u32], x: usize, cell: CellSize, floor: f64, cap: f64) -> f
 }
 
 /// `core` and `halo` pixels around it, clipped to the raster.
-fn window_of(grid: &TileGrid, core: Rect, halo: usize) -> Rect {
+pub(crate) fn window_of(grid: &TileGrid, core: Rect, halo: usize) -> Rect {
     let (x0, y0) = (core.x.saturating_sub(halo), core.y.saturating_sub(halo));
     Rect {
         x: x0,

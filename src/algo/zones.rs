@@ -17,7 +17,7 @@ use crate::algo::label::{label, perimeter, Labels};
 use crate::algo::mask::class;
 use crate::algo::outline::{polygons, simple_rings, trace_tile, Outline, Polygon};
 use crate::algo::params::{CellSize, Connectivity};
-use crate::algo::radius::window_zone_maxima;
+use crate::algo::radius::{window_of, window_zone_maxima};
 use crate::algo::tile::Seams;
 
 /// What is known of one zone (or part of one).
@@ -164,6 +164,24 @@ pub fn padded_landing(
     Ok(padded)
 }
 
+/// Whether `outer` contains `inner`.
+fn contains(outer: Rect, inner: Rect) -> bool {
+    inner.x >= outer.x
+        && inner.y >= outer.y
+        && inner.x + inner.w <= outer.x + outer.w
+        && inner.y + inner.h <= outer.y + outer.h
+}
+
+/// The classes of `r` from a window `(rect, classes)` that contains it.
+fn cut((rect, classes): &(Rect, Vec<u8>), r: Rect) -> Vec<u8> {
+    let (ox, oy) = (r.x - rect.x, r.y - rect.y);
+    let mut out = Vec::with_capacity(r.w * r.h);
+    for y in oy..oy + r.h {
+        out.extend_from_slice(&classes[y * rect.w + ox..][..r.w]);
+    }
+    out
+}
+
 /// The core of a padded mask.
 fn core_of(padded: &[bool], core: Rect) -> Vec<bool> {
     let pw = core.w + 2;
@@ -246,7 +264,14 @@ pub fn zone_tile(
     halo_hint: &mut usize,
 ) -> crate::Result<ZoneTile> {
     let core = grid.core(id);
-    let read = &mut |r| src.classes(r);
+    // The window of the halo to try first is read once: the mask and the first try of the
+    // distances are cut from it.
+    let first = window_of(grid, core, (*halo_hint).clamp(FIRST_HALO, MAX_HALO));
+    let kept = (first, src.classes(first)?);
+    let read = &mut |r: Rect| match contains(kept.0, r) {
+        true => Ok(cut(&kept, r)),
+        false => src.classes(r),
+    };
     let padded = padded_landing(grid, core, read)?;
     let labels = label(&core_of(&padded, core), core.w, core.h, conn);
     let (perim, seam_of) = perimeter(&labels);
