@@ -382,13 +382,7 @@ fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
     let mut probes: Vec<(u32, u32, usize)> = holes
         .iter()
         .map(|&h| {
-            let r = rings[h];
-            let n = r.len();
-            let (x, row) = (0..n)
-                .filter(|&i| r[i].0 == r[(i + 1) % n].0)
-                .map(|i| (r[i].0, r[i].1.min(r[(i + 1) % n].1)))
-                .max()
-                .expect("a closed pixel ring has a vertical edge");
+            let (x, row) = ray_start(rings[h]);
             (row - r0, x - c0, h)
         })
         .collect();
@@ -423,6 +417,17 @@ fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
         found[h] = edges[at_column[col] as usize].3 as usize;
     }
     holes.iter().map(|&h| found[h]).collect()
+}
+
+/// Where a hole's ray starts: `(column, row)` of its rightmost vertical edge (the lowest of
+/// them in that column), whose pixel to the right is the zone's.
+fn ray_start(ring: &[Pt]) -> (u32, u32) {
+    let n = ring.len();
+    (0..n)
+        .filter(|&i| ring[i].0 == ring[(i + 1) % n].0)
+        .map(|i| (ring[i].0, ring[i].1.min(ring[(i + 1) % n].1)))
+        .max()
+        .expect("a closed pixel ring has a vertical edge")
 }
 
 /// Indices of `edges` ordered by `key` (a row below `rows`), by counting sort.
@@ -771,13 +776,7 @@ mod tests {
         holes
             .iter()
             .map(|&h| {
-                let r = rings[h];
-                let n = r.len();
-                let (x, row) = (0..n)
-                    .filter(|&i| r[i].0 == r[(i + 1) % n].0)
-                    .map(|i| (r[i].0, r[i].1.min(r[(i + 1) % n].1)))
-                    .max()
-                    .unwrap();
+                let (x, row) = ray_start(rings[h]);
                 all.iter()
                     .filter(|e| e.0 <= row && row < e.1 && e.2 > x)
                     .min_by_key(|e| e.2)

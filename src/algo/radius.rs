@@ -471,6 +471,23 @@ mod tests {
             .collect()
     }
 
+    /// `n` classes, each an obstacle (2) with probability `density / of`, else landing (1).
+    fn random_classes(n: usize, seed: u64, density: u64, of: u64) -> Vec<u8> {
+        let mut s = seed | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                if s % of < density {
+                    2
+                } else {
+                    1
+                }
+            })
+            .collect()
+    }
+
     /// Brute force: each core pixel's least squared distance to every obstacle of the window
     /// and of the ring around it, then each zone's maximum of `min(d², cap)`, first pixel on ties.
     fn brute_maxima(
@@ -523,15 +540,7 @@ mod tests {
             dx in 0.25f64..3.0, dy in 0.25f64..3.0, cap in prop::option::of(0.5f64..40.0),
             four in any::<bool>(),
         ) {
-            let mut s = seed | 1;
-            let classes: Vec<u8> = (0..w * h)
-                .map(|_| {
-                    s ^= s << 13;
-                    s ^= s >> 7;
-                    s ^= s << 17;
-                    if s % 40 < density { 2 } else { 1 }
-                })
-                .collect();
+            let classes = random_classes(w * h, seed, density, 40);
             let win = Rect { x: 4, y: 7, w, h };
             let (cx, cy) = (cx % w, cy % h);
             let core = Rect { x: 4 + cx, y: 7 + cy, w: cw.min(w - cx), h: ch.min(h - cy) };
@@ -561,15 +570,7 @@ mod tests {
             cx in 0usize..40, cy in 0usize..40, cw in 1usize..40, ch in 1usize..40,
             dx in 0.25f64..3.0, dy in 0.25f64..3.0, r in 0.1f64..9.0,
         ) {
-            let mut s = seed | 1;
-            let classes: Vec<u8> = (0..w * h)
-                .map(|_| {
-                    s ^= s << 13;
-                    s ^= s >> 7;
-                    s ^= s << 17;
-                    if s % 20 < density { 2 } else { 1 }
-                })
-                .collect();
+            let classes = random_classes(w * h, seed, density, 20);
             let win = Rect { x: 3, y: 2, w, h };
             let (cx, cy) = (cx % w, cy % h);
             let core = Rect { x: 3 + cx, y: 2 + cy, w: cw.min(w - cx), h: ch.min(h - cy) };
@@ -586,15 +587,7 @@ mod tests {
             cx in 0usize..40, cy in 0usize..40, cw in 1usize..40, ch in 1usize..40,
             dx in 0.25f64..3.0, dy in 0.25f64..3.0,
         ) {
-            let mut r = seed | 1;
-            let classes: Vec<u8> = (0..w * h)
-                .map(|_| {
-                    r ^= r << 13;
-                    r ^= r >> 7;
-                    r ^= r << 17;
-                    if r % 10 < density { 2 } else { 1 }
-                })
-                .collect();
+            let classes = random_classes(w * h, seed, density, 10);
             let win = Rect { x: 5, y: 9, w, h };
             let (cx, cy) = (cx % w, cy % h);
             let core = Rect { x: 5 + cx, y: 9 + cy, w: cw.min(w - cx), h: ch.min(h - cy) };
