@@ -73,6 +73,29 @@ pub mod class {
         "no-surface-data",
         "excluded",
     ];
+
+    /// Adds the pixels of each class in `classes` to `counts` (a value past the last class
+    /// counts as the last). Four interleaved tables, so that runs of one class do not wait on
+    /// one counter (a writer's sink counts every pixel of the raster on one thread).
+    pub fn count_into(counts: &mut [u64; COUNT], classes: &[u8]) {
+        for part in classes.chunks(1 << 30) {
+            let mut t = [[0u32; 256]; 4];
+            let mut quads = part.chunks_exact(4);
+            for q in &mut quads {
+                t[0][q[0] as usize] += 1;
+                t[1][q[1] as usize] += 1;
+                t[2][q[2] as usize] += 1;
+                t[3][q[3] as usize] += 1;
+            }
+            for &c in quads.remainder() {
+                t[0][c as usize] += 1;
+            }
+            for v in 0..256 {
+                let n: u64 = t.iter().map(|t| u64::from(t[v])).sum();
+                counts[v.min(COUNT - 1)] += n;
+            }
+        }
+    }
 }
 
 /// The final class of a pixel given its cell and whether its component is large (step 5).
@@ -352,6 +375,33 @@ mod tests {
         }
         assert!(cells_from_codes(vec![3, 7, 1]).is_none());
         assert!(cells_from_codes(vec![255]).is_none());
+    }
+
+    #[test]
+    fn class_counts_are_the_pixel_by_pixel_counts() {
+        let mut s = 7u64;
+        for n in [0usize, 1, 3, 4, 5, 1000, 4099] {
+            let classes: Vec<u8> = (0..n)
+                .map(|_| {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    // Mostly runs of one class, some values past the last class.
+                    if s.is_multiple_of(5) {
+                        (s % 9) as u8
+                    } else {
+                        1
+                    }
+                })
+                .collect();
+            let mut want = [0u64; class::COUNT];
+            for &c in &classes {
+                want[(c as usize).min(class::COUNT - 1)] += 1;
+            }
+            let mut got = [3u64; class::COUNT];
+            class::count_into(&mut got, &classes);
+            assert_eq!(got.map(|g| g - 3), want, "{n} pixels");
+        }
     }
 
     #[test]

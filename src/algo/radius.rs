@@ -377,9 +377,11 @@ pub fn disc_tile(
     let classes = read(win)?;
     let fits = core_discs_in(&classes, win, core, cell, r2);
     let (ox, oy) = (core.x - win.x, core.y - win.y);
-    let mask: Vec<bool> = (0..core.len())
-        .map(|i| classes[(oy + i / core.w) * win.w + ox + i % core.w] == class::LANDING)
-        .collect();
+    let mut mask: Vec<bool> = Vec::with_capacity(core.len());
+    for y in oy..oy + core.h {
+        let row = &classes[y * win.w + ox..][..core.w];
+        mask.extend(row.iter().map(|&c| c == class::LANDING));
+    }
     let labels = label(&mask, core.w, core.h, conn);
     let mut disc = vec![0u64; labels.count()];
     for (i, &l) in labels.labels.iter().enumerate() {
@@ -435,15 +437,16 @@ pub fn apply_tile(
     let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
     let labels = label(&mask, core.w, core.h, conn);
     let (_, seam_of) = perimeter(&labels);
+    // Each label's verdict once, then the pixels (label 0 is no zone: kept as it is).
+    let ok: Vec<bool> = (0..=labels.count())
+        .map(|l| match (l, seam_of[l]) {
+            (0, _) => true,
+            (_, 0) => pass[l],
+            (_, k) => table.is_large(index, k),
+        })
+        .collect();
     for (c, &l) in classes.iter_mut().zip(&labels.labels) {
-        if l == 0 {
-            continue;
-        }
-        let ok = match seam_of[l as usize] {
-            0 => pass[l as usize],
-            k => table.is_large(index, k),
-        };
-        if !ok {
+        if !ok[l as usize] {
             *c = class::NO_LANDING;
         }
     }

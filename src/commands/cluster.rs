@@ -609,9 +609,7 @@ fn assemble(
             let buf = band
                 .read_as::<u8>((0, y as isize), (w, n), (w, n), None)
                 .map_err(|e| Error::gdal(format!("reading {}", p.display()), e))?;
-            for &c in buf.data() {
-                counts[(c as usize).min(class::COUNT - 1)] += 1;
-            }
+            class::count_into(&mut counts, buf.data());
             let rect = Rect {
                 x: 0,
                 y: y0 + y,

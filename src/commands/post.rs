@@ -46,9 +46,7 @@ pub fn apply_min_radius(
             open: &open,
         },
         &mut |rect, classes| {
-            for &c in classes {
-                counts[(c as usize).min(class::COUNT - 1)] += 1;
-            }
+            class::count_into(&mut counts, classes);
             if let Some(k) = keys.as_deref_mut() {
                 k.record(rect, classes);
             }
