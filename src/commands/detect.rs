@@ -1300,3 +1300,62 @@ pub fn metadata(
     .map(|(k, v)| (k.to_string(), v))
     .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicUsize;
+
+    /// The COG beside the zones: started once when their tiles are done, on this thread when
+    /// they never got there, stopped when they fail (and their error is the one returned).
+    #[test]
+    fn the_cog_beside_the_zones_starts_once_and_stops_with_them() {
+        let (calls, beside) = (AtomicUsize::new(0), AtomicUsize::new(0));
+        let (finish, saw_stop) = (AtomicBool::new(false), AtomicBool::new(false));
+        let cog = |stop: Option<&AtomicBool>| {
+            calls.fetch_add(1, Ordering::SeqCst);
+            if let Some(stop) = stop {
+                beside.fetch_add(1, Ordering::SeqCst);
+                // A copy that ends when the test lets it, or when it is stopped (a minute at
+                // most, so that a broken stop fails the test instead of hanging it).
+                for _ in 0..60_000 {
+                    if stop.load(Ordering::SeqCst) {
+                        saw_stop.store(true, Ordering::SeqCst);
+                        return Err(Error::Runtime("stopped".into()));
+                    }
+                    if finish.load(Ordering::SeqCst) {
+                        break;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(1));
+                }
+            }
+            Ok(1.5)
+        };
+        let counts = || (calls.load(Ordering::SeqCst), beside.load(Ordering::SeqCst));
+        // Tiles done (the hook called twice), then the zones succeed: one copy, beside them.
+        let ok = |done: Option<&(dyn Fn() + Sync)>| {
+            let done = done.expect("a hook");
+            done();
+            done();
+            finish.store(true, Ordering::SeqCst);
+            Ok(7)
+        };
+        assert_eq!(beside_zones(ok, &cog).unwrap(), (7, 1.5));
+        assert_eq!(counts(), (1, 1));
+        assert!(!saw_stop.load(Ordering::SeqCst));
+        // The zones never reach their seam step: the copy runs after them, on this thread.
+        let early = |_: Option<&(dyn Fn() + Sync)>| Ok(8);
+        assert_eq!(beside_zones(early, &cog).unwrap(), (8, 1.5));
+        assert_eq!(counts(), (2, 1));
+        // The zones fail after their tiles: the copy is stopped, the zones' error comes back.
+        finish.store(false, Ordering::SeqCst);
+        let fail = |done: Option<&(dyn Fn() + Sync)>| -> Result<u32> {
+            done.expect("a hook")();
+            Err(Error::Input("the zones failed".into()))
+        };
+        let err = beside_zones(fail, &cog).unwrap_err();
+        assert!(err.to_string().contains("the zones failed"), "{err}");
+        assert_eq!(counts(), (3, 2));
+        assert!(saw_stop.load(Ordering::SeqCst), "the copy was stopped");
+    }
+}
