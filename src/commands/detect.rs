@@ -710,9 +710,10 @@ fn produce(
         zone_seconds = t.elapsed().as_secs_f64();
         made
     };
+    // With one thread everything runs in turn (`--threads 1` uses one core).
     let ((zone_features, zone_tiles_reused), cog_seconds) = match args.zones {
-        Some(_) => beside_zones(zones, &cog)?,
-        None => (zones(None)?, cog(None)?),
+        Some(_) if cfg.threads.get() > 1 => beside_zones(zones, &cog)?,
+        _ => (zones(None)?, cog(None)?),
     };
     stats.seconds_pass2 += zone_seconds;
     let zones = published_zones(
@@ -747,7 +748,7 @@ fn produce(
 }
 
 /// The COG copy of the class raster `src` into `dst`; given a stop flag it runs beside the
-/// zones and compresses on one thread (it has the core the seam step leaves idle, not the seam
+/// zones (with two threads or more) and compresses on one thread (it has the core the seam step leaves idle, not the seam
 /// step's).
 fn cog_writer<'a>(
     args: &'a DetectArgs,
