@@ -232,9 +232,6 @@ pub fn target_dir(path: &Path, what: &str) -> Result<PathBuf> {
 /// block twice (see `engine::READ_BAND_PX`), while keeping peak memory well under 512 MiB.
 pub const DEFAULT_CACHE_MB: &str = "128";
 
-/// GDAL block cache while writing the COG (MiB).
-const COG_CACHE_MB: &str = "48";
-
 /// Keeps GDAL's block cache bounded (SPEC "Bounded memory") unless the user set it.
 pub fn configure_gdal(quiet: bool) {
     if !user_set("GDAL_CACHEMAX") {
@@ -756,11 +753,8 @@ fn cog_writer<'a>(
     src: &'a Path,
     dst: &'a Path,
 ) -> impl Fn(Option<&AtomicBool>) -> Result<f64> + Sync + 'a {
-    // The inputs are closed; the COG copy needs far less cache than reading did, and what it
-    // does not get it does not keep.
-    if !user_set("GDAL_CACHEMAX") {
-        let _ = gdal::config::set_config_option("GDAL_CACHEMAX", COG_CACHE_MB);
-    }
+    // (GDAL reads GDAL_CACHEMAX once, at its first read: a smaller cache for the copy cannot
+    // be set here, and `configure_gdal`'s 128 MiB holds for the whole run.)
     move |stop: Option<&AtomicBool>| {
         let threads = if stop.is_some() { 1 } else { cfg.threads.get() };
         let (co, mode) = (&args.creation_options, args.progress);
