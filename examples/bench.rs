@@ -171,32 +171,18 @@ fn main() {
     let summary = s(&dir.join("summary.json"));
     detect(&["--summary", &summary], &[]);
     let big_out = s(&dir.join("zones-16x.tif"));
-    let bigm = timed(&[
-        bin,
-        "detect",
-        "--dsm",
-        &s(&big.0),
-        "--dtm",
-        &s(&big.1),
-        "--out",
-        &big_out,
-        "-q",
-    ]);
+    let (big_dsm, big_dtm) = (s(&big.0), s(&big.1));
+    let on_mosaic = |extra: &[&str]| {
+        let mut cmd = vec![
+            bin, "detect", "--dsm", &big_dsm, "--dtm", &big_dtm, "--out", &big_out, "-q",
+        ];
+        cmd.extend_from_slice(extra);
+        timed(&cmd)
+    };
+    let bigm = on_mosaic(&[]);
     // The same mosaic with --zones: memory flat with 16× the zones and seams?
     let big_zones = s(&dir.join("zones-16x.gpkg"));
-    let bigz = timed(&[
-        bin,
-        "detect",
-        "--dsm",
-        &s(&big.0),
-        "--dtm",
-        &s(&big.1),
-        "--out",
-        &big_out,
-        "--zones",
-        &big_zones,
-        "-q",
-    ]);
+    let bigz = on_mosaic(&["--zones", &big_zones]);
     let _ = std::fs::remove_file(&slope);
 
     let (g, d, t, t1) = (median(gd), median(dec), median(det.clone()), median(one));

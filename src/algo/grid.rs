@@ -18,6 +18,24 @@ impl Rect {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// Whether `inner` lies within this block.
+    pub fn contains(&self, inner: Rect) -> bool {
+        inner.x >= self.x
+            && inner.y >= self.y
+            && inner.x + inner.w <= self.x + self.w
+            && inner.y + inner.h <= self.y + self.h
+    }
+    /// The values of `inner` (row-major) cut out of `values`, the row-major values of this
+    /// block, which contains `inner`.
+    pub fn cut<T: Copy>(&self, values: &[T], inner: Rect) -> Vec<T> {
+        debug_assert!(self.contains(inner) && values.len() == self.len());
+        let (ox, oy) = (inner.x - self.x, inner.y - self.y);
+        let mut out = Vec::with_capacity(inner.len());
+        for y in oy..oy + inner.h {
+            out.extend_from_slice(&values[y * self.w + ox..][..inner.w]);
+        }
+        out
+    }
 }
 
 /// Position of a tile in the grid (row-major index = `row * cols + col`).
@@ -203,6 +221,29 @@ impl TileGrid {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_block_cut_out_of_a_block_is_its_values() {
+        let outer = Rect {
+            x: 3,
+            y: 5,
+            w: 4,
+            h: 3,
+        };
+        let values: Vec<usize> = (0..outer.len()).collect();
+        let inner = Rect {
+            x: 4,
+            y: 6,
+            w: 2,
+            h: 2,
+        };
+        assert!(outer.contains(inner) && outer.contains(outer));
+        assert_eq!(outer.cut(&values, inner), vec![5, 6, 9, 10]);
+        assert_eq!(outer.cut(&values, outer), values);
+        assert!(!outer.contains(Rect { x: 2, ..inner }));
+        assert!(!outer.contains(Rect { w: 4, ..inner }));
+        assert!(!inner.contains(outer));
+    }
 
     #[test]
     fn cores_partition_the_raster() {

@@ -376,12 +376,11 @@ pub fn disc_tile(
     let win = window_of(grid, core, halo(min_radius_m, cell));
     let classes = read(win)?;
     let fits = core_discs_in(&classes, win, core, cell, r2);
-    let (ox, oy) = (core.x - win.x, core.y - win.y);
-    let mut mask: Vec<bool> = Vec::with_capacity(core.len());
-    for y in oy..oy + core.h {
-        let row = &classes[y * win.w + ox..][..core.w];
-        mask.extend(row.iter().map(|&c| c == class::LANDING));
-    }
+    let mask: Vec<bool> = win
+        .cut(&classes, core)
+        .iter()
+        .map(|&c| c == class::LANDING)
+        .collect();
     let labels = label(&mask, core.w, core.h, conn);
     let mut disc = vec![0u64; labels.count()];
     for (i, &l) in labels.labels.iter().enumerate() {

@@ -164,34 +164,16 @@ pub fn padded_landing(
     Ok(padded)
 }
 
-/// Whether `outer` contains `inner`.
-fn contains(outer: Rect, inner: Rect) -> bool {
-    inner.x >= outer.x
-        && inner.y >= outer.y
-        && inner.x + inner.w <= outer.x + outer.w
-        && inner.y + inner.h <= outer.y + outer.h
-}
-
-/// The classes of `r` from a window `(rect, classes)` that contains it.
-fn cut((rect, classes): &(Rect, Vec<u8>), r: Rect) -> Vec<u8> {
-    let (ox, oy) = (r.x - rect.x, r.y - rect.y);
-    let mut out = Vec::with_capacity(r.w * r.h);
-    for y in oy..oy + r.h {
-        out.extend_from_slice(&classes[y * rect.w + ox..][..r.w]);
-    }
-    out
-}
-
 /// The core of a padded mask.
 fn core_of(padded: &[bool], core: Rect) -> Vec<bool> {
-    let pw = core.w + 2;
-    (0..core.h)
-        .flat_map(|y| {
-            padded[(y + 1) * pw + 1..(y + 1) * pw + 1 + core.w]
-                .iter()
-                .copied()
-        })
-        .collect()
+    let (pw, ph) = (core.w + 2, core.h + 2);
+    let whole = Rect {
+        x: 0,
+        y: 0,
+        w: pw,
+        h: ph,
+    };
+    whole.cut(padded, Rect { x: 1, y: 1, ..core })
 }
 
 /// What the zones kernel reads: classes of any window, and the slope of a tile's core.
@@ -268,8 +250,8 @@ pub fn zone_tile(
     // distances are cut from it.
     let first = window_of(grid, core, (*halo_hint).clamp(FIRST_HALO, MAX_HALO));
     let kept = (first, src.classes(first)?);
-    let read = &mut |r: Rect| match contains(kept.0, r) {
-        true => Ok(cut(&kept, r)),
+    let read = &mut |r: Rect| match kept.0.contains(r) {
+        true => Ok(kept.0.cut(&kept.1, r)),
         false => src.classes(r),
     };
     let padded = padded_landing(grid, core, read)?;
