@@ -277,9 +277,15 @@ pub enum DecodeError {
     Malformed(&'static str),
 }
 
-/// 04: slope sums through `slope::atan_nonneg`, with first pixels and sizes (tiles kept by an
-/// older build are recomputed).
-const MAGIC: &[u8; 8] = b"LSTILE04";
+/// 05: the head (what the stitch needs) sealed apart from the cells; 04: slope sums through
+/// `slope::atan_nonneg`, with first pixels and sizes. Tiles kept by an older build are
+/// recomputed.
+const MAGIC: &[u8; 8] = b"LSTILE05";
+const HEAD_MAGIC: &[u8; 8] = b"LSTHEAD1";
+const BODY_MAGIC: &[u8; 8] = b"LSTBODY1";
+
+/// The bytes before an encoded first pass's sealed head: the magic and the head's length.
+pub const HEAD_PREFIX: usize = 16;
 
 /// `magic, checksum, lz4(payload)`: how scratch files are stored.
 pub(crate) fn seal(magic: &[u8; 8], payload: &[u8]) -> Vec<u8> {
@@ -319,14 +325,45 @@ pub fn fnv(seed: u64, bytes: &[u8]) -> u64 {
     h
 }
 
+/// The part of a first pass that the stitch needs (and a tile kept from an earlier run gives
+/// it without decoding its cells): seams, the interior zone count and the input checks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TileHead {
+    pub seams: Seams,
+    pub interior_zones: u64,
+    pub checks: Checks,
+}
+
 impl FirstPass {
-    /// Serialises to `MAGIC, checksum, lz4(payload)`; the cells compress to a few bits per pixel
-    /// on real terrain because flat and steep ground come in runs.
+    /// The stitch's part of this first pass.
+    pub fn head(&self) -> TileHead {
+        TileHead {
+            seams: self.seams.clone(),
+            interior_zones: self.interior_zones,
+            checks: self.checks,
+        }
+    }
+
+    /// Serialises to `MAGIC, n, head, body`: the head (seams, counts: [`TileHead`]) and the
+    /// body (cells, levels, zone slopes) each `magic, checksum, lz4(payload)`, the head's
+    /// length `n` first so that [`FirstPass::decode_head`] reads the head alone. The cells
+    /// compress to a few bits per pixel on real terrain because flat and steep ground come in
+    /// runs.
     pub fn encode(&self) -> Vec<u8> {
+        let head = seal(HEAD_MAGIC, &self.encode_head());
+        let body = seal(BODY_MAGIC, &self.encode_body());
+        let mut out = Vec::with_capacity(16 + head.len() + body.len());
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&(head.len() as u64).to_le_bytes());
+        out.extend_from_slice(&head);
+        out.extend_from_slice(&body);
+        out
+    }
+
+    fn encode_head(&self) -> Vec<u8> {
         let s = &self.seams;
         let p = &s.perimeter;
-        let mut b =
-            Vec::with_capacity(64 + self.cells.len() + 4 * (2 * self.width + 2 * self.height));
+        let mut b = Vec::with_capacity(128 + 8 * (2 * self.width + 2 * self.height));
         for v in [
             s.id.row,
             s.id.col,
@@ -352,6 +389,19 @@ impl FirstPass {
         for v in s.sizes.iter().chain(&s.clear) {
             b.extend_from_slice(&v.to_le_bytes());
         }
+        // The quadtree's edge levels (the stitch merges by them), or none.
+        let levelled = !p.levels[0].is_empty();
+        b.extend_from_slice(&u64::from(levelled).to_le_bytes());
+        if levelled {
+            for v in p.levels.iter().flatten() {
+                b.extend_from_slice(&v.to_bits().to_le_bytes());
+            }
+        }
+        b
+    }
+
+    fn encode_body(&self) -> Vec<u8> {
+        let mut b = Vec::with_capacity(64 + self.cells.len() + 4 * self.levels.len());
         b.extend(self.cells.iter().map(|&c| c as u8));
         b.extend_from_slice(&(self.levels.len() as u64).to_le_bytes());
         for v in &self.levels {
@@ -370,11 +420,29 @@ impl FirstPass {
                 }
             }
         }
-        seal(MAGIC, &b)
+        b
     }
 
-    pub fn decode(bytes: &[u8]) -> Result<FirstPass, DecodeError> {
-        let b = unseal(MAGIC, bytes)?;
+    /// How many leading bytes of an encoded first pass [`FirstPass::decode_head`] needs, from
+    /// its first [`HEAD_PREFIX`] bytes (a reader can then read just those).
+    pub fn head_len(prefix: &[u8]) -> Result<usize, DecodeError> {
+        if prefix.len() < HEAD_PREFIX || &prefix[..8] != MAGIC {
+            return Err(DecodeError::Magic);
+        }
+        let n = u64::from_le_bytes(prefix[8..16].try_into().unwrap());
+        usize::try_from(n)
+            .ok()
+            .and_then(|n| n.checked_add(HEAD_PREFIX))
+            .ok_or(DecodeError::Malformed("head length"))
+    }
+
+    /// The head alone ([`TileHead`]), from the first [`FirstPass::head_len`] bytes or more.
+    pub fn decode_head(bytes: &[u8]) -> Result<TileHead, DecodeError> {
+        let end = FirstPass::head_len(bytes)?;
+        let sealed = bytes
+            .get(HEAD_PREFIX..end)
+            .ok_or(DecodeError::Malformed("truncated"))?;
+        let b = unseal(HEAD_MAGIC, sealed)?;
         let mut r = Reader { b: &b, at: 0 };
         let row = r.u64()? as usize;
         let col = r.u64()? as usize;
@@ -393,6 +461,47 @@ impl FirstPass {
         let right = r.u32s(height)?;
         let sizes = r.u64s(count as usize)?;
         let clear = r.u64s(count as usize)?;
+        let levels = match r.u64()? {
+            0 => Default::default(),
+            1 => {
+                let mut edge = |n| -> Result<Vec<f32>, DecodeError> {
+                    Ok(r.u32s(n)?.into_iter().map(f32::from_bits).collect())
+                };
+                [edge(width)?, edge(width)?, edge(height)?, edge(height)?]
+            }
+            _ => return Err(DecodeError::Malformed("edge levels")),
+        };
+        if r.at != b.len() {
+            return Err(DecodeError::Malformed("trailing bytes in the head"));
+        }
+        Ok(TileHead {
+            seams: Seams {
+                id: TileId { row, col },
+                perimeter: Perimeter {
+                    top,
+                    bottom,
+                    left,
+                    right,
+                    count,
+                    levels,
+                },
+                sizes,
+                clear,
+            },
+            interior_zones,
+            checks,
+        })
+    }
+
+    pub fn decode(bytes: &[u8]) -> Result<FirstPass, DecodeError> {
+        let head = FirstPass::decode_head(bytes)?;
+        let end = FirstPass::head_len(bytes)?;
+        let b = unseal(BODY_MAGIC, &bytes[end..])?;
+        let (width, height) = (
+            head.seams.perimeter.top.len(),
+            head.seams.perimeter.left.len(),
+        );
+        let mut r = Reader { b: &b, at: 0 };
         let cells = crate::algo::mask::cells_from_codes(r.take(width * height)?.to_vec())
             .ok_or(DecodeError::Malformed("cell value"))?;
         let n_levels = r.u64()? as usize;
@@ -420,32 +529,16 @@ impl FirstPass {
         if r.at != b.len() {
             return Err(DecodeError::Malformed("trailing bytes"));
         }
-        let mut fp = FirstPass {
-            seams: Seams {
-                id: TileId { row, col },
-                perimeter: Perimeter {
-                    top,
-                    bottom,
-                    left,
-                    right,
-                    count,
-                    levels: Default::default(),
-                },
-                sizes,
-                clear,
-            },
+        Ok(FirstPass {
+            seams: head.seams,
             width,
             height,
-            interior_zones,
+            interior_zones: head.interior_zones,
             cells,
             levels,
-            checks,
+            checks: head.checks,
             zone_slopes,
-        };
-        if !fp.levels.is_empty() {
-            fp.seams.perimeter.set_levels(&fp.levels, width, height);
-        }
-        Ok(fp)
+        })
     }
 }
 
@@ -518,6 +611,61 @@ mod tests {
             assert_eq!(fp.zone_slopes.is_some(), zone_slopes);
             assert_eq!(FirstPass::decode(&fp.encode()).unwrap(), fp);
         }
+    }
+
+    #[test]
+    fn the_head_decodes_alone_from_its_prefix() {
+        for zone_slopes in [false, true] {
+            let fp = sample_with(zone_slopes);
+            let bytes = fp.encode();
+            let n = FirstPass::head_len(&bytes[..HEAD_PREFIX]).unwrap();
+            assert!(n < bytes.len());
+            assert_eq!(FirstPass::decode_head(&bytes[..n]).unwrap(), fp.head());
+            // A torn body leaves the head readable and the whole refused.
+            let mut torn = bytes.clone();
+            let last = torn.len() - 1;
+            torn[last] ^= 0x55;
+            assert_eq!(FirstPass::decode_head(&torn).unwrap(), fp.head());
+            assert_eq!(FirstPass::decode(&torn), Err(DecodeError::Checksum));
+            // A torn head refuses both.
+            let mut torn = bytes;
+            torn[HEAD_PREFIX + 20] ^= 0x55;
+            assert_eq!(FirstPass::decode_head(&torn), Err(DecodeError::Checksum));
+            assert_eq!(FirstPass::decode(&torn), Err(DecodeError::Checksum));
+        }
+    }
+
+    #[test]
+    fn quadtree_edge_levels_round_trip_in_the_head() {
+        let g = TileGrid::new(9, 7, 5).unwrap();
+        let id = TileId { row: 0, col: 1 };
+        let window = g.window(id);
+        let (pw, ph) = window.padded_size();
+        let dsm: Vec<f64> = (0..pw * ph).map(|i| ((i * 13) % 7) as f64 * 0.02).collect();
+        let params = Params::new(10.0, 0.5, 10.0, crate::Connectivity::Four, Order::Strict)
+            .unwrap()
+            .with_quadtree(crate::algo::params::Quadtree {
+                max_variance_m2: 1.0,
+                min_block: 1,
+                max_block: 4,
+                merge_tolerance_m: 0.5,
+            })
+            .unwrap();
+        let fp = first_pass(
+            &mut TileInput {
+                id,
+                window,
+                dtm: dsm.clone(),
+                dsm,
+                excluded: Vec::new(),
+            },
+            &params,
+            CellSize::new(1.0, 1.0).unwrap(),
+        );
+        assert!(!fp.seams.perimeter.levels[0].is_empty());
+        let bytes = fp.encode();
+        assert_eq!(FirstPass::decode_head(&bytes).unwrap(), fp.head());
+        assert_eq!(FirstPass::decode(&bytes).unwrap(), fp);
     }
 
     #[test]

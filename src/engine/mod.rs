@@ -61,7 +61,7 @@ pub use scratch::{dir_bytes, DirScratch, MemoryScratch};
 use crate::algo::grid::{Rect, Window};
 use crate::algo::mask::class;
 use crate::algo::sample::Sample;
-use crate::algo::tile::FirstPass;
+use crate::algo::tile::{FirstPass, TileHead};
 use crate::error::Result;
 
 /// Which of the two input models.
@@ -126,8 +126,9 @@ pub trait Inputs: Sync {
 pub trait Scratch: Sync {
     fn put(&self, tile_index: usize, fp: &FirstPass) -> Result<()>;
     fn get(&self, tile_index: usize) -> Result<FirstPass>;
-    /// A first pass kept from an earlier run that is still valid for this one (see `state`).
-    fn reuse(&self, _tile_index: usize) -> Option<FirstPass> {
+    /// The head of a first pass kept from an earlier run that is still valid for this one
+    /// (see `state`): what the stitch needs, without decoding the tile's cells.
+    fn reuse(&self, _tile_index: usize) -> Option<TileHead> {
         None
     }
 }

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-use crate::algo::tile::FirstPass;
+use crate::algo::tile::{FirstPass, TileHead, HEAD_PREFIX};
 use crate::engine::Scratch;
 use crate::error::{Error, Result};
 
@@ -118,9 +118,25 @@ impl Scratch for DirScratch {
         })?;
         FirstPass::decode(&map[skip..]).map_err(|source| Error::Scratch { path, source })
     }
-    fn reuse(&self, tile_index: usize) -> Option<FirstPass> {
-        self.keys.as_ref()?;
-        let (_, map, skip) = self.load(tile_index).ok()??;
-        FirstPass::decode(&map[skip..]).ok()
+    fn reuse(&self, tile_index: usize) -> Option<TileHead> {
+        use std::io::Read;
+        let keys = self.keys.as_ref()?;
+        // The key, the magic and the head's length, then the head alone: the cells (most of
+        // the file) wait for pass 2.
+        let mut f = std::fs::File::open(self.path(tile_index)).ok()?;
+        let mut prefix = [0u8; 8 + HEAD_PREFIX];
+        f.read_exact(&mut prefix).ok()?;
+        if prefix[..8] != keys[tile_index].to_le_bytes() {
+            return None;
+        }
+        let n = FirstPass::head_len(&prefix[8..]).ok()?;
+        // A corrupted length must not size the buffer.
+        if n as u64 > f.metadata().ok()?.len().saturating_sub(8) {
+            return None;
+        }
+        let mut head = prefix[8..].to_vec();
+        head.resize(n, 0);
+        f.read_exact(&mut head[HEAD_PREFIX..]).ok()?;
+        FirstPass::decode_head(&head).ok()
     }
 }
