@@ -258,15 +258,23 @@ fn corrupt_state_is_rebuilt_not_trusted_and_other_parameters_void_it() {
     let sc = scene(t.path(), "34");
     let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
     assert!(detect(&sc, &out, Some(&st), &["-q"]).status.success());
-    // Flip bytes in the middle of some tile files and lose the output.
+    // Flip bytes in the middle of some tiles' first passes and of other tiles' kept classes,
+    // and lose the output.
+    let mut files: Vec<_> = std::fs::read_dir(st.join("tiles"))
+        .unwrap()
+        .map(|f| f.unwrap().path())
+        .collect();
+    files.sort();
+    let passes: Vec<_> = files.iter().filter(|p| s(p).ends_with(".bin")).collect();
+    let classes: Vec<_> = files.iter().filter(|p| s(p).ends_with(".cls")).collect();
+    assert!(passes.len() >= 10 && classes.len() == passes.len());
     let mut n = 0;
-    for f in std::fs::read_dir(st.join("tiles")).unwrap().take(5) {
-        let p = f.unwrap().path();
-        let mut b = std::fs::read(&p).unwrap();
+    for p in passes.iter().take(5).chain(classes.iter().rev().take(5)) {
+        let mut b = std::fs::read(p).unwrap();
         let m = b.len() / 2;
         b[m] ^= 0xFF;
-        std::fs::write(&p, b).unwrap();
-        n += 1;
+        std::fs::write(p, b).unwrap();
+        n += u64::from(s(p).ends_with(".bin"));
     }
     std::fs::remove_file(&out).unwrap();
     let sj = t.path().join("s.json");

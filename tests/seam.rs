@@ -392,3 +392,86 @@ proptest! {
         prop_assert_eq!(got, want, "tile {} max_block {}", tile * max_block, max_block);
     }
 }
+
+/// Flat ground crossed by walls (1 m steps on both sides: steep), with a few objects: large
+/// flat components that cross several tiles, which moving a wall joins or splits.
+fn walled() -> impl Strategy<Value = (usize, usize, Vec<(usize, usize, bool, usize)>)> {
+    (
+        8usize..48,
+        8usize..48,
+        proptest::collection::vec((0usize..48, 0usize..48, any::<bool>(), 2usize..40), 0..6),
+    )
+}
+
+fn walls(w: usize, h: usize, list: &[(usize, usize, bool, usize)]) -> Vec<f64> {
+    let mut dsm = vec![0.0; w * h];
+    for &(x, y, across, len) in list {
+        for k in 0..len {
+            let (px, py) = if across { (x + k, y) } else { (x, y + k) };
+            if px < w && py < h {
+                dsm[py * w + px] = 1.0;
+            }
+        }
+    }
+    dsm
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 120, ..ProptestConfig::default() })]
+
+    /// `--state` at the engine level: after edits (walls added, the tiles whose padded window
+    /// they touch given new input keys), the tiles kept from the state — their seams from the
+    /// head alone, their classes when their seam verdicts are unchanged — give the map and the
+    /// counts of a clean run, round after round. An edit that splits or joins a component
+    /// changes the verdicts of tiles it never touched, whose kept classes must then be redone.
+    #[test]
+    fn kept_tiles_and_classes_after_edits_equal_a_clean_run(
+        (w, h, first) in walled(),
+        rounds in proptest::collection::vec(
+            proptest::collection::vec((0usize..48, 0usize..48, any::<bool>(), 2usize..40), 1..3),
+            1..4,
+        ),
+        tile in 4usize..14,
+        threads in 1usize..=2,
+        min_area in 20.0f64..300.0,
+    ) {
+        use landing_sites::engine::{memory::MemoryWriter, DirScratch};
+        use landing_sites::{engine::progress::Mode, RunConfig, Threads};
+        let params = Params::new(10.0, 0.5, min_area, Connectivity::Eight, Order::Strict).unwrap();
+        let cs = CellSize::new(1.0, 1.0).unwrap();
+        let cfg = RunConfig::new(w, h, params, cs, tile, Threads::new(threads).unwrap(), Mode::Quiet)
+            .unwrap();
+        let grid = cfg.grid;
+        let dir = tempfile::tempdir().unwrap();
+        let mut walls_now = first.clone();
+        let mut keys: Vec<u64> = (0..grid.len() as u64).collect();
+        for (round, added) in std::iter::once(Vec::new()).chain(rounds).enumerate() {
+            // Every tile whose padded window an added wall's pixels touch gets a new key.
+            for &(x, y, across, len) in &added {
+                for id in grid.tiles() {
+                    let c = grid.core(id);
+                    let touches = (0..len).any(|k| {
+                        let (px, py) = if across { (x + k, y) } else { (x, y + k) };
+                        px + 1 >= c.x && px <= c.x + c.w && py + 1 >= c.y && py <= c.y + c.h
+                    });
+                    if touches {
+                        keys[grid.index(id)] += 1000 * (round as u64 + 1);
+                    }
+                }
+            }
+            walls_now.extend(added);
+            let dsm = walls(w, h, &walls_now);
+            let inputs = MemoryInputs { width: w, height: h, dsm: dsm.clone(), dtm: vec![0.0; w * h] };
+            let scratch = DirScratch::with_keys(dir.path(), keys.clone()).unwrap();
+            let mut writer = MemoryWriter::new(w, h);
+            let stats = landing_sites::engine::run(&cfg, &inputs, &scratch, &mut writer).unwrap();
+            let (want, want_stats) = run_in_memory(&inputs, &params, cs, tile, threads).unwrap();
+            prop_assert_eq!(&writer.classes, &want, "round {} tile {}", round, tile);
+            prop_assert_eq!(stats.class_counts, want_stats.class_counts);
+            prop_assert_eq!(stats.zones, want_stats.zones);
+            if round > 0 {
+                prop_assert!(stats.tiles_reused > 0 || keys.iter().all(|&k| k >= 1000));
+            }
+        }
+    }
+}

@@ -22,6 +22,8 @@ pub struct Stitcher {
     tolerance: Option<f32>,
     /// First global node of each tile's seam labels (`NOT_ARRIVED` until it arrives).
     offsets: Vec<u32>,
+    /// Seam labels of each tile.
+    counts: Vec<u32>,
     uf: UnionFind,
     /// Pixel and clear-pixel counts per node; meaningful at roots.
     size: Vec<u64>,
@@ -49,6 +51,7 @@ impl Stitcher {
             eight: connectivity == Connectivity::Eight,
             tolerance,
             offsets: vec![NOT_ARRIVED; grid.len()],
+            counts: vec![0; grid.len()],
             uf: UnionFind::new(),
             size: Vec::new(),
             clear: Vec::new(),
@@ -77,6 +80,7 @@ impl Stitcher {
         let first = self.uf.extend(seams.perimeter.count as usize);
         assert!(first < NOT_ARRIVED, "more than 2^32 seam components");
         self.offsets[idx] = first;
+        self.counts[idx] = seams.perimeter.count;
         self.size.extend_from_slice(&seams.sizes);
         self.clear.extend_from_slice(&seams.clear);
         let id = seams.id;
@@ -197,6 +201,7 @@ impl Stitcher {
         }
         SeamTable {
             offsets: self.offsets,
+            counts: self.counts,
             large,
             zones,
         }
@@ -208,6 +213,7 @@ impl Stitcher {
 #[derive(Debug, Clone)]
 pub struct SeamTable {
     offsets: Vec<u32>,
+    counts: Vec<u32>,
     large: Vec<u64>,
     /// Large components that cross at least one seam and keep a clear pixel.
     pub zones: u64,
@@ -220,17 +226,35 @@ impl SeamTable {
         let node = (self.offsets[tile_index] + k - 1) as usize;
         self.large[node / 64] >> (node % 64) & 1 == 1
     }
+
+    /// A key of every verdict of tile `tile_index`'s seam labels: with the tile's cells, what
+    /// decides its classes (an interior component's verdict depends on the cells alone), so
+    /// a tile whose cells and key are unchanged has unchanged classes.
+    pub fn verdicts(&self, tile_index: usize) -> u64 {
+        let n = self.counts[tile_index];
+        let mut h = crate::algo::tile::fnv(u64::from(n), &(tile_index as u64).to_le_bytes());
+        let mut word = 0u64;
+        for k in 0..n {
+            word |= u64::from(self.is_large(tile_index, k + 1)) << (k % 64);
+            if k % 64 == 63 || k + 1 == n {
+                h = crate::algo::tile::fnv(h, &word.to_le_bytes());
+                word = 0;
+            }
+        }
+        h
+    }
 }
 
 impl SeamTable {
     /// Serialises the table for the cluster's stitch step (read by every classify task).
     pub fn encode(&self) -> Vec<u8> {
-        let mut b = b"LSSEAM01".to_vec();
+        let mut b = b"LSSEAM02".to_vec();
         b.extend_from_slice(&self.zones.to_le_bytes());
         b.extend_from_slice(&(self.offsets.len() as u64).to_le_bytes());
         b.extend_from_slice(&(self.large.len() as u64).to_le_bytes());
         self.offsets
             .iter()
+            .chain(&self.counts)
             .for_each(|v| b.extend_from_slice(&v.to_le_bytes()));
         self.large
             .iter()
@@ -243,25 +267,29 @@ impl SeamTable {
             b.get(at..at + 8)
                 .map(|s| u64::from_le_bytes(s.try_into().unwrap()))
         };
-        if b.get(..8)? != b"LSSEAM01" {
+        if b.get(..8)? != b"LSSEAM02" {
             return None;
         }
         let zones = word(8)?;
         let (n_off, n_large) = (word(16)? as usize, word(24)? as usize);
-        let off_end = 32 + 4 * n_off;
-        if b.len() != off_end + 8 * n_large {
+        let off_end = n_off.checked_mul(8)?.checked_add(32)?;
+        if b.len() != off_end.checked_add(n_large.checked_mul(8)?)? {
             return None;
         }
-        let offsets = b[32..off_end]
-            .chunks_exact(4)
-            .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
-            .collect();
+        let u32s = |s: &[u8]| -> Vec<u32> {
+            s.chunks_exact(4)
+                .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        };
+        let offsets = u32s(&b[32..32 + 4 * n_off]);
+        let counts = u32s(&b[32 + 4 * n_off..off_end]);
         let large = b[off_end..]
             .chunks_exact(8)
             .map(|c| u64::from_le_bytes(c.try_into().unwrap()))
             .collect();
         Some(SeamTable {
             offsets,
+            counts,
             large,
             zones,
         })

@@ -292,30 +292,36 @@ pub(crate) fn seal(magic: &[u8; 8], payload: &[u8]) -> Vec<u8> {
     let body = lz4_flex::compress_prepend_size(payload);
     let mut out = Vec::with_capacity(16 + body.len());
     out.extend_from_slice(magic);
-    out.extend_from_slice(&fnv1a(&body).to_le_bytes());
+    out.extend_from_slice(&checksum(&body).to_le_bytes());
     out.extend_from_slice(&body);
     out
 }
 
-/// The payload of [`seal`]'s bytes, or what is wrong with them.
-pub(crate) fn unseal(magic: &[u8; 8], bytes: &[u8]) -> Result<Vec<u8>, DecodeError> {
+/// Whether `bytes` are [`seal`]'s, magic and checksum, without decompressing them.
+pub(crate) fn is_sealed(magic: &[u8; 8], bytes: &[u8]) -> Result<(), DecodeError> {
     if bytes.len() < 16 || &bytes[..8] != magic {
         return Err(DecodeError::Magic);
     }
-    let body = &bytes[16..];
-    if fnv1a(body).to_le_bytes() != bytes[8..16] {
+    if checksum(&bytes[16..]).to_le_bytes() != bytes[8..16] {
         return Err(DecodeError::Checksum);
     }
-    lz4_flex::decompress_size_prepended(body).map_err(|_| DecodeError::Malformed("lz4"))
+    Ok(())
 }
 
-/// FNV-1a: cheap, dependency-free detection of torn or corrupted scratch files.
-pub(crate) fn fnv1a(bytes: &[u8]) -> u64 {
-    fnv(0, bytes)
+/// The payload of [`seal`]'s bytes, or what is wrong with them.
+pub(crate) fn unseal(magic: &[u8; 8], bytes: &[u8]) -> Result<Vec<u8>, DecodeError> {
+    is_sealed(magic, bytes)?;
+    lz4_flex::decompress_size_prepended(&bytes[16..]).map_err(|_| DecodeError::Malformed("lz4"))
+}
+
+/// XXH3 (64 bits): detects torn or corrupted scratch files at memory speed (FNV's
+/// byte-at-a-time loop cost a rerun more than reading them).
+fn checksum(bytes: &[u8]) -> u64 {
+    twox_hash::XxHash3_64::oneshot(bytes)
 }
 
 /// FNV-1a over bytes, chained from `seed`: a hash that stays the same across Rust versions and
-/// platforms (state keys, zone content keys, scratch checksums).
+/// platforms (state keys, zone content keys).
 pub fn fnv(seed: u64, bytes: &[u8]) -> u64 {
     let mut h = seed ^ 0xcbf29ce484222325;
     for &b in bytes {
@@ -434,6 +440,14 @@ impl FirstPass {
             .ok()
             .and_then(|n| n.checked_add(HEAD_PREFIX))
             .ok_or(DecodeError::Malformed("head length"))
+    }
+
+    /// The head, when the whole of `bytes` is sound: the body's checksum is checked too (not
+    /// decompressed), so a tile kept on its head alone never fails later in pass 2.
+    pub fn decode_head_checked(bytes: &[u8]) -> Result<TileHead, DecodeError> {
+        let head = FirstPass::decode_head(bytes)?;
+        is_sealed(BODY_MAGIC, &bytes[FirstPass::head_len(bytes)?..])?;
+        Ok(head)
     }
 
     /// The head alone ([`TileHead`]), from the first [`FirstPass::head_len`] bytes or more.
@@ -627,8 +641,14 @@ mod tests {
             torn[last] ^= 0x55;
             assert_eq!(FirstPass::decode_head(&torn).unwrap(), fp.head());
             assert_eq!(FirstPass::decode(&torn), Err(DecodeError::Checksum));
+            // ... but not kept on its head: pass 2 could not decode its cells.
+            assert_eq!(
+                FirstPass::decode_head_checked(&torn),
+                Err(DecodeError::Checksum)
+            );
+            assert_eq!(FirstPass::decode_head_checked(&bytes).unwrap(), fp.head());
             // A torn head refuses both.
-            let mut torn = bytes;
+            let mut torn = bytes.clone();
             torn[HEAD_PREFIX + 20] ^= 0x55;
             assert_eq!(FirstPass::decode_head(&torn), Err(DecodeError::Checksum));
             assert_eq!(FirstPass::decode(&torn), Err(DecodeError::Checksum));

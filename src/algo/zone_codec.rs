@@ -8,8 +8,9 @@ use crate::algo::outline::{Chain, Dir, Outline, Polygon, Pt};
 use crate::algo::tile::{seal, unseal, DecodeError, Reader, Seams};
 use crate::algo::zones::{ZonePart, ZoneStats, ZoneTile};
 
-/// 02: slope sums through `slope::atan_nonneg` (zones kept by an older build are rebuilt).
-const MAGIC: &[u8; 8] = b"LSZONE02";
+/// 03: XXH3 checksums; 02: slope sums through `slope::atan_nonneg` (zones kept by an older
+/// build are rebuilt).
+const MAGIC: &[u8; 8] = b"LSZONE03";
 
 struct Writer(Vec<u8>);
 

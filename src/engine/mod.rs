@@ -58,6 +58,7 @@ pub use memory::{
 pub use passes::{pass1, pass2, run};
 pub use scratch::{dir_bytes, DirScratch, MemoryScratch};
 
+use crate::algo::classify::Classified;
 use crate::algo::grid::{Rect, Window};
 use crate::algo::mask::class;
 use crate::algo::sample::Sample;
@@ -130,6 +131,17 @@ pub trait Scratch: Sync {
     /// (see `state`): what the stitch needs, without decoding the tile's cells.
     fn reuse(&self, _tile_index: usize) -> Option<TileHead> {
         None
+    }
+    /// A tile's classes from an earlier run whose cells and seam `verdicts`
+    /// ([`SeamTable::verdicts`](crate::algo::stitch::SeamTable::verdicts)) were this run's:
+    /// then the classes are too, and pass 2 need not label the tile again (`--state`).
+    fn kept_classes(&self, _tile_index: usize, _verdicts: u64) -> Option<Classified> {
+        None
+    }
+    /// Keeps a tile's classes for a later run's [`Scratch::kept_classes`] (nothing without
+    /// `--state`).
+    fn keep_classes(&self, _tile_index: usize, _verdicts: u64, _c: &Classified) -> Result<()> {
+        Ok(())
     }
 }
 

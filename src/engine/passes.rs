@@ -268,9 +268,19 @@ pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
             .sum(),
     };
     let kernel = |_: &mut (), index: usize| {
-        let fp = scratch.get(index)?;
         let core = grid.core(grid.id(index));
-        Ok((core, second_pass(&fp, index, table, params, cell)))
+        // Cells and seam verdicts as in the run that kept the classes: the same classes.
+        let verdicts = table.verdicts(index);
+        if let Some(kept) = scratch
+            .kept_classes(index, verdicts)
+            .filter(|c| c.classes.len() == core.len())
+        {
+            return Ok((core, kept));
+        }
+        let fp = scratch.get(index)?;
+        let done = second_pass(&fp, index, table, params, cell);
+        scratch.keep_classes(index, verdicts, &done)?;
+        Ok((core, done))
     };
     let secs = drive_tiles(
         cfg.threads,

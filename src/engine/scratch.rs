@@ -4,7 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-use crate::algo::tile::{FirstPass, TileHead, HEAD_PREFIX};
+use crate::algo::classify::Classified;
+use crate::algo::mask::class;
+use crate::algo::tile::{seal, unseal, FirstPass, TileHead};
 use crate::engine::Scratch;
 use crate::error::{Error, Result};
 
@@ -73,6 +75,10 @@ impl DirScratch {
     pub fn path(&self, tile_index: usize) -> PathBuf {
         self.dir.join(format!("tile-{tile_index:08}.bin"))
     }
+    /// Where tile `tile_index`'s classes are kept for the next run (`--state` only).
+    pub fn classes_path(&self, tile_index: usize) -> PathBuf {
+        self.dir.join(format!("tile-{tile_index:08}.cls"))
+    }
     pub fn dir(&self) -> &Path {
         &self.dir
     }
@@ -118,25 +124,63 @@ impl Scratch for DirScratch {
         })?;
         FirstPass::decode(&map[skip..]).map_err(|source| Error::Scratch { path, source })
     }
-    fn reuse(&self, tile_index: usize) -> Option<TileHead> {
-        use std::io::Read;
+    fn kept_classes(&self, tile_index: usize, verdicts: u64) -> Option<Classified> {
         let keys = self.keys.as_ref()?;
-        // The key, the magic and the head's length, then the head alone: the cells (most of
-        // the file) wait for pass 2.
-        let mut f = std::fs::File::open(self.path(tile_index)).ok()?;
-        let mut prefix = [0u8; 8 + HEAD_PREFIX];
-        f.read_exact(&mut prefix).ok()?;
-        if prefix[..8] != keys[tile_index].to_le_bytes() {
+        let bytes = std::fs::read(self.classes_path(tile_index)).ok()?;
+        if bytes.len() < 8 || bytes[..8] != keys[tile_index].to_le_bytes() {
             return None;
         }
-        let n = FirstPass::head_len(&prefix[8..]).ok()?;
-        // A corrupted length must not size the buffer.
-        if n as u64 > f.metadata().ok()?.len().saturating_sub(8) {
-            return None;
-        }
-        let mut head = prefix[8..].to_vec();
-        head.resize(n, 0);
-        f.read_exact(&mut head[HEAD_PREFIX..]).ok()?;
-        FirstPass::decode_head(&head).ok()
+        decode_classes(&bytes[8..], verdicts)
     }
+    fn keep_classes(&self, tile_index: usize, verdicts: u64, c: &Classified) -> Result<()> {
+        let Some(keys) = &self.keys else {
+            return Ok(());
+        };
+        let mut bytes = keys[tile_index].to_le_bytes().to_vec();
+        bytes.extend_from_slice(&encode_classes(verdicts, c));
+        crate::engine::atomic::write(&self.classes_path(tile_index), &bytes)
+    }
+    fn reuse(&self, tile_index: usize) -> Option<TileHead> {
+        self.keys.as_ref()?;
+        let (_, bytes, skip) = self.load(tile_index).ok()??;
+        // The head decoded, the cells (most of the file) only checksummed: pass 2 decodes them.
+        FirstPass::decode_head_checked(&bytes[skip..]).ok()
+    }
+}
+
+/// 1: classes by `mask::final_class` (a change to what a tile's classes are made of must bump
+/// it, so that classes kept by an older build are recomputed).
+const CLASSES_MAGIC: &[u8; 8] = b"LSCLASS1";
+
+/// `seal(verdicts, counts, classes)`: a tile's kept classes.
+fn encode_classes(verdicts: u64, c: &Classified) -> Vec<u8> {
+    let mut b = Vec::with_capacity(8 * (1 + class::COUNT) + c.classes.len());
+    b.extend_from_slice(&verdicts.to_le_bytes());
+    for n in c.counts {
+        b.extend_from_slice(&n.to_le_bytes());
+    }
+    b.extend_from_slice(&c.classes);
+    seal(CLASSES_MAGIC, &b)
+}
+
+/// The classes [`encode_classes`] kept, when they were kept under `verdicts`, pass their
+/// checksum and agree with their counts; `None` otherwise (then they are computed again).
+fn decode_classes(bytes: &[u8], verdicts: u64) -> Option<Classified> {
+    let b = unseal(CLASSES_MAGIC, bytes).ok()?;
+    let head = 8 * (1 + class::COUNT);
+    if b.len() < head {
+        return None;
+    }
+    let word = |i: usize| u64::from_le_bytes(b[8 * i..8 * i + 8].try_into().unwrap());
+    if word(0) != verdicts {
+        return None;
+    }
+    let mut counts = [0u64; class::COUNT];
+    for (k, n) in counts.iter_mut().enumerate() {
+        *n = word(1 + k);
+    }
+    let classes = b[head..].to_vec();
+    let mut check = [0u64; class::COUNT];
+    class::count_into(&mut check, &classes);
+    (check == counts).then_some(Classified { classes, counts })
 }

@@ -193,11 +193,13 @@ impl ClassKeys {
         });
         let (bw, bh) = (core.w.div_ceil(self.block), core.h.div_ceil(self.block));
         let mut keys = vec![0u64; bw * bh];
+        // XXH3, chained row piece by row piece: on the writer's thread, which every class
+        // byte of the raster passes (FNV's byte-at-a-time loop was half of a rerun's pass 2).
         for y in 0..core.h {
             let row = &classes[y * core.w..(y + 1) * core.w];
             for (bx, piece) in row.chunks(self.block).enumerate() {
                 let k = &mut keys[(y / self.block) * bw + bx];
-                *k = fnv(*k, piece);
+                *k = twox_hash::XxHash3_64::oneshot_with_seed(*k, piece);
             }
         }
         self.keys[i] = keys;
