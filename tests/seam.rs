@@ -395,7 +395,10 @@ proptest! {
 
 /// Flat ground crossed by walls (1 m steps on both sides: steep), with a few objects: large
 /// flat components that cross several tiles, which moving a wall joins or splits.
-fn walled() -> impl Strategy<Value = (usize, usize, Vec<(usize, usize, bool, usize)>)> {
+/// A wall: its first pixel, whether it runs across (else down), its length.
+type Wall = (usize, usize, bool, usize);
+
+fn walled() -> impl Strategy<Value = (usize, usize, Vec<Wall>)> {
     (
         8usize..48,
         8usize..48,
@@ -403,7 +406,7 @@ fn walled() -> impl Strategy<Value = (usize, usize, Vec<(usize, usize, bool, usi
     )
 }
 
-fn walls(w: usize, h: usize, list: &[(usize, usize, bool, usize)]) -> Vec<f64> {
+fn walls(w: usize, h: usize, list: &[Wall]) -> Vec<f64> {
     let mut dsm = vec![0.0; w * h];
     for &(x, y, across, len) in list {
         for k in 0..len {
