@@ -512,8 +512,16 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         &out_dir,
         &format!(".{}.landing-sites-", out_name(&args.out)),
     )?;
-    let mut dsm = io::resolve("DSM", &args.dsm, work.path())?;
-    let mut dtm = io::resolve("DTM", &args.dtm, work.path())?;
+    // The two models on two threads: a folder's mosaic opens every file (a millisecond each,
+    // and PROJ's first look-up), a tenth of a second on each side of a 36-file nightly rerun.
+    gdal::DriverManager::register_all();
+    let (dsm, dtm) = std::thread::scope(|s| {
+        let dtm = s.spawn(|| io::resolve("DTM", &args.dtm, work.path()));
+        let dsm = io::resolve("DSM", &args.dsm, work.path());
+        (dsm, dtm.join().expect("resolving the DTM panicked"))
+    });
+    // The DSM's error first, as if read in turn.
+    let (mut dsm, mut dtm) = (dsm?, dtm?);
     let srs_warnings = assign_srs(args.assign_srs.as_deref(), [&mut dsm, &mut dtm])?;
     args.check_outputs_against_inputs(&dsm, &dtm)?;
     // What the mosaics say first: a skipped or overlapping tile explains a grid mismatch.
