@@ -364,6 +364,27 @@ fn one_definition_of_a_zone_in_map_file_and_summary() {
         let line = String::from_utf8_lossy(&o.stderr);
         assert!(line.contains(&format!(": {want} landing zones")), "{line}");
         let ds = gdal::Dataset::open(&gpkg).unwrap();
+        // Both layers spatially indexed: one R-tree entry per feature, its bounds the
+        // geometry's (the index is made before the first feature, by triggers).
+        for layer in ["landing_zones", "touchdown"] {
+            let count = |sql: String| -> i64 {
+                let mut rs = ds
+                    .execute_sql(sql, None, gdal::vector::sql::Dialect::DEFAULT)
+                    .unwrap()
+                    .unwrap();
+                let f = rs.features().next().unwrap();
+                f.field_as_integer64(0).unwrap().unwrap()
+            };
+            let rtree = format!("rtree_{layer}_geom");
+            assert_eq!(count(format!("SELECT count(*) FROM {rtree}")), want as i64);
+            let off = format!(
+                "SELECT count(*) FROM {layer} t LEFT JOIN {rtree} r ON r.id = t.fid \
+                 WHERE r.id IS NULL OR abs(r.minx - ST_MinX(t.geom)) > 1e-3 \
+                 OR abs(r.maxx - ST_MaxX(t.geom)) > 1e-3 OR abs(r.miny - ST_MinY(t.geom)) > 1e-3 \
+                 OR abs(r.maxy - ST_MaxY(t.geom)) > 1e-3"
+            );
+            assert_eq!(count(off), 0, "{layer}: R-tree entries match the geometries");
+        }
         let mut points = ds.layer_by_name("touchdown").unwrap();
         assert_eq!(points.feature_count() as usize, want);
         {

@@ -157,7 +157,8 @@ pub fn write_zones<Z: ZoneSource>(
     let layer_opts: &[&str] = match format {
         ZonesFormat::GeoJson => &["RFC7946=YES", "WRITE_NAME=NO"],
         ZonesFormat::FlatGeobuf => &["SPATIAL_INDEX=YES"],
-        ZonesFormat::GeoPackage => &[],
+        // The R-tree is made below, before the first feature (see `index_as_written`).
+        ZonesFormat::GeoPackage => &["SPATIAL_INDEX=NO"],
     };
     let mut zl = ds
         .create_layer(LayerOptions {
@@ -176,12 +177,13 @@ pub fn write_zones<Z: ZoneSource>(
                 name: TOUCHDOWN_LAYER,
                 srs: out.srs,
                 ty: OGRwkbGeometryType::wkbPoint,
-                options: None,
+                options: Some(&["SPATIAL_INDEX=NO"]),
             })
             .map_err(gdal_err("touchdown layer"))?;
         tl.create_defn_fields(&POINT_FIELDS)
             .map_err(gdal_err("touchdown fields"))?;
         set_layer_metadata(&mut tl, out.metadata)?;
+        index_as_written(&ds, &[ZONES_LAYER, TOUCHDOWN_LAYER])?;
     }
     let radii = if format == ZonesFormat::GeoPackage {
         // One transaction: a reader of the finished file never sees part of it (and SQLite
@@ -202,6 +204,30 @@ pub fn write_zones<Z: ZoneSource>(
     };
     ds.close().map_err(gdal_err("closing the zones file"))?;
     Ok(distribution(radii))
+}
+
+/// Creates each GeoPackage layer's R-tree spatial index while the layer is still empty, so that
+/// SQLite's triggers index each feature as it is inserted, from the envelope in its geometry's
+/// header. GDAL's default defers the index to the close, which then reads every geometry back
+/// (0.07 s of a 31 MB file whose largest zone alone has 1.8 M vertices).
+fn index_as_written(ds: &Dataset, layers: &[&str]) -> Result<()> {
+    for name in layers {
+        let geom = ds
+            .layer_by_name(name)
+            .map_err(gdal_err("zones layer"))?
+            .defn()
+            .geom_fields()
+            .next()
+            .map(|f| f.name())
+            .unwrap_or_else(|| "geom".to_string());
+        ds.execute_sql(
+            format!("SELECT CreateSpatialIndex('{name}', '{geom}')"),
+            None,
+            gdal::vector::sql::Dialect::DEFAULT,
+        )
+        .map_err(gdal_err("creating the zones' spatial index"))?;
+    }
+    Ok(())
 }
 
 /// Layer metadata (GeoPackage: `gpkg_metadata`; FlatGeobuf and GeoJSON keep what they can).
