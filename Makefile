@@ -16,14 +16,14 @@ test: deps
 	cargo test --all-targets
 
 # Formatting, clippy (with and without GDAL), and the structure rules: no function in src/
-# over 120 lines, at most 26 unsafe sites, each with a SAFETY comment.
+# over 120 lines, at most 27 unsafe sites, each with a SAFETY comment.
 lint: deps
 	cargo fmt --all -- --check
 	cargo clippy --all-targets -- -D warnings
 	cargo clippy --lib --no-default-features -- -D warnings
 	@! cargo tree --no-default-features -e normal | grep -i gdal || { echo "the core depends on GDAL"; exit 1; }
 	/usr/bin/python3 scripts/fn-lengths.py 120
-	/usr/bin/python3 scripts/unsafe-sites.py 26 > /dev/null
+	/usr/bin/python3 scripts/unsafe-sites.py 27 > /dev/null
 
 deps:
 	@scripts/deps.sh

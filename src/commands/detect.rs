@@ -752,9 +752,11 @@ fn produce(
     })
 }
 
-/// The COG copy of the class raster `src` into `dst`; given a stop flag it runs beside the
-/// zones (with two threads or more) and compresses on one thread (it has the core the seam step leaves idle, not the seam
-/// step's).
+/// The COG copy of the class raster `src` into `dst`. Given a stop flag it runs beside the
+/// zones' seam step (with two threads or more), at background priority: its compression
+/// threads take the core the seam step leaves idle, and both once the seam step is done,
+/// without slowing the seam step down (on one thread beside it, the COG was the last step of
+/// an urban rerun; on all threads at normal priority it delayed the largest zone).
 fn cog_writer<'a>(
     args: &'a DetectArgs,
     cfg: &'a RunConfig,
@@ -764,10 +766,23 @@ fn cog_writer<'a>(
     // (GDAL reads GDAL_CACHEMAX once, at its first read: a smaller cache for the copy cannot
     // be set here, and `configure_gdal`'s 128 MiB holds for the whole run.)
     move |stop: Option<&AtomicBool>| {
-        let threads = if stop.is_some() { 1 } else { cfg.threads.get() };
+        if stop.is_some() {
+            background_priority();
+        }
+        let threads = cfg.threads.get();
         let (co, mode) = (&args.creation_options, args.progress);
         cog::write_cog(src, dst, threads, co, (mode, stop))
     }
+}
+
+/// Lowers the calling thread's scheduling priority to nice 10, which the threads it starts
+/// inherit (GDAL's compression workers are started by the first copy that needs them): they
+/// then run on what the rest of the run leaves idle. Lowering one's own priority needs no
+/// privilege; a failure only leaves the priority as it was.
+fn background_priority() {
+    // SAFETY: setpriority takes plain integers; on Linux, PRIO_PROCESS with 0 names the calling
+    // thread (the nice value is per thread there).
+    let _ = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) };
 }
 
 /// The zones, and the COG written on a thread of its own from the moment the zones' tiles are
