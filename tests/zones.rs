@@ -383,7 +383,11 @@ fn one_definition_of_a_zone_in_map_file_and_summary() {
                  OR abs(r.maxx - ST_MaxX(t.geom)) > 1e-3 OR abs(r.miny - ST_MinY(t.geom)) > 1e-3 \
                  OR abs(r.maxy - ST_MaxY(t.geom)) > 1e-3"
             );
-            assert_eq!(count(off), 0, "{layer}: R-tree entries match the geometries");
+            assert_eq!(
+                count(off),
+                0,
+                "{layer}: R-tree entries match the geometries"
+            );
         }
         let mut points = ds.layer_by_name("touchdown").unwrap();
         assert_eq!(points.feature_count() as usize, want);
