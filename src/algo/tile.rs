@@ -657,7 +657,8 @@ mod tests {
 
     #[test]
     fn quadtree_edge_levels_round_trip_in_the_head() {
-        let g = TileGrid::new(9, 7, 5).unwrap();
+        // Tiles aligned to the quadtree's root blocks (4 px), as `Params::tile_for` makes them.
+        let g = TileGrid::new(9, 7, 4).unwrap();
         let id = TileId { row: 0, col: 1 };
         let window = g.window(id);
         let (pw, ph) = window.padded_size();
