@@ -518,7 +518,10 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     let (dsm, dtm) = std::thread::scope(|s| {
         let dtm = s.spawn(|| io::resolve("DTM", &args.dtm, work.path()));
         let dsm = io::resolve("DSM", &args.dsm, work.path());
-        (dsm, dtm.join().expect("resolving the DTM panicked"))
+        let dtm = dtm
+            .join()
+            .unwrap_or_else(|_| Err(Error::Internal("resolving the DTM panicked".into())));
+        (dsm, dtm)
     });
     // The DSM's error first, as if read in turn.
     let (mut dsm, mut dtm) = (dsm?, dtm?);
