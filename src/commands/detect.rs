@@ -759,7 +759,8 @@ fn produce(
 /// zones' seam step (with two threads or more), at background priority: its compression
 /// threads take the core the seam step leaves idle, and both once the seam step is done,
 /// without slowing the seam step down (on one thread beside it, the COG was the last step of
-/// an urban rerun; on all threads at normal priority it delayed the largest zone).
+/// an urban rerun; on every thread at normal priority it would take its share of the seam
+/// step's core too).
 fn cog_writer<'a>(
     args: &'a DetectArgs,
     cfg: &'a RunConfig,
