@@ -283,10 +283,20 @@ impl SeamTable {
         };
         let offsets = u32s(&b[32..32 + 4 * n_off]);
         let counts = u32s(&b[32 + 4 * n_off..off_end]);
-        let large = b[off_end..]
+        let large: Vec<u64> = b[off_end..]
             .chunks_exact(8)
             .map(|c| u64::from_le_bytes(c.try_into().unwrap()))
             .collect();
+        // Every tile's labels within the bits: a damaged table is refused, never read past.
+        let bits = large.len() as u64 * 64;
+        if offsets.len() != counts.len()
+            || offsets
+                .iter()
+                .zip(&counts)
+                .any(|(&o, &n)| u64::from(o) + u64::from(n) > bits)
+        {
+            return None;
+        }
         Some(SeamTable {
             offsets,
             counts,
@@ -344,8 +354,42 @@ mod tests {
         .unwrap();
         let table = st.finish(cell, &params);
         assert_eq!(table.zones, 1);
-        let round = SeamTable::decode(&table.encode()).unwrap();
+        let bytes = table.encode();
+        let round = SeamTable::decode(&bytes).unwrap();
         assert_eq!(round.zones, 1);
         assert!(round.is_large(grid.len() - 1, 1));
+        for i in 0..grid.len() {
+            assert_eq!(round.verdicts(i), table.verdicts(i));
+        }
+        // A tile whose labels would lie past the bits (a damaged count) is refused.
+        let mut bad = bytes.clone();
+        let first_count = 32 + 4 * grid.len();
+        bad[first_count..first_count + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(SeamTable::decode(&bad).is_none());
+        assert!(SeamTable::decode(&bytes[..bytes.len() - 1]).is_none());
+    }
+
+    #[test]
+    fn verdicts_change_with_any_seam_verdict_of_the_tile_only() {
+        // Tile 0 holds nodes 0..70 (past the first word), tile 1 nodes 70..75, tile 2 none.
+        let table = |node: Option<u32>| {
+            let mut large = vec![0u64; 2];
+            if let Some(n) = node {
+                large[n as usize / 64] |= 1 << (n % 64);
+            }
+            SeamTable {
+                offsets: vec![0, 70, 75],
+                counts: vec![70, 5, 0],
+                large,
+                zones: 0,
+            }
+        };
+        let none = table(None);
+        for (node, tile, other) in [(3, 0, 1), (67, 0, 1), (72, 1, 0)] {
+            let one = table(Some(node));
+            assert_ne!(one.verdicts(tile), none.verdicts(tile), "node {node}");
+            assert_eq!(one.verdicts(other), none.verdicts(other), "node {node}");
+            assert_eq!(one.verdicts(2), none.verdicts(2));
+        }
     }
 }

@@ -285,7 +285,7 @@ const HEAD_MAGIC: &[u8; 8] = b"LSTHEAD1";
 const BODY_MAGIC: &[u8; 8] = b"LSTBODY1";
 
 /// The bytes before an encoded first pass's sealed head: the magic and the head's length.
-pub const HEAD_PREFIX: usize = 16;
+const HEAD_PREFIX: usize = 16;
 
 /// `magic, checksum, lz4(payload)`: how scratch files are stored.
 pub(crate) fn seal(magic: &[u8; 8], payload: &[u8]) -> Vec<u8> {

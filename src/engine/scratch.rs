@@ -148,39 +148,28 @@ impl Scratch for DirScratch {
     }
 }
 
-/// 1: classes by `mask::final_class` (a change to what a tile's classes are made of must bump
-/// it, so that classes kept by an older build are recomputed).
-const CLASSES_MAGIC: &[u8; 8] = b"LSCLASS1";
+/// 2: no stored counts (they are counted from the classes); 1: classes by `mask::final_class`.
+/// A change to what a tile's classes are made of must bump it, so that classes kept by an
+/// older build are recomputed.
+const CLASSES_MAGIC: &[u8; 8] = b"LSCLASS2";
 
-/// `seal(verdicts, counts, classes)`: a tile's kept classes.
+/// `seal(verdicts, classes)`: a tile's kept classes.
 fn encode_classes(verdicts: u64, c: &Classified) -> Vec<u8> {
-    let mut b = Vec::with_capacity(8 * (1 + class::COUNT) + c.classes.len());
+    let mut b = Vec::with_capacity(8 + c.classes.len());
     b.extend_from_slice(&verdicts.to_le_bytes());
-    for n in c.counts {
-        b.extend_from_slice(&n.to_le_bytes());
-    }
     b.extend_from_slice(&c.classes);
     seal(CLASSES_MAGIC, &b)
 }
 
-/// The classes [`encode_classes`] kept, when they were kept under `verdicts`, pass their
-/// checksum and agree with their counts; `None` otherwise (then they are computed again).
+/// The classes [`encode_classes`] kept, when they were kept under `verdicts` and pass their
+/// checksum; `None` otherwise (then they are computed again).
 fn decode_classes(bytes: &[u8], verdicts: u64) -> Option<Classified> {
     let b = unseal(CLASSES_MAGIC, bytes).ok()?;
-    let head = 8 * (1 + class::COUNT);
-    if b.len() < head {
+    if b.len() < 8 || b[..8] != verdicts.to_le_bytes() {
         return None;
     }
-    let word = |i: usize| u64::from_le_bytes(b[8 * i..8 * i + 8].try_into().unwrap());
-    if word(0) != verdicts {
-        return None;
-    }
+    let classes = b[8..].to_vec();
     let mut counts = [0u64; class::COUNT];
-    for (k, n) in counts.iter_mut().enumerate() {
-        *n = word(1 + k);
-    }
-    let classes = b[head..].to_vec();
-    let mut check = [0u64; class::COUNT];
-    class::count_into(&mut check, &classes);
-    (check == counts).then_some(Classified { classes, counts })
+    class::count_into(&mut counts, &classes);
+    Some(Classified { classes, counts })
 }
