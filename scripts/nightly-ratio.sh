@@ -27,7 +27,7 @@ for _ in $(seq 1 "$rounds"); do
     rm -rf "$work/st" "$work/o.tif" "$work/z.gpkg"
     zones=()
     [ "$plain" = no ] && zones=(--zones "$work/z.gpkg")
-    run=("$bin" detect --dsm "$scene/dsm" --dtm "$scene/dtm" --out "$work/o.tif" "${zones[@]}" --state "$work/st" -q)
+    run=("$bin" detect --dsm "$scene/dsm" --dtm "$scene/dtm" --out "$work/o.tif" "${zones[@]}" --state "$work/st" -q ${EXTRA:-})
     first=$(timed "${run[@]}")
     reruns=()
     for i in 1 2 3; do

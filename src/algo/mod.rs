@@ -15,6 +15,8 @@ pub mod outline;
 pub mod params;
 /// The quadtree height-variance comparator's per-tile kernel.
 pub mod quadtree;
+/// A tile's outermost core pixels, which make its neighbours' halos (`--state` reruns).
+pub mod rim;
 /// Footprint-aware safety: the exact distance transform and the per-tile radius kernel.
 pub mod radius;
 /// Window sample types (f32 for Float32 inputs, f64 otherwise).
