@@ -559,13 +559,13 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     let cfg = run_config(args, &dsm, &dtm, cell)?;
     // With --state: keys of every tile's inputs, and the shortcut when nothing changed.
     let plan = match &state {
-        Some(st) => Some(plan_state(st, args, &dsm, &dtm, &cfg.grid, cell, &|w| {
+        Some(st) => Some(plan_state(st, args, (&dsm, &dtm), &cfg.grid, cell, &|w| {
             args.warn(w)
         })?),
         None => None,
     };
     if let (Some(st), Some(p)) = (&state, &plan) {
-        if let Some(mut previous) = up_to_date(st, &args.out, p.run_key) {
+        if let Some(mut previous) = p.run_key().and_then(|k| up_to_date(st, &args.out, k)) {
             previous["up_to_date"] = serde_json::Value::Bool(true);
             let json = serde_json::to_vec_pretty(&previous).expect("serialises");
             match &args.summary {
@@ -667,13 +667,17 @@ fn produce(
         &georef,
         &metadata,
     )?;
-    let scratch = match (state, plan) {
-        (Some(st), Some(p)) => DirScratch::with_keys(st.tiles_dir(), p.keys.clone())?,
-        _ => DirScratch::new(work.join("scratch"))?,
+    let own;
+    let scratch = match plan {
+        Some(p) => &p.scratch,
+        None => {
+            own = DirScratch::new(work.join("scratch"))?;
+            &own
+        }
     };
     // With --state and --zones: each tile's final classes hashed, to check kept zones by.
     let keys = plan.is_some() && args.zones.is_some();
-    let (mut stats, mut class_keys) = run_engine(cfg, inputs, &scratch, &mut raster, keys)?;
+    let (mut stats, mut class_keys) = run_engine(cfg, inputs, scratch, &mut raster, keys)?;
     let mut accepted = Vec::new();
     let swapped = checks::swapped_models(&stats.checks);
     args.check_input(Accept::SwappedModels, swapped, &mut accepted)?;
@@ -713,7 +717,7 @@ fn produce(
             (work, &classes_path),
             (state, plan, class_keys.as_ref()),
             (&georef, &metadata),
-            (&scratch, tiles_done),
+            (scratch, tiles_done),
         );
         zone_seconds = t.elapsed().as_secs_f64();
         made
@@ -856,18 +860,25 @@ fn zones_step(
         Option<&crate::engine::zones::ClassKeys>,
     ),
     place: (&GeoRef, &[(String, String)]),
-    (scratch, tiles_done): (&dyn crate::engine::Scratch, Option<&(dyn Fn() + Sync)>),
+    (scratch, tiles_done): (&DirScratch, Option<&(dyn Fn() + Sync)>),
 ) -> Result<(Option<crate::io::vector::RadiusDistribution>, Option<u64>)> {
     let Some(z) = &args.zones else {
         return Ok((None, None));
+    };
+    // Settled by the first pass.
+    let input_keys = match plan {
+        Some(_) => Some(scratch.input_keys().ok_or_else(|| {
+            Error::Internal("a tile's input key was not settled by pass 1".into())
+        })?),
+        None => None,
     };
     let store = match state {
         Some(st) => Some(state::ZoneFiles::new(st.zones_dir())?),
         None => None,
     };
-    let reuse = match (&store, plan, class_keys) {
-        (Some(store), Some(p), Some(k)) => Some(crate::engine::zones::ZoneReuse {
-            input_keys: &p.keys,
+    let reuse = match (&store, &input_keys, class_keys) {
+        (Some(store), Some(keys), Some(k)) => Some(crate::engine::zones::ZoneReuse {
+            input_keys: keys,
             class_keys: k,
             store,
             reused: Default::default(),
@@ -1152,6 +1163,9 @@ fn publish(
         print_json(&json)?;
     }
     if let (Some(st), Some(p)) = (state, plan) {
+        let run_key = p.run_key().ok_or_else(|| {
+            Error::Internal("a tile's input key was not settled by the run".into())
+        })?;
         let summary_json = serde_json::to_value(summary).expect("summary serialises");
         st.save(&Manifest {
             version: crate::VERSION.to_string(),
@@ -1160,7 +1174,7 @@ fn publish(
             published: Some(Published {
                 out: args.out.clone(),
                 out_fingerprint: Fingerprint::of(&args.out).ok(),
-                run_key: p.run_key,
+                run_key,
                 summary: Some(summary_json),
             }),
         })?;
@@ -1197,8 +1211,22 @@ fn method_description(p: &Params) -> String {
 struct StatePlan {
     base_key: u64,
     sources: Vec<Source>,
-    keys: Vec<u64>,
-    run_key: u64,
+    /// The state's tiles, keyed (by their rims when `state::rims_apply`).
+    scratch: DirScratch,
+    /// What the published result depends on besides the tiles.
+    after_key: u64,
+}
+
+impl StatePlan {
+    /// The key of everything published: every tile's input key and the other outputs'
+    /// options. `None` while a tile's key waits for this run's first pass.
+    fn run_key(&self) -> Option<u64> {
+        let keys = self.scratch.input_keys()?;
+        let tiles = keys
+            .iter()
+            .fold(self.base_key, |h, k| fnv(h, &k.to_le_bytes()));
+        Some(fnv(tiles, &self.after_key.to_le_bytes()))
+    }
 }
 
 /// Fingerprints the sources, keys every tile, and voids the state if it was made with other
@@ -1206,8 +1234,7 @@ struct StatePlan {
 fn plan_state(
     st: &State,
     args: &DetectArgs,
-    dsm: &RasterInfo,
-    dtm: &RasterInfo,
+    (dsm, dtm): (&RasterInfo, &RasterInfo),
     grid: &TileGrid,
     cell: CellSize,
     warn: &dyn Fn(&str),
@@ -1229,8 +1256,13 @@ fn plan_state(
         }
     }
     let sources = state::input_sources(dsm, dtm, grid, st.previous.as_ref())?;
-    let keys = state::tile_keys(grid, base_key, &sources);
-    // What else the published result depends on: a change reruns from the kept tiles.
+    // Folder mosaics on the run's pixel grid: tiles keyed by their core's files and the
+    // values of their ring (`algo::rim`), so a changed file recomputes the tiles it covers.
+    let scratch = if state::rims_apply(dsm, dtm, &sources) {
+        DirScratch::with_rims(st.tiles_dir(), *grid, state::core_keys(grid, base_key, &sources))?
+    } else {
+        DirScratch::with_keys(st.tiles_dir(), state::tile_keys(grid, base_key, &sources))?
+    };
     let after = serde_json::to_vec(&(
         args.min_radius,
         &args.zones,
@@ -1238,15 +1270,11 @@ fn plan_state(
         &args.creation_options,
     ))
     .expect("serialises");
-    let run_key = fnv(
-        keys.iter().fold(base_key, |h, k| fnv(h, &k.to_le_bytes())),
-        &after,
-    );
     Ok(StatePlan {
         base_key,
         sources,
-        keys,
-        run_key,
+        scratch,
+        after_key: fnv(0, &after),
     })
 }
 

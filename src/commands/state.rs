@@ -80,6 +80,11 @@ pub struct Source {
     pub path: PathBuf,
     pub fingerprint: Fingerprint,
     pub window: [usize; 4],
+    /// Whether the file lies on the run's pixel grid (same cell size, whole-pixel offset):
+    /// then its pixels are read value for value in any window (see [`rims_apply`]). `None` in
+    /// a manifest written before it was recorded.
+    #[serde(default)]
+    pub aligned: Option<bool>,
 }
 
 #[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
@@ -194,8 +199,8 @@ pub fn gdal_file_list(path: &Path) -> Result<Vec<PathBuf>> {
 }
 
 /// The window of the run's grid (geotransform `gt`, `w × h`) covered by raster `path`.
-fn window_of(path: &Path, gt: &[f64; 6], w: usize, h: usize) -> [usize; 4] {
-    let whole = [0, 0, w, h];
+fn window_of(path: &Path, gt: &[f64; 6], w: usize, h: usize) -> ([usize; 4], bool) {
+    let whole = ([0, 0, w, h], false);
     let Ok(ds) = gdal::Dataset::open(path) else {
         return whole;
     };
@@ -208,12 +213,25 @@ fn window_of(path: &Path, gt: &[f64; 6], w: usize, h: usize) -> [usize; 4] {
     let (xa, xb) = (px(sgt[0]), px(sgt[0] + sw as f64 * sgt[1]));
     let (ya, yb) = (py(sgt[3]), py(sgt[3] + sh as f64 * sgt[5]));
     let clamp = |v: f64, hi: usize| v.max(0.0).min(hi as f64) as usize;
-    [
-        clamp(xa.min(xb).floor(), w),
-        clamp(ya.min(yb).floor(), h),
-        clamp(xa.max(xb).ceil(), w),
-        clamp(ya.max(yb).ceil(), h),
-    ]
+    let whole_px = |v: f64| (v - v.round()).abs() < 1e-6;
+    let same = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs();
+    let aligned = whole_px(xa)
+        && whole_px(ya)
+        && same(sgt[1], gt[1])
+        && same(sgt[5], gt[5])
+        && sgt[2] == 0.0
+        && sgt[4] == 0.0
+        && gt[2] == 0.0
+        && gt[4] == 0.0;
+    (
+        [
+            clamp(xa.min(xb).floor(), w),
+            clamp(ya.min(yb).floor(), h),
+            clamp(xa.max(xb).ceil(), w),
+            clamp(ya.max(yb).ceil(), h),
+        ],
+        aligned,
+    )
 }
 
 /// The sources of one model with their windows; windows of unchanged files come from the
@@ -237,14 +255,20 @@ pub fn sources(
                 std::fs::canonicalize(f).unwrap_or_else(|_| f.clone())
             };
             let fingerprint = Fingerprint::of(&path)?;
-            let window = match known.get(path.as_path()) {
-                Some(s) if s.fingerprint == fingerprint => s.window,
+            let (window, aligned) = match known.get(path.as_path()) {
+                Some(Source {
+                    fingerprint: f,
+                    window,
+                    aligned: Some(a),
+                    ..
+                }) if *f == fingerprint => (*window, *a),
                 _ => window_of(&path, gt, w, h),
             };
             Ok(Source {
                 path,
                 fingerprint,
                 window,
+                aligned: Some(aligned),
             })
         })
         .collect()
@@ -293,6 +317,28 @@ pub fn base_key(
 /// Each tile's input key: the base key and the fingerprints of the sources its padded window
 /// touches.
 pub fn tile_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64> {
+    keys_over(grid, base_key, sources, 1)
+}
+
+/// Each tile's core key: the base key and the fingerprints of the sources its core touches.
+/// With rims (`algo::rim`) a tile's input key is its core key and the digest of its ring.
+pub fn core_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64> {
+    keys_over(grid, base_key, sources, 0)
+}
+
+/// Whether a run's tiles can take their rings from their neighbours' rims: both models are
+/// folder mosaics (built here) of files on the run's pixel grid, so a pixel reads the same
+/// in a tile's core as in its neighbour's ring. Anything else (a VRT given as such may
+/// resample) keys tiles by the files their padded window touches.
+pub fn rims_apply(dsm: &crate::io::RasterInfo, dtm: &crate::io::RasterInfo, sources: &[Source]) -> bool {
+    !dsm.sources.is_empty()
+        && !dtm.sources.is_empty()
+        && sources.iter().all(|s| s.aligned == Some(true))
+}
+
+/// Keys over the base key and the fingerprints of the sources meeting each tile's core
+/// grown by `pad` pixels.
+fn keys_over(grid: &TileGrid, base_key: u64, sources: &[Source], pad: usize) -> Vec<u64> {
     let mut keys = vec![base_key; grid.len()];
     let t = grid.tile_size();
     for s in sources {
@@ -300,11 +346,11 @@ pub fn tile_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64>
         if x1 <= x0 || y1 <= y0 {
             continue;
         }
-        // Tiles whose padded window ([core.x - 1, core.x + w + 1)) meets [x0, x1).
-        let c0 = x0.saturating_sub(1) / t;
-        let c1 = ((x1 + 1) / t).min(grid.cols() - 1);
-        let r0 = y0.saturating_sub(1) / t;
-        let r1 = ((y1 + 1) / t).min(grid.rows() - 1);
+        // Tiles whose grown core ([core.x - pad, core.x + w + pad)) meets [x0, x1).
+        let c0 = x0.saturating_sub(pad) / t;
+        let c1 = ((x1 - 1 + pad) / t).min(grid.cols() - 1);
+        let r0 = y0.saturating_sub(pad) / t;
+        let r1 = ((y1 - 1 + pad) / t).min(grid.rows() - 1);
         let fp = serde_json::to_vec(&(&s.path, &s.fingerprint)).expect("serialises");
         for r in r0..=r1 {
             for c in c0..=c1 {

@@ -41,7 +41,18 @@ pub struct MemoryReader<'a> {
 impl Reader for MemoryReader<'_> {
     fn read<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
         let (rect, ox, oy) = window.readable();
-        let (pw, _) = window.padded_size();
+        self.read_rect(rect, (ox, oy), window.padded_size().0, buf);
+        Ok(())
+    }
+    fn read_core<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
+        self.read_rect(window.core(), (1, 1), window.padded_size().0, buf);
+        Ok(())
+    }
+}
+
+impl MemoryReader<'_> {
+    /// Copies `rect` into `buf` (rows `pw` apart) at `(ox, oy)`.
+    fn read_rect<T: Sample>(&self, rect: Rect, (ox, oy): (usize, usize), pw: usize, buf: &mut [T]) {
         for r in 0..rect.h {
             let src = (rect.y + r) * self.width + rect.x;
             let dst = (oy + r) * pw + ox;
@@ -52,7 +63,6 @@ impl Reader for MemoryReader<'_> {
                 *d = T::from_f64(v);
             }
         }
-        Ok(())
     }
 }
 

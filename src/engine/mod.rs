@@ -61,6 +61,7 @@ pub use scratch::{dir_bytes, DirScratch, MemoryScratch};
 use crate::algo::classify::Classified;
 use crate::algo::grid::{Rect, Window};
 use crate::algo::mask::class;
+use crate::algo::rim::Rim;
 use crate::algo::sample::Sample;
 use crate::algo::tile::{FirstPass, TileHead};
 use crate::error::Result;
@@ -76,6 +77,12 @@ pub enum Model {
 pub trait Reader {
     /// Fills `buf` (`padded_size` of the window) for `window`.
     fn read<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()>;
+    /// Fills the core of `buf` only, for a caller that has the ring from the neighbours'
+    /// rims (`algo::rim`): a halo read decodes the neighbours' blocks. Reading the ring too
+    /// (the default) is as right, only slower.
+    fn read_core<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
+        self.read(window, buf)
+    }
 }
 
 /// Reads windows of a class raster (the map pass 2 wrote); pixels outside the raster are
@@ -141,6 +148,31 @@ pub trait Scratch: Sync {
     /// Keeps a tile's classes for a later run's [`Scratch::kept_classes`] (nothing without
     /// `--state`).
     fn keep_classes(&self, _tile_index: usize, _verdicts: u64, _c: &Classified) -> Result<()> {
+        Ok(())
+    }
+    /// With rims (`algo::rim`): whether a tile's key waits for a neighbour's rim that this
+    /// run's first pass makes; its reuse is decided after the others' first pass.
+    fn waits(&self, _tile_index: usize) -> bool {
+        false
+    }
+    /// Whether every neighbour's rim is kept, so that the tile's first pass reads its core
+    /// only and takes its ring from [`Scratch::neighbour_rims`].
+    fn ring_from_rims(&self, _tile_index: usize) -> bool {
+        false
+    }
+    /// The neighbours' rims, in `rim::DIRS` order (`None` outside the raster).
+    fn neighbour_rims(&self, _tile_index: usize) -> Result<[Option<Rim>; 8]> {
+        Err(crate::error::Error::Internal(
+            "rims asked of a scratch without them".into(),
+        ))
+    }
+    /// Whether a computed tile's rim is kept ([`Scratch::put_rim`], before `put`).
+    fn keeps_rims(&self) -> bool {
+        false
+    }
+    /// Keeps a computed tile's rim and the digest of the ring it was computed with (part of
+    /// its input key).
+    fn put_rim(&self, _tile_index: usize, _rim: &Rim, _ring: u64) -> Result<()> {
         Ok(())
     }
 }

@@ -7,6 +7,7 @@ use crossbeam_channel::{bounded, unbounded, Receiver, Sender};
 use crate::algo::classify::second_pass;
 use crate::algo::grid::{TileGrid, TileId, Window};
 use crate::algo::mask::class;
+use crate::algo::rim::{self, Rim};
 use crate::algo::sample::Sample;
 use crate::algo::stitch::{SeamTable, Stitcher};
 use crate::algo::tile::{first_pass_with, Checks, Seams, TileInput};
@@ -32,27 +33,52 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     let mut stitcher = Stitcher::new(grid, params.connectivity(), params.merge_tolerance());
     // (A kept tile without zone slopes is still reused: the zones pass then takes its slope
     // from the DSM, to the same values.)
-    order.retain(|&id| match scratch.reuse(grid.index(id)) {
+    // A tile whose key waits for a neighbour's new rim is decided after the others.
+    let mut waiting = Vec::new();
+    let keep = |id: TileId, stitcher: &mut Stitcher, stats: &mut RunStats, zones: &mut u64| match scratch
+        .reuse(grid.index(id))
+    {
         Some(fp) => {
-            interior_zones += fp.interior_zones;
+            *zones += fp.interior_zones;
             stats.checks.add(&fp.checks);
             stitcher.add(fp.seams);
-            false
+            true
         }
-        None => true,
+        None => false,
+    };
+    order.retain(|&id| {
+        if scratch.waits(grid.index(id)) {
+            waiting.push(id);
+            return false;
+        }
+        !keep(id, &mut stitcher, &mut stats, &mut interior_zones)
     });
-    stats.tiles_reused = (grid.len() - order.len()) as u64;
-    stats.tiles_computed = order.len() as u64;
+    let mut computed = order.len();
     log::info!(
-        "pass 1: {} tiles to compute, {} kept from an earlier run",
-        stats.tiles_computed,
-        stats.tiles_reused
+        "pass 1: {} tiles to compute, {} waiting for their neighbours, {} kept from an earlier run",
+        order.len(),
+        waiting.len(),
+        grid.len() - order.len() - waiting.len(),
     );
-    stats.seconds_pass1 = pass1(cfg, &order, inputs, scratch, &mut |seams, zones, checks| {
+    let mut seconds = pass1(cfg, &order, inputs, scratch, &mut |seams, zones, checks| {
         stitcher.add(seams);
         interior_zones += zones;
         stats.checks.add(&checks);
     })?;
+    // Their neighbours' rims are all known now: kept, or computed again.
+    waiting.retain(|&id| !keep(id, &mut stitcher, &mut stats, &mut interior_zones));
+    if !waiting.is_empty() {
+        log::info!("pass 1: {} tiles whose ring changed", waiting.len());
+        computed += waiting.len();
+        seconds += pass1(cfg, &waiting, inputs, scratch, &mut |seams, zones, checks| {
+            stitcher.add(seams);
+            interior_zones += zones;
+            stats.checks.add(&checks);
+        })?;
+    }
+    stats.seconds_pass1 = seconds;
+    stats.tiles_computed = computed as u64;
+    stats.tiles_reused = (grid.len() - computed) as u64;
 
     let t = std::time::Instant::now();
     stats.seam_components = stitcher.nodes() as u64;
@@ -106,7 +132,28 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     // Spare window buffers; as many circulate as windows can be in flight.
     let (spare_tx, spare_rx) = unbounded::<Vec<T>>();
     // The kernel: first pass of one tile, scratch kept, seams handed to the sink.
+    // Tiles whose neighbours' rims are all kept read their core only (see `algo::rim`).
+    let mut from_rims = vec![false; grid.len()];
+    for &id in tiles {
+        let i = grid.index(id);
+        from_rims[i] = scratch.ring_from_rims(i);
+    }
+    let from_rims = &from_rims;
     let compute = |mut input: TileInput<T>| -> Result<(Seams, u64, Checks)> {
+        let index = grid.index(input.id);
+        let core = input.window.core();
+        if from_rims[index] {
+            let rims = scratch.neighbour_rims(index)?;
+            Rim::fill_ring((core.w, core.h), &mut input.dsm, &mut input.dtm, &rims);
+        }
+        if scratch.keeps_rims() {
+            let present = std::array::from_fn(|d| {
+                let (dr, dc) = rim::DIRS[d];
+                grid.neighbour(input.id, dr, dc).is_some()
+            });
+            let ring = rim::ring_digest_of((core.w, core.h), &input.dsm, &input.dtm, present);
+            scratch.put_rim(index, &Rim::of((core.w, core.h), &input.dsm, &input.dtm), ring)?;
+        }
         let fp = first_pass_with(&mut input, params, cell, cfg.keeps_zone_slopes());
         // Window buffers go back to the readers: steady memory, no page faults.
         let _ = spare_tx.send(input.dsm);
@@ -131,8 +178,8 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
         let kernel = |(dsm, dtm, ex): &mut Readers<'_, I>, index| {
             let id = grid.id(index);
             let window = grid.window(id);
-            let dsm = read_window(dsm, &window, &spare_rx)?;
-            let dtm = read_window(dtm, &window, &spare_rx)?;
+            let dsm = read_window(dsm, &window, from_rims[index], &spare_rx)?;
+            let dtm = read_window(dtm, &window, from_rims[index], &spare_rx)?;
             let excluded = excluded(ex, &window)?;
             compute(TileInput {
                 id,
@@ -154,7 +201,7 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     }
     // Capacity 1: decoding is the slow side, so deeper queues would only hold memory.
     let (tile_tx, tile_rx) = bounded::<TileInput<T>>(1);
-    let feeders = reading_feeders(cfg, tiles, inputs, &tile_tx, &spare_rx);
+    let feeders = reading_feeders(cfg, (tiles, from_rims), inputs, &tile_tx, &spare_rx);
     drop(tile_tx);
     // The exclusion layers are rasterised by the workers, each with its own datasets.
     drive(
@@ -191,7 +238,7 @@ fn excluded(ex: &mut Option<Box<dyn Exclusion + '_>>, window: &Window) -> Result
 /// parallel, and a third zips their windows into tile inputs.
 fn reading_feeders<'a, T: Sample, I: Inputs>(
     cfg: &RunConfig,
-    tiles: &[TileId],
+    (tiles, from_rims): (&[TileId], &'a [bool]),
     inputs: &'a I,
     tile_tx: &Sender<TileInput<T>>,
     spare_rx: &'a Receiver<Vec<T>>,
@@ -216,8 +263,9 @@ fn reading_feeders<'a, T: Sample, I: Inputs>(
                     if failure.stopped() {
                         break;
                     }
+                    let core_only = from_rims[grid.index(id)];
                     if tx
-                        .send(read_window(&mut reader, &grid.window(id), spare_rx)?)
+                        .send(read_window(&mut reader, &grid.window(id), core_only, spare_rx)?)
                         .is_err()
                     {
                         break;
@@ -300,16 +348,22 @@ pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
     Ok((counts, secs))
 }
 
-/// Reads a window into a spare buffer when there is one.
+/// Reads a window into a spare buffer when there is one; with `core_only`, its core alone
+/// (the ring inside the raster is then the neighbours' rims, filled by the kernel).
 fn read_window<T: Sample, R: Reader>(
     reader: &mut R,
     window: &Window,
+    core_only: bool,
     spare: &Receiver<Vec<T>>,
 ) -> Result<Vec<T>> {
     let (pw, ph) = window.padded_size();
     let mut buf = spare.try_recv().unwrap_or_default();
     buf.resize(pw * ph, T::NAN);
     window.fill_outside(&mut buf, T::NAN);
-    reader.read(window, &mut buf)?;
+    if core_only {
+        reader.read_core(window, &mut buf)?;
+    } else {
+        reader.read(window, &mut buf)?;
+    }
     Ok(buf)
 }

@@ -9,7 +9,7 @@ use gdal::raster::GdalDataType;
 use gdal::spatial_ref::SpatialRef;
 use gdal::Dataset;
 
-use crate::algo::grid::Window;
+use crate::algo::grid::{Rect, Window};
 use crate::algo::params::CellSize;
 use crate::algo::sample::Sample;
 use crate::engine;
@@ -619,9 +619,13 @@ impl GdalReader {
 }
 
 /// Reads `rect` of band 1 straight into the padded buffer at `(ox, oy)`, as `T`.
-fn read_padded<T: Sample>(ds: &Dataset, window: &Window, buf: &mut [T], what: &str) -> Result<()> {
-    let (rect, ox, oy) = window.readable();
-    let (pw, ph) = window.padded_size();
+fn read_padded<T: Sample>(
+    ds: &Dataset,
+    (rect, ox, oy): (Rect, usize, usize),
+    (pw, ph): (usize, usize),
+    buf: &mut [T],
+    what: &str,
+) -> Result<()> {
     assert_eq!(buf.len(), pw * ph);
     let band = ds
         .rasterband(1)
@@ -676,7 +680,22 @@ fn read_padded<T: Sample>(ds: &Dataset, window: &Window, buf: &mut [T], what: &s
 impl engine::Reader for GdalReader {
     fn read<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
         let (rect, ox, oy) = window.readable();
-        let stride = window.padded_size().0;
+        self.read_rect(rect, (ox, oy), window.padded_size(), buf)
+    }
+    fn read_core<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
+        self.read_rect(window.core(), (1, 1), window.padded_size(), buf)
+    }
+}
+
+impl GdalReader {
+    /// Reads `rect` into the `pw × ph` buffer at `(ox, oy)`; nodata becomes NaN.
+    fn read_rect<T: Sample>(
+        &mut self,
+        rect: Rect,
+        (ox, oy): (usize, usize),
+        (stride, ph): (usize, usize),
+        buf: &mut [T],
+    ) -> Result<()> {
         // A block the direct reader cannot decode is a refusal naming the file, never a guess:
         // GDAL may read such a block (a stream longer than its block, say) into pixels that
         // are not even the same from one read to the next.
@@ -689,7 +708,7 @@ impl engine::Reader for GdalReader {
                     .ds
                     .as_ref()
                     .expect("a RasterIO reader keeps its dataset");
-                read_padded(ds, window, buf, self.role)?
+                read_padded(ds, (rect, ox, oy), (stride, ph), buf, self.role)?
             }
         }
         // SPEC: a pixel equal to the band's nodata (or NaN) is nodata. Outside-raster pixels are
