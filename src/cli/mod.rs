@@ -514,9 +514,12 @@ pub struct DetectCli {
     out: PathBuf,
     #[command(flatten)]
     method: MethodCli,
-    /// Processing tile side in pixels (memory grows with its square; the output does not change)
-    #[arg(long, value_name = "PX", default_value_t = 1024)]
-    tile_size: usize,
+    /// Processing tile side in pixels (memory grows with its square; the output does not
+    /// change) [default: 1024; with --state on folders of equal tiles on one grid, a size that
+    /// divides them or that they divide, nearest 1024, so a changed file recomputes only the
+    /// tiles it covers]
+    #[arg(long, value_name = "PX")]
+    tile_size: Option<usize>,
     /// Worker threads [default: all cores]
     #[arg(long, value_name = "N")]
     threads: Option<usize>,

@@ -340,7 +340,7 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
         }
     }
     base_key = state::fnv(base_key, &outputs.exclude_buffer_m.to_le_bytes());
-    let sources = state::input_sources(&d, &t, &grid, st.previous.as_ref())?;
+    let sources = state::input_sources(&d, &t, st.previous.as_ref())?;
     let keys = state::tile_keys(&grid, base_key, &sources);
     let abs = |r: &RasterInfo| {
         std::fs::canonicalize(&r.path)

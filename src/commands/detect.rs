@@ -27,6 +27,9 @@ use crate::io::postgis;
 use crate::io::preview;
 use crate::io::{self, GdalInputs, Nodata, RasterInfo};
 
+/// The processing tile side without `--tile-size` (and off the source files' grid).
+pub const DEFAULT_TILE: usize = 1024;
+
 /// Everything `detect` needs, already parsed.
 #[derive(Debug, Clone)]
 pub struct DetectArgs {
@@ -34,7 +37,9 @@ pub struct DetectArgs {
     pub dtm: String,
     pub out: PathBuf,
     pub params: Params,
-    pub tile_size: usize,
+    /// `None`: [`DEFAULT_TILE`], or with `--state` the source files' grid
+    /// (`state::aligned_tile`).
+    pub tile_size: Option<usize>,
     pub threads: Threads,
     pub summary: Option<PathBuf>,
     pub preview: Option<PathBuf>,
@@ -256,7 +261,9 @@ impl DetectArgs {
     /// Everything the user can get wrong in the arguments, checked before any work is done;
     /// returns the output's directory.
     fn check(&self) -> Result<PathBuf> {
-        RunConfig::check_tile_size(self.tile_size)?;
+        if let Some(t) = self.tile_size {
+            RunConfig::check_tile_size(t)?;
+        }
         if let Some(r) = self.min_radius {
             if !(r.is_finite() && r > 0.0) {
                 return Err(Error::Input(format!(
@@ -556,13 +563,23 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         checks::one_sided_crs(&dsm, &dtm),
         &mut accepted,
     )?;
-    let cfg = run_config(args, &dsm, &dtm, cell)?;
-    // With --state: keys of every tile's inputs, and the shortcut when nothing changed.
-    let plan = match &state {
-        Some(st) => Some(plan_state(st, args, (&dsm, &dtm), &cfg.grid, cell, &|w| {
-            args.warn(w)
-        })?),
+    // With --state: the source files and their fingerprints (nothing decoded), keys of
+    // every tile's inputs, and the shortcut when nothing changed.
+    let sources = match &state {
+        Some(st) => Some(state::input_sources(&dsm, &dtm, st.previous.as_ref())?),
         None => None,
+    };
+    let cfg = run_config(args, (&dsm, &dtm), cell, sources.as_deref())?;
+    let plan = match (&state, sources) {
+        (Some(st), Some(sources)) => Some(plan_state(
+            st,
+            args,
+            (&dsm, &dtm, sources),
+            &cfg.grid,
+            cell,
+            &|w| args.warn(w),
+        )?),
+        _ => None,
     };
     if let (Some(st), Some(p)) = (&state, &plan) {
         if let Some(mut previous) = p.run_key().and_then(|k| up_to_date(st, &args.out, k)) {
@@ -930,16 +947,22 @@ fn update_postgis(
 /// The run's configuration, and what `-v` says of the inputs and the grid.
 fn run_config(
     args: &DetectArgs,
-    dsm: &RasterInfo,
-    dtm: &RasterInfo,
+    (dsm, dtm): (&RasterInfo, &RasterInfo),
     cell: CellSize,
+    sources: Option<&[Source]>,
 ) -> Result<RunConfig> {
+    // With --state on a folder of tiles on one grid, processing tiles follow the files
+    // (a quadtree's blocks must divide the tile, or the default stays).
+    let aligned = sources
+        .and_then(|s| state::aligned_tile(s, dsm.width, dsm.height))
+        .filter(|&t| args.params.tile_for(t) == t);
+    let tile = args.tile_size.or(aligned).unwrap_or(DEFAULT_TILE);
     let mut cfg = RunConfig::new(
         dsm.width,
         dsm.height,
         args.params,
         cell,
-        args.tile_size,
+        tile,
         args.threads,
         args.progress,
     )?;
@@ -962,13 +985,17 @@ fn run_config(
     }
     let g = cfg.grid;
     log::info!(
-        "grid: {} × {} px of {} × {} m in {} tiles of {} px, {} threads",
+        "grid: {} × {} px of {} × {} m in {} tiles of {} px{}, {} threads",
         g.width(),
         g.height(),
         cell.dx(),
         cell.dy(),
         g.len(),
         g.tile_size(),
+        match (args.tile_size, aligned) {
+            (None, Some(_)) => " (on the source files' grid)",
+            _ => "",
+        },
         cfg.threads.get()
     );
     log::debug!("parameters: {:?}", args.params);
@@ -1234,7 +1261,7 @@ impl StatePlan {
 fn plan_state(
     st: &State,
     args: &DetectArgs,
-    (dsm, dtm): (&RasterInfo, &RasterInfo),
+    (dsm, dtm, sources): (&RasterInfo, &RasterInfo, Vec<Source>),
     grid: &TileGrid,
     cell: CellSize,
     warn: &dyn Fn(&str),
@@ -1255,7 +1282,6 @@ fn plan_state(
             st.clear_tiles()?;
         }
     }
-    let sources = state::input_sources(dsm, dtm, grid, st.previous.as_ref())?;
     // Folder mosaics on the run's pixel grid: tiles keyed by their core's files and the
     // values of their ring (`algo::rim`), so a changed file recomputes the tiles it covers.
     let scratch = if state::rims_apply(dsm, dtm, &sources) {

@@ -279,7 +279,6 @@ pub fn sources(
 pub fn input_sources(
     dsm: &crate::io::RasterInfo,
     dtm: &crate::io::RasterInfo,
-    grid: &TileGrid,
     previous: Option<&Manifest>,
 ) -> Result<Vec<Source>> {
     let mut all = Vec::new();
@@ -292,8 +291,8 @@ pub fn input_sources(
         all.extend(sources(
             &files,
             &dsm.geo_transform,
-            grid.width(),
-            grid.height(),
+            dsm.width,
+            dsm.height,
             previous,
         )?);
     }
@@ -334,6 +333,41 @@ pub fn rims_apply(dsm: &crate::io::RasterInfo, dtm: &crate::io::RasterInfo, sour
     !dsm.sources.is_empty()
         && !dtm.sources.is_empty()
         && sources.iter().all(|s| s.aligned == Some(true))
+}
+
+/// The processing tile for a `--state` run on folder mosaics whose files lie on one grid of
+/// `g`-pixel steps (their offsets and sizes, the raster's last row and column aside): a
+/// divisor or multiple of `g` in 512..=2048, nearest 1024 (the smaller on a tie), so that a
+/// changed file covers whole tiles and its neighbours' cores not at all. `None` when the files
+/// are on no such grid (then the default tile).
+pub fn aligned_tile(sources: &[Source], width: usize, height: usize) -> Option<usize> {
+    fn gcd(a: usize, b: usize) -> usize {
+        if b == 0 {
+            a
+        } else {
+            gcd(b, a % b)
+        }
+    }
+    if sources.len() < 2 || sources.iter().any(|s| s.aligned != Some(true)) {
+        return None;
+    }
+    let mut g = 0;
+    for s in sources {
+        let [x0, y0, x1, y1] = s.window;
+        g = gcd(gcd(g, x0), y0);
+        if x1 < width {
+            g = gcd(g, x1);
+        }
+        if y1 < height {
+            g = gcd(g, y1);
+        }
+    }
+    if g == 0 {
+        return None;
+    }
+    (512..=2048usize)
+        .filter(|t| g % t == 0 || t % g == 0)
+        .min_by_key(|&t| (t.abs_diff(1024), t))
 }
 
 /// Keys over the base key and the fingerprints of the sources meeting each tile's core
