@@ -478,3 +478,93 @@ proptest! {
         }
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 120, ..ProptestConfig::default() })]
+
+    /// `--state` with rims (`algo::rim`): tiles keyed by their core's inputs and the values of
+    /// their ring. After edits (walls added; the tiles whose *core* they touch given new core
+    /// keys, as a rewritten source file would) and a damaged rim file now and then, the run
+    /// gives the map and counts of a clean run, and recomputes exactly the tiles whose core
+    /// key changed, whose ring's pixels changed, or whose rim was lost. The tiles whose
+    /// neighbours' rims are kept read their core only (`MemoryReader::read_core`), so a ring
+    /// filled wrongly from the rims would change the map.
+    #[test]
+    fn tiles_keyed_by_their_ring_recompute_what_changed_and_equal_a_clean_run(
+        (w, h, first) in walled(),
+        rounds in proptest::collection::vec(
+            (
+                proptest::collection::vec((0usize..48, 0usize..48, any::<bool>(), 1usize..40), 1..3),
+                proptest::option::of(0usize..64),
+            ),
+            1..4,
+        ),
+        tile in 4usize..14,
+        threads in 1usize..=2,
+        min_area in 20.0f64..300.0,
+    ) {
+        use landing_sites::engine::{memory::MemoryWriter, DirScratch};
+        use landing_sites::{engine::progress::Mode, RunConfig, Threads};
+        let params = Params::new(10.0, 0.5, min_area, Connectivity::Eight, Order::Strict).unwrap();
+        let cs = CellSize::new(1.0, 1.0).unwrap();
+        let cfg = RunConfig::new(w, h, params, cs, tile, Threads::new(threads).unwrap(), Mode::Quiet)
+            .unwrap();
+        let grid = cfg.grid;
+        let dir = tempfile::tempdir().unwrap();
+        let mut walls_now = first.clone();
+        let mut keys: Vec<u64> = (0..grid.len() as u64).collect();
+        let mut before = walls(w, h, &walls_now);
+        for (round, (added, lost)) in std::iter::once((Vec::new(), None)).chain(rounds).enumerate() {
+            let mut expect = std::collections::BTreeSet::new();
+            for &(x, y, across, len) in &added {
+                for id in grid.tiles() {
+                    let c = grid.core(id);
+                    let touches = (0..len).any(|k| {
+                        let (px, py) = if across { (x + k, y) } else { (x, y + k) };
+                        px >= c.x && px < c.x + c.w && py >= c.y && py < c.y + c.h
+                    });
+                    if touches {
+                        keys[grid.index(id)] += 1000 * (round as u64 + 1);
+                        expect.insert(grid.index(id));
+                    }
+                }
+            }
+            walls_now.extend(added);
+            let dsm = walls(w, h, &walls_now);
+            // Tiles whose ring's pixels changed (a pixel of the padded window outside the core).
+            for id in grid.tiles() {
+                let c = grid.core(id);
+                let ring_changed = (c.y.saturating_sub(1)..(c.y + c.h + 1).min(h)).any(|y| {
+                    (c.x.saturating_sub(1)..(c.x + c.w + 1).min(w)).any(|x| {
+                        let in_core = x >= c.x && x < c.x + c.w && y >= c.y && y < c.y + c.h;
+                        !in_core && dsm[y * w + x] != before[y * w + x]
+                    })
+                });
+                if ring_changed {
+                    expect.insert(grid.index(id));
+                }
+            }
+            if let Some(i) = lost.map(|l| l % grid.len()) {
+                let path = dir.path().join(format!("tile-{i:08}.rim"));
+                let mut bytes = std::fs::read(&path).unwrap();
+                let n = bytes.len();
+                bytes[n - 1] ^= 0x55;
+                std::fs::write(&path, bytes).unwrap();
+                expect.insert(i);
+            }
+            before = dsm.clone();
+            let inputs = MemoryInputs { width: w, height: h, dsm: dsm.clone(), dtm: vec![0.0; w * h] };
+            let scratch = DirScratch::with_rims(dir.path(), grid, keys.clone()).unwrap();
+            let mut writer = MemoryWriter::new(w, h);
+            let stats = landing_sites::engine::run(&cfg, &inputs, &scratch, &mut writer).unwrap();
+            let (want, want_stats) = run_in_memory(&inputs, &params, cs, tile, threads).unwrap();
+            prop_assert_eq!(&writer.classes, &want, "round {} tile {}", round, tile);
+            prop_assert_eq!(stats.class_counts, want_stats.class_counts);
+            prop_assert_eq!(stats.zones, want_stats.zones);
+            if round > 0 {
+                prop_assert_eq!(stats.tiles_computed as usize, expect.len(), "round {} expected {:?}", round, expect);
+            }
+            prop_assert!(scratch.input_keys().is_some());
+        }
+    }
+}
