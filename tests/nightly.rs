@@ -477,3 +477,116 @@ fn kept_zones_rebuild_only_changed_tiles_and_equal_a_clean_run() {
     assert_eq!(summary(&sj)["zone_tiles_reused"].as_u64(), Some(0));
     assert_eq!(zone_features(&z), clean_zones(&sc), "after damage");
 }
+
+/// Tiles keyed by their core's files and their ring's values (`algo::rim`): a change inside
+/// one source file recomputes exactly the tiles that file covers; a change on its edge adds
+/// the neighbours whose one-pixel ring it reaches, and no other. Each rerun equals a clean
+/// run, zones included.
+#[test]
+fn a_changed_file_recomputes_the_tiles_it_covers_and_the_rings_it_reaches() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&sc),
+        "--size",
+        "1200",
+        "1200",
+        "--tiles",
+        "3",
+        "--seed",
+        "5",
+    ]);
+    let (out, st, z) = (
+        t.path().join("out.tif"),
+        t.path().join("state"),
+        t.path().join("zones.gpkg"),
+    );
+    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
+    let go = |out: &Path, state: Option<&Path>, zones: &Path, sj: &Path| {
+        let mut a = vec![
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(out),
+            "--tile-size",
+            "200",
+            "--zones",
+            s(zones),
+            "--min-area",
+            "4",
+            "-q",
+            "--summary",
+            s(sj),
+        ];
+        if let Some(st) = state {
+            a.extend(["--state", s(st)]);
+        }
+        let o = run(&a);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        summary(sj)
+    };
+    let first = go(&out, Some(&st), &z, &t.path().join("j0.json"));
+    assert_eq!(first["tiles_computed"].as_u64(), Some(36));
+    // Inside dsm_1_1 (mosaic pixels 400..800 both ways): its 4 tiles; then on its left
+    // column, rows 450..500: and the ring of the tile left of it (core x 200..400, y 400..600).
+    let changes = [
+        (
+            "np.where((y > 50) & (y < 100) & (x > 50) & (x < 100), a + 6.0, a)",
+            4,
+        ),
+        ("np.where((y > 50) & (y < 100) & (x == 0), a + 6.0, a)", 5),
+    ];
+    for (i, (expr, want)) in changes.into_iter().enumerate() {
+        edit(&sc.join("dsm").join("dsm_1_1.tif"), expr);
+        let j = go(
+            &out,
+            Some(&st),
+            &z,
+            &t.path().join(format!("j{}.json", i + 1)),
+        );
+        assert_eq!(j["tiles_computed"].as_u64(), Some(want), "change {i}");
+        let d = tempfile::tempdir().unwrap();
+        let (co, cz) = (d.path().join("c.tif"), d.path().join("c.gpkg"));
+        go(&co, None, &cz, &d.path().join("c.json"));
+        assert_eq!(read_u8(&out).2, read_u8(&co).2, "change {i}");
+        assert_eq!(zone_features(&z), zone_features(&cz), "change {i}");
+    }
+    // Without --tile-size, a --state run on a folder of 400 px files on one grid tiles by
+    // 1200 px (the multiple of the files nearest 1024); without --state, the default.
+    let sj = t.path().join("auto.json");
+    let o = run(&[
+        "detect",
+        "--dsm",
+        s(&sc.join("dsm")),
+        "--dtm",
+        s(&sc.join("dtm")),
+        "--out",
+        s(&t.path().join("auto.tif")),
+        "--state",
+        s(&t.path().join("auto")),
+        "-q",
+        "--summary",
+        s(&sj),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(summary(&sj)["tile_size"].as_u64(), Some(1200));
+    let o = run(&[
+        "detect",
+        "--dsm",
+        s(&sc.join("dsm")),
+        "--dtm",
+        s(&sc.join("dtm")),
+        "--out",
+        s(&t.path().join("plain.tif")),
+        "-q",
+        "--summary",
+        s(&sj),
+    ]);
+    assert!(o.status.success());
+    assert_eq!(summary(&sj)["tile_size"].as_u64(), Some(1024));
+}

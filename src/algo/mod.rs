@@ -15,10 +15,10 @@ pub mod outline;
 pub mod params;
 /// The quadtree height-variance comparator's per-tile kernel.
 pub mod quadtree;
-/// A tile's outermost core pixels, which make its neighbours' halos (`--state` reruns).
-pub mod rim;
 /// Footprint-aware safety: the exact distance transform and the per-tile radius kernel.
 pub mod radius;
+/// A tile's outermost core pixels, which make its neighbours' halos (`--state` reruns).
+pub mod rim;
 /// Window sample types (f32 for Float32 inputs, f64 otherwise).
 pub mod sample;
 /// Horn's 3×3 slope kernel.

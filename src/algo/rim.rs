@@ -54,7 +54,10 @@ fn positions(d: usize, w: usize, h: usize, ring: bool) -> impl Iterator<Item = u
 /// XXH3 of two pieces' values, bit for bit (as `f64`, so a window's sample type does not
 /// change it: `f32` values widen exactly).
 fn digest_of(dsm: impl Iterator<Item = f64>, dtm: impl Iterator<Item = f64>) -> u64 {
-    let bytes: Vec<u8> = dsm.chain(dtm).flat_map(|v| v.to_bits().to_le_bytes()).collect();
+    let bytes: Vec<u8> = dsm
+        .chain(dtm)
+        .flat_map(|v| v.to_bits().to_le_bytes())
+        .collect();
     twox_hash::XxHash3_64::oneshot_with_seed(0x7269_6d00, &bytes)
 }
 
@@ -109,11 +112,7 @@ fn piece_len(d: usize, w: usize, h: usize) -> usize {
 
 impl Rim {
     /// The rim of the core of `(w + 2) × (h + 2)` padded buffers.
-    pub fn of<T: crate::algo::sample::Sample>(
-        (w, h): (usize, usize),
-        dsm: &[T],
-        dtm: &[T],
-    ) -> Rim {
+    pub fn of<T: crate::algo::sample::Sample>((w, h): (usize, usize), dsm: &[T], dtm: &[T]) -> Rim {
         let take = |buf: &[T]| {
             (0..8)
                 .flat_map(|d| positions(d, w, h, false))
@@ -157,7 +156,8 @@ impl Rim {
         for (d, n) in neighbours.iter().enumerate() {
             let Some(n) = n else { continue };
             let r = n.range(opposite(d));
-            for (i, (&s, &t)) in positions(d, w, h, true).zip(n.dsm[r.clone()].iter().zip(&n.dtm[r]))
+            for (i, (&s, &t)) in
+                positions(d, w, h, true).zip(n.dsm[r.clone()].iter().zip(&n.dtm[r]))
             {
                 dsm[i] = T::from_f64(s);
                 dtm[i] = T::from_f64(t);
@@ -253,7 +253,9 @@ mod tests {
         let grid = TileGrid::new(width, height, tile).unwrap();
         let mut s = seed;
         let mut next = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             match s >> 60 {
                 0 => f64::NAN,
                 _ => ((s >> 33) % 1000) as f64 / 8.0,
@@ -263,7 +265,11 @@ mod tests {
         let dtm: Vec<f64> = (0..width * height).map(|_| next()).collect();
         let rim = |id: TileId| {
             let c = grid.core(id);
-            Rim::of((c.w, c.h), &padded(&dsm, &grid, id), &padded(&dtm, &grid, id))
+            Rim::of(
+                (c.w, c.h),
+                &padded(&dsm, &grid, id),
+                &padded(&dtm, &grid, id),
+            )
         };
         for id in grid.tiles() {
             let c = grid.core(id);
@@ -286,10 +292,9 @@ mod tests {
             assert_eq!(bits(&got_t), bits(&want_t), "{id:?}");
             // The ring's digest from the buffers equals the one from the neighbours' digests.
             let present = std::array::from_fn(|d| ns[d].is_some());
-            let from_rims =
-                ring_digest(std::array::from_fn(|d| {
-                    ns[d].as_ref().map(|n| n.digests()[opposite(d)])
-                }));
+            let from_rims = ring_digest(std::array::from_fn(|d| {
+                ns[d].as_ref().map(|n| n.digests()[opposite(d)])
+            }));
             assert_eq!(
                 ring_digest_of((c.w, c.h), &want_s, &want_t, present),
                 from_rims
@@ -299,7 +304,13 @@ mod tests {
 
     #[test]
     fn a_ring_filled_from_the_neighbours_rims_is_the_ring_read() {
-        for (w, h, t, seed) in [(10, 7, 3, 1), (9, 9, 3, 2), (17, 5, 4, 3), (4, 4, 4, 4), (31, 23, 7, 5)] {
+        for (w, h, t, seed) in [
+            (10, 7, 3, 1),
+            (9, 9, 3, 2),
+            (17, 5, 4, 3),
+            (4, 4, 4, 4),
+            (31, 23, 7, 5),
+        ] {
             check(w, h, t, seed);
         }
     }

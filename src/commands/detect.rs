@@ -563,24 +563,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         checks::one_sided_crs(&dsm, &dtm),
         &mut accepted,
     )?;
-    // With --state: the source files and their fingerprints (nothing decoded), keys of
-    // every tile's inputs, and the shortcut when nothing changed.
-    let sources = match &state {
-        Some(st) => Some(state::input_sources(&dsm, &dtm, st.previous.as_ref())?),
-        None => None,
-    };
-    let cfg = run_config(args, (&dsm, &dtm), cell, sources.as_deref())?;
-    let plan = match (&state, sources) {
-        (Some(st), Some(sources)) => Some(plan_state(
-            st,
-            args,
-            (&dsm, &dtm, sources),
-            &cfg.grid,
-            cell,
-            &|w| args.warn(w),
-        )?),
-        _ => None,
-    };
+    // With --state: keys of every tile's inputs, and the shortcut when nothing changed.
+    let (cfg, plan) = configure(args, state.as_ref(), (&dsm, &dtm), cell)?;
     if let (Some(st), Some(p)) = (&state, &plan) {
         if let Some(mut previous) = p.run_key().and_then(|k| up_to_date(st, &args.out, k)) {
             previous["up_to_date"] = serde_json::Value::Bool(true);
@@ -684,13 +668,10 @@ fn produce(
         &georef,
         &metadata,
     )?;
-    let own;
+    let mut own = None;
     let scratch = match plan {
         Some(p) => &p.scratch,
-        None => {
-            own = DirScratch::new(work.join("scratch"))?;
-            &own
-        }
+        None => own.insert(DirScratch::new(work.join("scratch"))?),
     };
     // With --state and --zones: each tile's final classes hashed, to check kept zones by.
     let keys = plan.is_some() && args.zones.is_some();
@@ -1234,6 +1215,25 @@ fn method_description(p: &Params) -> String {
     }
 }
 
+/// The run's configuration and, with `--state`, its plan: the source files and their
+/// fingerprints (nothing decoded) first, since processing tiles may follow the files.
+fn configure(
+    args: &DetectArgs,
+    state: Option<&State>,
+    (dsm, dtm): (&RasterInfo, &RasterInfo),
+    cell: CellSize,
+) -> Result<(RunConfig, Option<StatePlan>)> {
+    let Some(st) = state else {
+        return Ok((run_config(args, (dsm, dtm), cell, None)?, None));
+    };
+    let sources = state::input_sources(dsm, dtm, st.previous.as_ref())?;
+    let cfg = run_config(args, (dsm, dtm), cell, Some(&sources))?;
+    let plan = plan_state(st, args, (dsm, dtm, sources), &cfg.grid, cell, &|w| {
+        args.warn(w)
+    })?;
+    Ok((cfg, Some(plan)))
+}
+
 /// What a run with `--state` computed before starting.
 struct StatePlan {
     base_key: u64,
@@ -1285,7 +1285,11 @@ fn plan_state(
     // Folder mosaics on the run's pixel grid: tiles keyed by their core's files and the
     // values of their ring (`algo::rim`), so a changed file recomputes the tiles it covers.
     let scratch = if state::rims_apply(dsm, dtm, &sources) {
-        DirScratch::with_rims(st.tiles_dir(), *grid, state::core_keys(grid, base_key, &sources))?
+        DirScratch::with_rims(
+            st.tiles_dir(),
+            *grid,
+            state::core_keys(grid, base_key, &sources),
+        )?
     } else {
         DirScratch::with_keys(st.tiles_dir(), state::tile_keys(grid, base_key, &sources))?
     };

@@ -329,17 +329,21 @@ pub fn core_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64>
 /// folder mosaics (built here) of files on the run's pixel grid, so a pixel reads the same
 /// in a tile's core as in its neighbour's ring. Anything else (a VRT given as such may
 /// resample) keys tiles by the files their padded window touches.
-pub fn rims_apply(dsm: &crate::io::RasterInfo, dtm: &crate::io::RasterInfo, sources: &[Source]) -> bool {
+pub fn rims_apply(
+    dsm: &crate::io::RasterInfo,
+    dtm: &crate::io::RasterInfo,
+    sources: &[Source],
+) -> bool {
     !dsm.sources.is_empty()
         && !dtm.sources.is_empty()
         && sources.iter().all(|s| s.aligned == Some(true))
 }
 
 /// The processing tile for a `--state` run on folder mosaics whose files lie on one grid of
-/// `g`-pixel steps (their offsets and sizes, the raster's last row and column aside): a
-/// divisor or multiple of `g` in 512..=2048, nearest 1024 (the smaller on a tie), so that a
-/// changed file covers whole tiles and its neighbours' cores not at all. `None` when the files
-/// are on no such grid (then the default tile).
+/// `gx × gy`-pixel steps (their offsets and sizes, the raster's last row and column aside):
+/// a size in 512..=2048 that divides each step or is a multiple of it, nearest 1024 (the
+/// smaller on a tie), so that a changed file covers whole tiles and its neighbours' cores not
+/// at all. `None` when the files are on no such grid (then the default tile).
 pub fn aligned_tile(sources: &[Source], width: usize, height: usize) -> Option<usize> {
     fn gcd(a: usize, b: usize) -> usize {
         if b == 0 {
@@ -351,23 +355,41 @@ pub fn aligned_tile(sources: &[Source], width: usize, height: usize) -> Option<u
     if sources.len() < 2 || sources.iter().any(|s| s.aligned != Some(true)) {
         return None;
     }
-    let mut g = 0;
+    let (mut gx, mut gy) = (0, 0);
     for s in sources {
         let [x0, y0, x1, y1] = s.window;
-        g = gcd(gcd(g, x0), y0);
+        gx = gcd(gx, x0);
+        gy = gcd(gy, y0);
         if x1 < width {
-            g = gcd(g, x1);
+            gx = gcd(gx, x1);
         }
         if y1 < height {
-            g = gcd(g, y1);
+            gy = gcd(gy, y1);
         }
     }
-    if g == 0 {
+    // A step of 0: one file across the whole raster that way; any tile fits it.
+    let fits = |t: usize, g: usize| g == 0 || g.is_multiple_of(t) || t.is_multiple_of(g);
+    if gx == 0 && gy == 0 {
         return None;
     }
-    (512..=2048usize)
-        .filter(|t| g % t == 0 || t % g == 0)
-        .min_by_key(|&t| (t.abs_diff(1024), t))
+    // Each file, along each axis, inside one tile or on tile edges (a multiple of the steps
+    // is not enough when the files are not a regular grid).
+    let covers = |t: usize| {
+        sources.iter().all(|s| {
+            let [x0, y0, x1, y1] = s.window;
+            [(x0, x1, width), (y0, y1, height)]
+                .into_iter()
+                .all(|(a, b, n)| {
+                    let edge = |v: usize| v == n || v.is_multiple_of(t);
+                    b <= a || a / t == (b - 1) / t || (edge(a) && edge(b))
+                })
+        })
+    };
+    let mut candidates: Vec<usize> = (512..=2048usize)
+        .filter(|&t| fits(t, gx) && fits(t, gy))
+        .collect();
+    candidates.sort_by_key(|&t| (t.abs_diff(1024), t));
+    candidates.into_iter().find(|&t| covers(t))
 }
 
 /// Keys over the base key and the fingerprints of the sources meeting each tile's core
@@ -445,5 +467,88 @@ impl crate::engine::zones::ZoneStore for ZoneFiles {
         bytes.extend_from_slice(&key.to_le_bytes());
         bytes.extend_from_slice(&crate::algo::zone_codec::encode(zones));
         crate::engine::atomic::write(&self.path(tile_index), &bytes)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Files of `fw × fh` px tiling a `w × h` raster (the last row and column cut short).
+    fn grid_of(fw: usize, fh: usize, w: usize, h: usize) -> Vec<Source> {
+        let mut out = Vec::new();
+        for y in (0..h).step_by(fh) {
+            for x in (0..w).step_by(fw) {
+                out.push(Source {
+                    path: PathBuf::from(format!("f_{x}_{y}.tif")),
+                    fingerprint: Fingerprint {
+                        len: 0,
+                        mtime_ns: 0,
+                        ctime_ns: 0,
+                        ino: 0,
+                    },
+                    window: [x, y, (x + fw).min(w), (y + fh).min(h)],
+                    aligned: Some(true),
+                });
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn tiles_follow_the_files_grid_when_there_is_one() {
+        // EA 5 km tiles at 1 m, 2 m, 0.5 m; 500 px files; 400 × 300 px files.
+        assert_eq!(
+            aligned_tile(&grid_of(5000, 5000, 20000, 15000), 20000, 15000),
+            Some(1000)
+        );
+        assert_eq!(
+            aligned_tile(&grid_of(2500, 2500, 10000, 9000), 10000, 9000),
+            Some(1250)
+        );
+        assert_eq!(
+            aligned_tile(&grid_of(10000, 10000, 30000, 30000), 30000, 30000),
+            Some(1000)
+        );
+        assert_eq!(
+            aligned_tile(&grid_of(500, 500, 5200, 3100), 5200, 3100),
+            Some(1000)
+        );
+        assert_eq!(
+            aligned_tile(&grid_of(400, 300, 4000, 3000), 4000, 3000),
+            Some(1200)
+        );
+        // A file off the pixel grid, a single file: the default.
+        let mut off = grid_of(1000, 1000, 4000, 4000);
+        off[2].aligned = Some(false);
+        assert_eq!(aligned_tile(&off, 4000, 4000), None);
+        assert_eq!(
+            aligned_tile(&grid_of(4000, 4000, 4000, 4000), 4000, 4000),
+            None
+        );
+        // A file shifted off the others' grid: 1000 no longer fits.
+        let mut odd = grid_of(1000, 1000, 4000, 4000);
+        odd[5].window[0] += 7;
+        odd[5].window[2] += 7;
+        assert_ne!(aligned_tile(&odd, 4000, 4000), Some(1000));
+        // Whatever tile is chosen, each file lies inside one tile or on tile edges.
+        let mut cases: Vec<(Vec<Source>, usize, usize)> =
+            [(1000, 1000), (640, 480), (3000, 1500), (768, 768)]
+                .into_iter()
+                .map(|(fw, fh)| (grid_of(fw, fh, 9000, 7000), 9000, 7000))
+                .collect();
+        cases.push((odd, 4000, 4000));
+        for (files, w, h) in cases {
+            if let Some(t) = aligned_tile(&files, w, h) {
+                for f in &files {
+                    let [x0, y0, x1, y1] = f.window;
+                    for (a, b, n) in [(x0, x1, w), (y0, y1, h)] {
+                        let whole = |v: usize| v == n || v.is_multiple_of(t);
+                        let inside = a / t == (b - 1) / t;
+                        assert!((whole(a) && whole(b)) || inside, "{:?}, tile {t}", f.window);
+                    }
+                }
+            }
+        }
     }
 }

@@ -35,17 +35,18 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     // from the DSM, to the same values.)
     // A tile whose key waits for a neighbour's new rim is decided after the others.
     let mut waiting = Vec::new();
-    let keep = |id: TileId, stitcher: &mut Stitcher, stats: &mut RunStats, zones: &mut u64| match scratch
-        .reuse(grid.index(id))
-    {
-        Some(fp) => {
-            *zones += fp.interior_zones;
-            stats.checks.add(&fp.checks);
-            stitcher.add(fp.seams);
-            true
-        }
-        None => false,
-    };
+    let keep =
+        |id: TileId, stitcher: &mut Stitcher, stats: &mut RunStats, zones: &mut u64| match scratch
+            .reuse(grid.index(id))
+        {
+            Some(fp) => {
+                *zones += fp.interior_zones;
+                stats.checks.add(&fp.checks);
+                stitcher.add(fp.seams);
+                true
+            }
+            None => false,
+        };
     order.retain(|&id| {
         if scratch.waits(grid.index(id)) {
             waiting.push(id);
@@ -70,11 +71,17 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     if !waiting.is_empty() {
         log::info!("pass 1: {} tiles whose ring changed", waiting.len());
         computed += waiting.len();
-        seconds += pass1(cfg, &waiting, inputs, scratch, &mut |seams, zones, checks| {
-            stitcher.add(seams);
-            interior_zones += zones;
-            stats.checks.add(&checks);
-        })?;
+        seconds += pass1(
+            cfg,
+            &waiting,
+            inputs,
+            scratch,
+            &mut |seams, zones, checks| {
+                stitcher.add(seams);
+                interior_zones += zones;
+                stats.checks.add(&checks);
+            },
+        )?;
     }
     stats.seconds_pass1 = seconds;
     stats.tiles_computed = computed as u64;
@@ -152,7 +159,11 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
                 grid.neighbour(input.id, dr, dc).is_some()
             });
             let ring = rim::ring_digest_of((core.w, core.h), &input.dsm, &input.dtm, present);
-            scratch.put_rim(index, &Rim::of((core.w, core.h), &input.dsm, &input.dtm), ring)?;
+            scratch.put_rim(
+                index,
+                &Rim::of((core.w, core.h), &input.dsm, &input.dtm),
+                ring,
+            )?;
         }
         let fp = first_pass_with(&mut input, params, cell, cfg.keeps_zone_slopes());
         // Window buffers go back to the readers: steady memory, no page faults.
@@ -265,7 +276,12 @@ fn reading_feeders<'a, T: Sample, I: Inputs>(
                     }
                     let core_only = from_rims[grid.index(id)];
                     if tx
-                        .send(read_window(&mut reader, &grid.window(id), core_only, spare_rx)?)
+                        .send(read_window(
+                            &mut reader,
+                            &grid.window(id),
+                            core_only,
+                            spare_rx,
+                        )?)
                         .is_err()
                     {
                         break;
