@@ -46,6 +46,41 @@ pub struct RasterInfo {
     pub block: (usize, usize),
     /// Tiles of a folder or glob that GDAL's VRT builder left out (see `build_vrt`).
     pub skipped: Vec<Skipped>,
+    /// A folder mosaic's plan for direct reads, worked out where the mosaic was opened.
+    pub plan: PreparedPlan,
+}
+
+/// A mosaic's plan worked out by [`resolve`] on the thread that opened the mosaic (and so
+/// already read its CRS): readers then need no GDAL dataset of their own, and their threads
+/// skip PROJ's start-up (opening the VRT parses its CRS: 25 ms a thread, measured by
+/// `strace -tt`). `None`: not worked out (readers do it).
+#[derive(Default)]
+pub struct PreparedPlan(Mutex<Option<Option<MosaicPlan>>>);
+
+impl PreparedPlan {
+    fn get(&self) -> Option<Option<MosaicPlan>> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+    fn take(&self) -> Option<Option<MosaicPlan>> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).take()
+    }
+}
+
+impl Clone for PreparedPlan {
+    fn clone(&self) -> Self {
+        PreparedPlan(Mutex::new(self.get()))
+    }
+}
+
+impl std::fmt::Debug for PreparedPlan {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let slot = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        f.write_str(match &*slot {
+            None => "not prepared",
+            Some(None) => "not read directly",
+            Some(Some(_)) => "read directly",
+        })
+    }
 }
 
 /// SPEC "nodata": the band's nodata value, compared at the band's precision, or NaN.
@@ -333,12 +368,18 @@ pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<Raster
             MAX_BLOCK_BYTES >> 20
         )));
     }
+    // A folder mosaic's plan (it opens every file) while the mosaic is open on this thread.
+    let plan = match files > 1 && crate::io::tiff::direct_reads_enabled() {
+        true => PreparedPlan(Mutex::new(Some(MosaicPlan::open(&ds, &path)?))),
+        false => PreparedPlan::default(),
+    };
     Ok(RasterInfo {
         role,
         given: given.to_string(),
         path,
         files,
         sources,
+        plan,
         width,
         height,
         geo_transform,
@@ -499,9 +540,9 @@ pub struct GdalInputs {
 impl GdalInputs {
     pub fn new(dsm: RasterInfo, dtm: RasterInfo) -> GdalInputs {
         GdalInputs {
+            plans: [Mutex::new(dsm.plan.take()), Mutex::new(dtm.plan.take())],
             dsm,
             dtm,
-            plans: Default::default(),
             exclusion: None,
         }
     }
@@ -572,6 +613,18 @@ impl GdalReader {
         direct: bool,
         shared: Option<&Mutex<Option<Option<MosaicPlan>>>>,
     ) -> Result<GdalReader> {
+        // A plan already worked out: no dataset to open (nor its CRS to parse).
+        if let (true, Some(m)) = (direct, shared) {
+            let slot = m.lock().unwrap_or_else(|p| p.into_inner());
+            if let Some(Some(plan)) = slot.as_ref() {
+                return Ok(GdalReader {
+                    ds: None,
+                    direct: Some(Direct::Mosaic(Mosaic::new(plan.clone(), DIRECT_CACHE_BYTES))),
+                    nodata: r.nodata,
+                    role: r.role,
+                });
+            }
+        }
         let ds = Dataset::open(&r.path)
             .map_err(|e| Error::gdal(format!("opening {} {}", r.role, r.given), e))?;
         let direct = match direct {
