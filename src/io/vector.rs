@@ -154,6 +154,32 @@ pub fn write_zones<Z: ZoneSource>(
     let mut ds = driver
         .create_vector_only(out.path)
         .map_err(|e| Error::gdal(format!("creating {}", out.path.display()), e))?;
+    let radii = if format == ZonesFormat::GeoPackage {
+        // One transaction from the first table on: a reader of the finished file never sees
+        // part of it, and SQLite writes far faster so (the layers' tables, metadata and
+        // R-trees in autocommit were ~20 transactions: 0.02 s of a rerun, by `strace -tt`).
+        let mut txn = ds
+            .start_transaction()
+            .map_err(gdal_err("starting the zones transaction"))?;
+        create_layers(&mut txn, out, format)?;
+        let radii = write_features(&txn, out, run, true)?;
+        txn.commit().map_err(|e| {
+            Error::Runtime(format!(
+                "committing the zones failed: {e}: {}",
+                crate::io::last_gdal_message()
+            ))
+        })?;
+        radii
+    } else {
+        create_layers(&mut ds, out, format)?;
+        write_features(&ds, out, run, false)?
+    };
+    ds.close().map_err(gdal_err("closing the zones file"))?;
+    Ok(distribution(radii))
+}
+
+/// The zones layer, and in a GeoPackage the touchdown layer, with their fields and metadata.
+fn create_layers(ds: &mut Dataset, out: &ZonesOutput<'_>, format: ZonesFormat) -> Result<()> {
     let layer_opts: &[&str] = match format {
         ZonesFormat::GeoJson => &["RFC7946=YES", "WRITE_NAME=NO"],
         ZonesFormat::FlatGeobuf => &["SPATIAL_INDEX=YES"],
@@ -183,27 +209,9 @@ pub fn write_zones<Z: ZoneSource>(
         tl.create_defn_fields(&POINT_FIELDS)
             .map_err(gdal_err("touchdown fields"))?;
         set_layer_metadata(&mut tl, out.metadata)?;
-        index_as_written(&ds, &[ZONES_LAYER, TOUCHDOWN_LAYER])?;
+        index_as_written(ds, &[ZONES_LAYER, TOUCHDOWN_LAYER])?;
     }
-    let radii = if format == ZonesFormat::GeoPackage {
-        // One transaction: a reader of the finished file never sees part of it (and SQLite
-        // writes far faster so).
-        let txn = ds
-            .start_transaction()
-            .map_err(gdal_err("starting the zones transaction"))?;
-        let radii = write_features(&txn, out, run, true)?;
-        txn.commit().map_err(|e| {
-            Error::Runtime(format!(
-                "committing the zones failed: {e}: {}",
-                crate::io::last_gdal_message()
-            ))
-        })?;
-        radii
-    } else {
-        write_features(&ds, out, run, false)?
-    };
-    ds.close().map_err(gdal_err("closing the zones file"))?;
-    Ok(distribution(radii))
+    Ok(())
 }
 
 /// Creates each GeoPackage layer's R-tree spatial index while the layer is still empty, so that
