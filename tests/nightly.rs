@@ -258,8 +258,8 @@ fn corrupt_state_is_rebuilt_not_trusted_and_other_parameters_void_it() {
     let sc = scene(t.path(), "34");
     let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
     assert!(detect(&sc, &out, Some(&st), &["-q"]).status.success());
-    // Flip bytes in the middle of some tiles' first passes and of other tiles' kept classes,
-    // and lose the output.
+    // Flip bytes in the middle of some tiles' first passes, of other tiles' kept classes and
+    // of others' rims, and lose the output.
     let mut files: Vec<_> = std::fs::read_dir(st.join("tiles"))
         .unwrap()
         .map(|f| f.unwrap().path())
@@ -267,14 +267,22 @@ fn corrupt_state_is_rebuilt_not_trusted_and_other_parameters_void_it() {
     files.sort();
     let passes: Vec<_> = files.iter().filter(|p| s(p).ends_with(".bin")).collect();
     let classes: Vec<_> = files.iter().filter(|p| s(p).ends_with(".cls")).collect();
-    assert!(passes.len() >= 10 && classes.len() == passes.len());
+    let rims: Vec<_> = files.iter().filter(|p| s(p).ends_with(".rim")).collect();
+    assert!(passes.len() >= 10 && classes.len() == passes.len() && rims.len() == passes.len());
     let mut n = 0;
-    for p in passes.iter().take(5).chain(classes.iter().rev().take(5)) {
+    // (Rims of tiles in the middle: their neighbours wait for them, and are kept.)
+    let middle = rims.iter().skip(rims.len() / 2).take(3);
+    for p in passes
+        .iter()
+        .take(5)
+        .chain(classes.iter().rev().take(5))
+        .chain(middle)
+    {
         let mut b = std::fs::read(p).unwrap();
         let m = b.len() / 2;
         b[m] ^= 0xFF;
         std::fs::write(p, b).unwrap();
-        n += u64::from(s(p).ends_with(".bin"));
+        n += u64::from(!s(p).ends_with(".cls"));
     }
     std::fs::remove_file(&out).unwrap();
     let sj = t.path().join("s.json");

@@ -619,7 +619,10 @@ impl GdalReader {
             if let Some(Some(plan)) = slot.as_ref() {
                 return Ok(GdalReader {
                     ds: None,
-                    direct: Some(Direct::Mosaic(Mosaic::new(plan.clone(), DIRECT_CACHE_BYTES))),
+                    direct: Some(Direct::Mosaic(Mosaic::new(
+                        plan.clone(),
+                        DIRECT_CACHE_BYTES,
+                    ))),
                     nodata: r.nodata,
                     role: r.role,
                 });
