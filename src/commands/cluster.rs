@@ -330,7 +330,7 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
     let grid = RunConfig::new(d.width, d.height, params, cell, tile_size, threads, mode)?.grid;
     let outputs = outputs.clone().checked(&d, &t)?;
     outputs.refuse_overwrites(out, &d, &t)?;
-    let mut base_key = state::base_key(&params, &grid, d.geo_transform, &d.wkt, cell);
+    let mut base_key = state::base_key(&params, &grid, (&d, &t), cell);
     // The exclusion layers' files count, as in detect: a changed layer reruns every tile.
     for layer in &outputs.exclude {
         for f in state::gdal_file_list(Path::new(layer))? {

@@ -1268,7 +1268,7 @@ fn plan_state(
 ) -> Result<StatePlan> {
     // What the first pass depends on: a change voids the tiles. The exclusion layers' files
     // (every file GDAL reads for each) count: a changed layer reruns every tile.
-    let mut base_key = state::base_key(&args.params, grid, dsm.geo_transform, &dsm.wkt, cell);
+    let mut base_key = state::base_key(&args.params, grid, (dsm, dtm), cell);
     for layer in &args.exclude {
         for f in state::gdal_file_list(Path::new(layer))? {
             let print = serde_json::to_vec(&(&f, Fingerprint::of(&f).ok())).expect("serialises");

@@ -300,16 +300,19 @@ pub fn input_sources(
 }
 
 /// What every tile's first pass depends on besides its inputs — version, parameters, grid,
-/// georeferencing, cell size — as one key; tiles made under another base key are void.
+/// georeferencing, cell size, and how pixels are read (each model's nodata and type: a
+/// mosaic's, set by its files, changes every tile's values whichever file changed) — as one
+/// key; tiles made under another base key are void.
 pub fn base_key(
     params: &crate::algo::params::Params,
     grid: &TileGrid,
-    gt: [f64; 6],
-    wkt: &Option<String>,
+    (dsm, dtm): (&crate::io::RasterInfo, &crate::io::RasterInfo),
     cell: crate::algo::params::CellSize,
 ) -> u64 {
-    let base =
-        serde_json::to_vec(&(crate::VERSION, params, grid, gt, wkt, cell)).expect("serialises");
+    let (gt, wkt) = (dsm.geo_transform, &dsm.wkt);
+    let read_as = (dsm.nodata, dtm.nodata, &dsm.data_type, &dtm.data_type);
+    let base = serde_json::to_vec(&(crate::VERSION, params, grid, gt, wkt, cell, read_as))
+        .expect("serialises");
     fnv(0, &base)
 }
 
