@@ -30,6 +30,22 @@ pub struct Stitcher {
     clear: Vec<u64>,
     /// Perimeters still needed by a neighbour that has not arrived.
     waiting: HashMap<usize, Perimeter>,
+    /// With [`Stitcher::tracking_completion`]: when components are complete.
+    completion: Option<Completion>,
+}
+
+/// Which components can grow no more: every node of theirs lies in a tile whose eight
+/// neighbours have all arrived (no later tile can join them). Lets a streaming consumer (the
+/// zones pass) finish a component as soon as it is whole instead of holding every component
+/// that crosses a seam until the last tile.
+#[derive(Debug, Default)]
+struct Completion {
+    /// Nodes of the component in tiles not yet closed; meaningful at roots.
+    open: Vec<u32>,
+    /// Each component's nodes as a cycle (`next`), merged in O(1) on union.
+    next: Vec<u32>,
+    /// Roots completed since [`Stitcher::take_completed`] was last called.
+    done: Vec<u32>,
 }
 
 /// The 8 neighbour directions.
@@ -56,7 +72,39 @@ impl Stitcher {
             size: Vec::new(),
             clear: Vec::new(),
             waiting: HashMap::new(),
+            completion: None,
         }
+    }
+
+    /// A stitcher that also tells when each component is complete ([`Stitcher::take_completed`]).
+    pub fn tracking_completion(grid: TileGrid, connectivity: Connectivity) -> Self {
+        Stitcher {
+            completion: Some(Completion::default()),
+            ..Stitcher::new(grid, connectivity, None)
+        }
+    }
+
+    /// The components completed since the last call (each by its root node, in increasing
+    /// order), with their nodes; only with [`Stitcher::tracking_completion`].
+    pub fn take_completed(&mut self) -> Vec<(u32, Vec<u32>)> {
+        let Some(c) = self.completion.as_mut() else {
+            return Vec::new();
+        };
+        let mut roots = std::mem::take(&mut c.done);
+        roots.sort_unstable();
+        roots
+            .into_iter()
+            .map(|r| {
+                let mut nodes = vec![r];
+                let mut n = c.next[r as usize];
+                while n != r {
+                    nodes.push(n);
+                    n = c.next[n as usize];
+                }
+                nodes.sort_unstable();
+                (r, nodes)
+            })
+            .collect()
     }
 
     /// Number of global nodes so far (seam labels of all arrived tiles).
@@ -83,6 +131,11 @@ impl Stitcher {
         self.counts[idx] = seams.perimeter.count;
         self.size.extend_from_slice(&seams.sizes);
         self.clear.extend_from_slice(&seams.clear);
+        if let Some(c) = self.completion.as_mut() {
+            let n = seams.perimeter.count;
+            c.open.extend(std::iter::repeat_n(1, n as usize));
+            c.next.extend(first..first + n);
+        }
         let id = seams.id;
         self.waiting.insert(idx, seams.perimeter);
 
@@ -109,8 +162,24 @@ impl Stitcher {
             let done = AROUND
                 .iter()
                 .all(|&(r, c)| self.grid.neighbour(t, r, c).is_none_or(|m| self.arrived(m)));
-            if done {
-                self.waiting.remove(&self.grid.index(t));
+            if done && self.waiting.remove(&self.grid.index(t)).is_some() {
+                self.close(self.grid.index(t));
+            }
+        }
+    }
+
+    /// Tile `t`'s neighbourhood has all arrived: its nodes join nothing more.
+    fn close(&mut self, t: usize) {
+        if self.completion.is_none() {
+            return;
+        }
+        let (first, n) = (self.offsets[t], self.counts[t]);
+        for node in first..first + n {
+            let root = self.uf.find(node);
+            let c = self.completion.as_mut().expect("tracking");
+            c.open[root as usize] -= 1;
+            if c.open[root as usize] == 0 {
+                c.done.push(root);
             }
         }
     }
@@ -164,6 +233,10 @@ impl Stitcher {
             if let Some((keep, gone)) = self.uf.union(x, y) {
                 self.size[keep as usize] += self.size[gone as usize];
                 self.clear[keep as usize] += self.clear[gone as usize];
+                if let Some(c) = self.completion.as_mut() {
+                    c.open[keep as usize] += c.open[gone as usize];
+                    c.next.swap(keep as usize, gone as usize);
+                }
             }
         }
     }
@@ -390,6 +463,60 @@ mod tests {
             assert_ne!(one.verdicts(tile), none.verdicts(tile), "node {node}");
             assert_eq!(one.verdicts(other), none.verdicts(other), "node {node}");
             assert_eq!(one.verdicts(2), none.verdicts(2));
+        }
+    }
+
+    /// Components reported complete as tiles arrive in row-major order are exactly the final
+    /// components, each reported once, with all its nodes: random masks, tile sizes, both
+    /// connectivities (the oracle: the stitch's own roots once every tile has arrived).
+    #[test]
+    fn completed_components_are_the_final_ones_each_once() {
+        let mut seed = 12345u64;
+        let mut next = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed >> 33
+        };
+        for case in 0..300 {
+            let (w, h) = (3 + next() as usize % 40, 3 + next() as usize % 40);
+            let t = 3 + next() as usize % 12;
+            let density = 30 + next() % 50;
+            let mask: Vec<bool> = (0..w * h).map(|_| next() % 100 < density).collect();
+            let conn = if case % 2 == 0 { Connectivity::Eight } else { Connectivity::Four };
+            let grid = TileGrid::new(w, h, t).unwrap();
+            let mut tracked = Stitcher::tracking_completion(grid, conn);
+            let mut plain = Stitcher::new(grid, conn, None);
+            let mut reported: Vec<Vec<u32>> = Vec::new();
+            for id in grid.tiles() {
+                let c = grid.core(id);
+                let sub: Vec<bool> = (0..c.h)
+                    .flat_map(|y| (0..c.w).map(move |x| (x, y)))
+                    .map(|(x, y)| mask[(c.y + y) * w + c.x + x])
+                    .collect();
+                let labels = crate::algo::label::label(&sub, c.w, c.h, conn);
+                let (perimeter, _) = crate::algo::label::perimeter(&labels);
+                let n = perimeter.count as usize;
+                let seams = Seams {
+                    id,
+                    perimeter,
+                    sizes: vec![1; n],
+                    clear: vec![1; n],
+                };
+                plain.add(seams.clone());
+                tracked.add(seams);
+                for (root, nodes) in tracked.take_completed() {
+                    assert!(nodes.contains(&root));
+                    reported.push(nodes);
+                }
+            }
+            let roots = plain.into_roots();
+            let mut want: std::collections::BTreeMap<u32, Vec<u32>> = Default::default();
+            for (node, &r) in roots.iter().enumerate() {
+                want.entry(r).or_default().push(node as u32);
+            }
+            let mut want: Vec<Vec<u32>> = want.into_values().collect();
+            reported.sort();
+            want.sort();
+            assert_eq!(reported, want, "case {case}: {w}×{h}, tile {t}");
         }
     }
 }
