@@ -467,13 +467,17 @@ mod tests {
     }
 
     /// Components reported complete as tiles arrive in row-major order are exactly the final
-    /// components, each reported once, with all its nodes: random masks, tile sizes, both
-    /// connectivities (the oracle: the stitch's own roots once every tile has arrived).
+    /// components, each reported once, with all its nodes, at the arrival that closes the last
+    /// of its tiles — not later (what bounds the zones pass's memory): random masks, tile
+    /// sizes, both connectivities (the oracle: the stitch's own roots once every tile has
+    /// arrived).
     #[test]
     fn completed_components_are_the_final_ones_each_once() {
         let mut seed = 12345u64;
         let mut next = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             seed >> 33
         };
         for case in 0..300 {
@@ -481,11 +485,17 @@ mod tests {
             let t = 3 + next() as usize % 12;
             let density = 30 + next() % 50;
             let mask: Vec<bool> = (0..w * h).map(|_| next() % 100 < density).collect();
-            let conn = if case % 2 == 0 { Connectivity::Eight } else { Connectivity::Four };
+            let conn = if case % 2 == 0 {
+                Connectivity::Eight
+            } else {
+                Connectivity::Four
+            };
             let grid = TileGrid::new(w, h, t).unwrap();
             let mut tracked = Stitcher::tracking_completion(grid, conn);
             let mut plain = Stitcher::new(grid, conn, None);
             let mut reported: Vec<Vec<u32>> = Vec::new();
+            let mut tile_of: Vec<usize> = Vec::new();
+            let mut when: Vec<usize> = Vec::new();
             for id in grid.tiles() {
                 let c = grid.core(id);
                 let sub: Vec<bool> = (0..c.h)
@@ -495,6 +505,7 @@ mod tests {
                 let labels = crate::algo::label::label(&sub, c.w, c.h, conn);
                 let (perimeter, _) = crate::algo::label::perimeter(&labels);
                 let n = perimeter.count as usize;
+                tile_of.extend(std::iter::repeat_n(grid.index(id), n));
                 let seams = Seams {
                     id,
                     perimeter,
@@ -506,7 +517,28 @@ mod tests {
                 for (root, nodes) in tracked.take_completed() {
                     assert!(nodes.contains(&root));
                     reported.push(nodes);
+                    when.push(grid.index(id));
                 }
+            }
+            // Reported as soon as whole: at the arrival of the last tile that closes one of
+            // its tiles (row-major: the latest of its tiles' neighbours).
+            let closes = |t: usize| {
+                let id = grid.id(t);
+                AROUND
+                    .iter()
+                    .filter_map(|&(dr, dc)| grid.neighbour(id, dr, dc))
+                    .map(|n| grid.index(n))
+                    .chain([t])
+                    .max()
+                    .unwrap()
+            };
+            for (nodes, &at) in reported.iter().zip(&when) {
+                let due = nodes
+                    .iter()
+                    .map(|&n| closes(tile_of[n as usize]))
+                    .max()
+                    .unwrap();
+                assert_eq!(at, due, "case {case}: reported late or early");
             }
             let roots = plain.into_roots();
             let mut want: std::collections::BTreeMap<u32, Vec<u32>> = Default::default();

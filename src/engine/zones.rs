@@ -267,9 +267,21 @@ pub fn zone_pass<Z: ZoneSource>(
 ) -> Result<u64> {
     let (grid, conn) = (run.grid, run.connectivity);
     let all: Vec<usize> = (0..grid.len()).collect();
-    let mut stitcher = Stitcher::new(grid, conn, None);
-    let mut seam_parts: Vec<ZonePart> = Vec::new();
-    let mut count = 0u64;
+    // Zones crossing seams are finished as soon as they are whole (every tile they touch has
+    // all its neighbours), so the pass holds only the zones still open across the tiles
+    // being read, not every seam zone of the raster until the last tile.
+    let mut stitcher = Stitcher::tracking_completion(grid, conn);
+    let mut open_parts: HashMap<u32, ZonePart> = HashMap::new();
+    let mut next_node = 0u32;
+    let mut arrived = 0usize;
+    // Those the last tile completes (the largest often are) are built on every thread below.
+    let mut last: Vec<(ZoneStats, Outline)> = Vec::new();
+    let (mut count, mut seam_zones) = (0u64, 0usize);
+    let (t0, mut seam_time, mut writing) = (
+        std::time::Instant::now(),
+        std::time::Duration::ZERO,
+        std::time::Duration::ZERO,
+    );
     let width = grid.width();
     let kernel = |w: &mut Worker<Z>, index: usize| tile_zones(run, w, index);
     let open = || {
@@ -299,56 +311,54 @@ pub fn zone_pass<Z: ZoneSource>(
                 })?;
                 count += 1;
             }
-            seam_parts.extend(t.seam_parts);
+            for part in t.seam_parts {
+                open_parts.insert(next_node, part);
+                next_node += 1;
+            }
             stitcher.add(t.seams);
+            arrived += 1;
+            for (_, nodes) in stitcher.take_completed() {
+                let merged = merge_parts(&mut open_parts, &nodes);
+                seam_zones += 1;
+                if arrived == grid.len() {
+                    last.push(merged);
+                    continue;
+                }
+                let s = std::time::Instant::now();
+                let (stats, polys) = seam_polygons(merged)?;
+                let w = std::time::Instant::now();
+                emit(Zone {
+                    id: zone_id(stats.first, width),
+                    stats: &stats,
+                    polygons: &polys,
+                })?;
+                writing += w.elapsed();
+                seam_time += s.elapsed();
+                count += 1;
+            }
             Ok(())
         },
     )?;
-    // Zones crossing seams, in the order of their first node: parts merged, outlines joined.
+    if !open_parts.is_empty() {
+        return Err(Error::Internal(format!(
+            "{} zone parts left open after the last tile",
+            open_parts.len()
+        )));
+    }
     crate::engine::release_memory();
     if let Some(done) = run.tiles_done {
         done();
     }
-    let roots = stitcher.into_roots();
-    let mut groups: HashMap<u32, Vec<usize>> = HashMap::new();
-    let mut order = Vec::new();
-    for (node, &root) in roots.iter().enumerate() {
-        groups
-            .entry(root)
-            .or_insert_with(|| {
-                order.push(root);
-                Vec::new()
-            })
-            .push(node);
-    }
-    let mut parts: Vec<Option<ZonePart>> = seam_parts.into_iter().map(Some).collect();
-    let merged: Vec<(ZoneStats, Outline)> = order
-        .iter()
-        .map(|root| {
-            let mut stats: Option<ZoneStats> = None;
-            let mut outline = Outline::default();
-            for &node in &groups[root] {
-                let p = parts[node].take().expect("each node in one group");
-                match &mut stats {
-                    Some(s) => s.merge(&p.stats),
-                    None => stats = Some(p.stats),
-                }
-                outline.append(p.outline);
-            }
-            (stats.expect("a group has a node"), outline)
-        })
-        .collect();
-    // Their outlines closed and cut into polygons on every thread, a batch at a time (the
-    // largest zones are these), then emitted in order.
+    // The last tile's zones: outlines closed and cut into polygons on every thread, a batch
+    // at a time, then emitted in order (of their first node).
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(run.threads.get())
         .build()
         .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
-    let (t, seam_zones) = (std::time::Instant::now(), merged.len());
-    let mut writing = std::time::Duration::ZERO;
-    let mut merged = merged.into_iter();
+    let t = std::time::Instant::now();
+    let mut last = last.into_iter();
     loop {
-        let batch: Vec<(ZoneStats, Outline)> = merged.by_ref().take(SEAM_BATCH).collect();
+        let batch: Vec<(ZoneStats, Outline)> = last.by_ref().take(SEAM_BATCH).collect();
         if batch.is_empty() {
             break;
         }
@@ -366,12 +376,31 @@ pub fn zone_pass<Z: ZoneSource>(
             count += 1;
         }
     }
+    seam_time += t.elapsed();
     log::info!(
-        "zones: {seam_zones} zones across seams in {:.2} s, of which {:.2} s writing them",
+        "zones: {seam_zones} zones across seams in {:.2} s ({:.2} s after the last tile), of which {:.2} s writing them; pass {:.2} s",
+        seam_time.as_secs_f64(),
         t.elapsed().as_secs_f64(),
-        writing.as_secs_f64()
+        writing.as_secs_f64(),
+        t0.elapsed().as_secs_f64()
     );
     Ok(count)
+}
+
+/// A zone's parts (by stitch node) taken out of the open ones and merged: statistics and
+/// outline pieces, in node order.
+fn merge_parts(open: &mut HashMap<u32, ZonePart>, nodes: &[u32]) -> (ZoneStats, Outline) {
+    let mut stats: Option<ZoneStats> = None;
+    let mut outline = Outline::default();
+    for node in nodes {
+        let p = open.remove(node).expect("each node in one zone");
+        match &mut stats {
+            Some(s) => s.merge(&p.stats),
+            None => stats = Some(p.stats),
+        }
+        outline.append(p.outline);
+    }
+    (stats.expect("a zone has a node"), outline)
 }
 
 /// One tile's zones: kept ones when still valid (`run.reuse`), else computed (and kept).
