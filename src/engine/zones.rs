@@ -349,16 +349,38 @@ pub fn zone_pass<Z: ZoneSource>(
     if let Some(done) = run.tiles_done {
         done();
     }
-    // The last tile's zones: outlines closed and cut into polygons on every thread, a batch
-    // at a time, then emitted in order (of their first node).
+    // The last tile's zones: outlines closed and cut into polygons on every thread.
+    let t = std::time::Instant::now();
+    let (n, w) = emit_in_parallel(run.threads, last, width, emit)?;
+    count += n;
+    writing += w;
+    seam_time += t.elapsed();
+    log::info!(
+        "zones: {seam_zones} zones across seams in {:.2} s ({:.2} s after the last tile), of which {:.2} s writing them; pass {:.2} s",
+        seam_time.as_secs_f64(),
+        t.elapsed().as_secs_f64(),
+        writing.as_secs_f64(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(count)
+}
+
+/// Zones crossing seams, built a batch at a time on `threads` threads (the largest zones are
+/// these) and emitted in order. Returns how many and the time spent emitting.
+fn emit_in_parallel(
+    threads: crate::engine::config::Threads,
+    zones: Vec<(ZoneStats, Outline)>,
+    width: usize,
+    emit: &mut dyn FnMut(Zone<'_>) -> Result<()>,
+) -> Result<(u64, std::time::Duration)> {
     let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(run.threads.get())
+        .num_threads(threads.get())
         .build()
         .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
-    let t = std::time::Instant::now();
-    let mut last = last.into_iter();
+    let (mut count, mut writing) = (0u64, std::time::Duration::ZERO);
+    let mut zones = zones.into_iter();
     loop {
-        let batch: Vec<(ZoneStats, Outline)> = last.by_ref().take(SEAM_BATCH).collect();
+        let batch: Vec<(ZoneStats, Outline)> = zones.by_ref().take(SEAM_BATCH).collect();
         if batch.is_empty() {
             break;
         }
@@ -376,15 +398,7 @@ pub fn zone_pass<Z: ZoneSource>(
             count += 1;
         }
     }
-    seam_time += t.elapsed();
-    log::info!(
-        "zones: {seam_zones} zones across seams in {:.2} s ({:.2} s after the last tile), of which {:.2} s writing them; pass {:.2} s",
-        seam_time.as_secs_f64(),
-        t.elapsed().as_secs_f64(),
-        writing.as_secs_f64(),
-        t0.elapsed().as_secs_f64()
-    );
-    Ok(count)
+    Ok((count, writing))
 }
 
 /// A zone's parts (by stitch node) taken out of the open ones and merged: statistics and
