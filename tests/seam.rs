@@ -408,15 +408,58 @@ fn walled() -> impl Strategy<Value = (usize, usize, Vec<Wall>)> {
 
 fn walls(w: usize, h: usize, list: &[Wall]) -> Vec<f64> {
     let mut dsm = vec![0.0; w * h];
-    for &(x, y, across, len) in list {
-        for k in 0..len {
-            let (px, py) = if across { (x + k, y) } else { (x, y + k) };
-            if px < w && py < h {
-                dsm[py * w + px] = 1.0;
-            }
+    for (px, py) in list.iter().flat_map(wall_pixels) {
+        if px < w && py < h {
+            dsm[py * w + px] = 1.0;
         }
     }
     dsm
+}
+
+/// The pixels of a wall.
+fn wall_pixels(&(x, y, across, len): &Wall) -> impl Iterator<Item = (usize, usize)> {
+    (0..len).map(move |k| if across { (x + k, y) } else { (x, y + k) })
+}
+
+/// The strict-order configuration the `--state` tests run.
+fn state_config(
+    w: usize,
+    h: usize,
+    tile: usize,
+    threads: usize,
+    min_area: f64,
+) -> landing_sites::RunConfig {
+    use landing_sites::{engine::progress::Mode, RunConfig, Threads};
+    let params = Params::new(10.0, 0.5, min_area, Connectivity::Eight, Order::Strict).unwrap();
+    let cs = CellSize::new(1.0, 1.0).unwrap();
+    RunConfig::new(
+        w,
+        h,
+        params,
+        cs,
+        tile,
+        Threads::new(threads).unwrap(),
+        Mode::Quiet,
+    )
+    .unwrap()
+}
+
+/// The engine on `scratch` (a state's), checked against a clean run in memory: the same map,
+/// class counts and zones. Returns its stats.
+fn equals_a_clean_run(
+    cfg: &landing_sites::RunConfig,
+    inputs: &MemoryInputs,
+    scratch: &landing_sites::engine::DirScratch,
+    round: usize,
+) -> Result<landing_sites::engine::RunStats, TestCaseError> {
+    let mut writer = landing_sites::engine::memory::MemoryWriter::new(inputs.width, inputs.height);
+    let stats = landing_sites::engine::run(cfg, inputs, scratch, &mut writer).unwrap();
+    let (tile, threads) = (cfg.grid.tile_size(), cfg.threads.get());
+    let (want, want_stats) = run_in_memory(inputs, &cfg.params, cfg.cell, tile, threads).unwrap();
+    prop_assert_eq!(&writer.classes, &want, "round {} tile {}", round, tile);
+    prop_assert_eq!(stats.class_counts, want_stats.class_counts);
+    prop_assert_eq!(stats.zones, want_stats.zones);
+    Ok(stats)
 }
 
 proptest! {
@@ -438,23 +481,18 @@ proptest! {
         threads in 1usize..=2,
         min_area in 20.0f64..300.0,
     ) {
-        use landing_sites::engine::{memory::MemoryWriter, DirScratch};
-        use landing_sites::{engine::progress::Mode, RunConfig, Threads};
-        let params = Params::new(10.0, 0.5, min_area, Connectivity::Eight, Order::Strict).unwrap();
-        let cs = CellSize::new(1.0, 1.0).unwrap();
-        let cfg = RunConfig::new(w, h, params, cs, tile, Threads::new(threads).unwrap(), Mode::Quiet)
-            .unwrap();
+        use landing_sites::engine::DirScratch;
+        let cfg = state_config(w, h, tile, threads, min_area);
         let grid = cfg.grid;
         let dir = tempfile::tempdir().unwrap();
         let mut walls_now = first.clone();
         let mut keys: Vec<u64> = (0..grid.len() as u64).collect();
         for (round, added) in std::iter::once(Vec::new()).chain(rounds).enumerate() {
             // Every tile whose padded window an added wall's pixels touch gets a new key.
-            for &(x, y, across, len) in &added {
+            for wall in &added {
                 for id in grid.tiles() {
                     let c = grid.core(id);
-                    let touches = (0..len).any(|k| {
-                        let (px, py) = if across { (x + k, y) } else { (x, y + k) };
+                    let touches = wall_pixels(wall).any(|(px, py)| {
                         px + 1 >= c.x && px <= c.x + c.w && py + 1 >= c.y && py <= c.y + c.h
                     });
                     if touches {
@@ -466,12 +504,7 @@ proptest! {
             let dsm = walls(w, h, &walls_now);
             let inputs = MemoryInputs { width: w, height: h, dsm: dsm.clone(), dtm: vec![0.0; w * h] };
             let scratch = DirScratch::with_keys(dir.path(), keys.clone()).unwrap();
-            let mut writer = MemoryWriter::new(w, h);
-            let stats = landing_sites::engine::run(&cfg, &inputs, &scratch, &mut writer).unwrap();
-            let (want, want_stats) = run_in_memory(&inputs, &params, cs, tile, threads).unwrap();
-            prop_assert_eq!(&writer.classes, &want, "round {} tile {}", round, tile);
-            prop_assert_eq!(stats.class_counts, want_stats.class_counts);
-            prop_assert_eq!(stats.zones, want_stats.zones);
+            let stats = equals_a_clean_run(&cfg, &inputs, &scratch, round)?;
             if round > 0 {
                 prop_assert!(stats.tiles_reused > 0 || keys.iter().all(|&k| k >= 1000));
             }
@@ -503,12 +536,8 @@ proptest! {
         threads in 1usize..=2,
         min_area in 20.0f64..300.0,
     ) {
-        use landing_sites::engine::{memory::MemoryWriter, DirScratch};
-        use landing_sites::{engine::progress::Mode, RunConfig, Threads};
-        let params = Params::new(10.0, 0.5, min_area, Connectivity::Eight, Order::Strict).unwrap();
-        let cs = CellSize::new(1.0, 1.0).unwrap();
-        let cfg = RunConfig::new(w, h, params, cs, tile, Threads::new(threads).unwrap(), Mode::Quiet)
-            .unwrap();
+        use landing_sites::engine::DirScratch;
+        let cfg = state_config(w, h, tile, threads, min_area);
         let grid = cfg.grid;
         let dir = tempfile::tempdir().unwrap();
         let mut walls_now = first.clone();
@@ -516,13 +545,11 @@ proptest! {
         let mut before = walls(w, h, &walls_now);
         for (round, (added, lost)) in std::iter::once((Vec::new(), None)).chain(rounds).enumerate() {
             let mut expect = std::collections::BTreeSet::new();
-            for &(x, y, across, len) in &added {
+            for wall in &added {
                 for id in grid.tiles() {
                     let c = grid.core(id);
-                    let touches = (0..len).any(|k| {
-                        let (px, py) = if across { (x + k, y) } else { (x, y + k) };
-                        px >= c.x && px < c.x + c.w && py >= c.y && py < c.y + c.h
-                    });
+                    let touches = wall_pixels(wall)
+                        .any(|(px, py)| px >= c.x && px < c.x + c.w && py >= c.y && py < c.y + c.h);
                     if touches {
                         keys[grid.index(id)] += 1000 * (round as u64 + 1);
                         expect.insert(grid.index(id));
@@ -555,12 +582,7 @@ proptest! {
             before = dsm.clone();
             let inputs = MemoryInputs { width: w, height: h, dsm: dsm.clone(), dtm: vec![0.0; w * h] };
             let scratch = DirScratch::with_rims(dir.path(), grid, keys.clone()).unwrap();
-            let mut writer = MemoryWriter::new(w, h);
-            let stats = landing_sites::engine::run(&cfg, &inputs, &scratch, &mut writer).unwrap();
-            let (want, want_stats) = run_in_memory(&inputs, &params, cs, tile, threads).unwrap();
-            prop_assert_eq!(&writer.classes, &want, "round {} tile {}", round, tile);
-            prop_assert_eq!(stats.class_counts, want_stats.class_counts);
-            prop_assert_eq!(stats.zones, want_stats.zones);
+            let stats = equals_a_clean_run(&cfg, &inputs, &scratch, round)?;
             if round > 0 {
                 prop_assert_eq!(stats.tiles_computed as usize, expect.len(), "round {} expected {:?}", round, expect);
             }

@@ -112,6 +112,19 @@ pub enum GridError {
     Empty(usize, usize),
 }
 
+/// The eight neighbour directions `(row, col)` of a tile, in row-major order (the order of
+/// every per-neighbour array: `stitch`, `rim`).
+pub const AROUND: [(isize, isize); 8] = [
+    (-1, -1),
+    (-1, 0),
+    (-1, 1),
+    (0, -1),
+    (0, 1),
+    (1, -1),
+    (1, 0),
+    (1, 1),
+];
+
 /// Smallest tile side accepted.
 pub const MIN_TILE: usize = 3;
 /// Largest tile side accepted (keeps one tile's buffers within a few GiB and labels within u32).

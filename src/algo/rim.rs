@@ -13,16 +13,7 @@
 //! order (the grid's tiles in one row share their height, in one column their width).
 
 /// The eight directions `(row, col)` of a tile's neighbours, in the order of every array here.
-pub const DIRS: [(isize, isize); 8] = [
-    (-1, -1),
-    (-1, 0),
-    (-1, 1),
-    (0, -1),
-    (0, 1),
-    (1, -1),
-    (1, 0),
-    (1, 1),
-];
+pub use crate::algo::grid::AROUND as DIRS;
 
 /// Index in [`DIRS`] of the opposite direction: the piece a neighbour keeps for us.
 pub fn opposite(d: usize) -> usize {

@@ -48,17 +48,7 @@ struct Completion {
     done: Vec<u32>,
 }
 
-/// The 8 neighbour directions.
-const AROUND: [(isize, isize); 8] = [
-    (-1, -1),
-    (-1, 0),
-    (-1, 1),
-    (0, -1),
-    (0, 1),
-    (1, -1),
-    (1, 0),
-    (1, 1),
-];
+use crate::algo::grid::AROUND;
 
 impl Stitcher {
     pub fn new(grid: TileGrid, connectivity: Connectivity, tolerance: Option<f32>) -> Self {
