@@ -6,7 +6,7 @@
 
 use std::collections::HashMap;
 
-use crate::algo::grid::{TileGrid, TileId};
+use crate::algo::grid::{TileGrid, TileId, AROUND};
 use crate::algo::label::Perimeter;
 use crate::algo::params::{CellSize, Connectivity, Params};
 use crate::algo::tile::Seams;
@@ -47,8 +47,6 @@ struct Completion {
     /// Roots completed since [`Stitcher::take_completed`] was last called.
     done: Vec<u32>,
 }
-
-use crate::algo::grid::AROUND;
 
 impl Stitcher {
     pub fn new(grid: TileGrid, connectivity: Connectivity, tolerance: Option<f32>) -> Self {

@@ -325,14 +325,7 @@ pub fn zone_pass<Z: ZoneSource>(
                     continue;
                 }
                 let s = std::time::Instant::now();
-                let (stats, polys) = seam_polygons(merged)?;
-                let w = std::time::Instant::now();
-                emit(Zone {
-                    id: zone_id(stats.first, width),
-                    stats: &stats,
-                    polygons: &polys,
-                })?;
-                writing += w.elapsed();
+                writing += emit_seam_zone(seam_polygons(merged)?, width, emit)?;
                 seam_time += s.elapsed();
                 count += 1;
             }
@@ -387,18 +380,26 @@ fn emit_in_parallel(
         let built: Vec<Result<(ZoneStats, Vec<Polygon>)>> =
             pool.install(|| batch.into_par_iter().map(seam_polygons).collect());
         for b in built {
-            let (stats, polys) = b?;
-            let w = std::time::Instant::now();
-            emit(Zone {
-                id: zone_id(stats.first, width),
-                stats: &stats,
-                polygons: &polys,
-            })?;
-            writing += w.elapsed();
+            writing += emit_seam_zone(b?, width, emit)?;
             count += 1;
         }
     }
     Ok((count, writing))
+}
+
+/// Emits a zone crossing seams; returns the time it took.
+fn emit_seam_zone(
+    (stats, polys): (ZoneStats, Vec<Polygon>),
+    width: usize,
+    emit: &mut dyn FnMut(Zone<'_>) -> Result<()>,
+) -> Result<std::time::Duration> {
+    let w = std::time::Instant::now();
+    emit(Zone {
+        id: zone_id(stats.first, width),
+        stats: &stats,
+        polygons: &polys,
+    })?;
+    Ok(w.elapsed())
 }
 
 /// A zone's parts (by stitch node) taken out of the open ones and merged: statistics and
