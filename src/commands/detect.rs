@@ -777,7 +777,9 @@ fn cog_writer<'a>(
         }
         let threads = cfg.threads.get();
         let (co, mode) = (&args.creation_options, args.progress);
-        cog::write_cog(src, dst, threads, co, (mode, stop))
+        let seconds = cog::write_cog(src, dst, threads, co, (mode, stop))?;
+        crate::engine::atomic::flush_soon(dst);
+        Ok(seconds)
     }
 }
 
@@ -893,6 +895,7 @@ fn zones_step(
         place,
         (reuse, Some(scratch), tiles_done),
     )?;
+    crate::engine::atomic::flush_soon(&tmp);
     log::info!(
         "zones: {} written{}",
         d.zones,

@@ -29,6 +29,18 @@ pub fn write(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// Starts putting a finished file's data on disk, on a thread of its own that nothing waits
+/// for: [`Staged::commit`]'s `fdatasync` of it then has less or nothing left to wait for. Errors
+/// are the commit's to report.
+pub fn flush_soon(path: &Path) {
+    let path = path.to_path_buf();
+    std::thread::spawn(move || {
+        if let Ok(f) = std::fs::File::open(&path) {
+            let _ = f.sync_data();
+        }
+    });
+}
+
 /// Outputs made complete on disk first and renamed into place together at the end, so a
 /// failure before [`Staged::commit`] leaves every previous output untouched: each file is
 /// staged under a temporary name beside its target (a rename never crosses filesystems), and
@@ -81,12 +93,50 @@ impl Staged {
             .push((tmp.into_temp_path(), target.to_path_buf()));
     }
 
-    /// Renames every staged file into place, in the order staged.
+    /// Renames every staged file into place, in the order staged. Each file's data is on
+    /// disk first (`fdatasync`, all at once on their own threads), and their folders are
+    /// synced after the renames: after a power loss an output is the previous one or the new
+    /// one, never a file of the right name and size whose blocks never reached the disk (which
+    /// `--state` would then take for the published map). On ext4 this costs little: a rename
+    /// over a file flushes the renamed one anyway (`auto_da_alloc`; 23 ms of a 31 MB
+    /// GeoPackage by `strace -tt`, against 21–25 ms to `fdatasync` it).
     pub fn commit(self) -> Result<()> {
+        std::thread::scope(|s| {
+            let syncs: Vec<_> = self
+                .files
+                .iter()
+                .map(|(tmp, target)| {
+                    s.spawn(move || {
+                        std::fs::File::open(tmp)
+                            .and_then(|f| f.sync_data())
+                            .map_err(|e| Error::io(format!("writing {}", target.display()), e))
+                    })
+                })
+                .collect();
+            syncs.into_iter().try_for_each(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(Error::Internal("syncing an output panicked".into())))
+            })
+        })?;
+        let mut dirs: Vec<std::path::PathBuf> = Vec::new();
         for (tmp, target) in self.files {
             tmp.persist(&target).map_err(|e| {
                 Error::io(format!("moving {} into place", target.display()), e.error)
             })?;
+            let dir = match target.parent() {
+                Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+                _ => std::path::PathBuf::from("."),
+            };
+            if !dirs.contains(&dir) {
+                dirs.push(dir);
+            }
+        }
+        // The renames themselves on disk; the outputs are in place already, so a folder that
+        // cannot be synced (some network filesystems) is not a failure of the run.
+        for d in dirs {
+            if let Err(e) = std::fs::File::open(&d).and_then(|f| f.sync_all()) {
+                log::warn!("syncing the folder {}: {e}", d.display());
+            }
         }
         Ok(())
     }
