@@ -34,6 +34,17 @@ fn scene(dir: &Path, seed: &str) -> PathBuf {
 }
 
 fn detect(sc: &Path, out: &Path, state: Option<&Path>, extra: &[&str]) -> std::process::Output {
+    detect_tiled(sc, out, state, Some("128"), extra)
+}
+
+/// `detect` on the scene's folders with `--tile-size tile` (`None`: the tool's choice).
+fn detect_tiled(
+    sc: &Path,
+    out: &Path,
+    state: Option<&Path>,
+    tile: Option<&str>,
+    extra: &[&str],
+) -> std::process::Output {
     let dsm = sc.join("dsm");
     let dtm = sc.join("dtm");
     let mut a = vec![
@@ -44,9 +55,10 @@ fn detect(sc: &Path, out: &Path, state: Option<&Path>, extra: &[&str]) -> std::p
         s(&dtm),
         "--out",
         s(out),
-        "--tile-size",
-        "128",
     ];
+    if let Some(t) = tile {
+        a.extend(["--tile-size", t]);
+    }
     if let Some(st) = state {
         a.extend(["--state", s(st)]);
     }
@@ -511,18 +523,8 @@ fn a_changed_file_recomputes_the_tiles_it_covers_and_the_rings_it_reaches() {
         t.path().join("state"),
         t.path().join("zones.gpkg"),
     );
-    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
     let go = |out: &Path, state: Option<&Path>, zones: &Path, sj: &Path| {
-        let mut a = vec![
-            "detect",
-            "--dsm",
-            s(&dsm),
-            "--dtm",
-            s(&dtm),
-            "--out",
-            s(out),
-            "--tile-size",
-            "200",
+        let extra = [
             "--zones",
             s(zones),
             "--min-area",
@@ -531,10 +533,7 @@ fn a_changed_file_recomputes_the_tiles_it_covers_and_the_rings_it_reaches() {
             "--summary",
             s(sj),
         ];
-        if let Some(st) = state {
-            a.extend(["--state", s(st)]);
-        }
-        let o = run(&a);
+        let o = detect_tiled(&sc, out, state, Some("200"), &extra);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         summary(sj)
     };
@@ -567,34 +566,12 @@ fn a_changed_file_recomputes_the_tiles_it_covers_and_the_rings_it_reaches() {
     // Without --tile-size, a --state run on a folder of 400 px files on one grid tiles by
     // 1200 px (the multiple of the files nearest 1024); without --state, the default.
     let sj = t.path().join("auto.json");
-    let o = run(&[
-        "detect",
-        "--dsm",
-        s(&sc.join("dsm")),
-        "--dtm",
-        s(&sc.join("dtm")),
-        "--out",
-        s(&t.path().join("auto.tif")),
-        "--state",
-        s(&t.path().join("auto")),
-        "-q",
-        "--summary",
-        s(&sj),
-    ]);
+    let (auto, plain) = (t.path().join("auto.tif"), t.path().join("plain.tif"));
+    let extra = ["-q", "--summary", s(&sj)];
+    let o = detect_tiled(&sc, &auto, Some(&t.path().join("auto")), None, &extra);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(summary(&sj)["tile_size"].as_u64(), Some(1200));
-    let o = run(&[
-        "detect",
-        "--dsm",
-        s(&sc.join("dsm")),
-        "--dtm",
-        s(&sc.join("dtm")),
-        "--out",
-        s(&t.path().join("plain.tif")),
-        "-q",
-        "--summary",
-        s(&sj),
-    ]);
+    let o = detect_tiled(&sc, &plain, None, None, &extra);
     assert!(o.status.success());
     assert_eq!(summary(&sj)["tile_size"].as_u64(), Some(1024));
 }
