@@ -9,7 +9,9 @@ use proptest::prelude::*;
 
 mod common;
 use common::radius_oracle as oracle;
-use common::zones::{components, covers, quiet, reader, zones_kept, zones_on, MemoryStore, Zones};
+use common::zones::{
+    components, covers, quiet, reader, zones_kept, zones_on, zones_spilling, MemoryStore, Zones,
+};
 
 fn classes() -> impl Strategy<Value = (usize, usize, Vec<u8>)> {
     (1usize..40, 1usize..40).prop_flat_map(|(w, h)| {
@@ -63,12 +65,16 @@ proptest! {
 
     #[test]
     fn parallel_zones_equal_one_thread_and_outline_exactly_their_pixels(
-        (w, h, c) in classes(), tile in 3usize..30, threads in 2usize..5, four in any::<bool>()
+        (w, h, c) in classes(), tile in 3usize..30, threads in 2usize..5, four in any::<bool>(),
+        budget in 0usize..400
     ) {
         let conn = if four { Connectivity::Four } else { Connectivity::Eight };
         let one = zones_on(&c, w, h, tile, 1, conn);
         let many = zones_on(&c, w, h, tile, threads, conn);
         prop_assert_eq!(&many, &one, "ids, statistics and polygons");
+        // Outline pieces of open zones beyond `budget` bytes through the spill file.
+        let spilled = zones_spilling(&c, (w, h), (tile, threads), conn, budget);
+        prop_assert_eq!(&spilled, &one, "the same zones through the spill file");
         // Other tiles, same zones with the same ids (emitted in another order).
         let whole = zones_on(&c, w, h, w.max(h).max(3), 1, conn);
         let key = |z: &Zones| {

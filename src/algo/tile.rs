@@ -316,7 +316,7 @@ pub(crate) fn unseal(magic: &[u8; 8], bytes: &[u8]) -> Result<Vec<u8>, DecodeErr
 
 /// XXH3 (64 bits): detects torn or corrupted scratch files at memory speed (FNV's
 /// byte-at-a-time loop cost a rerun more than reading them).
-fn checksum(bytes: &[u8]) -> u64 {
+pub(crate) fn checksum(bytes: &[u8]) -> u64 {
     twox_hash::XxHash3_64::oneshot(bytes)
 }
 

@@ -5,7 +5,7 @@
 use crate::algo::grid::TileId;
 use crate::algo::label::Perimeter;
 use crate::algo::outline::{Chain, Dir, Outline, Polygon, Pt};
-use crate::algo::tile::{seal, unseal, DecodeError, Reader, Seams};
+use crate::algo::tile::{checksum, seal, unseal, DecodeError, Reader, Seams};
 use crate::algo::zones::{ZonePart, ZoneStats, ZoneTile};
 
 /// 03: XXH3 checksums; 02: slope sums through `slope::atan_nonneg` (zones kept by an older
@@ -32,6 +32,18 @@ impl Writer {
         for &(x, y) in v {
             self.0.extend_from_slice(&x.to_le_bytes());
             self.0.extend_from_slice(&y.to_le_bytes());
+        }
+    }
+    fn outline(&mut self, o: &Outline) {
+        self.u64(o.rings.len() as u64);
+        for r in &o.rings {
+            self.pts(r);
+        }
+        self.u64(o.chains.len() as u64);
+        for c in &o.chains {
+            self.pts(&c.pts);
+            self.u64(c.first as u64);
+            self.u64(c.next as u64);
         }
     }
     fn stats(&mut self, z: &ZoneStats) {
@@ -82,6 +94,18 @@ impl Reader<'_> {
             max_d2: self.f64()?,
         })
     }
+    fn outline(&mut self) -> Result<Outline, DecodeError> {
+        let mut outline = Outline::default();
+        for _ in 0..self.len()? {
+            outline.rings.push(self.pts()?);
+        }
+        for _ in 0..self.len()? {
+            let pts = self.pts()?;
+            let (first, next) = (self.dir()?, self.dir()?);
+            outline.chains.push(Chain { pts, first, next });
+        }
+        Ok(outline)
+    }
     fn dir(&mut self) -> Result<Dir, DecodeError> {
         Ok(match self.u64()? {
             0 => Dir::E,
@@ -111,16 +135,7 @@ pub fn encode(t: &ZoneTile) -> Vec<u8> {
     w.u64(t.seam_parts.len() as u64);
     for part in &t.seam_parts {
         w.stats(&part.stats);
-        w.u64(part.outline.rings.len() as u64);
-        for r in &part.outline.rings {
-            w.pts(r);
-        }
-        w.u64(part.outline.chains.len() as u64);
-        for c in &part.outline.chains {
-            w.pts(&c.pts);
-            w.u64(c.first as u64);
-            w.u64(c.next as u64);
-        }
+        w.outline(&part.outline);
     }
     let s = &t.seams;
     w.u64(s.id.row as u64);
@@ -158,15 +173,7 @@ pub fn decode(bytes: &[u8]) -> Result<ZoneTile, DecodeError> {
     let mut seam_parts = Vec::new();
     for _ in 0..r.len()? {
         let stats = r.stats()?;
-        let mut outline = Outline::default();
-        for _ in 0..r.len()? {
-            outline.rings.push(r.pts()?);
-        }
-        for _ in 0..r.len()? {
-            let pts = r.pts()?;
-            let (first, next) = (r.dir()?, r.dir()?);
-            outline.chains.push(Chain { pts, first, next });
-        }
+        let outline = r.outline()?;
         seam_parts.push(ZonePart { stats, outline });
     }
     let id = TileId {
@@ -196,6 +203,30 @@ pub fn decode(bytes: &[u8]) -> Result<ZoneTile, DecodeError> {
             clear: vec![0; n],
         },
     })
+}
+
+/// An outline piece as the zones pass spills it (`engine::spill`): `checksum, payload`, not
+/// compressed, since it is read back within the run (at memory speed, where lz4 would cost
+/// the seam step's one thread as much again).
+pub fn encode_outline(o: &Outline) -> Vec<u8> {
+    let mut w = Writer(vec![0; 8]);
+    w.outline(o);
+    let sum = checksum(&w.0[8..]);
+    w.0[..8].copy_from_slice(&sum.to_le_bytes());
+    w.0
+}
+
+/// The piece back from [`encode_outline`]'s bytes; any damage is an error.
+pub fn decode_outline(bytes: &[u8]) -> Result<Outline, DecodeError> {
+    if bytes.len() < 8 || checksum(&bytes[8..]).to_le_bytes() != bytes[..8] {
+        return Err(DecodeError::Checksum);
+    }
+    let mut r = Reader { b: bytes, at: 8 };
+    let o = r.outline()?;
+    if r.at != bytes.len() {
+        return Err(DecodeError::Malformed("trailing bytes"));
+    }
+    Ok(o)
 }
 
 #[cfg(test)]
@@ -265,6 +296,28 @@ mod tests {
         for t in &tiles {
             assert_eq!(&decode(&encode(t)).unwrap(), t);
         }
+    }
+
+    #[test]
+    fn outline_pieces_round_trip_and_damage_is_an_error() {
+        let pieces: Vec<Outline> = tiles()
+            .into_iter()
+            .flat_map(|t| t.seam_parts.into_iter().map(|p| p.outline))
+            .collect();
+        assert!(pieces
+            .iter()
+            .any(|o| !o.chains.is_empty() && !o.rings.is_empty()));
+        for o in &pieces {
+            let bytes = encode_outline(o);
+            assert_eq!(&decode_outline(&bytes).unwrap(), o);
+            for at in [0, 9, bytes.len() - 1] {
+                let mut b = bytes.clone();
+                b[at] ^= 0x10;
+                assert_eq!(decode_outline(&b), Err(DecodeError::Checksum));
+            }
+            assert!(decode_outline(&bytes[..bytes.len() - 4]).is_err());
+        }
+        assert!(decode_outline(b"short").is_err());
     }
 
     #[test]

@@ -139,6 +139,13 @@ pub fn write_zones(
         mode: cfg.progress,
         open_zones: &open_zones,
         reuse,
+        // Beside the zones file being written: the run's work directory.
+        spill: Some((
+            out.parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .unwrap_or(Path::new(".")),
+            crate::engine::spill::BUDGET,
+        )),
         tiles_done,
     };
     let srs = match &georef.wkt {

@@ -28,6 +28,8 @@ pub mod progress;
 pub mod radius;
 /// Where first-pass results wait for the second pass: in memory or one file per tile.
 pub mod scratch;
+/// Outline pieces of zones open across seams: in memory up to a budget, then in a file.
+pub mod spill;
 /// Locked work directories, and the sweep that removes killed runs' leftovers.
 pub mod workdir;
 /// The `--zones` statistics and zone ids as two kernels on the driver.

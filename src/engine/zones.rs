@@ -22,10 +22,11 @@ use crate::algo::outline::{assemble, close_chains, simple_rings, Outline, Polygo
 use crate::algo::params::{CellSize, Connectivity};
 use crate::algo::stitch::Stitcher;
 use crate::algo::tile::{fnv, Seams};
-use crate::algo::zones::{self, ZonePart, ZoneStats, ZoneTile};
+use crate::algo::zones::{self, ZoneStats, ZoneTile};
 use crate::engine::config::Threads;
 use crate::engine::driver::{drive_tiles, Progress};
 use crate::engine::progress::Mode;
+use crate::engine::spill::{self, OpenParts};
 use crate::engine::ClassSource;
 use crate::error::{Error, Result};
 
@@ -116,6 +117,10 @@ pub struct ZoneRun<'a, Z> {
     pub open_zones: &'a (dyn Fn() -> Result<Z> + Sync),
     /// Zones kept from an earlier run (`--state`), or `None`.
     pub reuse: Option<ZoneReuse<'a>>,
+    /// Where outline pieces of zones open across seams go beyond how many bytes of them stay
+    /// in memory (an unnamed file in that folder; see [`spill`], [`spill::BUDGET`]); `None`
+    /// keeps them all in memory.
+    pub spill: Option<(&'a std::path::Path, usize)>,
     /// Called once when every tile is done, before the zones crossing seams are joined on
     /// fewer threads than the tiles used (`detect` starts writing the COG then).
     pub tiles_done: TilesDone<'a>,
@@ -271,11 +276,15 @@ pub fn zone_pass<Z: ZoneSource>(
     // all its neighbours), so the pass holds only the zones still open across the tiles
     // being read, not every seam zone of the raster until the last tile.
     let mut stitcher = Stitcher::tracking_completion(grid, conn);
-    let mut open_parts: HashMap<u32, ZonePart> = HashMap::new();
+    // Their outline pieces beyond a budget wait on disk (see `spill`).
+    let mut open_parts = match run.spill {
+        Some((dir, budget)) => OpenParts::new(Some(dir), budget),
+        None => OpenParts::new(None, usize::MAX),
+    };
     let mut next_node = 0u32;
     let mut arrived = 0usize;
     // Those the last tile completes (the largest often are) are built on every thread below.
-    let mut last: Vec<(ZoneStats, Outline)> = Vec::new();
+    let mut last: Vec<Vec<u32>> = Vec::new();
     let (mut count, mut seam_zones) = (0u64, 0usize);
     let (t0, mut seam_time, mut writing) = (
         std::time::Instant::now(),
@@ -312,19 +321,19 @@ pub fn zone_pass<Z: ZoneSource>(
                 count += 1;
             }
             for part in t.seam_parts {
-                open_parts.insert(next_node, part);
+                open_parts.insert(next_node, part)?;
                 next_node += 1;
             }
             stitcher.add(t.seams);
             arrived += 1;
             for (_, nodes) in stitcher.take_completed() {
-                let merged = merge_parts(&mut open_parts, &nodes);
                 seam_zones += 1;
                 if arrived == grid.len() {
-                    last.push(merged);
+                    last.push(nodes);
                     continue;
                 }
                 let s = std::time::Instant::now();
+                let merged = open_parts.take(&nodes)?;
                 writing += emit_seam_zone(seam_polygons(merged)?, width, emit)?;
                 seam_time += s.elapsed();
                 count += 1;
@@ -332,10 +341,10 @@ pub fn zone_pass<Z: ZoneSource>(
             Ok(())
         },
     )?;
-    if !open_parts.is_empty() {
+    let left = open_parts.len() - last.iter().map(Vec::len).sum::<usize>();
+    if left != 0 {
         return Err(Error::Internal(format!(
-            "{} zone parts left open after the last tile",
-            open_parts.len()
+            "{left} zone parts left open after the last tile"
         )));
     }
     crate::engine::release_memory();
@@ -344,7 +353,15 @@ pub fn zone_pass<Z: ZoneSource>(
     }
     // The last tile's zones: outlines closed and cut into polygons on every thread.
     let t = std::time::Instant::now();
-    let (n, w) = emit_in_parallel(run.threads, last, width, emit)?;
+    let (n, w) = emit_in_parallel(run.threads, (last, &mut open_parts), width, emit)?;
+    let spilled = open_parts.stats();
+    if spilled.written > 0 {
+        log::info!(
+            "zones: {:.1} MB of outline pieces went through the spill file, at most {:.1} MB at once",
+            spilled.written as f64 / 1e6,
+            spilled.peak as f64 / 1e6
+        );
+    }
     count += n;
     writing += w;
     seam_time += t.elapsed();
@@ -358,11 +375,13 @@ pub fn zone_pass<Z: ZoneSource>(
     Ok(count)
 }
 
-/// Zones crossing seams, built a batch at a time on `threads` threads (the largest zones are
-/// these) and emitted in order. Returns how many and the time spent emitting.
+/// Zones crossing seams (by their parts' nodes), built a batch at a time on `threads` threads
+/// (the largest zones are these) and emitted in order. A batch holds at most [`SEAM_BATCH`]
+/// zones and, unless it is one zone, [`spill::BUDGET`] bytes of outline pieces. Returns how
+/// many and the time spent emitting.
 fn emit_in_parallel(
     threads: crate::engine::config::Threads,
-    zones: Vec<(ZoneStats, Outline)>,
+    (zones, parts): (Vec<Vec<u32>>, &mut OpenParts),
     width: usize,
     emit: &mut dyn FnMut(Zone<'_>) -> Result<()>,
 ) -> Result<(u64, std::time::Duration)> {
@@ -371,9 +390,18 @@ fn emit_in_parallel(
         .build()
         .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
     let (mut count, mut writing) = (0u64, std::time::Duration::ZERO);
-    let mut zones = zones.into_iter();
+    let mut zones = zones.into_iter().peekable();
     loop {
-        let batch: Vec<(ZoneStats, Outline)> = zones.by_ref().take(SEAM_BATCH).collect();
+        let (mut batch, mut bytes) = (Vec::new(), 0usize);
+        while let Some(nodes) = zones.peek() {
+            let b = parts.bytes(nodes);
+            if batch.len() == SEAM_BATCH || (!batch.is_empty() && bytes + b > spill::BUDGET) {
+                break;
+            }
+            bytes += b;
+            batch.push(parts.take(nodes)?);
+            zones.next();
+        }
         if batch.is_empty() {
             break;
         }
@@ -399,23 +427,14 @@ fn emit_seam_zone(
         stats: &stats,
         polygons: &polys,
     })?;
-    Ok(w.elapsed())
-}
-
-/// A zone's parts (by stitch node) taken out of the open ones and merged: statistics and
-/// outline pieces, in node order.
-fn merge_parts(open: &mut HashMap<u32, ZonePart>, nodes: &[u32]) -> (ZoneStats, Outline) {
-    let mut stats: Option<ZoneStats> = None;
-    let mut outline = Outline::default();
-    for node in nodes {
-        let p = open.remove(node).expect("each node in one zone");
-        match &mut stats {
-            Some(s) => s.merge(&p.stats),
-            None => stats = Some(p.stats),
-        }
-        outline.append(p.outline);
+    drop(polys);
+    if stats.pixels >= BIG_ZONE_PX {
+        // What building and writing a large zone took (its vertices three times over: as
+        // polygons, as an OGR geometry, as the file's blob) is returned now, not kept free
+        // among the tiles' buffers until the next large zone reuses part of it.
+        crate::engine::release_memory();
     }
-    (stats.expect("a zone has a node"), outline)
+    Ok(w.elapsed())
 }
 
 /// One tile's zones: kept ones when still valid (`run.reuse`), else computed (and kept).
@@ -510,6 +529,7 @@ pub fn zone_stats(
             mode: Mode::Quiet,
             open_zones: &open,
             reuse: None,
+            spill: None,
             tiles_done: None,
         },
         &mut |z| {

@@ -532,6 +532,38 @@ pub mod zones {
         conn: Connectivity,
         store: Option<(&MemoryStore, u64, usize)>,
     ) -> (Zones, u64) {
+        zones_with(c, (w, h), (tile, threads), conn, (store, None))
+    }
+
+    /// [`zones_on`] with the zones pass's open outline pieces beyond `budget` bytes spilled to
+    /// an unnamed file (`engine::spill`).
+    pub fn zones_spilling(
+        c: &[u8],
+        (w, h): (usize, usize),
+        (tile, threads): (usize, usize),
+        conn: Connectivity,
+        budget: usize,
+    ) -> Zones {
+        let dir = tempfile::tempdir().unwrap();
+        let z = zones_with(
+            c,
+            (w, h),
+            (tile, threads),
+            conn,
+            (None, Some((dir.path(), budget))),
+        );
+        z.0
+    }
+
+    type Kept<'a> = Option<(&'a MemoryStore, u64, usize)>;
+
+    fn zones_with(
+        c: &[u8],
+        (w, h): (usize, usize),
+        (tile, threads): (usize, usize),
+        conn: Connectivity,
+        (store, spill): (Kept<'_>, Option<(&std::path::Path, usize)>),
+    ) -> (Zones, u64) {
         let grid = TileGrid::new(w, h, tile).unwrap();
         let slope: Vec<f64> = (0..w * h).map(|i| ((i * 37) % 23) as f64 * 0.5).collect();
         let slope = &slope;
@@ -570,6 +602,7 @@ pub mod zones {
                 store: s,
                 reused: Default::default(),
             }),
+            spill,
             tiles_done: Some(&tiles_done),
         };
         let mut zones = Vec::new();
