@@ -248,14 +248,16 @@ impl<W: crate::engine::ClassWriter> crate::engine::ClassWriter for KeyedWriter<'
     }
 }
 
-/// One finished zone: its id, statistics and polygons (pixel corners).
-pub struct Zone<'a> {
+/// One finished zone: its id, statistics and polygons (pixel corners), handed over whole so
+/// that the writer can free the polygons once it has their geometry (the largest zones have
+/// millions of vertices).
+pub struct Zone {
     /// `1 + row × width + column` of the zone's first pixel in row-major order: the same for
     /// every tile size and thread count, and from night to night for a zone that did not
     /// change (a service may keep it as a reference; see [`zone_id`]).
     pub id: u64,
-    pub stats: &'a ZoneStats,
-    pub polygons: &'a [Polygon],
+    pub stats: ZoneStats,
+    pub polygons: Vec<Polygon>,
 }
 
 /// A zone's id from its first pixel `(row, col)` on a raster `width` pixels wide.
@@ -268,7 +270,7 @@ pub fn zone_id(first: (u32, u32), width: usize) -> u64 {
 /// grid order, then zones crossing seams. Returns the zone count.
 pub fn zone_pass<Z: ZoneSource>(
     run: &ZoneRun<'_, Z>,
-    emit: &mut dyn FnMut(Zone<'_>) -> Result<()>,
+    emit: &mut dyn FnMut(Zone) -> Result<()>,
 ) -> Result<u64> {
     let (grid, conn) = (run.grid, run.connectivity);
     let all: Vec<usize> = (0..grid.len()).collect();
@@ -312,7 +314,7 @@ pub fn zone_pass<Z: ZoneSource>(
         &open,
         &kernel,
         &mut |t: ZoneTile| {
-            for (stats, polygons) in &t.interior {
+            for (stats, polygons) in t.interior {
                 emit(Zone {
                     id: zone_id(stats.first, width),
                     stats,
@@ -383,7 +385,7 @@ fn emit_in_parallel(
     threads: crate::engine::config::Threads,
     (zones, parts): (Vec<Vec<u32>>, &mut OpenParts),
     width: usize,
-    emit: &mut dyn FnMut(Zone<'_>) -> Result<()>,
+    emit: &mut dyn FnMut(Zone) -> Result<()>,
 ) -> Result<(u64, std::time::Duration)> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads.get())
@@ -419,15 +421,14 @@ fn emit_in_parallel(
 fn emit_seam_zone(
     (stats, polys): (ZoneStats, Vec<Polygon>),
     width: usize,
-    emit: &mut dyn FnMut(Zone<'_>) -> Result<()>,
+    emit: &mut dyn FnMut(Zone) -> Result<()>,
 ) -> Result<std::time::Duration> {
     let w = std::time::Instant::now();
     emit(Zone {
         id: zone_id(stats.first, width),
-        stats: &stats,
-        polygons: &polys,
+        stats,
+        polygons: polys,
     })?;
-    drop(polys);
     if stats.pixels >= BIG_ZONE_PX {
         // What building and writing a large zone took (its vertices three times over: as
         // polygons, as an OGR geometry, as the file's blob) is returned now, not kept free
@@ -533,7 +534,7 @@ pub fn zone_stats(
             tiles_done: None,
         },
         &mut |z| {
-            zones.insert(z.stats.first, *z.stats);
+            zones.insert(z.stats.first, z.stats);
             Ok(())
         },
     )?;

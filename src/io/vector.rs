@@ -276,9 +276,9 @@ fn write_features<Z: ZoneSource>(
     };
     let cell_area = run.cell.area();
     let mut radii = Vec::new();
-    zone_pass(run, &mut |zone: Zone<'_>| {
+    zone_pass(run, &mut |zone: Zone| {
         let z = zone.stats;
-        if pixel_area2(zone.polygons) != 2 * z.pixels as i128 {
+        if pixel_area2(&zone.polygons) != 2 * z.pixels as i128 {
             return Err(Error::Internal(format!(
                 "zone {}: the outline's area is not its {} pixels",
                 zone.id, z.pixels
@@ -316,8 +316,12 @@ fn write_features<Z: ZoneSource>(
             Some(FieldValue::RealValue(ty)),
             Some(FieldValue::Integer64Value(z.pixels as i64)),
         ];
-        let geometry =
-            Geometry::from_wkb(&to_wkb(zone.polygons, &gt)).map_err(gdal_err("zone geometry"))?;
+        // Of a large zone's vertices, at most two copies at a time: polygons and WKB, WKB and
+        // OGR geometry, then OGR geometry and the file's blob while OGR writes it.
+        let wkb = to_wkb(&zone.polygons, &gt);
+        drop(zone.polygons);
+        let geometry = Geometry::from_wkb(&wkb).map_err(gdal_err("zone geometry"))?;
+        drop(wkb);
         write_feature(&zones, Some(geometry), &values)?;
         if let Some(points) = &points {
             let mut p = Geometry::empty(OGRwkbGeometryType::wkbPoint)

@@ -607,7 +607,7 @@ pub mod zones {
         };
         let mut zones = Vec::new();
         zone_pass(&run, &mut |z| {
-            zones.push((z.id, *z.stats, z.polygons.to_vec()));
+            zones.push((z.id, z.stats, z.polygons));
             Ok(())
         })
         .unwrap();
