@@ -16,7 +16,7 @@
 //! on the driver.
 
 use crate::algo::grid::{Rect, TileGrid, TileId};
-use crate::algo::label::{label, perimeter};
+use crate::algo::label::{label_counting, perimeter, ByteMask, Labels};
 use crate::algo::mask::class;
 use crate::algo::params::{CellSize, Connectivity};
 use crate::algo::stitch::SeamTable;
@@ -266,24 +266,66 @@ fn core_distances_in(classes: &[u8], win: Rect, core: Rect, cell: CellSize) -> V
 /// its column the nearest obstacle is (the ring of obstacles around the window counts; 0 on an
 /// obstacle). One sweep down and one up over the rows, in memory order.
 fn vertical_near(classes: &[u8], win: Rect, core: Rect) -> Vec<u32> {
+    vertical_near_as::<u32>(classes, win, core)
+}
+
+/// A count of rows: `u32`, or `i16` where the window is less than 32767 rows high (every count
+/// below its height, so exact). Signed 16-bit lanes are what baseline x86-64 (SSE2) compares
+/// and takes minima of in one instruction; unsigned ones need SSE4.1, so with `u16` or `u32`
+/// the disc test stayed scalar.
+trait Rows: Copy + Ord + Default {
+    fn inc(self) -> Self;
+    fn of(t: u32) -> Self;
+}
+
+impl Rows for u32 {
+    #[inline]
+    fn inc(self) -> Self {
+        self + 1
+    }
+    fn of(t: u32) -> Self {
+        t
+    }
+}
+
+impl Rows for i16 {
+    #[inline]
+    fn inc(self) -> Self {
+        self.saturating_add(1)
+    }
+    fn of(t: u32) -> Self {
+        i16::try_from(t).unwrap_or(i16::MAX)
+    }
+}
+
+/// [`vertical_near`] in `T`.
+fn vertical_near_as<T: Rows>(classes: &[u8], win: Rect, core: Rect) -> Vec<T> {
     let (w, h) = (win.w, win.h);
     let oy = core.y - win.y;
-    let mut up = vec![0u32; w];
+    let mut up = vec![T::default(); w];
     let mut near = Vec::with_capacity(w * core.h);
     for y in 0..oy + core.h {
         let row = &classes[y * w..(y + 1) * w];
         for (u, &c) in up.iter_mut().zip(row) {
-            *u = if c == class::LANDING { *u + 1 } else { 0 };
+            *u = if c == class::LANDING {
+                u.inc()
+            } else {
+                T::default()
+            };
         }
         if y >= oy {
             near.extend_from_slice(&up);
         }
     }
-    let mut down = vec![0u32; w];
+    let mut down = vec![T::default(); w];
     for y in (oy..h).rev() {
         let row = &classes[y * w..(y + 1) * w];
         for (d, &c) in down.iter_mut().zip(row) {
-            *d = if c == class::LANDING { *d + 1 } else { 0 };
+            *d = if c == class::LANDING {
+                d.inc()
+            } else {
+                T::default()
+            };
         }
         if y < oy + core.h {
             let n = &mut near[(y - oy) * w..(y - oy + 1) * w];
@@ -301,46 +343,74 @@ fn vertical_near(classes: &[u8], win: Rect, core: Rect) -> Vec<u32> {
 /// `k` within the radius, the nearest obstacle of that column must be at least the smallest
 /// whole number of rows `T_k` that keeps it outside — integer comparisons along the row.
 fn core_discs_in(classes: &[u8], win: Rect, core: Rect, cell: CellSize, r2: f64) -> Vec<bool> {
+    if win.h < i16::MAX as usize {
+        core_discs_as::<i16>(classes, win, core, cell, r2)
+    } else {
+        core_discs_as::<u32>(classes, win, core, cell, r2)
+    }
+}
+
+/// [`core_discs_in`] with row counts in `T` (exact: see [`Rows`]).
+fn core_discs_as<T: Rows>(
+    classes: &[u8],
+    win: Rect,
+    core: Rect,
+    cell: CellSize,
+    r2: f64,
+) -> Vec<bool> {
     let w = win.w;
     let (ox, oy) = (core.x - win.x, core.y - win.y);
-    let near = vertical_near(classes, win, core);
+    let near = vertical_near_as::<T>(classes, win, core);
     let d2 = |k: usize, v: u32| {
         let (a, b) = (k as f64 * cell.dx(), v as f64 * cell.dy());
         a * a + b * b
     };
     // Column offsets whose obstacles can be nearer than the radius, and their thresholds.
-    let mut need: Vec<u32> = Vec::new();
+    let mut need: Vec<T> = Vec::new();
     while d2(need.len(), 0) < r2 {
         let k = need.len();
         let mut t = 0u32;
         while d2(k, t) < r2 {
             t += 1;
         }
-        need.push(t);
+        need.push(T::of(t));
     }
     let kmax = need.len().saturating_sub(1);
     // Pixels whose offsets stay inside the window; the others meet the ring of obstacles.
     let lo = ox.max(kmax).min(ox + core.w);
     let hi = (ox + core.w).min(w.saturating_sub(kmax)).max(lo);
-    let mut out = Vec::with_capacity(core.w * core.h);
-    let mut fit = vec![false; core.w];
+    let mut out = vec![false; core.w * core.h];
+    // Whether each pixel fits so far, in lanes as wide as the counts: 1 or 0, and "and" as a
+    // minimum (no bools, no narrowing: the loop vectorises).
+    let (one, zero) = (T::of(1), T::of(0));
+    let mut fit = vec![zero; hi - lo];
     for r in 0..core.h {
         let row = &near[r * w..(r + 1) * w];
-        let cls = &classes[(oy + r) * w..(oy + r + 1) * w];
-        for (f, x) in fit.iter_mut().zip(ox..) {
-            *f = x >= lo && x < hi && cls[x] == class::LANDING;
+        let cls = &classes[(oy + r) * w + lo..(oy + r) * w + hi];
+        for (f, &c) in fit.iter_mut().zip(cls) {
+            *f = if c == class::LANDING { one } else { zero };
         }
-        // One pass per column offset over the row, in slices (no index checks inside).
-        let span = &mut fit[lo - ox..hi - ox];
+        // One pass per column offset over the row.
         for (k, &t) in need.iter().enumerate().filter(|_| hi > lo) {
-            let (left, right) = (&row[lo - k..hi - k], &row[lo + k..hi + k]);
-            for ((f, &a), &b) in span.iter_mut().zip(left).zip(right) {
-                *f &= (a >= t) & (b >= t);
-            }
+            keep_clear(&mut fit, (&row[lo - k..hi - k], &row[lo + k..hi + k]), t);
         }
-        out.extend_from_slice(&fit);
+        let o = &mut out[r * core.w + lo - ox..r * core.w + hi - ox];
+        for (o, &f) in o.iter_mut().zip(&fit) {
+            *o = f != zero;
+        }
     }
     out
+}
+
+/// `fit &= min(left, right) ≥ t`, lane by lane (1 or 0 in `T`). A function of its own: its
+/// arguments are known not to overlap, so the loop is vectorised; inlined into the disc test
+/// it stayed scalar.
+#[inline(never)]
+fn keep_clear<T: Rows>(fit: &mut [T], (left, right): (&[T], &[T]), t: T) {
+    let (one, zero) = (T::of(1), T::of(0));
+    for ((f, &a), &b) in fit.iter_mut().zip(left).zip(right) {
+        *f = (*f).min(if a.min(b) >= t { one } else { zero });
+    }
 }
 
 /// Halo in pixels for radius `r` metres.
@@ -350,7 +420,7 @@ pub fn halo(r: f64, cell: CellSize) -> usize {
 
 /// What the first radius kernel finds in one tile: for each local label of its landing pixels
 /// whether the component holds a disc (final for interior labels; seam labels are decided by
-/// the stitcher from `seams.clear`, the count of disc pixels), and the interior zones kept
+/// the stitcher from `seams.clear`: 1 where the part holds a disc pixel, else 0), and the interior zones kept
 /// and removed.
 #[derive(Debug, Clone)]
 pub struct DiscTile {
@@ -376,18 +446,17 @@ pub fn disc_tile(
     let win = window_of(grid, core, halo(min_radius_m, cell));
     let classes = read(win)?;
     let fits = core_discs_in(&classes, win, core, cell, r2);
-    let mask: Vec<bool> = win
-        .cut(&classes, core)
-        .iter()
-        .map(|&c| c == class::LANDING)
-        .collect();
-    let labels = label(&mask, core.w, core.h, conn);
-    let mut disc = vec![0u64; labels.count()];
-    for (i, &l) in labels.labels.iter().enumerate() {
-        if l != 0 && fits[i] {
-            disc[l as usize - 1] += 1;
+    let labels = landing_labels(&win.cut(&classes, core), core, conn);
+    // Whether each label holds a disc pixel (1) or not (0): a flag, not a count, so that
+    // the loop stores without reading back what it stored for the pixel before.
+    let mut disc = vec![0u64; labels.count() + 1];
+    for (&l, &f) in labels.labels.iter().zip(&fits) {
+        if f {
+            disc[l as usize] = 1;
         }
     }
+    disc[0] = 0;
+    let disc = &disc[1..];
     let (perim, seam_of) = perimeter(&labels);
     let mut sizes = vec![0u64; perim.count as usize];
     let mut discs = vec![0u64; perim.count as usize];
@@ -422,6 +491,12 @@ pub fn disc_tile(
     })
 }
 
+/// The landing components of a core's classes.
+fn landing_labels(classes: &[u8], core: Rect, conn: Connectivity) -> Labels {
+    let landing = ByteMask::Equal(class::LANDING);
+    label_counting(classes, landing, None, core.w, core.h, conn).0
+}
+
 /// Second radius kernel: turns the landing pixels of tile `index` (its core's `classes`) whose
 /// zone holds no disc into class 2. `pass` is the tile's [`DiscTile::pass`]; `table` is the
 /// stitched verdict of seam components (large = holds a disc).
@@ -433,8 +508,7 @@ pub fn apply_tile(
     pass: &[bool],
     table: &SeamTable,
 ) {
-    let mask: Vec<bool> = classes.iter().map(|&c| c == class::LANDING).collect();
-    let labels = label(&mask, core.w, core.h, conn);
+    let labels = landing_labels(classes, core, conn);
     let (_, seam_of) = perimeter(&labels);
     // Each label's verdict once, then the pixels (label 0 is no zone: kept as it is).
     let ok: Vec<bool> = (0..=labels.count())
@@ -554,7 +628,7 @@ mod tests {
                 })
                 .collect();
             let conn = if four { Connectivity::Four } else { Connectivity::Eight };
-            let labels = label(&mask, core.w, core.h, conn);
+            let labels = crate::algo::label::label(&mask, core.w, core.h, conn);
             let cap = cap.map_or(f64::INFINITY, |c| c * c);
             let got = zone_maxima_in(&classes, win, core, cell, (&labels.labels, labels.count()), cap);
             let want = brute_maxima(&classes, win, core, cell, &labels, cap);
