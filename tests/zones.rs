@@ -608,3 +608,52 @@ fn zones_from_kept_slopes_equal_zones_from_the_dsm() {
         assert_eq!(out[0], out[1], "case {i}: {extra:?}");
     }
 }
+
+/// Outline pieces of open seam zones sent through the spill file (`engine::spill`, budget 0)
+/// give the same features as pieces kept in memory, and the file leaves nothing behind.
+#[test]
+fn zones_through_the_spill_file_are_the_zones_kept_in_memory() {
+    let t = tempfile::tempdir().unwrap();
+    let (dsm, dtm) = (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"));
+    let mut features = Vec::new();
+    for budget in [None, Some("0")] {
+        let dir = t.path().join(format!("run-{}", budget.unwrap_or("memory")));
+        std::fs::create_dir(&dir).unwrap();
+        let (out, z) = (dir.join("o.tif"), dir.join("z.gpkg"));
+        let mut c = std::process::Command::new(common::bin());
+        c.args([
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&out),
+        ])
+        .args(["--zones", s(&z), "--tile-size", "37", "-v"]);
+        if let Some(b) = budget {
+            c.env("LANDING_SITES_ZONE_SPILL_BYTES", b);
+        }
+        let o = c.output().unwrap();
+        let log = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{log}");
+        assert_eq!(
+            log.contains("went through the spill file"),
+            budget.is_some(),
+            "{log}"
+        );
+        let mut left: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        left.sort();
+        assert_eq!(
+            left,
+            ["o.tif", "o.tif.aux.xml", "z.gpkg"],
+            "the outputs (and the class names' side file), nothing else"
+        );
+        features.push(common::zone_features(&z));
+    }
+    assert!(features[0].len() > 10, "{} features", features[0].len());
+    assert_eq!(features[0], features[1]);
+}

@@ -144,7 +144,10 @@ pub fn write_zones(
             out.parent()
                 .filter(|p| !p.as_os_str().is_empty())
                 .unwrap_or(Path::new(".")),
-            crate::engine::spill::BUDGET,
+            std::env::var("LANDING_SITES_ZONE_SPILL_BYTES")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(crate::engine::spill::BUDGET),
         )),
         tiles_done,
     };
