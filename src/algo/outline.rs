@@ -611,14 +611,25 @@ pub fn to_wkb(polys: &[Polygon], gt: &[f64; 6]) -> Vec<u8> {
         u32le(&mut b, 3);
         u32le(&mut b, 1 + p.holes.len() as u32);
         for ring in p.rings() {
-            // Closed: the first vertex again at the end (reversed: the same ring backwards).
-            let n = ring.len();
-            u32le(&mut b, n as u32 + 1);
-            for i in 0..=n {
-                let (x, y) = at(ring[if reverse { (n - i) % n } else { i % n }]);
-                b.extend_from_slice(&x.to_le_bytes());
-                b.extend_from_slice(&y.to_le_bytes());
+            u32le(&mut b, ring.len() as u32 + 1);
+            let mut put = |&v: &Pt| {
+                let (x, y) = at(v);
+                let mut xy = [0u8; 16];
+                xy[..8].copy_from_slice(&x.to_le_bytes());
+                xy[8..].copy_from_slice(&y.to_le_bytes());
+                b.extend_from_slice(&xy);
+            };
+            // Closed: the first vertex again at the end (reversed: the same ring backwards,
+            // from the same first vertex). No index arithmetic per vertex: the largest zones
+            // have millions.
+            let (first, rest) = ring.split_first().expect("a ring has vertices");
+            put(first);
+            if reverse {
+                rest.iter().rev().for_each(&mut put);
+            } else {
+                rest.iter().for_each(&mut put);
             }
+            put(first);
         }
     }
     debug_assert_eq!(b.len(), size);
