@@ -265,9 +265,11 @@ pub fn zone_id(first: (u32, u32), width: usize) -> u64 {
     1 + first.0 as u64 * width as u64 + first.1 as u64
 }
 
-/// The zones pass, in bounded memory but for the parts of zones crossing seams (statistics and
-/// outline pieces): every zone goes to `emit` once complete — interior zones tile by tile in
-/// grid order, then zones crossing seams. Returns the zone count.
+/// The zones pass: every zone goes to `emit` once complete — interior zones as their tile
+/// arrives (in grid order), a zone crossing seams as soon as every tile it touches has all
+/// its neighbours. What it holds between tiles: the statistics of the parts of zones still
+/// open across seams, and their outline pieces up to the spill budget (`run.spill`), the
+/// rest on disk. Returns the zone count.
 pub fn zone_pass<Z: ZoneSource>(
     run: &ZoneRun<'_, Z>,
     emit: &mut dyn FnMut(Zone) -> Result<()>,
