@@ -48,11 +48,11 @@ enum Piece {
 
 struct SpillFile {
     file: File,
+    /// Where the next piece goes: also every byte written so far (pieces are only appended).
     end: u64,
     /// Bytes written and not read back yet, and the most there ever were (`-v`).
     live: u64,
     peak: u64,
-    written: u64,
 }
 
 /// What the spill file saw over a pass (`-v`).
@@ -98,7 +98,6 @@ impl OpenParts {
                         end: 0,
                         live: 0,
                         peak: 0,
-                        written: 0,
                     });
                 }
                 let f = self.file.as_mut().expect("just made");
@@ -109,7 +108,6 @@ impl OpenParts {
                 let at = f.end;
                 f.end += data.len() as u64;
                 f.live += data.len() as u64;
-                f.written += data.len() as u64;
                 f.peak = f.peak.max(f.live);
                 Piece::Disk {
                     at,
@@ -196,7 +194,7 @@ impl OpenParts {
         self.file
             .as_ref()
             .map_or(SpillStats::default(), |f| SpillStats {
-                written: f.written,
+                written: f.end,
                 peak: f.peak,
             })
     }
