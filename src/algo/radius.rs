@@ -420,8 +420,8 @@ pub fn halo(r: f64, cell: CellSize) -> usize {
 
 /// What the first radius kernel finds in one tile: for each local label of its landing pixels
 /// whether the component holds a disc (final for interior labels; seam labels are decided by
-/// the stitcher from `seams.clear`: 1 where the part holds a disc pixel, else 0), and the interior zones kept
-/// and removed.
+/// the stitcher from `seams.clear`: 1 where the part holds a disc pixel, else 0), and the
+/// interior zones kept and removed.
 #[derive(Debug, Clone)]
 pub struct DiscTile {
     pub pass: Vec<bool>,

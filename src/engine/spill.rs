@@ -28,9 +28,9 @@ pub struct OpenParts {
     parts: HashMap<u32, Held>,
     /// Bytes of the pieces in memory ([`outline_bytes`]).
     resident: usize,
-    budget: usize,
-    /// Where pieces go beyond the budget; `None`: never spill (tests, in-memory runs).
-    dir: Option<PathBuf>,
+    /// The folder pieces go to beyond how many bytes of them stay in memory; `None`: never
+    /// spill (tests, in-memory runs).
+    spill_to: Option<(PathBuf, usize)>,
     file: Option<SpillFile>,
 }
 
@@ -63,13 +63,13 @@ pub struct SpillStats {
 }
 
 impl OpenParts {
-    /// Open parts spilling beyond `budget` bytes into a file in `dir` (none: never).
-    pub fn new(dir: Option<&Path>, budget: usize) -> OpenParts {
+    /// Open parts spilling into a file in `dir` beyond `budget` bytes in memory, given
+    /// `Some((dir, budget))`; never with `None`.
+    pub fn new(spill_to: Option<(&Path, usize)>) -> OpenParts {
         OpenParts {
             parts: HashMap::default(),
             resident: 0,
-            budget,
-            dir: dir.map(Path::to_path_buf),
+            spill_to: spill_to.map(|(d, b)| (d.to_path_buf(), b)),
             file: None,
         }
     }
@@ -88,32 +88,8 @@ impl OpenParts {
             return Err(Error::Internal(format!("zone part {node} held twice")));
         }
         let bytes = outline_bytes(&part.outline);
-        let piece = match &self.dir {
-            Some(dir) if self.resident + bytes > self.budget => {
-                if self.file.is_none() {
-                    let file = tempfile::tempfile_in(dir)
-                        .map_err(|e| Error::io(format!("a spill file in {}", dir.display()), e))?;
-                    self.file = Some(SpillFile {
-                        file,
-                        end: 0,
-                        live: 0,
-                        peak: 0,
-                    });
-                }
-                let f = self.file.as_mut().expect("just made");
-                let data = encode_outline(&part.outline);
-                f.file
-                    .write_all_at(&data, f.end)
-                    .map_err(|e| Error::io("writing the zones' spill file", e))?;
-                let at = f.end;
-                f.end += data.len() as u64;
-                f.live += data.len() as u64;
-                f.peak = f.peak.max(f.live);
-                Piece::Disk {
-                    at,
-                    len: data.len(),
-                }
-            }
+        let piece = match &self.spill_to {
+            Some((_, budget)) if self.resident + bytes > *budget => self.spill(&part.outline)?,
             _ => {
                 self.resident += bytes;
                 Piece::Memory(part.outline)
@@ -126,6 +102,36 @@ impl OpenParts {
         };
         self.parts.insert(node, held);
         Ok(())
+    }
+
+    /// Appends `outline` to the spill file (made on the first piece).
+    fn spill(&mut self, outline: &Outline) -> Result<Piece> {
+        let f = match (&mut self.file, &self.spill_to) {
+            (Some(f), _) => f,
+            (file, Some((dir, _))) => {
+                let made = tempfile::tempfile_in(dir)
+                    .map_err(|e| Error::io(format!("a spill file in {}", dir.display()), e))?;
+                file.insert(SpillFile {
+                    file: made,
+                    end: 0,
+                    live: 0,
+                    peak: 0,
+                })
+            }
+            (None, None) => return Err(Error::Internal("spilling without a folder".into())),
+        };
+        let data = encode_outline(outline);
+        f.file
+            .write_all_at(&data, f.end)
+            .map_err(|e| Error::io("writing the zones' spill file", e))?;
+        let at = f.end;
+        f.end += data.len() as u64;
+        f.live += data.len() as u64;
+        f.peak = f.peak.max(f.live);
+        Ok(Piece::Disk {
+            at,
+            len: data.len(),
+        })
     }
 
     /// Bytes in memory the outline pieces of `nodes` take (what building their zone holds).
@@ -246,7 +252,7 @@ mod tests {
     /// spill's counts and the file's allocated bytes once every part was taken.
     fn round_trip(budget: usize) -> (Vec<(ZoneStats, Outline)>, SpillStats, Option<u64>) {
         let dir = tempfile::tempdir().unwrap();
-        let mut open = OpenParts::new(Some(dir.path()), budget);
+        let mut open = OpenParts::new(Some((dir.path(), budget)));
         for i in 0..20 {
             open.insert(i, part(i, 1000 + i as usize)).unwrap();
         }
@@ -299,7 +305,7 @@ mod tests {
     #[test]
     fn a_damaged_spill_file_is_an_error_not_a_zone() {
         let dir = tempfile::tempdir().unwrap();
-        let mut open = OpenParts::new(Some(dir.path()), 0);
+        let mut open = OpenParts::new(Some((dir.path(), 0)));
         open.insert(0, part(0, 500)).unwrap();
         let f = open.file.as_ref().unwrap();
         f.file.write_all_at(&[0xff; 4], 100).unwrap();

@@ -281,10 +281,7 @@ pub fn zone_pass<Z: ZoneSource>(
     // being read, not every seam zone of the raster until the last tile.
     let mut stitcher = Stitcher::tracking_completion(grid, conn);
     // Their outline pieces beyond a budget wait on disk (see `spill`).
-    let mut open_parts = match run.spill {
-        Some((dir, budget)) => OpenParts::new(Some(dir), budget),
-        None => OpenParts::new(None, usize::MAX),
-    };
+    let mut open_parts = OpenParts::new(run.spill);
     let mut next_node = 0u32;
     let mut arrived = 0usize;
     // Those the last tile completes (the largest often are) are built on every thread below.
@@ -432,8 +429,8 @@ fn emit_seam_zone(
         polygons: polys,
     })?;
     if stats.pixels >= BIG_ZONE_PX {
-        // What building and writing a large zone took (its vertices three times over: as
-        // polygons, as an OGR geometry, as the file's blob) is returned now, not kept free
+        // What building and writing a large zone took (its vertices as polygons, WKB, OGR
+        // geometry and the file's blob, two of them at a time) is returned now, not kept free
         // among the tiles' buffers until the next large zone reuses part of it.
         crate::engine::release_memory();
     }
