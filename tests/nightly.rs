@@ -575,3 +575,106 @@ fn a_changed_file_recomputes_the_tiles_it_covers_and_the_rings_it_reaches() {
     assert!(o.status.success());
     assert_eq!(summary(&sj)["tile_size"].as_u64(), Some(1024));
 }
+
+/// GDAL on a source file in place (`d` is the dataset opened for update).
+fn gdal_edit(tile: &Path, code: &str) {
+    sh(
+        "/usr/bin/python3",
+        &[
+            "-c",
+            &format!(
+                "from osgeo import gdal, osr\nd=gdal.Open('{}', 1)\n{code}\nd=None",
+                s(tile)
+            ),
+        ],
+    );
+}
+
+#[test]
+fn a_kept_mosaic_vrt_is_used_only_while_gdal_would_build_the_same_again() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "17");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    let rerun = |what: &str| {
+        let o = detect(&sc, &out, Some(&st), &["-v"]);
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        let kept =
+            |role: &str| err.contains(&format!("{role}: the mosaic's VRT kept from the state"));
+        (o, kept("DSM"), kept("DTM"), format!("{what}: {err}"))
+    };
+    let (o, dsm_kept, _, err) = rerun("first run");
+    assert!(o.status.success(), "{err}");
+    assert!(!dsm_kept, "{err}");
+    // What is kept is what GDAL's own builder writes for the files (absolute names).
+    let kept: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(st.join("mosaic-dsm.json")).unwrap()).unwrap();
+    let mut files: Vec<String> = std::fs::read_dir(sc.join("dsm"))
+        .unwrap()
+        .map(|e| s(&std::fs::canonicalize(e.unwrap().path()).unwrap()).to_string())
+        .collect();
+    files.sort();
+    // (Outside the scene's folder, where GDAL writes names relative to the VRT.)
+    let elsewhere = tempfile::tempdir().unwrap();
+    let fresh = elsewhere.path().join("fresh.vrt");
+    let mut a = vec!["-q".to_string(), s(&fresh).to_string()];
+    a.extend(files.iter().cloned());
+    sh(
+        "gdalbuildvrt",
+        &a.iter().map(String::as_str).collect::<Vec<_>>(),
+    );
+    assert_eq!(
+        kept["vrt"].as_str().unwrap(),
+        std::fs::read_to_string(&fresh).unwrap()
+    );
+
+    // New heights, same header: kept (one changed file checked), and the map of a clean run.
+    edit(&sc.join("dsm").join("dsm_1_1.tif"), "a + 2.0 * (x > y)");
+    let (o, dsm_kept, dtm_kept, err) = rerun("new heights");
+    assert!(o.status.success(), "{err}");
+    assert!(dsm_kept && dtm_kept, "{err}");
+    assert!(err.contains("(1 changed files checked)"), "{err}");
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
+
+    // Another nodata value in one file: its sources change, so the VRT is built again.
+    gdal_edit(
+        &sc.join("dsm").join("dsm_2_0.tif"),
+        "b=d.GetRasterBand(1); a=b.ReadAsArray(); a[a==-9999]=-32768; b.SetNoDataValue(-32768); b.WriteArray(a)",
+    );
+    let (o, dsm_kept, dtm_kept, err) = rerun("new nodata");
+    assert!(o.status.success(), "{err}");
+    assert!(!dsm_kept && dtm_kept, "{err}");
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
+
+    // Another CRS in one file: GDAL's builder leaves it out, and the run refuses as a clean
+    // run does (a kept VRT would still hold it).
+    let dtm_1_1 = sc.join("dtm").join("dtm_1_1.tif");
+    gdal_edit(
+        &dtm_1_1,
+        "r=osr.SpatialReference(); r.ImportFromEPSG(32630); d.SetProjection(r.ExportToWkt())",
+    );
+    let (o, _, dtm_kept, err) = rerun("new CRS");
+    assert!(!dtm_kept, "{err}");
+    let c = detect(&sc, &t.path().join("c.tif"), None, &[]);
+    assert_eq!(o.status.code(), c.status.code(), "{err}");
+    assert!(
+        !o.status.success() && err.contains("dtm_1_1.tif was left out"),
+        "{err}"
+    );
+
+    // The CRS back; then a corner file fewer in both models: other lists, built again, and
+    // the clean run's map.
+    gdal_edit(
+        &dtm_1_1,
+        "r=osr.SpatialReference(); r.ImportFromEPSG(27700); d.SetProjection(r.ExportToWkt())",
+    );
+    let (o, _, _, err) = rerun("the CRS back");
+    assert!(o.status.success(), "{err}");
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
+    for m in ["dsm", "dtm"] {
+        std::fs::remove_file(sc.join(m).join(format!("{m}_2_2.tif"))).unwrap();
+    }
+    let (o, dsm_kept, dtm_kept, err) = rerun("a file fewer");
+    assert!(o.status.success(), "{err}");
+    assert!(!dsm_kept && !dtm_kept, "{err}");
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
+}

@@ -522,9 +522,10 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     // The two models on two threads: a folder's mosaic opens every file (a millisecond each,
     // and PROJ's first look-up), a tenth of a second on each side of a 36-file nightly rerun.
     gdal::DriverManager::register_all();
+    let kept = state.as_ref().map(State::dir);
     let (dsm, dtm) = std::thread::scope(|s| {
-        let dtm = s.spawn(|| io::resolve("DTM", &args.dtm, work.path()));
-        let dsm = io::resolve("DSM", &args.dsm, work.path());
+        let dtm = s.spawn(|| io::resolve_kept("DTM", &args.dtm, work.path(), kept));
+        let dsm = io::resolve_kept("DSM", &args.dsm, work.path(), kept);
         let dtm = dtm
             .join()
             .unwrap_or_else(|_| Err(Error::Internal("resolving the DTM panicked".into())));

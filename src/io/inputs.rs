@@ -17,6 +17,7 @@ use crate::error::{Error, Result};
 use crate::io::blocks::BlockCache;
 use crate::io::mosaic::{Mosaic, MosaicPlan};
 use crate::io::tiff::{TiffBlocks, Values};
+use crate::io::vrt_cache;
 
 /// File endings taken from a directory of tiles.
 pub const TILE_EXTENSIONS: &[&str] = &[
@@ -203,7 +204,7 @@ pub struct Skipped {
 /// file name, so that GDAL opens tiles lazily instead of all at once. Returns the files the
 /// builder left out (a damaged tile, another CRS or band count), each with GDAL's reason.
 fn build_vrt(files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
-    let (built, messages) = crate::io::capturing(|| build_vrt_raw(files, vrt));
+    let (built, messages) = crate::io::capturing(|| build_vrt_raw(files, vrt, &[]));
     built?;
     let text = std::fs::read_to_string(vrt)
         .map_err(|e| Error::io(format!("reading {}", vrt.display()), e))?;
@@ -245,7 +246,48 @@ fn build_vrt(files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
         .collect())
 }
 
-fn build_vrt_raw(files: &[PathBuf], vrt: &Path) -> Result<()> {
+/// The mosaic VRT of `files` at `vrt`: the one kept in the state folder `kept` when GDAL's
+/// builder would write it again (`vrt_cache`), else built (and then kept for the next run).
+fn mosaic_vrt(
+    role: &str,
+    files: &[PathBuf],
+    vrt: &Path,
+    kept: Option<&Path>,
+) -> Result<Vec<Skipped>> {
+    let names: Vec<PathBuf> = files
+        .iter()
+        .map(|f| std::fs::canonicalize(f).unwrap_or_else(|_| f.clone()))
+        .collect();
+    // Fingerprinted before the build: a file changing during it is then seen as changed.
+    let (Some(dir), Some(prints)) = (kept, kept.and_then(|_| vrt_cache::fingerprints(&names)))
+    else {
+        return build_vrt(files, vrt);
+    };
+    let work = vrt.parent().unwrap_or(Path::new("."));
+    let alone = |f: &Path, options: &[String], at: &Path| {
+        crate::io::capturing(|| build_vrt_raw(&[f.to_path_buf()], at, options))
+            .0
+            .is_ok()
+    };
+    if let Some((text, checked)) = vrt_cache::reuse(dir, role, &prints, work, alone) {
+        std::fs::write(vrt, text)
+            .map_err(|e| Error::io(format!("writing {}", vrt.display()), e))?;
+        log::info!(
+            "{role}: the mosaic's VRT kept from the state ({checked} changed files checked)"
+        );
+        return Ok(Vec::new());
+    }
+    let skipped = build_vrt(files, vrt)?;
+    if skipped.is_empty() {
+        if let Ok(text) = std::fs::read_to_string(vrt) {
+            vrt_cache::keep(dir, role, prints, &text);
+        }
+    }
+    Ok(skipped)
+}
+
+/// GDAL's VRT builder on `files` into `vrt`, with `options` as `gdalbuildvrt` takes them.
+fn build_vrt_raw(files: &[PathBuf], vrt: &Path, options: &[String]) -> Result<()> {
     // Raw GDAL calls below do not register drivers by themselves as the safe API does.
     gdal::DriverManager::register_all();
     let names: Vec<CString> = files
@@ -258,10 +300,21 @@ fn build_vrt_raw(files: &[PathBuf], vrt: &Path) -> Result<()> {
     let mut ptrs: Vec<*mut std::ffi::c_char> = names.iter().map(|c| c.as_ptr() as *mut _).collect();
     ptrs.push(std::ptr::null_mut());
     let dest = CString::new(vrt.to_string_lossy().as_bytes()).expect("path without NUL");
-    // SAFETY: every pointer passed lives until the call returns; the options and the returned
-    // dataset are released here.
+    let args: Vec<CString> = options
+        .iter()
+        .map(|o| CString::new(o.as_bytes()).expect("option without NUL"))
+        .collect();
+    let mut argv: Vec<*mut std::ffi::c_char> = args.iter().map(|c| c.as_ptr() as *mut _).collect();
+    argv.push(std::ptr::null_mut());
+    // SAFETY: every pointer passed lives until the call returns (the NULL-terminated option
+    // list is only read); the options and the returned dataset are released here.
     unsafe {
-        let opts = gdal_sys::GDALBuildVRTOptionsNew(std::ptr::null_mut(), std::ptr::null_mut());
+        let opts = gdal_sys::GDALBuildVRTOptionsNew(argv.as_mut_ptr(), std::ptr::null_mut());
+        if opts.is_null() {
+            return Err(Error::Internal(format!(
+                "VRT builder options {options:?} refused"
+            )));
+        }
         let mut usage_error = 0;
         let ds = gdal_sys::GDALBuildVRT(
             dest.as_ptr(),
@@ -302,12 +355,22 @@ pub const MAX_BLOCK_BYTES: u64 = 256 << 20;
 /// Opens what the user named for `role`, building a mosaic VRT in `workdir` when it is a
 /// directory or a glob.
 pub fn resolve(role: &'static str, given: &str, workdir: &Path) -> Result<RasterInfo> {
+    resolve_kept(role, given, workdir, None)
+}
+
+/// [`resolve`], keeping a folder mosaic's VRT in `kept` (the `--state` folder) between runs.
+pub fn resolve_kept(
+    role: &'static str,
+    given: &str,
+    workdir: &Path,
+    kept: Option<&Path>,
+) -> Result<RasterInfo> {
     let mut skipped = Vec::new();
     let (path, files, sources) = match list_tiles(given)? {
         Some(files) if files.len() == 1 => (files[0].clone(), 1, files),
         Some(files) => {
             let vrt = workdir.join(format!("{}-mosaic.vrt", role.to_ascii_lowercase()));
-            skipped = build_vrt(&files, &vrt)?;
+            skipped = mosaic_vrt(role, &files, &vrt, kept)?;
             (vrt, files.len() - skipped.len(), files)
         }
         None => {

@@ -11,6 +11,8 @@ pub mod checks;
 pub mod cog;
 /// Exclusion layers (`--exclude`): vectors and raster masks burnt onto each tile.
 pub mod exclude;
+/// Size, times and inode: what says a file changed, without reading it.
+pub mod fingerprint;
 /// The first image directory of a TIFF, read from its own bytes (for the direct reader).
 pub(crate) mod ifd;
 /// VRT mosaics of plain GeoTIFFs read as painted pieces over one block cache.
@@ -25,6 +27,8 @@ pub(crate) mod preview;
 pub(crate) mod tiff;
 /// OGR output of the zones as polygons with their attributes.
 pub(crate) mod vector;
+/// A folder mosaic's VRT kept in the `--state` folder, reused while GDAL would build it again.
+pub(crate) mod vrt_cache;
 
 pub use crate::algo::tile::fnv;
 

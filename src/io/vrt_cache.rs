@@ -1,0 +1,255 @@
+//! A folder mosaic's VRT kept in the `--state` folder between runs, so a nightly rerun does not
+//! rebuild it from every file.
+//!
+//! GDAL's VRT builder reads each file's CRS through PROJ: ≈ 1.5 ms a file after PROJ's start,
+//! 0.13 s of each model's side of a 36-file rerun (`-v` timestamps), where one file changed.
+//! What it writes depends only on the list of files, its options (none) and its version, and
+//! on what it reads of each file; so the VRT kept from the last run is the VRT it would build
+//! again when the list and the version are the same and every file either is unchanged
+//! ([`Fingerprint`]: size, times, inode) or, rebuilt alone onto the mosaic's grid (`-te`,
+//! `-tr`), gives the very elements the kept VRT holds for it: the CRS and geotransform, each
+//! band's header, and the file's source element in each band (its size, type, blocks, windows
+//! and nodata). Anything else — a file added or removed, a changed file placed, typed or
+//! referenced otherwise, a VRT the builder left a file out of, another GDAL — is built again.
+//! A mismatch only costs the build; the kept VRT is never patched.
+
+use std::path::{Path, PathBuf};
+
+use roxmltree::{Document, Node};
+
+use crate::io::fingerprint::Fingerprint;
+
+/// What is kept of one model's mosaic.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Kept {
+    /// GDAL's version: another builder may write another VRT.
+    gdal: String,
+    /// The files in mosaic order (as given to the builder) with their fingerprints.
+    files: Vec<(PathBuf, Fingerprint)>,
+    /// The VRT the builder wrote for them.
+    vrt: String,
+}
+
+/// At most this share of a mosaic's files is checked one by one; with more changed, one build
+/// of the whole mosaic costs about as much.
+const MAX_CHANGED_SHARE: usize = 4;
+
+fn kept_path(dir: &Path, role: &str) -> PathBuf {
+    dir.join(format!("mosaic-{}.json", role.to_ascii_lowercase()))
+}
+
+fn gdal_version() -> String {
+    gdal::version::version_info("RELEASE_NAME")
+}
+
+/// The fingerprints of `files` (the builder's input names), or `None` when one cannot be had.
+pub(crate) fn fingerprints(files: &[PathBuf]) -> Option<Vec<(PathBuf, Fingerprint)>> {
+    files
+        .iter()
+        .map(|f| Fingerprint::of(f).ok().map(|p| (f.clone(), p)))
+        .collect()
+}
+
+/// Keeps `vrt_text`, built from `files` (fingerprinted before the build), in `dir`. Only a VRT
+/// with every file in it and absolute source names is kept. Best effort: a state folder that
+/// cannot take it only means the next run builds the VRT again.
+pub(crate) fn keep(dir: &Path, role: &str, files: Vec<(PathBuf, Fingerprint)>, vrt_text: &str) {
+    let path = kept_path(dir, role);
+    let _ = std::fs::remove_file(&path);
+    let Ok(doc) = Document::parse(vrt_text) else {
+        return;
+    };
+    let names: Vec<Node> = doc
+        .descendants()
+        .filter(|n| n.has_tag_name("SourceFilename"))
+        .collect();
+    let complete = files
+        .iter()
+        .all(|(f, _)| names.iter().any(|n| n.text() == f.to_str()));
+    let absolute = names
+        .iter()
+        .all(|n| n.attribute("relativeToVRT") != Some("1"));
+    if !complete || !absolute {
+        return;
+    }
+    let kept = Kept {
+        gdal: gdal_version(),
+        files,
+        vrt: vrt_text.to_string(),
+    };
+    let json = serde_json::to_vec(&kept).expect("serialises");
+    let _ = crate::engine::atomic::write(&path, &json);
+}
+
+/// The kept VRT of `files` when the builder would write it again (see the module's doc), and
+/// how many changed files were checked; `build_one(file, options, vrt)` builds a one-file VRT
+/// (it is given a path in `work` to build at).
+pub(crate) fn reuse(
+    dir: &Path,
+    role: &str,
+    files: &[(PathBuf, Fingerprint)],
+    work: &Path,
+    build_one: impl Fn(&Path, &[String], &Path) -> bool,
+) -> Option<(String, usize)> {
+    let kept: Kept = serde_json::from_slice(&std::fs::read(kept_path(dir, role)).ok()?).ok()?;
+    let same_list =
+        kept.files.len() == files.len() && kept.files.iter().zip(files).all(|(a, b)| a.0 == b.0);
+    if kept.gdal != gdal_version() || !same_list {
+        return None;
+    }
+    let changed: Vec<&Path> = kept
+        .files
+        .iter()
+        .zip(files)
+        .filter(|(a, b)| a.1 != b.1)
+        .map(|(_, b)| b.0.as_path())
+        .collect();
+    if changed.len() * MAX_CHANGED_SHARE > files.len() {
+        return None;
+    }
+    let mosaic = Document::parse(&kept.vrt).ok()?;
+    let options = grid_options(mosaic.root_element())?;
+    let one = work.join(format!("{}-check.vrt", role.to_ascii_lowercase()));
+    for f in &changed {
+        let built = build_one(f, &options, &one);
+        let text = std::fs::read_to_string(&one).ok();
+        let _ = std::fs::remove_file(&one);
+        let alone = Document::parse(text.as_deref().filter(|_| built)?).ok()?;
+        if !same_contribution(&mosaic, &alone, f) {
+            return None;
+        }
+    }
+    Some((kept.vrt, changed.len()))
+}
+
+/// The builder's options that put one file on the mosaic's grid: `-te` and `-tr` from its
+/// size and geotransform (north-up only).
+fn grid_options(root: Node) -> Option<Vec<String>> {
+    let size = |a: &str| root.attribute(a)?.parse::<f64>().ok();
+    let (w, h) = (size("rasterXSize")?, size("rasterYSize")?);
+    let gt: Vec<f64> = root
+        .children()
+        .find(|n| n.has_tag_name("GeoTransform"))?
+        .text()?
+        .split(',')
+        .map(|v| v.trim().parse().ok())
+        .collect::<Option<_>>()?;
+    let [x0, dx, rx, y0, ry, dy] = gt[..] else {
+        return None;
+    };
+    if rx != 0.0 || ry != 0.0 || dy >= 0.0 {
+        return None;
+    }
+    // `{}` prints the shortest text that parses back to the same double.
+    let te = [x0, y0 + h * dy, x0 + w * dx, y0];
+    let mut o = vec!["-te".to_string()];
+    o.extend(te.iter().map(|v| format!("{v}")));
+    o.extend(["-tr".to_string(), format!("{dx}"), format!("{}", -dy)]);
+    Some(o)
+}
+
+/// Whether `alone` (the builder's VRT of `file` alone on the mosaic's grid) holds what the
+/// kept `mosaic` holds of `file`: the same root attributes, the same dataset elements other
+/// than bands (CRS, geotransform, …), as many bands with the same headers, and in each band
+/// `alone`'s one source the same text as the one source of `mosaic`'s band naming `file`.
+fn same_contribution(mosaic: &Document, alone: &Document, file: &Path) -> bool {
+    let (m, a) = (mosaic.root_element(), alone.root_element());
+    let attrs = |n: Node| -> Vec<(String, String)> {
+        n.attributes()
+            .map(|x| (x.name().to_string(), x.value().to_string()))
+            .collect()
+    };
+    let text = |d: &Document, n: Node| d.input_text()[n.range()].to_string();
+    let others = |d: &Document, n: Node, skip: fn(&str) -> bool| -> Vec<String> {
+        n.children()
+            .filter(|c| c.is_element() && !skip(c.tag_name().name()))
+            .map(|c| text(d, c))
+            .collect()
+    };
+    let is_band = |t: &str| t == "VRTRasterBand";
+    let is_source = |t: &str| t.ends_with("Source");
+    let (mb, ab) = (elements(m, is_band), elements(a, is_band));
+    if attrs(m) != attrs(a) || others(mosaic, m, is_band) != others(alone, a, is_band) {
+        return false;
+    }
+    let name = file.to_str();
+    let sources = |n| elements(n, is_source);
+    mb.len() == ab.len()
+        && mb.iter().zip(&ab).all(|(&mband, &aband)| {
+            let mine: Vec<Node> = sources(mband)
+                .into_iter()
+                .filter(|s| {
+                    s.children()
+                        .any(|c| c.has_tag_name("SourceFilename") && c.text() == name)
+                })
+                .collect();
+            let one = sources(aband);
+            attrs(mband) == attrs(aband)
+                && others(mosaic, mband, is_source) == others(alone, aband, is_source)
+                && mine.len() == 1
+                && one.len() == 1
+                && text(mosaic, mine[0]) == text(alone, one[0])
+        })
+}
+
+/// The child elements of `n` whose tag `keep` takes.
+fn elements<'a, 'i>(n: Node<'a, 'i>, keep: fn(&str) -> bool) -> Vec<Node<'a, 'i>> {
+    n.children()
+        .filter(|c| c.is_element() && keep(c.tag_name().name()))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn source(name: &str, x: u32) -> String {
+        format!(
+            "<ComplexSource>\n<SourceFilename relativeToVRT=\"0\">{name}</SourceFilename>\n<DstRect xOff=\"{x}\" yOff=\"0\" xSize=\"10\" ySize=\"10\" />\n</ComplexSource>"
+        )
+    }
+
+    fn vrt(width: u32, sources: &[String]) -> String {
+        format!(
+            "<VRTDataset rasterXSize=\"{width}\" rasterYSize=\"10\">\n<SRS>X</SRS>\n<GeoTransform>100, 1, 0, 50, 0, -1</GeoTransform>\n<VRTRasterBand dataType=\"Float32\" band=\"1\">\n<NoDataValue>-9999</NoDataValue>\n{}\n</VRTRasterBand>\n</VRTDataset>",
+            sources.join("\n")
+        )
+    }
+
+    fn same(mosaic: &str, alone: &str, file: &str) -> bool {
+        let (m, a) = (
+            Document::parse(mosaic).unwrap(),
+            Document::parse(alone).unwrap(),
+        );
+        same_contribution(&m, &a, Path::new(file))
+    }
+
+    #[test]
+    fn a_file_contributes_the_same_only_with_the_same_elements() {
+        let m = vrt(20, &[source("/a.tif", 0), source("/b.tif", 10)]);
+        assert!(same(&m, &vrt(20, &[source("/b.tif", 10)]), "/b.tif"));
+        assert!(same(&m, &vrt(20, &[source("/a.tif", 0)]), "/a.tif"));
+        // Elsewhere, another grid, another file, another nodata or CRS: not the same.
+        assert!(!same(&m, &vrt(20, &[source("/b.tif", 11)]), "/b.tif"));
+        assert!(!same(&m, &vrt(21, &[source("/b.tif", 10)]), "/b.tif"));
+        assert!(!same(&m, &vrt(20, &[source("/c.tif", 10)]), "/c.tif"));
+        let nodata = vrt(20, &[source("/b.tif", 10)]).replace("-9999", "0");
+        assert!(!same(&m, &nodata, "/b.tif"));
+        let crs = vrt(20, &[source("/b.tif", 10)]).replace("<SRS>X", "<SRS>Y");
+        assert!(!same(&m, &crs, "/b.tif"));
+        // A file left out of the mosaic, or in it twice, is not a contribution to compare.
+        let twice = vrt(20, &[source("/b.tif", 10), source("/b.tif", 10)]);
+        assert!(!same(&twice, &vrt(20, &[source("/b.tif", 10)]), "/b.tif"));
+    }
+
+    #[test]
+    fn the_grid_options_span_the_mosaic() {
+        let m = vrt(20, &[]);
+        let doc = Document::parse(&m).unwrap();
+        let o = grid_options(doc.root_element()).unwrap();
+        assert_eq!(o, ["-te", "100", "40", "120", "50", "-tr", "1", "1"]);
+        let rotated = m.replace("100, 1, 0, 50, 0, -1", "100, 1, 0.5, 50, 0, -1");
+        let doc = Document::parse(&rotated).unwrap();
+        assert_eq!(grid_options(doc.root_element()), None);
+    }
+}
