@@ -334,13 +334,16 @@ fn split_simple(ring: Vec<Pt>) -> Vec<Vec<Pt>> {
 
 /// Twice the signed area in pixel units: positive for shells, negative for holes.
 fn area2(ring: &[Pt]) -> i128 {
-    let n = ring.len();
-    (0..n)
-        .map(|i| {
-            let (a, b) = (ring[i], ring[(i + 1) % n]);
-            a.0 as i128 * b.1 as i128 - b.0 as i128 * a.1 as i128
-        })
+    ring_edges(ring)
+        .map(|(a, b)| a.0 as i128 * b.1 as i128 - b.0 as i128 * a.1 as i128)
         .sum()
+}
+
+/// A closed ring's edges, the last one back to the first vertex (without an index modulo per
+/// vertex: the largest zones have millions).
+fn ring_edges(ring: &[Pt]) -> impl Iterator<Item = (Pt, Pt)> + '_ {
+    let next = ring.iter().skip(1).chain(ring.first());
+    ring.iter().copied().zip(next.copied())
 }
 
 /// The ring rotated to start at its first vertex in row-major order.
@@ -359,22 +362,23 @@ fn canonical(mut ring: Vec<Pt>) -> Vec<Pt> {
 /// in counting-sort order, the downward edges spanning the current row kept in a bitset of
 /// columns (two never share a column and a row); linear in the edges and the zone's rows.
 fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
-    let pts = || rings.iter().flat_map(|r| r.iter());
-    let (Some(c0), Some(r0)) = (pts().map(|p| p.0).min(), pts().map(|p| p.1).min()) else {
+    let Some(&first) = rings.iter().find_map(|r| r.first()) else {
         return vec![usize::MAX; holes.len()];
     };
-    let (c1, r1) = (
-        pts().map(|p| p.0).max().unwrap_or(c0),
-        pts().map(|p| p.1).max().unwrap_or(r0),
-    );
-    // Downward edges: (first row, end row, column, ring), rows and columns from the corner.
-    let mut edges: Vec<(u32, u32, u32, u32)> = Vec::new();
+    let (mut c0, mut r0, mut c1, mut r1) = (first.0, first.1, first.0, first.1);
+    for p in rings.iter().flat_map(|r| r.iter()) {
+        (c0, r0, c1, r1) = (c0.min(p.0), r0.min(p.1), c1.max(p.0), r1.max(p.1));
+    }
+    // Downward edges: (first row, end row, column, ring, edge), rows and columns from the
+    // corner.
+    // At most every other edge of a pixel ring goes down: sized once, not regrown.
+    let vertices: usize = rings.iter().map(|r| r.len()).sum();
+    let mut edges: Vec<Edge> = Vec::with_capacity(vertices / 2);
     for (ri, r) in rings.iter().enumerate() {
-        let n = r.len();
-        for i in 0..n {
-            let (a, b) = (r[i], r[(i + 1) % n]);
+        for (a, b) in ring_edges(r) {
             if a.0 == b.0 && b.1 > a.1 {
-                edges.push((a.1 - r0, b.1 - r0, a.0 - c0, ri as u32));
+                let id = edges.len() as u32;
+                edges.push((a.1 - r0, b.1 - r0, a.0 - c0, ri as u32, id));
             }
         }
     }
@@ -387,55 +391,60 @@ fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
         })
         .collect();
     probes.sort_unstable();
+    // The edges in order of their first and of their end row, copied whole: the sweep then
+    // reads both in memory order (by index, the largest zone's sweep waited on cache misses).
     let rows = (r1 - r0) as usize + 1;
     let starts = by_row(&edges, rows, |e| e.0);
     let ends = by_row(&edges, rows, |e| e.1);
-    let mut active = Columns::new((c1 - c0) as usize + 1);
-    let mut at_column = vec![u32::MAX; (c1 - c0) as usize + 1];
+    drop(edges);
+    let columns = (c1 - c0) as usize + 1;
+    let mut active = Columns::new(columns);
+    // The downward edge spanning the current row in each active column, and its ring.
+    let mut at_column = vec![u32::MAX; columns];
+    let mut ring_at = vec![u32::MAX; columns];
     let (mut si, mut ei) = (0, 0);
     let mut found = vec![usize::MAX; rings.len()];
     for (row, x, h) in probes {
-        while ei < ends.len() && edges[ends[ei] as usize].1 <= row {
-            let e = edges[ends[ei] as usize];
-            if at_column[e.2 as usize] == ends[ei] {
-                active.clear(e.2 as usize);
-                at_column[e.2 as usize] = u32::MAX;
+        while ei < ends.len() && ends[ei].1 <= row {
+            let (_, _, col, _, id) = ends[ei];
+            if at_column[col as usize] == id {
+                active.clear(col as usize);
+                at_column[col as usize] = u32::MAX;
             }
             ei += 1;
         }
-        while si < starts.len() && edges[starts[si] as usize].0 <= row {
-            let e = edges[starts[si] as usize];
-            if e.1 > row {
-                active.set(e.2 as usize);
-                at_column[e.2 as usize] = starts[si];
+        while si < starts.len() && starts[si].0 <= row {
+            let (_, end, col, ring, id) = starts[si];
+            if end > row {
+                active.set(col as usize);
+                at_column[col as usize] = id;
+                ring_at[col as usize] = ring;
             }
             si += 1;
         }
         let col = active
             .next_after(x as usize)
             .expect("a hole has its zone's pixels to its right");
-        found[h] = edges[at_column[col] as usize].3 as usize;
+        found[h] = ring_at[col] as usize;
     }
     holes.iter().map(|&h| found[h]).collect()
 }
 
+/// A downward edge: first row, end row, column, ring, and its own index.
+type Edge = (u32, u32, u32, u32, u32);
+
 /// Where a hole's ray starts: `(column, row)` of its rightmost vertical edge (the lowest of
 /// them in that column), whose pixel to the right is the zone's.
 fn ray_start(ring: &[Pt]) -> (u32, u32) {
-    let n = ring.len();
-    (0..n)
-        .filter(|&i| ring[i].0 == ring[(i + 1) % n].0)
-        .map(|i| (ring[i].0, ring[i].1.min(ring[(i + 1) % n].1)))
+    ring_edges(ring)
+        .filter(|(a, b)| a.0 == b.0)
+        .map(|(a, b)| (a.0, a.1.min(b.1)))
         .max()
         .expect("a closed pixel ring has a vertical edge")
 }
 
-/// Indices of `edges` ordered by `key` (a row below `rows`), by counting sort.
-fn by_row(
-    edges: &[(u32, u32, u32, u32)],
-    rows: usize,
-    key: impl Fn(&(u32, u32, u32, u32)) -> u32,
-) -> Vec<u32> {
+/// `edges` ordered by `key` (a row below `rows`), by counting sort (stable).
+fn by_row(edges: &[Edge], rows: usize, key: impl Fn(&Edge) -> u32) -> Vec<Edge> {
     let mut at = vec![0u32; rows + 2];
     for e in edges {
         at[key(e) as usize + 1] += 1;
@@ -443,10 +452,10 @@ fn by_row(
     for i in 1..at.len() {
         at[i] += at[i - 1];
     }
-    let mut out = vec![0u32; edges.len()];
-    for (i, e) in edges.iter().enumerate() {
+    let mut out = vec![(0, 0, 0, 0, 0); edges.len()];
+    for e in edges {
         let k = key(e) as usize;
-        out[at[k] as usize] = i as u32;
+        out[at[k] as usize] = *e;
         at[k] += 1;
     }
     out
@@ -540,9 +549,8 @@ pub fn assemble(simple: Vec<Vec<Pt>>) -> Vec<Polygon> {
             holes.push(r);
         }
     }
-    if polys.len() == 1 {
-        polys[0].holes = holes;
-    } else if !holes.is_empty() {
+    let mut owner = vec![0usize; holes.len()];
+    if polys.len() > 1 && !holes.is_empty() {
         // Rings: shells first, then holes; each hole's chain of "first ring to the right"
         // ends at the shell of its piece.
         let ns = polys.len();
@@ -555,24 +563,30 @@ pub fn assemble(simple: Vec<Vec<Pt>>) -> Vec<Polygon> {
             let hole_ids: Vec<usize> = (ns..all.len()).collect();
             first_ring_right(&all, &hole_ids)
         };
-        let mut owner = vec![usize::MAX; ns + holes.len()];
-        (0..ns).for_each(|s| owner[s] = s);
+        let mut of_ring = vec![usize::MAX; ns + holes.len()];
+        (0..ns).for_each(|s| of_ring[s] = s);
         for h in 0..holes.len() {
             let mut path = vec![ns + h];
             let mut r = next[h];
-            while owner[r] == usize::MAX {
+            while of_ring[r] == usize::MAX {
                 path.push(r);
                 r = next[r - ns];
             }
-            let o = owner[r];
-            path.into_iter().for_each(|p| owner[p] = o);
+            let o = of_ring[r];
+            path.into_iter().for_each(|p| of_ring[p] = o);
         }
-        for (h, ring) in holes.into_iter().enumerate() {
-            polys[owner[ns + h]].holes.push(ring);
-        }
+        owner.copy_from_slice(&of_ring[ns..]);
     }
-    for p in &mut polys {
-        p.holes.sort_by_key(|h| (h[0].1, h[0].0));
+    // Each shell's holes by first vertex: all holes ordered once (stable, keys read once), then
+    // handed out in that order (sorting each shell's holes read every hole's first vertex at
+    // each comparison: a cache miss apiece in the largest zones).
+    let keys: Vec<(u32, u32)> = holes.iter().map(|h| (h[0].1, h[0].0)).collect();
+    let mut order: Vec<u32> = (0..holes.len() as u32).collect();
+    order.sort_by_key(|&h| keys[h as usize]);
+    let mut holes: Vec<Option<Vec<Pt>>> = holes.into_iter().map(Some).collect();
+    for h in order {
+        let ring = holes[h as usize].take().expect("each hole handed out once");
+        polys[owner[h as usize]].holes.push(ring);
     }
     polys.sort_by_key(|p| (p.outer[0].1, p.outer[0].0));
     polys

@@ -888,6 +888,7 @@ fn zones_step(
     };
     let tmp = work.join(zones_file(z));
     log::info!("zones: into {}", tmp.display());
+    let flushing = crate::engine::atomic::FlushWhileWritten::start(&tmp);
     let (d, reused) = crate::commands::post::write_zones(
         cfg,
         classes,
@@ -896,6 +897,7 @@ fn zones_step(
         place,
         (reuse, Some(scratch), tiles_done),
     )?;
+    drop(flushing);
     crate::engine::atomic::flush_soon(&tmp);
     log::info!(
         "zones: {} written{}",

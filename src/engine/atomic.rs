@@ -41,6 +41,50 @@ pub fn flush_soon(path: &Path) {
     });
 }
 
+/// Puts a file on disk as it is written, on a thread of its own, until dropped: each time it
+/// has grown by [`FLUSH_STEP`] it is synced, so [`Staged::commit`]'s `fdatasync` waits for its
+/// last bytes only, not for all of it. (A nightly rerun's 31 MB GeoPackage, written in 0.6 s:
+/// 74–155 ms to commit after it, 53–62 ms with this; `-v` timestamps on a slow disk.)
+pub struct FlushWhileWritten {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+/// How much a file written under [`FlushWhileWritten`] grows between two syncs.
+pub const FLUSH_STEP: u64 = 4 << 20;
+
+impl FlushWhileWritten {
+    /// Starts syncing `path` (which may not exist yet) as it grows.
+    pub fn start(path: &Path) -> FlushWhileWritten {
+        use std::sync::atomic::Ordering;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (path, done) = (path.to_path_buf(), stop.clone());
+        std::thread::spawn(move || {
+            let (mut file, mut synced) = (None, 0);
+            while !done.load(Ordering::Relaxed) {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+                if file.is_none() {
+                    file = std::fs::File::open(&path).ok();
+                }
+                let Some(f) = &file else { continue };
+                let len = f.metadata().map_or(0, |m| m.len());
+                if len >= synced + FLUSH_STEP {
+                    // Errors are the commit's to report.
+                    let _ = f.sync_data();
+                    synced = len;
+                }
+            }
+        });
+        FlushWhileWritten { stop }
+    }
+}
+
+impl Drop for FlushWhileWritten {
+    /// Stops the syncing (the thread ends within its next sleep; nothing waits for it).
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
 /// Outputs made complete on disk first and renamed into place together at the end, so a
 /// failure before [`Staged::commit`] leaves every previous output untouched: each file is
 /// staged under a temporary name beside its target (a rename never crosses filesystems), and
@@ -145,6 +189,23 @@ impl Staged {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_file_flushed_while_written_is_the_file_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("zones.gpkg");
+        // Started before the file exists, as for GDAL's outputs.
+        let flushing = FlushWhileWritten::start(&path);
+        let bytes: Vec<u8> = (0..3 * FLUSH_STEP).map(|i| (i * 7 % 251) as u8).collect();
+        let mut f = std::fs::File::create(&path).unwrap();
+        for chunk in bytes.chunks(1 << 20) {
+            f.write_all(chunk).unwrap();
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        drop(f);
+        drop(flushing);
+        assert_eq!(std::fs::read(&path).unwrap(), bytes);
+    }
 
     #[test]
     fn staged_outputs_appear_together_or_not_at_all() {
