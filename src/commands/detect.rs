@@ -652,6 +652,11 @@ fn produce(
         geo_transform: dsm.geo_transform,
         wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
     };
+    // Waited for (dropped) before the zones are written.
+    let mut wgs84 = match (&args.zones, &georef.wkt) {
+        (Some(_), Some(wkt)) => Some(crate::io::vector::Wgs84Ahead::start(wkt)),
+        _ => None,
+    };
     let metadata = run_metadata(args, inputs, cfg.cell);
     let classes_path = work.join("classes.tif");
     // Without --min-radius this raster becomes the COG, so it carries the overviews.
@@ -708,6 +713,7 @@ fn produce(
     let cog = cog_writer(args, cfg, &classes_path, &cog_tmp);
     let mut zone_seconds = 0.0;
     let mut zones = |tiles_done: Option<&(dyn Fn() + Sync)>| {
+        drop(wgs84.take());
         let t = Instant::now();
         let made = zones_step(
             args,

@@ -341,6 +341,42 @@ fn write_features<Z: ZoneSource>(
     Ok(radii)
 }
 
+/// The transformation to WGS 84 that the touchdown points need, made ahead on a thread of its
+/// own while the raster passes run: GDAL keeps a dropped transformation in its cache, and the
+/// zones writer's own one is then a clone of it (0.2 ms) instead of a search of PROJ's
+/// operations (30–40 ms on the path of a nightly rerun, `-v` timestamps). Dropping this waits
+/// for the thread (GDAL is never left working while the process exits).
+pub struct Wgs84Ahead(Option<std::thread::JoinHandle<()>>);
+
+impl Wgs84Ahead {
+    /// Starts making the transformation from `wkt` (its messages are dropped: the writer's own
+    /// attempt reports any failure).
+    pub fn start(wkt: &str) -> Wgs84Ahead {
+        let wkt = wkt.to_string();
+        let made = move || {
+            crate::io::capturing(|| {
+                if let Ok(s) = SpatialRef::from_wkt(&wkt) {
+                    let _ = wgs84_transform(Some(&s));
+                }
+            });
+        };
+        Wgs84Ahead(
+            std::thread::Builder::new()
+                .name("wgs84".into())
+                .spawn(made)
+                .ok(),
+        )
+    }
+}
+
+impl Drop for Wgs84Ahead {
+    fn drop(&mut self) {
+        if let Some(t) = self.0.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 /// A transformation from `srs` to WGS 84 longitude/latitude, when the raster has a CRS.
 fn wgs84_transform(srs: Option<&SpatialRef>) -> Result<Option<CoordTransform>> {
     let Some(s) = srs else { return Ok(None) };
