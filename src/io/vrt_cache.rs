@@ -13,6 +13,7 @@
 //! referenced otherwise, a VRT the builder left a file out of, another GDAL — is built again.
 //! A mismatch only costs the build; the kept VRT is never patched.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use roxmltree::{Document, Node};
@@ -63,9 +64,11 @@ pub(crate) fn keep(dir: &Path, role: &str, files: Vec<(PathBuf, Fingerprint)>, v
         .descendants()
         .filter(|n| n.has_tag_name("SourceFilename"))
         .collect();
+    // (A set: a national mosaic has 10⁵ files.)
+    let named: std::collections::HashSet<&str> = names.iter().filter_map(|n| n.text()).collect();
     let complete = files
         .iter()
-        .all(|(f, _)| names.iter().any(|n| n.text() == f.to_str()));
+        .all(|(f, _)| f.to_str().is_some_and(|f| named.contains(f)));
     let absolute = names
         .iter()
         .all(|n| n.attribute("relativeToVRT") != Some("1"));
@@ -109,13 +112,18 @@ pub(crate) fn reuse(
     }
     let mosaic = Document::parse(&kept.vrt).ok()?;
     let options = grid_options(mosaic.root_element())?;
+    let sources = sources_by_file(&mosaic);
     let one = work.join(format!("{}-check.vrt", role.to_ascii_lowercase()));
     for f in &changed {
         let built = build_one(f, &options, &one);
         let text = std::fs::read_to_string(&one).ok();
         let _ = std::fs::remove_file(&one);
         let alone = Document::parse(text.as_deref().filter(|_| built)?).ok()?;
-        if !same_contribution(&mosaic, &alone, f) {
+        let mine = f
+            .to_str()
+            .and_then(|f| sources.get(f))
+            .map_or(&[][..], Vec::as_slice);
+        if !same_contribution(&mosaic, &alone, mine) {
             return None;
         }
     }
@@ -148,11 +156,43 @@ fn grid_options(root: Node) -> Option<Vec<String>> {
     Some(o)
 }
 
-/// Whether `alone` (the builder's VRT of `file` alone on the mosaic's grid) holds what the
-/// kept `mosaic` holds of `file`: the same root attributes, the same dataset elements other
-/// than bands (CRS, geotransform, …), as many bands with the same headers, and in each band
-/// `alone`'s one source the same text as the one source of `mosaic`'s band naming `file`.
-fn same_contribution(mosaic: &Document, alone: &Document, file: &Path) -> bool {
+/// Each file's source elements in the mosaic, with the index of their band (a national
+/// mosaic has 10⁵ files: looked up, not searched).
+fn sources_by_file<'a, 'i>(
+    mosaic: &'a Document<'i>,
+) -> HashMap<&'a str, Vec<(usize, Node<'a, 'i>)>> {
+    let mut by_file: HashMap<&str, Vec<(usize, Node)>> = HashMap::new();
+    for (b, band) in elements(mosaic.root_element(), is_band)
+        .into_iter()
+        .enumerate()
+    {
+        for source in elements(band, is_source) {
+            let name = source
+                .children()
+                .find(|c| c.has_tag_name("SourceFilename"))
+                .and_then(|c| c.text());
+            if let Some(name) = name {
+                by_file.entry(name).or_default().push((b, source));
+            }
+        }
+    }
+    by_file
+}
+
+fn is_band(tag: &str) -> bool {
+    tag == "VRTRasterBand"
+}
+
+fn is_source(tag: &str) -> bool {
+    tag.ends_with("Source")
+}
+
+/// Whether `alone` (the builder's VRT of one file alone on the mosaic's grid) holds what the
+/// kept `mosaic` holds of that file (`mine`: its source elements there, with their bands): the
+/// same root attributes, the same dataset elements other than bands (CRS, geotransform, …), as
+/// many bands with the same headers, and in each band `alone`'s one source the same text as
+/// the file's one source in that band of `mosaic`.
+fn same_contribution(mosaic: &Document, alone: &Document, mine: &[(usize, Node)]) -> bool {
     let (m, a) = (mosaic.root_element(), alone.root_element());
     let attrs = |n: Node| -> Vec<(String, String)> {
         n.attributes()
@@ -166,29 +206,23 @@ fn same_contribution(mosaic: &Document, alone: &Document, file: &Path) -> bool {
             .map(|c| text(d, c))
             .collect()
     };
-    let is_band = |t: &str| t == "VRTRasterBand";
-    let is_source = |t: &str| t.ends_with("Source");
     let (mb, ab) = (elements(m, is_band), elements(a, is_band));
     if attrs(m) != attrs(a) || others(mosaic, m, is_band) != others(alone, a, is_band) {
         return false;
     }
-    let name = file.to_str();
-    let sources = |n| elements(n, is_source);
     mb.len() == ab.len()
-        && mb.iter().zip(&ab).all(|(&mband, &aband)| {
-            let mine: Vec<Node> = sources(mband)
-                .into_iter()
-                .filter(|s| {
-                    s.children()
-                        .any(|c| c.has_tag_name("SourceFilename") && c.text() == name)
-                })
+        && mb.iter().zip(&ab).enumerate().all(|(b, (&mband, &aband))| {
+            let here: Vec<Node> = mine
+                .iter()
+                .filter(|(i, _)| *i == b)
+                .map(|(_, n)| *n)
                 .collect();
-            let one = sources(aband);
+            let one = elements(aband, is_source);
             attrs(mband) == attrs(aband)
                 && others(mosaic, mband, is_source) == others(alone, aband, is_source)
-                && mine.len() == 1
+                && here.len() == 1
                 && one.len() == 1
-                && text(mosaic, mine[0]) == text(alone, one[0])
+                && text(mosaic, here[0]) == text(alone, one[0])
         })
 }
 
@@ -221,9 +255,10 @@ mod tests {
             Document::parse(mosaic).unwrap(),
             Document::parse(alone).unwrap(),
         );
-        same_contribution(&m, &a, Path::new(file))
+        let sources = sources_by_file(&m);
+        let mine = sources.get(file).map_or(&[][..], Vec::as_slice);
+        same_contribution(&m, &a, mine)
     }
-
     #[test]
     fn a_file_contributes_the_same_only_with_the_same_elements() {
         let m = vrt(20, &[source("/a.tif", 0), source("/b.tif", 10)]);
