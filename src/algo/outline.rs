@@ -369,16 +369,14 @@ fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
     for p in rings.iter().flat_map(|r| r.iter()) {
         (c0, r0, c1, r1) = (c0.min(p.0), r0.min(p.1), c1.max(p.0), r1.max(p.1));
     }
-    // Downward edges: (first row, end row, column, ring, edge), rows and columns from the
-    // corner.
+    // Downward edges: (first row, end row, column, ring), rows and columns from the corner.
     // At most every other edge of a pixel ring goes down: sized once, not regrown.
     let vertices: usize = rings.iter().map(|r| r.len()).sum();
     let mut edges: Vec<Edge> = Vec::with_capacity(vertices / 2);
     for (ri, r) in rings.iter().enumerate() {
         for (a, b) in ring_edges(r) {
             if a.0 == b.0 && b.1 > a.1 {
-                let id = edges.len() as u32;
-                edges.push((a.1 - r0, b.1 - r0, a.0 - c0, ri as u32, id));
+                edges.push((a.1 - r0, b.1 - r0, a.0 - c0, ri as u32));
             }
         }
     }
@@ -391,12 +389,18 @@ fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
         })
         .collect();
     probes.sort_unstable();
-    // The edges in order of their first and of their end row, copied whole: the sweep then
-    // reads both in memory order (by index, the largest zone's sweep waited on cache misses).
+    // The edges in order of their first row, then (end row, column, index among those) in
+    // order of their end row, both copied whole: the sweep reads them in memory order (by
+    // index into one array, the largest zone's sweep waited on cache misses), and at most
+    // two such arrays live at once.
     let rows = (r1 - r0) as usize + 1;
     let starts = by_row(&edges, rows, |e| e.0);
-    let ends = by_row(&edges, rows, |e| e.1);
     drop(edges);
+    let ended: Vec<(u32, u32, u32)> = (starts.iter().enumerate())
+        .map(|(i, e)| (e.1, e.2, i as u32))
+        .collect();
+    let ends = by_row(&ended, rows, |e| e.0);
+    drop(ended);
     let columns = (c1 - c0) as usize + 1;
     let mut active = Columns::new(columns);
     // The downward edge spanning the current row in each active column, and its ring.
@@ -405,8 +409,8 @@ fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
     let (mut si, mut ei) = (0, 0);
     let mut found = vec![usize::MAX; rings.len()];
     for (row, x, h) in probes {
-        while ei < ends.len() && ends[ei].1 <= row {
-            let (_, _, col, _, id) = ends[ei];
+        while ei < ends.len() && ends[ei].0 <= row {
+            let (_, col, id) = ends[ei];
             if at_column[col as usize] == id {
                 active.clear(col as usize);
                 at_column[col as usize] = u32::MAX;
@@ -414,10 +418,10 @@ fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
             ei += 1;
         }
         while si < starts.len() && starts[si].0 <= row {
-            let (_, end, col, ring, id) = starts[si];
+            let (_, end, col, ring) = starts[si];
             if end > row {
                 active.set(col as usize);
-                at_column[col as usize] = id;
+                at_column[col as usize] = si as u32;
                 ring_at[col as usize] = ring;
             }
             si += 1;
@@ -430,8 +434,8 @@ fn first_ring_right(rings: &[&[Pt]], holes: &[usize]) -> Vec<usize> {
     holes.iter().map(|&h| found[h]).collect()
 }
 
-/// A downward edge: first row, end row, column, ring, and its own index.
-type Edge = (u32, u32, u32, u32, u32);
+/// A downward edge: first row, end row, column, ring.
+type Edge = (u32, u32, u32, u32);
 
 /// Where a hole's ray starts: `(column, row)` of its rightmost vertical edge (the lowest of
 /// them in that column), whose pixel to the right is the zone's.
@@ -443,17 +447,21 @@ fn ray_start(ring: &[Pt]) -> (u32, u32) {
         .expect("a closed pixel ring has a vertical edge")
 }
 
-/// `edges` ordered by `key` (a row below `rows`), by counting sort (stable).
-fn by_row(edges: &[Edge], rows: usize, key: impl Fn(&Edge) -> u32) -> Vec<Edge> {
+/// `items` ordered by `key` (a row below `rows`), by counting sort (stable).
+fn by_row<T: Copy>(items: &[T], rows: usize, key: impl Fn(&T) -> u32) -> Vec<T> {
     let mut at = vec![0u32; rows + 2];
-    for e in edges {
+    for e in items {
         at[key(e) as usize + 1] += 1;
     }
     for i in 1..at.len() {
         at[i] += at[i - 1];
     }
-    let mut out = vec![(0, 0, 0, 0, 0); edges.len()];
-    for e in edges {
+    // Every slot is written below; the first item only gives them a value to start from.
+    let Some(&any) = items.first() else {
+        return Vec::new();
+    };
+    let mut out = vec![any; items.len()];
+    for e in items {
         let k = key(e) as usize;
         out[at[k] as usize] = *e;
         at[k] += 1;
