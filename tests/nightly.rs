@@ -634,6 +634,13 @@ fn a_kept_mosaic_vrt_is_used_only_while_gdal_would_build_the_same_again() {
     assert!(dsm_kept && dtm_kept, "{err}");
     assert!(err.contains("(1 changed files checked)"), "{err}");
     assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
+    // Kept again under the new fingerprints: the next run checks nothing.
+    let (o, dsm_kept, _, err) = rerun("the night after");
+    assert!(o.status.success() && dsm_kept, "{err}");
+    assert!(
+        err.contains("DSM: the mosaic's VRT kept from the state (0 changed files checked)"),
+        "{err}"
+    );
 
     // Another nodata value in one file: its sources change, so the VRT is built again.
     gdal_edit(

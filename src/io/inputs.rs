@@ -270,11 +270,15 @@ fn mosaic_vrt(
             .is_ok()
     };
     if let Some((text, checked)) = vrt_cache::reuse(dir, role, &prints, work, alone) {
-        std::fs::write(vrt, text)
+        std::fs::write(vrt, &text)
             .map_err(|e| Error::io(format!("writing {}", vrt.display()), e))?;
         log::info!(
             "{role}: the mosaic's VRT kept from the state ({checked} changed files checked)"
         );
+        // Kept again under the files' new fingerprints: checked tonight, not every night.
+        if checked > 0 {
+            vrt_cache::keep(dir, role, prints, &text);
+        }
         return Ok(Vec::new());
     }
     let skipped = build_vrt(files, vrt)?;
