@@ -641,6 +641,19 @@ fn a_kept_mosaic_vrt_is_used_only_while_gdal_would_build_the_same_again() {
         err.contains("DSM: the mosaic's VRT kept from the state (0 changed files checked)"),
         "{err}"
     );
+    // A damaged kept VRT that still parses (one source moved a pixel) is built again, not used.
+    let kept_dsm = st.join("mosaic-dsm.json");
+    let text = std::fs::read_to_string(&kept_dsm).unwrap();
+    let moved = text.replacen(
+        r#"DstRect xOff=\"400\" yOff=\"300\""#,
+        r#"DstRect xOff=\"401\" yOff=\"300\""#,
+        1,
+    );
+    assert_ne!(moved, text);
+    std::fs::write(&kept_dsm, moved).unwrap();
+    let (o, dsm_kept, _, err) = rerun("damaged kept VRT");
+    assert!(o.status.success() && !dsm_kept, "{err}");
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
 
     // Another nodata value in one file: its sources change, so the VRT is built again.
     gdal_edit(

@@ -29,6 +29,16 @@ struct Kept {
     files: Vec<(PathBuf, Fingerprint)>,
     /// The VRT the builder wrote for them.
     vrt: String,
+    /// XXH3 of the three above: a damaged file (a flipped byte inside the VRT's text still
+    /// parses) is built again, never used.
+    check: u64,
+}
+
+impl Kept {
+    fn sum(gdal: &str, files: &[(PathBuf, Fingerprint)], vrt: &str) -> u64 {
+        let bytes = serde_json::to_vec(&(gdal, files, vrt)).expect("serialises");
+        crate::algo::tile::checksum(&bytes)
+    }
 }
 
 /// At most this share of a mosaic's files is checked one by one; with more changed, one build
@@ -75,10 +85,13 @@ pub(crate) fn keep(dir: &Path, role: &str, files: Vec<(PathBuf, Fingerprint)>, v
     if !complete || !absolute {
         return;
     }
+    let gdal = gdal_version();
+    let check = Kept::sum(&gdal, &files, vrt_text);
     let kept = Kept {
-        gdal: gdal_version(),
+        gdal,
         files,
         vrt: vrt_text.to_string(),
+        check,
     };
     let json = serde_json::to_vec(&kept).expect("serialises");
     let _ = crate::engine::atomic::write(&path, &json);
@@ -95,6 +108,9 @@ pub(crate) fn reuse(
     build_one: impl Fn(&Path, &[String], &Path) -> bool,
 ) -> Option<(String, usize)> {
     let kept: Kept = serde_json::from_slice(&std::fs::read(kept_path(dir, role)).ok()?).ok()?;
+    if kept.check != Kept::sum(&kept.gdal, &kept.files, &kept.vrt) {
+        return None;
+    }
     let same_list =
         kept.files.len() == files.len() && kept.files.iter().zip(files).all(|(a, b)| a.0 == b.0);
     if kept.gdal != gdal_version() || !same_list {
