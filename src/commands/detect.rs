@@ -653,27 +653,11 @@ fn produce(
         wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
     };
     // Waited for (dropped) before the zones are written.
-    let mut wgs84 = match (&args.zones, &georef.wkt) {
-        (Some(_), Some(wkt)) => Some(crate::io::vector::Wgs84Ahead::start(wkt)),
-        _ => None,
-    };
+    let ahead = args.zones.as_ref().and(georef.wkt.as_deref());
+    let mut wgs84 = ahead.map(crate::io::vector::Wgs84Ahead::start);
     let metadata = run_metadata(args, inputs, cfg.cell);
     let classes_path = work.join("classes.tif");
-    // Without --min-radius this raster becomes the COG, so it carries the overviews.
-    let create = if args.min_radius.is_none() {
-        ClassRaster::create_for_cog
-    } else {
-        ClassRaster::create
-    };
-    let grid = cfg.grid;
-    let mut raster = create(
-        &classes_path,
-        grid.width(),
-        grid.height(),
-        grid.tile_size(),
-        &georef,
-        &metadata,
-    )?;
+    let mut raster = class_raster(args, cfg, &classes_path, &georef, &metadata)?;
     let mut own = None;
     let scratch = match plan {
         Some(p) => &p.scratch,
@@ -762,6 +746,25 @@ fn produce(
         preview_seconds: t.elapsed().as_secs_f64(),
         accepted,
     })
+}
+
+/// The class raster the passes write at `path`; without `--min-radius` it becomes the COG, so
+/// it carries the overviews.
+fn class_raster(
+    args: &DetectArgs,
+    cfg: &RunConfig,
+    path: &Path,
+    georef: &GeoRef,
+    metadata: &[(String, String)],
+) -> Result<ClassRaster> {
+    let create = if args.min_radius.is_none() {
+        ClassRaster::create_for_cog
+    } else {
+        ClassRaster::create
+    };
+    let grid = cfg.grid;
+    let (w, h, tile) = (grid.width(), grid.height(), grid.tile_size());
+    create(path, w, h, tile, georef, metadata)
 }
 
 /// The COG copy of the class raster `src` into `dst`. Given a stop flag it runs beside the
