@@ -254,13 +254,15 @@ fn mosaic_vrt(
     vrt: &Path,
     kept: Option<&Path>,
 ) -> Result<Vec<Skipped>> {
+    let Some(dir) = kept else {
+        return build_vrt(files, vrt);
+    };
     let names: Vec<PathBuf> = files
         .iter()
         .map(|f| std::fs::canonicalize(f).unwrap_or_else(|_| f.clone()))
         .collect();
     // Fingerprinted before the build: a file changing during it is then seen as changed.
-    let (Some(dir), Some(prints)) = (kept, kept.and_then(|_| vrt_cache::fingerprints(&names)))
-    else {
+    let Some(prints) = vrt_cache::fingerprints(&names) else {
         return build_vrt(files, vrt);
     };
     let work = vrt.parent().unwrap_or(Path::new("."));
