@@ -564,13 +564,13 @@ fn a_changed_file_recomputes_the_tiles_it_covers_and_the_rings_it_reaches() {
         assert_eq!(zone_features(&z), zone_features(&cz), "change {i}");
     }
     // Without --tile-size, a --state run on a folder of 400 px files on one grid tiles by
-    // 1200 px (the multiple of the files nearest 1024); without --state, the default.
+    // 400 px (one file, one tile); without --state, the default.
     let sj = t.path().join("auto.json");
     let (auto, plain) = (t.path().join("auto.tif"), t.path().join("plain.tif"));
     let extra = ["-q", "--summary", s(&sj)];
     let o = detect_tiled(&sc, &auto, Some(&t.path().join("auto")), None, &extra);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(summary(&sj)["tile_size"].as_u64(), Some(1200));
+    assert_eq!(summary(&sj)["tile_size"].as_u64(), Some(400));
     let o = detect_tiled(&sc, &plain, None, None, &extra);
     assert!(o.status.success());
     assert_eq!(summary(&sj)["tile_size"].as_u64(), Some(1024));

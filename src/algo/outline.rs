@@ -535,19 +535,51 @@ pub fn polygons(rings: Vec<Vec<Pt>>) -> Vec<Polygon> {
 /// [`polygons`] that needs no other ring (the zones kernel does it for a tile's closed rings
 /// of zones crossing seams, on every thread, so that the seam step does not).
 pub fn simple_rings(rings: Vec<Vec<Pt>>) -> Vec<Vec<Pt>> {
-    rings
-        .into_iter()
-        .flat_map(|r| split_simple(corners_only(&r)))
-        .map(canonical)
-        .collect()
+    simple_rings_in(rings, RingWork::Here)
+}
+
+/// Where a zone's ring work runs: on the calling thread, or spread over the rayon pool the
+/// caller runs in (the seam step's largest zones: 130 k rings, on the path of a nightly rerun).
+/// The result is the same, in the same order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RingWork {
+    Here,
+    Pool,
+}
+
+/// [`simple_rings`], run as `work` says.
+pub fn simple_rings_in(rings: Vec<Vec<Pt>>, work: RingWork) -> Vec<Vec<Pt>> {
+    use rayon::prelude::*;
+    match work {
+        RingWork::Here => rings
+            .into_iter()
+            .flat_map(|r| split_simple(corners_only(&r)))
+            .map(canonical)
+            .collect(),
+        // Rayon's collect keeps the sequential order.
+        RingWork::Pool => rings
+            .into_par_iter()
+            .flat_map_iter(|r| split_simple(corners_only(&r)))
+            .map(canonical)
+            .collect(),
+    }
 }
 
 /// [`polygons`] of rings that [`simple_rings`] made.
 pub fn assemble(simple: Vec<Vec<Pt>>) -> Vec<Polygon> {
+    assemble_in(simple, RingWork::Here)
+}
+
+/// [`assemble`], the rings' areas taken as `work` says.
+pub fn assemble_in(simple: Vec<Vec<Pt>>, work: RingWork) -> Vec<Polygon> {
+    use rayon::prelude::*;
+    let areas: Vec<i128> = match work {
+        RingWork::Here => simple.iter().map(|r| area2(r)).collect(),
+        RingWork::Pool => simple.par_iter().map(|r| area2(r)).collect(),
+    };
     let mut polys: Vec<Polygon> = Vec::new();
     let mut holes: Vec<Vec<Pt>> = Vec::new();
-    for r in simple {
-        let a = area2(&r);
+    for (r, a) in simple.into_iter().zip(areas) {
         if a > 0 {
             polys.push(Polygon {
                 outer: r,
@@ -612,50 +644,139 @@ pub fn pixel_area2(polys: &[Polygon]) -> i128 {
 /// geotransform `gt`. Shells wind counter-clockwise and holes clockwise on the map (as RFC 7946
 /// asks), whatever the sign of the geotransform.
 pub fn to_wkb(polys: &[Polygon], gt: &[f64; 6]) -> Vec<u8> {
-    let at = |(c, r): Pt| {
-        let (c, r) = (c as f64, r as f64);
-        (gt[0] + c * gt[1] + r * gt[2], gt[3] + c * gt[4] + r * gt[5])
-    };
-    // Pixel shells are clockwise on a map whose rows go down (negative determinant).
-    let reverse = gt[1] * gt[5] - gt[2] * gt[4] < 0.0;
+    to_wkb_on(polys, gt, 1).0
+}
+
+/// [`to_wkb`] written on up to `threads` threads when it is large (each writes a run of
+/// polygons into its own part of the buffer), and [`pixel_area2`] of the polygons, taken on the
+/// way: the largest zone of a nightly rerun (1.8 M vertices) was 45 ms of WKB on one thread,
+/// on the path every other step waits on.
+pub fn to_wkb_on(polys: &[Polygon], gt: &[f64; 6], threads: usize) -> (Vec<u8>, i128) {
     // Sized exactly: a zone of millions of vertices is not copied as the buffer grows.
-    let size: usize = 9 + polys
-        .iter()
-        .map(|p| 9 + p.rings().map(|r| 4 + 16 * (r.len() + 1)).sum::<usize>())
-        .sum::<usize>();
-    let mut b = Vec::with_capacity(size);
-    let u32le = |b: &mut Vec<u8>, v: u32| b.extend_from_slice(&v.to_le_bytes());
-    b.push(1);
-    u32le(&mut b, 6);
-    u32le(&mut b, polys.len() as u32);
-    for p in polys {
-        b.push(1);
-        u32le(&mut b, 3);
-        u32le(&mut b, 1 + p.holes.len() as u32);
-        for ring in p.rings() {
-            u32le(&mut b, ring.len() as u32 + 1);
-            let mut put = |&v: &Pt| {
-                let (x, y) = at(v);
-                let mut xy = [0u8; 16];
-                xy[..8].copy_from_slice(&x.to_le_bytes());
-                xy[8..].copy_from_slice(&y.to_le_bytes());
-                b.extend_from_slice(&xy);
-            };
-            // Closed: the first vertex again at the end (reversed: the same ring backwards,
-            // from the same first vertex). No index arithmetic per vertex: the largest zones
-            // have millions.
-            let (first, rest) = ring.split_first().expect("a ring has vertices");
-            put(first);
-            if reverse {
-                rest.iter().rev().for_each(&mut put);
-            } else {
-                rest.iter().for_each(&mut put);
-            }
-            put(first);
+    let lens: Vec<usize> = polys.iter().map(polygon_wkb_len).collect();
+    let size = 9 + lens.iter().sum::<usize>();
+    let runs = if size < PARALLEL_WKB_BYTES {
+        1
+    } else {
+        threads
+    };
+    wkb_in_runs(polys, gt, &lens, size, runs)
+}
+
+/// [`to_wkb_on`] in `runs` runs of polygons (`lens`: each one's WKB length, `size` the
+/// whole), each on a thread of its own but the first.
+fn wkb_in_runs(
+    polys: &[Polygon],
+    gt: &[f64; 6],
+    lens: &[usize],
+    size: usize,
+    runs: usize,
+) -> (Vec<u8>, i128) {
+    let runs = runs.clamp(1, polys.len().max(1));
+    let mut b = vec![0u8; size];
+    b[0] = 1;
+    b[1..5].copy_from_slice(&6u32.to_le_bytes());
+    b[5..9].copy_from_slice(&(polys.len() as u32).to_le_bytes());
+    // Runs of polygons of about equal bytes, each with its part of the buffer.
+    let mut parts: Vec<(&[Polygon], &mut [u8])> = Vec::with_capacity(runs);
+    let (mut rest, mut out) = (polys, &mut b[9..]);
+    let mut lens = lens;
+    for k in (1..=runs).rev() {
+        let want = out.len() / k;
+        let (mut n, mut bytes) = (0, 0);
+        while n < rest.len() && (bytes < want || k == 1) {
+            bytes += lens[n];
+            n += 1;
+        }
+        let (here, later) = std::mem::take(&mut out).split_at_mut(bytes);
+        parts.push((&rest[..n], here));
+        (rest, out, lens) = (&rest[n..], later, &lens[n..]);
+    }
+    let geo = WkbGeo::of(gt);
+    let area = std::thread::scope(|s| {
+        let mut parts = parts.into_iter();
+        let first = parts.next();
+        let others: Vec<_> = parts
+            .map(|(ps, out)| s.spawn(move || geo.write(ps, out)))
+            .collect();
+        let here = first.map_or(0, |(ps, out)| geo.write(ps, out));
+        here + others
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .sum::<i128>()
+    });
+    (b, area)
+}
+
+/// WKB above this size is written on several threads (below, starting them costs more).
+const PARALLEL_WKB_BYTES: usize = 4 << 20;
+
+/// The WKB bytes of one polygon: byte order, type, ring count, then each closed ring.
+fn polygon_wkb_len(p: &Polygon) -> usize {
+    9 + p.rings().map(|r| 4 + 16 * (r.len() + 1)).sum::<usize>()
+}
+
+/// Pixel corners to map coordinates, and whether rings are written backwards.
+#[derive(Clone, Copy)]
+struct WkbGeo {
+    gt: [f64; 6],
+    reverse: bool,
+}
+
+impl WkbGeo {
+    fn of(gt: &[f64; 6]) -> WkbGeo {
+        // Pixel shells are clockwise on a map whose rows go down (negative determinant).
+        WkbGeo {
+            gt: *gt,
+            reverse: gt[1] * gt[5] - gt[2] * gt[4] < 0.0,
         }
     }
-    debug_assert_eq!(b.len(), size);
-    b
+
+    /// Writes `polys` into `out` (exactly their WKB length); returns twice their pixel area.
+    fn write(&self, polys: &[Polygon], out: &mut [u8]) -> i128 {
+        let gt = &self.gt;
+        let at = |(c, r): Pt| {
+            let (c, r) = (c as f64, r as f64);
+            (gt[0] + c * gt[1] + r * gt[2], gt[3] + c * gt[4] + r * gt[5])
+        };
+        let mut out = out;
+        let mut take = |n: usize| {
+            let (here, rest) = std::mem::take(&mut out).split_at_mut(n);
+            out = rest;
+            here
+        };
+        let mut area = 0i128;
+        for p in polys {
+            let head = take(9);
+            head[0] = 1;
+            head[1..5].copy_from_slice(&3u32.to_le_bytes());
+            head[5..9].copy_from_slice(&(1 + p.holes.len() as u32).to_le_bytes());
+            for ring in p.rings() {
+                area += area2(ring);
+                take(4).copy_from_slice(&(ring.len() as u32 + 1).to_le_bytes());
+                let mut xy = take(16 * (ring.len() + 1)).chunks_exact_mut(16);
+                let mut put = |&v: &Pt| {
+                    let (x, y) = at(v);
+                    let cell = xy.next().expect("sized for every vertex");
+                    cell[..8].copy_from_slice(&x.to_le_bytes());
+                    cell[8..].copy_from_slice(&y.to_le_bytes());
+                };
+                // Closed: the first vertex again at the end (reversed: the same ring
+                // backwards, from the same first vertex). No index arithmetic per vertex: the
+                // largest zones have millions.
+                let (first, rest) = ring.split_first().expect("a ring has vertices");
+                put(first);
+                if self.reverse {
+                    rest.iter().rev().for_each(&mut put);
+                } else {
+                    rest.iter().for_each(&mut put);
+                }
+                put(first);
+            }
+        }
+        debug_assert!(out.is_empty());
+        area
+    }
 }
 
 #[cfg(test)]
@@ -689,6 +810,116 @@ mod tests {
             .flat_map(|r| r.bytes().map(|b| b == b'#'))
             .collect();
         (m, rows[0].len(), rows.len())
+    }
+
+    /// A random `w × h` mask (xorshift from `seed`), `density` tenths set.
+    fn random_mask(w: usize, h: usize, seed: u64, density: u64) -> Vec<bool> {
+        let mut s = seed | 1;
+        (0..w * h)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                s % 10 < density
+            })
+            .collect()
+    }
+
+    /// A MultiPolygon WKB read back as its rings' points (a reader of its own, not the writer).
+    fn read_wkb(b: &[u8]) -> Vec<Vec<Vec<(f64, f64)>>> {
+        struct Cursor<'a>(&'a [u8], usize);
+        impl Cursor<'_> {
+            fn take<const N: usize>(&mut self) -> [u8; N] {
+                let v = self.0[self.1..self.1 + N].try_into().unwrap();
+                self.1 += N;
+                v
+            }
+            fn u32(&mut self) -> u32 {
+                u32::from_le_bytes(self.take())
+            }
+            fn f64(&mut self) -> f64 {
+                f64::from_le_bytes(self.take())
+            }
+        }
+        let mut c = Cursor(b, 0);
+        assert_eq!((c.take::<1>()[0], c.u32()), (1, 6));
+        let polys = (0..c.u32())
+            .map(|_| {
+                assert_eq!((c.take::<1>()[0], c.u32()), (1, 3));
+                (0..c.u32())
+                    .map(|_| (0..c.u32()).map(|_| (c.f64(), c.f64())).collect())
+                    .collect()
+            })
+            .collect();
+        assert_eq!(c.1, b.len(), "nothing after the last polygon");
+        polys
+    }
+
+    proptest::proptest! {
+        /// WKB written in any number of runs on as many threads holds each polygon's rings
+        /// closed, in map coordinates, shells counter-clockwise on the map whatever the
+        /// geotransform's sign, and the area taken on the way is the polygons' pixel area.
+        #[test]
+        fn wkb_in_runs_holds_every_ring_in_order(
+            (w, h) in (1usize..40, 1usize..40),
+            seed in proptest::prelude::any::<u64>(),
+            density in 2u64..9,
+            runs in 1usize..6,
+            north_up in proptest::prelude::any::<bool>(),
+        ) {
+            let m = random_mask(w, h, seed, density);
+            let polys: Vec<Polygon> = whole(&m, w, h, Connectivity::Eight).into_iter().flatten().collect();
+            let gt = if north_up { [500.0, 2.0, 0.0, 900.0, 0.0, -2.0] } else { [-3.0, 0.5, 0.0, 7.0, 0.0, 0.5] };
+            let lens: Vec<usize> = polys.iter().map(polygon_wkb_len).collect();
+            let size = 9 + lens.iter().sum::<usize>();
+            let (b, area) = wkb_in_runs(&polys, &gt, &lens, size, runs);
+            proptest::prop_assert_eq!(area, pixel_area2(&polys));
+            let read = read_wkb(&b);
+            proptest::prop_assert_eq!(read.len(), polys.len());
+            for (p, got) in polys.iter().zip(&read) {
+                let rings: Vec<&Vec<Pt>> = p.rings().collect();
+                proptest::prop_assert_eq!(rings.len(), got.len());
+                for (k, (ring, pts)) in rings.iter().zip(got).enumerate() {
+                    let map = |&(c, r): &Pt| (gt[0] + c as f64 * gt[1], gt[3] + r as f64 * gt[5]);
+                    let mut want: Vec<(f64, f64)> = vec![map(&ring[0])];
+                    if north_up {
+                        want.extend(ring[1..].iter().rev().map(map));
+                    } else {
+                        want.extend(ring[1..].iter().map(map));
+                    }
+                    want.push(map(&ring[0]));
+                    proptest::prop_assert_eq!(&want, pts);
+                    // Shoelace on the map: shells positive (counter-clockwise), holes negative.
+                    let a: f64 = pts.windows(2).map(|q| q[0].0 * q[1].1 - q[1].0 * q[0].1).sum();
+                    proptest::prop_assert_eq!(a > 0.0, k == 0, "ring {} of a polygon", k);
+                }
+            }
+        }
+
+        /// Ring work spread over a pool gives the polygons that one thread gives, in order.
+        #[test]
+        fn ring_work_in_a_pool_equals_ring_work_here(
+            (w, h) in (1usize..60, 1usize..60),
+            seed in proptest::prelude::any::<u64>(),
+            density in 2u64..9,
+        ) {
+            let m = random_mask(w, h, seed, density);
+            let labels = label(&m, w, h, Connectivity::Eight);
+            let mut padded = vec![false; (w + 2) * (h + 2)];
+            for y in 0..h {
+                for x in 0..w {
+                    padded[(y + 1) * (w + 2) + x + 1] = m[y * w + x];
+                }
+            }
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
+            for o in trace_tile(&padded, Rect { x: 0, y: 0, w, h }, &labels) {
+                let here = assemble_in(simple_rings_in(o.rings.clone(), RingWork::Here), RingWork::Here);
+                let pooled = pool.install(|| {
+                    assemble_in(simple_rings_in(o.rings, RingWork::Pool), RingWork::Pool)
+                });
+                proptest::prop_assert_eq!(here, pooled);
+            }
+        }
     }
 
     #[test]

@@ -519,18 +519,9 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         &out_dir,
         &format!(".{}.landing-sites-", out_name(&args.out)),
     )?;
-    // The two models on two threads: a folder's mosaic opens every file (a millisecond each,
-    // and PROJ's first look-up), a tenth of a second on each side of a 36-file nightly rerun.
     gdal::DriverManager::register_all();
     let kept = state.as_ref().map(State::dir);
-    let (dsm, dtm) = std::thread::scope(|s| {
-        let dtm = s.spawn(|| io::resolve_kept("DTM", &args.dtm, work.path(), kept));
-        let dsm = io::resolve_kept("DSM", &args.dsm, work.path(), kept);
-        let dtm = dtm
-            .join()
-            .unwrap_or_else(|_| Err(Error::Internal("resolving the DTM panicked".into())));
-        (dsm, dtm)
-    });
+    let (dsm, dtm) = resolve_models(args, work.path(), kept);
     // The DSM's error first, as if read in turn.
     let (mut dsm, mut dtm) = (dsm?, dtm?);
     let srs_warnings = assign_srs(args.assign_srs.as_deref(), [&mut dsm, &mut dtm])?;
@@ -783,7 +774,7 @@ fn cog_writer<'a>(
     // be set here, and `configure_gdal`'s 128 MiB holds for the whole run.)
     move |stop: Option<&AtomicBool>| {
         if stop.is_some() {
-            background_priority();
+            io::background_priority();
         }
         let threads = cfg.threads.get();
         let (co, mode) = (&args.creation_options, args.progress);
@@ -793,14 +784,30 @@ fn cog_writer<'a>(
     }
 }
 
-/// Lowers the calling thread's scheduling priority to nice 10, which the threads it starts
-/// inherit (GDAL's compression workers are started by the first copy that needs them): they
-/// then run on what the rest of the run leaves idle. Lowering one's own priority needs no
-/// privilege; a failure only leaves the priority as it was.
-fn background_priority() {
-    // SAFETY: setpriority takes plain integers; on Linux, PRIO_PROCESS with 0 names the calling
-    // thread (the nice value is per thread there).
-    let _ = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) };
+/// The DSM and the DTM opened (a folder's mosaic built, or kept from the state folder `kept`).
+fn resolve_models(
+    args: &DetectArgs,
+    work: &Path,
+    kept: Option<&Path>,
+) -> (Result<RasterInfo>, Result<RasterInfo>) {
+    if kept.is_some_and(io::vrt_cache::kept_for_both) {
+        // With both mosaics' VRTs kept, resolving reads little but PROJ's database, whose
+        // start-up is paid per thread (≈ 15 ms each, contended): in turn on one thread is
+        // quicker (42 against 55 ms on a 36-file rerun, the median of six).
+        let dsm = io::resolve_kept("DSM", &args.dsm, work, kept);
+        (dsm, io::resolve_kept("DTM", &args.dtm, work, kept))
+    } else {
+        // The two models on two threads: a folder's mosaic opens every file (a millisecond
+        // each, and PROJ's first look-up), a tenth of a second on each side of 36 files.
+        std::thread::scope(|s| {
+            let dtm = s.spawn(|| io::resolve_kept("DTM", &args.dtm, work, kept));
+            let dsm = io::resolve_kept("DSM", &args.dsm, work, kept);
+            let dtm = dtm
+                .join()
+                .unwrap_or_else(|_| Err(Error::Internal("resolving the DTM panicked".into())));
+            (dsm, dtm)
+        })
+    }
 }
 
 /// The zones, and the COG written on a thread of its own from the moment the zones' tiles are

@@ -297,9 +297,10 @@ pub fn rims_apply(
 
 /// The processing tile for a `--state` run on folder mosaics whose files lie on one grid of
 /// `gx × gy`-pixel steps (their offsets and sizes, the raster's last row and column aside):
-/// a size in 512..=2048 that divides each step or is a multiple of it, nearest 1024 (the
-/// smaller on a tie), so that a changed file covers whole tiles and its neighbours' cores not
-/// at all. `None` when the files are on no such grid (then the default tile).
+/// the step itself for square files of 256..=1024 px, else a size in 512..=2048 that divides
+/// each step or is a multiple of it, nearest 1024 (the smaller on a tie), so that a changed
+/// file covers whole tiles and its neighbours' cores not at all. `None` when the files are on
+/// no such grid (then the default tile).
 pub fn aligned_tile(sources: &[Source], width: usize, height: usize) -> Option<usize> {
     fn gcd(a: usize, b: usize) -> usize {
         if b == 0 {
@@ -341,6 +342,12 @@ pub fn aligned_tile(sources: &[Source], width: usize, height: usize) -> Option<u
                 })
         })
     };
+    // Square files of 256..=1024 px: one file, one tile (nearest 1024 would put 2 × 2 files
+    // of 500 px in a tile, and a changed file would recompute four files' worth).
+    let step = gx.max(gy);
+    if (gx == gy || gx == 0 || gy == 0) && (256..=1024).contains(&step) && covers(step) {
+        return Some(step);
+    }
     let mut candidates: Vec<usize> = (512..=2048usize)
         .filter(|&t| fits(t, gx) && fits(t, gy))
         .collect();
@@ -453,7 +460,8 @@ mod tests {
 
     #[test]
     fn tiles_follow_the_files_grid_when_there_is_one() {
-        // EA 5 km tiles at 1 m, 2 m, 0.5 m; 500 px files; 400 × 300 px files.
+        // EA 5 km tiles at 1 m, 2 m, 0.5 m; 500 px and 768 px files (one file, one tile);
+        // 200 px files; 400 × 300 px files.
         assert_eq!(
             aligned_tile(&grid_of(5000, 5000, 20000, 15000), 20000, 15000),
             Some(1000)
@@ -468,6 +476,14 @@ mod tests {
         );
         assert_eq!(
             aligned_tile(&grid_of(500, 500, 5200, 3100), 5200, 3100),
+            Some(500)
+        );
+        assert_eq!(
+            aligned_tile(&grid_of(768, 768, 5200, 3100), 5200, 3100),
+            Some(768)
+        );
+        assert_eq!(
+            aligned_tile(&grid_of(200, 200, 5200, 3100), 5200, 3100),
             Some(1000)
         );
         assert_eq!(

@@ -342,11 +342,12 @@ fn encode_classes(verdicts: u64, c: &Classified) -> Vec<u8> {
 /// The classes [`encode_classes`] kept, when they were kept under `verdicts` and pass their
 /// checksum; `None` otherwise (then they are computed again).
 fn decode_classes(bytes: &[u8], verdicts: u64) -> Option<Classified> {
-    let b = unseal(CLASSES_MAGIC, bytes).ok()?;
-    if b.len() < 8 || b[..8] != verdicts.to_le_bytes() {
+    let mut classes = unseal(CLASSES_MAGIC, bytes).ok()?;
+    if classes.len() < 8 || classes[..8] != verdicts.to_le_bytes() {
         return None;
     }
-    let classes = b[8..].to_vec();
+    // In place: a copy was a fresh megabyte (page faults) per kept tile.
+    classes.drain(..8);
     let mut counts = [0u64; class::COUNT];
     class::count_into(&mut counts, &classes);
     Some(Classified { classes, counts })

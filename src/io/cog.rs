@@ -50,6 +50,9 @@ pub struct ClassRaster {
     /// Overview levels written beside each tile ([`ClassRaster::create_for_cog`]): the
     /// decimation factor and the overview's size.
     overviews: Vec<(usize, usize, usize)>,
+    /// One block's bytes, reused from tile to tile: a fresh megabyte per tile was mostly
+    /// page faults (18 ms of a 36-tile nightly rerun's writer).
+    spare: Vec<u8>,
 }
 
 /// Class rasters up to this many pixels (bytes) stay uncompressed: the file lives only until
@@ -181,6 +184,7 @@ impl ClassRaster {
             ds,
             block: aligned.then_some(block),
             overviews: vec![],
+            spare: Vec::new(),
         })
     }
 
@@ -243,23 +247,25 @@ impl ClassWriter for ClassRaster {
             {
                 // A whole block of bytes (an edge tile padded with 0, which GDAL never reads
                 // back: it lies outside the raster).
-                let data = if core.w == b && core.h == b {
-                    classes.to_vec()
+                let mut data = std::mem::take(&mut self.spare);
+                data.clear();
+                if core.w == b && core.h == b {
+                    data.extend_from_slice(classes);
                 } else {
-                    let mut block = vec![0u8; b * b];
-                    for (row, src) in block.chunks_exact_mut(b).zip(classes.chunks_exact(core.w)) {
+                    data.resize(b * b, 0);
+                    for (row, src) in data.chunks_exact_mut(b).zip(classes.chunks_exact(core.w)) {
                         row[..core.w].copy_from_slice(src);
                     }
-                    block
-                };
+                }
                 let mut buf = gdal::raster::Buffer::new((b, b), data);
-                band.write_block((core.x / b, core.y / b), &mut buf)
-                    .map_err(|e| {
-                        Error::Runtime(format!(
-                            "writing the tile at ({}, {}) failed: {e}",
-                            core.x, core.y
-                        ))
-                    })?;
+                let written = band.write_block((core.x / b, core.y / b), &mut buf);
+                self.spare = buf.into_shape_and_vec().1;
+                written.map_err(|e| {
+                    Error::Runtime(format!(
+                        "writing the tile at ({}, {}) failed: {e}",
+                        core.x, core.y
+                    ))
+                })?;
             }
             _ => {
                 let mut buf = gdal::raster::Buffer::new((core.w, core.h), classes.to_vec());

@@ -66,3 +66,13 @@ impl crate::Error {
         }
     }
 }
+
+/// Lowers the calling thread's scheduling priority to nice 10, which the threads it starts
+/// inherit (GDAL's compression workers are started by the first copy that needs them): they
+/// then run on what the rest of the run leaves idle. Lowering one's own priority needs no
+/// privilege; a failure only leaves the priority as it was.
+pub fn background_priority() {
+    // SAFETY: setpriority takes plain integers; on Linux, PRIO_PROCESS with 0 names the calling
+    // thread (the nice value is per thread there).
+    let _ = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) };
+}

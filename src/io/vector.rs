@@ -11,7 +11,7 @@ use gdal::vector::{
 };
 use gdal::{Dataset, DriverManager, Metadata};
 
-use crate::algo::outline::{pixel_area2, to_wkb};
+use crate::algo::outline::to_wkb_on;
 use crate::engine::zones::{zone_pass, Zone, ZoneRun, ZoneSource};
 use crate::error::{Error, Result};
 
@@ -278,7 +278,11 @@ fn write_features<Z: ZoneSource>(
     let mut radii = Vec::new();
     zone_pass(run, &mut |zone: Zone| {
         let z = zone.stats;
-        if pixel_area2(&zone.polygons) != 2 * z.pixels as i128 {
+        // Of a large zone's vertices, at most two copies at a time: polygons and WKB, WKB and
+        // OGR geometry, then OGR geometry and the file's blob while OGR writes it.
+        let (wkb, area2) = to_wkb_on(&zone.polygons, &gt, run.threads.get());
+        drop(zone.polygons);
+        if area2 != 2 * z.pixels as i128 {
             return Err(Error::Internal(format!(
                 "zone {}: the outline's area is not its {} pixels",
                 zone.id, z.pixels
@@ -316,10 +320,6 @@ fn write_features<Z: ZoneSource>(
             Some(FieldValue::RealValue(ty)),
             Some(FieldValue::Integer64Value(z.pixels as i64)),
         ];
-        // Of a large zone's vertices, at most two copies at a time: polygons and WKB, WKB and
-        // OGR geometry, then OGR geometry and the file's blob while OGR writes it.
-        let wkb = to_wkb(&zone.polygons, &gt);
-        drop(zone.polygons);
         let geometry = Geometry::from_wkb(&wkb).map_err(gdal_err("zone geometry"))?;
         drop(wkb);
         write_feature(&zones, Some(geometry), &values)?;
@@ -354,6 +354,8 @@ impl Wgs84Ahead {
     pub fn start(wkt: &str) -> Wgs84Ahead {
         let wkt = wkt.to_string();
         let made = move || {
+            // Made while the raster passes run: on what they leave idle, not beside them.
+            crate::io::background_priority();
             crate::io::capturing(|| {
                 if let Ok(s) = SpatialRef::from_wkt(&wkt) {
                     let _ = wgs84_transform(Some(&s));

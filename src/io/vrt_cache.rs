@@ -45,6 +45,12 @@ impl Kept {
 /// of the whole mosaic costs about as much.
 const MAX_CHANGED_SHARE: usize = 4;
 
+/// Whether `dir` keeps a VRT for both models (whether it is still valid is only known when it
+/// is checked against the files).
+pub fn kept_for_both(dir: &Path) -> bool {
+    ["DSM", "DTM"].iter().all(|r| kept_path(dir, r).is_file())
+}
+
 fn kept_path(dir: &Path, role: &str) -> PathBuf {
     dir.join(format!("mosaic-{}.json", role.to_ascii_lowercase()))
 }
