@@ -105,6 +105,14 @@ fn direct_reads_equal_rasterio_for_every_layout() {
         ("sparse tiles", "-co COMPRESS=DEFLATE -co PREDICTOR=3 -co TILED=YES -co BLOCKXSIZE=64 -co BLOCKYSIZE=64 -co SPARSE_OK=TRUE", true),
         ("sparse tiles, no nodata", "-a_nodata none -co COMPRESS=DEFLATE -co TILED=YES -co BLOCKXSIZE=64 -co BLOCKYSIZE=64 -co SPARSE_OK=TRUE", true),
         ("no nodata", "-a_nodata none -co COMPRESS=DEFLATE -co PREDICTOR=3", true),
+        // One block for the whole raster: its block tables sit in their directory entries.
+        ("one tile larger than the raster", "-co COMPRESS=DEFLATE -co PREDICTOR=3 -co TILED=YES -co BLOCKXSIZE=512 -co BLOCKYSIZE=512", true),
+        ("one strip", "-co COMPRESS=DEFLATE -co BLOCKYSIZE=4096", true),
+        ("strips, BigTIFF", "-co BIGTIFF=YES -co BLOCKYSIZE=10", true),
+        ("one strip, BigTIFF", "-co BIGTIFF=YES -co COMPRESS=DEFLATE -co BLOCKYSIZE=4096", true),
+        // GDAL shows one uncompressed strip as blocks of a few rows: left to GDAL.
+        ("one uncompressed strip", "-co BLOCKYSIZE=4096", false),
+        ("two tiles, BigTIFF", "-co BIGTIFF=YES -co TILED=YES -co BLOCKXSIZE=512 -co BLOCKYSIZE=256", true),
         ("two bands, band-interleaved", "-b 1 -b 1 -co INTERLEAVE=BAND -co COMPRESS=DEFLATE -co PREDICTOR=3 -co TILED=YES", true),
         ("two bands, pixel-interleaved", "-b 1 -b 1 -co INTERLEAVE=PIXEL -co COMPRESS=DEFLATE -co PREDICTOR=3 -co TILED=YES", false),
         ("big-endian", "-co ENDIANNESS=BIG -co COMPRESS=DEFLATE -co PREDICTOR=3 -co TILED=YES", false),

@@ -35,9 +35,11 @@ pub struct Tags {
 struct Entry {
     ty: u16,
     count: u64,
-    /// The value itself when it fits in the entry, else where it is.
+    /// Where the values are, when they do not fit in the entry.
     at: u64,
     inline: bool,
+    /// The entry's value field: the values themselves when `inline`.
+    value: [u8; 8],
 }
 
 /// Reads `len` bytes at `offset` of the file, or `None` when it ends first.
@@ -131,12 +133,14 @@ impl Tags {
                 count: 0,
                 at: 0,
                 inline: false,
+                value: [0; 8],
             },
             counts: Entry {
                 ty: 0,
                 count: 0,
                 at: 0,
                 inline: false,
+                value: [0; 8],
             },
         };
         let (mut tile_w, mut tile_h) = (None, None);
@@ -150,11 +154,14 @@ impl Tags {
             let value = &e[4 + field..4 + 2 * field];
             let size = type_size(ty)?;
             let inline = count.checked_mul(size)? <= field as u64;
+            let mut raw_value = [0u8; 8];
+            raw_value[..field].copy_from_slice(value);
             let entry = Entry {
                 ty,
                 count,
                 at: if inline { 0 } else { uint(value, field as u64) },
                 inline,
+                value: raw_value,
             };
             // Small scalar or per-sample values, read in place or from the file.
             let values = |f: &mut dyn ReadAt| -> Option<Vec<u64>> {
@@ -215,11 +222,6 @@ impl Tags {
         Some(tags)
     }
 
-    /// Whether the block tables sit in their directory entries (a file of one or two blocks).
-    pub fn tables_inline(&self) -> bool {
-        self.offsets.inline || self.counts.inline
-    }
-
     /// Each block's `(offset, byte count)`, for `blocks` blocks: `None` unless both arrays have
     /// exactly `per_band × bands` entries of an integer type and lie inside the file; only the
     /// first `blocks` (band 1's) are returned.
@@ -237,13 +239,13 @@ impl Tags {
             }
             let size = type_size(e.ty)?;
             let len = blocks.checked_mul(size)?;
-            // Arrays small enough to sit in the entry itself (a file of one or two blocks) are
-            // handed to GDAL, which reads a single block as fast.
-            if e.inline {
-                return None;
-            }
             let mut raw = vec![0u8; usize::try_from(len).ok()?];
-            if e.at.checked_add(e.count.checked_mul(size)?)? > file_len
+            // Arrays small enough (a file of one or two blocks) sit in the entry itself: a
+            // mosaic of 500-px files with 512-px blocks is read directly too.
+            if e.inline {
+                let n = raw.len();
+                raw.copy_from_slice(e.value.get(..n)?);
+            } else if e.at.checked_add(e.count.checked_mul(size)?)? > file_len
                 || !f.read_at(e.at, &mut raw)
             {
                 return None;

@@ -266,9 +266,6 @@ impl Layout {
             (8, 3) => (Compression::Deflate, true),
             _ => return Ok(None),
         };
-        if t.tables_inline() {
-            return Ok(None);
-        }
         let n = (grid.blocks_x() * grid.blocks_y()) as u64;
         let per_band = if t.planar == 2 { bands } else { 1 };
         let raw = (grid.block_w * grid.block_h * 4) as u64;
