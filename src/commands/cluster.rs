@@ -664,6 +664,7 @@ fn post_steps(
                 &inputs,
                 place,
                 (None, Some(&scratch), None),
+                None,
             )?;
             Some(d)
         }

@@ -647,6 +647,16 @@ fn produce(
     let ahead = args.zones.as_ref().and(georef.wkt.as_deref());
     let mut wgs84 = ahead.map(crate::io::vector::Wgs84Ahead::start);
     let metadata = run_metadata(args, inputs, cfg.cell);
+    // With one thread everything runs in turn.
+    let threads = cfg.threads.get() > 1;
+    let mut zones_ahead = args.zones.as_ref().filter(|_| threads).map(|z| {
+        crate::io::vector::ZonesAhead::start(
+            work.join(zones_file(z)),
+            georef.wkt.clone(),
+            georef.geo_transform,
+            metadata.clone(),
+        )
+    });
     let classes_path = work.join("classes.tif");
     let mut raster = class_raster(args, cfg, &classes_path, &georef, &metadata)?;
     let mut own = None;
@@ -697,7 +707,7 @@ fn produce(
             (work, &classes_path),
             (state, plan, class_keys.as_ref()),
             (&georef, &metadata),
-            (scratch, tiles_done),
+            (scratch, tiles_done, zones_ahead.take()),
         );
         zone_seconds = t.elapsed().as_secs_f64();
         made
@@ -877,7 +887,11 @@ fn zones_step(
         Option<&crate::engine::zones::ClassKeys>,
     ),
     place: (&GeoRef, &[(String, String)]),
-    (scratch, tiles_done): (&DirScratch, Option<&(dyn Fn() + Sync)>),
+    (scratch, tiles_done, ahead): (
+        &DirScratch,
+        Option<&(dyn Fn() + Sync)>,
+        Option<crate::io::vector::ZonesAhead>,
+    ),
 ) -> Result<(Option<crate::io::vector::RadiusDistribution>, Option<u64>)> {
     let Some(z) = &args.zones else {
         return Ok((None, None));
@@ -912,6 +926,7 @@ fn zones_step(
         inputs,
         place,
         (reuse, Some(scratch), tiles_done),
+        ahead,
     )?;
     drop(flushing);
     crate::engine::atomic::flush_soon(&tmp);

@@ -120,6 +120,7 @@ pub fn write_zones(
         Option<&dyn Scratch>,
         crate::engine::zones::TilesDone<'_>,
     ),
+    ahead: Option<crate::io::vector::ZonesAhead>,
 ) -> Result<(crate::io::vector::RadiusDistribution, Option<u64>)> {
     let scratch = scratch.filter(|_| cfg.keeps_zone_slopes());
     let open_zones = || {
@@ -164,7 +165,10 @@ pub fn write_zones(
         srs: srs.as_ref(),
         metadata,
     };
-    let radii = crate::io::vector::write_zones(&output, &run)?;
+    let radii = match ahead.and_then(crate::io::vector::ZonesAhead::take) {
+        Some(file) => crate::io::vector::write_zones_into(file?, &output, &run)?,
+        None => crate::io::vector::write_zones(&output, &run)?,
+    };
     let reused = run.reuse.map(|r| r.reused.into_inner());
     Ok((radii, reused))
 }

@@ -136,6 +136,19 @@ pub fn write_zones<Z: ZoneSource>(
     out: &ZonesOutput<'_>,
     run: &ZoneRun<'_, Z>,
 ) -> Result<RadiusDistribution> {
+    write_zones_into(create_zones_file(out)?, out, run)
+}
+
+/// A zones file created with its layers (empty), for [`write_zones_into`].
+pub struct ZonesFile {
+    ds: Dataset,
+    format: ZonesFormat,
+    path: std::path::PathBuf,
+}
+
+/// Creates `out.path` in the format its extension names, with its layers, their fields and
+/// metadata (and a GeoPackage's R-trees).
+pub fn create_zones_file(out: &ZonesOutput<'_>) -> Result<ZonesFile> {
     let format = ZonesFormat::for_path(out.path).ok_or_else(|| {
         Error::Input(format!(
             "--zones {}: unknown extension; use one of {ZONES_EXTENSIONS}",
@@ -154,14 +167,52 @@ pub fn write_zones<Z: ZoneSource>(
     let mut ds = driver
         .create_vector_only(out.path)
         .map_err(|e| Error::gdal(format!("creating {}", out.path.display()), e))?;
-    let radii = if format == ZonesFormat::GeoPackage {
-        // One transaction from the first table on: a reader of the finished file never sees
-        // part of it, and SQLite writes far faster so (the layers' tables, metadata and
-        // R-trees in autocommit were ~20 transactions: 0.02 s of a rerun, by `strace -tt`).
+    if format == ZonesFormat::GeoPackage {
+        // One transaction for the tables: in autocommit the layers' tables, metadata and
+        // R-trees were ~20 transactions (0.02 s of a rerun, by `strace -tt`).
         let mut txn = ds
             .start_transaction()
             .map_err(gdal_err("starting the zones transaction"))?;
         create_layers(&mut txn, out, format)?;
+        txn.commit().map_err(|e| {
+            Error::Runtime(format!(
+                "creating the zones layers failed: {e}: {}",
+                crate::io::last_gdal_message()
+            ))
+        })?;
+    } else {
+        create_layers(&mut ds, out, format)?;
+    }
+    Ok(ZonesFile {
+        ds,
+        format,
+        path: out.path.to_path_buf(),
+    })
+}
+
+/// [`write_zones`] into a file [`create_zones_file`] made for `out`.
+pub fn write_zones_into<Z: ZoneSource>(
+    file: ZonesFile,
+    out: &ZonesOutput<'_>,
+    run: &ZoneRun<'_, Z>,
+) -> Result<RadiusDistribution> {
+    let ZonesFile {
+        mut ds,
+        format,
+        path,
+    } = file;
+    if path != out.path {
+        return Err(Error::Internal(format!(
+            "zones made for {} written as {}",
+            path.display(),
+            out.path.display()
+        )));
+    }
+    let radii = if format == ZonesFormat::GeoPackage {
+        // The features in one transaction: SQLite writes far faster so.
+        let txn = ds
+            .start_transaction()
+            .map_err(gdal_err("starting the zones transaction"))?;
         let radii = write_features(&txn, out, run, true)?;
         txn.commit().map_err(|e| {
             Error::Runtime(format!(
@@ -171,11 +222,61 @@ pub fn write_zones<Z: ZoneSource>(
         })?;
         radii
     } else {
-        create_layers(&mut ds, out, format)?;
         write_features(&ds, out, run, false)?
     };
     ds.close().map_err(gdal_err("closing the zones file"))?;
     Ok(distribution(radii))
+}
+
+/// The zones file created on a thread of its own while the raster passes run: its tables,
+/// the CRS's entry and the R-trees took 12–38 ms on the path of a nightly rerun (`-v`
+/// timestamps), where nothing waited on them but the zones. Dropping this waits for the
+/// thread.
+pub struct ZonesAhead(Option<std::thread::JoinHandle<Result<ZonesFile>>>);
+
+impl ZonesAhead {
+    /// Starts creating the zones file at `path` (see [`ZonesOutput`] for the rest).
+    pub fn start(
+        path: std::path::PathBuf,
+        wkt: Option<String>,
+        geo_transform: [f64; 6],
+        metadata: Vec<(String, String)>,
+    ) -> ZonesAhead {
+        let made = move || {
+            let srs = match &wkt {
+                Some(w) => Some(SpatialRef::from_wkt(w).map_err(gdal_err("the output CRS"))?),
+                None => None,
+            };
+            create_zones_file(&ZonesOutput {
+                path: &path,
+                geo_transform,
+                srs: srs.as_ref(),
+                metadata: &metadata,
+            })
+        };
+        ZonesAhead(
+            std::thread::Builder::new()
+                .name("zones-file".into())
+                .spawn(made)
+                .ok(),
+        )
+    }
+
+    /// The file, once made (`None` when the thread could not be started: then make it here).
+    pub fn take(mut self) -> Option<Result<ZonesFile>> {
+        self.0.take().map(|t| {
+            t.join()
+                .unwrap_or_else(|_| Err(Error::Internal("creating the zones file panicked".into())))
+        })
+    }
+}
+
+impl Drop for ZonesAhead {
+    fn drop(&mut self) {
+        if let Some(t) = self.0.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 /// The zones layer, and in a GeoPackage the touchdown layer, with their fields and metadata.
