@@ -3,7 +3,8 @@
 # `detect --zones --state` on a fresh state, then three reruns, each after one change to one
 # source file (a 120 × 140 px block of dsm_3_2.tif raised or lowered 12 m); prints the first
 # run, the reruns and the median rerun over the first. Binaries alternate, so both see the
-# same load. Needs Debian's python3-gdal for the edit.
+# same load. Needs Debian's python3-gdal for the edit. FILE and BLOCK choose another file and
+# block (for files smaller than 640 px: FILE=dsm_1_1.tif BLOCK="100:220, 200:340").
 #
 #   scripts/nightly-ratio.sh SCENE ROUNDS [--plain] BIN...
 #   e.g. landing-sites synth --out m36 --size 6000 6000 --tiles 6 --seed 8
@@ -18,8 +19,8 @@ trap 'rm -rf "$work"' EXIT
 edit() {
   /usr/bin/python3 -c "
 from osgeo import gdal
-d = gdal.Open('$scene/dsm/dsm_3_2.tif', 1); b = d.GetRasterBand(1); a = b.ReadAsArray()
-a[300:420, 500:640] += $1; b.WriteArray(a)"
+d = gdal.Open('$scene/dsm/${FILE:-dsm_3_2.tif}', 1); b = d.GetRasterBand(1); a = b.ReadAsArray()
+a[${BLOCK:-300:420, 500:640}] += $1; b.WriteArray(a)"
 }
 timed() { /usr/bin/time -f "%e" -o "$work/time" "$@" > /dev/null 2>&1; cat "$work/time"; }
 for _ in $(seq 1 "$rounds"); do
