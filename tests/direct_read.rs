@@ -161,18 +161,33 @@ fn a_truncated_file_is_a_runtime_error_not_garbage() {
     let src = base(tmp.path());
     let full = tmp.path().join("full.tif");
     national_tiles(&src, &full);
-    // Cut the file in the middle of its block data; the header and offsets stay readable.
-    let bytes = std::fs::read(&full).unwrap();
-    let cut = tmp.path().join("cut.tif");
-    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
-    // Its block tables point past the end of the file: refused when opened, before any work.
-    let err = resolve("DSM", cut.to_str().unwrap(), tmp.path()).unwrap_err();
-    let msg = err.to_string();
-    assert_eq!(err.exit_code(), 2, "{msg}");
-    assert!(
-        msg.contains("cut.tif") && (msg.contains("truncated") || msg.contains("damaged")),
-        "{msg}"
+    // One block larger than the raster: its block tables sit in their directory entries.
+    let one = tmp.path().join("one.tif");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let co =
+        "-co COMPRESS=DEFLATE -co PREDICTOR=3 -co TILED=YES -co BLOCKXSIZE=512 -co BLOCKYSIZE=512";
+    let mut args: Vec<String> = vec!["-q".into()];
+    args.extend(co.split_whitespace().map(String::from));
+    args.extend([s(&src), s(&one)]);
+    sh(
+        "gdal_translate",
+        &args.iter().map(String::as_str).collect::<Vec<_>>(),
     );
+    for (i, full) in [full, one].iter().enumerate() {
+        // Cut the file in the middle of its block data; the header and offsets stay readable.
+        let bytes = std::fs::read(full).unwrap();
+        let cut = tmp.path().join(format!("cut{i}.tif"));
+        std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+        // Its block tables point past the end of the file: refused when opened, before any work.
+        let err = resolve("DSM", cut.to_str().unwrap(), tmp.path()).unwrap_err();
+        let msg = err.to_string();
+        assert_eq!(err.exit_code(), 2, "{msg}");
+        assert!(
+            msg.contains(&format!("cut{i}.tif"))
+                && (msg.contains("truncated") || msg.contains("damaged")),
+            "{msg}"
+        );
+    }
 }
 
 #[test]
