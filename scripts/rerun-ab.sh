@@ -1,0 +1,40 @@
+#!/bin/bash
+# Reruns of `detect --zones --state` under several settings, alternating, each after one change
+# to one source file (FILE, BLOCK as in nightly-ratio.sh): each setting keeps its own state,
+# made by a first run that is not timed. Prints each setting's rerun times and their median.
+# A setting is an environment assignment (X=1 for none) and a binary. docs/PERFORMANCE.md run R.
+#
+#   scripts/rerun-ab.sh SCENE ROUNDS ENV BIN [ENV BIN]...
+#   e.g. scripts/rerun-ab.sh m36 10 X=1 target/release/landing-sites \
+#          GLIBC_TUNABLES=glibc.malloc.hugetlb=1 target/release/landing-sites
+set -euo pipefail
+scene=$1 n=$2
+shift 2
+cfgs=()
+while [ $# -gt 1 ]; do cfgs+=("$1|$2"); shift 2; done
+w=$(mktemp -d)
+trap 'rm -rf "$w"' EXIT
+edit() {
+  /usr/bin/python3 -c "
+from osgeo import gdal
+d = gdal.Open('$scene/dsm/${FILE:-dsm_3_2.tif}', 1); b = d.GetRasterBand(1); a = b.ReadAsArray()
+a[${BLOCK:-300:420, 500:640}] += $1; b.WriteArray(a)"
+}
+run() { env $2 "$3" detect --dsm "$scene/dsm" --dtm "$scene/dtm" --out "$w/o$1.tif" --zones "$w/z$1.gpkg" --state "$w/st$1" -q > /dev/null 2>&1; }
+for i in "${!cfgs[@]}"; do IFS='|' read -r e b <<< "${cfgs[$i]}"; run "$i" "$e" "$b"; done
+declare -A times
+s=12
+for _ in $(seq 1 "$n"); do
+  edit $s
+  s=$((-s))
+  for i in "${!cfgs[@]}"; do
+    IFS='|' read -r e b <<< "${cfgs[$i]}"
+    a=$(date +%s%N); run "$i" "$e" "$b"; z=$(date +%s%N)
+    times[$i]="${times[$i]:-} $(( (z - a) / 1000000 ))"
+  done
+done
+[ $s = -12 ] && edit -12
+for i in "${!cfgs[@]}"; do
+  med=$(echo ${times[$i]} | tr ' ' '\n' | sort -n | awk '{a[NR]=$1} END{print a[int((NR+1)/2)]}')
+  echo "${cfgs[$i]}: median ${med} ms, reruns (ms):${times[$i]}"
+done
