@@ -16,12 +16,8 @@ plain=no
 if [ "${1:-}" = "--plain" ]; then plain=yes; shift; fi
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-edit() {
-  /usr/bin/python3 -c "
-from osgeo import gdal
-d = gdal.Open('$scene/dsm/${FILE:-dsm_3_2.tif}', 1); b = d.GetRasterBand(1); a = b.ReadAsArray()
-a[${BLOCK:-300:420, 500:640}] += $1; b.WriteArray(a)"
-}
+# shellcheck source=edit-block.sh
+. "$(dirname "$0")/edit-block.sh"
 timed() { /usr/bin/time -f "%e" -o "$work/time" "$@" > /dev/null 2>&1; cat "$work/time"; }
 for _ in $(seq 1 "$rounds"); do
   for bin in "$@"; do

@@ -14,12 +14,8 @@ cfgs=()
 while [ $# -gt 1 ]; do cfgs+=("$1|$2"); shift 2; done
 w=$(mktemp -d)
 trap 'rm -rf "$w"' EXIT
-edit() {
-  /usr/bin/python3 -c "
-from osgeo import gdal
-d = gdal.Open('$scene/dsm/${FILE:-dsm_3_2.tif}', 1); b = d.GetRasterBand(1); a = b.ReadAsArray()
-a[${BLOCK:-300:420, 500:640}] += $1; b.WriteArray(a)"
-}
+# shellcheck source=edit-block.sh
+. "$(dirname "$0")/edit-block.sh"
 run() { env $2 "$3" detect --dsm "$scene/dsm" --dtm "$scene/dtm" --out "$w/o$1.tif" --zones "$w/z$1.gpkg" --state "$w/st$1" -q > /dev/null 2>&1; }
 for i in "${!cfgs[@]}"; do IFS='|' read -r e b <<< "${cfgs[$i]}"; run "$i" "$e" "$b"; done
 declare -A times
