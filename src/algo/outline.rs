@@ -535,51 +535,19 @@ pub fn polygons(rings: Vec<Vec<Pt>>) -> Vec<Polygon> {
 /// [`polygons`] that needs no other ring (the zones kernel does it for a tile's closed rings
 /// of zones crossing seams, on every thread, so that the seam step does not).
 pub fn simple_rings(rings: Vec<Vec<Pt>>) -> Vec<Vec<Pt>> {
-    simple_rings_in(rings, RingWork::Here)
-}
-
-/// Where a zone's ring work runs: on the calling thread, or spread over the rayon pool the
-/// caller runs in (the seam step's largest zones: 130 k rings, on the path of a nightly rerun).
-/// The result is the same, in the same order.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum RingWork {
-    Here,
-    Pool,
-}
-
-/// [`simple_rings`], run as `work` says.
-pub fn simple_rings_in(rings: Vec<Vec<Pt>>, work: RingWork) -> Vec<Vec<Pt>> {
-    use rayon::prelude::*;
-    match work {
-        RingWork::Here => rings
-            .into_iter()
-            .flat_map(|r| split_simple(corners_only(&r)))
-            .map(canonical)
-            .collect(),
-        // Rayon's collect keeps the sequential order.
-        RingWork::Pool => rings
-            .into_par_iter()
-            .flat_map_iter(|r| split_simple(corners_only(&r)))
-            .map(canonical)
-            .collect(),
-    }
+    rings
+        .into_iter()
+        .flat_map(|r| split_simple(corners_only(&r)))
+        .map(canonical)
+        .collect()
 }
 
 /// [`polygons`] of rings that [`simple_rings`] made.
 pub fn assemble(simple: Vec<Vec<Pt>>) -> Vec<Polygon> {
-    assemble_in(simple, RingWork::Here)
-}
-
-/// [`assemble`], the rings' areas taken as `work` says.
-pub fn assemble_in(simple: Vec<Vec<Pt>>, work: RingWork) -> Vec<Polygon> {
-    use rayon::prelude::*;
-    let areas: Vec<i128> = match work {
-        RingWork::Here => simple.iter().map(|r| area2(r)).collect(),
-        RingWork::Pool => simple.par_iter().map(|r| area2(r)).collect(),
-    };
     let mut polys: Vec<Polygon> = Vec::new();
     let mut holes: Vec<Vec<Pt>> = Vec::new();
-    for (r, a) in simple.into_iter().zip(areas) {
+    for r in simple {
+        let a = area2(&r);
         if a > 0 {
             polys.push(Polygon {
                 outer: r,
@@ -787,6 +755,17 @@ mod tests {
 
     /// Whole-raster outlines of `mask` (`w × h`) traced as one tile.
     fn whole(mask: &[bool], w: usize, h: usize, conn: Connectivity) -> Vec<Vec<Polygon>> {
+        traced(mask, w, h, conn)
+            .into_iter()
+            .map(|o| {
+                assert!(o.chains.is_empty());
+                polygons(o.rings)
+            })
+            .collect()
+    }
+
+    /// The outlines of `mask` (`w × h`) traced as one tile, as the zones kernel gives them.
+    fn traced(mask: &[bool], w: usize, h: usize, conn: Connectivity) -> Vec<Outline> {
         let labels = label(mask, w, h, conn);
         let mut padded = vec![false; (w + 2) * (h + 2)];
         for y in 0..h {
@@ -794,14 +773,7 @@ mod tests {
                 padded[(y + 1) * (w + 2) + x + 1] = mask[y * w + x];
             }
         }
-        let core = Rect { x: 0, y: 0, w, h };
-        trace_tile(&padded, core, &labels)
-            .into_iter()
-            .map(|o| {
-                assert!(o.chains.is_empty());
-                polygons(o.rings)
-            })
-            .collect()
+        trace_tile(&padded, Rect { x: 0, y: 0, w, h }, &labels)
     }
 
     fn mask(rows: &[&str]) -> (Vec<bool>, usize, usize) {
@@ -893,31 +865,6 @@ mod tests {
                     let a: f64 = pts.windows(2).map(|q| q[0].0 * q[1].1 - q[1].0 * q[0].1).sum();
                     proptest::prop_assert_eq!(a > 0.0, k == 0, "ring {} of a polygon", k);
                 }
-            }
-        }
-
-        /// Ring work spread over a pool gives the polygons that one thread gives, in order.
-        #[test]
-        fn ring_work_in_a_pool_equals_ring_work_here(
-            (w, h) in (1usize..60, 1usize..60),
-            seed in proptest::prelude::any::<u64>(),
-            density in 2u64..9,
-        ) {
-            let m = random_mask(w, h, seed, density);
-            let labels = label(&m, w, h, Connectivity::Eight);
-            let mut padded = vec![false; (w + 2) * (h + 2)];
-            for y in 0..h {
-                for x in 0..w {
-                    padded[(y + 1) * (w + 2) + x + 1] = m[y * w + x];
-                }
-            }
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
-            for o in trace_tile(&padded, Rect { x: 0, y: 0, w, h }, &labels) {
-                let here = assemble_in(simple_rings_in(o.rings.clone(), RingWork::Here), RingWork::Here);
-                let pooled = pool.install(|| {
-                    assemble_in(simple_rings_in(o.rings, RingWork::Pool), RingWork::Pool)
-                });
-                proptest::prop_assert_eq!(here, pooled);
             }
         }
     }
@@ -1059,25 +1006,9 @@ mod tests {
             seed in proptest::prelude::any::<u64>(),
             density in 2u64..9, four in proptest::prelude::any::<bool>(),
         ) {
-            let mut s = seed | 1;
-            let m: Vec<bool> = (0..w * h)
-                .map(|_| {
-                    s ^= s << 13;
-                    s ^= s >> 7;
-                    s ^= s << 17;
-                    s % 10 < density
-                })
-                .collect();
+            let m = random_mask(w, h, seed, density);
             let conn = if four { Connectivity::Four } else { Connectivity::Eight };
-            let labels = label(&m, w, h, conn);
-            let mut padded = vec![false; (w + 2) * (h + 2)];
-            for y in 0..h {
-                for x in 0..w {
-                    padded[(y + 1) * (w + 2) + x + 1] = m[y * w + x];
-                }
-            }
-            let core = Rect { x: 0, y: 0, w, h };
-            for o in trace_tile(&padded, core, &labels) {
+            for o in traced(&m, w, h, conn) {
                 let simple: Vec<Vec<Pt>> = o
                     .rings
                     .into_iter()

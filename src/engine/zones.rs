@@ -18,9 +18,7 @@ use rayon::prelude::*;
 use crate::algo::grid::{Rect, TileGrid, TileId};
 use crate::algo::label::{label_counting, perimeter, ByteMask};
 use crate::algo::mask::class;
-use crate::algo::outline::{
-    assemble_in, close_chains, simple_rings_in, Outline, Polygon, RingWork,
-};
+use crate::algo::outline::{assemble, close_chains, simple_rings, Outline, Polygon};
 use crate::algo::params::{CellSize, Connectivity};
 use crate::algo::stitch::Stitcher;
 use crate::algo::tile::{fnv, Seams};
@@ -337,7 +335,7 @@ pub fn zone_pass<Z: ZoneSource>(
                 }
                 let s = std::time::Instant::now();
                 let merged = open_parts.take(&nodes)?;
-                writing += emit_seam_zone(seam_polygons(merged, RingWork::Here)?, width, emit)?;
+                writing += emit_seam_zone(seam_polygons(merged)?, width, emit)?;
                 seam_time += s.elapsed();
                 count += 1;
             }
@@ -408,12 +406,8 @@ fn emit_in_parallel(
         if batch.is_empty() {
             break;
         }
-        let built: Vec<Result<(ZoneStats, Vec<Polygon>)>> = pool.install(|| {
-            batch
-                .into_par_iter()
-                .map(|z| seam_polygons(z, RingWork::Pool))
-                .collect()
-        });
+        let built: Vec<Result<(ZoneStats, Vec<Polygon>)>> =
+            pool.install(|| batch.into_par_iter().map(seam_polygons).collect());
         for b in built {
             writing += emit_seam_zone(b?, width, emit)?;
             count += 1;
@@ -483,12 +477,8 @@ fn tile_zones<Z: ZoneSource>(
 /// Seam zones built in parallel at a time.
 const SEAM_BATCH: usize = 64;
 
-/// A zone crossing seams, its pieces merged: its chains closed into rings, then polygons
-/// (`work`: inside the seam step's pool, the ring work is spread over it).
-fn seam_polygons(
-    (stats, outline): (ZoneStats, Outline),
-    work: RingWork,
-) -> Result<(ZoneStats, Vec<Polygon>)> {
+/// A zone crossing seams, its pieces merged: its chains closed into rings, then polygons.
+fn seam_polygons((stats, outline): (ZoneStats, Outline)) -> Result<(ZoneStats, Vec<Polygon>)> {
     let t = std::time::Instant::now();
     // The tiles' closed rings are simple already; the joined ones are cut here.
     let mut rings = outline.rings;
@@ -498,9 +488,9 @@ fn seam_polygons(
             stats.first.0, stats.first.1
         ))
     })?;
-    rings.extend(simple_rings_in(joined, work));
+    rings.extend(simple_rings(joined));
     let n_rings = rings.len();
-    let polys = assemble_in(rings, work);
+    let polys = assemble(rings);
     if stats.pixels >= BIG_ZONE_PX {
         log::info!(
             "zones: the zone at row {}, column {}: {} px across seams, {n_rings} rings, {} \
