@@ -657,3 +657,103 @@ fn zones_through_the_spill_file_are_the_zones_kept_in_memory() {
     assert!(features[0].len() > 10, "{} features", features[0].len());
     assert_eq!(features[0], features[1]);
 }
+
+/// SQLite's page size of a zones GeoPackage, read back through OGR.
+fn page_size(gpkg: &Path) -> i64 {
+    let ds = gdal::Dataset::open(gpkg).unwrap();
+    let mut rs = ds
+        .execute_sql(
+            "PRAGMA page_size",
+            None,
+            gdal::vector::sql::Dialect::DEFAULT,
+        )
+        .unwrap()
+        .unwrap();
+    let f = rs.features().next().unwrap();
+    f.field_as_integer64(0).unwrap().unwrap()
+}
+
+/// A GeoPackage of a raster of 4 Mpx or more gets 64 KiB SQLite pages (a large zone's blob is
+/// written in a sixteenth of the calls), a smaller raster's keeps SQLite's 4 KiB; a page size
+/// the user sets through GDAL's OGR_SQLITE_PRAGMA wins; the zones are the same whatever the
+/// pages.
+#[test]
+fn large_rasters_get_large_geopackage_pages_unless_the_user_sets_them() {
+    let t = tempfile::tempdir().unwrap();
+    // 2000 × 2000 px of flat ground with a block of buildings: one zone with a hole.
+    let (w, h) = (2000usize, 2000usize);
+    let dtm = vec![20.0; w * h];
+    let mut dsm = dtm.clone();
+    for r in 700..900 {
+        for c in 300..1200 {
+            dsm[r * w + c] = 32.0;
+        }
+    }
+    let (athens_dsm, _) = common::athens();
+    let write = |name: &str, v: &[f64]| {
+        let p = t.path().join(name);
+        let driver = gdal::DriverManager::get_driver_by_name("GTiff").unwrap();
+        let mut ds = driver.create_with_band_type::<f32, _>(&p, w, h, 1).unwrap();
+        ds.set_geo_transform(&[500_000.0, 1.0, 0.0, 200_000.0, 0.0, -1.0])
+            .unwrap();
+        let like = gdal::Dataset::open(&athens_dsm).unwrap();
+        ds.set_spatial_ref(&like.spatial_ref().unwrap()).unwrap();
+        let mut b = gdal::raster::Buffer::new((w, h), v.iter().map(|&x| x as f32).collect());
+        ds.rasterband(1)
+            .unwrap()
+            .write((0, 0), (w, h), &mut b)
+            .unwrap();
+        p
+    };
+    let (dsm, dtm) = (write("dsm.tif", &dsm), write("dtm.tif", &dtm));
+    let detect = |gpkg: &Path, pragma: Option<&str>| {
+        let out = gpkg.with_extension("tif");
+        let mut c = std::process::Command::new(common::bin());
+        c.args([
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&out),
+        ]);
+        c.args(["--zones", s(gpkg), "-q"]);
+        match pragma {
+            Some(p) => c.env("OGR_SQLITE_PRAGMA", p),
+            None => c.env_remove("OGR_SQLITE_PRAGMA"),
+        };
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let large = t.path().join("large.gpkg");
+    detect(&large, None);
+    assert_eq!(page_size(&large), 65536);
+    let theirs = t.path().join("theirs.gpkg");
+    detect(&theirs, Some("page_size=8192"));
+    assert_eq!(page_size(&theirs), 8192);
+    // Another pragma of the user's is kept beside the page size.
+    let beside = t.path().join("beside.gpkg");
+    detect(&beside, Some("journal_mode=MEMORY"));
+    assert_eq!(page_size(&beside), 65536);
+    let features = common::zone_features(&large);
+    assert_eq!(features.len(), 2, "one zone and its touchdown point");
+    assert_eq!(common::zone_features(&theirs), features);
+    assert_eq!(common::zone_features(&beside), features);
+    // Athens (about a megapixel): SQLite's default.
+    let (a_dsm, a_dtm) = common::athens();
+    let small = t.path().join("small.gpkg");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&a_dsm),
+        "--dtm",
+        s(&a_dtm),
+        "--out",
+        s(&small.with_extension("tif")),
+        "--zones",
+        s(&small),
+        "-q",
+    ]);
+    assert_eq!(page_size(&small), 4096);
+}

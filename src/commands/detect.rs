@@ -655,6 +655,7 @@ fn produce(
             georef.wkt.clone(),
             georef.geo_transform,
             metadata.clone(),
+            (cfg.grid.width() * cfg.grid.height()) as u64,
         )
     });
     let classes_path = work.join("classes.tif");

@@ -164,6 +164,7 @@ pub fn write_zones(
         geo_transform: georef.geo_transform,
         srs: srs.as_ref(),
         metadata,
+        pixels: (cfg.grid.width() * cfg.grid.height()) as u64,
     };
     let radii = match ahead.and_then(crate::io::vector::ZonesAhead::take) {
         Some(file) => crate::io::vector::write_zones_into(file?, &output, &run)?,

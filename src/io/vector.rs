@@ -128,6 +128,44 @@ pub struct ZonesOutput<'a> {
     pub srs: Option<&'a SpatialRef>,
     /// Layer metadata: the run's parameters, with units in the names.
     pub metadata: &'a [(String, String)],
+    /// The raster's size in pixels, which bounds a zone's outline (see [`GPKG_LARGE_PAGES_PX`]).
+    pub pixels: u64,
+}
+
+/// From this raster size on, a GeoPackage is made with SQLite pages of 64 KiB instead of 4 KiB.
+/// A zone is one blob, and a large zone's blob (tens of MB at 25 Mpx) is a chain of overflow
+/// pages that SQLite writes one call per page: on a 36 Mpx mosaic's rerun, writing the 24.7 Mpx
+/// zone took 128–185 ms with 4 KiB pages and 107–134 ms with 64 KiB ones, and the reruns 0.84–1.08
+/// against 0.76–0.93 s (docs/PERFORMANCE.md run S). Below it, where a zone's blob is a few MB at
+/// most, the small pages keep the file small (a 1 Mpx scene's 44 zones: 0.24 against 1.9 MB).
+pub const GPKG_LARGE_PAGES_PX: u64 = 4_000_000;
+
+/// The SQLite pragma that sets them, through GDAL's `OGR_SQLITE_PRAGMA` (applied when the file
+/// is created).
+const GPKG_LARGE_PAGES: &str = "page_size=65536";
+
+/// Runs `create` with `OGR_SQLITE_PRAGMA` on this thread asking for large pages, unless the
+/// user's own `OGR_SQLITE_PRAGMA` already sets a page size (theirs then wins; any other pragma
+/// of theirs is kept beside ours).
+fn with_large_pages<T>(create: impl FnOnce() -> T) -> T {
+    const KEY: &str = "OGR_SQLITE_PRAGMA";
+    let theirs = gdal::config::get_config_option(KEY, "").unwrap_or_default();
+    if theirs.to_ascii_lowercase().contains("page_size") {
+        return create();
+    }
+    let ours = match theirs.is_empty() {
+        true => GPKG_LARGE_PAGES.to_string(),
+        false => format!("{theirs},{GPKG_LARGE_PAGES}"),
+    };
+    struct Cleared;
+    impl Drop for Cleared {
+        fn drop(&mut self) {
+            let _ = gdal::config::clear_thread_local_config_option(KEY);
+        }
+    }
+    let _cleared = Cleared;
+    let _ = gdal::config::set_thread_local_config_option(KEY, &ours);
+    create()
 }
 
 /// Runs the zones pass (`engine::zones`, on every thread of `run`) and writes one feature per
@@ -164,9 +202,12 @@ pub fn create_zones_file(out: &ZonesOutput<'_>) -> Result<ZonesFile> {
     }
     let driver =
         DriverManager::get_driver_by_name(format.driver()).map_err(gdal_err("zones driver"))?;
-    let mut ds = driver
-        .create_vector_only(out.path)
-        .map_err(|e| Error::gdal(format!("creating {}", out.path.display()), e))?;
+    let create = || driver.create_vector_only(out.path);
+    let made = match format == ZonesFormat::GeoPackage && out.pixels >= GPKG_LARGE_PAGES_PX {
+        true => with_large_pages(create),
+        false => create(),
+    };
+    let mut ds = made.map_err(|e| Error::gdal(format!("creating {}", out.path.display()), e))?;
     if format == ZonesFormat::GeoPackage {
         // One transaction for the tables: in autocommit the layers' tables, metadata and
         // R-trees were ~20 transactions (0.02 s of a rerun, by `strace -tt`).
@@ -241,6 +282,7 @@ impl ZonesAhead {
         wkt: Option<String>,
         geo_transform: [f64; 6],
         metadata: Vec<(String, String)>,
+        pixels: u64,
     ) -> ZonesAhead {
         let made = move || {
             let srs = match &wkt {
@@ -252,6 +294,7 @@ impl ZonesAhead {
                 geo_transform,
                 srs: srs.as_ref(),
                 metadata: &metadata,
+                pixels,
             })
         };
         ZonesAhead(
