@@ -757,3 +757,51 @@ fn large_rasters_get_large_geopackage_pages_unless_the_user_sets_them() {
     ]);
     assert_eq!(page_size(&small), 4096);
 }
+
+/// Every zone's lon/lat is its touchdown point transformed to WGS 84 by GDAL from the DSM's
+/// own CRS (read from the file, not from the tool's WKT): whatever thread made the tool's
+/// transformation, and whether the writer's is a copy from GDAL's cache, the coordinates are
+/// these to the bit; in every format.
+#[test]
+fn lon_lat_are_the_touchdown_points_in_wgs84_from_the_dsms_own_crs() {
+    use gdal::spatial_ref::{AxisMappingStrategy, CoordTransform, SpatialRef};
+    let t = tempfile::tempdir().unwrap();
+    let (dsm, dtm) = common::athens();
+    let mut from = gdal::Dataset::open(&dsm).unwrap().spatial_ref().unwrap();
+    from.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+    let mut wgs = SpatialRef::from_epsg(4326).unwrap();
+    wgs.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+    let ct = CoordTransform::new(&from, &wgs).unwrap();
+    for (name, threads) in [("z.gpkg", "2"), ("t1.gpkg", "1"), ("z.fgb", "2")] {
+        let zones = t.path().join(name);
+        run_ok(&[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&t.path().join(format!("{name}.tif"))),
+            "--zones",
+            s(&zones),
+            "--threads",
+            threads,
+            "-q",
+        ]);
+        let ds = gdal::Dataset::open(&zones).unwrap();
+        let mut layer = ds.layer_by_name("landing_zones").unwrap();
+        let mut n = 0;
+        for f in layer.features() {
+            let real = |n: &str| {
+                f.field_as_double(f.field_index(n).unwrap())
+                    .unwrap()
+                    .unwrap()
+            };
+            let (mut x, mut y, mut z) = ([real("touchdown_x")], [real("touchdown_y")], [0.0]);
+            ct.transform_coords(&mut x, &mut y, &mut z).unwrap();
+            assert_eq!((real("lon"), real("lat")), (x[0], y[0]), "{name}");
+            n += 1;
+        }
+        assert!(n > 10, "{name}: {n} zones");
+    }
+}

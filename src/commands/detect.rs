@@ -643,9 +643,6 @@ fn produce(
         geo_transform: dsm.geo_transform,
         wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
     };
-    // Waited for (dropped) before the zones are written.
-    let ahead = args.zones.as_ref().and(georef.wkt.as_deref());
-    let mut wgs84 = ahead.map(crate::io::vector::Wgs84Ahead::start);
     let metadata = run_metadata(args, inputs, cfg.cell);
     // With one thread everything runs in turn.
     let threads = cfg.threads.get() > 1;
@@ -699,7 +696,6 @@ fn produce(
     let cog = cog_writer(args, cfg, &classes_path, &cog_tmp);
     let mut zone_seconds = 0.0;
     let mut zones = |tiles_done: Option<&(dyn Fn() + Sync)>| {
-        drop(wgs84.take());
         let t = Instant::now();
         let made = zones_step(
             args,

@@ -271,8 +271,13 @@ pub fn write_zones_into<Z: ZoneSource>(
 
 /// The zones file created on a thread of its own while the raster passes run: its tables,
 /// the CRS's entry and the R-trees took 12–38 ms on the path of a nightly rerun (`-v`
-/// timestamps), where nothing waited on them but the zones. Dropping this waits for the
-/// thread.
+/// timestamps), where nothing waited on them but the zones. The same thread then makes the
+/// transformation to WGS 84 that the touchdown points need and drops it: GDAL keeps a dropped
+/// transformation in its cache, and the zones writer's own one is a clone of it (0.2 ms)
+/// instead of a search of PROJ's operations (30–40 ms). On this thread, whose PROJ context has
+/// just read the CRS for the file, that search is all it costs; a thread of its own read the
+/// CRS's WKT again first (≈ 20 ms of CPU) and, at background priority, was still searching
+/// when the zones began (0–36 ms waited on a 9 Mpx rerun). Dropping this waits for the thread.
 pub struct ZonesAhead(Option<std::thread::JoinHandle<Result<ZonesFile>>>);
 
 impl ZonesAhead {
@@ -289,13 +294,16 @@ impl ZonesAhead {
                 Some(w) => Some(SpatialRef::from_wkt(w).map_err(gdal_err("the output CRS"))?),
                 None => None,
             };
-            create_zones_file(&ZonesOutput {
+            let file = create_zones_file(&ZonesOutput {
                 path: &path,
                 geo_transform,
                 srs: srs.as_ref(),
                 metadata: &metadata,
                 pixels,
-            })
+            })?;
+            // Made and dropped for GDAL's cache; the writer's own attempt reports any failure.
+            crate::io::capturing(|| drop(wgs84_transform(srs.as_ref())));
+            Ok(file)
         };
         ZonesAhead(
             std::thread::Builder::new()
@@ -483,44 +491,6 @@ fn write_features<Z: ZoneSource>(
         Ok(())
     })?;
     Ok(radii)
-}
-
-/// The transformation to WGS 84 that the touchdown points need, made ahead on a thread of its
-/// own while the raster passes run: GDAL keeps a dropped transformation in its cache, and the
-/// zones writer's own one is then a clone of it (0.2 ms) instead of a search of PROJ's
-/// operations (30–40 ms on the path of a nightly rerun, `-v` timestamps). Dropping this waits
-/// for the thread (GDAL is never left working while the process exits).
-pub struct Wgs84Ahead(Option<std::thread::JoinHandle<()>>);
-
-impl Wgs84Ahead {
-    /// Starts making the transformation from `wkt` (its messages are dropped: the writer's own
-    /// attempt reports any failure).
-    pub fn start(wkt: &str) -> Wgs84Ahead {
-        let wkt = wkt.to_string();
-        let made = move || {
-            // Made while the raster passes run: on what they leave idle, not beside them.
-            crate::io::background_priority();
-            crate::io::capturing(|| {
-                if let Ok(s) = SpatialRef::from_wkt(&wkt) {
-                    let _ = wgs84_transform(Some(&s));
-                }
-            });
-        };
-        Wgs84Ahead(
-            std::thread::Builder::new()
-                .name("wgs84".into())
-                .spawn(made)
-                .ok(),
-        )
-    }
-}
-
-impl Drop for Wgs84Ahead {
-    fn drop(&mut self) {
-        if let Some(t) = self.0.take() {
-            let _ = t.join();
-        }
-    }
 }
 
 /// A transformation from `srs` to WGS 84 longitude/latitude, when the raster has a CRS.
