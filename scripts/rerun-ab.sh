@@ -1,7 +1,8 @@
 #!/bin/bash
 # Reruns of `detect --zones --state` under several settings, alternating, each after one change
 # to one source file (FILE, BLOCK as in nightly-ratio.sh): each setting keeps its own state,
-# made by a first run that is not timed. Prints each setting's rerun times and their median.
+# made by a first run that is not timed. Prints each setting's rerun times and their median, and
+# the median CPU time (user + sys) of its reruns.
 # A setting is an environment assignment (X=1 for none) and a binary. docs/PERFORMANCE.md run R.
 #
 #   scripts/rerun-ab.sh SCENE ROUNDS ENV BIN [ENV BIN]...
@@ -16,9 +17,9 @@ w=$(mktemp -d)
 trap 'rm -rf "$w"' EXIT
 # shellcheck source=edit-block.sh
 . "$(dirname "$0")/edit-block.sh"
-run() { env $2 "$3" detect --dsm "$scene/dsm" --dtm "$scene/dtm" --out "$w/o$1.tif" --zones "$w/z$1.gpkg" --state "$w/st$1" -q > /dev/null 2>&1; }
+run() { /usr/bin/time -f "%U %S" -o "$w/cpu" env $2 "$3" detect --dsm "$scene/dsm" --dtm "$scene/dtm" --out "$w/o$1.tif" --zones "$w/z$1.gpkg" --state "$w/st$1" -q > /dev/null 2>&1; }
 for i in "${!cfgs[@]}"; do IFS='|' read -r e b <<< "${cfgs[$i]}"; run "$i" "$e" "$b"; done
-declare -A times
+declare -A times cpu
 s=12
 for _ in $(seq 1 "$n"); do
   edit $s
@@ -27,10 +28,12 @@ for _ in $(seq 1 "$n"); do
     IFS='|' read -r e b <<< "${cfgs[$i]}"
     a=$(date +%s%N); run "$i" "$e" "$b"; z=$(date +%s%N)
     times[$i]="${times[$i]:-} $(( (z - a) / 1000000 ))"
+    cpu[$i]="${cpu[$i]:-} $(awk '{printf "%d", ($1 + $2) * 1000}' "$w/cpu")"
   done
 done
 [ $s = -12 ] && edit -12
 for i in "${!cfgs[@]}"; do
   med=$(echo ${times[$i]} | tr ' ' '\n' | sort -n | awk '{a[NR]=$1} END{print a[int((NR+1)/2)]}')
-  echo "${cfgs[$i]}: median ${med} ms, reruns (ms):${times[$i]}"
+  cmed=$(echo ${cpu[$i]} | tr ' ' '\n' | sort -n | awk '{a[NR]=$1} END{print a[int((NR+1)/2)]}')
+  echo "${cfgs[$i]}: median ${med} ms (CPU, user + sys: ${cmed} ms), reruns (ms):${times[$i]}"
 done
