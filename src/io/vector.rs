@@ -136,7 +136,8 @@ pub struct ZonesOutput<'a> {
 /// A zone is one blob, and a large zone's blob (tens of MB at 25 Mpx) is a chain of overflow
 /// pages that SQLite writes one call per page: on a 36 Mpx mosaic's rerun, writing the 24.7 Mpx
 /// zone took 128–185 ms with 4 KiB pages and 107–134 ms with 64 KiB ones, and the reruns 0.84–1.08
-/// against 0.76–0.93 s (docs/PERFORMANCE.md run S). Below it, where a zone's blob is a few MB at
+/// against 0.76–0.93 s (docs/PERFORMANCE.md run S; zones written in grid order, as here, are as
+/// fast with either size). Below it, where a zone's blob is a few MB at
 /// most, the small pages keep the file small (a 1 Mpx scene's 44 zones: 0.24 against 1.9 MB).
 pub const GPKG_LARGE_PAGES_PX: u64 = 4_000_000;
 
