@@ -698,3 +698,41 @@ fn a_kept_mosaic_vrt_is_used_only_while_gdal_would_build_the_same_again() {
     assert!(!dsm_kept && !dtm_kept, "{err}");
     assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
 }
+
+/// An output deleted or rewritten since the run the state recorded — the zones file, the
+/// preview, the COG's class names beside it — is made again, the same as before, not
+/// reported up to date; with every output back in place, the next run is up to date again.
+#[test]
+fn a_deleted_or_rewritten_output_is_made_again_not_reported_up_to_date() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "41");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    let zones = t.path().join("zones.gpkg");
+    let png = t.path().join("p.png");
+    let aux = t.path().join("out.tif.aux.xml");
+    let rerun = || {
+        let o = detect(
+            &sc,
+            &out,
+            Some(&st),
+            &["--zones", s(&zones), "--preview", s(&png)],
+        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stderr).contains("up to date")
+    };
+    assert!(!rerun(), "a first run");
+    let (features, preview) = (zone_features(&zones), std::fs::read(&png).unwrap());
+    let names = std::fs::read(&aux).unwrap();
+    assert!(rerun(), "nothing changed");
+    std::fs::remove_file(&zones).unwrap();
+    assert!(!rerun(), "the zones file was deleted");
+    assert_eq!(zone_features(&zones), features);
+    assert!(rerun(), "everything back in place");
+    std::fs::write(&png, b"not a PNG").unwrap();
+    assert!(!rerun(), "the preview was overwritten");
+    assert_eq!(std::fs::read(&png).unwrap(), preview);
+    std::fs::remove_file(&aux).unwrap();
+    assert!(!rerun(), "the COG's class names were deleted");
+    assert_eq!(std::fs::read(&aux).unwrap(), names);
+    assert!(rerun());
+}

@@ -1195,6 +1195,8 @@ fn publish(
     if let Some(z) = args.zones.as_ref().filter(|z| !postgis::is_postgis(z)) {
         staged.file(&real(z), &work.join(zones_file(z)))?;
     }
+    // What a rerun with nothing to do checks is still in place (the summary it writes again).
+    let outputs = staged.targets();
     let json = serde_json::to_vec_pretty(summary).expect("summary serialises");
     if let Some(p) = args.summary.as_ref().filter(|p| !is_stdout(p)) {
         staged.bytes(&real(p), &json)?;
@@ -1216,6 +1218,15 @@ fn publish(
             published: Some(Published {
                 out: args.out.clone(),
                 out_fingerprint: Fingerprint::of(&args.out).ok(),
+                outputs: Some(
+                    outputs
+                        .into_iter()
+                        .map(|o| {
+                            let print = Fingerprint::of(&o).ok();
+                            (o, print)
+                        })
+                        .collect(),
+                ),
                 run_key,
                 summary: Some(summary_json),
             }),
@@ -1347,7 +1358,14 @@ fn plan_state(
 fn up_to_date(st: &State, out: &Path, run_key: u64) -> Option<serde_json::Value> {
     let p = st.previous.as_ref()?.published.as_ref()?;
     let same_out = std::fs::canonicalize(&p.out).ok()? == std::fs::canonicalize(out).ok()?;
-    (same_out && p.run_key == run_key && p.out_fingerprint == Fingerprint::of(out).ok())
+    // Every output as published: one deleted or rewritten since (a zones file, a preview, the
+    // COG's class names) is made again, not reported up to date.
+    let in_place = p
+        .outputs
+        .as_ref()?
+        .iter()
+        .all(|(f, print)| print.is_some() && *print == Fingerprint::of(f).ok());
+    (same_out && in_place && p.run_key == run_key && p.out_fingerprint == Fingerprint::of(out).ok())
         .then(|| p.summary.clone().unwrap_or_default())
 }
 

@@ -39,6 +39,12 @@ pub struct Source {
 pub struct Published {
     pub out: PathBuf,
     pub out_fingerprint: Option<Fingerprint>,
+    /// Every file the run published but the summary (the COG and its side files, the zones
+    /// file, the preview and its side files) as it left them: a rerun with nothing to do is up
+    /// to date only while each is still there unchanged. `None` in states written before it
+    /// was recorded (such a state's next run publishes again).
+    #[serde(default)]
+    pub outputs: Option<Vec<(PathBuf, Option<Fingerprint>)>>,
     pub run_key: u64,
     /// The summary JSON of the run that published, re-emitted when a rerun has nothing to do.
     pub summary: Option<serde_json::Value>,

@@ -130,6 +130,11 @@ impl Staged {
         Ok(())
     }
 
+    /// The targets staged so far, in the order staged.
+    pub fn targets(&self) -> Vec<std::path::PathBuf> {
+        self.files.iter().map(|(_, t)| t.clone()).collect()
+    }
+
     fn push(&mut self, tmp: tempfile::NamedTempFile, target: &Path) {
         // NamedTempFile is private (0600); an output is not.
         let _ = std::fs::set_permissions(tmp.path(), std::fs::Permissions::from_mode(0o644));
