@@ -1217,7 +1217,6 @@ fn publish(
             sources: p.sources,
             published: Some(Published {
                 out: args.out.clone(),
-                out_fingerprint: Fingerprint::of(&args.out).ok(),
                 outputs: Some(
                     outputs
                         .into_iter()
@@ -1358,15 +1357,14 @@ fn plan_state(
 fn up_to_date(st: &State, out: &Path, run_key: u64) -> Option<serde_json::Value> {
     let p = st.previous.as_ref()?.published.as_ref()?;
     let same_out = std::fs::canonicalize(&p.out).ok()? == std::fs::canonicalize(out).ok()?;
-    // Every output as published: one deleted or rewritten since (a zones file, a preview, the
-    // COG's class names) is made again, not reported up to date.
+    // Every output as published (the COG among them): one deleted or rewritten since (a zones
+    // file, a preview, the COG's class names) is made again, not reported up to date.
     let in_place = p
         .outputs
         .as_ref()?
         .iter()
         .all(|(f, print)| print.is_some() && *print == Fingerprint::of(f).ok());
-    (same_out && in_place && p.run_key == run_key && p.out_fingerprint == Fingerprint::of(out).ok())
-        .then(|| p.summary.clone().unwrap_or_default())
+    (same_out && in_place && p.run_key == run_key).then(|| p.summary.clone().unwrap_or_default())
 }
 
 /// Removes entries of `dir` whose names start with `prefix` that a killed run left (used on

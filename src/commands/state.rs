@@ -38,7 +38,6 @@ pub struct Source {
 #[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct Published {
     pub out: PathBuf,
-    pub out_fingerprint: Option<Fingerprint>,
     /// Every file the run published but the summary (the COG and its side files, the zones
     /// file, the preview and its side files) as it left them: a rerun with nothing to do is up
     /// to date only while each is still there unchanged. `None` in states written before it
