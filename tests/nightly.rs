@@ -736,3 +736,39 @@ fn a_deleted_or_rewritten_output_is_made_again_not_reported_up_to_date() {
     assert_eq!(std::fs::read(&aux).unwrap(), names);
     assert!(rerun());
 }
+
+/// `--zones` a symlink, pointed at another file after a run: the output under the name given
+/// changed, so the next run writes the zones through the link again instead of reporting up
+/// to date (the file first linked keeps what it had).
+#[test]
+fn an_output_symlink_pointed_elsewhere_is_written_again() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "43");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    let (a, b, link) = (
+        t.path().join("a.gpkg"),
+        t.path().join("b.gpkg"),
+        t.path().join("zones.gpkg"),
+    );
+    std::fs::write(&a, b"placeholder").unwrap();
+    std::fs::write(&b, b"another file").unwrap();
+    std::os::unix::fs::symlink(&a, &link).unwrap();
+    let rerun = || {
+        let o = detect(&sc, &out, Some(&st), &["--zones", s(&link)]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stderr).contains("up to date")
+    };
+    assert!(!rerun(), "a first run");
+    let features = zone_features(&a);
+    assert!(rerun(), "nothing changed");
+    std::fs::remove_file(&link).unwrap();
+    std::os::unix::fs::symlink(&b, &link).unwrap();
+    assert!(!rerun(), "the link now names another file");
+    assert_eq!(zone_features(&b), features);
+    assert_eq!(zone_features(&a), features);
+    assert!(std::fs::symlink_metadata(&link)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    assert!(rerun());
+}

@@ -1195,8 +1195,20 @@ fn publish(
     if let Some(z) = args.zones.as_ref().filter(|z| !postgis::is_postgis(z)) {
         staged.file(&real(z), &work.join(zones_file(z)))?;
     }
-    // What a rerun with nothing to do checks is still in place (the summary it writes again).
-    let outputs = staged.targets();
+    // What a rerun with nothing to do checks is still in place (the summary it writes again):
+    // every file staged, and each output also under the name it was given, so that a symlink
+    // pointed at another file since is a changed output.
+    let mut outputs = staged.targets();
+    let given = [Some(&args.out), args.preview.as_ref()]
+        .into_iter()
+        .flatten();
+    let zones = args.zones.as_ref().filter(|z| !postgis::is_postgis(z));
+    for p in given.chain(zones) {
+        match std::path::absolute(p) {
+            Ok(a) if !outputs.contains(&a) => outputs.push(a),
+            _ => {}
+        }
+    }
     let json = serde_json::to_vec_pretty(summary).expect("summary serialises");
     if let Some(p) = args.summary.as_ref().filter(|p| !is_stdout(p)) {
         staged.bytes(&real(p), &json)?;

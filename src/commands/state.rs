@@ -39,7 +39,8 @@ pub struct Source {
 pub struct Published {
     pub out: PathBuf,
     /// Every file the run published but the summary (the COG and its side files, the zones
-    /// file, the preview and its side files) as it left them: a rerun with nothing to do is up
+    /// file, the preview and its side files) as it left them, the outputs also under the names
+    /// given (a symlink pointed elsewhere since is a change): a rerun with nothing to do is up
     /// to date only while each is still there unchanged. `None` in states written before it
     /// was recorded (such a state's next run publishes again).
     #[serde(default)]
