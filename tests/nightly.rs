@@ -772,3 +772,115 @@ fn an_output_symlink_pointed_elsewhere_is_written_again() {
         .is_symlink());
     assert!(rerun());
 }
+
+/// The COG of a run with a fresh state on the current inputs (the same tile size): what a
+/// rerun's COG must equal byte for byte.
+fn fresh_cog(sc: &Path, extra: &[&str]) -> Vec<u8> {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("fresh.tif");
+    let o = detect(sc, &out, Some(&d.path().join("state")), extra);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    std::fs::read(&out).unwrap()
+}
+
+#[test]
+fn the_kept_class_raster_is_rewritten_where_classes_changed_and_never_trusted_damaged() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "37");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    let run = |name: &str| {
+        let j = t.path().join(format!("{name}.json"));
+        let o = detect(&sc, &out, Some(&st), &["--summary", s(&j), "-v"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        (summary(&j), String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let (first, _) = run("s0");
+    assert_eq!(first["class_tiles_kept"].as_u64(), Some(0));
+    let total = first["tiles_computed"].as_u64().unwrap();
+    assert!(st.join("classes.tif").is_file() && st.join("classes.json").is_file());
+
+    // A raised platform in one file: only the tiles whose classes changed are written again.
+    edit(
+        &sc.join("dsm").join("dsm_1_1.tif"),
+        "np.where((y > 50) & (y < 90) & (x > 60) & (x < 120), a + 6.0, a)",
+    );
+    let (second, _) = run("s1");
+    let kept = second["class_tiles_kept"].as_u64().unwrap();
+    assert!(
+        kept > total / 2 && kept < total,
+        "{kept} of {total} tiles kept"
+    );
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+    assert_eq!(std::fs::read(&out).unwrap(), fresh_cog(&sc, &[]));
+
+    // One block of the kept raster turned to landing: its digest no longer matches, so
+    // nothing of it is used and the map is still the clean one.
+    gdal_edit(
+        &st.join("classes.tif"),
+        "import numpy as np\nb = d.GetRasterBand(1)\nb.WriteArray(np.ones((40, 40), dtype='uint8'), 300, 200)",
+    );
+    edit(
+        &sc.join("dsm").join("dsm_0_2.tif"),
+        "np.where((y < 30) & (x < 30), a + 4.0, a)",
+    );
+    let (third, log) = run("s2");
+    assert_eq!(third["class_tiles_kept"].as_u64(), Some(0), "{log}");
+    assert!(log.contains("does not read back as written"), "{log}");
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+    assert_eq!(std::fs::read(&out).unwrap(), fresh_cog(&sc, &[]));
+
+    // Another grid (tile size): the kept raster is not this run's and goes unused.
+    let o = detect_tiled(&sc, &out, Some(&st), Some("256"), &["-q"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+}
+
+#[test]
+fn tiles_kept_without_their_zone_keys_are_written_again_for_the_zones() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "41");
+    let (out, st, z) = (
+        t.path().join("out.tif"),
+        t.path().join("state"),
+        t.path().join("zones.gpkg"),
+    );
+    let clean_zones = || {
+        let d = tempfile::tempdir().unwrap();
+        let cz = d.path().join("clean.gpkg");
+        let o = detect(
+            &sc,
+            &d.path().join("c.tif"),
+            None,
+            &["--zones", s(&cz), "-q"],
+        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        zone_features(&cz)
+    };
+    let run = |name: &str, zones: bool| {
+        let j = t.path().join(format!("{name}.json"));
+        let mut a = vec!["--summary", s(&j), "-q"];
+        if zones {
+            a.extend(["--zones", s(&z)]);
+        }
+        let o = detect(&sc, &out, Some(&st), &a);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        summary(&j)
+    };
+    run("s0", false);
+    edit(
+        &sc.join("dsm").join("dsm_2_0.tif"),
+        "np.where((y > 20) & (y < 60) & (x > 20) & (x < 60), a + 5.0, a)",
+    );
+    // The kept raster holds every tile but without the keys kept zones are checked by.
+    let with_zones = run("s1", true);
+    assert_eq!(with_zones["class_tiles_kept"].as_u64(), Some(0));
+    assert_eq!(zone_features(&z), clean_zones());
+    edit(
+        &sc.join("dsm").join("dsm_0_1.tif"),
+        "np.where((y > 100) & (y < 140) & (x > 200) & (x < 260), a - 3.0, a)",
+    );
+    let again = run("s2", true);
+    assert!(again["class_tiles_kept"].as_u64().unwrap() > 0);
+    assert_eq!(zone_features(&z), clean_zones());
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+}

@@ -497,7 +497,7 @@ pub fn classify(
     };
     let raster = ClassRaster::create(&tmp, grid.width(), y1 - y0, t, &georef, &[])?;
     let mut w = StripWriter { raster, y0 };
-    let (counts, _) = engine::pass2(&o.cfg, &tiles, &table, &scratch, &mut w)?;
+    let counts = engine::pass2(&o.cfg, &tiles, &table, &scratch, &mut w)?.counts;
     w.raster.close()?;
     std::fs::rename(&tmp, &out).map_err(|e| Error::io(format!("writing {}", out.display()), e))?;
     Ok(counts)

@@ -12,6 +12,7 @@ use std::time::Instant;
 use crate::algo::grid::TileGrid;
 use crate::algo::mask::class;
 use crate::algo::params::{CellSize, Params};
+use crate::commands::kept_classes::Keeping;
 use crate::commands::paths;
 use crate::commands::state::{self, fnv, Fingerprint, Manifest, Published, Source, State};
 use crate::engine::atomic::Staged;
@@ -143,6 +144,9 @@ pub struct Summary {
     /// With `--state`: tiles kept from earlier runs and tiles computed now.
     pub tiles_reused: u64,
     pub tiles_computed: u64,
+    /// With `--state`: tiles whose classes the class raster kept from the last run already
+    /// held, so they were not written again.
+    pub class_tiles_kept: u64,
     /// `--exclude` layers and `--exclude-buffer`.
     pub exclude: Vec<String>,
     pub exclude_buffer_m: f64,
@@ -605,6 +609,9 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     // is published); the renames after it are on local files already checked.
     summary.postgis = update_postgis(args, &inputs, cfg.cell, work.path())?;
     publish(args, work.path(), &summary, state.as_ref(), plan)?;
+    if let (Some(st), Some(k)) = (&state, made.keeping) {
+        k.keep(st);
+    }
     drop(work);
     Ok(Report::Ran(Box::new(summary)))
 }
@@ -622,6 +629,8 @@ struct Made {
     cog_seconds: f64,
     preview_seconds: f64,
     accepted: Vec<Accepted>,
+    /// The class raster to keep in the state folder once published (`kept_classes`).
+    keeping: Option<Keeping>,
 }
 
 /// Work-directory names of the finished outputs.
@@ -644,19 +653,15 @@ fn produce(
         wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
     };
     let metadata = run_metadata(args, inputs, cfg.cell);
-    // With one thread everything runs in turn.
-    let threads = cfg.threads.get() > 1;
-    let mut zones_ahead = args.zones.as_ref().filter(|_| threads).map(|z| {
-        crate::io::vector::ZonesAhead::start(
-            work.join(zones_file(z)),
-            georef.wkt.clone(),
-            georef.geo_transform,
-            metadata.clone(),
-            (cfg.grid.width() * cfg.grid.height()) as u64,
-        )
-    });
+    let mut zones_ahead = zones_ahead(args, cfg, work, (&georef, &metadata));
     let classes_path = work.join("classes.tif");
-    let mut raster = class_raster(args, cfg, &classes_path, &georef, &metadata)?;
+    let (mut raster, keeping) = class_raster(
+        args,
+        cfg,
+        state.filter(|_| plan.is_some()),
+        &classes_path,
+        (&georef, &metadata),
+    )?;
     let mut own = None;
     let scratch = match plan {
         Some(p) => &p.scratch,
@@ -670,6 +675,7 @@ fn produce(
     args.check_input(Accept::SwappedModels, swapped, &mut accepted)?;
     let scratch_bytes = engine::dir_bytes(scratch.dir());
     raster.close()?;
+    let keeping = keeping.map(|k| k.closed(&stats, class_keys.as_ref()));
     let mut zones_with_disc = None;
     let classes_path = match args.min_radius {
         None => classes_path,
@@ -722,7 +728,9 @@ fn produce(
         zones_with_disc,
         stats.zones,
     )?;
-    let _ = std::fs::remove_file(&classes_path);
+    if keeping.is_none() {
+        let _ = std::fs::remove_file(&classes_path);
+    }
     cog::name_classes(&cog_tmp)?;
     let t = Instant::now();
     if args.preview.is_some() {
@@ -743,26 +751,61 @@ fn produce(
         cog_seconds,
         preview_seconds: t.elapsed().as_secs_f64(),
         accepted,
+        keeping,
+    })
+}
+
+/// With `--zones` on two threads or more: the zones file made on a thread of its own while the
+/// raster passes run (with one thread everything runs in turn).
+fn zones_ahead(
+    args: &DetectArgs,
+    cfg: &RunConfig,
+    work: &Path,
+    (georef, metadata): (&GeoRef, &[(String, String)]),
+) -> Option<crate::io::vector::ZonesAhead> {
+    let threads = cfg.threads.get() > 1;
+    args.zones.as_ref().filter(|_| threads).map(|z| {
+        crate::io::vector::ZonesAhead::start(
+            work.join(zones_file(z)),
+            georef.wkt.clone(),
+            georef.geo_transform,
+            metadata.to_vec(),
+            (cfg.grid.width() * cfg.grid.height()) as u64,
+        )
     })
 }
 
 /// The class raster the passes write at `path`; without `--min-radius` it becomes the COG, so
-/// it carries the overviews.
+/// it carries the overviews. With `--state` (`state`), the one kept from the last run when it
+/// holds this run's grid (updated in place: `kept_classes`), and what to keep of this one.
 fn class_raster(
     args: &DetectArgs,
     cfg: &RunConfig,
+    state: Option<&State>,
     path: &Path,
-    georef: &GeoRef,
-    metadata: &[(String, String)],
-) -> Result<ClassRaster> {
+    (georef, metadata): (&GeoRef, &[(String, String)]),
+) -> Result<(ClassRaster, Option<Keeping>)> {
+    let grid = cfg.grid;
+    let (w, h, tile) = (grid.width(), grid.height(), grid.tile_size());
+    let keeping = Keeping::plan(
+        cfg,
+        state.is_some(),
+        args.min_radius,
+        (path, georef, metadata),
+    );
+    let kept = keeping
+        .as_ref()
+        .zip(state)
+        .and_then(|(k, st)| k.open_kept(st, tile));
+    if let Some(r) = kept {
+        return Ok((r, keeping));
+    }
     let create = if args.min_radius.is_none() {
         ClassRaster::create_for_cog
     } else {
         ClassRaster::create
     };
-    let grid = cfg.grid;
-    let (w, h, tile) = (grid.width(), grid.height(), grid.tile_size());
-    create(path, w, h, tile, georef, metadata)
+    Ok((create(path, w, h, tile, georef, metadata)?, keeping))
 }
 
 /// The COG copy of the class raster `src` into `dst`. Given a stop flag it runs beside the
@@ -1167,6 +1210,7 @@ fn summarise(
         zone_tiles_reused: made.zone_tiles_reused,
         postgis: None,
         tiles_reused: stats.tiles_reused,
+        class_tiles_kept: stats.tiles_held,
         tiles_computed: stats.tiles_computed,
         exclude: args.exclude.clone(),
         exclude_buffer_m: args.exclude_buffer,

@@ -4,6 +4,8 @@
 pub mod cluster;
 /// The `detect` command: inputs → engine → COG, with summary.
 pub mod detect;
+/// The class raster kept in the `--state` folder and updated in place by the next run.
+pub(crate) mod kept_classes;
 /// Output paths against inputs and each other (canonical path, inode, special files).
 pub(crate) mod paths;
 /// Steps on the class raster after pass 2: `--min-radius` and `--zones`.

@@ -6,6 +6,8 @@
 //!                     and what was last published (output fingerprint, run key)
 //! DIR/tiles/tile-N.bin  each processing tile's first pass, prefixed by its input key
 //! DIR/mosaic-dsm.json   a folder mosaic's VRT and its files' fingerprints (`io::vrt_cache`)
+//! DIR/classes.tif       the last run's class raster, and DIR/classes.json what it holds
+//!                       (`commands::kept_classes`)
 //! ```
 //! A tile's *input key* hashes the tool version, the parameters, the grid and the fingerprints
 //! of the source files its padded window touches, so a tile is reused exactly when nothing it
@@ -66,6 +68,9 @@ pub struct State {
     dir: PathBuf,
     _lock: File,
     pub previous: Option<Manifest>,
+    /// The kept class raster's size and XXH3, read on a thread from the moment the state is
+    /// opened (`kept_classes`): the run resolves its inputs meanwhile.
+    kept_digest: std::sync::Mutex<Option<super::kept_classes::Digesting>>,
 }
 
 impl State {
@@ -100,7 +105,14 @@ impl State {
             dir: dir.to_path_buf(),
             _lock: lock,
             previous,
+            kept_digest: std::sync::Mutex::new(super::kept_classes::start_digest(dir)),
         })
+    }
+
+    /// The size and XXH3 of the kept class raster as it was when the state was opened (once).
+    pub fn kept_digest(&self) -> Option<(u64, u64)> {
+        let digesting = self.kept_digest.lock().ok()?.take()?;
+        digesting.join().ok()?.ok()
     }
 
     /// The state folder itself (folder mosaics' VRTs are kept in it: `io::vrt_cache`).

@@ -16,6 +16,8 @@ pub mod atomic;
 pub mod config;
 /// The one tiled driver: workers with their own state, feeders, a sink, first error, panics.
 pub mod driver;
+/// Tiles a class raster kept from the last run already holds: pass 2 passes over them.
+pub mod held;
 /// Stopping cleanly on SIGINT/SIGTERM: the flag the driver and the COG copy look at.
 pub mod interrupt;
 /// The engine on plain arrays: in-memory inputs, writer and runs (tests, small rasters).
@@ -177,11 +179,25 @@ pub trait Scratch: Sync {
     fn put_rim(&self, _tile_index: usize, _rim: &Rim, _ring: u64) -> Result<()> {
         Ok(())
     }
+    /// The stamp of a tile's classes under seam `verdicts` (see [`held`]): a hash of its input
+    /// key and the verdicts, `None` without keys (no `--state`).
+    fn stamp(&self, _tile_index: usize, _verdicts: u64) -> Option<u64> {
+        None
+    }
 }
 
 /// Receives classified tiles, one at a time, on the thread that called [`run`].
 pub trait ClassWriter {
     fn write(&mut self, core: Rect, classes: &[u8]) -> Result<()>;
+    /// What the writer already holds at tile `index` when it holds classes stamped `stamp`
+    /// there (a class raster kept from the last run: [`held`]); pass 2 then passes over it.
+    fn holding(&self, _index: usize, _stamp: u64) -> Option<&held::HeldTile> {
+        None
+    }
+    /// Tile `index` (core `core`), which the writer holds as `tile`, passed over.
+    fn pass_over(&mut self, _index: usize, _core: Rect, _tile: &held::HeldTile) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// What a run found and how long each pass took.
@@ -202,6 +218,13 @@ pub struct RunStats {
     /// What the input checks count over the whole raster (swapped models).
     #[serde(skip)]
     pub checks: crate::algo::tile::Checks,
+    /// Per tile (by index), the stamp and class counts of the classes pass 2 gave it (`None`
+    /// without `--state`): what a kept class raster holds after this run ([`held`]).
+    #[serde(skip)]
+    pub class_stamps: Vec<Option<(u64, [u64; class::COUNT])>>,
+    /// Tiles pass 2 passed over: the writer held their classes.
+    #[serde(skip)]
+    pub tiles_held: u64,
 }
 
 /// Width of the vertical bands tiles are read in (see [`crate::algo::grid::TileGrid::reading_order`]). A band's

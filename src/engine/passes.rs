@@ -4,8 +4,8 @@
 
 use crossbeam_channel::{bounded, unbounded, Receiver, Sender};
 
-use crate::algo::classify::second_pass;
-use crate::algo::grid::{TileGrid, TileId, Window};
+use crate::algo::classify::{second_pass, Classified};
+use crate::algo::grid::{Rect, TileGrid, TileId, Window};
 use crate::algo::mask::class;
 use crate::algo::rim::{self, Rim};
 use crate::algo::sample::Sample;
@@ -16,7 +16,7 @@ use crate::engine::driver::{drive, drive_tiles, Feeder, Progress};
 use crate::engine::{
     ClassWriter, Exclusion, Inputs, Model, Reader, RunStats, Scratch, READ_BAND_PX,
 };
-use crate::error::Result;
+use crate::error::{Error, Result};
 
 /// Runs pass 1, the stitch and pass 2 over `cfg.grid`.
 pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
@@ -99,9 +99,11 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     );
 
     let all: Vec<usize> = (0..grid.len()).collect();
-    let (counts, secs) = pass2(cfg, &all, &table, scratch, writer)?;
-    stats.class_counts = counts;
-    stats.seconds_pass2 = secs;
+    let p2 = pass2(cfg, &all, &table, scratch, writer)?;
+    stats.class_counts = p2.counts;
+    stats.seconds_pass2 = p2.seconds;
+    stats.class_stamps = p2.class_stamps;
+    stats.tiles_held = p2.tiles_held;
     Ok(stats)
 }
 
@@ -319,9 +321,17 @@ pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
     table: &SeamTable,
     scratch: &S,
     writer: &mut W,
-) -> Result<([u64; class::COUNT], f64)> {
+) -> Result<Pass2> {
     let (grid, params, cell): (TileGrid, _, _) = (cfg.grid, &cfg.params, cfg.cell);
     let mut counts = [0u64; class::COUNT];
+    // Each tile's stamp, and whether the writer already holds its classes (`engine::held`):
+    // those are neither read nor written.
+    let mut stamps = vec![None; grid.len()];
+    let mut held = vec![false; grid.len()];
+    for &i in tiles {
+        stamps[i] = scratch.stamp(i, table.verdicts(i));
+        held[i] = stamps[i].is_some_and(|s| writer.holding(i, s).is_some());
+    }
     let progress = Progress {
         mode: cfg.progress,
         name: "pass 2",
@@ -331,21 +341,27 @@ pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
             .map(|&i| grid.core(grid.id(i)).len() as u64)
             .sum(),
     };
+    let (stamps_ref, held_ref) = (&stamps, &held);
     let kernel = |_: &mut (), index: usize| {
         let core = grid.core(grid.id(index));
+        if held_ref[index] {
+            return Ok((index, core, None));
+        }
         // Cells and seam verdicts as in the run that kept the classes: the same classes.
         let verdicts = table.verdicts(index);
         if let Some(kept) = scratch
             .kept_classes(index, verdicts)
             .filter(|c| c.classes.len() == core.len())
         {
-            return Ok((core, kept));
+            return Ok((index, core, Some(kept)));
         }
         let fp = scratch.get(index)?;
         let done = second_pass(&fp, index, table, params, cell);
         scratch.keep_classes(index, verdicts, &done)?;
-        Ok((core, done))
+        Ok((index, core, Some(done)))
     };
+    let mut class_stamps = vec![None; grid.len()];
+    let mut tiles_held = 0;
     let secs = drive_tiles(
         cfg.threads,
         progress,
@@ -353,15 +369,46 @@ pub fn pass2<S: Scratch + ?Sized, W: ClassWriter>(
         false,
         &|| Ok(()),
         &kernel,
-        &mut |(core, done)| {
-            writer.write(core, &done.classes)?;
-            for (total, n) in counts.iter_mut().zip(done.counts) {
+        &mut |(index, core, done): (usize, Rect, Option<Classified>)| {
+            let tile_counts = match done {
+                Some(done) => {
+                    writer.write(core, &done.classes)?;
+                    done.counts
+                }
+                None => {
+                    let stamp = stamps_ref[index].unwrap_or_default();
+                    let tile = writer.holding(index, stamp).cloned().ok_or_else(|| {
+                        Error::Internal(format!("tile {index} is no longer held"))
+                    })?;
+                    writer.pass_over(index, core, &tile)?;
+                    tiles_held += 1;
+                    tile.counts
+                }
+            };
+            for (total, n) in counts.iter_mut().zip(tile_counts) {
                 *total += n;
             }
+            class_stamps[index] = stamps_ref[index].map(|s| (s, tile_counts));
             Ok(())
         },
     )?;
-    Ok((counts, secs))
+    Ok(Pass2 {
+        counts,
+        seconds: secs,
+        class_stamps,
+        tiles_held,
+    })
+}
+
+/// What [`pass2`] returns.
+pub struct Pass2 {
+    /// Pixels per class over the tiles.
+    pub counts: [u64; class::COUNT],
+    pub seconds: f64,
+    /// Per tile (by index), the stamp and counts of its classes ([`RunStats::class_stamps`]).
+    pub class_stamps: Vec<Option<(u64, [u64; class::COUNT])>>,
+    /// Tiles the writer held, passed over.
+    pub tiles_held: u64,
 }
 
 /// Reads a window into a spare buffer when there is one; with `core_only`, its core alone

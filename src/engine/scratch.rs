@@ -304,6 +304,13 @@ impl Scratch for DirScratch {
     fn keeps_rims(&self) -> bool {
         self.keys.as_ref().is_some_and(|k| k.rims.is_some())
     }
+    fn stamp(&self, tile_index: usize, verdicts: u64) -> Option<u64> {
+        let key = self.key(tile_index)?;
+        Some(crate::algo::tile::fnv(
+            crate::algo::tile::fnv(key, b"classes"),
+            &verdicts.to_le_bytes(),
+        ))
+    }
     fn put_rim(&self, tile_index: usize, rim: &Rim, ring: u64) -> Result<()> {
         let Some(keys) = &self.keys else {
             return Ok(());

@@ -25,6 +25,7 @@ use crate::algo::tile::{fnv, Seams};
 use crate::algo::zones::{self, ZoneStats, ZoneTile};
 use crate::engine::config::Threads;
 use crate::engine::driver::{drive_tiles, Progress};
+use crate::engine::held::HeldTile;
 use crate::engine::progress::Mode;
 use crate::engine::spill::{self, OpenParts};
 use crate::engine::ClassSource;
@@ -191,11 +192,7 @@ impl ClassKeys {
     }
     /// Records the classes of the tile whose core is `core`.
     pub fn record(&mut self, core: Rect, classes: &[u8]) {
-        let ts = self.grid.tile_size();
-        let i = self.grid.index(TileId {
-            row: core.y / ts,
-            col: core.x / ts,
-        });
+        let i = self.index_of(core);
         let (bw, bh) = (core.w.div_ceil(self.block), core.h.div_ceil(self.block));
         let mut keys = vec![0u64; bw * bh];
         // XXH3, chained row piece by row piece: on the writer's thread, which every class
@@ -208,6 +205,32 @@ impl ClassKeys {
             }
         }
         self.keys[i] = keys;
+    }
+    /// The keys [`ClassKeys::record`] gives the tile whose core is `core`, when they were
+    /// recorded before (a class raster kept from the last run holds them: `engine::held`).
+    /// Keys of another length (another block size) are refused.
+    pub fn restore(&mut self, core: Rect, keys: &[u64]) -> bool {
+        let i = self.index_of(core);
+        if keys.len() != self.blocks(core) {
+            return false;
+        }
+        self.keys[i] = keys.to_vec();
+        true
+    }
+    /// The keys recorded for tile `index` (empty when none was).
+    pub fn of_tile(&self, index: usize) -> &[u64] {
+        &self.keys[index]
+    }
+    /// The number of blocks of the tile whose core is `core`.
+    fn blocks(&self, core: Rect) -> usize {
+        core.w.div_ceil(self.block) * core.h.div_ceil(self.block)
+    }
+    fn index_of(&self, core: Rect) -> usize {
+        let ts = self.grid.tile_size();
+        self.grid.index(TileId {
+            row: core.y / ts,
+            col: core.x / ts,
+        })
     }
     /// `h` chained with the keys of every block that `rect` touches.
     fn fold(&self, mut h: u64, rect: Rect) -> u64 {
@@ -245,6 +268,23 @@ impl<W: crate::engine::ClassWriter> crate::engine::ClassWriter for KeyedWriter<'
     fn write(&mut self, core: Rect, classes: &[u8]) -> Result<()> {
         self.keys.record(core, classes);
         self.inner.write(core, classes)
+    }
+    /// A held tile without its zone keys (kept by a run without `--zones`) is not held here:
+    /// its classes are written again, and their keys recorded.
+    fn holding(&self, index: usize, stamp: u64) -> Option<&HeldTile> {
+        let core = self.keys.grid.core(self.keys.grid.id(index));
+        let blocks = self.keys.blocks(core);
+        self.inner
+            .holding(index, stamp)
+            .filter(|t| t.keys.len() == blocks)
+    }
+    fn pass_over(&mut self, index: usize, core: Rect, tile: &HeldTile) -> Result<()> {
+        if !self.keys.restore(core, &tile.keys) {
+            return Err(Error::Internal(format!(
+                "tile {index} was held without its zone keys"
+            )));
+        }
+        self.inner.pass_over(index, core, tile)
     }
 }
 

@@ -11,6 +11,7 @@ use gdal::spatial_ref::SpatialRef;
 use gdal::{Dataset, DriverManager, Metadata};
 
 use crate::algo::grid::Rect;
+use crate::engine::held::{HeldClasses, HeldTile};
 use crate::engine::progress::{Mode, Pass};
 use crate::engine::ClassWriter;
 use crate::error::{Error, Result};
@@ -53,6 +54,8 @@ pub struct ClassRaster {
     /// One block's bytes, reused from tile to tile: a fresh megabyte per tile was mostly
     /// page faults (18 ms of a 36-tile nightly rerun's writer).
     spare: Vec<u8>,
+    /// What the file already holds when it was kept from the last run ([`ClassRaster::open_kept`]).
+    held: Option<HeldClasses>,
 }
 
 /// Class rasters up to this many pixels (bytes) stay uncompressed: the file lives only until
@@ -139,8 +142,7 @@ impl ClassRaster {
     ) -> Result<Self> {
         let driver = DriverManager::get_driver_by_name("GTiff")
             .map_err(|e| Error::gdal("GTiff driver", e))?;
-        let aligned = tile.is_multiple_of(16) && tile <= 4096;
-        let block = if aligned { tile } else { 256 };
+        let (block, aligned) = ClassRaster::block_for(tile);
         let mut opts = vec![
             "TILED=YES".to_string(),
             format!("BLOCKXSIZE={block}"),
@@ -185,6 +187,67 @@ impl ClassRaster {
             block: aligned.then_some(block),
             overviews: vec![],
             spare: Vec::new(),
+            held: None,
+        })
+    }
+
+    /// Whether [`ClassRaster::create_for_cog`] makes a file that a later run may keep and
+    /// update in place ([`ClassRaster::open_kept`]): one uncompressed block per tile, so that a
+    /// tile written again goes where it was.
+    pub fn keepable(width: usize, height: usize, tile: usize) -> bool {
+        !(ClassRaster::aligned(tile) && width * height > raw_intermediate_max_px())
+    }
+
+    /// The TIFF block of the class raster for processing tiles of `tile` pixels, and whether
+    /// a tile is exactly one block.
+    fn block_for(tile: usize) -> (usize, bool) {
+        match ClassRaster::aligned(tile) {
+            true => (tile, true),
+            false => (256, false),
+        }
+    }
+
+    fn aligned(tile: usize) -> bool {
+        tile.is_multiple_of(16) && tile <= 4096
+    }
+
+    /// Opens for update a class raster [`ClassRaster::create_for_cog`] made with the same
+    /// arguments in an earlier run (`held`: what it holds, checked by the caller against the
+    /// file's digest); `None` when its blocks or overviews are not those `create_for_cog`
+    /// would make now.
+    pub fn open_kept(path: &Path, tile: usize, held: HeldClasses) -> Option<ClassRaster> {
+        let options = gdal::DatasetOptions {
+            open_flags: gdal::GdalOpenFlags::GDAL_OF_RASTER | gdal::GdalOpenFlags::GDAL_OF_UPDATE,
+            allowed_drivers: Some(&["GTiff"]),
+            ..Default::default()
+        };
+        let ds = Dataset::open_ex(path, options).ok()?;
+        let (width, height) = ds.raster_size();
+        if !ClassRaster::keepable(width, height, tile) || ds.raster_count() != 1 {
+            return None;
+        }
+        let band = ds.rasterband(1).ok()?;
+        let (block, aligned) = ClassRaster::block_for(tile);
+        if band.block_size() != (block, block)
+            || band.band_type() != gdal::raster::GdalDataType::UInt8
+        {
+            return None;
+        }
+        let factors = overview_factors(width, height);
+        if band.overview_count().ok()? != factors.len() as i32 {
+            return None;
+        }
+        let mut overviews = Vec::new();
+        for (k, &f) in factors.iter().enumerate() {
+            let (w, h) = band.overview(k).ok()?.size();
+            overviews.push((f, w, h));
+        }
+        Some(ClassRaster {
+            ds,
+            block: aligned.then_some(block),
+            overviews,
+            spare: Vec::new(),
+            held: Some(held),
         })
     }
 
@@ -230,6 +293,9 @@ impl ClassRaster {
 }
 
 impl ClassWriter for ClassRaster {
+    fn holding(&self, index: usize, stamp: u64) -> Option<&HeldTile> {
+        self.held.as_ref()?.holding(index, stamp)
+    }
     fn write(&mut self, core: Rect, classes: &[u8]) -> Result<()> {
         let mut band = self
             .ds
