@@ -805,3 +805,52 @@ fn lon_lat_are_the_touchdown_points_in_wgs84_from_the_dsms_own_crs() {
         assert!(n > 10, "{name}: {n} zones");
     }
 }
+
+/// Every attribute of every feature (mean slope and centroid included, compared as written)
+/// and every geometry is the same whatever the tile size, the thread count or `--state`: a
+/// zone's sums do not depend on how tiles cut it (the slope sum is fixed point).
+#[test]
+fn every_attribute_is_the_same_for_every_tile_size_thread_count_and_state() {
+    let t = tempfile::tempdir().unwrap();
+    let (dsm, dtm) = (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"));
+    let mut previous: Option<Vec<String>> = None;
+    let runs: [(&str, &str, bool); 5] = [
+        ("37", "2", false),
+        ("128", "1", false),
+        ("1000", "2", false),
+        ("100", "2", true),
+        ("37", "1", true),
+    ];
+    for (i, (tile, threads, state)) in runs.into_iter().enumerate() {
+        let out = t.path().join(format!("z{i}.tif"));
+        let gpkg = t.path().join(format!("z{i}.gpkg"));
+        let st = t.path().join(format!("state{i}"));
+        let mut a = vec![
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&out),
+            "--zones",
+            s(&gpkg),
+            "--tile-size",
+            tile,
+            "--threads",
+            threads,
+            "-q",
+        ];
+        if state {
+            a.extend(["--state", s(&st)]);
+        }
+        run_ok(&a);
+        let features = common::zone_features(&gpkg);
+        assert!(features.len() > 40, "{} features", features.len());
+        if let Some(p) = &previous {
+            let differ = features.iter().zip(p).filter(|(a, b)| a != b).count();
+            assert_eq!(differ, 0, "tile {tile}, {threads} threads, state {state}");
+        }
+        previous = Some(features);
+    }
+}

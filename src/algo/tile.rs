@@ -64,7 +64,8 @@ pub struct ZoneSlope {
     /// Its first pixel, as a row-major index into the tile's core.
     pub first: u32,
     pub pixels: u32,
-    pub sum: f64,
+    /// In fixed point (`zones::slope_fixed`).
+    pub sum: i128,
     pub max: f64,
 }
 
@@ -217,7 +218,7 @@ fn label_slopes(degrees: &[f64], labels: &Labels) -> Vec<ZoneSlope> {
         ZoneSlope {
             first: u32::MAX,
             pixels: 0,
-            sum: 0.0,
+            sum: 0,
             max: f64::NEG_INFINITY,
         };
         labels.count()
@@ -233,7 +234,7 @@ fn label_slopes(degrees: &[f64], labels: &Labels) -> Vec<ZoneSlope> {
             z.first = i as u32;
         }
         z.pixels += 1;
-        z.sum += s;
+        z.sum += crate::algo::zones::slope_fixed(s);
         z.max = z.max.max(s);
     }
     // Labels are numbered in the order of their first pixels already; sorting keeps the
@@ -280,7 +281,7 @@ pub enum DecodeError {
 /// 05: the head (what the stitch needs) sealed apart from the cells; 04: slope sums through
 /// `slope::atan_nonneg`, with first pixels and sizes. Tiles kept by an older build are
 /// recomputed.
-const MAGIC: &[u8; 8] = b"LSTILE05";
+const MAGIC: &[u8; 8] = b"LSTILE06";
 const HEAD_MAGIC: &[u8; 8] = b"LSTHEAD1";
 const BODY_MAGIC: &[u8; 8] = b"LSTBODY1";
 
@@ -421,7 +422,7 @@ impl FirstPass {
                 for v in z {
                     let at = u64::from(v.first) | u64::from(v.pixels) << 32;
                     b.extend_from_slice(&at.to_le_bytes());
-                    b.extend_from_slice(&v.sum.to_bits().to_le_bytes());
+                    b.extend_from_slice(&v.sum.to_le_bytes());
                     b.extend_from_slice(&v.max.to_bits().to_le_bytes());
                 }
             }
@@ -525,16 +526,16 @@ impl FirstPass {
             n => {
                 let v = r.u64s(
                     ((n - 1) as usize)
-                        .checked_mul(3)
+                        .checked_mul(4)
                         .ok_or(DecodeError::Malformed("size"))?,
                 )?;
                 Some(
-                    v.chunks_exact(3)
+                    v.chunks_exact(4)
                         .map(|c| ZoneSlope {
                             first: c[0] as u32,
                             pixels: (c[0] >> 32) as u32,
-                            sum: f64::from_bits(c[1]),
-                            max: f64::from_bits(c[2]),
+                            sum: i128::from(c[1]) | i128::from(c[2] as i64) << 64,
+                            max: f64::from_bits(c[3]),
                         })
                         .collect(),
                 )

@@ -10,7 +10,7 @@ use crate::algo::zones::{ZonePart, ZoneStats, ZoneTile};
 
 /// 03: XXH3 checksums; 02: slope sums through `slope::atan_nonneg` (zones kept by an older
 /// build are rebuilt).
-const MAGIC: &[u8; 8] = b"LSZONE03";
+const MAGIC: &[u8; 8] = b"LSZONE04";
 
 struct Writer(Vec<u8>);
 
@@ -51,7 +51,12 @@ impl Writer {
             self.u64(u64::from(v));
         }
         self.u64(z.pixels);
-        for v in [z.sum_col, z.sum_row, z.slope_sum, z.slope_max, z.max_d2] {
+        for v in [z.sum_col, z.sum_row] {
+            self.f64(v);
+        }
+        self.u64(z.slope_sum as u64);
+        self.u64((z.slope_sum >> 64) as u64);
+        for v in [z.slope_max, z.max_d2] {
             self.f64(v);
         }
     }
@@ -89,7 +94,7 @@ impl Reader<'_> {
             pixels: self.u64()?,
             sum_col: self.f64()?,
             sum_row: self.f64()?,
-            slope_sum: self.f64()?,
+            slope_sum: i128::from(self.u64()?) | i128::from(self.u64()? as i64) << 64,
             slope_max: self.f64()?,
             max_d2: self.f64()?,
         })

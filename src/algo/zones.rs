@@ -29,7 +29,10 @@ pub struct ZoneStats {
     /// Sums of pixel-centre column and row indices (for the centroid).
     pub sum_col: f64,
     pub sum_row: f64,
-    pub slope_sum: f64,
+    /// The sum of its pixels' slopes in fixed point ([`slope_fixed`]): integer sums do not
+    /// depend on how the zone is cut into parts, nor on the order the parts join in, so the
+    /// mean slope is the same for every tile size, thread count and rerun.
+    pub slope_sum: i128,
     pub slope_max: f64,
     /// Largest squared distance (m²) to an obstacle, and where (`(row, col)`; ties: first).
     pub max_d2: f64,
@@ -43,7 +46,7 @@ impl ZoneStats {
             pixels: 1,
             sum_col: col as f64,
             sum_row: row as f64,
-            slope_sum: slope,
+            slope_sum: slope_fixed(slope),
             slope_max: slope,
             max_d2: d2,
             touchdown: (row, col),
@@ -66,8 +69,19 @@ impl ZoneStats {
         self.max_d2.sqrt()
     }
     pub fn mean_slope_deg(&self) -> f64 {
-        self.slope_sum / self.pixels as f64
+        self.slope_sum as f64 / SLOPE_SCALE / self.pixels as f64
     }
+}
+
+/// Units of a degree in a fixed-point slope sum: 2⁴⁰, so one pixel's slope is rounded by at
+/// most 4.6 × 10⁻¹³ degrees, and 1.3 × 10¹¹ pixels of 90° (England at 1 m) sum to 1.1 × 10²⁵,
+/// far inside an `i128`.
+pub const SLOPE_SCALE: f64 = (1u64 << 40) as f64;
+
+/// A slope in degrees as a term of a fixed-point slope sum ([`ZoneStats::slope_sum`]).
+#[inline]
+pub fn slope_fixed(degrees: f64) -> i128 {
+    (degrees * SLOPE_SCALE).round() as i128
 }
 
 /// First halo tried, in pixels.
@@ -215,7 +229,7 @@ fn part_stats(
                 z.pixels += 1;
                 z.sum_col += col as f64;
                 z.sum_row += row as f64;
-                z.slope_sum += slope;
+                z.slope_sum += slope_fixed(slope);
                 z.slope_max = z.slope_max.max(slope);
             }
             slot => *slot = Some(ZoneStats::pixel(row, col, slope, 0.0)),

@@ -232,7 +232,7 @@ mod tests {
                 pixels: u64::from(i) + 1,
                 sum_col: 0.5,
                 sum_row: f64::from(i),
-                slope_sum: 1.0,
+                slope_sum: 1 << 40,
                 slope_max: f64::from(i),
                 max_d2: 2.0,
                 touchdown: (i, 1),
