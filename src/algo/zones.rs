@@ -73,15 +73,16 @@ impl ZoneStats {
     }
 }
 
-/// Units of a degree in a fixed-point slope sum: 2⁴⁰, so one pixel's slope is rounded by at
-/// most 4.6 × 10⁻¹³ degrees, and 1.3 × 10¹¹ pixels of 90° (England at 1 m) sum to 1.1 × 10²⁵,
-/// far inside an `i128`.
+/// Units of a degree in a fixed-point slope sum: 2⁴⁰, so one pixel's slope loses at most
+/// 9.1 × 10⁻¹³ degrees, one slope of 90° (9.9 × 10¹³ units) fits an `i64`, and 1.3 × 10¹¹ of
+/// them (England at 1 m) sum to 1.3 × 10²⁵, far inside an `i128`.
 pub const SLOPE_SCALE: f64 = (1u64 << 40) as f64;
 
-/// A slope in degrees as a term of a fixed-point slope sum ([`ZoneStats::slope_sum`]).
+/// A slope in degrees as a term of a fixed-point slope sum ([`ZoneStats::slope_sum`]), rounded
+/// toward zero (through `i64`: one instruction, where a float-to-`i128` conversion is a call).
 #[inline]
 pub fn slope_fixed(degrees: f64) -> i128 {
-    (degrees * SLOPE_SCALE).round() as i128
+    i128::from((degrees * SLOPE_SCALE) as i64)
 }
 
 /// First halo tried, in pixels.
