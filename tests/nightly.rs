@@ -75,6 +75,18 @@ fn clean(sc: &Path, extra: &[&str]) -> Vec<u8> {
     read_u8(&out).2
 }
 
+/// The zones (every feature of both layers, `common::zone_features`) of a clean run (no
+/// state) on the current inputs.
+fn clean_zones(sc: &Path, extra: &[&str]) -> Vec<String> {
+    let d = tempfile::tempdir().unwrap();
+    let cz = d.path().join("clean.gpkg");
+    let mut a = vec!["--zones", s(&cz), "-q"];
+    a.extend_from_slice(extra);
+    let o = detect(sc, &d.path().join("c.tif"), None, &a);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    zone_features(&cz)
+}
+
 fn summary(path: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
 }
@@ -416,18 +428,7 @@ fn kept_zones_rebuild_only_changed_tiles_and_equal_a_clean_run() {
         t.path().join("zones.gpkg"),
     );
     let zones = ["--zones", s(&z), "--min-area", "4", "-q"];
-    let clean_zones = |sc: &Path| {
-        let d = tempfile::tempdir().unwrap();
-        let cz = d.path().join("clean.gpkg");
-        let o = detect(
-            sc,
-            &d.path().join("c.tif"),
-            None,
-            &["--zones", s(&cz), "--min-area", "4", "-q"],
-        );
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        zone_features(&cz)
-    };
+    let clean_zones = |sc: &Path| clean_zones(sc, &["--min-area", "4"]);
     let j0 = t.path().join("z0.json");
     let mut a: Vec<&str> = zones.to_vec();
     a.extend(["--summary", s(&j0)]);
@@ -844,18 +845,7 @@ fn tiles_kept_without_their_zone_keys_are_written_again_for_the_zones() {
         t.path().join("state"),
         t.path().join("zones.gpkg"),
     );
-    let clean_zones = || {
-        let d = tempfile::tempdir().unwrap();
-        let cz = d.path().join("clean.gpkg");
-        let o = detect(
-            &sc,
-            &d.path().join("c.tif"),
-            None,
-            &["--zones", s(&cz), "-q"],
-        );
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        zone_features(&cz)
-    };
+    let clean_zones = || clean_zones(&sc, &[]);
     let run = |name: &str, zones: bool| {
         let j = t.path().join(format!("{name}.json"));
         let mut a = vec!["--summary", s(&j), "-q"];
