@@ -24,7 +24,7 @@ use super::state::State;
 
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Description {
-    /// What the file's header depends on (see `detect`): another key, another raster.
+    /// What the file's header depends on ([`Keeping::plan`]): another key, another raster.
     header: u64,
     bytes: u64,
     digest: u64,
