@@ -2,7 +2,7 @@
 """Issue 12's "what will be checked", on mosaics the tests do not use: each bundled real scene
 cut into k x k files (k random in 2..6), random --connectivity, --order, --min-radius and
 format; a first run with --state, then two changes to random files (blocks at edges, so on
-seams, or inside; raised or lowered), each followed by a --state rerun; then a clean run.
+seams, or inside; raised or lowered), each followed by a --state rerun; then a clean run on another tiling (97-px tiles).
 Checked: every feature valid (GEOS); features = components of class 1 in the COG (GDAL's own
 polygonizer, an independent count) = the summary's landing_zones = touchdown points; the
 rerun's features and COG equal the clean run's. Exit 1 on any failure.
@@ -61,7 +61,8 @@ def features(path):
             g = f.GetGeometryRef()
             rows.append((tuple(f.GetField(i) for i in range(f.GetFieldCount())),
                          g.ExportToWkb() if g else None, g.IsValid() if g else None))
-        out[lyr.GetName()] = rows
+        # As a set: the order of features follows the tiling (tile by tile, then seams).
+        out[lyr.GetName()] = sorted(rows, key=repr)
     return out
 
 
@@ -120,7 +121,9 @@ for name, dsm, dtm in scenes:
         ds = None
         run(common + ['--out', f'{A}/o.tif', '--zones', f'{A}/z.{fmt}', '--state', f'{A}/st',
                       '--summary', f'{A}/s.json'])
-    run(common + ['--out', f'{B}/o.tif', '--zones', f'{B}/z.{fmt}', '--summary', f'{B}/s.json'])
+    # The clean run on another tiling (97-px tiles): what it writes must not depend on tiles.
+    run(common + ['--out', f'{B}/o.tif', '--zones', f'{B}/z.{fmt}', '--summary', f'{B}/s.json',
+                  '--tile-size', '97'])
     fa, fb = features(f'{A}/z.{fmt}'), features(f'{B}/z.{fmt}')
     zl = ([l for l in fa if 'zone' in l] or list(fa))[0]
     nz = len(fa[zl])
