@@ -830,6 +830,20 @@ fn the_kept_class_raster_is_rewritten_where_classes_changed_and_never_trusted_da
     assert_eq!(read_u8(&out).2, clean(&sc, &[]));
     assert_eq!(std::fs::read(&out).unwrap(), fresh_cog(&sc, &[]));
 
+    // A description damaged since (one tile's count changed, still JSON): not used either.
+    let desc = st.join("classes.json");
+    let json = std::fs::read_to_string(&desc).unwrap();
+    let at = json.find("\"counts\":[").unwrap() + "\"counts\":[".len();
+    let damaged = format!("{}1{}", &json[..at], &json[at..]);
+    std::fs::write(&desc, damaged).unwrap();
+    edit(
+        &sc.join("dsm").join("dsm_2_1.tif"),
+        "np.where((y > 200) & (x > 300), a + 2.0, a)",
+    );
+    let (fourth, _) = run("s3");
+    assert_eq!(fourth["class_tiles_kept"].as_u64(), Some(0));
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+
     // Another grid (tile size): the kept raster is not this run's and goes unused.
     let o = detect_tiled(&sc, &out, Some(&st), Some("256"), &["-q"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -29,6 +29,16 @@ struct Description {
     bytes: u64,
     digest: u64,
     held: HeldClasses,
+    /// XXH3 of the four above: a description damaged since (a flipped digit of a count still
+    /// parses) is not used.
+    check: u64,
+}
+
+impl Description {
+    fn sum(&self) -> u64 {
+        let what = (self.header, self.bytes, self.digest, &self.held);
+        crate::algo::tile::checksum(&serde_json::to_vec(&what).expect("serialises"))
+    }
 }
 
 const RASTER: &str = "classes.tif";
@@ -72,7 +82,7 @@ pub fn take(state: &State, header: u64, to: &Path) -> Option<HeldClasses> {
     // Whatever happens next, the state no longer describes a raster.
     let _ = std::fs::remove_file(dir.join(DESCRIPTION));
     let d: Description = serde_json::from_slice(&description?).ok()?;
-    if d.header != header {
+    if d.header != header || d.check != d.sum() {
         let _ = std::fs::remove_file(dir.join(RASTER));
         return None;
     }
@@ -97,12 +107,14 @@ pub fn keep(state: &State, header: u64, from: &Path, sum: (u64, u64), held: Held
     if move_file(from, &dir.join(RASTER)).is_err() {
         return;
     }
-    let d = Description {
+    let mut d = Description {
         header,
         bytes: sum.0,
         digest: sum.1,
         held,
+        check: 0,
     };
+    d.check = d.sum();
     let json = serde_json::to_vec(&d).expect("serialises");
     let _ = crate::engine::atomic::write(&dir.join(DESCRIPTION), &json);
 }
