@@ -633,15 +633,44 @@ fn a_kept_mosaic_vrt_is_used_only_while_gdal_would_build_the_same_again() {
     let (o, dsm_kept, dtm_kept, err) = rerun("new heights");
     assert!(o.status.success(), "{err}");
     assert!(dsm_kept && dtm_kept, "{err}");
-    assert!(err.contains("(1 changed files checked)"), "{err}");
+    // (Its directory says what it said: no one-file build needed to show it.)
+    assert!(
+        err.contains("(1 changed files checked, 1 by their tags alone)"),
+        "{err}"
+    );
     assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
     // Kept again under the new fingerprints: the next run checks nothing.
     let (o, dsm_kept, _, err) = rerun("the night after");
     assert!(o.status.success() && dsm_kept, "{err}");
     assert!(
-        err.contains("DSM: the mosaic's VRT kept from the state (0 changed files checked)"),
+        err.contains("DSM: the mosaic's VRT kept from the state (0 changed files checked"),
         "{err}"
     );
+    // A sidecar GDAL reads (PAM) appears beside an unchanged file: GDAL may read that file
+    // otherwise now, so the VRT is built again; and while it is there, a change to that file
+    // is checked by a build, not by its tags.
+    let dsm_1_1 = sc.join("dsm").join("dsm_1_1.tif");
+    let pam = sc.join("dsm").join("dsm_1_1.tif.aux.xml");
+    std::fs::write(
+        &pam,
+        "<PAMDataset><Metadata><MDI key=\"NOTE\">x</MDI></Metadata></PAMDataset>",
+    )
+    .unwrap();
+    let (o, dsm_kept, dtm_kept, err) = rerun("a sidecar added");
+    assert!(o.status.success() && !dsm_kept && dtm_kept, "{err}");
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
+    edit(&dsm_1_1, "a - 2.0 * (x > y)");
+    let (o, dsm_kept, _, err) = rerun("a change beside a sidecar");
+    assert!(o.status.success() && dsm_kept, "{err}");
+    assert!(
+        err.contains("(1 changed files checked, 0 by their tags alone)"),
+        "{err}"
+    );
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
+    std::fs::remove_file(&pam).unwrap();
+    let (o, dsm_kept, _, err) = rerun("the sidecar removed");
+    assert!(o.status.success() && !dsm_kept, "{err}");
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
     // A damaged kept VRT that still parses (one source moved a pixel) is built again, not used.
     let kept_dsm = st.join("mosaic-dsm.json");
     let text = std::fs::read_to_string(&kept_dsm).unwrap();

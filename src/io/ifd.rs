@@ -47,7 +47,7 @@ pub trait ReadAt {
     fn read_at(&mut self, offset: u64, buf: &mut [u8]) -> bool;
 }
 
-fn type_size(ty: u16) -> Option<u64> {
+pub(crate) fn type_size(ty: u16) -> Option<u64> {
     match ty {
         1 | 2 | 6 | 7 => Some(1),
         3 | 8 => Some(2),
@@ -57,7 +57,7 @@ fn type_size(ty: u16) -> Option<u64> {
     }
 }
 
-fn uint(bytes: &[u8], size: u64) -> u64 {
+pub(crate) fn uint(bytes: &[u8], size: u64) -> u64 {
     match size {
         1 => bytes[0] as u64,
         2 => u16::from_le_bytes([bytes[0], bytes[1]]) as u64,

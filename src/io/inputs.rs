@@ -271,22 +271,33 @@ fn mosaic_vrt(
             .0
             .is_ok()
     };
-    if let Some((text, checked)) = vrt_cache::reuse(dir, role, &prints, work, alone) {
-        std::fs::write(vrt, &text)
+    if let Some(r) = vrt_cache::reuse(dir, role, &prints, work, alone) {
+        std::fs::write(vrt, &r.vrt)
             .map_err(|e| Error::io(format!("writing {}", vrt.display()), e))?;
         log::info!(
-            "{role}: the mosaic's VRT kept from the state ({checked} changed files checked)"
+            "{role}: the mosaic's VRT kept from the state ({} changed files checked, {} by their \
+             tags alone)",
+            r.checked,
+            r.by_headers
         );
         // Kept again under the files' new fingerprints: checked tonight, not every night.
-        if checked > 0 {
-            vrt_cache::keep(dir, role, prints, &text);
+        if r.checked > 0 {
+            vrt_cache::keep(dir, role, prints, r.seen, &r.vrt);
         }
         return Ok(Vec::new());
     }
+    // Taken before the build; a file's digest is kept only when it did not move during it.
+    let seen = vrt_cache::seen(&names);
     let skipped = build_vrt(files, vrt)?;
-    if skipped.is_empty() {
+    if let (true, Some(seen)) = (skipped.is_empty(), seen) {
         if let Ok(text) = std::fs::read_to_string(vrt) {
-            vrt_cache::keep(dir, role, prints, &text);
+            vrt_cache::keep(
+                dir,
+                role,
+                prints.clone(),
+                vrt_cache::still(&prints, seen),
+                &text,
+            );
         }
     }
     Ok(skipped)

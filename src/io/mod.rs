@@ -13,6 +13,8 @@ pub mod cog;
 pub mod exclude;
 /// Size, times and inode: what says a file changed, without reading it.
 pub mod fingerprint;
+/// A digest of what a TIFF's directories say, block tables aside (the kept VRT's check).
+pub(crate) mod header;
 /// The first image directory of a TIFF, read from its own bytes (for the direct reader).
 pub(crate) mod ifd;
 /// VRT mosaics of plain GeoTIFFs read as painted pieces over one block cache.

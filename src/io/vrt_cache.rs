@@ -12,6 +12,11 @@
 //! and nodata). Anything else — a file added or removed, a changed file placed, typed or
 //! referenced otherwise, a VRT the builder left a file out of, another GDAL — is built again.
 //! A mismatch only costs the build; the kept VRT is never patched.
+//!
+//! A changed file whose directories say what they said when its part was written (the same
+//! [`header::digest`], taken before that build, block tables aside) and that has still no
+//! sidecar gives that part again without the one-file build: GDAL reads nothing else of it to
+//! write its part (new pixels in a file rewritten alike are what a nightly change is).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -19,6 +24,7 @@ use std::path::{Path, PathBuf};
 use roxmltree::{Document, Node};
 
 use crate::io::fingerprint::Fingerprint;
+use crate::io::header;
 
 /// What is kept of one model's mosaic.
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -27,16 +33,26 @@ struct Kept {
     gdal: String,
     /// The files in mosaic order (as given to the builder) with their fingerprints.
     files: Vec<(PathBuf, Fingerprint)>,
+    /// Each file's [`header::digest`] when its part of `vrt` was written and it had no
+    /// sidecar (else `None`: the file is checked by a build when it changes).
+    #[serde(default)]
+    headers: Vec<Option<u64>>,
+    /// Every name beside the files that GDAL could read with one of them (`.aux.xml`, world
+    /// files, masks, …: [`header::sidecars`]) with its fingerprint: one added, removed or
+    /// changed since says GDAL may read an unchanged file otherwise, and the VRT is built again.
+    #[serde(default)]
+    sidecars: Vec<(PathBuf, Fingerprint)>,
     /// The VRT the builder wrote for them.
     vrt: String,
-    /// XXH3 of the three above: a damaged file (a flipped byte inside the VRT's text still
+    /// XXH3 of the five above: a damaged file (a flipped byte inside the VRT's text still
     /// parses) is built again, never used.
     check: u64,
 }
 
 impl Kept {
-    fn sum(gdal: &str, files: &[(PathBuf, Fingerprint)], vrt: &str) -> u64 {
-        let bytes = serde_json::to_vec(&(gdal, files, vrt)).expect("serialises");
+    fn sum(gdal: &str, files: &[(PathBuf, Fingerprint)], seen: &Seen, vrt: &str) -> u64 {
+        let bytes = serde_json::to_vec(&(gdal, files, &seen.headers, &seen.sidecars, vrt))
+            .expect("serialises");
         crate::algo::tile::checksum(&bytes)
     }
 }
@@ -67,10 +83,67 @@ pub(crate) fn fingerprints(files: &[PathBuf]) -> Option<Vec<(PathBuf, Fingerprin
         .collect()
 }
 
+/// What is seen of the files besides their fingerprints: each one's [`header::digest`] when
+/// it has no sidecar (`None` for the others: they are checked by a build when they change),
+/// and the sidecars beside them with their fingerprints.
+#[derive(Debug, PartialEq)]
+pub(crate) struct Seen {
+    headers: Vec<Option<u64>>,
+    sidecars: Vec<(PathBuf, Fingerprint)>,
+}
+
+/// Files with their fingerprints.
+type Prints = Vec<(PathBuf, Fingerprint)>;
+
+/// The sidecars beside `files`, fingerprinted, and for each file whether it has none; `None`
+/// when a folder cannot be listed or a sidecar fingerprinted.
+fn sidecars(files: &[&Path]) -> Option<(Prints, Vec<bool>)> {
+    let found = header::sidecars(files)?;
+    let alone = found.iter().map(Vec::is_empty).collect();
+    let mut all: Vec<PathBuf> = found.into_iter().flatten().collect();
+    all.sort();
+    all.dedup();
+    let prints = all
+        .into_iter()
+        .map(|p| Fingerprint::of(&p).ok().map(|f| (p, f)))
+        .collect::<Option<_>>()?;
+    Some((prints, alone))
+}
+
+/// [`Seen`] of `files`, taken before a build; `None` when a folder cannot be listed (then
+/// nothing is kept).
+pub(crate) fn seen(files: &[PathBuf]) -> Option<Seen> {
+    let paths: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
+    let (sidecars, alone) = sidecars(&paths)?;
+    let headers = alone
+        .into_iter()
+        .zip(files)
+        .map(|(alone, f)| alone.then(|| header::of_file(f)).flatten())
+        .collect();
+    Some(Seen { headers, sidecars })
+}
+
+/// `seen` (taken before a build) without the digests of files whose fingerprint moved since
+/// `files` were taken: their part may have been written from what they became.
+pub(crate) fn still(files: &[(PathBuf, Fingerprint)], mut seen: Seen) -> Seen {
+    for ((f, print), h) in files.iter().zip(seen.headers.iter_mut()) {
+        if Fingerprint::of(f).ok() != Some(*print) {
+            *h = None;
+        }
+    }
+    seen
+}
+
 /// Keeps `vrt_text`, built from `files` (fingerprinted before the build), in `dir`. Only a VRT
 /// with every file in it and absolute source names is kept. Best effort: a state folder that
 /// cannot take it only means the next run builds the VRT again.
-pub(crate) fn keep(dir: &Path, role: &str, files: Vec<(PathBuf, Fingerprint)>, vrt_text: &str) {
+pub(crate) fn keep(
+    dir: &Path,
+    role: &str,
+    files: Vec<(PathBuf, Fingerprint)>,
+    seen: Seen,
+    vrt_text: &str,
+) {
     let path = kept_path(dir, role);
     let _ = std::fs::remove_file(&path);
     let Ok(doc) = Document::parse(vrt_text) else {
@@ -88,14 +161,16 @@ pub(crate) fn keep(dir: &Path, role: &str, files: Vec<(PathBuf, Fingerprint)>, v
     let absolute = names
         .iter()
         .all(|n| n.attribute("relativeToVRT") != Some("1"));
-    if !complete || !absolute {
+    if !complete || !absolute || seen.headers.len() != files.len() {
         return;
     }
     let gdal = gdal_version();
-    let check = Kept::sum(&gdal, &files, vrt_text);
+    let check = Kept::sum(&gdal, &files, &seen, vrt_text);
     let kept = Kept {
         gdal,
         files,
+        headers: seen.headers,
+        sidecars: seen.sidecars,
         vrt: vrt_text.to_string(),
         check,
     };
@@ -103,53 +178,88 @@ pub(crate) fn keep(dir: &Path, role: &str, files: Vec<(PathBuf, Fingerprint)>, v
     let _ = crate::engine::atomic::write(&path, &json);
 }
 
-/// The kept VRT of `files` when the builder would write it again (see the module's doc), and
-/// how many changed files were checked; `build_one(file, options, vrt)` builds a one-file VRT
-/// (it is given a path in `work` to build at).
+/// What [`reuse`] found: the kept VRT, how many changed files were checked and how many of
+/// them by their directories alone, and the digests to keep with the files' new fingerprints.
+pub(crate) struct Reused {
+    pub vrt: String,
+    pub checked: usize,
+    pub by_headers: usize,
+    pub seen: Seen,
+}
+
+/// The kept VRT of `files` when the builder would write it again (see the module's doc);
+/// `build_one(file, options, vrt)` builds a one-file VRT (it is given a path in `work` to
+/// build at).
 pub(crate) fn reuse(
     dir: &Path,
     role: &str,
     files: &[(PathBuf, Fingerprint)],
     work: &Path,
     build_one: impl Fn(&Path, &[String], &Path) -> bool,
-) -> Option<(String, usize)> {
+) -> Option<Reused> {
     let kept: Kept = serde_json::from_slice(&std::fs::read(kept_path(dir, role)).ok()?).ok()?;
-    if kept.check != Kept::sum(&kept.gdal, &kept.files, &kept.vrt) {
+    let kept_seen = Seen {
+        headers: kept.headers,
+        sidecars: kept.sidecars,
+    };
+    if kept.check != Kept::sum(&kept.gdal, &kept.files, &kept_seen, &kept.vrt) {
         return None;
     }
     let same_list =
         kept.files.len() == files.len() && kept.files.iter().zip(files).all(|(a, b)| a.0 == b.0);
-    if kept.gdal != gdal_version() || !same_list {
+    if kept.gdal != gdal_version() || !same_list || kept_seen.headers.len() != files.len() {
         return None;
     }
-    let changed: Vec<&Path> = kept
-        .files
-        .iter()
-        .zip(files)
-        .filter(|(a, b)| a.1 != b.1)
-        .map(|(_, b)| b.0.as_path())
+    // Taken before any build below: a digest kept is one of what the part was written from.
+    let paths: Vec<&Path> = files.iter().map(|f| f.0.as_path()).collect();
+    let (sidecars_now, alone) = sidecars(&paths)?;
+    if sidecars_now != kept_seen.sidecars {
+        return None;
+    }
+    let changed: Vec<usize> = (0..files.len())
+        .filter(|&i| kept.files[i].1 != files[i].1)
         .collect();
     if changed.len() * MAX_CHANGED_SHARE > files.len() {
         return None;
     }
-    let mosaic = Document::parse(&kept.vrt).ok()?;
-    let options = grid_options(mosaic.root_element())?;
-    let sources = sources_by_file(&mosaic);
-    let one = work.join(format!("{}-check.vrt", role.to_ascii_lowercase()));
-    for f in &changed {
-        let built = build_one(f, &options, &one);
-        let text = std::fs::read_to_string(&one).ok();
-        let _ = std::fs::remove_file(&one);
-        let alone = Document::parse(text.as_deref().filter(|_| built)?).ok()?;
-        let mine = f
-            .to_str()
-            .and_then(|f| sources.get(f))
-            .map_or(&[][..], Vec::as_slice);
-        if !same_contribution(&mosaic, &alone, mine) {
-            return None;
+    let mut headers = kept_seen.headers.clone();
+    let mut to_build = Vec::new();
+    for &i in &changed {
+        let digest = alone[i].then(|| header::of_file(paths[i])).flatten();
+        if digest.is_none() || digest != kept_seen.headers[i] {
+            to_build.push(i);
+        }
+        headers[i] = digest;
+    }
+    if !to_build.is_empty() {
+        let mosaic = Document::parse(&kept.vrt).ok()?;
+        let options = grid_options(mosaic.root_element())?;
+        let sources = sources_by_file(&mosaic);
+        let one = work.join(format!("{}-check.vrt", role.to_ascii_lowercase()));
+        for &i in &to_build {
+            let f = files[i].0.as_path();
+            let built = build_one(f, &options, &one);
+            let text = std::fs::read_to_string(&one).ok();
+            let _ = std::fs::remove_file(&one);
+            let alone = Document::parse(text.as_deref().filter(|_| built)?).ok()?;
+            let mine = f
+                .to_str()
+                .and_then(|f| sources.get(f))
+                .map_or(&[][..], Vec::as_slice);
+            if !same_contribution(&mosaic, &alone, mine) {
+                return None;
+            }
         }
     }
-    Some((kept.vrt, changed.len()))
+    Some(Reused {
+        vrt: kept.vrt,
+        checked: changed.len(),
+        by_headers: changed.len() - to_build.len(),
+        seen: Seen {
+            headers,
+            sidecars: sidecars_now,
+        },
+    })
 }
 
 /// The builder's options that put one file on the mosaic's grid: `-te` and `-tr` from its
