@@ -160,10 +160,20 @@ pub fn trace_tile(padded: &[bool], core: Rect, labels: &Labels) -> Vec<Outline> 
         labels,
     };
     let mut out = vec![Outline::default(); labels.count()];
-    // Edges of the core's pixels not yet traced: 4 bits per vertex of the core.
+    // The boundary edges of the core's pixels (4 bits per vertex of the core), and those not
+    // yet traced.
     let vw = core.w + 1;
-    let mut todo = boundary_edges(padded, core);
+    let edges = boundary_edges(padded, core);
+    let mut todo = edges.clone();
     let vidx = |(x, y): (i64, i64)| (y as usize - core.y) * vw + (x as usize - core.x);
+    // A vertex strictly inside the core: its four pixels are the core's, so its edges are all
+    // in `edges` and all the tile's own (the turn is a table look-up, not four mask reads).
+    let inside = |(x, y): (i64, i64)| {
+        x > core.x as i64
+            && y > core.y as i64
+            && x < (core.x + core.w) as i64
+            && y < (core.y + core.h) as i64
+    };
     // Walks from edge (v, d), clearing edges, until the ring closes or leaves the tile.
     let walk = |v0: (i64, i64), d0: Dir, todo: &mut Vec<u8>| -> (Vec<Pt>, Option<Dir>) {
         let pt = |v: (i64, i64)| (v.0 as u32, v.1 as u32);
@@ -173,11 +183,16 @@ pub fn trace_tile(padded: &[bool], core: Rect, labels: &Labels) -> Vec<Outline> 
             todo[vidx(v)] &= !(1 << d as u8);
             let (sx, sy) = d.step();
             v = (v.0 + sx, v.1 + sy);
-            let n = m.succ(v, d);
+            let interior = inside(v);
+            let n = if interior {
+                Dir::ALL[TURNS[edges[vidx(v)] as usize][d as usize] as usize]
+            } else {
+                m.succ(v, d)
+            };
             if (v, n) == (v0, d0) {
                 return (pts, None);
             }
-            if !m.in_core(m.edge(v, n).0) {
+            if !interior && !m.in_core(m.edge(v, n).0) {
                 pts.push(pt(v));
                 return (pts, Some(n));
             }
@@ -187,40 +202,79 @@ pub fn trace_tile(padded: &[bool], core: Rect, labels: &Labels) -> Vec<Outline> 
             d = n;
         }
     };
-    // Chains first (they start where the previous edge is a neighbour's), then closed rings.
-    let on_border = |(x, y): (i64, i64)| {
-        x == core.x as i64
-            || y == core.y as i64
-            || x == (core.x + core.w) as i64
-            || y == (core.y + core.h) as i64
+    // Chains first (they start where the previous edge is a neighbour's, so at a border
+    // vertex), then closed rings; vertices in index order both times.
+    let mut visit = |i: usize, chains_only: bool, todo: &mut Vec<u8>| {
+        let v = ((core.x + i % vw) as i64, (core.y + i / vw) as i64);
+        for d in Dir::ALL {
+            if todo[i] & (1 << d as u8) == 0 || (chains_only && m.pred_in_core(v, d)) {
+                continue;
+            }
+            let l = m.label(v, d) as usize - 1;
+            match walk(v, d, todo) {
+                (pts, Some(next)) => out[l].chains.push(Chain {
+                    pts,
+                    first: d,
+                    next,
+                }),
+                (pts, None) => out[l].rings.push(pts),
+            }
+        }
     };
-    for pass in 0..2 {
-        for i in 0..todo.len() {
-            if todo[i] == 0 {
-                continue;
-            }
-            let v = ((core.x + i % vw) as i64, (core.y + i / vw) as i64);
-            if pass == 0 && !on_border(v) {
-                continue;
-            }
-            for d in Dir::ALL {
-                if todo[i] & (1 << d as u8) == 0 || (pass == 0 && m.pred_in_core(v, d)) {
-                    continue;
-                }
-                let l = m.label(v, d) as usize - 1;
-                match walk(v, d, &mut todo) {
-                    (pts, Some(next)) => out[l].chains.push(Chain {
-                        pts,
-                        first: d,
-                        next,
-                    }),
-                    (pts, None) => out[l].rings.push(pts),
-                }
+    for r in 0..=core.h {
+        let cols: &mut dyn Iterator<Item = usize> = match r == 0 || r == core.h {
+            true => &mut (0..vw),
+            false => &mut [0, core.w].into_iter(),
+        };
+        for c in cols {
+            if todo[r * vw + c] != 0 {
+                visit(r * vw + c, true, &mut todo);
             }
         }
     }
+    // Eight vertices at a time where none has an edge left (most of a tile).
+    let mut i = 0;
+    while i < todo.len() {
+        if let Some(eight) = todo.get(i..i + 8) {
+            if u64::from_ne_bytes(eight.try_into().expect("8 bytes")) == 0 {
+                i += 8;
+                continue;
+            }
+        }
+        if todo[i] != 0 {
+            visit(i, false, &mut todo);
+        }
+        i += 1;
+    }
     out
 }
+
+/// The edge [`TileMask::succ`] takes from a vertex whose outgoing edges are the bits of the
+/// index, arriving in direction `d` (`[bits][d]`, a `Dir` as a number): the first of the right
+/// turn, straight on and the left turn that exists; 4 (no direction) where none does, which a
+/// boundary edge never meets.
+const TURNS: [[u8; 4]; 16] = {
+    let mut t = [[4u8; 4]; 16];
+    let mut bits = 0;
+    while bits < 16 {
+        let mut d = 0;
+        while d < 4 {
+            // Right, straight, left: d + 1, d, d + 3 (mod 4).
+            let order = [(d + 1) % 4, d, (d + 3) % 4];
+            let mut k = 0;
+            while k < 3 {
+                if bits & (1 << order[k]) != 0 {
+                    t[bits][d] = order[k] as u8;
+                    break;
+                }
+                k += 1;
+            }
+            d += 1;
+        }
+        bits += 1;
+    }
+    t
+};
 
 /// The boundary edges of the core's zone pixels, as 4 bits (one per [`Dir`]) at the vertex
 /// each edge starts from, `(core.w + 1) × (core.h + 1)`: a pixel's top edge runs east from its
@@ -244,15 +298,18 @@ fn boundary_edges(padded: &[bool], core: Rect) -> Vec<u8> {
         let (mid, left, right) = (&row[1..pw - 1], &row[..pw - 2], &row[2..]);
         let (top, bottom) = todo.split_at_mut((y + 1) * vw);
         let (top, bottom) = (&mut top[y * vw..], &mut bottom[..vw]);
-        for x in 0..core.w {
-            let m = mid[x];
-            // Vertex x of this row: top edges east; vertex x + 1: right edges south.
-            top[x] |= e * u8::from(m & !up[x]);
-            top[x + 1] |= s * u8::from(m & !right[x]);
-            // Vertex x + 1 of the next row: bottom edges west; vertex x: left edges north.
-            bottom[x + 1] |= w * u8::from(m & !down[x]);
-            bottom[x] |= n * u8::from(m & !left[x]);
-        }
+        // One side at a time, element by element over slices (which the compiler vectorises):
+        // vertex x of this row takes top edges east, vertex x + 1 right edges south; vertex
+        // x + 1 of the next row bottom edges west, vertex x left edges north.
+        let side = |at: &mut [u8], across: &[bool], bit: u8| {
+            for ((v, &m), &a) in at.iter_mut().zip(mid).zip(across) {
+                *v |= bit * u8::from(m & !a);
+            }
+        };
+        side(&mut top[..core.w], up, e);
+        side(&mut top[1..], right, s);
+        side(&mut bottom[1..], down, w);
+        side(&mut bottom[..core.w], left, n);
     }
     todo
 }
@@ -774,6 +831,52 @@ mod tests {
             }
         }
         trace_tile(&padded, Rect { x: 0, y: 0, w, h }, &labels)
+    }
+
+    /// The turn table is the sharpest right turn the mask itself gives, at every vertex whose
+    /// four pixels are in the core, for every one of their 16 patterns and every arriving edge.
+    #[test]
+    fn the_turn_table_is_the_masks_own_turn_at_every_inner_vertex() {
+        let core = Rect {
+            x: 0,
+            y: 0,
+            w: 2,
+            h: 2,
+        };
+        let labels = label(&[true; 4], 2, 2, Connectivity::Eight);
+        let mut arrivals = 0;
+        for pattern in 0..16u8 {
+            // The four pixels around vertex (1, 1); the halo (outside the core) is empty.
+            let mut padded = vec![false; 16];
+            for (k, (x, y)) in [(0usize, 0usize), (1, 0), (0, 1), (1, 1)]
+                .into_iter()
+                .enumerate()
+            {
+                padded[(y + 1) * 4 + x + 1] = pattern & (1 << k) != 0;
+            }
+            let m = TileMask {
+                padded: &padded,
+                core,
+                labels: &labels,
+            };
+            let edges = boundary_edges(&padded, core);
+            let v = (1i64, 1i64);
+            let bits = edges[3 + 1];
+            for d in Dir::ALL {
+                let (sx, sy) = d.step();
+                if !m.edge((v.0 - sx, v.1 - sy), d).1 {
+                    continue;
+                }
+                arrivals += 1;
+                assert_eq!(
+                    Dir::ALL[TURNS[bits as usize][d as usize] as usize],
+                    m.succ(v, d),
+                    "pattern {pattern:04b}, arriving {d:?}"
+                );
+            }
+        }
+        // Every pattern but the empty and the full one has edges arriving at the vertex.
+        assert!(arrivals >= 14, "{arrivals}");
     }
 
     fn mask(rows: &[&str]) -> (Vec<bool>, usize, usize) {
