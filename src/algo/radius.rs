@@ -141,13 +141,30 @@ fn zone_maxima_in(
     win: Rect,
     core: Rect,
     cell: CellSize,
+    zones: (&[u32], usize),
+    cap: f64,
+) -> Vec<(f64, usize)> {
+    // Row counts in 16 bits where the window is low enough (every count exact): half the
+    // memory traffic and twice the lanes of the sweeps.
+    match win.h < i16::MAX as usize {
+        true => zone_maxima_as::<i16>(classes, win, core, cell, zones, cap),
+        false => zone_maxima_as::<u32>(classes, win, core, cell, zones, cap),
+    }
+}
+
+/// [`zone_maxima_in`] with row counts in `T`.
+fn zone_maxima_as<T: Rows + Into<f64>>(
+    classes: &[u8],
+    win: Rect,
+    core: Rect,
+    cell: CellSize,
     (labels, count): (&[u32], usize),
     cap: f64,
 ) -> Vec<(f64, usize)> {
     let w = win.w;
     let (ox, oy) = (core.x - win.x, core.y - win.y);
     let (dx, dy) = (cell.dx(), cell.dy());
-    let near = vertical_near(classes, win, core);
+    let near = vertical_near_as::<T>(classes, win, core);
     let mut best = vec![(f64::NEG_INFINITY, usize::MAX); count];
     let mut across = vec![0u32; core.w];
     for r in 0..core.h {
@@ -163,7 +180,7 @@ fn zone_maxima_in(
                 continue;
             }
             let x = ox + c;
-            let (v, h) = (column[x] as f64 * dy, across[c] as f64 * dx);
+            let (v, h) = (column[x].into() * dy, across[c] as f64 * dx);
             let b = &mut best[l as usize - 1];
             if (v * v).min(h * h).min(cap) <= b.0 {
                 continue;
@@ -199,11 +216,17 @@ fn row_near(cls: &[u8], (ox, n): (usize, usize), out: &mut [u32]) {
 /// `column.len()` included. Stops once no further column can bring it below `floor` or `cap`,
 /// or below what it has (then the value is exact); a value returned at or below `floor` may
 /// be larger than `d²`, which is then at or below `floor` too.
-fn exact_at(column: &[u32], x: usize, cell: CellSize, floor: f64, cap: f64) -> f64 {
+fn exact_at<T: Rows + Into<f64>>(
+    column: &[T],
+    x: usize,
+    cell: CellSize,
+    floor: f64,
+    cap: f64,
+) -> f64 {
     let (dx, dy) = (cell.dx(), cell.dy());
     let w = column.len();
     let f = |q: usize| {
-        let b = column[q] as f64 * dy;
+        let b = column[q].into() * dy;
         b * b
     };
     let ring = (x + 1).min(w - x) as f64 * dx;
@@ -265,6 +288,7 @@ fn core_distances_in(classes: &[u8], win: Rect, core: Rect, cell: CellSize) -> V
 /// For each pixel of `core`'s rows across the whole window `win`: how many pixels up or down
 /// its column the nearest obstacle is (the ring of obstacles around the window counts; 0 on an
 /// obstacle). One sweep down and one up over the rows, in memory order.
+#[cfg(test)]
 fn vertical_near(classes: &[u8], win: Rect, core: Rect) -> Vec<u32> {
     vertical_near_as::<u32>(classes, win, core)
 }

@@ -40,18 +40,6 @@ pub struct ZoneStats {
 }
 
 impl ZoneStats {
-    fn pixel(row: u32, col: u32, slope: f64, d2: f64) -> ZoneStats {
-        ZoneStats {
-            first: (row, col),
-            pixels: 1,
-            sum_col: col as f64,
-            sum_row: row as f64,
-            slope_sum: slope_fixed(slope),
-            slope_max: slope,
-            max_d2: d2,
-            touchdown: (row, col),
-        }
-    }
     /// Merges another part of the same zone (commutative, so seams may join in any order).
     pub fn merge(&mut self, o: &ZoneStats) {
         self.first = self.first.min(o.first);
@@ -218,32 +206,64 @@ fn part_stats(
     slopes: &[f64],
     maxima: &[(f64, usize)],
 ) -> Vec<ZoneStats> {
-    let mut parts: Vec<Option<ZoneStats>> = vec![None; labels.count()];
-    for (i, &l) in labels.labels.iter().enumerate() {
-        if l == 0 {
-            continue;
-        }
-        let (row, col) = ((core.y + i / core.w) as u32, (core.x + i % core.w) as u32);
-        let slope = slopes.get(i).copied().unwrap_or(0.0);
-        match &mut parts[l as usize - 1] {
-            Some(z) => {
-                z.pixels += 1;
-                z.sum_col += col as f64;
-                z.sum_row += row as f64;
-                z.slope_sum += slope_fixed(slope);
-                z.slope_max = z.slope_max.max(slope);
+    /// A label's sums in integers, row and column within the core: the same values as the
+    /// float sums they become (every partial sum is below 2⁵³), without a float add, a
+    /// division or a slope of zero per pixel.
+    #[derive(Clone, Copy)]
+    struct Sums {
+        first: usize,
+        pixels: u64,
+        cols: u64,
+        rows: u64,
+        slope_sum: i128,
+        slope_max: f64,
+    }
+    let w = core.w;
+    debug_assert!(slopes.is_empty() || slopes.len() == labels.labels.len());
+    let none = Sums {
+        first: 0,
+        pixels: 0,
+        cols: 0,
+        rows: 0,
+        slope_sum: 0,
+        slope_max: f64::NEG_INFINITY,
+    };
+    let mut sums = vec![none; labels.count()];
+    for (r, row) in labels.labels.chunks_exact(w).enumerate() {
+        let slope_row = slopes.get(r * w..(r + 1) * w);
+        for (c, &l) in row.iter().enumerate() {
+            if l == 0 {
+                continue;
             }
-            slot => *slot = Some(ZoneStats::pixel(row, col, slope, 0.0)),
+            let s = &mut sums[l as usize - 1];
+            if s.pixels == 0 {
+                s.first = r * w + c;
+            }
+            s.pixels += 1;
+            s.cols += c as u64;
+            s.rows += r as u64;
+            if let Some(sr) = slope_row {
+                s.slope_sum += slope_fixed(sr[c]);
+                s.slope_max = s.slope_max.max(sr[c]);
+            }
         }
     }
-    parts
-        .into_iter()
+    let at = |i: usize| ((core.y + i / w) as u32, (core.x + i % w) as u32);
+    sums.into_iter()
         .zip(maxima)
-        .map(|(p, &(d2, at))| {
-            let mut p = p.expect("every label has pixels");
-            p.max_d2 = d2;
-            p.touchdown = ((core.y + at / core.w) as u32, (core.x + at % core.w) as u32);
-            p
+        .map(|(s, &(d2, best))| {
+            assert!(s.pixels > 0, "every label has pixels");
+            ZoneStats {
+                first: at(s.first),
+                pixels: s.pixels,
+                sum_col: (s.pixels * core.x as u64 + s.cols) as f64,
+                sum_row: (s.pixels * core.y as u64 + s.rows) as f64,
+                slope_sum: s.slope_sum,
+                // No slopes here: zero, to be filled from pass 1.
+                slope_max: if slopes.is_empty() { 0.0 } else { s.slope_max },
+                max_d2: d2,
+                touchdown: at(best),
+            }
         })
         .collect()
 }
