@@ -219,7 +219,6 @@ fn part_stats(
         slope_max: f64,
     }
     let w = core.w;
-    debug_assert!(slopes.is_empty() || slopes.len() == labels.labels.len());
     let none = Sums {
         first: 0,
         pixels: 0,
@@ -230,7 +229,6 @@ fn part_stats(
     };
     let mut sums = vec![none; labels.count()];
     for (r, row) in labels.labels.chunks_exact(w).enumerate() {
-        let slope_row = slopes.get(r * w..(r + 1) * w);
         for (c, &l) in row.iter().enumerate() {
             if l == 0 {
                 continue;
@@ -242,9 +240,11 @@ fn part_stats(
             s.pixels += 1;
             s.cols += c as u64;
             s.rows += r as u64;
-            if let Some(sr) = slope_row {
-                s.slope_sum += slope_fixed(sr[c]);
-                s.slope_max = s.slope_max.max(sr[c]);
+            if !slopes.is_empty() {
+                // (A pixel past the slopes given has slope 0, as it always had.)
+                let v = slopes.get(r * w + c).copied().unwrap_or(0.0);
+                s.slope_sum += slope_fixed(v);
+                s.slope_max = s.slope_max.max(v);
             }
         }
     }

@@ -132,7 +132,7 @@ pub fn of_file(path: &Path) -> Option<u64> {
 /// `a.tfw`, `a.wld`, `a.tif.msk`, `a_rpc.txt`, …), case aside, other than the files
 /// themselves. `None` when a folder cannot be listed. Each folder is listed once.
 pub fn sidecars(files: &[&Path]) -> Option<Vec<Vec<PathBuf>>> {
-    let mut folders: HashMap<&Path, HashMap<String, Vec<PathBuf>>> = HashMap::new();
+    let mut folders: HashMap<&Path, Folder> = HashMap::new();
     let ours: HashSet<String> = files
         .iter()
         .filter_map(|f| f.to_str().map(str::to_lowercase))
@@ -143,43 +143,52 @@ pub fn sidecars(files: &[&Path]) -> Option<Vec<Vec<PathBuf>>> {
             let dir = f.parent()?;
             let name = f.file_name()?.to_str()?.to_lowercase();
             if !folders.contains_key(dir) {
-                folders.insert(dir, prefixes_in(dir)?);
+                folders.insert(dir, Folder::list(dir)?);
             }
+            let folder = &folders[dir];
             let stem = name.rfind('.').map_or(&name[..], |i| &name[..i]);
+            let found = folder.by_prefix.get(stem).map_or(&[][..], Vec::as_slice);
             Some(
-                folders[dir]
-                    .get(stem)
-                    .map(|found| {
-                        found
-                            .iter()
-                            .filter(|p| {
-                                !p.to_str().is_some_and(|p| ours.contains(&p.to_lowercase()))
-                            })
-                            .cloned()
-                            .collect()
-                    })
-                    .unwrap_or_default(),
+                found
+                    .iter()
+                    .map(|&i| &folder.paths[i as usize])
+                    .filter(|p| !p.to_str().is_some_and(|p| ours.contains(&p.to_lowercase())))
+                    .cloned()
+                    .collect(),
             )
         })
         .collect()
 }
 
-/// The names of `dir` under each prefix (lowercase) that a `.` or `_` ends in them.
-fn prefixes_in(dir: &Path) -> Option<HashMap<String, Vec<PathBuf>>> {
-    let mut by_prefix: HashMap<String, Vec<PathBuf>> = HashMap::new();
-    for entry in std::fs::read_dir(dir).ok()? {
-        let entry = entry.ok()?;
-        let name = entry.file_name().to_string_lossy().to_lowercase();
-        for (i, c) in name.char_indices() {
-            if c == '.' || c == '_' {
-                by_prefix
-                    .entry(name[..i].to_string())
-                    .or_default()
-                    .push(entry.path());
+/// A folder's names, and under each prefix (lowercase) that a `.` or `_` ends in them, which
+/// of them (indices: a national folder holds 10⁵ names).
+struct Folder {
+    paths: Vec<PathBuf>,
+    by_prefix: HashMap<String, Vec<u32>>,
+}
+
+impl Folder {
+    fn list(dir: &Path) -> Option<Folder> {
+        let mut f = Folder {
+            paths: Vec::new(),
+            by_prefix: HashMap::new(),
+        };
+        for entry in std::fs::read_dir(dir).ok()? {
+            let entry = entry.ok()?;
+            let name = entry.file_name().to_string_lossy().to_lowercase();
+            let i = u32::try_from(f.paths.len()).ok()?;
+            for (at, c) in name.char_indices() {
+                if c == '.' || c == '_' {
+                    f.by_prefix
+                        .entry(name[..at].to_string())
+                        .or_default()
+                        .push(i);
+                }
             }
+            f.paths.push(entry.path());
         }
+        Some(f)
     }
-    Some(by_prefix)
 }
 
 #[cfg(test)]
