@@ -300,6 +300,47 @@ mod tests {
         assert_ne!(of(with(0, b"-9998\0")), Some(a));
     }
 
+    /// A BigTIFF of one directory of (tag, type, count, value) entries.
+    fn bigtiff(entries: &[(u16, u16, u64, u64)]) -> Vec<u8> {
+        let mut b = b"II+\0".to_vec();
+        b.extend_from_slice(&8u16.to_le_bytes());
+        b.extend_from_slice(&0u16.to_le_bytes());
+        b.extend_from_slice(&16u64.to_le_bytes());
+        b.extend_from_slice(&(entries.len() as u64).to_le_bytes());
+        for &(tag, ty, count, value) in entries {
+            b.extend_from_slice(&tag.to_le_bytes());
+            b.extend_from_slice(&ty.to_le_bytes());
+            b.extend_from_slice(&count.to_le_bytes());
+            b.extend_from_slice(&value.to_le_bytes());
+        }
+        b.extend_from_slice(&0u64.to_le_bytes());
+        b
+    }
+
+    #[test]
+    fn a_bigtiff_is_read_as_one_too() {
+        let base = [
+            (256u16, 3u16, 1u64, 100u64),
+            (257, 3, 1, 90),
+            (259, 3, 1, 8),
+            (324, 16, 1, 5000),
+            (325, 16, 1, 77),
+        ];
+        let a = of(bigtiff(&base)).unwrap();
+        let mut moved = base;
+        moved[3].3 = 123_456;
+        assert_eq!(of(bigtiff(&moved)), Some(a));
+        let mut wider = base;
+        wider[0].3 = 101;
+        assert_ne!(of(bigtiff(&wider)), Some(a));
+        // Not the classic file of the same entries.
+        let classic: Vec<(u16, u16, u32, u32)> = base
+            .iter()
+            .map(|&(t, y, c, v)| (t, if y == 16 { 4 } else { y }, c as u32, v as u32))
+            .collect();
+        assert_ne!(of(tiff(&classic, &[], &[])), Some(a));
+    }
+
     #[test]
     fn what_this_reader_does_not_take_has_no_digest() {
         let mut be = tiff(&BASE, &[], &[]);
