@@ -194,20 +194,7 @@ impl Folder {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    struct Bytes(Vec<u8>);
-    impl ReadAt for Bytes {
-        fn read_at(&mut self, offset: u64, buf: &mut [u8]) -> bool {
-            let o = offset as usize;
-            match self.0.get(o..o + buf.len()) {
-                Some(s) => {
-                    buf.copy_from_slice(s);
-                    true
-                }
-                None => false,
-            }
-        }
-    }
+    use crate::io::ifd::Bytes;
 
     /// A classic TIFF of one directory (tag, type, count, value) then `data`, then a second
     /// directory of `second` when given.

@@ -262,23 +262,27 @@ impl Tags {
     }
 }
 
+/// A file's bytes in memory (the tests' files).
+#[cfg(test)]
+pub(crate) struct Bytes(pub Vec<u8>);
+
+#[cfg(test)]
+impl ReadAt for Bytes {
+    fn read_at(&mut self, offset: u64, buf: &mut [u8]) -> bool {
+        let o = offset as usize;
+        match self.0.get(o..o + buf.len()) {
+            Some(s) => {
+                buf.copy_from_slice(s);
+                true
+            }
+            None => false,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    struct Bytes(Vec<u8>);
-    impl ReadAt for Bytes {
-        fn read_at(&mut self, offset: u64, buf: &mut [u8]) -> bool {
-            let o = offset as usize;
-            match self.0.get(o..o + buf.len()) {
-                Some(s) => {
-                    buf.copy_from_slice(s);
-                    true
-                }
-                None => false,
-            }
-        }
-    }
 
     /// A classic TIFF with the given entries (tag, type, count, value) and extra data.
     fn tiff(entries: &[(u16, u16, u32, u32)], data: &[u8]) -> Vec<u8> {
