@@ -917,3 +917,93 @@ fn tiles_kept_without_their_zone_keys_are_written_again_for_the_zones() {
     assert_eq!(zone_features(&z), clean_zones());
     assert_eq!(read_u8(&out).2, clean(&sc, &[]));
 }
+
+/// The direct reader's layouts of a mosaic's files are kept in the state folder: a rerun opens
+/// only the files that changed, and a file rewritten with another layout, a damaged layouts
+/// file or a kept VRT not used (a sidecar added) all read the files again; every map is the
+/// clean run's.
+#[test]
+fn kept_layouts_describe_only_unchanged_files() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "23");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    let rerun = |what: &str| {
+        let o = detect(&sc, &out, Some(&st), &["-v"]);
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success(), "{what}: {err}");
+        assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{what}: {err}");
+        err
+    };
+    let said = |err: &str, role: &str, kept: usize, read: usize| {
+        err.contains(&format!(
+            "{role}: {kept} files' layouts kept from the state, {read} read"
+        ))
+    };
+    let err = rerun("first run");
+    assert!(said(&err, "DSM", 0, 9) && said(&err, "DTM", 0, 9), "{err}");
+    let kept = st.join("layouts-dsm.json");
+    assert!(kept.is_file());
+
+    // New heights in one file: it alone is read again.
+    edit(&sc.join("dsm").join("dsm_1_1.tif"), "a + 1.5 * (x > y)");
+    let err = rerun("new heights");
+    assert!(said(&err, "DSM", 8, 1) && said(&err, "DTM", 9, 0), "{err}");
+
+    // The same file rewritten uncompressed, in the same blocks: the VRT is the same, the
+    // layout another (the kept one would decode garbage), and the file alone is read again.
+    let dsm_1_1 = sc.join("dsm").join("dsm_1_1.tif");
+    let copy = t.path().join("copy.tif");
+    let rewrite = |options: &[&str]| {
+        let mut a = vec!["-q"];
+        for o in options {
+            a.extend(["-co", o]);
+        }
+        a.extend([s(&dsm_1_1), s(&copy)]);
+        sh("gdal_translate", &a);
+        std::fs::rename(&copy, &dsm_1_1).unwrap();
+    };
+    rewrite(&[
+        "TILED=YES",
+        "BLOCKXSIZE=512",
+        "BLOCKYSIZE=512",
+        "COMPRESS=NONE",
+    ]);
+    let err = rerun("uncompressed");
+    assert!(
+        err.contains("DSM: the mosaic's VRT kept from the state") && said(&err, "DSM", 8, 1),
+        "{err}"
+    );
+    // In 64-px blocks: another VRT, built again, and every file read again.
+    rewrite(&[
+        "TILED=YES",
+        "BLOCKXSIZE=64",
+        "BLOCKYSIZE=64",
+        "COMPRESS=DEFLATE",
+    ]);
+    let err = rerun("another layout");
+    assert!(said(&err, "DSM", 0, 9), "{err}");
+
+    // A damaged layouts file (a block's offset moved, the JSON still parses): not used.
+    let text = std::fs::read_to_string(&kept).unwrap();
+    let at = text.find("[[").expect("extents");
+    let digit = text[at..].find(|c: char| c.is_ascii_digit()).unwrap() + at;
+    let mut bytes = text.into_bytes();
+    bytes[digit] = if bytes[digit] == b'9' {
+        b'1'
+    } else {
+        bytes[digit] + 1
+    };
+    std::fs::write(&kept, bytes).unwrap();
+    edit(&sc.join("dsm").join("dsm_0_0.tif"), "a - 1.5 * (x > y)");
+    let err = rerun("damaged layouts");
+    assert!(said(&err, "DSM", 0, 9), "{err}");
+
+    // A sidecar beside an unchanged file: the kept VRT is not used, nor the layouts.
+    std::fs::write(
+        sc.join("dtm").join("dtm_2_2.tif.aux.xml"),
+        "<PAMDataset><Metadata><MDI key=\"NOTE\">x</MDI></Metadata></PAMDataset>",
+    )
+    .unwrap();
+    let err = rerun("a sidecar");
+    assert!(said(&err, "DTM", 0, 9) && said(&err, "DSM", 9, 0), "{err}");
+}

@@ -248,14 +248,22 @@ fn build_vrt(files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
 
 /// The mosaic VRT of `files` at `vrt`: the one kept in the state folder `kept` when GDAL's
 /// builder would write it again (`vrt_cache`), else built (and then kept for the next run).
+/// What [`mosaic_vrt`] knows of a folder mosaic's files with `--state`: their fingerprints
+/// (taken before anything was read), and whether the kept VRT was used (then nothing GDAL
+/// reads beside the files changed either: `vrt_cache`).
+struct Mosaicked {
+    prints: Vec<(PathBuf, crate::io::fingerprint::Fingerprint)>,
+    kept_vrt: bool,
+}
+
 fn mosaic_vrt(
     role: &str,
     files: &[PathBuf],
     vrt: &Path,
     kept: Option<&Path>,
-) -> Result<Vec<Skipped>> {
+) -> Result<(Vec<Skipped>, Option<Mosaicked>)> {
     let Some(dir) = kept else {
-        return build_vrt(files, vrt);
+        return Ok((build_vrt(files, vrt)?, None));
     };
     let names: Vec<PathBuf> = files
         .iter()
@@ -263,7 +271,7 @@ fn mosaic_vrt(
         .collect();
     // Fingerprinted before the build: a file changing during it is then seen as changed.
     let Some(prints) = vrt_cache::fingerprints(&names) else {
-        return build_vrt(files, vrt);
+        return Ok((build_vrt(files, vrt)?, None));
     };
     let work = vrt.parent().unwrap_or(Path::new("."));
     let alone = |f: &Path, options: &[String], at: &Path| {
@@ -282,9 +290,13 @@ fn mosaic_vrt(
         );
         // Kept again under the files' new fingerprints: checked tonight, not every night.
         if r.checked > 0 {
-            vrt_cache::keep(dir, role, prints, r.seen, &r.vrt);
+            vrt_cache::keep(dir, role, prints.clone(), r.seen, &r.vrt);
         }
-        return Ok(Vec::new());
+        let m = Mosaicked {
+            prints,
+            kept_vrt: true,
+        };
+        return Ok((Vec::new(), Some(m)));
     }
     // Taken before the build; a file's digest is kept only when it did not move during it.
     let seen = vrt_cache::seen(&names);
@@ -300,7 +312,45 @@ fn mosaic_vrt(
             );
         }
     }
-    Ok(skipped)
+    let m = Mosaicked {
+        prints,
+        kept_vrt: false,
+    };
+    Ok((skipped, Some(m)))
+}
+
+/// A folder mosaic's plan for direct reads; with `--state` (`kept`), the files unchanged
+/// since the last run described from the layouts kept there (only when the kept VRT was
+/// used: else a sidecar may have changed what GDAL reads of them), and this run's kept for
+/// the next.
+fn mosaic_plan(
+    ds: &Dataset,
+    path: &Path,
+    role: &str,
+    kept: Option<&Path>,
+    m: Option<Mosaicked>,
+) -> Result<Option<MosaicPlan>> {
+    let (Some(dir), Some(m)) = (kept, m) else {
+        return MosaicPlan::open(ds, path);
+    };
+    let known = match m.kept_vrt {
+        true => vrt_cache::kept_layouts(dir, role),
+        false => Vec::new(),
+    };
+    let had = known.len();
+    let layouts = crate::io::mosaic::Layouts::new(known, &m.prints);
+    let (plan, layouts) = MosaicPlan::open_with(ds, path, Some(layouts))?;
+    if let (Some(_), Some(l)) = (&plan, layouts) {
+        log::info!(
+            "{role}: {} files' layouts kept from the state, {} read",
+            l.reused,
+            l.found.len() - l.reused
+        );
+        if l.reused != l.found.len() || had != l.found.len() {
+            vrt_cache::keep_layouts(dir, role, &l.found);
+        }
+    }
+    Ok(plan)
 }
 
 /// GDAL's VRT builder on `files` into `vrt`, with `options` as `gdalbuildvrt` takes them.
@@ -382,12 +432,12 @@ pub fn resolve_kept(
     workdir: &Path,
     kept: Option<&Path>,
 ) -> Result<RasterInfo> {
-    let mut skipped = Vec::new();
+    let (mut skipped, mut mosaicked) = (Vec::new(), None);
     let (path, files, sources) = match list_tiles(given)? {
         Some(files) if files.len() == 1 => (files[0].clone(), 1, files),
         Some(files) => {
             let vrt = workdir.join(format!("{}-mosaic.vrt", role.to_ascii_lowercase()));
-            skipped = mosaic_vrt(role, &files, &vrt, kept)?;
+            (skipped, mosaicked) = mosaic_vrt(role, &files, &vrt, kept)?;
             (vrt, files.len() - skipped.len(), files)
         }
         None => {
@@ -450,7 +500,9 @@ pub fn resolve_kept(
     }
     // A folder mosaic's plan (it opens every file) while the mosaic is open on this thread.
     let plan = match files > 1 && crate::io::tiff::direct_reads_enabled() {
-        true => PreparedPlan(Mutex::new(Some(MosaicPlan::open(&ds, &path)?))),
+        true => PreparedPlan(Mutex::new(Some(mosaic_plan(
+            &ds, &path, role, kept, mosaicked,
+        )?))),
         false => PreparedPlan::default(),
     };
     Ok(RasterInfo {

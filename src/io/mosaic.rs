@@ -22,7 +22,8 @@ use crate::algo::grid::Rect;
 use crate::algo::sample::Sample;
 use crate::error::Result;
 use crate::io::blocks::BlockCache;
-use crate::io::tiff::{TiffBlocks, Values};
+use crate::io::fingerprint::Fingerprint;
+use crate::io::tiff::{KeptLayout, TiffBlocks, Values};
 
 /// How deep VRTs may nest before the mosaic is left to GDAL.
 const MAX_DEPTH: usize = 8;
@@ -115,7 +116,25 @@ impl MosaicPlan {
     /// The plan of the mosaic `ds` (a VRT at `path`), or `None` when it uses anything this
     /// reader does not reproduce exactly.
     pub fn open(ds: &Dataset, path: &Path) -> Result<Option<MosaicPlan>> {
-        let mut files = Files::default();
+        Ok(Self::open_with(ds, path, None)?.0)
+    }
+
+    /// [`MosaicPlan::open`], describing the files `layouts` knows unchanged from there instead
+    /// of opening them, and giving `layouts` back with what this plan found of each file.
+    pub fn open_with(
+        ds: &Dataset,
+        path: &Path,
+        layouts: Option<Layouts>,
+    ) -> Result<(Option<MosaicPlan>, Option<Layouts>)> {
+        let mut files = Files {
+            layouts,
+            ..Files::default()
+        };
+        let plan = Self::flattened(ds, path, &mut files)?;
+        Ok((plan, files.layouts.take()))
+    }
+
+    fn flattened(ds: &Dataset, path: &Path, files: &mut Files) -> Result<Option<MosaicPlan>> {
         let Some(vrt) = Vrt::of(ds, path) else {
             return Ok(None);
         };
@@ -126,7 +145,7 @@ impl MosaicPlan {
             h: vrt.height,
         };
         let mut pieces = vec![];
-        if !flatten(&vrt, whole, 0, 0, &[], 0, &mut files, &mut pieces)? {
+        if !flatten(&vrt, whole, 0, 0, &[], 0, files, &mut pieces)? {
             return Ok(None);
         }
         let mut buckets: HashMap<(i64, i64), Vec<u32>> = HashMap::new();
@@ -137,7 +156,7 @@ impl MosaicPlan {
         }
         Ok(Some(MosaicPlan {
             pieces,
-            files: files.readers,
+            files: std::mem::take(&mut files.readers),
             buckets,
         }))
     }
@@ -258,6 +277,55 @@ struct Files {
     index: HashMap<PathBuf, usize>,
     readers: Vec<TiffBlocks>,
     seen: HashMap<PathBuf, std::rc::Rc<Seen>>,
+    layouts: Option<Layouts>,
+}
+
+/// The layouts of a mosaic's plain GeoTIFFs, kept between runs in the `--state` folder: a file
+/// whose fingerprint is the one its layout was read under is described from here, without GDAL
+/// opening it (0.5–1 ms a file: a second of a rerun of 900 files a model).
+#[derive(Debug, Default)]
+pub struct Layouts {
+    /// From the last run: each file's fingerprint then, and its layout.
+    known: HashMap<PathBuf, (Fingerprint, KeptLayout)>,
+    /// This run's fingerprints of the mosaic's files (taken before anything was read).
+    now: HashMap<PathBuf, Fingerprint>,
+    /// What this run's plan holds of each file, for the next run.
+    pub found: Vec<(PathBuf, Fingerprint, KeptLayout)>,
+    /// How many files were described from `known`.
+    pub reused: usize,
+}
+
+impl Layouts {
+    /// `known` from the last run (empty: learn only), `now` this run's fingerprints.
+    pub fn new(
+        known: Vec<(PathBuf, Fingerprint, KeptLayout)>,
+        now: &[(PathBuf, Fingerprint)],
+    ) -> Layouts {
+        Layouts {
+            known: known.into_iter().map(|(p, f, l)| (p, (f, l))).collect(),
+            now: now.iter().cloned().collect(),
+            found: Vec::new(),
+            reused: 0,
+        }
+    }
+
+    /// The reader of `path` from its kept layout, when its fingerprint has not moved.
+    fn unchanged(&mut self, path: &Path) -> Option<TiffBlocks> {
+        let now = self.now.get(path)?;
+        let (then, layout) = self.known.get(path).filter(|(then, _)| then == now)?;
+        let reader = TiffBlocks::from_kept(path, layout)?;
+        debug_assert_eq!(then, now);
+        self.found.push((path.to_path_buf(), *now, layout.clone()));
+        self.reused += 1;
+        Some(reader)
+    }
+
+    /// Records what was read of `path` now (under the fingerprint taken before).
+    fn read(&mut self, path: &Path, reader: &TiffBlocks) {
+        if let Some(now) = self.now.get(path) {
+            self.found.push((path.to_path_buf(), *now, reader.kept()));
+        }
+    }
 }
 
 /// What flattening needs of one source file.
@@ -274,6 +342,18 @@ impl Files {
     fn seen(&mut self, path: &Path) -> Result<Option<std::rc::Rc<Seen>>> {
         if let Some(s) = self.seen.get(path) {
             return Ok(Some(s.clone()));
+        }
+        if let Some(reader) = self.layouts.as_mut().and_then(|l| l.unchanged(path)) {
+            let s = std::rc::Rc::new(Seen {
+                size: reader.size(),
+                vrt: None,
+                file: Some(self.readers.len()),
+            });
+            self.readers.push(reader);
+            self.index
+                .insert(path.to_path_buf(), self.readers.len() - 1);
+            self.seen.insert(path.to_path_buf(), s.clone());
+            return Ok(Some(s));
         }
         let Ok(ds) = Dataset::open(path) else {
             return Ok(None);
@@ -300,6 +380,9 @@ impl Files {
         let Some(t) = TiffBlocks::open(ds, path, Values::Raw, false)? else {
             return Ok(None);
         };
+        if let Some(l) = self.layouts.as_mut() {
+            l.read(path, &t);
+        }
         self.readers.push(t);
         self.index
             .insert(path.to_path_buf(), self.readers.len() - 1);

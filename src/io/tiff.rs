@@ -131,6 +131,72 @@ impl Clone for TiffBlocks {
     }
 }
 
+/// All that [`TiffBlocks::open`] finds of a file but its handle, kept between runs for the
+/// files of a mosaic (`mosaic::Layouts`). Floats as their bits: a NaN nodata stays one.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct KeptLayout {
+    size: (usize, usize),
+    block: (usize, usize),
+    deflate: bool,
+    float_predictor: bool,
+    extents: Vec<Option<(u64, usize)>>,
+    fill: u32,
+    to_nan: Option<u32>,
+}
+
+impl TiffBlocks {
+    /// What to keep of this reader.
+    pub fn kept(&self) -> KeptLayout {
+        KeptLayout {
+            size: (self.grid.width, self.grid.height),
+            block: (self.grid.block_w, self.grid.block_h),
+            deflate: self.compression == Compression::Deflate,
+            float_predictor: self.float_predictor,
+            extents: self.extents.clone(),
+            fill: self.fill.to_bits(),
+            to_nan: self.to_nan.map(f32::to_bits),
+        }
+    }
+
+    /// The reader of `path` that `kept` describes (opened per block); `None` for a
+    /// description no reader of this build could have given (then the file is opened).
+    pub fn from_kept(path: &Path, kept: &KeptLayout) -> Option<TiffBlocks> {
+        let grid = BlockGrid {
+            width: kept.size.0,
+            height: kept.size.1,
+            block_w: kept.block.0,
+            block_h: kept.block.1,
+        };
+        let whole = grid.width > 0 && grid.height > 0 && grid.block_w > 0 && grid.block_h > 0;
+        if !whole
+            || kept.extents.len() != grid.blocks_x() * grid.blocks_y()
+            || (kept.float_predictor && !kept.deflate)
+        {
+            return None;
+        }
+        let path_s = path.to_str()?.to_string();
+        Some(TiffBlocks {
+            fp: None,
+            cpath: CString::new(path_s.clone()).ok()?,
+            path: path_s,
+            grid,
+            compression: match kept.deflate {
+                true => Compression::Deflate,
+                false => Compression::None,
+            },
+            float_predictor: kept.float_predictor,
+            extents: kept.extents.clone(),
+            fill: f32::from_bits(kept.fill),
+            to_nan: kept.to_nan.map(f32::from_bits),
+        })
+    }
+
+    /// Width and height of the file.
+    pub fn size(&self) -> (usize, usize) {
+        (self.grid.width, self.grid.height)
+    }
+}
+
 /// Whether direct reads are allowed (`LANDING_SITES_DIRECT_READ=0` turns them off).
 pub fn direct_reads_enabled() -> bool {
     std::env::var("LANDING_SITES_DIRECT_READ").map_or(true, |v| v != "0")

@@ -25,6 +25,7 @@ use roxmltree::{Document, Node};
 
 use crate::io::fingerprint::Fingerprint;
 use crate::io::header;
+use crate::io::tiff::KeptLayout;
 
 /// What is kept of one model's mosaic.
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -176,6 +177,65 @@ pub(crate) fn keep(
     };
     let json = serde_json::to_vec(&kept).expect("serialises");
     let _ = crate::engine::atomic::write(&path, &json);
+}
+
+/// The layouts of a mosaic's files as a run's plan read them (`mosaic::Layouts`), kept in
+/// the state folder for the next run: this build's and GDAL's versions, and a checksum (a
+/// damaged file is not used: its files are opened again).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct KeptLayouts {
+    /// This build's version and [`LAYOUTS_FORMAT`].
+    version: String,
+    gdal: String,
+    files: Vec<(PathBuf, Fingerprint, KeptLayout)>,
+    check: u64,
+}
+
+/// Raised whenever what `TiffBlocks::open` finds of a file, or how, changes: layouts kept by
+/// another reader are then not used.
+const LAYOUTS_FORMAT: u32 = 1;
+
+fn layouts_version() -> String {
+    format!("{}/{LAYOUTS_FORMAT}", crate::VERSION)
+}
+
+fn layouts_path(dir: &Path, role: &str) -> PathBuf {
+    dir.join(format!("layouts-{}.json", role.to_ascii_lowercase()))
+}
+
+fn layouts_sum(version: &str, gdal: &str, files: &[(PathBuf, Fingerprint, KeptLayout)]) -> u64 {
+    let bytes = serde_json::to_vec(&(version, gdal, files)).expect("serialises");
+    crate::algo::tile::checksum(&bytes)
+}
+
+/// The layouts kept in `dir` for `role`'s mosaic (none when missing, damaged or from another
+/// build or GDAL).
+pub(crate) fn kept_layouts(dir: &Path, role: &str) -> Vec<(PathBuf, Fingerprint, KeptLayout)> {
+    let Some(k) = std::fs::read(layouts_path(dir, role))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<KeptLayouts>(&b).ok())
+    else {
+        return Vec::new();
+    };
+    let fresh = k.version == layouts_version() && k.gdal == gdal_version();
+    match fresh && k.check == layouts_sum(&k.version, &k.gdal, &k.files) {
+        true => k.files,
+        false => Vec::new(),
+    }
+}
+
+/// Keeps `files`' layouts in `dir` for the next run (best effort, as [`keep`]).
+pub(crate) fn keep_layouts(dir: &Path, role: &str, files: &[(PathBuf, Fingerprint, KeptLayout)]) {
+    let (version, gdal) = (layouts_version(), gdal_version());
+    let check = layouts_sum(&version, &gdal, files);
+    let kept = KeptLayouts {
+        version,
+        gdal,
+        files: files.to_vec(),
+        check,
+    };
+    let json = serde_json::to_vec(&kept).expect("serialises");
+    let _ = crate::engine::atomic::write(&layouts_path(dir, role), &json);
 }
 
 /// What [`reuse`] found: the kept VRT, how many changed files were checked and how many of
