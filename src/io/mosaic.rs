@@ -282,7 +282,7 @@ struct Files {
 
 /// The layouts of a mosaic's plain GeoTIFFs, kept between runs in the `--state` folder: a file
 /// whose fingerprint is the one its layout was read under is described from here, without GDAL
-/// opening it (0.5–1 ms a file: a second of a rerun of 900 files a model).
+/// opening it (about 0.5 ms a file: 0.9 s of a rerun of 900 files a model).
 #[derive(Debug, Default)]
 pub struct Layouts {
     /// From the last run: each file's fingerprint then, and its layout.
