@@ -312,9 +312,8 @@ impl Layouts {
     /// The reader of `path` from its kept layout, when its fingerprint has not moved.
     fn unchanged(&mut self, path: &Path) -> Option<TiffBlocks> {
         let now = self.now.get(path)?;
-        let (then, layout) = self.known.get(path).filter(|(then, _)| then == now)?;
+        let (_, layout) = self.known.get(path).filter(|(then, _)| then == now)?;
         let reader = TiffBlocks::from_kept(path, layout)?;
-        debug_assert_eq!(then, now);
         self.found.push((path.to_path_buf(), *now, layout.clone()));
         self.reused += 1;
         Some(reader)
