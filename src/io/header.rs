@@ -14,7 +14,7 @@
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
-use crate::io::ifd::{type_size, uint, ReadAt};
+use crate::io::ifd::{header, type_size, uint, ReadAt};
 
 /// At most this many directories (a COG with overviews and masks has a dozen).
 const MAX_IFDS: usize = 256;
@@ -34,26 +34,8 @@ const PLAIN_COMPRESSIONS: [u64; 7] = [1, 5, 8, 32946, 32773, 34925, 50000];
 /// The digest of `f`'s directories: every entry's tag, type and count, and every value but the
 /// block tables'; `None` for what this reader does not take (see the module's doc).
 pub fn digest(f: &mut dyn ReadAt, file_len: u64) -> Option<u64> {
-    let mut head = [0u8; 16];
-    if !f.read_at(0, &mut head[..8]) || &head[..2] != b"II" {
-        return None;
-    }
-    let big = match u16::from_le_bytes([head[2], head[3]]) {
-        42 => false,
-        43 => {
-            if !f.read_at(0, &mut head) || u16::from_le_bytes([head[4], head[5]]) != 8 {
-                return None;
-            }
-            true
-        }
-        _ => return None,
-    };
+    let (big, mut next) = header(f)?;
     let (field, count_size, entry_size) = if big { (8u64, 8u64, 20u64) } else { (4, 2, 12) };
-    let mut next = if big {
-        uint(&head[8..16], 8)
-    } else {
-        uint(&head[4..8], 4)
-    };
     let mut said = vec![big as u8];
     let mut out_of_line = 0u64;
     let mut ifds = 0;

@@ -69,8 +69,9 @@ pub(crate) fn uint(bytes: &[u8], size: u64) -> u64 {
 /// At most this many entries in one IFD (TIFFs in the wild have a few dozen).
 const MAX_ENTRIES: u64 = 4096;
 
-/// The first IFD's entry table of a little-endian TIFF (`false`) or BigTIFF (`true`).
-fn directory(f: &mut dyn ReadAt, file_len: u64) -> Option<(Vec<u8>, bool)> {
+/// Whether the file is a little-endian BigTIFF (`true`) or classic TIFF (`false`), and where
+/// its first IFD is; `None` for anything else (big-endian included).
+pub(crate) fn header(f: &mut dyn ReadAt) -> Option<(bool, u64)> {
     let mut head = [0u8; 16];
     if !f.read_at(0, &mut head[..8]) || &head[..2] != b"II" {
         return None;
@@ -90,6 +91,12 @@ fn directory(f: &mut dyn ReadAt, file_len: u64) -> Option<(Vec<u8>, bool)> {
     } else {
         uint(&head[4..8], 4)
     };
+    Some((big, ifd))
+}
+
+/// The first IFD's entry table of a little-endian TIFF (`false`) or BigTIFF (`true`).
+fn directory(f: &mut dyn ReadAt, file_len: u64) -> Option<(Vec<u8>, bool)> {
+    let (big, ifd) = header(f)?;
     let (count_size, entry_size) = if big { (8u64, 20u64) } else { (2, 12) };
     let mut n = [0u8; 8];
     if ifd == 0 || !f.read_at(ifd, &mut n[..count_size as usize]) {
