@@ -28,7 +28,7 @@ use crate::io::postgis;
 use crate::io::preview;
 use crate::io::{self, GdalInputs, Nodata, RasterInfo};
 
-/// The processing tile side without `--tile-size` (and off the source files' grid).
+/// The processing tile side without `--tile-size` (and without `--state` on a folder mosaic).
 pub const DEFAULT_TILE: usize = 1024;
 
 /// Everything `detect` needs, already parsed.
@@ -38,8 +38,8 @@ pub struct DetectArgs {
     pub dtm: String,
     pub out: PathBuf,
     pub params: Params,
-    /// `None`: [`DEFAULT_TILE`], or with `--state` the source files' grid
-    /// (`state::aligned_tile`).
+    /// `None`: [`DEFAULT_TILE`], or with `--state` on a folder mosaic a side chosen by its
+    /// files (`state::tile_for_files`).
     pub tile_size: Option<usize>,
     pub threads: Threads,
     pub summary: Option<PathBuf>,
@@ -1009,11 +1009,11 @@ fn run_config(
     cell: CellSize,
     sources: Option<&[Source]>,
 ) -> Result<RunConfig> {
-    // With --state on a folder of tiles on one grid, processing tiles follow the files
-    // (a quadtree's blocks must divide the tile, or the default stays).
-    let aligned = sources
-        .and_then(|s| state::aligned_tile(s, dsm.width, dsm.height))
-        .filter(|&t| args.params.tile_for(t) == t);
+    // With --state on a folder of files on the pixel grid, processing tiles chosen so that a
+    // changed file costs few (a quadtree's blocks must divide the tile).
+    let aligned = sources.and_then(|s| {
+        state::tile_for_files(s, (dsm.width, dsm.height), |t| args.params.tile_for(t) == t)
+    });
     let tile = args.tile_size.or(aligned).unwrap_or(DEFAULT_TILE);
     let mut cfg = RunConfig::new(
         dsm.width,
@@ -1051,7 +1051,7 @@ fn run_config(
         g.len(),
         g.tile_size(),
         match (args.tile_size, aligned) {
-            (None, Some(_)) => " (on the source files' grid)",
+            (None, Some(_)) => " (chosen by the source files)",
             _ => "",
         },
         cfg.threads.get()

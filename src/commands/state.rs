@@ -313,64 +313,65 @@ pub fn rims_apply(
         && sources.iter().all(|s| s.aligned == Some(true))
 }
 
-/// The processing tile for a `--state` run on folder mosaics whose files lie on one grid of
-/// `gx × gy`-pixel steps (their offsets and sizes, the raster's last row and column aside):
-/// the step itself for square files of 256..=1024 px, else a size in 512..=2048 that divides
-/// each step or is a multiple of it, nearest 1024 (the smaller on a tie), so that a changed
-/// file covers whole tiles and its neighbours' cores not at all. `None` when the files are on
-/// no such grid (then the default tile).
-pub fn aligned_tile(sources: &[Source], width: usize, height: usize) -> Option<usize> {
-    fn gcd(a: usize, b: usize) -> usize {
-        if b == 0 {
-            a
-        } else {
-            gcd(b, a % b)
-        }
-    }
+/// The processing tile for a `--state` run on folder mosaics of files on the run's pixel grid:
+/// the side, in [`FILE_TILES`] px and accepted by `usable` (a quadtree's blocks must divide
+/// it), whose tiles a file's window touches the fewest pixels of, summed over the files. A
+/// nightly rerun recomputes the tiles a changed file touches, so this is what one changed file
+/// costs: for files on a regular grid a tile that divides their step or is the step itself
+/// (ties: the side nearest 1024, the smaller of two), for files too small or irregular for
+/// that (333 and 334 px side by side) small tiles that a file straddles by a little. Sides
+/// tried: multiples of 16, and the files' own sides, their multiples and their whole
+/// divisors. `None` for fewer than two files or any file off the pixel grid (then the
+/// default tile).
+pub fn tile_for_files(
+    sources: &[Source],
+    raster: (usize, usize),
+    usable: impl Fn(usize) -> bool,
+) -> Option<usize> {
     if sources.len() < 2 || sources.iter().any(|s| s.aligned != Some(true)) {
         return None;
     }
-    let (mut gx, mut gy) = (0, 0);
-    for s in sources {
-        let [x0, y0, x1, y1] = s.window;
-        gx = gcd(gx, x0);
-        gy = gcd(gy, y0);
-        if x1 < width {
-            gx = gcd(gx, x1);
-        }
-        if y1 < height {
-            gy = gcd(gy, y1);
-        }
-    }
-    // A step of 0: one file across the whole raster that way; any tile fits it.
-    let fits = |t: usize, g: usize| g == 0 || g.is_multiple_of(t) || t.is_multiple_of(g);
-    if gx == 0 && gy == 0 {
-        return None;
-    }
-    // Each file, along each axis, inside one tile or on tile edges (a multiple of the steps
-    // is not enough when the files are not a regular grid).
-    let covers = |t: usize| {
-        sources.iter().all(|s| {
-            let [x0, y0, x1, y1] = s.window;
-            [(x0, x1, width), (y0, y1, height)]
-                .into_iter()
-                .all(|(a, b, n)| {
-                    let edge = |v: usize| v == n || v.is_multiple_of(t);
-                    b <= a || a / t == (b - 1) / t || (edge(a) && edge(b))
-                })
-        })
-    };
-    // Square files of 256..=1024 px: one file, one tile (nearest 1024 would put 2 × 2 files
-    // of 500 px in a tile, and a changed file would recompute four files' worth).
-    let step = gx.max(gy);
-    if (gx == gy || gx == 0 || gy == 0) && (256..=1024).contains(&step) && covers(step) {
-        return Some(step);
-    }
-    let mut candidates: Vec<usize> = (512..=2048usize)
-        .filter(|&t| fits(t, gx) && fits(t, gy))
+    let windows: Vec<[usize; 4]> = sources
+        .iter()
+        .map(|s| s.window)
+        .filter(|[x0, y0, x1, y1]| x1 > x0 && y1 > y0)
         .collect();
-    candidates.sort_by_key(|&t| (t.abs_diff(1024), t));
-    candidates.into_iter().find(|&t| covers(t))
+    let mut sides: Vec<usize> = FILE_TILES.step_by(16).collect();
+    let mut own: Vec<usize> = windows
+        .iter()
+        .flat_map(|[x0, y0, x1, y1]| [x1 - x0, y1 - y0])
+        .collect();
+    own.sort_unstable();
+    own.dedup();
+    // (Files of a mosaic come in a few sizes; a thousand distinct ones add nothing.)
+    for &f in own.iter().take(64) {
+        let multiples = (1..).map(|k| f * k).take_while(|t| t <= FILE_TILES.end());
+        let divisors = (2..=f / FILE_TILES.start())
+            .filter(|k| f.is_multiple_of(*k))
+            .map(|k| f / k);
+        sides.extend(multiples.chain(divisors).filter(|t| FILE_TILES.contains(t)));
+    }
+    sides.sort_unstable();
+    sides.dedup();
+    sides.retain(|&t| usable(t));
+    sides
+        .into_iter()
+        .map(|t| (touched_pixels(&windows, t, raster), t.abs_diff(1024), t))
+        .min()
+        .map(|(_, _, t)| t)
+}
+
+/// The processing tile sides [`tile_for_files`] chooses from.
+pub const FILE_TILES: std::ops::RangeInclusive<usize> = 256..=2048;
+
+/// The pixels of the `t`-px tiles each window touches (within the `w × h` raster), summed.
+fn touched_pixels(windows: &[[usize; 4]], t: usize, (w, h): (usize, usize)) -> u64 {
+    // Along one axis: from the first tile's start to the last tile's end, inside the raster.
+    let span = |a: usize, b: usize, n: usize| (((b - 1) / t + 1) * t).min(n) - a / t * t;
+    windows
+        .iter()
+        .map(|&[x0, y0, x1, y1]| (span(x0, x1, w) * span(y0, y1, h)) as u64)
+        .sum()
 }
 
 /// Keys over the base key and the fingerprints of the sources meeting each tile's core
@@ -476,69 +477,91 @@ mod tests {
         out
     }
 
+    /// `nx × ny` files splitting a `w × h` raster as evenly as whole pixels allow (2000 px in
+    /// six: 333, 334, 333, …), as `landing-sites synth --tiles` does.
+    fn split(nx: usize, ny: usize, w: usize, h: usize) -> Vec<Source> {
+        let mut out = grid_of(w, h, w, h);
+        out[0].window = [0, 0, 0, 0];
+        let mut files = Vec::new();
+        for j in 0..ny {
+            for i in 0..nx {
+                let mut f = out[0].clone();
+                f.window = [i * w / nx, j * h / ny, (i + 1) * w / nx, (j + 1) * h / ny];
+                files.push(f);
+            }
+        }
+        files
+    }
+
+    fn chosen(files: &[Source]) -> Option<usize> {
+        tile_for_files(files, extent(files), |_| true)
+    }
+
+    fn cost(files: &[Source], t: usize) -> u64 {
+        let windows: Vec<[usize; 4]> = files.iter().map(|s| s.window).collect();
+        touched_pixels(&windows, t, extent(files))
+    }
+
+    /// The raster the files cover.
+    fn extent(files: &[Source]) -> (usize, usize) {
+        let w = files.iter().map(|s| s.window[2]).max().unwrap();
+        (w, files.iter().map(|s| s.window[3]).max().unwrap())
+    }
+
+    /// The pixels of the files: what a changed file cannot cost less than.
+    fn area(files: &[Source]) -> u64 {
+        let size = |[x0, y0, x1, y1]: [usize; 4]| ((x1 - x0) * (y1 - y0)) as u64;
+        files.iter().map(|s| size(s.window)).sum()
+    }
+
     #[test]
-    fn tiles_follow_the_files_grid_when_there_is_one() {
+    fn tiles_on_a_regular_grid_of_files_divide_the_files() {
         // EA 5 km tiles at 1 m, 2 m, 0.5 m; 500 px and 768 px files (one file, one tile);
-        // 200 px files; 400 × 300 px files.
-        assert_eq!(
-            aligned_tile(&grid_of(5000, 5000, 20000, 15000), 20000, 15000),
-            Some(1000)
-        );
-        assert_eq!(
-            aligned_tile(&grid_of(2500, 2500, 10000, 9000), 10000, 9000),
-            Some(1250)
-        );
-        assert_eq!(
-            aligned_tile(&grid_of(10000, 10000, 30000, 30000), 30000, 30000),
-            Some(1000)
-        );
-        assert_eq!(
-            aligned_tile(&grid_of(500, 500, 5200, 3100), 5200, 3100),
-            Some(500)
-        );
-        assert_eq!(
-            aligned_tile(&grid_of(768, 768, 5200, 3100), 5200, 3100),
-            Some(768)
-        );
-        assert_eq!(
-            aligned_tile(&grid_of(200, 200, 5200, 3100), 5200, 3100),
-            Some(1000)
-        );
-        assert_eq!(
-            aligned_tile(&grid_of(400, 300, 4000, 3000), 4000, 3000),
-            Some(1200)
-        );
+        // 1000 px files: a changed file recomputes itself alone, and of the sides that do
+        // so, the one nearest 1024.
+        for (f, w, h, t) in [
+            (5000, 20000, 15000, 1000),
+            (2500, 10000, 9000, 1250),
+            (10000, 30000, 30000, 1000),
+            (500, 5200, 3100, 500),
+            (768, 5200, 3100, 768),
+            (1000, 6000, 6000, 1000),
+        ] {
+            let files = grid_of(f, f, w, h);
+            assert_eq!(chosen(&files), Some(t), "{f}-px files");
+            assert_eq!(cost(&files, t), area(&files), "{f}-px files, tile {t}");
+        }
+        // 200 px and 400 × 300 px files: the side with the fewest pixels touched of every
+        // side, by brute force.
+        for files in [grid_of(200, 200, 5200, 3100), grid_of(400, 300, 4000, 3000)] {
+            let t = chosen(&files).unwrap();
+            let best = FILE_TILES.map(|t| cost(&files, t)).min().unwrap();
+            assert_eq!(cost(&files, t), best, "tile {t}");
+        }
         // A file off the pixel grid, a single file: the default.
         let mut off = grid_of(1000, 1000, 4000, 4000);
         off[2].aligned = Some(false);
-        assert_eq!(aligned_tile(&off, 4000, 4000), None);
-        assert_eq!(
-            aligned_tile(&grid_of(4000, 4000, 4000, 4000), 4000, 4000),
-            None
-        );
-        // A file shifted off the others' grid: 1000 no longer fits.
-        let mut odd = grid_of(1000, 1000, 4000, 4000);
-        odd[5].window[0] += 7;
-        odd[5].window[2] += 7;
-        assert_ne!(aligned_tile(&odd, 4000, 4000), Some(1000));
-        // Whatever tile is chosen, each file lies inside one tile or on tile edges.
-        let mut cases: Vec<(Vec<Source>, usize, usize)> =
-            [(1000, 1000), (640, 480), (3000, 1500), (768, 768)]
-                .into_iter()
-                .map(|(fw, fh)| (grid_of(fw, fh, 9000, 7000), 9000, 7000))
-                .collect();
-        cases.push((odd, 4000, 4000));
-        for (files, w, h) in cases {
-            if let Some(t) = aligned_tile(&files, w, h) {
-                for f in &files {
-                    let [x0, y0, x1, y1] = f.window;
-                    for (a, b, n) in [(x0, x1, w), (y0, y1, h)] {
-                        let whole = |v: usize| v == n || v.is_multiple_of(t);
-                        let inside = a / t == (b - 1) / t;
-                        assert!((whole(a) && whole(b)) || inside, "{:?}, tile {t}", f.window);
-                    }
-                }
-            }
+        assert_eq!(chosen(&off), None);
+        assert_eq!(chosen(&grid_of(4000, 4000, 4000, 4000)), None);
+        // Only the sides the method can use (a quadtree's blocks must divide them).
+        let files = grid_of(1000, 1000, 6000, 6000);
+        let t = tile_for_files(&files, extent(&files), |t| t.is_multiple_of(256)).unwrap();
+        assert!(t.is_multiple_of(256), "{t}");
+    }
+
+    #[test]
+    fn tiles_over_uneven_files_cost_a_changed_file_little() {
+        // The synthetic default in 6 × 6 files (333/334 × 250 px): on the files' grid only
+        // 1000-px tiles fit, twelve files to a tile; the 3 × 3 mosaic of 2000 px (666/667 px
+        // files): no side fits, and 1024-px tiles put the middle file in all four.
+        for (nx, ny, w, h) in [(6, 6, 2000, 1500), (3, 3, 2000, 2000), (7, 5, 6000, 4000)] {
+            let files = split(nx, ny, w, h);
+            let t = chosen(&files).unwrap();
+            let c = cost(&files, t);
+            let brute = FILE_TILES.map(|t| cost(&files, t)).min().unwrap();
+            // Within 10 % of the best of every side, and under half of the default's.
+            assert!(c * 10 <= brute * 11, "{nx} × {ny}: tile {t}, {c} against {brute}");
+            assert!(c * 2 <= cost(&files, 1024), "{nx} × {ny}: tile {t}");
         }
     }
 }
