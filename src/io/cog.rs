@@ -579,7 +579,7 @@ pub fn write_cog(
     // SAFETY: the driver, the name, the source, the NULL-terminated options (whose strings
     // live in `opts`) and `state` (the progress callback's argument) all outlive the call; the
     // returned dataset, when there is one, is closed here, once.
-    let written = unsafe {
+    let written = crate::io::unchecked_options(|| unsafe {
         let out = gdal_sys::GDALCreateCopy(
             driver.c_driver(),
             name.as_ptr(),
@@ -593,7 +593,7 @@ pub fn write_cog(
             gdal_sys::GDALClose(out);
         }
         !out.is_null()
-    };
+    });
     crate::engine::interrupt::check()?;
     if !written {
         return Err(Error::Runtime(format!(

@@ -48,6 +48,28 @@ pub fn capturing<T>(f: impl FnOnce() -> T) -> (T, Vec<String>) {
     (out, messages)
 }
 
+/// Runs `f` with GDAL's configuration option `key` set to `value` on this thread alone
+/// (cleared after, also when `f` panics).
+pub(crate) fn with_thread_option<T>(key: &str, value: &str, f: impl FnOnce() -> T) -> T {
+    struct Cleared<'a>(&'a str);
+    impl Drop for Cleared<'_> {
+        fn drop(&mut self) {
+            let _ = gdal::config::clear_thread_local_config_option(self.0);
+        }
+    }
+    let _cleared = Cleared(key);
+    let _ = gdal::config::set_thread_local_config_option(key, value);
+    f()
+}
+
+/// Runs `f`, a creation with options this tool made (or `-co` options already checked by
+/// `cog::check_cog_options`), without GDAL checking them again: GDAL's check first builds the
+/// driver's list of options, and the GeoPackage's and the COG's lists parse every tiling scheme
+/// GDAL ships (`/usr/share/gdal/tms_*.json`), about 5 ms a driver on the path of every run.
+pub(crate) fn unchecked_options<T>(f: impl FnOnce() -> T) -> T {
+    with_thread_option("GDAL_VALIDATE_CREATION_OPTIONS", "NO", f)
+}
+
 /// Hands a GDAL message to [`capturing`]; false when nothing is capturing on this thread.
 pub fn captured(msg: &str) -> bool {
     CAPTURED.with(|c| match c.borrow_mut().as_mut() {

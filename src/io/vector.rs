@@ -158,15 +158,7 @@ fn with_large_pages<T>(create: impl FnOnce() -> T) -> T {
         true => GPKG_LARGE_PAGES.to_string(),
         false => format!("{theirs},{GPKG_LARGE_PAGES}"),
     };
-    struct Cleared;
-    impl Drop for Cleared {
-        fn drop(&mut self) {
-            let _ = gdal::config::clear_thread_local_config_option(KEY);
-        }
-    }
-    let _cleared = Cleared;
-    let _ = gdal::config::set_thread_local_config_option(KEY, &ours);
-    create()
+    crate::io::with_thread_option(KEY, &ours, create)
 }
 
 /// Runs the zones pass (`engine::zones`, on every thread of `run`) and writes one feature per
@@ -203,7 +195,7 @@ pub fn create_zones_file(out: &ZonesOutput<'_>) -> Result<ZonesFile> {
     }
     let driver =
         DriverManager::get_driver_by_name(format.driver()).map_err(gdal_err("zones driver"))?;
-    let create = || driver.create_vector_only(out.path);
+    let create = || crate::io::unchecked_options(|| driver.create_vector_only(out.path));
     let made = match format == ZonesFormat::GeoPackage && out.pixels >= GPKG_LARGE_PAGES_PX {
         true => with_large_pages(create),
         false => create(),
