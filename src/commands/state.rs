@@ -560,7 +560,10 @@ mod tests {
             let c = cost(&files, t);
             let brute = FILE_TILES.map(|t| cost(&files, t)).min().unwrap();
             // Within 10 % of the best of every side, and under half of the default's.
-            assert!(c * 10 <= brute * 11, "{nx} × {ny}: tile {t}, {c} against {brute}");
+            assert!(
+                c * 10 <= brute * 11,
+                "{nx} × {ny}: tile {t}, {c} against {brute}"
+            );
             assert!(c * 2 <= cost(&files, 1024), "{nx} × {ny}: tile {t}");
         }
     }
