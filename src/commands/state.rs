@@ -480,17 +480,15 @@ mod tests {
     /// `nx × ny` files splitting a `w × h` raster as evenly as whole pixels allow (2000 px in
     /// six: 333, 334, 333, …), as `landing-sites synth --tiles` does.
     fn split(nx: usize, ny: usize, w: usize, h: usize) -> Vec<Source> {
-        let mut out = grid_of(w, h, w, h);
-        out[0].window = [0, 0, 0, 0];
-        let mut files = Vec::new();
-        for j in 0..ny {
-            for i in 0..nx {
-                let mut f = out[0].clone();
-                f.window = [i * w / nx, j * h / ny, (i + 1) * w / nx, (j + 1) * h / ny];
-                files.push(f);
-            }
-        }
-        files
+        let one = grid_of(w, h, w, h).remove(0);
+        let at = |i: usize, j: usize| Source {
+            window: [i * w / nx, j * h / ny, (i + 1) * w / nx, (j + 1) * h / ny],
+            ..one.clone()
+        };
+        (0..ny)
+            .flat_map(|j| (0..nx).map(move |i| (i, j)))
+            .map(|(i, j)| at(i, j))
+            .collect()
     }
 
     fn chosen(files: &[Source]) -> Option<usize> {
