@@ -515,9 +515,10 @@ pub struct DetectCli {
     #[command(flatten)]
     method: MethodCli,
     /// Processing tile side in pixels (memory grows with its square; the output does not
-    /// change) [default: 1024; with --state on folders of equal tiles on one grid, the files'
-    /// own size when they are square and 256-1024 px, else a size that divides them or that
-    /// they divide, nearest 1024, so a changed file recomputes only the tiles it covers]
+    /// change) [default: 1024; with --state on a folder of files on one pixel grid, the side in
+    /// 256-2048 px whose tiles a changed file touches the fewest pixels of (on a regular grid,
+    /// one that divides the files or the files' own; on a tie the nearest 1024), so a nightly
+    /// rerun recomputes little more than the files that changed]
     #[arg(long, value_name = "PX")]
     tile_size: Option<usize>,
     /// Worker threads [default: all cores]

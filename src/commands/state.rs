@@ -551,7 +551,8 @@ mod tests {
     fn tiles_over_uneven_files_cost_a_changed_file_little() {
         // The synthetic default in 6 × 6 files (333/334 × 250 px): on the files' grid only
         // 1000-px tiles fit, twelve files to a tile; the 3 × 3 mosaic of 2000 px (666/667 px
-        // files): no side fits, and 1024-px tiles put the middle file in all four.
+        // files): 1333 fits, four files to a tile, and 1024-px tiles put the middle file in
+        // all four.
         for (nx, ny, w, h) in [(6, 6, 2000, 1500), (3, 3, 2000, 2000), (7, 5, 6000, 4000)] {
             let files = split(nx, ny, w, h);
             let t = chosen(&files).unwrap();
