@@ -331,16 +331,10 @@ pub fn tile_for_files(
     if sources.len() < 2 || sources.iter().any(|s| s.aligned != Some(true)) {
         return None;
     }
-    let windows: Vec<[usize; 4]> = sources
-        .iter()
-        .map(|s| s.window)
-        .filter(|[x0, y0, x1, y1]| x1 > x0 && y1 > y0)
-        .collect();
+    let windows = Windows::of(sources.iter().map(|s| s.window));
     let mut sides: Vec<usize> = FILE_TILES.step_by(16).collect();
-    let mut own: Vec<usize> = windows
-        .iter()
-        .flat_map(|[x0, y0, x1, y1]| [x1 - x0, y1 - y0])
-        .collect();
+    let spans = windows.columns.iter().chain(&windows.rows);
+    let mut own: Vec<usize> = spans.map(|(a, b)| b - a).collect();
     own.sort_unstable();
     own.dedup();
     // (Files of a mosaic come in a few sizes; a thousand distinct ones add nothing.)
@@ -364,13 +358,59 @@ pub fn tile_for_files(
 /// The processing tile sides [`tile_for_files`] chooses from.
 pub const FILE_TILES: std::ops::RangeInclusive<usize> = 256..=2048;
 
+/// The files' windows as pairs of their distinct column and row spans: a mosaic of 10⁵ files
+/// has a few hundred of each, so a side's cost takes a division per span, not per file (for
+/// 316 × 316 files of 1000 px: 0.07 s a run, against 0.35 s dividing every window for every
+/// side, timed once by a throwaway test).
+struct Windows {
+    columns: Vec<(usize, usize)>,
+    rows: Vec<(usize, usize)>,
+    /// Each non-empty window as (index in `columns`, index in `rows`).
+    pairs: Vec<(u32, u32)>,
+}
+
+impl Windows {
+    fn of(windows: impl Iterator<Item = [usize; 4]>) -> Windows {
+        let windows: Vec<[usize; 4]> = windows
+            .filter(|[x0, y0, x1, y1]| x1 > x0 && y1 > y0)
+            .collect();
+        let distinct = |spans: Vec<(usize, usize)>| {
+            let mut s = spans;
+            s.sort_unstable();
+            s.dedup();
+            s
+        };
+        let columns = distinct(windows.iter().map(|w| (w[0], w[2])).collect());
+        let rows = distinct(windows.iter().map(|w| (w[1], w[3])).collect());
+        let at = |spans: &[(usize, usize)], s| spans.binary_search(&s).expect("listed") as u32;
+        let pairs = windows
+            .iter()
+            .map(|w| (at(&columns, (w[0], w[2])), at(&rows, (w[1], w[3]))))
+            .collect();
+        Windows {
+            columns,
+            rows,
+            pairs,
+        }
+    }
+}
+
 /// The pixels of the `t`-px tiles each window touches (within the `w × h` raster), summed.
-fn touched_pixels(windows: &[[usize; 4]], t: usize, (w, h): (usize, usize)) -> u64 {
+fn touched_pixels(windows: &Windows, t: usize, (w, h): (usize, usize)) -> u64 {
     // Along one axis: from the first tile's start to the last tile's end, inside the raster.
-    let span = |a: usize, b: usize, n: usize| (((b - 1) / t + 1) * t).min(n) - a / t * t;
-    windows
+    let span =
+        |n: usize| move |&(a, b): &(usize, usize)| (((b - 1) / t + 1) * t).min(n) - a / t * t;
+    let across: Vec<u64> = windows
+        .columns
         .iter()
-        .map(|&[x0, y0, x1, y1]| (span(x0, x1, w) * span(y0, y1, h)) as u64)
+        .map(span(w))
+        .map(|s| s as u64)
+        .collect();
+    let down: Vec<u64> = windows.rows.iter().map(span(h)).map(|s| s as u64).collect();
+    windows
+        .pairs
+        .iter()
+        .map(|&(c, r)| across[c as usize] * down[r as usize])
         .sum()
 }
 
@@ -496,8 +536,11 @@ mod tests {
     }
 
     fn cost(files: &[Source], t: usize) -> u64 {
-        let windows: Vec<[usize; 4]> = files.iter().map(|s| s.window).collect();
-        touched_pixels(&windows, t, extent(files))
+        touched_pixels(
+            &Windows::of(files.iter().map(|s| s.window)),
+            t,
+            extent(files),
+        )
     }
 
     /// The raster the files cover.
