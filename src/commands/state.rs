@@ -359,9 +359,8 @@ pub fn tile_for_files(
 pub const FILE_TILES: std::ops::RangeInclusive<usize> = 256..=2048;
 
 /// The files' windows as pairs of their distinct column and row spans: a mosaic of 10⁵ files
-/// has a few hundred of each, so a side's cost takes a division per span, not per file (for
-/// 316 × 316 files of 1000 px: 0.07 s a run, against 0.35 s dividing every window for every
-/// side, timed once by a throwaway test).
+/// has a few hundred of each, so a side's cost takes a division per span and a product per
+/// file, where dividing every window for every side was most of the choice's time.
 struct Windows {
     columns: Vec<(usize, usize)>,
     rows: Vec<(usize, usize)>,
