@@ -1011,10 +1011,10 @@ fn run_config(
 ) -> Result<RunConfig> {
     // With --state on a folder of files on the pixel grid, processing tiles chosen so that a
     // changed file costs few (a quadtree's blocks must divide the tile).
-    let aligned = sources.and_then(|s| {
+    let by_files = sources.and_then(|s| {
         state::tile_for_files(s, (dsm.width, dsm.height), |t| args.params.tile_for(t) == t)
     });
-    let tile = args.tile_size.or(aligned).unwrap_or(DEFAULT_TILE);
+    let tile = args.tile_size.or(by_files).unwrap_or(DEFAULT_TILE);
     let mut cfg = RunConfig::new(
         dsm.width,
         dsm.height,
@@ -1050,7 +1050,7 @@ fn run_config(
         cell.dy(),
         g.len(),
         g.tile_size(),
-        match (args.tile_size, aligned) {
+        match (args.tile_size, by_files) {
             (None, Some(_)) => " (chosen by the source files)",
             _ => "",
         },

@@ -331,7 +331,7 @@ pub fn tile_for_files(
     if sources.len() < 2 || sources.iter().any(|s| s.aligned != Some(true)) {
         return None;
     }
-    let windows = Windows::of(sources.iter().map(|s| s.window));
+    let windows = Windows::of(sources.iter().map(|s| s.window), raster);
     let mut sides: Vec<usize> = FILE_TILES.step_by(16).collect();
     let spans = windows.columns.iter().chain(&windows.rows);
     let mut own: Vec<usize> = spans.map(|(a, b)| b - a).collect();
@@ -369,8 +369,11 @@ struct Windows {
 }
 
 impl Windows {
-    fn of(windows: impl Iterator<Item = [usize; 4]>) -> Windows {
+    /// `windows` cut to the `w × h` raster (a window kept in a manifest is not trusted to lie
+    /// within it); empty ones left out.
+    fn of(windows: impl Iterator<Item = [usize; 4]>, (w, h): (usize, usize)) -> Windows {
         let windows: Vec<[usize; 4]> = windows
+            .map(|[x0, y0, x1, y1]| [x0, y0, x1.min(w), y1.min(h)])
             .filter(|[x0, y0, x1, y1]| x1 > x0 && y1 > y0)
             .collect();
         let distinct = |spans: Vec<(usize, usize)>| {
@@ -536,7 +539,7 @@ mod tests {
 
     fn cost(files: &[Source], t: usize) -> u64 {
         touched_pixels(
-            &Windows::of(files.iter().map(|s| s.window)),
+            &Windows::of(files.iter().map(|s| s.window), extent(files)),
             t,
             extent(files),
         )
@@ -583,6 +586,23 @@ mod tests {
         off[2].aligned = Some(false);
         assert_eq!(chosen(&off), None);
         assert_eq!(chosen(&grid_of(4000, 4000, 4000, 4000)), None);
+        // A window reaching past the raster (a damaged manifest) is cut to it, not counted
+        // past it nor allowed to wrap the sum round.
+        let mut past = grid_of(1000, 1000, 4000, 4000);
+        past[0].window = [3000, 3000, 9000, 9000];
+        past[1].window = [5000, 0, 6000, 1000];
+        let mut cut = past.clone();
+        cut[0].window = [3000, 3000, 4000, 4000];
+        cut[1].window = [0, 0, 0, 0];
+        let t = tile_for_files(&past, (4000, 4000), |_| true);
+        assert_eq!(t, tile_for_files(&cut, (4000, 4000), |_| true));
+        let of = |f: &[Source]| Windows::of(f.iter().map(|s| s.window), (4000, 4000));
+        for t in [256, 1000, 2048] {
+            assert_eq!(
+                touched_pixels(&of(&past), t, (4000, 4000)),
+                touched_pixels(&of(&cut), t, (4000, 4000))
+            );
+        }
         // Only the sides the method can use (a quadtree's blocks must divide them).
         let files = grid_of(1000, 1000, 6000, 6000);
         let t = tile_for_files(&files, extent(&files), |t| t.is_multiple_of(256)).unwrap();
