@@ -653,7 +653,6 @@ fn produce(
         wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
     };
     let metadata = run_metadata(args, inputs, cfg.cell);
-    let mut zones_ahead = zones_ahead(args, cfg, work, (&georef, &metadata));
     let classes_path = work.join("classes.tif");
     let (mut raster, keeping) = class_raster(
         args,
@@ -669,7 +668,12 @@ fn produce(
     };
     // With --state and --zones: each tile's final classes hashed, to check kept zones by.
     let keys = plan.is_some() && args.zones.is_some();
-    let (mut stats, mut class_keys) = run_engine(cfg, inputs, scratch, &mut raster, keys)?;
+    let mut passes = || run_engine(cfg, inputs, scratch, &mut raster, keys);
+    let (engine, mut zones_ahead) = match zones_ahead(args, cfg, work, (&georef, &metadata)) {
+        Some(make) => beside_engine(&mut passes, make).map(|(e, z)| (e, Some(z)))?,
+        None => (passes(), None),
+    };
+    let (mut stats, mut class_keys) = engine?;
     let mut accepted = Vec::new();
     let swapped = checks::swapped_models(&stats.checks);
     args.check_input(Accept::SwappedModels, swapped, &mut accepted)?;
@@ -755,23 +759,48 @@ fn produce(
     })
 }
 
-/// With `--zones` on two threads or more: the zones file made on a thread of its own while the
-/// raster passes run (with one thread everything runs in turn).
-fn zones_ahead(
-    args: &DetectArgs,
-    cfg: &RunConfig,
-    work: &Path,
-    (georef, metadata): (&GeoRef, &[(String, String)]),
-) -> Option<crate::io::vector::ZonesAhead> {
+/// With `--zones` on two threads or more: what makes the zones file ahead
+/// (`vector::zones_file_ahead`) while the raster passes run (with one thread everything runs
+/// in turn).
+fn zones_ahead<'a>(
+    args: &'a DetectArgs,
+    cfg: &'a RunConfig,
+    work: &'a Path,
+    (georef, metadata): (&'a GeoRef, &'a [(String, String)]),
+) -> Option<impl FnOnce() -> crate::io::vector::ZonesAhead + 'a> {
     let threads = cfg.threads.get() > 1;
-    args.zones.as_ref().filter(|_| threads).map(|z| {
-        crate::io::vector::ZonesAhead::start(
-            work.join(zones_file(z)),
-            georef.wkt.clone(),
-            georef.geo_transform,
-            metadata.to_vec(),
-            (cfg.grid.width() * cfg.grid.height()) as u64,
-        )
+    args.zones.as_ref().filter(|_| threads).map(move |z| {
+        move || {
+            crate::io::vector::zones_file_ahead(
+                &work.join(zones_file(z)),
+                georef.wkt.as_deref(),
+                georef.geo_transform,
+                metadata,
+                (cfg.grid.width() * cfg.grid.height()) as u64,
+            )
+        }
+    })
+}
+
+/// The raster passes (`engine`) on a thread of their own while this thread, the one that
+/// resolved the inputs and whose PROJ context knows their CRS, runs `ahead` (the zones file).
+/// A rerun of a 3 Mpx mosaic: 207 against 226 ms (median of 14, `scripts/rerun-ab.sh`) with
+/// the zones file made on a thread of its own, which read the CRS again and was still
+/// searching PROJ's operations when the zones began.
+fn beside_engine<E: Send, A>(
+    engine: impl FnOnce() -> E + Send,
+    ahead: impl FnOnce() -> A,
+) -> Result<(E, A)> {
+    std::thread::scope(|s| {
+        let passes = std::thread::Builder::new()
+            .name("passes".into())
+            .spawn_scoped(s, engine)
+            .map_err(|e| Error::Internal(format!("starting the raster passes' thread: {e}")))?;
+        let made = ahead();
+        let e = passes
+            .join()
+            .map_err(|_| Error::Internal("the raster passes panicked".into()))?;
+        Ok((e, made))
     })
 }
 

@@ -107,7 +107,8 @@ impl ZoneSource for ZoneReader<'_> {
 
 /// The zones of the class raster at `classes` as features with statistics, into `out` (its
 /// extension names the format), placed by `georef`, with `metadata` on its layers; with
-/// `reuse` (`--state`), tiles whose zones were kept and are still valid are not recomputed.
+/// `reuse` (`--state`), tiles whose zones were kept and are still valid are not recomputed;
+/// `ahead`, the file already made for `out` (`vector::zones_file_ahead`), or made here.
 /// Returns the radii written and the tiles reused.
 pub fn write_zones(
     cfg: &RunConfig,
@@ -166,7 +167,7 @@ pub fn write_zones(
         metadata,
         pixels: (cfg.grid.width() * cfg.grid.height()) as u64,
     };
-    let radii = match ahead.and_then(crate::io::vector::ZonesAhead::take) {
+    let radii = match ahead {
         Some(file) => crate::io::vector::write_zones_into(file?, &output, &run)?,
         None => crate::io::vector::write_zones(&output, &run)?,
     };

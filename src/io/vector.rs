@@ -262,65 +262,42 @@ pub fn write_zones_into<Z: ZoneSource>(
     Ok(distribution(radii))
 }
 
-/// The zones file created on a thread of its own while the raster passes run: its tables,
-/// the CRS's entry and the R-trees took 12–38 ms on the path of a nightly rerun (`-v`
-/// timestamps), where nothing waited on them but the zones. The same thread then makes the
-/// transformation to WGS 84 that the touchdown points need and drops it: GDAL keeps a dropped
-/// transformation in its cache, and the zones writer's own one is a clone of it (0.2 ms)
-/// instead of a search of PROJ's operations (30–40 ms). On this thread, whose PROJ context has
-/// just read the CRS for the file, that search is all it costs; a thread of its own read the
-/// CRS's WKT again first (≈ 20 ms of CPU) and, at background priority, was still searching
-/// when the zones began (0–36 ms waited on a 9 Mpx rerun). Dropping this waits for the thread.
-pub struct ZonesAhead(Option<std::thread::JoinHandle<Result<ZonesFile>>>);
+/// A zones file made ahead ([`zones_file_ahead`]), or why it could not be made.
+pub type ZonesAhead = Result<ZonesFile>;
 
-impl ZonesAhead {
-    /// Starts creating the zones file at `path` (see [`ZonesOutput`] for the rest).
-    pub fn start(
-        path: std::path::PathBuf,
-        wkt: Option<String>,
-        geo_transform: [f64; 6],
-        metadata: Vec<(String, String)>,
-        pixels: u64,
-    ) -> ZonesAhead {
-        let made = move || {
-            let srs = match &wkt {
-                Some(w) => Some(SpatialRef::from_wkt(w).map_err(gdal_err("the output CRS"))?),
-                None => None,
-            };
-            let file = create_zones_file(&ZonesOutput {
-                path: &path,
-                geo_transform,
-                srs: srs.as_ref(),
-                metadata: &metadata,
-                pixels,
-            })?;
-            // Made and dropped for GDAL's cache; the writer's own attempt reports any failure.
-            crate::io::capturing(|| drop(wgs84_transform(srs.as_ref())));
-            Ok(file)
-        };
-        ZonesAhead(
-            std::thread::Builder::new()
-                .name("zones-file".into())
-                .spawn(made)
-                .ok(),
-        )
-    }
-
-    /// The file, once made (`None` when the thread could not be started: then make it here).
-    pub fn take(mut self) -> Option<Result<ZonesFile>> {
-        self.0.take().map(|t| {
-            t.join()
-                .unwrap_or_else(|_| Err(Error::Internal("creating the zones file panicked".into())))
-        })
-    }
-}
-
-impl Drop for ZonesAhead {
-    fn drop(&mut self) {
-        if let Some(t) = self.0.take() {
-            let _ = t.join();
-        }
-    }
+/// The zones file made before the zones pass, while the raster passes run on other threads
+/// (`detect::produce`): its tables, the CRS's entry and the R-trees took 12–38 ms on the path
+/// of a nightly rerun (`-v` timestamps). Then the transformation to WGS 84 that the touchdown
+/// points need is made and dropped: GDAL keeps a dropped transformation in its cache, and the
+/// zones writer's own one is a clone of it (0.2 ms) instead of a search of PROJ's operations
+/// (20–40 ms).
+///
+/// Called on the thread that resolved the inputs: its PROJ context has read this CRS already
+/// (0.1 ms to read it again, against 12–25 ms on a thread of its own). PROJ's work does not
+/// run in parallel anyway: every thread's context queries one shared SQLite handle of PROJ's
+/// database, and two threads reading a CRS each take as long as both in turn (a throwaway
+/// test, 11–20 ms alone, 23 ms each side by side).
+pub fn zones_file_ahead(
+    path: &Path,
+    wkt: Option<&str>,
+    geo_transform: [f64; 6],
+    metadata: &[(String, String)],
+    pixels: u64,
+) -> ZonesAhead {
+    let srs = match wkt {
+        Some(w) => Some(SpatialRef::from_wkt(w).map_err(gdal_err("the output CRS"))?),
+        None => None,
+    };
+    let file = create_zones_file(&ZonesOutput {
+        path,
+        geo_transform,
+        srs: srs.as_ref(),
+        metadata,
+        pixels,
+    })?;
+    // Made and dropped for GDAL's cache; the writer's own attempt reports any failure.
+    crate::io::capturing(|| drop(wgs84_transform(srs.as_ref())));
+    Ok(file)
 }
 
 /// The zones layer, and in a GeoPackage the touchdown layer, with their fields and metadata.
