@@ -799,7 +799,7 @@ fn beside_engine<E: Send, A>(
         let made = ahead();
         let e = passes
             .join()
-            .map_err(|_| Error::Internal("the raster passes panicked".into()))?;
+            .map_err(|p| crate::engine::driver::panicked("the raster passes", &*p))?;
         Ok((e, made))
     })
 }
@@ -1572,5 +1572,33 @@ mod tests {
         assert!(err.to_string().contains("the zones failed"), "{err}");
         assert_eq!(counts(), (3, 2));
         assert!(saw_stop.load(Ordering::SeqCst), "the copy was stopped");
+    }
+
+    /// The passes beside what is made ahead: both run, on two threads (the passes on one of
+    /// their own, what is made ahead on this one), both results come back; a panic of the
+    /// passes is an internal error with its message, after what was made ahead finished.
+    #[test]
+    fn the_passes_run_on_a_thread_of_their_own_beside_what_is_made_ahead() {
+        let here = std::thread::current().id();
+        let engine = || {
+            (
+                std::thread::current().id(),
+                std::thread::current().name().map(String::from),
+            )
+        };
+        let ahead = || std::thread::current().id();
+        let ((passes, name), made) = beside_engine(engine, ahead).unwrap();
+        assert_ne!(passes, here, "the passes ran on this thread");
+        assert_eq!(name.as_deref(), Some("passes"));
+        assert_eq!(made, here, "what is made ahead ran elsewhere");
+        let finished = AtomicBool::new(false);
+        let err = beside_engine(
+            || -> u8 { panic!("a tile's kernel broke") },
+            || finished.store(true, Ordering::SeqCst),
+        )
+        .unwrap_err();
+        assert!(matches!(err, Error::Internal(_)), "{err:?}");
+        assert!(err.to_string().contains("a tile's kernel broke"), "{err}");
+        assert!(finished.load(Ordering::SeqCst));
     }
 }

@@ -22,6 +22,16 @@ use crate::engine::config::Threads;
 use crate::engine::progress::{Mode, Pass, Unit};
 use crate::error::{Error, Result};
 
+/// The error for a panic of `what` (a thread's, or caught), with the panic's message.
+pub fn panicked(what: &str, panic: &(dyn std::any::Any + Send)) -> Error {
+    let msg = panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown cause".to_string());
+    Error::Internal(format!("{what} panicked: {msg}"))
+}
+
 /// The first error of any thread of a pass, and a flag that tells the others to stop.
 #[derive(Default)]
 pub struct Failure {
@@ -49,14 +59,7 @@ impl Failure {
     }
     /// Runs `f`, turning a panic into an error.
     pub fn guard<T>(&self, what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
-        catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|panic| {
-            let msg = panic
-                .downcast_ref::<&str>()
-                .map(|s| s.to_string())
-                .or_else(|| panic.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "unknown cause".to_string());
-            Err(Error::Internal(format!("{what} panicked: {msg}")))
-        })
+        catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|panic| Err(panicked(what, &*panic)))
     }
     fn take(&self) -> Result<()> {
         match self.first.lock().unwrap_or_else(|p| p.into_inner()).take() {
