@@ -784,9 +784,9 @@ fn zones_ahead<'a>(
 
 /// The raster passes (`engine`) on a thread of their own while this thread, the one that
 /// resolved the inputs and whose PROJ context knows their CRS, runs `ahead` (the zones file).
-/// A rerun of a 3 Mpx mosaic: 207 against 226 ms (median of 14, `scripts/rerun-ab.sh`) with
-/// the zones file made on a thread of its own, which read the CRS again and was still
-/// searching PROJ's operations when the zones began.
+/// A rerun of a 3 Mpx mosaic: 193 against 209 ms (median of 12, `scripts/rerun-ab.sh`,
+/// `docs/PERFORMANCE.md` run X) with the zones file made on a thread of its own, which read
+/// the CRS again and was still searching PROJ's operations when the zones began.
 fn beside_engine<E: Send, A>(
     engine: impl FnOnce() -> E + Send,
     ahead: impl FnOnce() -> A,
