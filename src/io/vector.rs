@@ -275,8 +275,8 @@ pub type ZonesAhead = Result<ZonesFile>;
 /// Called on the thread that resolved the inputs: its PROJ context has read this CRS already
 /// (0.1 ms to read it again, against 11–30 ms on a thread of its own). PROJ's work does not
 /// run in parallel anyway: every thread's context queries one shared SQLite handle of PROJ's
-/// database, and two threads reading a CRS each take as long as both in turn (a throwaway
-/// test, 11–20 ms alone, 23 ms each side by side).
+/// database, and two threads reading a CRS each take as long as both in turn (17–23 ms alone,
+/// 34–41 ms each side by side: `cargo run --release --example proj_threads`).
 pub fn zones_file_ahead(
     path: &Path,
     wkt: Option<&str>,
