@@ -214,7 +214,7 @@ fn real_scene(
         h,
         &GeoRef {
             geo_transform: gt,
-            wkt: Some(wkt),
+            srs: Some(wkt),
         },
         &truth,
         &[],

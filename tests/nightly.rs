@@ -591,6 +591,124 @@ fn gdal_edit(tile: &Path, code: &str) {
     );
 }
 
+/// The CRS GDAL reads from a file (`/usr/bin/python3`): its WKT1, and whether it is `EPSG:code`.
+fn crs_of(path: &Path, code: u32) -> (String, bool) {
+    let o = Command::new("/usr/bin/python3")
+        .args([
+            "-c",
+            &format!(
+                "from osgeo import gdal, osr\ns = gdal.Open('{}').GetSpatialRef()\ne = osr.SpatialReference()\ne.ImportFromEPSG({code})\nprint(s.ExportToWkt())\nprint(bool(s.IsSame(e)))",
+                s(path)
+            ),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    let (wkt, same) = text.trim_end().rsplit_once('\n').unwrap();
+    (wkt.to_string(), same == "True")
+}
+
+/// A folder mosaic's CRS is read through PROJ once: reruns whose kept VRT holds the same
+/// `<SRS>` element take it from the state, and write the very outputs a clean run does; files
+/// rewritten in another CRS, or a damaged kept CRS, are read again.
+#[test]
+fn a_mosaics_crs_is_kept_only_for_the_vrt_element_it_was_read_from() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "23");
+    let (out, st, z) = (
+        t.path().join("out.tif"),
+        t.path().join("state"),
+        t.path().join("z.gpkg"),
+    );
+    let sj = t.path().join("s.json");
+    let rerun = || {
+        let o = detect(
+            &sc,
+            &out,
+            Some(&st),
+            &["-v", "--zones", s(&z), "--summary", s(&sj)],
+        );
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success(), "{err}");
+        let kept =
+            ["DSM", "DTM"].map(|r| err.contains(&format!("{r}: the CRS kept from the state")));
+        (kept, err)
+    };
+    let (kept, err) = rerun();
+    assert_eq!(kept, [false, false], "{err}");
+    assert!(st.join("crs-dsm.json").is_file() && st.join("crs-dtm.json").is_file());
+    let input = sc.join("dsm").join("dsm_1_1.tif");
+    let (first_wkt, bng) = crs_of(&out, 27700);
+    assert!(bng && crs_of(&input, 27700).1, "{first_wkt}");
+    let name = summary(&sj)["crs"].clone();
+    assert!(name.as_str().unwrap().contains("EPSG:27700"), "{name}");
+
+    // New heights: both CRSs from the state, and the outputs of a clean run.
+    edit(&input, "a + 3.0 * (x > y)");
+    let (kept, err) = rerun();
+    assert_eq!(kept, [true, true], "{err}");
+    assert_eq!(crs_of(&out, 27700).0, first_wkt);
+    assert_eq!(summary(&sj)["crs"], name);
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]), "{err}");
+    let cz = t.path().join("clean.gpkg");
+    let o = detect(
+        &sc,
+        &t.path().join("c.tif"),
+        None,
+        &["-q", "--zones", s(&cz)],
+    );
+    assert!(o.status.success());
+    assert_eq!(zone_features(&z), zone_features(&cz));
+
+    // A damaged kept CRS: read again (and kept anew).
+    let kept_dsm = st.join("crs-dsm.json");
+    let text = std::fs::read_to_string(&kept_dsm).unwrap();
+    std::fs::write(&kept_dsm, text.replace("27700", "27701")).unwrap();
+    edit(&input, "a - 3.0 * (x > y)");
+    let (kept, err) = rerun();
+    assert_eq!(kept, [false, true], "{err}");
+    assert_eq!(crs_of(&out, 27700).0, first_wkt);
+
+    // Every file given another CRS (same grid): the VRT is built again, and its CRS read.
+    for model in ["dsm", "dtm"] {
+        for e in std::fs::read_dir(sc.join(model)).unwrap() {
+            let tile = e.unwrap().path();
+            gdal_edit(
+                &tile,
+                "s = osr.SpatialReference()\ns.ImportFromEPSG(32630)\nd.SetSpatialRef(s)",
+            );
+        }
+    }
+    let (kept, err) = rerun();
+    assert_eq!(kept, [false, false], "{err}");
+    assert!(crs_of(&out, 32630).1, "the output is in the files' new CRS");
+    assert!(summary(&sj)["crs"].as_str().unwrap().contains("EPSG:32630"));
+    let (kept, err) = rerun();
+    assert_eq!(kept, [true, true], "{err}");
+    assert!(crs_of(&out, 32630).1);
+
+    // Back in the British grid, with the DSM's kept CRS then swapped for the one read from
+    // the other grid's VRT (intact, but of another element): read again, never used.
+    let other = std::fs::read(&kept_dsm).unwrap();
+    for model in ["dsm", "dtm"] {
+        for e in std::fs::read_dir(sc.join(model)).unwrap() {
+            let tile = e.unwrap().path();
+            gdal_edit(
+                &tile,
+                "s = osr.SpatialReference()\ns.ImportFromEPSG(27700)\nd.SetSpatialRef(s)",
+            );
+        }
+    }
+    let (kept, err) = rerun();
+    assert_eq!(kept, [false, false], "{err}");
+    std::fs::write(&kept_dsm, other).unwrap();
+    edit(&input, "a + 3.0 * (x > y)");
+    let (kept, err) = rerun();
+    assert_eq!(kept, [false, true], "{err}");
+    assert!(crs_of(&out, 27700).1, "the output is in the files' CRS");
+}
+
 #[test]
 fn a_kept_mosaic_vrt_is_used_only_while_gdal_would_build_the_same_again() {
     let t = tempfile::tempdir().unwrap();

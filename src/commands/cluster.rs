@@ -169,7 +169,7 @@ impl PlanOutputs {
             &self.exclude,
             self.exclude_buffer_m,
             d.geo_transform,
-            d.wkt.clone().or_else(|| t.wkt.clone()),
+            d.crs.as_ref().or(t.crs.as_ref()).map(|c| c.wkt.clone()),
             (d.width, d.height),
         )
         .map(Some)
@@ -491,10 +491,10 @@ pub fn classify(
     let out = strip_path(dir, shard);
     let tmp = out.with_extension("part.tif");
     let gt = o.dsm.geo_transform;
-    let georef = GeoRef {
-        geo_transform: [gt[0], gt[1], 0.0, gt[3] + y0 as f64 * gt[5], 0.0, gt[5]],
-        wkt: o.dsm.wkt.clone().or(o.dtm.wkt.clone()),
-    };
+    let georef = GeoRef::of(
+        [gt[0], gt[1], 0.0, gt[3] + y0 as f64 * gt[5], 0.0, gt[5]],
+        o.dsm.crs.as_ref().or(o.dtm.crs.as_ref()),
+    );
     let raster = ClassRaster::create(&tmp, grid.width(), y1 - y0, t, &georef, &[])?;
     let mut w = StripWriter { raster, y0 };
     let counts = engine::pass2(&o.cfg, &tiles, &table, &scratch, &mut w)?.counts;
@@ -527,10 +527,10 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
     crate::engine::workdir::sweep(&out_dir);
     let work =
         crate::engine::workdir::WorkDir::create(&out_dir, &format!(".{name}.landing-sites-"))?;
-    let georef = GeoRef {
-        geo_transform: o.dsm.geo_transform,
-        wkt: o.dsm.wkt.clone().or(o.dtm.wkt.clone()),
-    };
+    let georef = GeoRef::of(
+        o.dsm.geo_transform,
+        o.dsm.crs.as_ref().or(o.dtm.crs.as_ref()),
+    );
     let mut dsm_named = o.dsm.clone();
     dsm_named.given = o.plan.dsm_given.clone();
     let mut dtm_named = o.dtm.clone();
@@ -664,7 +664,7 @@ fn post_steps(
                 &inputs,
                 place,
                 (None, Some(&scratch), None),
-                None,
+                (None, None),
             )?;
             Some(d)
         }

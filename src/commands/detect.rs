@@ -7,6 +7,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 use crate::algo::grid::TileGrid;
@@ -26,6 +27,7 @@ use crate::io::cog::{self, ClassRaster, GeoRef};
 use crate::io::exclude::ExclusionLayers;
 use crate::io::postgis;
 use crate::io::preview;
+use crate::io::proj::ProjThread;
 use crate::io::{self, GdalInputs, Nodata, RasterInfo};
 
 /// The processing tile side without `--tile-size` (and without `--state` on a folder mosaic).
@@ -452,18 +454,16 @@ pub(crate) fn assign_srs(srs: Option<&str>, inputs: [&mut RasterInfo; 2]) -> Res
     let Some(srs) = srs else {
         return Ok(Vec::new());
     };
-    let wkt = io::srs_wkt(srs)?;
+    let given = io::crs::Crs::from_definition(srs)?;
     let mut warnings = Vec::new();
     for r in inputs {
-        match &r.wkt {
-            Some(own) if own != &wkt => warnings.push(format!(
+        match &r.crs {
+            Some(own) if own.wkt != given.wkt => warnings.push(format!(
                 "the {} {} declares {}: -a_srs {srs} applies only to inputs without a CRS",
-                r.role,
-                r.given,
-                io::crs_name(own)
+                r.role, r.given, own.name
             )),
             Some(_) => {}
-            None => r.wkt = Some(wkt.clone()),
+            None => r.crs = Some(given.clone()),
         }
     }
     Ok(warnings)
@@ -506,6 +506,19 @@ fn open_state(args: &DetectArgs) -> Result<Option<State>> {
     Ok(Some(st))
 }
 
+/// The PROJ thread (`io::proj`), warming PROJ up for the last run's CRS (kept in the state)
+/// while the inputs are resolved; none with one thread (everything then runs in turn).
+fn start_proj(args: &DetectArgs, state: Option<&State>) -> Result<Option<ProjThread>> {
+    if args.threads.get() == 1 {
+        return Ok(None);
+    }
+    let p = ProjThread::start()?;
+    if let Some(def) = state.and_then(|s| io::crs::last_definition(s.dir())) {
+        p.warm(&def, args.zones.is_some());
+    }
+    Ok(Some(p))
+}
+
 /// Runs `detect`. Prints warnings on stderr (unless quiet) and returns the summary.
 pub fn detect(args: &DetectArgs) -> Result<Report> {
     let started = Instant::now();
@@ -513,6 +526,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     configure_gdal(args.quiet());
     let out_dir = args.check()?;
     let state = open_state(args)?;
+    gdal::DriverManager::register_all();
+    let proj = start_proj(args, state.as_ref())?;
     // What killed runs left beside the outputs goes first (never a live run's).
     for t in args.targets()? {
         if let Some(d) = t.path.parent() {
@@ -523,7 +538,6 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         &out_dir,
         &format!(".{}.landing-sites-", out_name(&args.out)),
     )?;
-    gdal::DriverManager::register_all();
     let kept = state.as_ref().map(State::dir);
     let (dsm, dtm) = resolve_models(args, work.path(), kept);
     // The DSM's error first, as if read in turn.
@@ -573,6 +587,10 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             return Ok(Report::UpToDate { previous });
         }
     }
+    // This run's CRS, when it is not the last run's.
+    if let (Some(p), Some(c)) = (&proj, dsm.crs.as_ref().or(dtm.crs.as_ref())) {
+        p.warm(&c.definition(), args.zones.is_some());
+    }
     let mut inputs = GdalInputs::new(dsm, dtm);
     geojson_has_crs(args, &inputs)?;
     if !args.exclude.is_empty() {
@@ -581,7 +599,10 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
             &args.exclude,
             args.exclude_buffer,
             d.geo_transform,
-            d.wkt.clone().or_else(|| inputs.dtm.wkt.clone()),
+            d.crs
+                .as_ref()
+                .or(inputs.dtm.crs.as_ref())
+                .map(|c| c.wkt.clone()),
             (d.width, d.height),
         )?;
         inputs = inputs.with_exclusion(layers);
@@ -591,8 +612,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         &cfg,
         &inputs,
         work.path(),
-        state.as_ref(),
-        plan.as_ref(),
+        (state.as_ref(), plan.as_ref()),
+        proj.as_ref(),
     )?;
     accepted.append(&mut made.accepted);
     made.accepted = accepted;
@@ -644,14 +665,11 @@ fn produce(
     cfg: &RunConfig,
     inputs: &GdalInputs,
     work: &Path,
-    state: Option<&State>,
-    plan: Option<&StatePlan>,
+    (state, plan): (Option<&State>, Option<&StatePlan>),
+    proj: Option<&ProjThread>,
 ) -> Result<Made> {
     let (dsm, dtm) = (&inputs.dsm, &inputs.dtm);
-    let georef = GeoRef {
-        geo_transform: dsm.geo_transform,
-        wkt: dsm.wkt.clone().or_else(|| dtm.wkt.clone()),
-    };
+    let georef = GeoRef::of(dsm.geo_transform, dsm.crs.as_ref().or(dtm.crs.as_ref()));
     let metadata = run_metadata(args, inputs, cfg.cell);
     let classes_path = work.join("classes.tif");
     let (mut raster, keeping) = class_raster(
@@ -705,7 +723,7 @@ fn produce(
     let cog_tmp = work.join(COG_FILE);
     let cog = cog_writer(args, cfg, &classes_path, &cog_tmp);
     let mut zone_seconds = 0.0;
-    let mut zones = |tiles_done: Option<&(dyn Fn() + Sync)>| {
+    let zones = |tiles_done: Option<&(dyn Fn() + Sync)>| {
         let t = Instant::now();
         let made = zones_step(
             args,
@@ -714,16 +732,12 @@ fn produce(
             (work, &classes_path),
             (state, plan, class_keys.as_ref()),
             (&georef, &metadata),
-            (scratch, tiles_done, zones_ahead.take()),
+            (scratch, tiles_done, zones_ahead.take(), proj),
         );
         zone_seconds = t.elapsed().as_secs_f64();
         made
     };
-    // With one thread everything runs in turn (`--threads 1` uses one core).
-    let ((zone_features, zone_tiles_reused), cog_seconds) = match args.zones {
-        Some(_) if cfg.threads.get() > 1 => beside_zones(zones, &cog)?,
-        _ => (zones(None)?, cog(None)?),
-    };
+    let ((zone_features, zone_tiles_reused), cog_seconds) = zones_and_cog(zones, cog, proj)?;
     stats.seconds_pass2 += zone_seconds;
     let zones = published_zones(
         cfg,
@@ -751,7 +765,11 @@ fn produce(
         zones_with_disc,
         zone_features,
         zone_tiles_reused,
-        crs: georef.wkt.as_deref().map(io::crs_name),
+        crs: dsm
+            .crs
+            .as_ref()
+            .or(dtm.crs.as_ref())
+            .map(|c| c.name.clone()),
         cog_seconds,
         preview_seconds: t.elapsed().as_secs_f64(),
         accepted,
@@ -773,7 +791,7 @@ fn zones_ahead<'a>(
         move || {
             crate::io::vector::zones_file_ahead(
                 &work.join(zones_file(z)),
-                georef.wkt.as_deref(),
+                georef.srs.as_deref(),
                 georef.geo_transform,
                 metadata,
                 (cfg.grid.width() * cfg.grid.height()) as u64,
@@ -843,25 +861,29 @@ fn class_raster(
 /// without slowing the seam step down (on one thread beside it, the COG was the last step of
 /// an urban rerun; on every thread at normal priority it would take its share of the seam
 /// step's core too).
-fn cog_writer<'a>(
-    args: &'a DetectArgs,
-    cfg: &'a RunConfig,
-    src: &'a Path,
-    dst: &'a Path,
-) -> impl Fn(Option<&AtomicBool>) -> Result<f64> + Sync + 'a {
+/// It owns what it needs: beside the zones it runs on the PROJ thread (`io::proj`), whose PROJ
+/// context has read the CRS's names the copy reads back (17–20 ms on a thread of its own).
+fn cog_writer(args: &DetectArgs, cfg: &RunConfig, src: &Path, dst: &Path) -> CogWriter {
     // (GDAL reads GDAL_CACHEMAX once, at its first read: a smaller cache for the copy cannot
     // be set here, and `configure_gdal`'s 128 MiB holds for the whole run.)
-    move |stop: Option<&AtomicBool>| {
+    let (src, dst) = (src.to_path_buf(), dst.to_path_buf());
+    let (threads, co, mode) = (
+        cfg.threads.get(),
+        args.creation_options.clone(),
+        args.progress,
+    );
+    Arc::new(move |stop: Option<&AtomicBool>| {
         if stop.is_some() {
             io::background_priority();
         }
-        let threads = cfg.threads.get();
-        let (co, mode) = (&args.creation_options, args.progress);
-        let seconds = cog::write_cog(src, dst, threads, co, (mode, stop))?;
-        crate::engine::atomic::flush_soon(dst);
+        let seconds = cog::write_cog(&src, &dst, threads, &co, (mode, stop))?;
+        crate::engine::atomic::flush_soon(&dst);
         Ok(seconds)
-    }
+    })
 }
+
+/// The COG copy as [`cog_writer`] makes it; given a stop flag, it runs beside the zones.
+type CogWriter = Arc<dyn Fn(Option<&AtomicBool>) -> Result<f64> + Send + Sync>;
 
 /// The DSM and the DTM opened (a folder's mosaic built, or kept from the state folder `kept`).
 fn resolve_models(
@@ -889,37 +911,57 @@ fn resolve_models(
     }
 }
 
-/// The zones, and the COG written on a thread of its own from the moment the zones' tiles are
-/// done: the seam step that follows runs on fewer threads than the tiles did (the largest
+/// The zones, and the COG written on the PROJ thread `proj` from the moment the zones' tiles
+/// are done: the seam step that follows runs on fewer threads than the tiles did (the largest
 /// zone on one), and the two read the same final class raster and write different files.
 /// When the zones fail, the copy is stopped and their error returned.
 fn beside_zones<Z>(
     zones: impl FnOnce(Option<&(dyn Fn() + Sync)>) -> Result<Z>,
-    cog: &(dyn Fn(Option<&AtomicBool>) -> Result<f64> + Sync),
+    cog: CogWriter,
+    proj: &ProjThread,
 ) -> Result<(Z, f64)> {
-    let stop = AtomicBool::new(false);
+    let stop = Arc::new(AtomicBool::new(false));
     let (start, started) = crossbeam_channel::bounded::<()>(1);
-    std::thread::scope(|s| {
-        let copy = s.spawn(|| started.recv().ok().map(|()| cog(Some(&stop))));
-        let tiles_done = move || {
-            let _ = start.try_send(());
-        };
-        let z = zones(Some(&tiles_done));
-        drop(tiles_done);
-        if z.is_err() {
-            stop.store(true, Ordering::Relaxed);
-        }
-        let c = copy
-            .join()
-            .map_err(|_| Error::Internal("the COG thread panicked".into()))?;
-        let z = z?;
-        // Not started: the zones finished without reaching their seam step.
-        let seconds = match c {
-            Some(c) => c?,
-            None => cog(None)?,
-        };
-        Ok((z, seconds))
-    })
+    let copy = {
+        let (cog, stop) = (Arc::clone(&cog), Arc::clone(&stop));
+        proj.run(move || started.recv().ok().map(|()| cog(Some(&stop))))
+    };
+    let tiles_done = move || {
+        let _ = start.try_send(());
+    };
+    let z = zones(Some(&tiles_done));
+    drop(tiles_done);
+    if z.is_err() {
+        stop.store(true, Ordering::Relaxed);
+    }
+    let c = copy.recv().map_err(|_| cog_panicked())?;
+    let z = z?;
+    // Not started: the zones finished without reaching their seam step.
+    let seconds = match c {
+        Some(c) => c?,
+        None => proj
+            .run(move || cog(None))
+            .recv()
+            .map_err(|_| cog_panicked())??,
+    };
+    Ok((z, seconds))
+}
+
+/// The zones (when asked for) and the COG: with the PROJ thread, the COG on it, beside the
+/// zones' seam step; with one thread (`--threads 1` uses one core), in turn.
+fn zones_and_cog<Z>(
+    zones: impl FnOnce(Option<&(dyn Fn() + Sync)>) -> Result<Z>,
+    cog: CogWriter,
+    proj: Option<&ProjThread>,
+) -> Result<(Z, f64)> {
+    match proj {
+        Some(p) => beside_zones(zones, cog, p),
+        None => Ok((zones(None)?, cog(None)?)),
+    }
+}
+
+fn cog_panicked() -> Error {
+    Error::Internal("the COG copy panicked".into())
 }
 
 /// Passes 1 and 2 into `raster`; with `keys`, each tile's classes hashed on the way
@@ -956,10 +998,11 @@ fn zones_step(
         Option<&crate::engine::zones::ClassKeys>,
     ),
     place: (&GeoRef, &[(String, String)]),
-    (scratch, tiles_done, ahead): (
+    (scratch, tiles_done, ahead, proj): (
         &DirScratch,
-        Option<&(dyn Fn() + Sync)>,
+        crate::engine::zones::TilesDone<'_>,
         Option<crate::io::vector::ZonesAhead>,
+        Option<&ProjThread>,
     ),
 ) -> Result<(Option<crate::io::vector::RadiusDistribution>, Option<u64>)> {
     let Some(z) = &args.zones else {
@@ -995,7 +1038,7 @@ fn zones_step(
         inputs,
         place,
         (reuse, Some(scratch), tiles_done),
-        ahead,
+        (ahead, proj),
     )?;
     drop(flushing);
     crate::engine::atomic::flush_soon(&tmp);
@@ -1067,7 +1110,7 @@ fn run_config(
             r.height,
             r.data_type,
             r.nodata.value.map_or("none".to_string(), |v| v.to_string()),
-            r.wkt.as_deref().map_or("no CRS".to_string(), io::crs_name)
+            io::crs_name(r)
         );
     }
     let g = cfg.grid;
@@ -1163,7 +1206,7 @@ fn geojson_has_crs(args: &DetectArgs, inputs: &GdalInputs) -> Result<()> {
         .as_deref()
         .and_then(crate::io::vector::ZonesFormat::for_path)
         == Some(crate::io::vector::ZonesFormat::GeoJson);
-    if geojson && inputs.dsm.wkt.is_none() && inputs.dtm.wkt.is_none() {
+    if geojson && inputs.dsm.crs.is_none() && inputs.dtm.crs.is_none() {
         return Err(Error::Input(
             "--zones *.geojson is RFC 7946 GeoJSON, in WGS 84, and the inputs declare no CRS \
              to transform from: give theirs with -a_srs, or write .gpkg or .fgb"
@@ -1521,57 +1564,82 @@ mod tests {
     use super::*;
     use std::sync::atomic::AtomicUsize;
 
-    /// The COG beside the zones: started once when their tiles are done, on this thread when
-    /// they never got there, stopped when they fail (and their error is the one returned).
+    /// The COG beside the zones: started once when their tiles are done, on the PROJ thread
+    /// (also when they never got there: after them), stopped when they fail (and their error
+    /// is the one returned).
     #[test]
     fn the_cog_beside_the_zones_starts_once_and_stops_with_them() {
-        let (calls, beside) = (AtomicUsize::new(0), AtomicUsize::new(0));
-        let (finish, saw_stop) = (AtomicBool::new(false), AtomicBool::new(false));
-        let cog = |stop: Option<&AtomicBool>| {
-            calls.fetch_add(1, Ordering::SeqCst);
-            if let Some(stop) = stop {
-                beside.fetch_add(1, Ordering::SeqCst);
-                // A copy that ends when the test lets it, or when it is stopped (a minute at
-                // most, so that a broken stop fails the test instead of hanging it).
-                for _ in 0..60_000 {
-                    if stop.load(Ordering::SeqCst) {
-                        saw_stop.store(true, Ordering::SeqCst);
-                        return Err(Error::Runtime("stopped".into()));
-                    }
-                    if finish.load(Ordering::SeqCst) {
-                        break;
-                    }
-                    std::thread::sleep(std::time::Duration::from_millis(1));
+        #[derive(Default)]
+        struct Seen {
+            calls: AtomicUsize,
+            beside: AtomicUsize,
+            elsewhere: AtomicUsize,
+            finish: AtomicBool,
+            saw_stop: AtomicBool,
+        }
+        let seen = Arc::new(Seen::default());
+        let cog: CogWriter = {
+            let seen = Arc::clone(&seen);
+            Arc::new(move |stop: Option<&AtomicBool>| {
+                seen.calls.fetch_add(1, Ordering::SeqCst);
+                if std::thread::current().name() != Some("proj") {
+                    seen.elsewhere.fetch_add(1, Ordering::SeqCst);
                 }
-            }
-            Ok(1.5)
+                if let Some(stop) = stop {
+                    seen.beside.fetch_add(1, Ordering::SeqCst);
+                    // A copy that ends when the test lets it, or when it is stopped (a minute
+                    // at most, so that a broken stop fails the test instead of hanging it).
+                    for _ in 0..60_000 {
+                        if stop.load(Ordering::SeqCst) {
+                            seen.saw_stop.store(true, Ordering::SeqCst);
+                            return Err(Error::Runtime("stopped".into()));
+                        }
+                        if seen.finish.load(Ordering::SeqCst) {
+                            break;
+                        }
+                        std::thread::sleep(std::time::Duration::from_millis(1));
+                    }
+                }
+                Ok(1.5)
+            })
         };
-        let counts = || (calls.load(Ordering::SeqCst), beside.load(Ordering::SeqCst));
+        let proj = ProjThread::start().unwrap();
+        let counts = || {
+            (
+                seen.calls.load(Ordering::SeqCst),
+                seen.beside.load(Ordering::SeqCst),
+            )
+        };
         // Tiles done (the hook called twice), then the zones succeed: one copy, beside them.
         let ok = |done: Option<&(dyn Fn() + Sync)>| {
             let done = done.expect("a hook");
             done();
             done();
-            finish.store(true, Ordering::SeqCst);
+            seen.finish.store(true, Ordering::SeqCst);
             Ok(7)
         };
-        assert_eq!(beside_zones(ok, &cog).unwrap(), (7, 1.5));
+        assert_eq!(beside_zones(ok, cog.clone(), &proj).unwrap(), (7, 1.5));
         assert_eq!(counts(), (1, 1));
-        assert!(!saw_stop.load(Ordering::SeqCst));
-        // The zones never reach their seam step: the copy runs after them, on this thread.
+        assert!(!seen.saw_stop.load(Ordering::SeqCst));
+        // The zones never reach their seam step: the copy runs after them.
         let early = |_: Option<&(dyn Fn() + Sync)>| Ok(8);
-        assert_eq!(beside_zones(early, &cog).unwrap(), (8, 1.5));
+        assert_eq!(beside_zones(early, cog.clone(), &proj).unwrap(), (8, 1.5));
         assert_eq!(counts(), (2, 1));
         // The zones fail after their tiles: the copy is stopped, the zones' error comes back.
-        finish.store(false, Ordering::SeqCst);
+        seen.finish.store(false, Ordering::SeqCst);
         let fail = |done: Option<&(dyn Fn() + Sync)>| -> Result<u32> {
             done.expect("a hook")();
             Err(Error::Input("the zones failed".into()))
         };
-        let err = beside_zones(fail, &cog).unwrap_err();
+        let err = beside_zones(fail, cog, &proj).unwrap_err();
         assert!(err.to_string().contains("the zones failed"), "{err}");
         assert_eq!(counts(), (3, 2));
-        assert!(saw_stop.load(Ordering::SeqCst), "the copy was stopped");
+        assert!(seen.saw_stop.load(Ordering::SeqCst), "the copy was stopped");
+        assert_eq!(
+            seen.elsewhere.load(Ordering::SeqCst),
+            0,
+            "every copy on the PROJ thread"
+        );
     }
 
     /// The passes beside what is made ahead: both run, on two threads (the passes on one of

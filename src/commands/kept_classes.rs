@@ -160,7 +160,7 @@ impl Keeping {
             gdal::version::version_info("RELEASE_NAME"),
             (w, h, tile),
             georef.geo_transform,
-            &georef.wkt,
+            &georef.srs,
             metadata,
         ))
         .expect("serialises");

@@ -108,7 +108,8 @@ impl ZoneSource for ZoneReader<'_> {
 /// The zones of the class raster at `classes` as features with statistics, into `out` (its
 /// extension names the format), placed by `georef`, with `metadata` on its layers; with
 /// `reuse` (`--state`), tiles whose zones were kept and are still valid are not recomputed;
-/// `ahead`, the file already made for `out` (`vector::zones_file_ahead`), or made here.
+/// `ahead`, the file already made for `out` (`vector::zones_file_ahead`), or made here;
+/// `proj`, the thread making the transformation to WGS 84 (`io::proj`), if one is.
 /// Returns the radii written and the tiles reused.
 pub fn write_zones(
     cfg: &RunConfig,
@@ -121,7 +122,10 @@ pub fn write_zones(
         Option<&dyn Scratch>,
         crate::engine::zones::TilesDone<'_>,
     ),
-    ahead: Option<crate::io::vector::ZonesAhead>,
+    (ahead, proj): (
+        Option<crate::io::vector::ZonesAhead>,
+        Option<&crate::io::proj::ProjThread>,
+    ),
 ) -> Result<(crate::io::vector::RadiusDistribution, Option<u64>)> {
     let scratch = scratch.filter(|_| cfg.keeps_zone_slopes());
     let open_zones = || {
@@ -153,12 +157,14 @@ pub fn write_zones(
         )),
         tiles_done,
     };
-    let srs = match &georef.wkt {
-        Some(w) => Some(
-            gdal::spatial_ref::SpatialRef::from_wkt(w)
-                .map_err(|e| crate::error::Error::gdal("the output CRS".to_string(), e))?,
-        ),
+    let srs = match &georef.srs {
+        Some(def) => Some(crate::io::crs::spatial_ref(def)?),
         None => None,
+    };
+    let made = |p: &crate::io::proj::ProjThread, def: &str| p.wait_transform(def);
+    let transform_made = match (proj, &georef.srs) {
+        (Some(p), Some(def)) => Some(move || made(p, def)),
+        _ => None,
     };
     let output = crate::io::vector::ZonesOutput {
         path: out,
@@ -166,6 +172,7 @@ pub fn write_zones(
         srs: srs.as_ref(),
         metadata,
         pixels: (cfg.grid.width() * cfg.grid.height()) as u64,
+        transform_made: transform_made.as_ref().map(|f| f as &(dyn Fn() + Sync)),
     };
     let radii = match ahead {
         Some(file) => crate::io::vector::write_zones_into(file?, &output, &run)?,

@@ -280,7 +280,7 @@ pub fn base_key(
     (dsm, dtm): (&crate::io::RasterInfo, &crate::io::RasterInfo),
     cell: crate::algo::params::CellSize,
 ) -> u64 {
-    let (gt, wkt) = (dsm.geo_transform, &dsm.wkt);
+    let (gt, wkt) = (dsm.geo_transform, dsm.crs.as_ref().map(|c| &c.wkt));
     let read_as = (dsm.nodata, dtm.nodata, &dsm.data_type, &dtm.data_type);
     let base = serde_json::to_vec(&(crate::VERSION, params, grid, gt, wkt, cell, read_as))
         .expect("serialises");

@@ -77,7 +77,7 @@ pub fn write_scene(scene: &Scene, dir: &Path, tiles: usize) -> Result<SceneFiles
     .collect();
     let georef = GeoRef {
         geo_transform: gt,
-        wkt: Some(wkt.clone()),
+        srs: Some(wkt.clone()),
     };
     let truth = if scene.truth.is_empty() {
         None

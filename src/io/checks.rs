@@ -14,12 +14,12 @@ pub fn one_sided_crs(dsm: &RasterInfo, dtm: &RasterInfo) -> Option<String> {
             "the {} {} declares a CRS ({}) but the {} {} declares none: they may not be the same survey",
             with.role,
             with.given,
-            crate::io::crs_name(with.wkt.as_deref().unwrap_or_default()),
+            crate::io::crs_name(with),
             without.role,
             without.given
         )
     };
-    match (&dsm.wkt, &dtm.wkt) {
+    match (&dsm.crs, &dtm.crs) {
         (Some(_), None) => Some(msg(dsm, dtm)),
         (None, Some(_)) => Some(msg(dtm, dsm)),
         _ => None,

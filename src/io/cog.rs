@@ -7,7 +7,6 @@ use std::path::Path;
 use gdal::raster::{
     ColorEntry, ColorInterpretation, ColorTable, PaletteInterpretation, RasterCreationOptions,
 };
-use gdal::spatial_ref::SpatialRef;
 use gdal::{Dataset, DriverManager, Metadata};
 
 use crate::algo::grid::Rect;
@@ -40,7 +39,19 @@ pub fn colour_table() -> ColorTable<'static> {
 #[derive(Debug, Clone)]
 pub struct GeoRef {
     pub geo_transform: [f64; 6],
-    pub wkt: Option<String>,
+    /// The CRS as GDAL reads it (`-a_srs` takes it): `EPSG:n` for an EPSG CRS, else its WKT
+    /// (`io::crs::Crs::definition`).
+    pub srs: Option<String>,
+}
+
+impl GeoRef {
+    /// The georeferencing of a raster on `geo_transform` in `crs`.
+    pub fn of(geo_transform: [f64; 6], crs: Option<&crate::io::crs::Crs>) -> GeoRef {
+        GeoRef {
+            geo_transform,
+            srs: crs.map(crate::io::crs::Crs::definition),
+        }
+    }
 }
 
 /// The intermediate class raster, written one processing tile at a time.
@@ -158,8 +169,8 @@ impl ClassRaster {
             .map_err(|e| Error::gdal(format!("creating {}", path.display()), e))?;
         ds.set_geo_transform(&georef.geo_transform)
             .map_err(|e| Error::gdal("setting the geotransform", e))?;
-        if let Some(wkt) = &georef.wkt {
-            let srs = SpatialRef::from_wkt(wkt).map_err(|e| Error::gdal("reading the CRS", e))?;
+        if let Some(def) = &georef.srs {
+            let srs = crate::io::crs::spatial_ref(def)?;
             ds.set_spatial_ref(&srs)
                 .map_err(|e| Error::gdal("setting the CRS", e))?;
         }
@@ -605,6 +616,25 @@ pub fn write_cog(
     Ok(state.pass.finish())
 }
 
+/// Writes a one-pixel GeoTIFF in the CRS `definition` to memory and reads its CRS back, as
+/// GDAL's COG driver reads back the COG it wrote: the look-ups of the CRS's names PROJ makes
+/// for that (17–20 ms on a thread's first GeoTIFF, 2 ms after: `docs/PERFORMANCE.md` run Y)
+/// are then done on this thread. Nothing is left behind; a failure only leaves them undone.
+pub fn read_keys_in(definition: &str) {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let name = format!("/vsimem/landing-sites-keys-{}-{n}.tif", std::process::id());
+    let _read = (|| -> Option<()> {
+        let srs = crate::io::crs::spatial_ref(definition).ok()?;
+        let driver = DriverManager::get_driver_by_name("GTiff").ok()?;
+        let mut ds = driver.create_with_band_type::<u8, _>(&name, 1, 1, 1).ok()?;
+        ds.set_spatial_ref(&srs).ok()?;
+        ds.close().ok()?;
+        Dataset::open(&name).ok()?.spatial_ref().ok().map(drop)
+    })();
+    let _ = gdal::vsi::unlink_mem_file(&name);
+}
+
 /// Writes a whole class raster (e.g. a synthetic truth) as a tiled GeoTIFF with the colour
 /// table, nodata 0 and `metadata`.
 pub fn write_classes(
@@ -655,7 +685,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let georef = GeoRef {
             geo_transform: [0.0, 1.0, 0.0, 0.0, 0.0, -1.0],
-            wkt: None,
+            srs: None,
         };
         let (w, h, tile) = (100, 70, 64);
         let classes: Vec<u8> = (0..w * h).map(|i| ((i / 7) % 4) as u8).collect();

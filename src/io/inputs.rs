@@ -15,6 +15,7 @@ use crate::algo::sample::Sample;
 use crate::engine;
 use crate::error::{Error, Result};
 use crate::io::blocks::BlockCache;
+use crate::io::crs::{self, Crs};
 use crate::io::mosaic::{Mosaic, MosaicPlan};
 use crate::io::tiff::{TiffBlocks, Values};
 use crate::io::vrt_cache;
@@ -40,8 +41,8 @@ pub struct RasterInfo {
     pub width: usize,
     pub height: usize,
     pub geo_transform: [f64; 6],
-    /// The CRS as WKT, when the raster declares one.
-    pub wkt: Option<String>,
+    /// The CRS, when the raster declares one.
+    pub crs: Option<Crs>,
     pub nodata: Nodata,
     pub data_type: String,
     pub block: (usize, usize),
@@ -254,6 +255,9 @@ fn build_vrt(files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
 struct Mosaicked {
     prints: Vec<(PathBuf, crate::io::fingerprint::Fingerprint)>,
     kept_vrt: bool,
+    /// The VRT's `<SRS>` element, and the CRS kept for it when the VRT was written without
+    /// it (`io::crs`).
+    srs: Option<(String, Option<Crs>)>,
 }
 
 fn mosaic_vrt(
@@ -280,7 +284,17 @@ fn mosaic_vrt(
             .is_ok()
     };
     if let Some(r) = vrt_cache::reuse(dir, role, &prints, work, alone) {
-        std::fs::write(vrt, &r.vrt)
+        // The CRS this element said last time, when the same GDAL and PROJ read it: then GDAL
+        // opens the VRT without it, and PROJ reads nothing.
+        let srs = crs::split_srs(&r.vrt).map(|(element, without)| {
+            let known = crs::kept(dir, role, element);
+            (element.to_string(), known.map(|c| (c, without)))
+        });
+        let text = match &srs {
+            Some((_, Some((_, without)))) => without.as_str(),
+            _ => r.vrt.as_str(),
+        };
+        std::fs::write(vrt, text)
             .map_err(|e| Error::io(format!("writing {}", vrt.display()), e))?;
         log::info!(
             "{role}: the mosaic's VRT kept from the state ({} changed files checked, {} by their \
@@ -295,26 +309,30 @@ fn mosaic_vrt(
         let m = Mosaicked {
             prints,
             kept_vrt: true,
+            srs: srs.map(|(e, known)| (e, known.map(|(c, _)| c))),
         };
         return Ok((Vec::new(), Some(m)));
     }
     // Taken before the build; a file's digest is kept only when it did not move during it.
     let seen = vrt_cache::seen(&names);
     let skipped = build_vrt(files, vrt)?;
-    if let (true, Some(seen)) = (skipped.is_empty(), seen) {
-        if let Ok(text) = std::fs::read_to_string(vrt) {
-            vrt_cache::keep(
-                dir,
-                role,
-                prints.clone(),
-                vrt_cache::still(&prints, seen),
-                &text,
-            );
-        }
+    let text = std::fs::read_to_string(vrt).ok();
+    if let (true, Some(seen), Some(text)) = (skipped.is_empty(), seen, &text) {
+        vrt_cache::keep(
+            dir,
+            role,
+            prints.clone(),
+            vrt_cache::still(&prints, seen),
+            text,
+        );
     }
     let m = Mosaicked {
         prints,
         kept_vrt: false,
+        srs: text
+            .as_deref()
+            .and_then(crs::split_srs)
+            .map(|(e, _)| (e.to_string(), None)),
     };
     Ok((skipped, Some(m)))
 }
@@ -473,11 +491,24 @@ pub fn resolve_kept(
             "{role} {given} has no geotransform: cell sizes are unknown"
         ))
     })?;
-    let wkt = ds
-        .spatial_ref()
-        .ok()
-        .and_then(|s| s.to_wkt().ok())
-        .filter(|w| !w.is_empty());
+    let srs = mosaicked.as_mut().and_then(|m| m.srs.take());
+    let crs = match srs {
+        Some((_, Some(known))) => {
+            log::info!("{role}: the CRS kept from the state ({})", known.name);
+            Some(known)
+        }
+        _ => {
+            let read = ds
+                .spatial_ref()
+                .ok()
+                .and_then(|s| Crs::of(&s).ok())
+                .filter(|c| !c.wkt.is_empty());
+            if let (Some(dir), Some((element, _)), Some(c)) = (kept, &srs, &read) {
+                crs::keep(dir, role, element, c);
+            }
+            read
+        }
+    };
     let band = ds
         .rasterband(1)
         .map_err(|e| Error::gdal(format!("{role} band 1"), e))?;
@@ -515,7 +546,7 @@ pub fn resolve_kept(
         width,
         height,
         geo_transform,
-        wkt,
+        crs,
         nodata: Nodata {
             value: band.no_data_value(),
             single: data_type == GdalDataType::Float32,
@@ -533,27 +564,11 @@ fn fmt_gt(gt: &[f64; 6]) -> String {
     )
 }
 
-/// The WKT of a CRS given as GDAL's `-a_srs` takes it (`EPSG:27700`, a WKT, a PROJ string,
-/// a file): refused (exit 2) when GDAL cannot read it.
-pub fn srs_wkt(srs: &str) -> Result<String> {
-    SpatialRef::from_definition(srs)
-        .and_then(|s| s.to_wkt())
-        .map_err(|e| Error::Input(format!("-a_srs {srs}: not a CRS GDAL knows: {e}")))
-}
-
-pub fn crs_name(wkt: &str) -> String {
-    SpatialRef::from_wkt(wkt)
-        .ok()
-        .and_then(|s| {
-            let code = s.auth_code().ok();
-            let name = s.name();
-            Some(match (s.auth_name(), code, name) {
-                (Some(a), Some(c), Some(n)) => format!("{n} ({a}:{c})"),
-                (_, _, Some(n)) => n,
-                _ => return None,
-            })
-        })
-        .unwrap_or_else(|| wkt.chars().take(80).collect())
+/// How messages name a raster's CRS.
+pub fn crs_name(r: &RasterInfo) -> String {
+    r.crs
+        .as_ref()
+        .map_or_else(|| "no CRS".to_string(), |c| c.name.clone())
 }
 
 /// The checks of SPEC "Inputs": same size, geotransform and CRS; no rotation; metric cells.
@@ -604,18 +619,14 @@ pub fn same_grid(dsm: &RasterInfo, dtm: &RasterInfo, both: &str) -> Result<()> {
             fmt_gt(b)
         )));
     }
-    let srs = |r: &RasterInfo| r.wkt.as_deref().and_then(|w| SpatialRef::from_wkt(w).ok());
-    let (sa, sb) = (srs(dsm), srs(dtm));
-    if let (Some(x), Some(y)) = (&sa, &sb) {
-        if x != y {
+    // The same WKT is the same CRS; two WKTs are compared by PROJ.
+    let srs = |c: &Crs| SpatialRef::from_wkt(&c.wkt).ok();
+    if let (Some(x), Some(y)) = (&dsm.crs, &dtm.crs) {
+        let differ = x.wkt != y.wkt && matches!((srs(x), srs(y)), (Some(a), Some(b)) if a != b);
+        if differ {
             return Err(Error::Input(format!(
                 "{} {} is in CRS {} but {} {} is in {} {both}",
-                dsm.role,
-                dsm.given,
-                crs_name(dsm.wkt.as_deref().unwrap_or_default()),
-                dtm.role,
-                dtm.given,
-                crs_name(dtm.wkt.as_deref().unwrap_or_default())
+                dsm.role, dsm.given, x.name, dtm.role, dtm.given, y.name
             )));
         }
     }
@@ -624,26 +635,23 @@ pub fn same_grid(dsm: &RasterInfo, dtm: &RasterInfo, both: &str) -> Result<()> {
 
 /// Cell size in metres of two rasters already on the same grid, refusing degrees.
 fn metric_cell_size(dsm: &RasterInfo, dtm: &RasterInfo) -> Result<(CellSize, Option<String>)> {
-    let srs = |r: &RasterInfo| r.wkt.as_deref().and_then(|w| SpatialRef::from_wkt(w).ok());
-    let (sa, sb) = (srs(dsm), srs(dtm));
     let a = &dsm.geo_transform;
     let mut warning = None;
     let mut to_metres = 1.0;
-    match sa.as_ref().or(sb.as_ref()) {
-        Some(s) if s.is_geographic() => {
+    match dsm.crs.as_ref().or(dtm.crs.as_ref()) {
+        Some(s) if s.geographic => {
             return Err(Error::Input(format!(
                 "{} uses the geographic CRS {}: its cells are in degrees, not metres. Reproject both models to a projected CRS first, e.g. `gdalwarp -t_srs EPSG:27700 in.tif out.tif`",
-                dsm.given,
-                crs_name(dsm.wkt.as_deref().or(dtm.wkt.as_deref()).unwrap_or_default())
+                dsm.given, s.name
             )));
         }
         Some(s) => {
-            let unit = s.linear_units();
+            let unit = s.unit;
             if unit > 0.0 && (unit - 1.0).abs() > 1e-12 {
                 to_metres = unit;
                 warning = Some(format!(
                     "the CRS unit is {} ({unit} m): cell sizes are converted to metres; elevations are taken as metres",
-                    s.linear_units_name().unwrap_or_default()
+                    s.unit_name
                 ));
             }
         }

@@ -9,6 +9,8 @@ pub(crate) mod blocks;
 pub mod checks;
 /// The class raster, the Cloud-Optimised GeoTIFF, atomic publication.
 pub mod cog;
+/// A CRS read once through PROJ, carried as `EPSG:n` when it is one, and kept in the state.
+pub mod crs;
 /// Exclusion layers (`--exclude`): vectors and raster masks burnt onto each tile.
 pub mod exclude;
 /// Size, times and inode: what says a file changed, without reading it.
@@ -25,6 +27,8 @@ pub mod nearest;
 pub mod postgis;
 /// A downsampled PNG preview in the class colours.
 pub(crate) mod preview;
+/// The thread that does a run's PROJ work, started before the inputs are read.
+pub mod proj;
 /// Direct block reads of plain Float32 GeoTIFFs (offsets, VSI bytes, GDAL's zlib).
 pub(crate) mod tiff;
 /// OGR output of the zones as polygons with their attributes.

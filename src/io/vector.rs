@@ -130,6 +130,9 @@ pub struct ZonesOutput<'a> {
     pub metadata: &'a [(String, String)],
     /// The raster's size in pixels, which bounds a zone's outline (see [`GPKG_LARGE_PAGES_PX`]).
     pub pixels: u64,
+    /// Returns once the transformation to WGS 84 that another thread is making is in GDAL's
+    /// cache (`io::proj`): the writer's own one is then a clone of it.
+    pub transform_made: Option<&'a (dyn Fn() + Sync)>,
 }
 
 /// From this raster size on, a GeoPackage is made with SQLite pages of 64 KiB instead of 4 KiB.
@@ -267,16 +270,9 @@ pub type ZonesAhead = Result<ZonesFile>;
 
 /// The zones file made before the zones pass, while the raster passes run on other threads
 /// (`detect::produce`): its tables, the CRS's entry and the R-trees took 12–38 ms on the path
-/// of a nightly rerun (`-v` timestamps). Then the transformation to WGS 84 that the touchdown
-/// points need is made and dropped: GDAL keeps a dropped transformation in its cache, and the
-/// zones writer's own one is a clone of it (0.2 ms) instead of a search of PROJ's operations
-/// (20–40 ms).
-///
-/// Called on the thread that resolved the inputs: its PROJ context has read this CRS already
-/// (0.1 ms to read it again, against 11–30 ms on a thread of its own). PROJ's work does not
-/// run in parallel anyway: every thread's context queries one shared SQLite handle of PROJ's
-/// database, and two threads reading a CRS each take as long as both in turn (17–23 ms alone,
-/// 34–41 ms each side by side: `cargo run --release --example proj_threads`).
+/// of a nightly rerun (`-v` timestamps). The transformation to WGS 84 that the touchdown points
+/// need is the PROJ thread's to make (`io::proj`); the CRS, given as `EPSG:n`, reads in 2 ms
+/// on any thread (`io::crs`).
 pub fn zones_file_ahead(
     path: &Path,
     wkt: Option<&str>,
@@ -285,7 +281,7 @@ pub fn zones_file_ahead(
     pixels: u64,
 ) -> ZonesAhead {
     let srs = match wkt {
-        Some(w) => Some(SpatialRef::from_wkt(w).map_err(gdal_err("the output CRS"))?),
+        Some(def) => Some(crate::io::crs::spatial_ref(def)?),
         None => None,
     };
     let file = create_zones_file(&ZonesOutput {
@@ -294,9 +290,8 @@ pub fn zones_file_ahead(
         srs: srs.as_ref(),
         metadata,
         pixels,
+        transform_made: None,
     })?;
-    // Made and dropped for GDAL's cache; the writer's own attempt reports any failure.
-    crate::io::capturing(|| drop(wgs84_transform(srs.as_ref())));
     Ok(file)
 }
 
@@ -389,7 +384,9 @@ fn write_features<Z: ZoneSource>(
     } else {
         None
     };
-    let to_wgs84 = wgs84_transform(out.srs)?;
+    // Made at the first zone: the zones' tiles run meanwhile, and a transformation being
+    // made on another thread (`transform_made`) is more likely done.
+    let mut to_wgs84: Option<Option<CoordTransform>> = None;
     let at = |col: f64, row: f64| {
         (
             gt[0] + col * gt[1] + row * gt[2],
@@ -415,7 +412,13 @@ fn write_features<Z: ZoneSource>(
             z.sum_row / z.pixels as f64 + 0.5,
         );
         let (tx, ty) = at(z.touchdown.1 as f64 + 0.5, z.touchdown.0 as f64 + 0.5);
-        let (lon, lat) = match &to_wgs84 {
+        if to_wgs84.is_none() {
+            if let Some(made) = out.transform_made {
+                made();
+            }
+            to_wgs84 = Some(wgs84_transform(out.srs)?);
+        }
+        let (lon, lat) = match to_wgs84.as_ref().and_then(Option::as_ref) {
             Some(t) => {
                 let (mut xs, mut ys, mut zs) = ([tx], [ty], [0.0]);
                 t.transform_coords(&mut xs, &mut ys, &mut zs)
@@ -461,6 +464,16 @@ fn write_features<Z: ZoneSource>(
         Ok(())
     })?;
     Ok(radii)
+}
+
+/// Makes and drops the transformation from the CRS `definition` to WGS 84: GDAL keeps a
+/// dropped transformation in its cache, and the zones writer's own one is then a clone of it
+/// (0.2 ms) instead of a search of PROJ's operations (20–40 ms). Any failure is the writer's
+/// to report.
+pub(crate) fn cache_wgs84_transform(definition: &str) {
+    if let Ok(s) = crate::io::crs::spatial_ref(definition) {
+        drop(wgs84_transform(Some(&s)));
+    }
 }
 
 /// A transformation from `srs` to WGS 84 longitude/latitude, when the raster has a CRS.
