@@ -3,11 +3,12 @@
 //!
 //! PROJ's cost is not the arithmetic but its database, and PROJ's work does not run in
 //! parallel (every thread's context queries one shared SQLite handle; `docs/PERFORMANCE.md`
-//! run X). Measured on fresh threads of one process, on the British National Grid
-//! (`docs/PERFORMANCE.md` run Y): reading GDAL's WKT1 of it takes 17–20 ms a thread (PROJ looks
-//! the WKT1 names up: `AuthorityFactory::createObjectsFromName`), reading `EPSG:27700` 2 ms,
-//! and writing a GeoTIFF's keys from it 2–4 ms against 19–24 ms from the WKT1. So a CRS that
-//! is an EPSG CRS travels as `EPSG:n` ([`Crs::definition`]); any other as its WKT1.
+//! run X). On fresh threads of one process, for the British National Grid
+//! (`scripts/proj-costs.py`, `docs/PERFORMANCE.md` run Y): reading GDAL's WKT1 of it takes 17 ms
+//! a thread (PROJ looks the WKT1's names up: `AuthorityFactory::createObjectsFromName`),
+//! reading `EPSG:27700` 1.5 ms; writing a GeoTIFF's keys from the WKT1 18 ms, from the code
+//! 2 ms. So a CRS that is an EPSG CRS travels as `EPSG:n` ([`Crs::definition`]); any other as
+//! its WKT1.
 //!
 //! With `--state`, what a run derived from a folder mosaic's CRS is kept beside the mosaic's
 //! VRT ([`keep`], [`kept`]) under the exact `<SRS>` element it was read from and the GDAL, PROJ

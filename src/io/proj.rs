@@ -1,18 +1,22 @@
-//! The threads that do a run's PROJ work beside everything else.
+//! The thread that does a run's PROJ work beside everything else, from the run's start.
 //!
 //! What PROJ costs a run is its database, not its arithmetic, and PROJ's work does not run in
 //! parallel: every thread's context queries one shared SQLite handle (`docs/PERFORMANCE.md`
-//! runs X and Y). On a nightly rerun of a small mosaic two such pieces used to sit on the
-//! run's path: the search for the transformation to WGS 84 that the touchdown points need
-//! (25–45 ms), and, on the COG's own new thread, the look-ups of the CRS's names that reading
-//! a GeoTIFF's keys makes on every thread (17–20 ms: GDAL's COG driver reads back the file it
-//! wrote).
+//! runs X and Y). On a nightly rerun of a small mosaic three such pieces sat on the run's
+//! path, one after another: reading the mosaic's CRS (a WKT1: 17 ms of name look-ups on a
+//! thread), the search for the transformation to WGS 84 that the touchdown points need (about
+//! 40 ms, a process's first), and, on the COG's own new thread, the same name look-ups again
+//! (20 ms: GDAL's COG driver reads back the GeoTIFF keys it wrote). The first is gone
+//! (`io::crs`); this thread takes the other two off the path.
 //!
-//! So as soon as the run's CRS is known ([`ProjThread::warm`]) a thread of its own makes the
-//! transformation and drops it (GDAL keeps it in its cache; the zones writer's own one is then
-//! a clone of it, [`ProjThread::wait_transform`]), while the PROJ thread reads a one-pixel
-//! GeoTIFF's keys in the CRS; then the PROJ thread runs the jobs it is given — the COG, whose
-//! copy then finds those look-ups done.
+//! Started before the inputs are read, it warms PROJ for the last run's CRS (kept in the
+//! state: `io::crs::last_definition`), the most likely one: makes the transformation and drops
+//! it (GDAL keeps it in its cache; the zones writer's own one is then a clone of it, made once
+//! [`ProjThread::wait_transform`] returns), then reads a one-pixel GeoTIFF's keys in the CRS.
+//! A run in another CRS has it warmed as soon as it is known. Then the thread runs the jobs it
+//! is given: the COG, whose copy finds the look-ups done. One thread rather than two: the
+//! transformation on a thread of its own beside the keys made neither sooner (the one SQLite
+//! handle), and a rerun's end no earlier (run Y).
 
 #[cfg(test)]
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -30,7 +34,7 @@ struct Transform {
     making: Option<(String, bool)>,
 }
 
-/// The PROJ thread and its queue of jobs, and the threads making transformations.
+/// The PROJ thread, its queue of jobs, and the transformation it makes.
 pub struct ProjThread {
     jobs: Option<Sender<Job>>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -81,9 +85,9 @@ impl ProjThread {
         })
     }
 
-    /// Warms PROJ for the CRS `definition`, unless it was already: a thread of its own makes
-    /// and drops the transformation to WGS 84 (when `transform`), the PROJ thread reads a
-    /// one-pixel GeoTIFF's keys in it. Returns at once.
+    /// Warms PROJ on the thread for the CRS `definition`, unless it was already: makes and
+    /// drops the transformation to WGS 84 (when `transform`), then reads a one-pixel
+    /// GeoTIFF's keys in it. Returns at once; the work is queued.
     pub fn warm(&self, definition: &str, transform: bool) {
         let def = definition.to_string();
         let make = move || crate::io::vector::cache_wgs84_transform(&def);
