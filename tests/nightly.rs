@@ -671,15 +671,17 @@ fn a_mosaics_crs_is_kept_only_for_the_vrt_element_it_was_read_from() {
     assert_eq!(crs_of(&out, 27700).0, first_wkt);
 
     // Every file given another CRS (same grid): the VRT is built again, and its CRS read.
-    for model in ["dsm", "dtm"] {
-        for e in std::fs::read_dir(sc.join(model)).unwrap() {
-            let tile = e.unwrap().path();
-            gdal_edit(
-                &tile,
-                "s = osr.SpatialReference()\ns.ImportFromEPSG(32630)\nd.SetSpatialRef(s)",
-            );
+    let set_crs = |code: u32| {
+        for model in ["dsm", "dtm"] {
+            for e in std::fs::read_dir(sc.join(model)).unwrap() {
+                let code = format!(
+                    "s = osr.SpatialReference()\ns.ImportFromEPSG({code})\nd.SetSpatialRef(s)"
+                );
+                gdal_edit(&e.unwrap().path(), &code);
+            }
         }
-    }
+    };
+    set_crs(32630);
     let (kept, err) = rerun();
     assert_eq!(kept, [false, false], "{err}");
     assert!(crs_of(&out, 32630).1, "the output is in the files' new CRS");
@@ -691,15 +693,7 @@ fn a_mosaics_crs_is_kept_only_for_the_vrt_element_it_was_read_from() {
     // Back in the British grid, with the DSM's kept CRS then swapped for the one read from
     // the other grid's VRT (intact, but of another element): read again, never used.
     let other = std::fs::read(&kept_dsm).unwrap();
-    for model in ["dsm", "dtm"] {
-        for e in std::fs::read_dir(sc.join(model)).unwrap() {
-            let tile = e.unwrap().path();
-            gdal_edit(
-                &tile,
-                "s = osr.SpatialReference()\ns.ImportFromEPSG(27700)\nd.SetSpatialRef(s)",
-            );
-        }
-    }
+    set_crs(27700);
     let (kept, err) = rerun();
     assert_eq!(kept, [false, false], "{err}");
     std::fs::write(&kept_dsm, other).unwrap();
