@@ -44,15 +44,16 @@ pub struct ProjThread {
     warmed: Mutex<Vec<String>>,
 }
 
-/// Sets the transformation made when dropped: also when the making panicked or never ran
-/// (nobody waits forever).
-struct Made(Arc<(Mutex<Transform>, Condvar)>);
+/// Sets the transformation of its CRS made when dropped: also when the making panicked or
+/// never ran (nobody waits forever).
+struct Made(Arc<(Mutex<Transform>, Condvar)>, String);
 
 impl Drop for Made {
     fn drop(&mut self) {
         let (lock, changed) = &*self.0;
-        if let Some((_, made)) = &mut lock.lock().unwrap_or_else(|p| p.into_inner()).making {
-            *made = true;
+        let mut t = lock.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((def, made)) = &mut t.making {
+            *made |= *def == self.1;
         }
         changed.notify_all();
     }
@@ -109,7 +110,7 @@ impl ProjThread {
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
                 .making = Some((definition.to_string(), false));
-            let made = Made(Arc::clone(&self.transform));
+            let made = Made(Arc::clone(&self.transform), definition.to_string());
             self.send(Box::new(move || {
                 crate::io::capturing(make);
                 drop(made);
@@ -250,6 +251,38 @@ mod tests {
         });
         assert!(ran.load(Ordering::SeqCst), "the job at work finished");
         assert!(skipped.load(Ordering::SeqCst), "the queued job was skipped");
+    }
+
+    #[test]
+    fn the_transformation_waited_for_is_the_one_of_the_crs_asked_for() {
+        let p = ProjThread::start().unwrap();
+        let (go, gate) = crossbeam_channel::bounded::<()>(0);
+        let made = Arc::new(AtomicBool::new(false));
+        let m = Arc::clone(&made);
+        // The last run's CRS first, then this run's, both queued behind a job: the first one
+        // made says nothing of the second.
+        let (hold, held) = crossbeam_channel::bounded::<()>(0);
+        let _held = p.run(move || held.recv());
+        p.warm_by("EPSG:27700", Some(|| {}));
+        p.warm_by(
+            "EPSG:32630",
+            Some(move || {
+                let _ = gate.recv();
+                m.store(true, Ordering::SeqCst);
+            }),
+        );
+        hold.send(()).unwrap();
+        std::thread::scope(|s| {
+            s.spawn(move || {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                go.send(()).unwrap();
+            });
+            p.wait_transform("EPSG:32630");
+            assert!(
+                made.load(Ordering::SeqCst),
+                "returned before the transformation was made"
+            );
+        });
     }
 
     #[test]
