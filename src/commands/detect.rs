@@ -801,10 +801,11 @@ fn zones_ahead<'a>(
 }
 
 /// The raster passes (`engine`) on a thread of their own while this thread, the one that
-/// resolved the inputs and whose PROJ context knows their CRS, runs `ahead` (the zones file).
-/// A rerun of a 3 Mpx mosaic: 193 against 209 ms (median of 12, `scripts/rerun-ab.sh`,
+/// resolved the inputs, runs `ahead` (the zones file: its CRS, as `EPSG:n`, reads in 1.5 ms
+/// here, `io::crs`; the transformation's search is the PROJ thread's, `io::proj`). A rerun
+/// of a 3 Mpx mosaic: 193 against 209 ms (median of 12, `scripts/rerun-ab.sh`,
 /// `docs/PERFORMANCE.md` run X) with the zones file made on a thread of its own, which read
-/// the CRS again and was still searching PROJ's operations when the zones began.
+/// the CRS's WKT1 again and was still searching PROJ's operations when the zones began.
 fn beside_engine<E: Send, A>(
     engine: impl FnOnce() -> E + Send,
     ahead: impl FnOnce() -> A,
@@ -892,8 +893,9 @@ fn resolve_models(
     kept: Option<&Path>,
 ) -> (Result<RasterInfo>, Result<RasterInfo>) {
     if kept.is_some_and(io::vrt_cache::kept_for_both) {
-        // With both mosaics' VRTs kept, resolving reads little but PROJ's database, whose
-        // start-up is paid per thread (≈ 15 ms each, contended): in turn on one thread is
+        // With both mosaics' VRTs kept, resolving reads little (with their CRSs kept too,
+        // nothing through PROJ: `io::crs`). Measured before the CRSs were kept, when PROJ's
+        // start-up was paid per thread (≈ 15 ms each, contended), in turn on one thread was
         // quicker (42 against 55 ms on a 36-file rerun, the median of six).
         let dsm = io::resolve_kept("DSM", &args.dsm, work, kept);
         (dsm, io::resolve_kept("DTM", &args.dtm, work, kept))

@@ -52,9 +52,9 @@ pub struct RasterInfo {
     pub plan: PreparedPlan,
 }
 
-/// A mosaic's plan worked out by [`resolve`] on the thread that opened the mosaic (and so
-/// already read its CRS): readers then need no GDAL dataset of their own, and their threads
-/// skip PROJ's start-up (opening the VRT parses its CRS: 25 ms a thread, measured by
+/// A mosaic's plan worked out by [`resolve`] on the thread that opened the mosaic: readers
+/// then need no GDAL dataset of their own, and their threads skip PROJ's start-up (opening
+/// the VRT parses its CRS, unless the state kept it (`io::crs`): 25 ms a thread, measured by
 /// `strace -tt`). `None`: not worked out (readers do it).
 #[derive(Default)]
 pub struct PreparedPlan(Mutex<Option<Option<MosaicPlan>>>);

@@ -18,7 +18,6 @@
 //! transformation on a thread of its own beside the keys made neither sooner (the one SQLite
 //! handle), and a rerun's end no earlier (run Y).
 
-#[cfg(test)]
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 
@@ -39,7 +38,7 @@ pub struct ProjThread {
     jobs: Option<Sender<Job>>,
     thread: Option<std::thread::JoinHandle<()>>,
     /// Set when dropped: what is still queued then (warming up) is skipped.
-    done: Arc<std::sync::atomic::AtomicBool>,
+    done: Arc<AtomicBool>,
     transform: Arc<(Mutex<Transform>, Condvar)>,
     warmed: Mutex<Vec<String>>,
 }
@@ -63,13 +62,13 @@ impl ProjThread {
     /// Starts the PROJ thread (idle until given work).
     pub fn start() -> Result<ProjThread> {
         let (jobs, queue) = crossbeam_channel::unbounded::<Job>();
-        let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let done = Arc::new(AtomicBool::new(false));
         let stop = Arc::clone(&done);
         let thread = std::thread::Builder::new()
             .name("proj".into())
             .spawn(move || {
                 for job in queue {
-                    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    if stop.load(Ordering::Relaxed) {
                         continue;
                     }
                     // A job that panics only loses its own result (its receiver says so).
@@ -155,7 +154,7 @@ impl Drop for ProjThread {
     /// Skips what is still queued and waits for the job at work: PROJ must not be in use when
     /// the process exits.
     fn drop(&mut self) {
-        self.done.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.done.store(true, Ordering::Relaxed);
         drop(self.jobs.take());
         if let Some(t) = self.thread.take() {
             let _ = t.join();
@@ -186,6 +185,34 @@ mod tests {
         assert_eq!(p.run(|| 8).recv().unwrap(), 8);
     }
 
+    /// A transformation made only once the test lets it go (`go`), and the flag it sets.
+    fn held_up() -> (impl FnOnce() + Send, Arc<AtomicBool>, Sender<()>) {
+        let (go, gate) = crossbeam_channel::bounded::<()>(0);
+        let made = Arc::new(AtomicBool::new(false));
+        let m = Arc::clone(&made);
+        let make = move || {
+            let _ = gate.recv();
+            m.store(true, Ordering::SeqCst);
+        };
+        (make, made, go)
+    }
+
+    /// `wait_transform(definition)` returns only after `made` is set, `go` being sent a while
+    /// after it began waiting.
+    fn waits_until_made(p: &ProjThread, definition: &str, go: Sender<()>, made: &AtomicBool) {
+        std::thread::scope(|s| {
+            s.spawn(move || {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                go.send(()).unwrap();
+            });
+            p.wait_transform(definition);
+            assert!(
+                made.load(Ordering::SeqCst),
+                "returned before the transformation was made"
+            );
+        });
+    }
+
     #[test]
     fn the_transformation_is_waited_for_only_while_it_is_being_made() {
         let p = ProjThread::start().unwrap();
@@ -193,29 +220,11 @@ mod tests {
         p.wait_transform("EPSG:27700");
         // A transformation held up until the test lets it go: waited for under its own CRS
         // only, and until it is made.
-        let (go, gate) = crossbeam_channel::bounded::<()>(0);
-        let made = Arc::new(AtomicBool::new(false));
-        let m = Arc::clone(&made);
-        p.warm_by(
-            "EPSG:27700",
-            Some(move || {
-                let _ = gate.recv();
-                m.store(true, Ordering::SeqCst);
-            }),
-        );
+        let (make, made, go) = held_up();
+        p.warm_by("EPSG:27700", Some(make));
         p.wait_transform("EPSG:4326");
         assert!(!made.load(Ordering::SeqCst));
-        std::thread::scope(|s| {
-            s.spawn(move || {
-                std::thread::sleep(std::time::Duration::from_millis(50));
-                go.send(()).unwrap();
-            });
-            p.wait_transform("EPSG:27700");
-            assert!(
-                made.load(Ordering::SeqCst),
-                "returned before the transformation was made"
-            );
-        });
+        waits_until_made(&p, "EPSG:27700", go, &made);
         // Warming the same CRS again makes nothing and waits for nothing.
         p.warm_by("EPSG:27700", Some(|| panic!("made twice")));
         p.wait_transform("EPSG:27700");
@@ -256,33 +265,15 @@ mod tests {
     #[test]
     fn the_transformation_waited_for_is_the_one_of_the_crs_asked_for() {
         let p = ProjThread::start().unwrap();
-        let (go, gate) = crossbeam_channel::bounded::<()>(0);
-        let made = Arc::new(AtomicBool::new(false));
-        let m = Arc::clone(&made);
+        let (make, made, go) = held_up();
         // The last run's CRS first, then this run's, both queued behind a job: the first one
         // made says nothing of the second.
         let (hold, held) = crossbeam_channel::bounded::<()>(0);
         let _held = p.run(move || held.recv());
         p.warm_by("EPSG:27700", Some(|| {}));
-        p.warm_by(
-            "EPSG:32630",
-            Some(move || {
-                let _ = gate.recv();
-                m.store(true, Ordering::SeqCst);
-            }),
-        );
+        p.warm_by("EPSG:32630", Some(make));
         hold.send(()).unwrap();
-        std::thread::scope(|s| {
-            s.spawn(move || {
-                std::thread::sleep(std::time::Duration::from_millis(50));
-                go.send(()).unwrap();
-            });
-            p.wait_transform("EPSG:32630");
-            assert!(
-                made.load(Ordering::SeqCst),
-                "returned before the transformation was made"
-            );
-        });
+        waits_until_made(&p, "EPSG:32630", go, &made);
     }
 
     #[test]
