@@ -499,6 +499,117 @@ fn kept_zones_rebuild_only_changed_tiles_and_equal_a_clean_run() {
     assert_eq!(zone_features(&z), clean_zones(&sc), "after damage");
 }
 
+/// `detect` on the scene with `--state`, tiles of 128 px, and a copy of the published zones
+/// file updated whatever share of it the change reaches (`LANDING_SITES_ZONE_UPDATE_SHARE`).
+fn detect_updating(sc: &Path, out: &Path, st: &Path, extra: &[&str]) -> std::process::Output {
+    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
+    let mut a = vec![
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(out),
+    ];
+    a.extend(["--tile-size", "128", "--state", s(st), "-v"]);
+    a.extend_from_slice(extra);
+    Command::new(bin())
+        .env("LANDING_SITES_ZONE_UPDATE_SHARE", "1")
+        .args(&a)
+        .output()
+        .unwrap()
+}
+
+/// A rerun updates a copy of the published GeoPackage (the zones near a change deleted and
+/// written again, the rest left as they are): after changes at a corner, across a seam (zones
+/// merge), in a wall (a zone splits), on a tile corner, the copy holds the rows of a new file,
+/// row for row — fids, fields, geometry, feature counts, extents, R-trees. A published file
+/// changed by someone else since is not updated but written anew.
+#[test]
+fn an_updated_zones_file_holds_the_rows_of_a_new_one() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "43");
+    let (out, st, z) = (
+        t.path().join("out.tif"),
+        t.path().join("state"),
+        t.path().join("zones.gpkg"),
+    );
+    let zones = ["--zones", s(&z), "--min-area", "4"];
+    let new_file = |sc: &Path| {
+        let d = tempfile::tempdir().unwrap();
+        let cz = d.path().join("clean.gpkg");
+        let o = detect(
+            sc,
+            &d.path().join("c.tif"),
+            None,
+            &["--zones", s(&cz), "--min-area", "4", "-q"],
+        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        common::gpkg_rows(&cz)
+    };
+    let o = detect_updating(&sc, &out, &st, &zones);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("updating a copy"));
+    assert_eq!(common::gpkg_rows(&z), new_file(&sc), "first run");
+    // The last one takes the raster's six eastern columns out of every zone: the zones'
+    // extent shrinks (GDAL only ever grows a layer's).
+    let east = "np.where(x >= a.shape[1] - 6, a + 8.0, a)";
+    let changes: [(&[&str], &str); 6] = [
+        (
+            &["dsm_0_0.tif"],
+            "np.where((y < 40) & (x < 40), a + 3.0, a)",
+        ),
+        (
+            &["dsm_1_1.tif"],
+            "np.where((y > 100) & (y < 160) & (x > 330), a - 30.0, a)",
+        ),
+        (
+            &["dsm_1_1.tif"],
+            "np.where((x > 180) & (x < 183), a + 5.0, a)",
+        ),
+        (
+            &["dsm_2_2.tif"],
+            "np.where((y < 12) & (x < 12), a + 8.0, a)",
+        ),
+        (
+            &["dsm_1_1.tif"],
+            "np.where((y > 100) & (y < 160) & (x > 330), a + 30.0, a)",
+        ),
+        (&["dsm_0_2.tif", "dsm_1_2.tif", "dsm_2_2.tif"], east),
+    ];
+    for (i, (tiles, expr)) in changes.iter().enumerate() {
+        for tile in tiles.iter() {
+            edit(&sc.join("dsm").join(tile), expr);
+        }
+        let o = detect_updating(&sc, &out, &st, &zones);
+        let log = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{log}");
+        assert!(log.contains("updating a copy"), "change {i}: {log}");
+        assert_eq!(common::gpkg_rows(&z), new_file(&sc), "change {i}");
+    }
+    // Someone deletes a zone from the published file: it is written anew, with that zone.
+    sh(
+        "/usr/bin/python3",
+        &["-c", &format!("from osgeo import ogr\nd = ogr.Open('{}', 1)\nl = d.GetLayer('landing_zones')\nf = l.GetNextFeature()\nl.DeleteFeature(f.GetFID())\nd = None", s(&z))],
+    );
+    edit(
+        &sc.join("dsm").join("dsm_0_2.tif"),
+        "np.where((y < 30) & (x > 350), a + 4.0, a)",
+    );
+    let o = detect_updating(&sc, &out, &st, &zones);
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() && !log.contains("updating a copy"),
+        "{log}"
+    );
+    assert_eq!(
+        common::gpkg_rows(&z),
+        new_file(&sc),
+        "after an edit of the published file"
+    );
+}
+
 /// Tiles keyed by their core's files and their ring's values (`algo::rim`): a change inside
 /// one source file recomputes exactly the tiles that file covers; a change on its edge adds
 /// the neighbours whose one-pixel ring it reaches, and no other. Each rerun equals a clean

@@ -741,6 +741,13 @@ fn polygon_wkb_len(p: &Polygon) -> usize {
     9 + p.rings().map(|r| 4 + 16 * (r.len() + 1)).sum::<usize>()
 }
 
+/// Where the pixel corner `(column, row)` lies on the map by the geotransform `gt`: every
+/// vertex a zone's geometry has, and so (`io::vector`) the corners of its envelope.
+pub fn corner_at(gt: &[f64; 6], (c, r): Pt) -> (f64, f64) {
+    let (c, r) = (c as f64, r as f64);
+    (gt[0] + c * gt[1] + r * gt[2], gt[3] + c * gt[4] + r * gt[5])
+}
+
 /// Pixel corners to map coordinates, and whether rings are written backwards.
 #[derive(Clone, Copy)]
 struct WkbGeo {
@@ -760,10 +767,7 @@ impl WkbGeo {
     /// Writes `polys` into `out` (exactly their WKB length); returns twice their pixel area.
     fn write(&self, polys: &[Polygon], out: &mut [u8]) -> i128 {
         let gt = &self.gt;
-        let at = |(c, r): Pt| {
-            let (c, r) = (c as f64, r as f64);
-            (gt[0] + c * gt[1] + r * gt[2], gt[3] + c * gt[4] + r * gt[5])
-        };
+        let at = |p: Pt| corner_at(gt, p);
         let mut out = out;
         let mut take = |n: usize| {
             let (here, rest) = std::mem::take(&mut out).split_at_mut(n);

@@ -8,9 +8,9 @@ use crate::algo::outline::{Chain, Dir, Outline, Polygon, Pt};
 use crate::algo::tile::{checksum, seal, unseal, DecodeError, Reader, Seams};
 use crate::algo::zones::{ZonePart, ZoneStats, ZoneTile};
 
-/// 03: XXH3 checksums; 02: slope sums through `slope::atan_nonneg` (zones kept by an older
-/// build are rebuilt).
-const MAGIC: &[u8; 8] = b"LSZONE04";
+/// 05: each zone's bounding box; 03: XXH3 checksums; 02: slope sums through
+/// `slope::atan_nonneg` (zones kept by an older build are rebuilt).
+const MAGIC: &[u8; 8] = b"LSZONE05";
 
 struct Writer(Vec<u8>);
 
@@ -59,6 +59,9 @@ impl Writer {
         for v in [z.slope_max, z.max_d2] {
             self.f64(v);
         }
+        for v in z.bbox {
+            self.u64(u64::from(v));
+        }
     }
 }
 
@@ -97,6 +100,7 @@ impl Reader<'_> {
             slope_sum: i128::from(self.u64()?) | i128::from(self.u64()? as i64) << 64,
             slope_max: self.f64()?,
             max_d2: self.f64()?,
+            bbox: [self.u32()?, self.u32()?, self.u32()?, self.u32()?],
         })
     }
     fn outline(&mut self) -> Result<Outline, DecodeError> {

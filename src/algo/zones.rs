@@ -37,6 +37,10 @@ pub struct ZoneStats {
     /// Largest squared distance (m²) to an obstacle, and where (`(row, col)`; ties: first).
     pub max_d2: f64,
     pub touchdown: (u32, u32),
+    /// The pixels' bounding box, `[row_min, col_min, row_max, col_max]` (inclusive): the
+    /// polygon's envelope without its vertices (a zone kept in the published file is not
+    /// rebuilt, but the layer's extent covers it).
+    pub bbox: [u32; 4],
 }
 
 impl ZoneStats {
@@ -52,6 +56,13 @@ impl ZoneStats {
             self.max_d2 = o.max_d2;
             self.touchdown = o.touchdown;
         }
+        let (a, b) = (self.bbox, o.bbox);
+        self.bbox = [
+            a[0].min(b[0]),
+            a[1].min(b[1]),
+            a[2].max(b[2]),
+            a[3].max(b[3]),
+        ];
     }
     pub fn inscribed_radius_m(&self) -> f64 {
         self.max_d2.sqrt()
@@ -217,6 +228,11 @@ fn part_stats(
         rows: u64,
         slope_sum: i128,
         slope_max: f64,
+        /// Columns within the core: smallest and largest; rows: the last (the first is
+        /// the first pixel's).
+        col_min: usize,
+        col_max: usize,
+        row_max: usize,
     }
     let w = core.w;
     let none = Sums {
@@ -226,6 +242,9 @@ fn part_stats(
         rows: 0,
         slope_sum: 0,
         slope_max: f64::NEG_INFINITY,
+        col_min: usize::MAX,
+        col_max: 0,
+        row_max: 0,
     };
     let mut sums = vec![none; labels.count()];
     for (r, row) in labels.labels.chunks_exact(w).enumerate() {
@@ -240,6 +259,9 @@ fn part_stats(
             s.pixels += 1;
             s.cols += c as u64;
             s.rows += r as u64;
+            s.col_min = s.col_min.min(c);
+            s.col_max = s.col_max.max(c);
+            s.row_max = r;
             if !slopes.is_empty() {
                 // (A pixel past the slopes given has slope 0, as it always had.)
                 let v = slopes.get(r * w + c).copied().unwrap_or(0.0);
@@ -263,6 +285,12 @@ fn part_stats(
                 slope_max: if slopes.is_empty() { 0.0 } else { s.slope_max },
                 max_d2: d2,
                 touchdown: at(best),
+                bbox: [
+                    (core.y + s.first / w) as u32,
+                    (core.x + s.col_min) as u32,
+                    (core.y + s.row_max) as u32,
+                    (core.x + s.col_max) as u32,
+                ],
             }
         })
         .collect()

@@ -657,16 +657,16 @@ fn post_steps(
             let inputs = GdalInputs::new(o.dsm.clone(), o.dtm.clone());
             let tmp = work.join(detect::zones_file(z));
             let scratch = o.tiles()?;
-            let (d, _) = crate::commands::post::write_zones(
+            let made = crate::commands::post::write_zones(
                 &o.cfg,
                 &classes,
                 &tmp,
                 &inputs,
                 place,
                 (None, Some(&scratch), None),
-                (None, None),
+                (None, None, None),
             )?;
-            Some(d)
+            Some(made.radii)
         }
         None => None,
     };

@@ -16,6 +16,7 @@ use crate::algo::params::{CellSize, Params};
 use crate::commands::kept_classes::Keeping;
 use crate::commands::paths;
 use crate::commands::state::{self, fnv, Fingerprint, Manifest, Published, Source, State};
+use crate::commands::zone_index::ZoneIndex;
 use crate::engine::atomic::Staged;
 use crate::engine::config::{RunConfig, Threads};
 use crate::engine::progress::Mode;
@@ -630,6 +631,9 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     // is published); the renames after it are on local files already checked.
     summary.postgis = update_postgis(args, &inputs, cfg.cell, work.path())?;
     publish(args, work.path(), &summary, state.as_ref(), plan)?;
+    if let Some(st) = &state {
+        keep_zone_index(args, st, made.zone_index.take());
+    }
     if let (Some(st), Some(k)) = (&state, made.keeping) {
         k.keep(st);
     }
@@ -646,6 +650,8 @@ struct Made {
     zones_with_disc: Option<u64>,
     zone_features: Option<crate::io::vector::RadiusDistribution>,
     zone_tiles_reused: Option<u64>,
+    /// The index of the zones file written, to keep once it is published (`zone_index`).
+    zone_index: Option<ZoneIndex>,
     crs: Option<String>,
     cog_seconds: f64,
     preview_seconds: f64,
@@ -737,7 +743,9 @@ fn produce(
         zone_seconds = t.elapsed().as_secs_f64();
         made
     };
-    let ((zone_features, zone_tiles_reused), cog_seconds) = zones_and_cog(zones, cog, proj)?;
+    let (zones_made, cog_seconds) = zones_and_cog(zones, cog, proj)?;
+    let (zone_features, zone_tiles_reused, zone_index) =
+        zones_made_parts(zones_made, zone_file_key(cfg, &georef, &metadata));
     stats.seconds_pass2 += zone_seconds;
     let zones = published_zones(
         cfg,
@@ -765,6 +773,7 @@ fn produce(
         zones_with_disc,
         zone_features,
         zone_tiles_reused,
+        zone_index,
         crs: dsm
             .crs
             .as_ref()
@@ -1006,9 +1015,9 @@ fn zones_step(
         Option<crate::io::vector::ZonesAhead>,
         Option<&ProjThread>,
     ),
-) -> Result<(Option<crate::io::vector::RadiusDistribution>, Option<u64>)> {
+) -> Result<Option<crate::commands::post::ZonesMade>> {
     let Some(z) = &args.zones else {
-        return Ok((None, None));
+        return Ok(None);
     };
     // Settled by the first pass.
     let input_keys = match plan {
@@ -1027,31 +1036,105 @@ fn zones_step(
             class_keys: k,
             store,
             reused: Default::default(),
+            used: Default::default(),
         }),
         _ => None,
     };
+    // With --state: the published zones file, when its index allows updating a copy of it.
+    let update = zone_update(args, cfg, (state, plan), place.0, place.1);
     let tmp = work.join(zones_file(z));
     log::info!("zones: into {}", tmp.display());
     let flushing = crate::engine::atomic::FlushWhileWritten::start(&tmp);
-    let (d, reused) = crate::commands::post::write_zones(
+    let made = crate::commands::post::write_zones(
         cfg,
         classes,
         &tmp,
         inputs,
         place,
         (reuse, Some(scratch), tiles_done),
-        (ahead, proj),
+        (ahead, proj, update.as_ref()),
     )?;
     drop(flushing);
     crate::engine::atomic::flush_soon(&tmp);
     log::info!(
         "zones: {} written{}",
-        d.zones,
-        reused.map_or(String::new(), |r| format!(
+        made.radii.zones,
+        made.reused.map_or(String::new(), |r| format!(
             ", {r} tiles' zones kept from the state"
         ))
     );
-    Ok((Some(d), reused))
+    Ok(Some(made))
+}
+
+/// What the zones step made: the radii written, the tiles reused, and the index of the file
+/// (of `file_key`; fingerprinted once published).
+fn zones_made_parts(
+    made: Option<crate::commands::post::ZonesMade>,
+    file_key: u64,
+) -> (
+    Option<crate::io::vector::RadiusDistribution>,
+    Option<u64>,
+    Option<ZoneIndex>,
+) {
+    let Some(m) = made else {
+        return (None, None, None);
+    };
+    let index = m.index.map(|tiles| ZoneIndex {
+        file_key,
+        published: Fingerprint::default(),
+        tiles,
+    });
+    (Some(m.radii), m.reused, index)
+}
+
+/// With `--state` and `--zones FILE.gpkg`: the published file and its index, when this run
+/// can update a copy of it (`commands::zone_index`).
+fn zone_update(
+    args: &DetectArgs,
+    cfg: &RunConfig,
+    (state, plan): (Option<&State>, Option<&StatePlan>),
+    georef: &GeoRef,
+    metadata: &[(String, String)],
+) -> Option<crate::commands::post::ZoneUpdate> {
+    let (st, _) = (state?, plan?);
+    let z = args.zones.as_ref().filter(|z| is_updatable(z))?;
+    let published = paths::canonical(z);
+    let index = ZoneIndex::load(st.dir())?;
+    let key = zone_file_key(cfg, georef, metadata);
+    index
+        .updates(&published, key, &cfg.grid, &georef.geo_transform)
+        .then_some(crate::commands::post::ZoneUpdate { published, index })
+}
+
+/// A zones file a rerun may update: a GeoPackage (not one staged for PostGIS).
+fn is_updatable(z: &Path) -> bool {
+    !postgis::is_postgis(z)
+        && crate::io::vector::ZonesFormat::for_path(z)
+            == Some(crate::io::vector::ZonesFormat::GeoPackage)
+}
+
+fn zone_file_key(cfg: &RunConfig, georef: &GeoRef, metadata: &[(String, String)]) -> u64 {
+    crate::commands::zone_index::file_key(
+        &cfg.grid,
+        (&georef.geo_transform, georef.srs.as_deref()),
+        metadata,
+    )
+}
+
+/// After publication with `--state`: the index of the zones file published (`zone_index`),
+/// or none. Failing to keep it costs the next run the whole file, nothing else: a warning.
+fn keep_zone_index(args: &DetectArgs, st: &State, index: Option<ZoneIndex>) {
+    let kept = match (index, args.zones.as_ref().filter(|z| is_updatable(z))) {
+        (Some(mut ix), Some(z)) => Fingerprint::of(&paths::canonical(z)).and_then(|f| {
+            ix.published = f;
+            ix.save(st.dir())
+        }),
+        _ => ZoneIndex::remove(st.dir()),
+    };
+    if let Err(e) = kept {
+        log::warn!("the zones file's index was not kept in the state: {e}");
+        let _ = ZoneIndex::remove(st.dir());
+    }
 }
 
 /// With `--zones PG:…`: the staged zones into the database, in one transaction.

@@ -12,3 +12,5 @@ pub(crate) mod paths;
 pub(crate) mod post;
 /// Incremental, resumable runs: the state directory.
 pub(crate) mod state;
+/// The published GeoPackage's index in the state, by which a rerun updates a copy of it.
+pub(crate) mod zone_index;

@@ -3,9 +3,10 @@
 
 use std::path::Path;
 
-use crate::algo::grid::TileId;
+use crate::algo::grid::{Rect, TileId};
 use crate::algo::mask::class;
 use crate::algo::zones::LabelSlopes;
+use crate::commands::zone_index::{IndexTile, IndexZone, ZoneIndex};
 use crate::engine::config::RunConfig;
 use crate::engine::zones::{ClassKeys, ZoneReuse, ZoneRun, ZoneSource};
 use crate::engine::{self, ClassSource, Inputs, Model, Reader, Scratch};
@@ -122,12 +123,28 @@ pub fn write_zones(
         Option<&dyn Scratch>,
         crate::engine::zones::TilesDone<'_>,
     ),
-    (ahead, proj): (
+    (ahead, proj, update): (
         Option<crate::io::vector::ZonesAhead>,
         Option<&crate::io::proj::ProjThread>,
+        Option<&ZoneUpdate>,
     ),
-) -> Result<(crate::io::vector::RadiusDistribution, Option<u64>)> {
+) -> Result<ZonesMade> {
     let scratch = scratch.filter(|_| cfg.keeps_zone_slopes());
+    // Updating a copy of the published file: the tiles whose zones it holds as they are, and
+    // the zones to delete from it; unless those hold too much of it (see `MAX_UPDATE_SHARE`).
+    let plan = match (update, &reuse) {
+        (Some(u), Some(r)) => update_plan(cfg, u, r),
+        (Some(_), None) => {
+            return Err(crate::Error::Internal(
+                "the zones file updated without the tiles' keys".into(),
+            ))
+        }
+        _ => None,
+    };
+    let (kept, delete) = match plan {
+        Some((k, d)) => (Some(k), Some(d)),
+        None => (None, None),
+    };
     let open_zones = || {
         Ok(ZoneReader {
             classes: ClassFile::open(classes, "--zones")?,
@@ -156,6 +173,7 @@ pub fn write_zones(
                 .unwrap_or(crate::engine::spill::BUDGET),
         )),
         tiles_done,
+        unchanged: kept.as_deref(),
     };
     let srs = match &georef.srs {
         Some(def) => Some(crate::io::crs::spatial_ref(def)?),
@@ -173,11 +191,136 @@ pub fn write_zones(
         metadata,
         pixels: (cfg.grid.width() * cfg.grid.height()) as u64,
         transform_made: transform_made.as_ref().map(|f| f as &(dyn Fn() + Sync)),
+        delete: delete.as_deref(),
     };
-    let radii = match ahead {
-        Some(file) => crate::io::vector::write_zones_into(file?, &output, &run)?,
+    let published = update
+        .filter(|_| delete.is_some())
+        .map(|u| u.published.as_path());
+    let file = zones_file(ahead, published, out)?;
+    let written = match file {
+        Some(file) => crate::io::vector::write_zones_into(file, &output, &run)?,
         None => crate::io::vector::write_zones(&output, &run)?,
     };
-    let reused = run.reuse.map(|r| r.reused.into_inner());
-    Ok((radii, reused))
+    let Some(r) = run.reuse else {
+        return Ok(ZonesMade {
+            radii: written.radii,
+            reused: None,
+            index: None,
+        });
+    };
+    let used = r.used.into_inner().unwrap_or_else(|p| p.into_inner());
+    Ok(ZonesMade {
+        radii: written.radii,
+        reused: Some(r.reused.into_inner()),
+        index: index_tiles(cfg.grid.len(), used, written.zones_by_tile),
+    })
+}
+
+/// The index of the file written, for the next run: every tile's key (as the pass `used` it)
+/// and zones; `None` unless all `tiles` were keyed.
+fn index_tiles(
+    tiles: usize,
+    used: Vec<Option<(Rect, u64)>>,
+    zones_by_tile: Vec<Vec<(u64, u64, bool)>>,
+) -> Option<Vec<IndexTile>> {
+    if used.len() != tiles || used.iter().any(Option::is_none) {
+        return None;
+    }
+    let zone = |(id, pixels, interior)| IndexZone {
+        id,
+        pixels,
+        interior,
+    };
+    let each = used.into_iter().flatten().zip(zones_by_tile);
+    Some(
+        each.map(|((depends, key), zones)| IndexTile {
+            depends,
+            key,
+            zones: zones.into_iter().map(zone).collect(),
+        })
+        .collect(),
+    )
+}
+
+/// The file the zones go into at `out`: a copy of the `published` one to update, or the new
+/// one made ahead, or (`None`) one to make now.
+fn zones_file(
+    ahead: Option<crate::io::vector::ZonesAhead>,
+    published: Option<&Path>,
+    out: &Path,
+) -> Result<Option<crate::io::vector::ZonesFile>> {
+    let Some(p) = published else {
+        return ahead.transpose();
+    };
+    // The new file made ahead is not needed.
+    if let Some(Ok(file)) = ahead {
+        drop(file);
+        std::fs::remove_file(out)
+            .map_err(|e| crate::Error::io(format!("removing {}", out.display()), e))?;
+    }
+    crate::io::vector::copy_zones_file(p, out).map(Some)
+}
+
+/// The share of the published zones' pixels above which the zones near a change are not
+/// deleted from a copy of the file but the whole file written anew. Deleting a zone costs
+/// SQLite a walk of its blob's pages: a 29 Mpx zone's, 130 ms and 50 ms more to commit, where
+/// writing every zone of that 36 Mpx mosaic took 0.45 s (docs/PERFORMANCE.md run Z); a
+/// zone that large (roads joining every flat field) touches most tiles, so nearly every
+/// change reaches it.
+pub const MAX_UPDATE_SHARE: f64 = 1.0 / 3.0;
+
+/// Which tiles are unchanged since the published file was written, and which of its zones a
+/// copy of it deletes; `None` when those hold more than [`MAX_UPDATE_SHARE`] of its pixels.
+fn update_plan(
+    cfg: &RunConfig,
+    u: &ZoneUpdate,
+    r: &ZoneReuse<'_>,
+) -> Option<(Vec<bool>, Vec<u64>)> {
+    let g = cfg.grid;
+    let inside = |d: Rect| d.w > 0 && d.h > 0 && d.x + d.w <= g.width() && d.y + d.h <= g.height();
+    let unchanged = u.index.unchanged(|i, d| match inside(d) {
+        true => r.key(i, d),
+        false => !u.index.tiles[i].key,
+    });
+    let (delete, share) = u.index.deleted(&g, &unchanged);
+    let n = unchanged.iter().filter(|&&k| k).count();
+    // (Tests set another share, to update a copy whatever the scene.)
+    let most = std::env::var("LANDING_SITES_ZONE_UPDATE_SHARE")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(MAX_UPDATE_SHARE);
+    if share > most {
+        log::info!(
+            "zones: written anew: the zones near what changed ({} of {} tiles unchanged) hold \
+             {:.0} % of the published zones' pixels",
+            n,
+            unchanged.len(),
+            share * 100.0
+        );
+        return None;
+    }
+    log::info!(
+        "zones: updating a copy of {}: {n} of {} tiles unchanged, {} zones ({:.1} % of their \
+         pixels) deleted",
+        u.published.display(),
+        unchanged.len(),
+        delete.len(),
+        share * 100.0
+    );
+    Some((unchanged, delete))
+}
+
+/// Updating the published GeoPackage (`commands::zone_index`): where it is, and its index.
+pub struct ZoneUpdate {
+    pub published: std::path::PathBuf,
+    pub index: ZoneIndex,
+}
+
+/// What [`write_zones`] made: the radii written, the tiles whose kept zones were reused (with
+/// `--state`), and the index of the file written (with `--state`, when every tile's zones were
+/// keyed).
+pub struct ZonesMade {
+    pub radii: crate::io::vector::RadiusDistribution,
+    pub reused: Option<u64>,
+    pub index: Option<Vec<IndexTile>>,
 }

@@ -236,6 +236,7 @@ mod tests {
                 slope_max: f64::from(i),
                 max_d2: 2.0,
                 touchdown: (i, 1),
+                bbox: [i, 0, i + 2, 5],
             },
             outline: Outline {
                 rings: vec![ring.clone(), ring[..n / 2].to_vec()],

@@ -125,6 +125,9 @@ pub struct ZoneRun<'a, Z> {
     /// Called once when every tile is done, before the zones crossing seams are joined on
     /// fewer threads than the tiles used (`detect` starts writing the COG then).
     pub tiles_done: TilesDone<'a>,
+    /// Per tile, whether its zones are those the zones file being updated was written from
+    /// (`--state`: see [`Zone::kept`]); `None` when every zone is to be written.
+    pub unchanged: Option<&'a [bool]>,
 }
 
 /// What [`ZoneRun::tiles_done`] holds.
@@ -150,11 +153,22 @@ pub struct ZoneReuse<'a> {
     pub store: &'a dyn ZoneStore,
     /// Tiles whose kept zones were reused (counted by the pass).
     pub reused: AtomicU64,
+    /// Per tile, the class window its zones were computed from and their key, as this run
+    /// used them (`commands::zone_index`); filled by the pass.
+    pub used: Mutex<Vec<Option<(Rect, u64)>>>,
 }
 
 impl ZoneReuse<'_> {
+    /// Records what tile `index`'s zones were computed from, and their key.
+    fn record(&self, index: usize, depends: Rect, key: u64) {
+        let mut used = self.used.lock().unwrap_or_else(|p| p.into_inner());
+        if used.len() <= index {
+            used.resize(index + 1, None);
+        }
+        used[index] = Some((depends, key));
+    }
     /// The key of tile `index`'s zones computed from the classes in `depends`.
-    fn key(&self, index: usize, depends: Rect) -> u64 {
+    pub fn key(&self, index: usize, depends: Rect) -> u64 {
         let mut h = fnv(self.input_keys[index], &[0]);
         for v in [depends.x, depends.y, depends.w, depends.h] {
             h = fnv(h, &(v as u64).to_le_bytes());
@@ -297,7 +311,17 @@ pub struct Zone {
     /// change (a service may keep it as a reference; see [`zone_id`]).
     pub id: u64,
     pub stats: ZoneStats,
+    /// Empty when `kept`.
     pub polygons: Vec<Polygon>,
+    /// The tiles it has pixels in (indices, increasing).
+    pub tiles: Vec<u32>,
+    /// Inside one tile's core, touching none of its edges (else joined across seams).
+    pub interior: bool,
+    /// The file being updated holds this zone as it is, so its polygons are not built: an
+    /// interior zone of an unchanged tile ([`ZoneRun::unchanged`]: same pieces), or a zone
+    /// across seams whose every tile and every neighbour of those is unchanged (same pieces,
+    /// joined across the same seams: a change next to it could join it to more, or cut it).
+    pub kept: bool,
 }
 
 /// A zone's id from its first pixel `(row, col)` on a raster `width` pixels wide.
@@ -323,6 +347,8 @@ pub fn zone_pass<Z: ZoneSource>(
     // Their outline pieces beyond a budget wait on disk (see `spill`).
     let mut open_parts = OpenParts::new(run.spill);
     let mut next_node = 0u32;
+    // The tile of each part (by node): the tiles a seam zone touches.
+    let mut node_tile: Vec<u32> = Vec::new();
     let mut arrived = 0usize;
     // Those the last tile completes (the largest often are) are built on every thread below.
     let mut last: Vec<Vec<u32>> = Vec::new();
@@ -353,16 +379,23 @@ pub fn zone_pass<Z: ZoneSource>(
         &open,
         &kernel,
         &mut |t: ZoneTile| {
+            // Tiles arrive in grid order.
+            let index = arrived as u32;
+            let kept = run.unchanged.is_some_and(|u| u[index as usize]);
             for (stats, polygons) in t.interior {
                 emit(Zone {
                     id: zone_id(stats.first, width),
                     stats,
-                    polygons,
+                    polygons: if kept { Vec::new() } else { polygons },
+                    tiles: vec![index],
+                    interior: true,
+                    kept,
                 })?;
                 count += 1;
             }
             for part in t.seam_parts {
                 open_parts.insert(next_node, part)?;
+                node_tile.push(index);
                 next_node += 1;
             }
             stitcher.add(t.seams);
@@ -374,8 +407,9 @@ pub fn zone_pass<Z: ZoneSource>(
                     continue;
                 }
                 let s = std::time::Instant::now();
+                let tiles = tiles_of(&node_tile, &nodes);
                 let merged = open_parts.take(&nodes)?;
-                writing += emit_seam_zone(seam_polygons(merged)?, width, emit)?;
+                writing += emit_seam_zone(merged, tiles, (grid, run.unchanged), width, emit)?;
                 seam_time += s.elapsed();
                 count += 1;
             }
@@ -394,7 +428,12 @@ pub fn zone_pass<Z: ZoneSource>(
     }
     // The last tile's zones: outlines closed and cut into polygons on every thread.
     let t = std::time::Instant::now();
-    let (n, w) = emit_in_parallel(run.threads, (last, &mut open_parts), width, emit)?;
+    let (n, w) = emit_in_parallel(
+        run.threads,
+        (last, &mut open_parts, &node_tile),
+        (grid, run.unchanged),
+        emit,
+    )?;
     let spilled = open_parts.stats();
     if spilled.written > 0 {
         log::info!(
@@ -422,10 +461,11 @@ pub fn zone_pass<Z: ZoneSource>(
 /// many and the time spent emitting.
 fn emit_in_parallel(
     threads: crate::engine::config::Threads,
-    (zones, parts): (Vec<Vec<u32>>, &mut OpenParts),
-    width: usize,
+    (zones, parts, node_tile): (Vec<Vec<u32>>, &mut OpenParts, &[u32]),
+    unchanged: (TileGrid, Option<&[bool]>),
     emit: &mut dyn FnMut(Zone) -> Result<()>,
 ) -> Result<(u64, std::time::Duration)> {
+    let width = unchanged.0.width();
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads.get())
         .build()
@@ -440,33 +480,98 @@ fn emit_in_parallel(
                 break;
             }
             bytes += b;
-            batch.push(parts.take(nodes)?);
+            batch.push((parts.take(nodes)?, tiles_of(node_tile, nodes)));
             zones.next();
         }
         if batch.is_empty() {
             break;
         }
-        let built: Vec<Result<(ZoneStats, Vec<Polygon>)>> =
-            pool.install(|| batch.into_par_iter().map(seam_polygons).collect());
+        // Kept zones are not built (`Zone::kept`).
+        let built: Vec<Result<Built>> = pool.install(|| {
+            batch
+                .into_par_iter()
+                .map(|(merged, tiles)| match seam_kept(unchanged, &tiles) {
+                    true => Ok((Joined::Kept(merged.0), tiles)),
+                    false => Ok((Joined::Built(seam_polygons(merged)?), tiles)),
+                })
+                .collect()
+        });
         for b in built {
-            writing += emit_seam_zone(b?, width, emit)?;
+            let (zone, tiles) = b?;
+            writing += emit_joined(zone, tiles, width, emit)?;
             count += 1;
         }
     }
     Ok((count, writing))
 }
 
-/// Emits a zone crossing seams; returns the time it took.
+/// A zone crossing seams once its parts are joined: its polygons built, or only its
+/// statistics when it is kept.
+enum Joined {
+    Built((ZoneStats, Vec<Polygon>)),
+    Kept(ZoneStats),
+}
+
+/// A joined zone and the tiles it touches.
+type Built = (Joined, Vec<u32>);
+
+/// Whether a zone across seams touching `tiles` is kept ([`Zone::kept`]): they and their
+/// neighbours are unchanged.
+fn seam_kept((grid, unchanged): (TileGrid, Option<&[bool]>), tiles: &[u32]) -> bool {
+    let Some(u) = unchanged else { return false };
+    tiles.iter().all(|&t| {
+        let id = grid.id(t as usize);
+        u[t as usize]
+            && crate::algo::grid::AROUND
+                .iter()
+                .filter_map(|&(dr, dc)| grid.neighbour(id, dr, dc))
+                .all(|n| u[grid.index(n)])
+    })
+}
+
+/// The tiles of a seam zone's parts `nodes`, increasing.
+fn tiles_of(node_tile: &[u32], nodes: &[u32]) -> Vec<u32> {
+    let mut t: Vec<u32> = nodes.iter().map(|&n| node_tile[n as usize]).collect();
+    t.sort_unstable();
+    t.dedup();
+    t
+}
+
+/// Emits a zone crossing seams, its parts `merged` built into polygons unless it is kept;
+/// returns the time it took.
 fn emit_seam_zone(
-    (stats, polys): (ZoneStats, Vec<Polygon>),
+    merged: (ZoneStats, Outline),
+    tiles: Vec<u32>,
+    unchanged: (TileGrid, Option<&[bool]>),
+    width: usize,
+    emit: &mut dyn FnMut(Zone) -> Result<()>,
+) -> Result<std::time::Duration> {
+    let zone = match seam_kept(unchanged, &tiles) {
+        true => Joined::Kept(merged.0),
+        false => Joined::Built(seam_polygons(merged)?),
+    };
+    emit_joined(zone, tiles, width, emit)
+}
+
+/// Emits a joined zone crossing seams; returns the time it took.
+fn emit_joined(
+    zone: Joined,
+    tiles: Vec<u32>,
     width: usize,
     emit: &mut dyn FnMut(Zone) -> Result<()>,
 ) -> Result<std::time::Duration> {
     let w = std::time::Instant::now();
+    let (stats, polygons, kept) = match zone {
+        Joined::Built((stats, polygons)) => (stats, polygons, false),
+        Joined::Kept(stats) => (stats, Vec::new(), true),
+    };
     emit(Zone {
         id: zone_id(stats.first, width),
         stats,
-        polygons: polys,
+        polygons,
+        tiles,
+        interior: false,
+        kept,
     })?;
     if stats.pixels >= BIG_ZONE_PX {
         // What building and writing a large zone took (its vertices as polygons, WKB, OGR
@@ -495,6 +600,7 @@ fn tile_zones<Z: ZoneSource>(
         if let Some((depends, key, zones)) = r.store.get(index).filter(|e| inside(&e.0)) {
             if key == r.key(index, depends) {
                 r.reused.fetch_add(1, Ordering::Relaxed);
+                r.record(index, depends, key);
                 return Ok(zones);
             }
             // Stale: the halo it needed is the best first guess for this tile.
@@ -509,7 +615,9 @@ fn tile_zones<Z: ZoneSource>(
     let (cell, conn) = (run.cell, run.connectivity);
     let t = zones::zone_tile(&grid, grid.id(index), cell, conn, &mut w.src, &mut w.hint)?;
     if let (Some(r), Some(depends)) = (&run.reuse, w.src.widest()) {
-        r.store.put(index, depends, r.key(index, depends), &t)?;
+        let key = r.key(index, depends);
+        r.store.put(index, depends, key, &t)?;
+        r.record(index, depends, key);
     }
     Ok(t)
 }
@@ -570,6 +678,7 @@ pub fn zone_stats(
             reuse: None,
             spill: None,
             tiles_done: None,
+            unchanged: None,
         },
         &mut |z| {
             zones.insert(z.stats.first, z.stats);

@@ -133,6 +133,10 @@ pub struct ZonesOutput<'a> {
     /// Returns once the transformation to WGS 84 that another thread is making is in GDAL's
     /// cache (`io::proj`): the writer's own one is then a clone of it.
     pub transform_made: Option<&'a (dyn Fn() + Sync)>,
+    /// Into a copy of the published GeoPackage ([`copy_zones_file`]): the ids of its zones to
+    /// delete (those touching a tile that is not kept: `engine::zones::ZoneRun::kept`); the
+    /// zones the pass marks kept are left as the copy holds them.
+    pub delete: Option<&'a [u64]>,
 }
 
 /// From this raster size on, a GeoPackage is made with SQLite pages of 64 KiB instead of 4 KiB.
@@ -148,20 +152,32 @@ pub const GPKG_LARGE_PAGES_PX: u64 = 4_000_000;
 /// is created).
 const GPKG_LARGE_PAGES: &str = "page_size=65536";
 
-/// Runs `create` with `OGR_SQLITE_PRAGMA` on this thread asking for large pages, unless the
-/// user's own `OGR_SQLITE_PRAGMA` already sets a page size (theirs then wins; any other pragma
-/// of theirs is kept beside ours).
-fn with_large_pages<T>(create: impl FnOnce() -> T) -> T {
+/// No rollback journal and no sync of SQLite's own for a GeoPackage in the work directory: the
+/// file is private until it is published, a failed run discards it, and publication syncs it
+/// before renaming it into place (`engine::atomic::Staged`). With SQLite's defaults a rerun's
+/// commit waited for its own sync: 37–71 ms on a 36 Mpx mosaic (docs/PERFORMANCE.md run Z).
+const GPKG_PRIVATE: [&str; 2] = ["journal_mode=OFF", "synchronous=OFF"];
+
+/// Deleted rows are not overwritten with zeros (Debian builds SQLite with `secure_delete` on):
+/// deleting a 29 Mpx zone took 149 ms so, 10 ms with `FAST`.
+const GPKG_FAST_DELETE: &str = "secure_delete=FAST";
+
+/// Runs `open` with `OGR_SQLITE_PRAGMA` on this thread holding `pragmas` besides the user's own
+/// (a pragma the user sets is theirs: ours for it is left out).
+fn with_pragmas<T>(pragmas: &[&str], open: impl FnOnce() -> T) -> T {
     const KEY: &str = "OGR_SQLITE_PRAGMA";
     let theirs = gdal::config::get_config_option(KEY, "").unwrap_or_default();
-    if theirs.to_ascii_lowercase().contains("page_size") {
-        return create();
-    }
-    let ours = match theirs.is_empty() {
-        true => GPKG_LARGE_PAGES.to_string(),
-        false => format!("{theirs},{GPKG_LARGE_PAGES}"),
+    let set = |p: &str| {
+        p.split('=')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase()
     };
-    crate::io::with_thread_option(KEY, &ours, create)
+    let their_keys: Vec<String> = theirs.split(',').map(set).collect();
+    let mut all: Vec<&str> = theirs.split(',').filter(|p| !p.trim().is_empty()).collect();
+    all.extend(pragmas.iter().filter(|p| !their_keys.contains(&set(p))));
+    crate::io::with_thread_option(KEY, &all.join(","), open)
 }
 
 /// Runs the zones pass (`engine::zones`, on every thread of `run`) and writes one feature per
@@ -169,7 +185,7 @@ fn with_large_pages<T>(create: impl FnOnce() -> T) -> T {
 pub fn write_zones<Z: ZoneSource>(
     out: &ZonesOutput<'_>,
     run: &ZoneRun<'_, Z>,
-) -> Result<RadiusDistribution> {
+) -> Result<ZonesWritten> {
     write_zones_into(create_zones_file(out)?, out, run)
 }
 
@@ -178,6 +194,16 @@ pub struct ZonesFile {
     ds: Dataset,
     format: ZonesFormat,
     path: std::path::PathBuf,
+    /// A copy of the published file, opened for update ([`copy_zones_file`]).
+    copy: bool,
+}
+
+/// What writing the zones gave: the radii of all of them, the zones touching each tile (id
+/// and pixels: what a rerun updating the file deletes, `commands::zone_index`).
+pub struct ZonesWritten {
+    pub radii: RadiusDistribution,
+    /// Per tile: id, pixels, interior (`engine::zones::Zone::interior`).
+    pub zones_by_tile: Vec<Vec<(u64, u64, bool)>>,
 }
 
 /// Creates `out.path` in the format its extension names, with its layers, their fields and
@@ -199,9 +225,13 @@ pub fn create_zones_file(out: &ZonesOutput<'_>) -> Result<ZonesFile> {
     let driver =
         DriverManager::get_driver_by_name(format.driver()).map_err(gdal_err("zones driver"))?;
     let create = || crate::io::unchecked_options(|| driver.create_vector_only(out.path));
-    let made = match format == ZonesFormat::GeoPackage && out.pixels >= GPKG_LARGE_PAGES_PX {
-        true => with_large_pages(create),
-        false => create(),
+    let made = match format {
+        ZonesFormat::GeoPackage if out.pixels >= GPKG_LARGE_PAGES_PX => with_pragmas(
+            &[GPKG_PRIVATE[0], GPKG_PRIVATE[1], GPKG_LARGE_PAGES],
+            create,
+        ),
+        ZonesFormat::GeoPackage => with_pragmas(&GPKG_PRIVATE, create),
+        _ => create(),
     };
     let mut ds = made.map_err(|e| Error::gdal(format!("creating {}", out.path.display()), e))?;
     if format == ZonesFormat::GeoPackage {
@@ -224,6 +254,42 @@ pub fn create_zones_file(out: &ZonesOutput<'_>) -> Result<ZonesFile> {
         ds,
         format,
         path: out.path.to_path_buf(),
+        copy: false,
+    })
+}
+
+/// Copies the published GeoPackage `published` to `path` and opens the copy for update: a
+/// rerun then deletes and inserts only the zones near what changed ([`ZonesOutput::delete`]),
+/// and the copy replaces the published file as a new file would. The caller has checked that
+/// `published` is the file the last run wrote (`commands::zone_index`).
+pub fn copy_zones_file(published: &Path, path: &Path) -> Result<ZonesFile> {
+    std::fs::copy(published, path).map_err(|e| {
+        Error::io(
+            format!("copying {} to {}", published.display(), path.display()),
+            e,
+        )
+    })?;
+    let open = || {
+        Dataset::open_ex(
+            path,
+            gdal::DatasetOptions {
+                open_flags: gdal::GdalOpenFlags::GDAL_OF_VECTOR
+                    | gdal::GdalOpenFlags::GDAL_OF_UPDATE,
+                allowed_drivers: Some(&["GPKG"]),
+                ..Default::default()
+            },
+        )
+    };
+    let pragmas = [GPKG_PRIVATE[0], GPKG_PRIVATE[1], GPKG_FAST_DELETE];
+    let ds = with_pragmas(&pragmas, open)
+        .map_err(|e| Error::gdal(format!("opening {} for update", path.display()), e))?;
+    // The copy's pages on disk while the zones are written, not all at the commit's sync.
+    crate::engine::atomic::flush_soon(path);
+    Ok(ZonesFile {
+        ds,
+        format: ZonesFormat::GeoPackage,
+        path: path.to_path_buf(),
+        copy: true,
     })
 }
 
@@ -232,11 +298,12 @@ pub fn write_zones_into<Z: ZoneSource>(
     file: ZonesFile,
     out: &ZonesOutput<'_>,
     run: &ZoneRun<'_, Z>,
-) -> Result<RadiusDistribution> {
+) -> Result<ZonesWritten> {
     let ZonesFile {
         mut ds,
         format,
         path,
+        copy,
     } = file;
     if path != out.path {
         return Err(Error::Internal(format!(
@@ -245,24 +312,81 @@ pub fn write_zones_into<Z: ZoneSource>(
             out.path.display()
         )));
     }
-    let radii = if format == ZonesFormat::GeoPackage {
+    // A copy is updated with the zones the pass did not keep; a new file gets them all.
+    if copy != (out.delete.is_some() && run.unchanged.is_some()) {
+        return Err(Error::Internal(
+            "a zones file updated without its kept zones, or rewritten with them".into(),
+        ));
+    }
+    let written = if format == ZonesFormat::GeoPackage {
         // The features in one transaction: SQLite writes far faster so.
         let txn = ds
             .start_transaction()
             .map_err(gdal_err("starting the zones transaction"))?;
-        let radii = write_features(&txn, out, run, true)?;
+        if let Some(ids) = out.delete {
+            delete_zones(&txn, ids)?;
+        }
+        let written = write_features(&txn, out, run, true)?;
         txn.commit().map_err(|e| {
             Error::Runtime(format!(
                 "committing the zones failed: {e}: {}",
                 crate::io::last_gdal_message()
             ))
         })?;
-        radii
+        if copy {
+            // GDAL grows a layer's extent as features come, never shrinks it: a clean run's.
+            set_extent(&ds, ZONES_LAYER, written.zones_extent)?;
+            set_extent(&ds, TOUCHDOWN_LAYER, written.points_extent)?;
+        }
+        written
     } else {
         write_features(&ds, out, run, false)?
     };
     ds.close().map_err(gdal_err("closing the zones file"))?;
-    Ok(distribution(radii))
+    Ok(ZonesWritten {
+        radii: distribution(written.radii),
+        zones_by_tile: written.zones_by_tile,
+    })
+}
+
+/// Deletes the zones `ids` (their fids) and their touchdown points; SQLite's triggers take
+/// them out of the R-trees.
+fn delete_zones(ds: &Dataset, ids: &[u64]) -> Result<()> {
+    for chunk in ids.chunks(500) {
+        let list: Vec<String> = chunk.iter().map(u64::to_string).collect();
+        for layer in [ZONES_LAYER, TOUCHDOWN_LAYER] {
+            ds.execute_sql(
+                format!("DELETE FROM \"{layer}\" WHERE fid IN ({})", list.join(",")),
+                None,
+                gdal::vector::sql::Dialect::DEFAULT,
+            )
+            .map_err(gdal_err("deleting the zones that changed"))?;
+        }
+    }
+    Ok(())
+}
+
+/// A layer's extent `[min_x, min_y, max_x, max_y]`, or none when it has no features.
+type Extent = Option<[f64; 4]>;
+
+fn grow(e: &mut Extent, (x, y): (f64, f64)) {
+    let b = e.get_or_insert([x, y, x, y]);
+    *b = [b[0].min(x), b[1].min(y), b[2].max(x), b[3].max(y)];
+}
+
+/// Sets a GeoPackage layer's extent in `gpkg_contents` (after GDAL has written its own).
+fn set_extent(ds: &Dataset, layer: &str, extent: Extent) -> Result<()> {
+    let values = match extent {
+        Some([a, b, c, d]) => format!("min_x = {a:?}, min_y = {b:?}, max_x = {c:?}, max_y = {d:?}"),
+        None => "min_x = NULL, min_y = NULL, max_x = NULL, max_y = NULL".to_string(),
+    };
+    ds.execute_sql(
+        format!("UPDATE gpkg_contents SET {values} WHERE lower(table_name) = lower('{layer}')"),
+        None,
+        gdal::vector::sql::Dialect::DEFAULT,
+    )
+    .map_err(gdal_err("setting the zones' extent"))?;
+    Ok(())
 }
 
 /// A zones file made ahead ([`zones_file_ahead`]), or why it could not be made.
@@ -291,6 +415,7 @@ pub fn zones_file_ahead(
         metadata,
         pixels,
         transform_made: None,
+        delete: None,
     })?;
     Ok(file)
 }
@@ -365,13 +490,24 @@ fn set_layer_metadata(layer: &mut gdal::vector::Layer, items: &[(String, String)
     Ok(())
 }
 
-/// The zones pass, each finished zone written as a feature (and a touchdown point).
+/// What [`write_features`] gives: every zone's radius, the zones touching each tile, and the
+/// extents of all zones and of their touchdown points (kept ones too).
+struct Written {
+    radii: Vec<f64>,
+    zones_by_tile: Vec<Vec<(u64, u64, bool)>>,
+    zones_extent: Extent,
+    points_extent: Extent,
+}
+
+/// The zones pass, each finished zone written as a feature (and a touchdown point) unless it
+/// is kept in the file being updated; in a GeoPackage a zone's fid is its id, so a file
+/// updated holds the rows a new one would.
 fn write_features<Z: ZoneSource>(
     ds: &Dataset,
     out: &ZonesOutput<'_>,
     run: &ZoneRun<'_, Z>,
     touchdown: bool,
-) -> Result<Vec<f64>> {
+) -> Result<Written> {
     let gt = out.geo_transform;
     let zones = ds
         .layer_by_name(ZONES_LAYER)
@@ -394,9 +530,33 @@ fn write_features<Z: ZoneSource>(
         )
     };
     let cell_area = run.cell.area();
-    let mut radii = Vec::new();
+    let mut w = Written {
+        radii: Vec::new(),
+        zones_by_tile: vec![Vec::new(); run.grid.len()],
+        zones_extent: None,
+        points_extent: None,
+    };
+    // The fid is the zone's id in a GeoPackage (FlatGeobuf and GeoJSON number their own).
+    let fid = |id: u64| touchdown.then_some(id);
     zone_pass(run, &mut |zone: Zone| {
         let z = zone.stats;
+        for &t in &zone.tiles {
+            w.zones_by_tile[t as usize].push((zone.id, z.pixels, zone.interior));
+        }
+        let [r0, c0, r1, c1] = z.bbox;
+        for corner in [(c0, r0), (c1 + 1, r1 + 1)] {
+            grow(
+                &mut w.zones_extent,
+                crate::algo::outline::corner_at(&gt, corner),
+            );
+        }
+        let (tx, ty) = at(z.touchdown.1 as f64 + 0.5, z.touchdown.0 as f64 + 0.5);
+        grow(&mut w.points_extent, (tx, ty));
+        let radius = z.inscribed_radius_m();
+        w.radii.push(radius);
+        if zone.kept {
+            return Ok(());
+        }
         // Of a large zone's vertices, at most two copies at a time: polygons and WKB, WKB and
         // OGR geometry, then OGR geometry and the file's blob while OGR writes it.
         let (wkb, area2) = to_wkb_on(&zone.polygons, &gt, run.threads.get());
@@ -411,7 +571,6 @@ fn write_features<Z: ZoneSource>(
             z.sum_col / z.pixels as f64 + 0.5,
             z.sum_row / z.pixels as f64 + 0.5,
         );
-        let (tx, ty) = at(z.touchdown.1 as f64 + 0.5, z.touchdown.0 as f64 + 0.5);
         if to_wgs84.is_none() {
             if let Some(made) = out.transform_made {
                 made();
@@ -427,8 +586,6 @@ fn write_features<Z: ZoneSource>(
             }
             None => (None, None),
         };
-        let radius = z.inscribed_radius_m();
-        radii.push(radius);
         let area = z.pixels as f64 * cell_area;
         let id = Some(FieldValue::Integer64Value(zone.id as i64));
         let values = [
@@ -447,7 +604,7 @@ fn write_features<Z: ZoneSource>(
         ];
         let geometry = Geometry::from_wkb(&wkb).map_err(gdal_err("zone geometry"))?;
         drop(wkb);
-        write_feature(&zones, Some(geometry), &values)?;
+        write_feature(&zones, (fid(zone.id), Some(geometry)), &values)?;
         if let Some(points) = &points {
             let mut p = Geometry::empty(OGRwkbGeometryType::wkbPoint)
                 .map_err(gdal_err("touchdown point"))?;
@@ -459,11 +616,11 @@ fn write_features<Z: ZoneSource>(
                 lon.map(FieldValue::RealValue),
                 lat.map(FieldValue::RealValue),
             ];
-            write_feature(points, Some(p), &values)?;
+            write_feature(points, (fid(zone.id), Some(p)), &values)?;
         }
         Ok(())
     })?;
-    Ok(radii)
+    Ok(w)
 }
 
 /// Makes and drops the transformation from the CRS `definition` to WGS 84: GDAL keeps a
@@ -488,25 +645,35 @@ fn wgs84_transform(srs: Option<&SpatialRef>) -> Result<Option<CoordTransform>> {
     ))
 }
 
-/// Writes one feature with `values` (None = null field) and an optional geometry.
+/// Writes one feature with `values` (None = null field), its fid if given (else the layer
+/// numbers it) and an optional geometry.
 fn write_feature(
     layer: &gdal::vector::Layer,
-    geometry: Option<Geometry>,
+    (fid, geometry): (Option<u64>, Option<Geometry>),
     values: &[Option<FieldValue>],
 ) -> Result<()> {
     let mut f = gdal::vector::Feature::new(layer.defn()).map_err(gdal_err("feature"))?;
-    if let Some(g) = geometry {
-        // The feature takes the geometry itself: the crate's `set_geometry` copies it, which
-        // for the largest zones (millions of vertices) cost as much time and memory again.
-        // SAFETY: `into_c_geometry` gives up ownership of a valid geometry handle and
-        // OGR_F_SetGeometryDirectly takes it (the feature frees it), on success or failure.
-        let err =
-            unsafe { gdal_sys::OGR_F_SetGeometryDirectly(f.c_feature(), g.into_c_geometry()) };
-        if err != gdal_sys::OGRErr::OGRERR_NONE {
-            return Err(Error::Runtime(format!(
-                "zone geometry: OGR_F_SetGeometryDirectly failed ({err})"
-            )));
+    let fid = match fid {
+        Some(id) => i64::try_from(id)
+            .map_err(|_| Error::Internal(format!("zone id {id} is past a GeoPackage's fids")))?,
+        None => -1, // OGRNullFID
+    };
+    // The feature takes the geometry itself: the crate's `set_geometry` copies it, which for
+    // the largest zones (millions of vertices) cost as much time and memory again.
+    // SAFETY: `f` is a valid feature; OGR_F_SetFID only stores the number. `into_c_geometry`
+    // gives up ownership of a valid geometry handle and OGR_F_SetGeometryDirectly takes it (the
+    // feature frees it), on success or failure.
+    let err = unsafe {
+        gdal_sys::OGR_F_SetFID(f.c_feature(), fid);
+        match geometry {
+            Some(g) => gdal_sys::OGR_F_SetGeometryDirectly(f.c_feature(), g.into_c_geometry()),
+            None => gdal_sys::OGRErr::OGRERR_NONE,
         }
+    };
+    if err != gdal_sys::OGRErr::OGRERR_NONE {
+        return Err(Error::Runtime(format!(
+            "zone geometry: OGR_F_SetGeometryDirectly failed ({err})"
+        )));
     }
     for (i, v) in values.iter().enumerate() {
         match v {

@@ -454,6 +454,50 @@ pub fn zone_features(path: &Path) -> Vec<String> {
     out
 }
 
+/// A GeoPackage's zones as its tables hold them, for comparing two files row for row: both
+/// layers' features in fid order (fid, fields, geometry as WKB), their feature counts, extents
+/// (GDAL's and `gpkg_contents`') and R-tree rows.
+pub fn gpkg_rows(path: &Path) -> Vec<String> {
+    use gdal::vector::LayerAccess;
+    let ds = gdal::Dataset::open(path).unwrap();
+    let mut out = Vec::new();
+    for name in ["landing_zones", "touchdown"] {
+        let mut l = ds.layer_by_name(name).unwrap();
+        out.push(format!(
+            "{name}: {} features, extent {:?}",
+            l.feature_count(),
+            l.get_extent()
+                .ok()
+                .map(|e| (e.MinX, e.MinY, e.MaxX, e.MaxY))
+        ));
+        for f in l.features() {
+            let fields: Vec<String> = (0..f.field_count())
+                .map(|i| format!("{:?}", f.field(i).unwrap()))
+                .collect();
+            let wkb = f.geometry().map(|g| g.wkb().unwrap());
+            out.push(format!("{name} {:?} {} {wkb:?}", f.fid(), fields.join(",")));
+        }
+        for sql in [
+            format!(
+                "SELECT min_x, min_y, max_x, max_y FROM gpkg_contents WHERE table_name = '{name}'"
+            ),
+            format!("SELECT count(*) FROM rtree_{name}_geom"),
+        ] {
+            let mut r = ds
+                .execute_sql(&sql, None, gdal::vector::sql::Dialect::DEFAULT)
+                .unwrap()
+                .unwrap();
+            for f in r.features() {
+                let v: Vec<String> = (0..f.field_count())
+                    .map(|i| format!("{:?}", f.field(i).unwrap()))
+                    .collect();
+                out.push(format!("{sql}: {}", v.join(",")));
+            }
+        }
+    }
+    out
+}
+
 /// Distance from `p` to the polyline `line`.
 pub fn distance_to_line(p: (f64, f64), line: &[(f64, f64)]) -> f64 {
     line.windows(2)
@@ -601,9 +645,11 @@ pub mod zones {
                 class_keys: &keys,
                 store: s,
                 reused: Default::default(),
+                used: Default::default(),
             }),
             spill,
             tiles_done: Some(&tiles_done),
+            unchanged: None,
         };
         let mut zones = Vec::new();
         zone_pass(&run, &mut |z| {
