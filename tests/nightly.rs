@@ -45,8 +45,19 @@ fn detect_tiled(
     tile: Option<&str>,
     extra: &[&str],
 ) -> std::process::Output {
-    let dsm = sc.join("dsm");
-    let dtm = sc.join("dtm");
+    let a = detect_args(sc, out, state, tile, extra);
+    run(&a.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// The arguments of [`detect_tiled`].
+fn detect_args(
+    sc: &Path,
+    out: &Path,
+    state: Option<&Path>,
+    tile: Option<&str>,
+    extra: &[&str],
+) -> Vec<String> {
+    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
     let mut a = vec![
         "detect",
         "--dsm",
@@ -63,7 +74,7 @@ fn detect_tiled(
         a.extend(["--state", s(st)]);
     }
     a.extend_from_slice(extra);
-    run(&a)
+    a.into_iter().map(String::from).collect()
 }
 
 /// The classes of a clean run (no state) on the current inputs.
@@ -502,18 +513,8 @@ fn kept_zones_rebuild_only_changed_tiles_and_equal_a_clean_run() {
 /// `detect` on the scene with `--state`, tiles of 128 px, and a copy of the published zones
 /// file updated whatever share of it the change reaches (`LANDING_SITES_ZONE_UPDATE_SHARE`).
 fn detect_updating(sc: &Path, out: &Path, st: &Path, extra: &[&str]) -> std::process::Output {
-    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
-    let mut a = vec![
-        "detect",
-        "--dsm",
-        s(&dsm),
-        "--dtm",
-        s(&dtm),
-        "--out",
-        s(out),
-    ];
-    a.extend(["--tile-size", "128", "--state", s(st), "-v"]);
-    a.extend_from_slice(extra);
+    let mut a = detect_args(sc, out, Some(st), Some("128"), extra);
+    a.push("-v".into());
     Command::new(bin())
         .env("LANDING_SITES_ZONE_UPDATE_SHARE", "1")
         .args(&a)

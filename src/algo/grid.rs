@@ -229,6 +229,14 @@ impl TileGrid {
         let c = id.col.checked_add_signed(dc)?;
         (r < self.rows() && c < self.cols()).then_some(TileId { row: r, col: c })
     }
+    /// The indices of the tiles around tile `index` (up to eight; [`AROUND`] order).
+    pub fn around(&self, index: usize) -> impl Iterator<Item = usize> + '_ {
+        let id = self.id(index);
+        AROUND
+            .iter()
+            .filter_map(move |&(dr, dc)| self.neighbour(id, dr, dc))
+            .map(|n| self.index(n))
+    }
 }
 
 #[cfg(test)]
@@ -354,6 +362,19 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_tiles_around_a_tile_are_its_eight_neighbours_inside_the_grid() {
+        let g = TileGrid::new(50, 40, 10).unwrap(); // 5 × 4 tiles
+        let around = |row, col| {
+            let mut a: Vec<usize> = g.around(g.index(TileId { row, col })).collect();
+            a.sort();
+            a
+        };
+        assert_eq!(around(0, 0), vec![1, 5, 6]);
+        assert_eq!(around(1, 1), vec![0, 1, 2, 5, 7, 10, 11, 12]);
+        assert_eq!(around(3, 4), vec![13, 14, 18]);
     }
 
     #[test]

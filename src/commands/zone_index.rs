@@ -13,7 +13,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::algo::grid::{Rect, TileGrid, AROUND};
+use crate::algo::grid::{Rect, TileGrid};
 use crate::algo::tile::{fnv, seal, unseal, DecodeError, Reader};
 use crate::error::Result;
 use crate::io::fingerprint::Fingerprint;
@@ -130,14 +130,7 @@ impl ZoneIndex {
     /// the copy: an interior zone of a changed tile, a zone across seams touching a changed
     /// tile or a neighbour of one), and the share of the published zones' pixels they hold.
     pub fn deleted(&self, grid: &TileGrid, unchanged: &[bool]) -> (Vec<u64>, f64) {
-        let near_change = |i: usize| {
-            let id = grid.id(i);
-            !unchanged[i]
-                || AROUND
-                    .iter()
-                    .filter_map(|&(dr, dc)| grid.neighbour(id, dr, dc))
-                    .any(|n| !unchanged[grid.index(n)])
-        };
+        let near_change = |i: usize| !unchanged[i] || grid.around(i).any(|n| !unchanged[n]);
         let unique = |zones: &mut Vec<IndexZone>| {
             zones.sort_unstable();
             zones.dedup();

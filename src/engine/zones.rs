@@ -519,14 +519,11 @@ type Built = (Joined, Vec<u32>);
 /// neighbours are unchanged.
 fn seam_kept((grid, unchanged): (TileGrid, Option<&[bool]>), tiles: &[u32]) -> bool {
     let Some(u) = unchanged else { return false };
-    tiles.iter().all(|&t| {
-        let id = grid.id(t as usize);
-        u[t as usize]
-            && crate::algo::grid::AROUND
-                .iter()
-                .filter_map(|&(dr, dc)| grid.neighbour(id, dr, dc))
-                .all(|n| u[grid.index(n)])
-    })
+    let t = |t: &u32| *t as usize;
+    tiles
+        .iter()
+        .map(t)
+        .all(|t| u[t] && grid.around(t).all(|n| u[n]))
 }
 
 /// The tiles of a seam zone's parts `nodes`, increasing.

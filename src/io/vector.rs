@@ -134,8 +134,8 @@ pub struct ZonesOutput<'a> {
     /// cache (`io::proj`): the writer's own one is then a clone of it.
     pub transform_made: Option<&'a (dyn Fn() + Sync)>,
     /// Into a copy of the published GeoPackage ([`copy_zones_file`]): the ids of its zones to
-    /// delete (those touching a tile that is not kept: `engine::zones::ZoneRun::kept`); the
-    /// zones the pass marks kept are left as the copy holds them.
+    /// delete (those the run does not keep: `engine::zones::Zone::kept`); the zones the pass
+    /// marks kept are left as the copy holds them.
     pub delete: Option<&'a [u64]>,
 }
 
@@ -152,14 +152,17 @@ pub const GPKG_LARGE_PAGES_PX: u64 = 4_000_000;
 /// is created).
 const GPKG_LARGE_PAGES: &str = "page_size=65536";
 
-/// No rollback journal and no sync of SQLite's own for a GeoPackage in the work directory: the
-/// file is private until it is published, a failed run discards it, and publication syncs it
-/// before renaming it into place (`engine::atomic::Staged`). With SQLite's defaults a rerun's
-/// commit waited for its own sync: 37–71 ms on a 36 Mpx mosaic (docs/PERFORMANCE.md run Z).
+/// No rollback journal and no sync of SQLite's own for the copy of the published GeoPackage a
+/// rerun updates: the copy is private until it is published, a failed run discards it, and
+/// publication syncs it before renaming it into place (`engine::atomic::Staged`). With SQLite's
+/// defaults its commit journalled every page it changed and waited for two syncs: 41.5 ms
+/// against 1.7 ms (200 zones deleted and written again, docs/PERFORMANCE.md run Z). A new
+/// file keeps SQLite's own sync, at its commit on the zones' thread, while the COG may still be
+/// being written.
 const GPKG_PRIVATE: [&str; 2] = ["journal_mode=OFF", "synchronous=OFF"];
 
 /// Deleted rows are not overwritten with zeros (Debian builds SQLite with `secure_delete` on):
-/// deleting a 29 Mpx zone took 149 ms so, 10 ms with `FAST`.
+/// deleting a 29 Mpx zone took 118–149 ms so, 10 ms with `FAST` (docs/PERFORMANCE.md run Z).
 const GPKG_FAST_DELETE: &str = "secure_delete=FAST";
 
 /// Runs `open` with `OGR_SQLITE_PRAGMA` on this thread holding `pragmas` besides the user's own
@@ -225,13 +228,9 @@ pub fn create_zones_file(out: &ZonesOutput<'_>) -> Result<ZonesFile> {
     let driver =
         DriverManager::get_driver_by_name(format.driver()).map_err(gdal_err("zones driver"))?;
     let create = || crate::io::unchecked_options(|| driver.create_vector_only(out.path));
-    let made = match format {
-        ZonesFormat::GeoPackage if out.pixels >= GPKG_LARGE_PAGES_PX => with_pragmas(
-            &[GPKG_PRIVATE[0], GPKG_PRIVATE[1], GPKG_LARGE_PAGES],
-            create,
-        ),
-        ZonesFormat::GeoPackage => with_pragmas(&GPKG_PRIVATE, create),
-        _ => create(),
+    let made = match format == ZonesFormat::GeoPackage && out.pixels >= GPKG_LARGE_PAGES_PX {
+        true => with_pragmas(&[GPKG_LARGE_PAGES], create),
+        false => create(),
     };
     let mut ds = made.map_err(|e| Error::gdal(format!("creating {}", out.path.display()), e))?;
     if format == ZonesFormat::GeoPackage {
@@ -355,12 +354,8 @@ fn delete_zones(ds: &Dataset, ids: &[u64]) -> Result<()> {
     for chunk in ids.chunks(500) {
         let list: Vec<String> = chunk.iter().map(u64::to_string).collect();
         for layer in [ZONES_LAYER, TOUCHDOWN_LAYER] {
-            ds.execute_sql(
-                format!("DELETE FROM \"{layer}\" WHERE fid IN ({})", list.join(",")),
-                None,
-                gdal::vector::sql::Dialect::DEFAULT,
-            )
-            .map_err(gdal_err("deleting the zones that changed"))?;
+            let delete = format!("DELETE FROM \"{layer}\" WHERE fid IN ({})", list.join(","));
+            sql(ds, delete, "deleting the zones that changed")?;
         }
     }
     Ok(())
@@ -380,12 +375,18 @@ fn set_extent(ds: &Dataset, layer: &str, extent: Extent) -> Result<()> {
         Some([a, b, c, d]) => format!("min_x = {a:?}, min_y = {b:?}, max_x = {c:?}, max_y = {d:?}"),
         None => "min_x = NULL, min_y = NULL, max_x = NULL, max_y = NULL".to_string(),
     };
-    ds.execute_sql(
-        format!("UPDATE gpkg_contents SET {values} WHERE lower(table_name) = lower('{layer}')"),
-        None,
-        gdal::vector::sql::Dialect::DEFAULT,
+    let table = format!("lower(table_name) = lower('{layer}')");
+    sql(
+        ds,
+        format!("UPDATE gpkg_contents SET {values} WHERE {table}"),
+        "setting the zones' extent",
     )
-    .map_err(gdal_err("setting the zones' extent"))?;
+}
+
+/// Runs one SQL statement that returns no rows (`what` names it in an error).
+fn sql(ds: &Dataset, statement: String, what: &str) -> Result<()> {
+    ds.execute_sql(statement, None, gdal::vector::sql::Dialect::DEFAULT)
+        .map_err(gdal_err(what))?;
     Ok(())
 }
 
@@ -470,12 +471,8 @@ fn index_as_written(ds: &Dataset, layers: &[&str]) -> Result<()> {
             .next()
             .map(|f| f.name())
             .unwrap_or_else(|| "geom".to_string());
-        ds.execute_sql(
-            format!("SELECT CreateSpatialIndex('{name}', '{geom}')"),
-            None,
-            gdal::vector::sql::Dialect::DEFAULT,
-        )
-        .map_err(gdal_err("creating the zones' spatial index"))?;
+        let index = format!("SELECT CreateSpatialIndex('{name}', '{geom}')");
+        sql(ds, index, "creating the zones' spatial index")?;
     }
     Ok(())
 }
