@@ -1082,6 +1082,7 @@ fn zones_made_parts(
     let index = m.index.map(|tiles| ZoneIndex {
         file_key,
         published: Fingerprint::default(),
+        digest: 0,
         tiles,
     });
     (Some(m.radii), m.reused, index)
@@ -1125,10 +1126,9 @@ fn zone_file_key(cfg: &RunConfig, georef: &GeoRef, metadata: &[(String, String)]
 /// or none. Failing to keep it costs the next run the whole file, nothing else: a warning.
 fn keep_zone_index(args: &DetectArgs, st: &State, index: Option<ZoneIndex>) {
     let kept = match (index, args.zones.as_ref().filter(|z| is_updatable(z))) {
-        (Some(mut ix), Some(z)) => Fingerprint::of(&paths::canonical(z)).and_then(|f| {
-            ix.published = f;
-            ix.save(st.dir())
-        }),
+        (Some(ix), Some(z)) => ix
+            .of_published(&paths::canonical(z))
+            .and_then(|ix| ix.save(st.dir())),
         _ => ZoneIndex::remove(st.dir()),
     };
     if let Err(e) = kept {

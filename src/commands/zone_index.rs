@@ -47,8 +47,10 @@ pub struct IndexZone {
 pub struct ZoneIndex {
     /// [`file_key`] of the run that wrote it.
     pub file_key: u64,
-    /// The published file as it was once in place: any other file there is not updated.
+    /// The published file as it was once in place, and the XXH3 of its bytes: any other file
+    /// there, or one that does not read back as written, is not updated.
     pub published: Fingerprint,
+    pub digest: u64,
     pub tiles: Vec<IndexTile>,
 }
 
@@ -79,6 +81,13 @@ pub fn file_key(
 
 fn path(state_dir: &Path) -> PathBuf {
     state_dir.join(FILE)
+}
+
+/// The XXH3 of a file's bytes (about 10 ms for a 59 MB GeoPackage in the page cache).
+fn digest(path: &Path) -> Option<u64> {
+    crate::commands::kept_classes::digest(path)
+        .ok()
+        .map(|(_, d)| d)
 }
 
 impl ZoneIndex {
@@ -114,6 +123,16 @@ impl ZoneIndex {
             && gt[2] == 0.0
             && gt[4] == 0.0
             && Fingerprint::of(published).is_ok_and(|f| f == self.published)
+            && digest(published).is_some_and(|d| d == self.digest)
+    }
+
+    /// This index for the file now at `published` (fingerprint and XXH3 of its bytes).
+    pub fn of_published(mut self, published: &Path) -> Result<ZoneIndex> {
+        self.published = Fingerprint::of(published)?;
+        self.digest = digest(published).ok_or_else(|| {
+            crate::Error::Runtime(format!("reading {} back failed", published.display()))
+        })?;
+        Ok(self)
     }
 
     /// Per tile, whether it has the key of the index (`key(index, depends)` gives this run's
@@ -165,6 +184,7 @@ impl ZoneIndex {
             p.ctime_ns as u64,
             (p.ctime_ns >> 64) as u64,
             p.ino,
+            self.digest,
             self.tiles.len() as u64,
         ];
         for t in &self.tiles {
@@ -185,7 +205,7 @@ impl ZoneIndex {
     fn decode(bytes: &[u8]) -> std::result::Result<ZoneIndex, DecodeError> {
         let b = unseal(MAGIC, bytes)?;
         let mut r = Reader { b: &b, at: 0 };
-        let h = r.u64s(8)?;
+        let h = r.u64s(9)?;
         let wide = |lo: u64, hi: u64| i128::from(lo) | i128::from(hi as i64) << 64;
         let published = Fingerprint {
             len: h[1],
@@ -193,7 +213,7 @@ impl ZoneIndex {
             ctime_ns: wide(h[4], h[5]),
             ino: h[6],
         };
-        let n = usize::try_from(h[7]).map_err(|_| DecodeError::Malformed("tiles"))?;
+        let n = usize::try_from(h[8]).map_err(|_| DecodeError::Malformed("tiles"))?;
         let mut tiles = Vec::new();
         for _ in 0..n {
             let t = r.u64s(6)?;
@@ -229,6 +249,7 @@ impl ZoneIndex {
         Ok(ZoneIndex {
             file_key: h[0],
             published,
+            digest: h[7],
             tiles,
         })
     }
@@ -247,6 +268,7 @@ mod tests {
                 ctime_ns: 1 << 70,
                 ino: 9,
             },
+            digest: 11,
             tiles: (0..grid.len())
                 .map(|i| IndexTile {
                     depends: Rect {
@@ -286,6 +308,31 @@ mod tests {
         ZoneIndex::remove(dir.path()).unwrap();
         ZoneIndex::remove(dir.path()).unwrap();
         assert_eq!(ZoneIndex::load(dir.path()), None);
+    }
+
+    /// The file an index was written for is updated; another file, one whose bytes no longer
+    /// read back as they were (even under the same fingerprint), another run's key, another
+    /// grid or a rotated geotransform: not.
+    #[test]
+    fn only_the_file_written_for_reading_back_the_same_is_updated() {
+        let grid = TileGrid::new(40, 30, 10).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("z.gpkg");
+        std::fs::write(&f, b"the zones as published").unwrap();
+        let gt = [0.0, 1.0, 0.0, 0.0, 0.0, -1.0];
+        let ix = index(&grid).of_published(&f).unwrap();
+        assert!(ix.updates(&f, 7, &grid, &gt));
+        assert!(!ix.updates(&f, 8, &grid, &gt), "another key");
+        assert!(!ix.updates(&f, 7, &TileGrid::new(40, 30, 20).unwrap(), &gt));
+        assert!(!ix.updates(&f, 7, &grid, &[0.0, 1.0, 0.1, 0.0, 0.0, -1.0]));
+        assert!(!ix.updates(&dir.path().join("other.gpkg"), 7, &grid, &gt));
+        std::fs::write(&f, b"the zones as published!").unwrap();
+        assert!(!ix.updates(&f, 7, &grid, &gt), "another fingerprint");
+        // Damaged in place with the fingerprint it was published with (bit rot): its bytes.
+        std::fs::write(&f, b"the zones as publisheD").unwrap();
+        let mut same_print = ix.clone();
+        same_print.published = Fingerprint::of(&f).unwrap();
+        assert!(!same_print.updates(&f, 7, &grid, &gt), "bytes changed");
     }
 
     /// One tile's key changed: its zones are deleted, and the zones across seams of its eight
