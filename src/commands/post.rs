@@ -141,8 +141,8 @@ pub fn write_zones(
         }
         _ => None,
     };
-    let (kept, delete) = match plan {
-        Some((k, d)) => (Some(k), Some(d)),
+    let (unchanged, delete) = match plan {
+        Some((u, d)) => (Some(u), Some(d)),
         None => (None, None),
     };
     let open_zones = || {
@@ -173,7 +173,7 @@ pub fn write_zones(
                 .unwrap_or(crate::engine::spill::BUDGET),
         )),
         tiles_done,
-        unchanged: kept.as_deref(),
+        unchanged: unchanged.as_deref(),
     };
     let srs = match &georef.srs {
         Some(def) => Some(crate::io::crs::spatial_ref(def)?),
@@ -262,11 +262,10 @@ fn zones_file(
 }
 
 /// The share of the published zones' pixels above which the zones near a change are not
-/// deleted from a copy of the file but the whole file written anew. Deleting a zone costs
-/// SQLite a walk of its blob's pages: a 29 Mpx zone's, 130 ms and 50 ms more to commit, where
-/// writing every zone of that 36 Mpx mosaic took 0.45 s (docs/PERFORMANCE.md run Z); a
-/// zone that large (roads joining every flat field) touches most tiles, so nearly every
-/// change reaches it.
+/// deleted from a copy of the file but the whole file written anew: where nearly every zone is
+/// written again anyway, a copy gains nothing. `synth`'s scenes join nearly all flat ground into
+/// one zone through their roads (98 % of a 36 Mpx mosaic's zone pixels, touching every tile):
+/// its reruns took 748 ms updating a copy, 749 ms writing anew (docs/PERFORMANCE.md run Z).
 pub const MAX_UPDATE_SHARE: f64 = 1.0 / 3.0;
 
 /// Which tiles are unchanged since the published file was written, and which of its zones a
