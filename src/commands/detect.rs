@@ -16,7 +16,7 @@ use crate::algo::params::{CellSize, Params};
 use crate::commands::kept_classes::Keeping;
 use crate::commands::paths;
 use crate::commands::state::{self, fnv, Fingerprint, Manifest, Published, Source, State};
-use crate::commands::zone_index::ZoneIndex;
+use crate::commands::zone_index::{WrittenIndex, ZoneIndex};
 use crate::engine::atomic::Staged;
 use crate::engine::config::{RunConfig, Threads};
 use crate::engine::progress::Mode;
@@ -651,7 +651,7 @@ struct Made {
     zone_features: Option<crate::io::vector::RadiusDistribution>,
     zone_tiles_reused: Option<u64>,
     /// The index of the zones file written, to keep once it is published (`zone_index`).
-    zone_index: Option<ZoneIndex>,
+    zone_index: Option<WrittenIndex>,
     crs: Option<String>,
     cog_seconds: f64,
     preview_seconds: f64,
@@ -1067,24 +1067,19 @@ fn zones_step(
 }
 
 /// What the zones step made: the radii written, the tiles reused, and the index of the file
-/// (of `file_key`; fingerprinted once published).
+/// (of `file_key`).
 fn zones_made_parts(
     made: Option<crate::commands::post::ZonesMade>,
     file_key: u64,
 ) -> (
     Option<crate::io::vector::RadiusDistribution>,
     Option<u64>,
-    Option<ZoneIndex>,
+    Option<WrittenIndex>,
 ) {
     let Some(m) = made else {
         return (None, None, None);
     };
-    let index = m.index.map(|tiles| ZoneIndex {
-        file_key,
-        published: Fingerprint::default(),
-        digest: 0,
-        tiles,
-    });
+    let index = m.index.map(|tiles| WrittenIndex { file_key, tiles });
     (Some(m.radii), m.reused, index)
 }
 
@@ -1124,10 +1119,10 @@ fn zone_file_key(cfg: &RunConfig, georef: &GeoRef, metadata: &[(String, String)]
 
 /// After publication with `--state`: the index of the zones file published (`zone_index`),
 /// or none. Failing to keep it costs the next run the whole file, nothing else: a warning.
-fn keep_zone_index(args: &DetectArgs, st: &State, index: Option<ZoneIndex>) {
+fn keep_zone_index(args: &DetectArgs, st: &State, index: Option<WrittenIndex>) {
     let kept = match (index, args.zones.as_ref().filter(|z| is_updatable(z))) {
         (Some(ix), Some(z)) => ix
-            .of_published(&paths::canonical(z))
+            .published_as(&paths::canonical(z))
             .and_then(|ix| ix.save(st.dir())),
         _ => ZoneIndex::remove(st.dir()),
     };

@@ -54,6 +54,28 @@ pub struct ZoneIndex {
     pub tiles: Vec<IndexTile>,
 }
 
+/// The index of a zones file a run wrote, before the file is published: it describes a file
+/// only once that file is in place ([`WrittenIndex::published_as`]).
+pub struct WrittenIndex {
+    pub file_key: u64,
+    pub tiles: Vec<IndexTile>,
+}
+
+impl WrittenIndex {
+    /// The index of the file now at `published` (its fingerprint and the XXH3 of its bytes).
+    pub fn published_as(self, published: &Path) -> Result<ZoneIndex> {
+        let digest = digest(published).ok_or_else(|| {
+            crate::Error::Runtime(format!("reading {} back failed", published.display()))
+        })?;
+        Ok(ZoneIndex {
+            file_key: self.file_key,
+            published: Fingerprint::of(published)?,
+            digest,
+            tiles: self.tiles,
+        })
+    }
+}
+
 /// What a zones file's features depend on besides the tiles' pieces: the grid, how pixels
 /// land on the map and in WGS 84 (geotransform, CRS, this build of the tool and GDAL, which
 /// names PROJ's), the layers' metadata (the run's parameters).
@@ -124,15 +146,6 @@ impl ZoneIndex {
             && gt[4] == 0.0
             && Fingerprint::of(published).is_ok_and(|f| f == self.published)
             && digest(published).is_some_and(|d| d == self.digest)
-    }
-
-    /// This index for the file now at `published` (fingerprint and XXH3 of its bytes).
-    pub fn of_published(mut self, published: &Path) -> Result<ZoneIndex> {
-        self.published = Fingerprint::of(published)?;
-        self.digest = digest(published).ok_or_else(|| {
-            crate::Error::Runtime(format!("reading {} back failed", published.display()))
-        })?;
-        Ok(self)
     }
 
     /// Per tile, whether it has the key of the index (`key(index, depends)` gives this run's
@@ -320,7 +333,8 @@ mod tests {
         let f = dir.path().join("z.gpkg");
         std::fs::write(&f, b"the zones as published").unwrap();
         let gt = [0.0, 1.0, 0.0, 0.0, 0.0, -1.0];
-        let ix = index(&grid).of_published(&f).unwrap();
+        let (file_key, tiles) = (7, index(&grid).tiles);
+        let ix = WrittenIndex { file_key, tiles }.published_as(&f).unwrap();
         assert!(ix.updates(&f, 7, &grid, &gt));
         assert!(!ix.updates(&f, 8, &grid, &gt), "another key");
         assert!(!ix.updates(&f, 7, &TileGrid::new(40, 30, 20).unwrap(), &gt));

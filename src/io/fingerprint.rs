@@ -7,9 +7,7 @@ use crate::error::{Error, Result};
 
 /// What identifies a file's content without reading it: size, modification and change times
 /// (the change time moves on every write and cannot be set back by `touch`), inode.
-#[derive(
-    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub struct Fingerprint {
     pub len: u64,
     pub mtime_ns: i128,
