@@ -513,10 +513,22 @@ fn kept_zones_rebuild_only_changed_tiles_and_equal_a_clean_run() {
 /// `detect` on the scene with `--state`, tiles of 128 px, and a copy of the published zones
 /// file updated whatever share of it the change reaches (`LANDING_SITES_ZONE_UPDATE_SHARE`).
 fn detect_updating(sc: &Path, out: &Path, st: &Path, extra: &[&str]) -> std::process::Output {
-    let mut a = detect_args(sc, out, Some(st), Some("128"), extra);
+    detect_with(&[], sc, out, Some(st), extra)
+}
+
+/// `detect` as [`detect_updating`] (without `--state` when `st` is `None`), with `env` set.
+fn detect_with(
+    env: &[(&str, &str)],
+    sc: &Path,
+    out: &Path,
+    st: Option<&Path>,
+    extra: &[&str],
+) -> std::process::Output {
+    let mut a = detect_args(sc, out, st, Some("128"), extra);
     a.push("-v".into());
     Command::new(bin())
         .env("LANDING_SITES_ZONE_UPDATE_SHARE", "1")
+        .envs(env.iter().copied())
         .args(&a)
         .output()
         .unwrap()
@@ -589,6 +601,31 @@ fn an_updated_zones_file_holds_the_rows_of_a_new_one() {
         assert!(log.contains("updating a copy"), "change {i}: {log}");
         assert_eq!(common::gpkg_rows(&z), new_file(&sc), "change {i}");
     }
+    // PROJ gives another transformation to WGS 84 (here GDAL's approximate transverse
+    // Mercator; in the field a grid installed or another database): the kept zones'
+    // longitudes and latitudes are not this run's, so the file is written anew.
+    let approx = [("OSR_USE_APPROX_TMERC", "YES")];
+    edit(
+        &sc.join("dsm").join("dsm_2_0.tif"),
+        "np.where((y < 20) & (x < 20), a + 4.0, a)",
+    );
+    let o = detect_with(&approx, &sc, &out, Some(&st), &zones);
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() && !log.contains("updating a copy"),
+        "{log}"
+    );
+    assert!(log.contains("longitudes and latitudes"), "{log}");
+    let d = tempfile::tempdir().unwrap();
+    let cz = d.path().join("clean.gpkg");
+    let clean = ["--zones", s(&cz), "--min-area", "4"];
+    let o = detect_with(&approx, &sc, &d.path().join("c.tif"), None, &clean);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        common::gpkg_rows(&z),
+        common::gpkg_rows(&cz),
+        "another transformation"
+    );
     // Someone deletes a zone from the published file: it is written anew, with that zone.
     sh(
         "/usr/bin/python3",

@@ -141,6 +141,25 @@ pub fn write_zones(
         }
         _ => None,
     };
+    let srs = match &georef.srs {
+        Some(def) => Some(crate::io::crs::spatial_ref(def)?),
+        None => None,
+    };
+    let made = |p: &crate::io::proj::ProjThread, def: &str| p.wait_transform(def);
+    let transform_made = match (proj, &georef.srs) {
+        (Some(p), Some(def)) => Some(move || made(p, def)),
+        _ => None,
+    };
+    let transform_made = transform_made.as_ref().map(|f| f as &(dyn Fn() + Sync));
+    let published = update
+        .filter(|_| plan.is_some())
+        .map(|u| u.published.as_path());
+    let (file, plan) = zones_file(
+        ahead,
+        (published, plan),
+        out,
+        (srs.as_ref(), transform_made),
+    )?;
     let (unchanged, delete) = match plan {
         Some((u, d)) => (Some(u), Some(d)),
         None => (None, None),
@@ -175,28 +194,15 @@ pub fn write_zones(
         tiles_done,
         unchanged: unchanged.as_deref(),
     };
-    let srs = match &georef.srs {
-        Some(def) => Some(crate::io::crs::spatial_ref(def)?),
-        None => None,
-    };
-    let made = |p: &crate::io::proj::ProjThread, def: &str| p.wait_transform(def);
-    let transform_made = match (proj, &georef.srs) {
-        (Some(p), Some(def)) => Some(move || made(p, def)),
-        _ => None,
-    };
     let output = crate::io::vector::ZonesOutput {
         path: out,
         geo_transform: georef.geo_transform,
         srs: srs.as_ref(),
         metadata,
         pixels: (cfg.grid.width() * cfg.grid.height()) as u64,
-        transform_made: transform_made.as_ref().map(|f| f as &(dyn Fn() + Sync)),
+        transform_made,
         delete: delete.as_deref(),
     };
-    let published = update
-        .filter(|_| delete.is_some())
-        .map(|u| u.published.as_path());
-    let file = zones_file(ahead, published, out)?;
     let written = match file {
         Some(file) => crate::io::vector::write_zones_into(file, &output, &run)?,
         None => crate::io::vector::write_zones(&output, &run)?,
@@ -242,23 +248,46 @@ fn index_tiles(
     )
 }
 
-/// The file the zones go into at `out`: a copy of the `published` one to update, or the new
-/// one made ahead, or (`None`) one to make now.
+/// What [`update_plan`] decided: the tiles unchanged, the zones to delete.
+type UpdatePlan = Option<(Vec<bool>, Vec<u64>)>;
+
+/// The file the zones go into at `out`, and the plan it is updated by: a copy of the
+/// `published` one to update by `plan`, unless its kept zones' longitudes and latitudes are
+/// not this run's (`vector::lonlat_agree`, with `wgs84`: the CRS and the wait for the PROJ
+/// thread's transformation); else the new one made ahead, or (`None`) one to make now.
 fn zones_file(
     ahead: Option<crate::io::vector::ZonesAhead>,
-    published: Option<&Path>,
+    (published, plan): (Option<&Path>, UpdatePlan),
     out: &Path,
-) -> Result<Option<crate::io::vector::ZonesFile>> {
-    let Some(p) = published else {
-        return ahead.transpose();
+    wgs84: (
+        Option<&gdal::spatial_ref::SpatialRef>,
+        Option<&(dyn Fn() + Sync)>,
+    ),
+) -> Result<(Option<crate::io::vector::ZonesFile>, UpdatePlan)> {
+    let (Some(p), Some(plan)) = (published, plan) else {
+        return Ok((ahead.transpose()?, None));
+    };
+    let remove = |out: &Path| {
+        std::fs::remove_file(out)
+            .map_err(|e| crate::Error::io(format!("removing {}", out.display()), e))
     };
     // The new file made ahead is not needed.
     if let Some(Ok(file)) = ahead {
         drop(file);
-        std::fs::remove_file(out)
-            .map_err(|e| crate::Error::io(format!("removing {}", out.display()), e))?;
+        remove(out)?;
     }
-    crate::io::vector::copy_zones_file(p, out).map(Some)
+    let copy = crate::io::vector::copy_zones_file(p, out)?;
+    if crate::io::vector::lonlat_agree(&copy, wgs84.0, wgs84.1)? {
+        log::info!("zones: updating a copy of {}", p.display());
+        return Ok((Some(copy), Some(plan)));
+    }
+    log::info!(
+        "zones: written anew: the published touchdown points' longitudes and latitudes are not \
+         this run's (PROJ chose another transformation to WGS 84)"
+    );
+    drop(copy);
+    remove(out)?;
+    Ok((None, None))
 }
 
 /// The share of the published zones' pixels above which the zones near a change are not
@@ -299,10 +328,10 @@ fn update_plan(
         return None;
     }
     log::info!(
-        "zones: updating a copy of {}: {n} of {} tiles unchanged, {} zones ({:.1} % of their \
-         pixels) deleted",
-        u.published.display(),
+        "zones: {n} of {} tiles unchanged since {} was published: {} of its zones ({:.1} % of \
+         their pixels) to delete",
         unchanged.len(),
+        u.published.display(),
         delete.len(),
         share * 100.0
     );

@@ -348,6 +348,52 @@ pub fn write_zones_into<Z: ZoneSource>(
     })
 }
 
+/// Whether the copy's kept zones have the longitudes and latitudes this run would write: every
+/// touchdown point of `file` (a copy, [`copy_zones_file`]) transforms to the `lon`, `lat` it
+/// holds, to the bit, with this run's transformation to WGS 84. A kept zone's are not computed
+/// again, and PROJ's choice of operation can change under the same GDAL and CRS (a grid
+/// installed, another database); then the file is written anew. `transform_made` as in
+/// [`ZonesOutput`].
+pub fn lonlat_agree(
+    file: &ZonesFile,
+    srs: Option<&SpatialRef>,
+    transform_made: Option<&(dyn Fn() + Sync)>,
+) -> Result<bool> {
+    if let Some(made) = transform_made {
+        made();
+    }
+    let to_wgs84 = wgs84_transform(srs)?;
+    let mut points = file
+        .ds
+        .layer_by_name(TOUCHDOWN_LAYER)
+        .map_err(gdal_err("touchdown layer"))?;
+    let (lon, lat) = (3, 4); // POINT_FIELDS
+    let (mut xs, mut ys, mut held) = (Vec::new(), Vec::new(), Vec::new());
+    for f in points.features() {
+        let Some(g) = f.geometry() else {
+            return Ok(false);
+        };
+        let (x, y, _) = g.get_point(0);
+        xs.push(x);
+        ys.push(y);
+        let field = |i| f.field_as_double(i).map_err(gdal_err("touchdown field"));
+        held.push((field(lon)?, field(lat)?));
+    }
+    let Some(t) = to_wgs84 else {
+        return Ok(held.iter().all(|&h| h == (None, None)));
+    };
+    if xs.is_empty() {
+        return Ok(true);
+    }
+    let mut zs = vec![0.0; xs.len()];
+    t.transform_coords(&mut xs, &mut ys, &mut zs)
+        .map_err(gdal_err("transforming the touchdown points"))?;
+    let same = |(a, b): (f64, f64), h: (Option<f64>, Option<f64>)| {
+        h.0.map(f64::to_bits) == Some(a.to_bits()) && h.1.map(f64::to_bits) == Some(b.to_bits())
+    };
+    Ok(xs.into_iter().zip(ys).zip(held).all(|(p, h)| same(p, h)))
+}
+
 /// Deletes the zones `ids` (their fids) and their touchdown points; SQLite's triggers take
 /// them out of the R-trees.
 fn delete_zones(ds: &Dataset, ids: &[u64]) -> Result<()> {
