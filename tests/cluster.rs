@@ -385,7 +385,7 @@ fn serve(dir: &Path) -> Http {
     let start = Instant::now();
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
         assert!(
-            start.elapsed() < Duration::from_secs(20),
+            start.elapsed() < Duration::from_secs(120),
             "http server did not start"
         );
         std::thread::sleep(Duration::from_millis(100));

@@ -233,44 +233,33 @@ fn a_killed_run_leaves_the_previous_output_and_resumes_to_the_clean_result() {
         .success());
     let full = start.elapsed();
     std::fs::remove_file(t.path().join("timing.tif")).unwrap();
-    let mut reused_total = 0;
-    for (k, frac) in [0.05, 0.2, 0.4, 0.6, 0.8, 0.95].iter().enumerate() {
-        let st = t.path().join(format!("state{k}"));
-        // Kill the same run twice, at an early and a later moment, then let it finish.
-        for f in [frac * 0.5, *frac] {
-            let mut child = Command::new(bin())
-                .args([
-                    "detect",
-                    "--dsm",
-                    s(&sc.join("dsm")),
-                    "--dtm",
-                    s(&sc.join("dtm")),
-                    "--out",
-                    s(&out),
-                    "--tile-size",
-                    "128",
-                    "-q",
-                    "--state",
-                    s(&st),
-                ])
-                .stdout(Stdio::null())
-                .stderr(Stdio::null())
-                .spawn()
-                .unwrap();
-            std::thread::sleep(full.mul_f64(f));
-            let _ = child.kill(); // SIGKILL
-            let _ = child.wait();
-            let now = std::fs::read(&out).unwrap();
-            assert!(
-                now == previous || read_u8(&out).2 == want,
-                "kill at {f:.2}: --out is neither the previous nor the finished output"
-            );
-        }
-        let sj = t.path().join(format!("resume{k}.json"));
-        let o = detect(&sc, &out, Some(&st), &["-q", "--summary", s(&sj)]);
+    let kill_run = |st: &Path| {
+        Command::new(bin())
+            .args([
+                "detect",
+                "--dsm",
+                s(&sc.join("dsm")),
+                "--dtm",
+                s(&sc.join("dtm")),
+                "--out",
+                s(&out),
+                "--tile-size",
+                "128",
+                "-q",
+                "--state",
+                s(st),
+            ])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    let resume = |st: &Path, what: &str| -> u64 {
+        let sj = t.path().join("resume.json");
+        let o = detect(&sc, &out, Some(st), &["-q", "--summary", s(&sj)]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        assert_eq!(read_u8(&out).2, want, "resumed after kills at {frac}");
-        reused_total += summary(&sj)["tiles_reused"].as_u64().unwrap_or(0);
+        assert_eq!(read_u8(&out).2, want, "resumed after {what}");
+        let reused = summary(&sj)["tiles_reused"].as_u64().unwrap_or(0);
         std::fs::remove_file(&sj).unwrap();
         // The resumed run cleaned what the killed ones left beside --out.
         let stray: Vec<String> = listing(t.path())
@@ -280,11 +269,66 @@ fn a_killed_run_leaves_the_previous_output_and_resumes_to_the_clean_result() {
         assert!(stray.is_empty(), "left behind: {stray:?}");
         // restore the previous output for the next round
         std::fs::write(&out, &previous).unwrap();
+        reused
+    };
+    let survived = |what: &str| {
+        let now = std::fs::read(&out).unwrap();
+        assert!(
+            now == previous || read_u8(&out).2 == want,
+            "{what}: --out is neither the previous nor the finished output"
+        );
+    };
+    for (k, frac) in [0.05, 0.2, 0.4, 0.6, 0.8, 0.95].iter().enumerate() {
+        let st = t.path().join(format!("state{k}"));
+        // Kill the same run twice, at an early and a later moment, then let it finish.
+        for f in [frac * 0.5, *frac] {
+            let mut child = kill_run(&st);
+            std::thread::sleep(full.mul_f64(f));
+            let _ = child.kill(); // SIGKILL
+            let _ = child.wait();
+            survived(&format!("kill at {f:.2}"));
+        }
+        resume(&st, &format!("kills at {frac}"));
     }
-    assert!(
-        reused_total > 0,
-        "later kills leave finished tiles that the resumed runs reuse"
-    );
+    // Killed the moment its first tiles are kept (no guess at timing): every tile kept whole
+    // is reused by the resumed run, and only those.
+    let finished_tiles = |st: &Path| {
+        listing(&st.join("tiles"))
+            .into_iter()
+            .filter(|n| n.starts_with("tile-") && n.ends_with(".bin"))
+            .count() as u64
+    };
+    let mut rounds = 0;
+    loop {
+        rounds += 1;
+        let st = t.path().join(format!("state-first{rounds}"));
+        let mut child = kill_run(&st);
+        let finished_alone = loop {
+            if child.try_wait().unwrap().is_some() {
+                break true;
+            }
+            if st.join("tiles").is_dir() && finished_tiles(&st) > 0 {
+                let _ = child.kill();
+                break child.wait().unwrap().success();
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        };
+        survived("kill after the first kept tile");
+        if finished_alone {
+            // The run outpaced the polling: nothing learnt, try again.
+            assert!(rounds < 20, "20 runs finished before a kill could land");
+            std::fs::write(&out, &previous).unwrap();
+            continue;
+        }
+        let kept = finished_tiles(&st);
+        assert!(kept > 0);
+        assert_eq!(
+            resume(&st, "a kill after the first kept tile"),
+            kept,
+            "the resumed run reuses exactly the tiles the killed one kept"
+        );
+        break;
+    }
 }
 
 #[test]
