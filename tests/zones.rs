@@ -364,30 +364,49 @@ fn one_definition_of_a_zone_in_map_file_and_summary() {
         let line = String::from_utf8_lossy(&o.stderr);
         assert!(line.contains(&format!(": {want} landing zones")), "{line}");
         let ds = gdal::Dataset::open(&gpkg).unwrap();
-        // Both layers spatially indexed: one R-tree entry per feature, its bounds the
-        // geometry's (the index is made before the first feature, by triggers).
+        // Both layers spatially indexed: one R-tree entry per feature, exactly the box SQLite
+        // makes of the geometry's bounds (an R-tree filled by SQLite itself from the features,
+        // the GeoPackage standard's statement, is the oracle), and a tree SQLite's own
+        // integrity check passes (the index is packed whole after the features, `gpkg_index`).
         for layer in ["landing_zones", "touchdown"] {
-            let count = |sql: String| -> i64 {
+            let one = |sql: String| -> String {
                 let mut rs = ds
                     .execute_sql(sql, None, gdal::vector::sql::Dialect::DEFAULT)
                     .unwrap()
                     .unwrap();
                 let f = rs.features().next().unwrap();
-                f.field_as_integer64(0).unwrap().unwrap()
+                f.field_as_string(0).unwrap().unwrap()
             };
             let rtree = format!("rtree_{layer}_geom");
-            assert_eq!(count(format!("SELECT count(*) FROM {rtree}")), want as i64);
-            let off = format!(
-                "SELECT count(*) FROM {layer} t LEFT JOIN {rtree} r ON r.id = t.fid \
-                 WHERE r.id IS NULL OR abs(r.minx - ST_MinX(t.geom)) > 1e-3 \
-                 OR abs(r.maxx - ST_MaxX(t.geom)) > 1e-3 OR abs(r.miny - ST_MinY(t.geom)) > 1e-3 \
-                 OR abs(r.maxy - ST_MaxY(t.geom)) > 1e-3"
+            assert_eq!(
+                one(format!("SELECT count(*) FROM {rtree}")),
+                want.to_string()
             );
             assert_eq!(
-                count(off),
-                0,
-                "{layer}: R-tree entries match the geometries"
+                one(format!("SELECT rtreecheck('{rtree}')")),
+                "ok",
+                "{layer}"
             );
+            let oracle = format!("temp.oracle_{layer}");
+            for sql in [
+                format!("CREATE VIRTUAL TABLE {oracle} USING rtree(id, minx, maxx, miny, maxy)"),
+                format!(
+                    "INSERT INTO {oracle} SELECT fid, ST_MinX(geom), ST_MaxX(geom), \
+                     ST_MinY(geom), ST_MaxY(geom) FROM {layer}"
+                ),
+            ] {
+                ds.execute_sql(sql, None, gdal::vector::sql::Dialect::DEFAULT)
+                    .unwrap();
+            }
+            for (a, b) in [(&rtree, &oracle), (&oracle, &rtree)] {
+                assert_eq!(
+                    one(format!(
+                        "SELECT count(*) FROM (SELECT * FROM {a} EXCEPT SELECT * FROM {b})"
+                    )),
+                    "0",
+                    "{layer}: R-tree entries are SQLite's boxes of the geometries"
+                );
+            }
         }
         let mut points = ds.layer_by_name("touchdown").unwrap();
         assert_eq!(points.feature_count() as usize, want);

@@ -19,6 +19,8 @@ pub mod quadtree;
 pub mod radius;
 /// A tile's outermost core pixels, which make its neighbours' halos (`--state` reruns).
 pub mod rim;
+/// An SQLite R*-tree packed whole from its boxes, in SQLite's node format (GeoPackage indexes).
+pub mod rtree;
 /// Window sample types (f32 for Float32 inputs, f64 otherwise).
 pub mod sample;
 /// Horn's 3×3 slope kernel.

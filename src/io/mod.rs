@@ -15,6 +15,8 @@ pub mod crs;
 pub mod exclude;
 /// Size, times and inode: what says a file changed, without reading it.
 pub mod fingerprint;
+/// A new GeoPackage's R-trees written whole after its features, not box by box by SQLite.
+pub(crate) mod gpkg_index;
 /// A digest of what a TIFF's directories say, block tables aside (the kept VRT's check).
 pub(crate) mod header;
 /// The first image directory of a TIFF, read from its own bytes (for the direct reader).

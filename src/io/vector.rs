@@ -5,6 +5,7 @@
 
 use std::path::Path;
 
+use crate::algo::rtree::Entry;
 use gdal::spatial_ref::{AxisMappingStrategy, CoordTransform, SpatialRef};
 use gdal::vector::{
     FieldValue, Geometry, LayerAccess, LayerOptions, OGRFieldType, OGRwkbGeometryType,
@@ -199,6 +200,8 @@ pub struct ZonesFile {
     path: std::path::PathBuf,
     /// A copy of the published file, opened for update ([`copy_zones_file`]).
     copy: bool,
+    /// A new GeoPackage's R-trees, filled once its features are in (`io::gpkg_index`).
+    index_later: Vec<crate::io::gpkg_index::IndexLater>,
 }
 
 /// What writing the zones gave: the radii of all of them, the zones touching each tile (id
@@ -233,27 +236,29 @@ pub fn create_zones_file(out: &ZonesOutput<'_>) -> Result<ZonesFile> {
         false => create(),
     };
     let mut ds = made.map_err(|e| Error::gdal(format!("creating {}", out.path.display()), e))?;
-    if format == ZonesFormat::GeoPackage {
+    let index_later = if format == ZonesFormat::GeoPackage {
         // One transaction for the tables: in autocommit the layers' tables, metadata and
         // R-trees were ~20 transactions (0.02 s of a rerun, by `strace -tt`).
         let mut txn = ds
             .start_transaction()
             .map_err(gdal_err("starting the zones transaction"))?;
-        create_layers(&mut txn, out, format)?;
+        let later = create_layers(&mut txn, out, format)?;
         txn.commit().map_err(|e| {
             Error::Runtime(format!(
                 "creating the zones layers failed: {e}: {}",
                 crate::io::last_gdal_message()
             ))
         })?;
+        later
     } else {
-        create_layers(&mut ds, out, format)?;
-    }
+        create_layers(&mut ds, out, format)?
+    };
     Ok(ZonesFile {
         ds,
         format,
         path: out.path.to_path_buf(),
         copy: false,
+        index_later,
     })
 }
 
@@ -289,6 +294,7 @@ pub fn copy_zones_file(published: &Path, path: &Path) -> Result<ZonesFile> {
         format: ZonesFormat::GeoPackage,
         path: path.to_path_buf(),
         copy: true,
+        index_later: Vec::new(),
     })
 }
 
@@ -303,6 +309,7 @@ pub fn write_zones_into<Z: ZoneSource>(
         format,
         path,
         copy,
+        index_later,
     } = file;
     if path != out.path {
         return Err(Error::Internal(format!(
@@ -325,7 +332,8 @@ pub fn write_zones_into<Z: ZoneSource>(
         if let Some(ids) = out.delete {
             delete_zones(&txn, ids)?;
         }
-        let written = write_features(&txn, out, run, true)?;
+        let mut written = write_features(&txn, out, run, (true, !index_later.is_empty()))?;
+        fill_indexes(&txn, &index_later, &mut written)?;
         txn.commit().map_err(|e| {
             Error::Runtime(format!(
                 "committing the zones failed: {e}: {}",
@@ -339,13 +347,34 @@ pub fn write_zones_into<Z: ZoneSource>(
         }
         written
     } else {
-        write_features(&ds, out, run, false)?
+        write_features(&ds, out, run, (false, false))?
     };
     ds.close().map_err(gdal_err("closing the zones file"))?;
     Ok(ZonesWritten {
         radii: distribution(written.radii),
         zones_by_tile: written.zones_by_tile,
     })
+}
+
+/// Fills each R-tree left for the end (`io::gpkg_index`): packed from the boxes kept as the
+/// features were written, or by SQLite from the features when there were too many to keep.
+fn fill_indexes(
+    ds: &Dataset,
+    later: &[crate::io::gpkg_index::IndexLater],
+    written: &mut Written,
+) -> Result<()> {
+    use crate::io::gpkg_index::{fill, fill_by_sqlite, MAX_PACKED};
+    for l in later {
+        let boxes = match l.layer() {
+            ZONES_LAYER => std::mem::take(&mut written.boxes[0]),
+            _ => std::mem::take(&mut written.boxes[1]),
+        };
+        match boxes.len() > MAX_PACKED {
+            true => fill_by_sqlite(ds, l)?,
+            false => fill(ds, l, boxes)?,
+        }
+    }
+    Ok(())
 }
 
 /// Whether the copy's kept zones have the longitudes and latitudes this run would write: every
@@ -468,7 +497,11 @@ pub fn zones_file_ahead(
 }
 
 /// The zones layer, and in a GeoPackage the touchdown layer, with their fields and metadata.
-fn create_layers(ds: &mut Dataset, out: &ZonesOutput<'_>, format: ZonesFormat) -> Result<()> {
+fn create_layers(
+    ds: &mut Dataset,
+    out: &ZonesOutput<'_>,
+    format: ZonesFormat,
+) -> Result<Vec<crate::io::gpkg_index::IndexLater>> {
     let layer_opts: &[&str] = match format {
         ZonesFormat::GeoJson => &["RFC7946=YES", "WRITE_NAME=NO"],
         ZonesFormat::FlatGeobuf => &["SPATIAL_INDEX=YES"],
@@ -499,14 +532,17 @@ fn create_layers(ds: &mut Dataset, out: &ZonesOutput<'_>, format: ZonesFormat) -
             .map_err(gdal_err("touchdown fields"))?;
         set_layer_metadata(&mut tl, out.metadata)?;
         index_as_written(ds, &[ZONES_LAYER, TOUCHDOWN_LAYER])?;
+        return crate::io::gpkg_index::defer(ds, &[ZONES_LAYER, TOUCHDOWN_LAYER]);
     }
-    Ok(())
+    Ok(Vec::new())
 }
 
-/// Creates each GeoPackage layer's R-tree spatial index while the layer is still empty, so that
-/// SQLite's triggers index each feature as it is inserted, from the envelope in its geometry's
-/// header. GDAL's default defers the index to the close, which then reads every geometry back
-/// (0.07 s of a 31 MB file whose largest zone alone has 1.8 M vertices).
+/// Creates each GeoPackage layer's R-tree spatial index while the layer is still empty: GDAL
+/// makes its table, triggers and `gpkg_extensions` entry as for any indexed layer. A new file's
+/// trees are then filled whole once the features are in (`io::gpkg_index`), a copy's kept by
+/// the triggers. GDAL's default defers the index to the close, which then reads every geometry
+/// back (0.07 s of a 31 MB file whose largest zone alone has 1.8 M vertices) and inserts the
+/// boxes one by one.
 fn index_as_written(ds: &Dataset, layers: &[&str]) -> Result<()> {
     for name in layers {
         let geom = ds
@@ -540,6 +576,9 @@ struct Written {
     zones_by_tile: Vec<Vec<(u64, u64, bool)>>,
     zones_extent: Extent,
     points_extent: Extent,
+    /// Each written feature's R-tree box, zones then points (when the R-trees are filled at
+    /// the end), until [`gpkg_index::MAX_PACKED`](crate::io::gpkg_index::MAX_PACKED).
+    boxes: [Vec<Entry>; 2],
 }
 
 /// The zones pass, each finished zone written as a feature (and a touchdown point) unless it
@@ -549,7 +588,7 @@ fn write_features<Z: ZoneSource>(
     ds: &Dataset,
     out: &ZonesOutput<'_>,
     run: &ZoneRun<'_, Z>,
-    touchdown: bool,
+    (touchdown, keep_boxes): (bool, bool),
 ) -> Result<Written> {
     let gt = out.geo_transform;
     let zones = ds
@@ -563,8 +602,7 @@ fn write_features<Z: ZoneSource>(
     } else {
         None
     };
-    // Made at the first zone: the zones' tiles run meanwhile, and a transformation being
-    // made on another thread (`transform_made`) is more likely done.
+    // Made at the first zone ([`lon_lat`]).
     let mut to_wgs84: Option<Option<CoordTransform>> = None;
     let at = |col: f64, row: f64| {
         (
@@ -578,6 +616,13 @@ fn write_features<Z: ZoneSource>(
         zones_by_tile: vec![Vec::new(); run.grid.len()],
         zones_extent: None,
         points_extent: None,
+        boxes: [Vec::new(), Vec::new()],
+    };
+    let keep = |w: &mut Written, layer: usize, id: u64, b: [f64; 4]| {
+        let held = &mut w.boxes[layer];
+        if keep_boxes && held.len() <= crate::io::gpkg_index::MAX_PACKED {
+            held.push(Entry::new(id as i64, b));
+        }
     };
     // The fid is the zone's id in a GeoPackage (FlatGeobuf and GeoJSON number their own).
     let fid = |id: u64| touchdown.then_some(id);
@@ -614,21 +659,7 @@ fn write_features<Z: ZoneSource>(
             z.sum_col / z.pixels as f64 + 0.5,
             z.sum_row / z.pixels as f64 + 0.5,
         );
-        if to_wgs84.is_none() {
-            if let Some(made) = out.transform_made {
-                made();
-            }
-            to_wgs84 = Some(wgs84_transform(out.srs)?);
-        }
-        let (lon, lat) = match to_wgs84.as_ref().and_then(Option::as_ref) {
-            Some(t) => {
-                let (mut xs, mut ys, mut zs) = ([tx], [ty], [0.0]);
-                t.transform_coords(&mut xs, &mut ys, &mut zs)
-                    .map_err(gdal_err("transforming a touchdown point"))?;
-                (Some(xs[0]), Some(ys[0]))
-            }
-            None => (None, None),
-        };
+        let (lon, lat) = lon_lat(&mut to_wgs84, out, (tx, ty))?;
         let area = z.pixels as f64 * cell_area;
         let id = Some(FieldValue::Integer64Value(zone.id as i64));
         let values = [
@@ -647,6 +678,8 @@ fn write_features<Z: ZoneSource>(
         ];
         let geometry = Geometry::from_wkb(&wkb).map_err(gdal_err("zone geometry"))?;
         drop(wkb);
+        let e = geometry.envelope();
+        keep(&mut w, 0, zone.id, [e.MinX, e.MaxX, e.MinY, e.MaxY]);
         write_feature(&zones, (fid(zone.id), Some(geometry)), &values)?;
         if let Some(points) = &points {
             let mut p = Geometry::empty(OGRwkbGeometryType::wkbPoint)
@@ -660,10 +693,36 @@ fn write_features<Z: ZoneSource>(
                 lat.map(FieldValue::RealValue),
             ];
             write_feature(points, (fid(zone.id), Some(p)), &values)?;
+            keep(&mut w, 1, zone.id, [tx, tx, ty, ty]);
         }
         Ok(())
     })?;
     Ok(w)
+}
+
+/// The longitude and latitude of `(x, y)`, none without a CRS; the transformation is made at
+/// the first point (the zones' tiles run meanwhile, and one being made on another thread,
+/// `transform_made`, is then more likely done).
+fn lon_lat(
+    to_wgs84: &mut Option<Option<CoordTransform>>,
+    out: &ZonesOutput<'_>,
+    (x, y): (f64, f64),
+) -> Result<(Option<f64>, Option<f64>)> {
+    if to_wgs84.is_none() {
+        if let Some(made) = out.transform_made {
+            made();
+        }
+        *to_wgs84 = Some(wgs84_transform(out.srs)?);
+    }
+    Ok(match to_wgs84.as_ref().and_then(Option::as_ref) {
+        Some(t) => {
+            let (mut xs, mut ys, mut zs) = ([x], [y], [0.0]);
+            t.transform_coords(&mut xs, &mut ys, &mut zs)
+                .map_err(gdal_err("transforming a touchdown point"))?;
+            (Some(xs[0]), Some(ys[0]))
+        }
+        None => (None, None),
+    })
 }
 
 /// Makes and drops the transformation from the CRS `definition` to WGS 84: GDAL keeps a

@@ -482,6 +482,8 @@ pub fn gpkg_rows(path: &Path) -> Vec<String> {
                 "SELECT min_x, min_y, max_x, max_y FROM gpkg_contents WHERE table_name = '{name}'"
             ),
             format!("SELECT count(*) FROM rtree_{name}_geom"),
+            format!("SELECT rtreecheck('rtree_{name}_geom')"),
+            format!("SELECT * FROM rtree_{name}_geom ORDER BY id"),
         ] {
             let mut r = ds
                 .execute_sql(&sql, None, gdal::vector::sql::Dialect::DEFAULT)
