@@ -54,20 +54,25 @@ fn run(ds: &Dataset, statement: String) -> Result<()> {
     Ok(())
 }
 
+/// The name of `layer`'s geometry column (GDAL's default, `geom`, if it has none).
+pub fn geometry_column(ds: &Dataset, layer: &str) -> Result<String> {
+    Ok(ds
+        .layer_by_name(layer)
+        .map_err(gdal_err("zones layer"))?
+        .defn()
+        .geom_fields()
+        .next()
+        .map(|f| f.name())
+        .unwrap_or_else(|| "geom".to_string()))
+}
+
 /// Takes out the R-tree triggers of each of `layers` (their index just made, empty), keeping
 /// their SQL for [`fill`]. A layer whose triggers are not found is left as it is (SQLite
 /// then indexes its features one by one).
 pub fn defer(ds: &Dataset, layers: &[&'static str]) -> Result<Vec<IndexLater>> {
     let mut later = Vec::new();
     for &layer in layers {
-        let geom = ds
-            .layer_by_name(layer)
-            .map_err(gdal_err("zones layer"))?
-            .defn()
-            .geom_fields()
-            .next()
-            .map(|f| f.name())
-            .unwrap_or_else(|| "geom".to_string());
+        let geom = geometry_column(ds, layer)?;
         let rtree = format!("rtree_{layer}_{geom}");
         let of = format!(
             "FROM sqlite_master WHERE type = 'trigger' AND tbl_name = '{layer}' \
@@ -142,8 +147,8 @@ fn restore_triggers(ds: &Dataset, later: &IndexLater) -> Result<()> {
 }
 
 /// The most boxes of one layer held in memory to be packed (24 bytes each, about three
-/// copies at once while packing: 0.15 GB); beyond, [`fill_by_sqlite`].
-pub const MAX_PACKED: usize = 2_000_000;
+/// copies at once while packing: 72 MB); beyond, [`fill_by_sqlite`].
+pub const MAX_PACKED: usize = 1_000_000;
 
 /// Writes `entries` (one per feature of the layer) as `later`'s R-tree, then puts its
 /// triggers back.
@@ -159,9 +164,11 @@ pub fn fill(ds: &Dataset, later: &IndexLater, entries: Vec<Entry>) -> Result<()>
         .ok_or_else(|| Error::Internal(format!("{rtree}: no root node to size the tree by")))?;
     let empty = column(ds, format!("SELECT count(*) FROM \"{rtree}_rowid\""))?;
     if empty.first().map(String::as_str) != Some("0") {
-        return Err(Error::Internal(format!(
-            "{rtree}: filled while the features were written"
-        )));
+        // Another GDAL put boxes in after all: what it holds is not known to be all of
+        // them, so SQLite's own fill from the features, from an empty tree.
+        log::debug!("{rtree}: boxes inserted while the features were written; filled again");
+        run(ds, format!("DELETE FROM \"{rtree}\""))?;
+        return fill_by_sqlite(ds, later);
     }
     let Packed {
         nodes,
@@ -227,10 +234,18 @@ mod tests {
         run(ds, "DROP TABLE temp.oracle".into()).unwrap();
     }
 
-    /// A layer of `n` features, points and boxes at random places, indexed at the end by
-    /// `fill` (or `fill_by_sqlite`); then SQLite keeps the index through inserts and deletes
-    /// (the triggers are back).
-    fn indexed_layer(n: usize, packed: bool) {
+    #[derive(Clone, Copy, PartialEq)]
+    enum Filled {
+        Packed,
+        BySqlite,
+        /// Packed, but boxes (one wrong) were put in the tree while the features went in.
+        AfterOthers,
+    }
+
+    /// A layer of `n` features, points and boxes at random places, indexed at the end as
+    /// `how` says; then SQLite keeps the index through inserts and deletes (the triggers are
+    /// back).
+    fn indexed_layer(n: usize, how: Filled) {
         let t = tempfile::tempdir().unwrap();
         let path = t.path().join("t.gpkg");
         let driver = gdal::DriverManager::get_driver_by_name("GPKG").unwrap();
@@ -283,9 +298,13 @@ mod tests {
         }
         let empty = "SELECT count(*) FROM rtree_pts_geom";
         assert_eq!(one(&txn, empty), "0", "nothing indexed while written");
-        match packed {
-            true => fill(&txn, &later[0], entries).unwrap(),
-            false => fill_by_sqlite(&txn, &later[0]).unwrap(),
+        if how == Filled::AfterOthers {
+            let wrong = "INSERT INTO rtree_pts_geom VALUES (1, -1e9, -1e9, -1e9, -1e9)";
+            run(&txn, wrong.into()).unwrap();
+        }
+        match how {
+            Filled::BySqlite => fill_by_sqlite(&txn, &later[0]).unwrap(),
+            _ => fill(&txn, &later[0], entries).unwrap(),
         }
         txn.commit().unwrap();
         assert_eq!(one(&ds, triggers), before, "the triggers are back");
@@ -305,8 +324,9 @@ mod tests {
     #[test]
     fn packed_r_trees_are_sqlites_own_and_stay_maintainable() {
         for n in [0, 1, 51, 52, 700, 2700, 6000] {
-            indexed_layer(n, true);
+            indexed_layer(n, Filled::Packed);
         }
-        indexed_layer(700, false);
+        indexed_layer(700, Filled::BySqlite);
+        indexed_layer(700, Filled::AfterOthers);
     }
 }

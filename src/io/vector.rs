@@ -545,14 +545,7 @@ fn create_layers(
 /// boxes one by one.
 fn index_as_written(ds: &Dataset, layers: &[&str]) -> Result<()> {
     for name in layers {
-        let geom = ds
-            .layer_by_name(name)
-            .map_err(gdal_err("zones layer"))?
-            .defn()
-            .geom_fields()
-            .next()
-            .map(|f| f.name())
-            .unwrap_or_else(|| "geom".to_string());
+        let geom = crate::io::gpkg_index::geometry_column(ds, name)?;
         let index = format!("SELECT CreateSpatialIndex('{name}', '{geom}')");
         sql(ds, index, "creating the zones' spatial index")?;
     }
