@@ -209,6 +209,10 @@ pub fn pack(mut entries: Vec<Entry>, node_size: usize) -> Packed {
             out.nodes.push((me, node_blob(node_size, d, &cells)));
         }
     }
+    // In key order, SQLite appends to its tables instead of inserting all over them: 36 000
+    // `_rowid` rows in 59 ms against 77 ms shuffled (in memory, 2000 rows per `INSERT`).
+    out.rowids.sort_unstable();
+    out.parents.sort_unstable();
     out
 }
 
