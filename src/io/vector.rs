@@ -367,7 +367,12 @@ fn fill_indexes(
     for l in later {
         let boxes = match l.layer() {
             ZONES_LAYER => std::mem::take(&mut written.boxes[0]),
-            _ => std::mem::take(&mut written.boxes[1]),
+            TOUCHDOWN_LAYER => std::mem::take(&mut written.boxes[1]),
+            other => {
+                return Err(Error::Internal(format!(
+                    "no boxes kept for the layer {other}"
+                )))
+            }
         };
         match boxes.len() > MAX_PACKED {
             true => fill_by_sqlite(ds, l)?,
@@ -611,10 +616,11 @@ fn write_features<Z: ZoneSource>(
         points_extent: None,
         boxes: [Vec::new(), Vec::new()],
     };
-    let keep = |w: &mut Written, layer: usize, id: u64, b: [f64; 4]| {
+    // `b` gives the box (min x, max x, min y, max y) only when one is kept.
+    let keep = |w: &mut Written, layer: usize, id: u64, b: &dyn Fn() -> [f64; 4]| {
         let held = &mut w.boxes[layer];
         if keep_boxes && held.len() <= crate::io::gpkg_index::MAX_PACKED {
-            held.push(Entry::new(id as i64, b));
+            held.push(Entry::new(id as i64, b()));
         }
     };
     // The fid is the zone's id in a GeoPackage (FlatGeobuf and GeoJSON number their own).
@@ -671,8 +677,10 @@ fn write_features<Z: ZoneSource>(
         ];
         let geometry = Geometry::from_wkb(&wkb).map_err(gdal_err("zone geometry"))?;
         drop(wkb);
-        let e = geometry.envelope();
-        keep(&mut w, 0, zone.id, [e.MinX, e.MaxX, e.MinY, e.MaxY]);
+        keep(&mut w, 0, zone.id, &|| {
+            let e = geometry.envelope();
+            [e.MinX, e.MaxX, e.MinY, e.MaxY]
+        });
         write_feature(&zones, (fid(zone.id), Some(geometry)), &values)?;
         if let Some(points) = &points {
             let mut p = Geometry::empty(OGRwkbGeometryType::wkbPoint)
@@ -686,7 +694,7 @@ fn write_features<Z: ZoneSource>(
                 lat.map(FieldValue::RealValue),
             ];
             write_feature(points, (fid(zone.id), Some(p)), &values)?;
-            keep(&mut w, 1, zone.id, [tx, tx, ty, ty]);
+            keep(&mut w, 1, zone.id, &|| [tx, tx, ty, ty]);
         }
         Ok(())
     })?;
