@@ -235,20 +235,7 @@ fn a_killed_run_leaves_the_previous_output_and_resumes_to_the_clean_result() {
     std::fs::remove_file(t.path().join("timing.tif")).unwrap();
     let kill_run = |st: &Path| {
         Command::new(bin())
-            .args([
-                "detect",
-                "--dsm",
-                s(&sc.join("dsm")),
-                "--dtm",
-                s(&sc.join("dtm")),
-                "--out",
-                s(&out),
-                "--tile-size",
-                "128",
-                "-q",
-                "--state",
-                s(st),
-            ])
+            .args(detect_args(&sc, &out, Some(st), Some("128"), &["-q"]))
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
