@@ -1,5 +1,6 @@
-# Sourced by nightly-ratio.sh and rerun-ab.sh: `edit DZ` raises (or lowers) a block of one DSM
-# file of the scene in `$scene` by DZ metres, in place, through GDAL (Debian's python3-gdal).
+# Sourced by nightly-ratio.sh, nightly-peers.sh and rerun-ab.sh: `edit DZ` raises (or lowers)
+# a block of one DSM file of the scene in `$scene` by DZ metres, in place, through GDAL (Debian's
+# python3-gdal).
 # FILE (default dsm_3_2.tif) and BLOCK (numpy rows, columns; default "300:420, 500:640")
 # choose the file and the block.
 edit() {
