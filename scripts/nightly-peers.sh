@@ -2,10 +2,11 @@
 # A nightly rerun of a small mosaic against what GDAL's own programs take for a part of it, all
 # measured in the same minutes (docs/NIGHTLY.md, "Small mosaics"): for each round, a first run
 # of `detect --zones --state` on a fresh state, a rerun after one change to one source file (as
-# in nightly-ratio.sh), then on the outputs the rerun published: `gdal_translate -of COG` of the COG (the options detect uses),
-# `ogr2ogr` of the GeoPackage, and `gdalinfo` of the changed file (a GDAL process that reads
-# one header). Prints the first run, the medians and the rerun over each peer. Asserts
-# nothing. Needs Debian's python3-gdal for the edit; FILE and BLOCK as for nightly-ratio.sh.
+# in nightly-ratio.sh), then on the outputs the rerun published: `gdal_translate -of COG` of the
+# COG (the options detect uses), `ogr2ogr` of the GeoPackage, and `gdalinfo` of the changed
+# file (a GDAL process that reads one header). Prints the medians and the rerun over each
+# peer; stops at the first command that fails (its time would mean nothing). Asserts nothing.
+# Needs Debian's python3-gdal for the edit; FILE and BLOCK as for nightly-ratio.sh.
 #
 #   scripts/nightly-peers.sh SCENE ROUNDS BIN
 #   e.g. landing-sites synth --out d36 --tiles 6
@@ -20,7 +21,7 @@ trap 'rm -rf "$work"' EXIT
 ms() {
   local t0
   t0=$(date +%s%N)
-  "$@" > /dev/null 2>&1
+  "$@" > /dev/null 2>&1 || { echo "failed: $*" >&2; exit 1; }
   echo $((($(date +%s%N) - t0) / 1000000))
 }
 median() { printf '%s\n' "$@" | sort -n | sed -n "$((($# + 1) / 2))p"; }

@@ -18,7 +18,10 @@ work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 # shellcheck source=edit-block.sh
 . "$(dirname "$0")/edit-block.sh"
-timed() { /usr/bin/time -f "%e" -o "$work/time" "$@" > /dev/null 2>&1; cat "$work/time"; }
+timed() {
+  /usr/bin/time -f "%e" -o "$work/time" "$@" > /dev/null 2>&1 || { echo "failed: $*" >&2; exit 1; }
+  cat "$work/time"
+}
 for _ in $(seq 1 "$rounds"); do
   for bin in "$@"; do
     rm -rf "$work/st" "$work/o.tif" "$work/z.gpkg"

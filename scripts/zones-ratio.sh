@@ -15,7 +15,10 @@ for land in rolling urban mountain; do
   [ -f "$dir/$land/dsm.tif" ] ||
     "$1" synth --out "$dir/$land" --size 8485 8485 --landscape "$land" --seed 11 > /dev/null 2>&1
 done
-timed() { /usr/bin/time -f "%e %M" -o "$dir/time" "$@" > /dev/null 2>&1; cat "$dir/time"; }
+timed() {
+  /usr/bin/time -f "%e %M" -o "$dir/time" "$@" > /dev/null 2>&1 || { echo "failed: $*" >&2; exit 1; }
+  cat "$dir/time"
+}
 median() { printf '%s\n' "$@" | sort -n | sed -n "$(( ($# + 1) / 2 ))p"; }
 for land in rolling urban mountain; do
   declare -A plain=() zones=()

@@ -151,9 +151,20 @@ fn restore_triggers(ds: &Dataset, later: &IndexLater) -> Result<()> {
 pub const MAX_PACKED: usize = 1_000_000;
 
 /// Writes `entries` (one per feature of the layer) as `later`'s R-tree, then puts its
-/// triggers back.
+/// triggers back. Refused (an internal error, so the transaction and the file with it are not
+/// published) when the layer holds another number of features: a tree missing one would hide
+/// that zone from every window query.
 pub fn fill(ds: &Dataset, later: &IndexLater, entries: Vec<Entry>) -> Result<()> {
     let rtree = &later.rtree;
+    let features = column(ds, format!("SELECT count(*) FROM \"{}\"", later.layer))?;
+    if features.first().and_then(|n| n.parse::<usize>().ok()) != Some(entries.len()) {
+        return Err(Error::Internal(format!(
+            "{rtree}: {} boxes for the {} features of {}",
+            entries.len(),
+            features.first().map_or("?", String::as_str),
+            later.layer
+        )));
+    }
     let size = column(
         ds,
         format!("SELECT length(data) FROM \"{rtree}_node\" WHERE nodeno = 1"),
@@ -301,6 +312,14 @@ mod tests {
         if how == Filled::AfterOthers {
             let wrong = "INSERT INTO rtree_pts_geom VALUES (1, -1e9, -1e9, -1e9, -1e9)";
             run(&txn, wrong.into()).unwrap();
+        }
+        if let Some(last) = entries.pop() {
+            // One box short: refused, whatever it would have packed.
+            assert!(
+                fill(&txn, &later[0], entries.clone()).is_err(),
+                "{n} features, one box short"
+            );
+            entries.push(last);
         }
         match how {
             Filled::BySqlite => fill_by_sqlite(&txn, &later[0]).unwrap(),
