@@ -218,6 +218,33 @@ fn a_change_that_keeps_the_file_size_is_still_seen() {
 }
 
 #[test]
+fn a_file_that_now_says_its_heights_are_feet_is_refused_and_nothing_is_published() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "33");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    let zones = t.path().join("z.gpkg");
+    let extra = ["-q", "--zones", s(&zones)];
+    assert!(detect(&sc, &out, Some(&st), &extra).status.success());
+    let before = (std::fs::read(&out).unwrap(), std::fs::read(&zones).unwrap());
+    // Only the band's unit type changes: the pixels and every other tag stay.
+    let tile = sc.join("dsm/dsm_1_2.tif");
+    gdal_edit(&tile, "d.GetRasterBand(1).SetUnitType('ft')");
+    let o = detect(&sc, &out, Some(&st), &extra);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("dsm_1_2.tif declares its heights in feet"),
+        "{err}"
+    );
+    let after = (std::fs::read(&out).unwrap(), std::fs::read(&zones).unwrap());
+    assert!(before == after, "the published map and zones are untouched");
+    // Back in metres, the rerun goes on and equals a clean run.
+    gdal_edit(&tile, "d.GetRasterBand(1).SetUnitType('m')");
+    assert!(detect(&sc, &out, Some(&st), &extra).status.success());
+    assert_eq!(read_u8(&out).2, clean(&sc, &[]));
+}
+
+#[test]
 fn a_killed_run_leaves_the_previous_output_and_resumes_to_the_clean_result() {
     let t = tempfile::tempdir().unwrap();
     let sc = scene(t.path(), "33");

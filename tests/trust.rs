@@ -666,3 +666,93 @@ fn on_a_scene_with_lakes_and_roads_no_landing_pixel_lies_on_water_or_road() {
     );
     assert!(p_roads >= 0.95, "{p_roads}");
 }
+
+/// `gdal_edit.py` (GDAL's own tool) with `args` on `path`.
+fn gdal_edit(path: &Path, args: &[&str]) {
+    let o = std::process::Command::new("gdal_edit.py")
+        .args(args)
+        .arg(path)
+        .output()
+        .expect("gdal_edit.py (gdal-bin)");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn heights_stored_scaled_or_in_feet_are_refused_in_files_and_mosaics() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    let detect = |dsm: &Path, dtm: &Path| {
+        [
+            "detect".to_string(),
+            "--dsm".into(),
+            s(dsm).into(),
+            "--dtm".into(),
+            s(dtm).into(),
+            "--out".into(),
+            s(&out).into(),
+        ]
+    };
+    let refused_pair = |dsm: &Path, dtm: &Path, needle: &str| {
+        let a = detect(dsm, dtm);
+        refused(
+            &a.iter().map(String::as_str).collect::<Vec<_>>(),
+            &outs,
+            needle,
+        )
+    };
+    // Centimetres as GDAL's scale: the raw numbers are a hundred times the heights.
+    let r = read(&dsm);
+    let cm: Vec<f64> = r.values.iter().map(|v| (v * 100.0).round()).collect();
+    let scaled = t.path().join("dsm-cm.tif");
+    write_like(&dsm, &scaled, &cm, false, -999_900.0);
+    gdal_edit(&scaled, &["-scale", "0.01"]);
+    let e = refused_pair(&scaled, &dem, "stores its heights scaled");
+    assert!(e.contains("dsm-cm.tif") && e.contains("-unscale"), "{e}");
+    let offset = t.path().join("dtm-offset.tif");
+    std::fs::copy(&dem, &offset).unwrap();
+    gdal_edit(&offset, &["-offset", "-100"]);
+    refused_pair(&dsm, &offset, "+ -100");
+    // Heights in feet, on either side, and one file of a folder mosaic in US survey feet.
+    let feet = t.path().join("dtm-ft.tif");
+    std::fs::copy(&dem, &feet).unwrap();
+    gdal_edit(&feet, &["-units", "ft"]);
+    let e = refused_pair(&dsm, &feet, "declares its heights in feet");
+    assert!(e.contains("the DTM") && e.contains("0.3048"), "{e}");
+    let tiles = t.path().join("tiles");
+    std::fs::create_dir(&tiles).unwrap();
+    for (name, x) in [("west.tif", 0), ("east.tif", r.w / 2)] {
+        let o = std::process::Command::new("gdal_translate")
+            .args(["-q", "-srcwin", &x.to_string(), "0", &(r.w / 2).to_string()])
+            .arg(r.h.to_string())
+            .arg(&dsm)
+            .arg(tiles.join(name))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let fine = t.path().join("fine.tif");
+    let mut a = detect(&tiles, &dem).to_vec();
+    a[6] = s(&fine).into();
+    run_ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    gdal_edit(&tiles.join("east.tif"), &["-units", "US survey foot"]);
+    let e = refused_pair(&tiles, &dem, "declares its heights in feet");
+    assert!(e.contains("east.tif") && !e.contains("west.tif"), "{e}");
+    // Metres by name pass; a unit type this does not know is a warning, taken as metres.
+    let named = t.path().join("dsm-named.tif");
+    std::fs::copy(&dsm, &named).unwrap();
+    gdal_edit(&named, &["-units", "metre"]);
+    let mut a = detect(&named, &dem).to_vec();
+    a[6] = s(&fine).into();
+    let o = run_ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("unit type"));
+    gdal_edit(&named, &["-units", "elevation"]);
+    let o = run_ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("`elevation`") && err.contains("taken as metres"),
+        "{err}"
+    );
+}

@@ -520,6 +520,21 @@ fn start_proj(args: &DetectArgs, state: Option<&State>) -> Result<Option<ProjThr
     Ok(Some(p))
 }
 
+/// What each model's own name and band say that is worth a warning: a name that says the other
+/// model, a unit type that is not known to be metres.
+fn model_warnings(dsm: &RasterInfo, dtm: &RasterInfo) -> Vec<String> {
+    let names = [dsm, dtm]
+        .into_iter()
+        .filter_map(checks::name_says_other_model);
+    names
+        .chain(
+            [dsm, dtm]
+                .into_iter()
+                .filter_map(|r| r.unit_warning.clone()),
+        )
+        .collect()
+}
+
 /// Runs `detect`. Prints warnings on stderr (unless quiet) and returns the summary.
 pub fn detect(args: &DetectArgs) -> Result<Report> {
     let started = Instant::now();
@@ -563,11 +578,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     )?;
     let (cell, crs_warning) = io::check_pair(&dsm, &dtm)?;
     let mut warnings: Vec<String> = crs_warning.into_iter().chain(srs_warnings).collect();
-    warnings.extend(
-        [&dsm, &dtm]
-            .into_iter()
-            .filter_map(checks::name_says_other_model),
-    );
+    warnings.extend(model_warnings(&dsm, &dtm));
     warnings.iter().for_each(|w| args.warn(w));
     args.check_input(
         Accept::OneSidedCrs,

@@ -1,7 +1,8 @@
 //! Checks for inputs that are wrong but plausible (a map made from them would be confidently
 //! wrong): a DSM with a CRS and a DTM without (or the reverse), a folder or glob whose tiles
 //! overlap (usually a folder holding both models), a file whose name says the other model.
-//! The swapped-models check needs the pixels and is made from pass 1's counts (`detect`).
+//! The swapped-models check needs the pixels and is made from pass 1's counts (`detect`);
+//! the heights' encoding (GDAL's scale, offset and unit type) is checked on every file opened.
 
 use std::path::Path;
 
@@ -123,10 +124,80 @@ pub const SWAP_MAX_SHARE: f64 = 0.10;
 /// See [`swapped_models`].
 pub const SWAP_MIN_SHARE: f64 = 0.01;
 
+/// What a band's GDAL scale, offset and unit type say of its values as heights in metres, for
+/// `what` (a model or one of its files). Refused (an input error): values stored scaled (GDAL
+/// reads the raw numbers; the whole method, from slopes to object heights, would then work on
+/// numbers that are not metres) and heights in feet (a 2 m object threshold would be 0.6 m, a
+/// 10° slope threshold about 3°: a confident, wrong map). `Ok(Some(warning))`: a unit type this
+/// does not know, taken as metres.
+pub fn height_values(
+    what: &str,
+    scale: Option<f64>,
+    offset: Option<f64>,
+    unit: &str,
+) -> Result<Option<String>, String> {
+    let (s, o) = (scale.unwrap_or(1.0), offset.unwrap_or(0.0));
+    if s != 1.0 || o != 0.0 {
+        return Err(format!(
+            "{what} stores its heights scaled (value = raw × {s} + {o}, GDAL's scale and offset), and landing-sites reads the raw values: write them out first, e.g. `gdal_translate -unscale -ot Float32 IN.tif OUT.tif`"
+        ));
+    }
+    let u = unit.trim().trim_end_matches('.').to_ascii_lowercase();
+    let feet = match u.as_str() {
+        "" | "m" | "metre" | "metres" | "meter" | "meters" => return Ok(None),
+        "ft" | "foot" | "feet" | "international foot" | "international feet" => Some(FOOT_M),
+        "us-ft" | "ftus" | "us ft" | "usft" | "us-foot" | "us survey foot" | "us survey feet"
+        | "us_survey_foot" | "us_survey_feet" | "survey foot" => Some(US_SURVEY_FOOT_M),
+        _ => None,
+    };
+    match feet {
+        Some(f) => Err(format!(
+            "{what} declares its heights in feet (band unit type `{unit}`), and landing-sites works in metres: convert them first, e.g. `gdal_calc.py -A IN.tif --calc=\"A*{f}\" --type=Float32 --outfile=OUT.tif` (then the unit type is unset: metres)"
+        )),
+        None => Ok(Some(format!(
+            "{what} declares the unit type `{unit}`, which landing-sites does not know: its heights are taken as metres"
+        ))),
+    }
+}
+
+/// The international foot, in metres.
+pub const FOOT_M: f64 = 0.3048;
+/// The US survey foot (1200/3937 m), in metres.
+pub const US_SURVEY_FOOT_M: f64 = 1200.0 / 3937.0;
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::algo::tile::Checks;
+
+    #[test]
+    fn heights_in_metres_pass_scaled_or_in_feet_are_refused() {
+        for unit in ["", "m", "metre", " Metres ", "meter", "METERS"] {
+            assert_eq!(height_values("x", None, None, unit), Ok(None), "{unit:?}");
+            assert_eq!(height_values("x", Some(1.0), Some(0.0), unit), Ok(None));
+        }
+        for (scale, offset) in [
+            (Some(0.01), None),
+            (None, Some(-100.0)),
+            (Some(2.0), Some(1.0)),
+        ] {
+            let e = height_values("DSM a.tif", scale, offset, "m").unwrap_err();
+            assert!(
+                e.contains("a.tif stores its heights scaled") && e.contains("-unscale"),
+                "{e}"
+            );
+        }
+        for (unit, factor) in [
+            ("ft", "0.3048"),
+            ("Feet", "0.3048"),
+            ("US survey foot", "0.3048006"),
+        ] {
+            let e = height_values("DTM b.tif", None, None, unit).unwrap_err();
+            assert!(e.contains("in feet") && e.contains(factor), "{unit}: {e}");
+        }
+        let w = height_values("DSM c.tif", None, None, "elevation").unwrap();
+        assert!(w.is_some_and(|w| w.contains("`elevation`") && w.contains("taken as metres")));
+    }
 
     #[test]
     fn swapped_rule() {

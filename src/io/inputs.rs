@@ -50,6 +50,9 @@ pub struct RasterInfo {
     pub skipped: Vec<Skipped>,
     /// A folder mosaic's plan for direct reads, worked out where the mosaic was opened.
     pub plan: PreparedPlan,
+    /// A unit type on its band that is not known to be metres, taken as metres
+    /// (`checks::height_values`).
+    pub unit_warning: Option<String>,
 }
 
 /// A mosaic's plan worked out by [`resolve`] on the thread that opened the mosaic: readers
@@ -267,7 +270,7 @@ fn mosaic_vrt(
     kept: Option<&Path>,
 ) -> Result<(Vec<Skipped>, Option<Mosaicked>)> {
     let Some(dir) = kept else {
-        return Ok((build_vrt(files, vrt)?, None));
+        return Ok((checked_build_vrt(files, vrt)?, None));
     };
     let names: Vec<PathBuf> = files
         .iter()
@@ -275,13 +278,16 @@ fn mosaic_vrt(
         .collect();
     // Fingerprinted before the build: a file changing during it is then seen as changed.
     let Some(prints) = vrt_cache::fingerprints(&names) else {
-        return Ok((build_vrt(files, vrt)?, None));
+        return Ok((checked_build_vrt(files, vrt)?, None));
     };
     let work = vrt.parent().unwrap_or(Path::new("."));
+    // A changed file whose heights are not metres fails here: the VRT is then built again,
+    // and that refuses it.
     let alone = |f: &Path, options: &[String], at: &Path| {
-        crate::io::capturing(|| build_vrt_raw(&[f.to_path_buf()], at, options))
-            .0
-            .is_ok()
+        heights_in_metres(std::slice::from_ref(&f.to_path_buf())).is_ok()
+            && crate::io::capturing(|| build_vrt_raw(&[f.to_path_buf()], at, options))
+                .0
+                .is_ok()
     };
     if let Some(r) = vrt_cache::reuse(dir, role, &prints, work, alone) {
         // The CRS this element said last time, when the same GDAL and PROJ read it: then GDAL
@@ -315,7 +321,7 @@ fn mosaic_vrt(
     }
     // Taken before the build; a file's digest is kept only when it did not move during it.
     let seen = vrt_cache::seen(&names);
-    let skipped = build_vrt(files, vrt)?;
+    let skipped = checked_build_vrt(files, vrt)?;
     let text = std::fs::read_to_string(vrt).ok();
     if let (true, Some(seen), Some(text)) = (skipped.is_empty(), seen, &text) {
         vrt_cache::keep(
@@ -335,6 +341,27 @@ fn mosaic_vrt(
             .map(|(e, _)| (e.to_string(), None)),
     };
     Ok((skipped, Some(m)))
+}
+
+/// [`build_vrt`] after [`heights_in_metres`] of every file.
+fn checked_build_vrt(files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
+    heights_in_metres(files)?;
+    build_vrt(files, vrt)
+}
+
+/// Refuses the first of `files` whose band 1 holds heights stored scaled or in feet
+/// (`checks::height_values`). The mosaic's VRT cannot say it for them: GDAL's builder copies
+/// the first file's scale and offset, and no unit type. A file GDAL cannot open is left to the
+/// builder (which skips it, and says so).
+fn heights_in_metres(files: &[PathBuf]) -> Result<()> {
+    for f in files {
+        let Ok(ds) = Dataset::open(f) else { continue };
+        let Ok(band) = ds.rasterband(1) else { continue };
+        let what = format!("the mosaic's file {}", f.display());
+        crate::io::checks::height_values(&what, band.scale(), band.offset(), &band.unit())
+            .map_err(Error::Input)?;
+    }
+    Ok(())
 }
 
 /// A folder mosaic's plan for direct reads; with `--state` (`kept`), the files unchanged
@@ -513,6 +540,13 @@ pub fn resolve_kept(
         .rasterband(1)
         .map_err(|e| Error::gdal(format!("{role} band 1"), e))?;
     let data_type = band.band_type();
+    let unit_warning = crate::io::checks::height_values(
+        &format!("the {role} {given}"),
+        band.scale(),
+        band.offset(),
+        &band.unit(),
+    )
+    .map_err(Error::Input)?;
     // A plain GeoTIFF whose block tables cannot be right is refused now, before any work.
     if data_type == GdalDataType::Float32 {
         TiffBlocks::open(&ds, &path, Values::NodataAsNan, false)
@@ -554,6 +588,7 @@ pub fn resolve_kept(
         data_type: data_type.name(),
         block: band.block_size(),
         skipped,
+        unit_warning,
     })
 }
 

@@ -1,0 +1,11 @@
+<PAMDataset>
+  <PAMRasterBand band="1">
+    <Metadata>
+      <MDI key="STATISTICS_MAXIMUM">164.75007629395</MDI>
+      <MDI key="STATISTICS_MEAN">130.37706315382</MDI>
+      <MDI key="STATISTICS_MINIMUM">108.96123504639</MDI>
+      <MDI key="STATISTICS_STDDEV">9.9773527697948</MDI>
+      <MDI key="STATISTICS_VALID_PERCENT">100</MDI>
+    </Metadata>
+  </PAMRasterBand>
+</PAMDataset>
