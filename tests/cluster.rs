@@ -110,6 +110,42 @@ fn shards_by_hand_equal_single_machine_detect() {
 }
 
 #[test]
+fn stitch_refuses_a_swapped_pair_and_one_surface_given_twice() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path());
+    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
+    for (k, (a, b), needle) in [
+        (0, (&dtm, &dsm), "look swapped"),
+        (1, (&dsm, &dsm), "one surface given twice"),
+    ] {
+        let st = t.path().join(format!("state{k}"));
+        run_ok(&[
+            "plan",
+            "--dsm",
+            s(a),
+            "--dtm",
+            s(b),
+            "--state",
+            s(&st),
+            "--shards",
+            "2",
+            "--tile-size",
+            "100",
+            "-q",
+        ]);
+        for i in ["0", "1"] {
+            run_ok(&["pass1", "--state", s(&st), "--shard", i, "-q"]);
+        }
+        let err = common::refused_with(&["stitch", "--state", s(&st)], needle);
+        assert!(err.contains("run `detect`"), "{err}");
+        assert!(
+            !st.join("seams.bin").exists(),
+            "nothing for classify to go on with"
+        );
+    }
+}
+
+#[test]
 fn a_failed_shard_is_rerun_alone() {
     let t = tempfile::tempdir().unwrap();
     let sc = scene(t.path());

@@ -106,13 +106,19 @@ fn a_srs_gives_prj_less_ascii_tiles_their_crs() {
     let t = tempfile::tempdir().unwrap();
     let out = t.path().join("z.tif");
     let sum = t.path().join("s.json");
-    // The DSM stands in for the DTM too (there is no DTM tile): flat roofs and ground alike.
+    // There is no DTM tile: the DSM a metre lower stands in for it (so nothing is an object),
+    // written by GDAL without a CRS, as the tile has none.
+    let dtm = t.path().join("lower.tif");
+    common::sh(
+        "gdal_calc.py",
+        &["--quiet", "-A", s(&asc), "--calc=A-1", "--outfile", s(&dtm)],
+    );
     run_ok(&[
         "detect",
         "--dsm",
         s(&asc),
         "--dtm",
-        s(&asc),
+        s(&dtm),
         "--out",
         s(&out),
         "-q",
@@ -136,7 +142,7 @@ fn a_srs_gives_prj_less_ascii_tiles_their_crs() {
             "--dsm",
             s(&asc),
             "--dtm",
-            s(&asc),
+            s(&dtm),
             "--out",
             s(&out),
             "-a_srs",
@@ -152,7 +158,7 @@ fn a_srs_gives_prj_less_ascii_tiles_their_crs() {
         "--dsm",
         s(&asc),
         "--dtm",
-        s(&asc),
+        s(&dtm),
         "--state",
         s(&st),
         "--shards",
@@ -229,6 +235,9 @@ fn a_zip_of_ascii_tiles_is_a_folder_and_equals_the_unzipped_one() {
             "-q",
             "-a_srs",
             "EPSG:27700",
+            // The DSM tiles stand in for the DTM (there are no DTM tiles).
+            "--accept",
+            "identical-models",
         ]);
         maps.push(common::read_u8(&out).2);
     }

@@ -69,6 +69,69 @@ fn swapped_models_are_refused_unless_accepted() {
 }
 
 #[test]
+fn one_surface_given_as_both_models_is_refused_unless_accepted() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    let copy = t.path().join("copy-of-the-dsm.tif");
+    std::fs::copy(&dsm, &copy).unwrap();
+    for dtm in [&dsm, &copy] {
+        let args = [
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(dtm),
+            "--out",
+            s(&out),
+        ];
+        let err = refused(&args, &outs, "one surface given twice");
+        assert!(
+            err.contains("100.0 %") && err.contains("--accept identical-models"),
+            "{err}"
+        );
+    }
+    // What the check keeps from being published: flat roofs as landing ground.
+    let sum = t.path().join("s.json");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&copy),
+        "--out",
+        s(&out),
+        "-q",
+        "--accept",
+        "identical-models",
+        "--summary",
+        s(&sum),
+    ]);
+    let j = summary(&sum);
+    assert_eq!(j["accepted"][0]["check"], "identical-models", "{j}");
+    let fake = j["class_pixels"]["landing"].as_u64().unwrap();
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "-q",
+        "--summary",
+        s(&sum),
+    ]);
+    let real = summary(&sum)["class_pixels"]["landing"].as_u64().unwrap();
+    assert!(
+        fake > real * 2,
+        "{fake} landing pixels from one surface, {real} from the pair"
+    );
+}
+
+#[test]
 fn a_folder_holding_both_models_is_refused_naming_two_files() {
     let (dsm, dem) = athens();
     let t = tempfile::tempdir().unwrap();

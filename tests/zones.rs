@@ -561,7 +561,9 @@ fn geojson_of_inputs_without_a_crs_is_refused_until_a_srs() {
     ];
     common::refused_with(&args, "-a_srs");
     assert!(common::listing(t.path()).is_empty(), "nothing written");
-    run_ok(&[&args[..], &["-a_srs", "EPSG:27700"]].concat());
+    // The DSM tiles stand in for the DTM (there are no DTM tiles).
+    let srs_given = ["-a_srs", "EPSG:27700", "--accept", "identical-models"];
+    run_ok(&[&args[..], &srs_given].concat());
     let (zs, srs) = zones(&z);
     assert!(!zs.is_empty() && srs.is_geographic());
 }

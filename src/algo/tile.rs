@@ -79,6 +79,9 @@ pub struct Checks {
     pub above_dtm: u64,
     /// Pixels valid in both models.
     pub valid_both: u64,
+    /// Pixels valid in both models with the very same value in both (the identical-models
+    /// check: the same surface given twice finds no object, and flat roofs become landing).
+    pub equal: u64,
 }
 
 impl Checks {
@@ -86,6 +89,7 @@ impl Checks {
         self.below_dtm += o.below_dtm;
         self.above_dtm += o.above_dtm;
         self.valid_both += o.valid_both;
+        self.equal += o.equal;
     }
 }
 
@@ -148,7 +152,7 @@ pub fn first_pass_with<T: Sample>(
 ) -> FirstPass {
     let (pw, ph) = input.window.padded_size();
     let (w, h) = (pw - 2, ph - 2);
-    let (below_dtm, valid_both, above_dtm) = swap_counts(input, params);
+    let checks = input_counts(input, params);
     let gaps = match params.dsm_gaps() {
         DsmGaps::NoSurface => mask::dsm_gaps(&input.dsm, &input.dtm, pw, ph),
         DsmGaps::Ground => Vec::new(),
@@ -200,11 +204,7 @@ pub fn first_pass_with<T: Sample>(
         interior_zones,
         cells,
         levels,
-        checks: Checks {
-            below_dtm,
-            above_dtm,
-            valid_both,
-        },
+        checks,
         zone_slopes,
     }
 }
@@ -247,10 +247,10 @@ fn label_slopes(degrees: &[f64], labels: &Labels) -> Vec<ZoneSlope> {
 pub const BELOW_DTM_M: f64 = 0.5;
 
 /// The core's pixels valid in both models with DSM < DTM − [`BELOW_DTM_M`], with DSM − DTM >
-/// the object height, and valid in both, before any fill.
-fn swap_counts<T: Sample>(input: &TileInput<T>, params: &Params) -> (u64, u64, u64) {
+/// the object height, valid in both, and with DSM = DTM, before any fill.
+fn input_counts<T: Sample>(input: &TileInput<T>, params: &Params) -> Checks {
     let (pw, ph) = input.window.padded_size();
-    let (mut below, mut valid, mut above) = (0u64, 0u64, 0u64);
+    let (mut below, mut valid, mut above, mut equal) = (0u64, 0u64, 0u64, 0u64);
     let object = params.object_height_m();
     for y in 1..ph - 1 {
         let s = &input.dsm[y * pw + 1..][..pw - 2];
@@ -263,9 +263,15 @@ fn swap_counts<T: Sample>(input: &TileInput<T>, params: &Params) -> (u64, u64, u
             valid += 1;
             below += u64::from(s < t - BELOW_DTM_M);
             above += u64::from(s - t > object);
+            equal += u64::from(s == t);
         }
     }
-    (below, valid, above)
+    Checks {
+        below_dtm: below,
+        above_dtm: above,
+        valid_both: valid,
+        equal,
+    }
 }
 
 #[derive(Debug, Error, PartialEq)]
@@ -278,10 +284,10 @@ pub enum DecodeError {
     Malformed(&'static str),
 }
 
-/// 05: the head (what the stitch needs) sealed apart from the cells; 04: slope sums through
-/// `slope::atan_nonneg`, with first pixels and sizes. Tiles kept by an older build are
-/// recomputed.
-const MAGIC: &[u8; 8] = b"LSTILE06";
+/// 07: the identical-models count in the head; 05: the head (what the stitch needs) sealed
+/// apart from the cells; 04: slope sums through `slope::atan_nonneg`, with first pixels and
+/// sizes. Tiles kept by an older build are recomputed.
+const MAGIC: &[u8; 8] = b"LSTILE07";
 const HEAD_MAGIC: &[u8; 8] = b"LSTHEAD1";
 const BODY_MAGIC: &[u8; 8] = b"LSTBODY1";
 
@@ -385,6 +391,7 @@ impl FirstPass {
             self.checks.below_dtm,
             self.checks.above_dtm,
             self.checks.valid_both,
+            self.checks.equal,
         ] {
             b.extend_from_slice(&v.to_le_bytes());
         }
@@ -469,6 +476,7 @@ impl FirstPass {
             below_dtm: r.u64()?,
             above_dtm: r.u64()?,
             valid_both: r.u64()?,
+            equal: r.u64()?,
         };
         let top = r.u32s(width)?;
         let bottom = r.u32s(width)?;

@@ -368,6 +368,8 @@ pub enum DsmGapsArg {
 pub enum AcceptArg {
     /// DSM below the DTM over much of the raster
     SwappedModels,
+    /// the DSM and the DTM hold the same heights nearly everywhere
+    IdenticalModels,
     /// tiles of one model's folder or glob overlap
     OverlappingTiles,
     /// one model declares a CRS, the other none
@@ -527,7 +529,7 @@ pub struct DetectCli {
     #[command(flatten)]
     outputs: OutputsCli,
     /// Go on although an input check failed, and record it in the summary: swapped-models,
-    /// overlapping-tiles, one-sided-crs, skipped-tiles. Repeatable
+    /// identical-models, overlapping-tiles, one-sided-crs, skipped-tiles. Repeatable
     #[arg(long, value_enum, value_name = "CHECK")]
     accept: Vec<AcceptArg>,
     /// A GDAL configuration option for this run, as every GDAL program takes it (e.g.

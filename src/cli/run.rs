@@ -141,6 +141,7 @@ fn run_detect(c: DetectCli) -> Result<(), Error> {
             .iter()
             .map(|a| match a {
                 AcceptArg::SwappedModels => Accept::SwappedModels,
+                AcceptArg::IdenticalModels => Accept::IdenticalModels,
                 AcceptArg::OverlappingTiles => Accept::OverlappingTiles,
                 AcceptArg::OneSidedCrs => Accept::OneSidedCrs,
                 AcceptArg::SkippedTiles => Accept::SkippedTiles,

@@ -409,10 +409,12 @@ pub fn stitch(dir: &Path) -> Result<u64> {
     );
     let mut zones = 0;
     let mut missing = Vec::new();
+    let mut checks = crate::algo::tile::Checks::default();
     for id in grid.reading_order(READ_BAND_PX) {
         match scratch.reuse(grid.index(id)) {
             Some(fp) => {
                 zones += fp.interior_zones;
+                checks.add(&fp.checks);
                 stitcher.add(fp.seams);
             }
             None => missing.push(id),
@@ -430,6 +432,14 @@ pub fn stitch(dir: &Path) -> Result<u64> {
         return Err(Error::Runtime(format!(
             "{} tiles have no valid first pass; rerun pass1 for shards {shards:?}",
             missing.len()
+        )));
+    }
+    // `detect`'s checks on pass 1's counts; the cluster steps take no `--accept`.
+    let refused = crate::io::checks::swapped_models(&checks)
+        .or_else(|| crate::io::checks::identical_models(&checks));
+    if let Some(why) = refused {
+        return Err(Error::Input(format!(
+            "{why} (the cluster steps take no --accept: run `detect` to go on anyway)"
         )));
     }
     let table = stitcher.finish(cell, &o.plan.params);

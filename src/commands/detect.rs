@@ -72,6 +72,8 @@ pub struct DetectArgs {
 pub enum Accept {
     /// The pixels say the DSM and the DTM are swapped (see `io::checks::swapped_models`).
     SwappedModels,
+    /// The pixels say the DSM and the DTM are one surface (see `io::checks::identical_models`).
+    IdenticalModels,
     /// Tiles of one model's folder or glob overlap (usually: a folder holding both models).
     OverlappingTiles,
     /// One model declares a CRS and the other none.
@@ -86,6 +88,7 @@ impl Accept {
     pub fn name(self) -> &'static str {
         match self {
             Accept::SwappedModels => "swapped-models",
+            Accept::IdenticalModels => "identical-models",
             Accept::OverlappingTiles => "overlapping-tiles",
             Accept::OneSidedCrs => "one-sided-crs",
             Accept::SkippedTiles => "skipped-tiles",
@@ -396,6 +399,16 @@ impl DetectArgs {
             }
             (None, false) => Ok(()),
         }
+    }
+
+    /// The checks made on pass 1's counts: swapped models, identical models.
+    fn check_pixels(&self, counts: &crate::algo::tile::Checks) -> Result<Vec<Accepted>> {
+        let mut accepted = Vec::new();
+        let swapped = checks::swapped_models(counts);
+        self.check_input(Accept::SwappedModels, swapped, &mut accepted)?;
+        let identical = checks::identical_models(counts);
+        self.check_input(Accept::IdenticalModels, identical, &mut accepted)?;
+        Ok(accepted)
     }
 
     fn quiet(&self) -> bool {
@@ -709,9 +722,7 @@ fn produce(
         None => (passes(), None),
     };
     let (mut stats, mut class_keys) = engine?;
-    let mut accepted = Vec::new();
-    let swapped = checks::swapped_models(&stats.checks);
-    args.check_input(Accept::SwappedModels, swapped, &mut accepted)?;
+    let accepted = args.check_pixels(&stats.checks)?;
     let scratch_bytes = engine::dir_bytes(scratch.dir());
     raster.close()?;
     let keeping = keeping.map(|k| k.closed(&stats, class_keys.as_ref()));

@@ -119,6 +119,27 @@ pub fn swapped_models(checks: &crate::algo::tile::Checks) -> Option<String> {
     })
 }
 
+/// The identical-models rule: refused when more than [`IDENTICAL_MIN_SHARE`] of the pixels
+/// valid in both models have the very same value in both. The same surface given twice (one
+/// file as both, or a copy) finds no object at all, and every flat roof then becomes landing
+/// ground; on real pairs the share is at most about half (bare ground where the DSM was made
+/// from the DTM: Athens 49.8 %). Returns the message, or `None` when the pair passes.
+pub fn identical_models(checks: &crate::algo::tile::Checks) -> Option<String> {
+    if checks.valid_both == 0 {
+        return None;
+    }
+    let share = checks.equal as f64 / checks.valid_both as f64;
+    (share > IDENTICAL_MIN_SHARE).then(|| {
+        format!(
+            "{:.1} % of the pixels valid in both models have the same height in the DSM and the DTM: they look like one surface given twice, in which no building or tree would be found and flat roofs would be landing zones — give the surface model as --dsm and the bare-ground model as --dtm",
+            100.0 * share
+        )
+    })
+}
+
+/// See [`identical_models`].
+pub const IDENTICAL_MIN_SHARE: f64 = 0.99;
+
 /// See [`swapped_models`].
 pub const SWAP_MAX_SHARE: f64 = 0.10;
 /// See [`swapped_models`].
@@ -200,11 +221,33 @@ mod tests {
     }
 
     #[test]
+    fn identical_rule() {
+        let c = |equal, valid_both| Checks {
+            equal,
+            valid_both,
+            ..Checks::default()
+        };
+        assert!(identical_models(&c(0, 0)).is_none(), "nothing valid");
+        assert!(
+            identical_models(&c(498, 1000)).is_none(),
+            "half: bare ground"
+        );
+        assert!(identical_models(&c(990, 1000)).is_none(), "at the limit");
+        let m = identical_models(&c(991, 1000)).expect("past the limit");
+        assert!(
+            m.contains("99.1 %") && m.contains("one surface given twice"),
+            "{m}"
+        );
+        assert!(identical_models(&c(1000, 1000)).is_some());
+    }
+
+    #[test]
     fn swapped_rule() {
         let c = |below, above| Checks {
             below_dtm: below,
             above_dtm: above,
             valid_both: 1000,
+            equal: 0,
         };
         assert!(swapped_models(&c(0, 300)).is_none());
         assert!(swapped_models(&c(9, 0)).is_none(), "under 1 %: noise");
