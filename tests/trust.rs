@@ -343,6 +343,84 @@ fn inside(p: (f64, f64), poly: &[(f64, f64)]) -> bool {
 }
 
 #[test]
+fn an_invalid_polygon_is_excluded_whole_with_and_without_a_buffer() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let r = read(&dsm);
+    let ds = gdal::Dataset::open(&dsm).unwrap();
+    let mut srs = ds.spatial_ref().unwrap();
+    srs.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+    // A bow tie over most of the scene: one ring crossing itself at its centre, invalid for
+    // GEOS (whose buffer of it keeps one of its two triangles).
+    let bow = world(
+        &r.gt,
+        &[
+            (10.2, 10.7),
+            (390.1, 380.4),
+            (390.6, 20.3),
+            (10.9, 390.2),
+            (10.2, 10.7),
+        ],
+    );
+    let g = wkt_polygon(&bow);
+    assert!(!g.is_valid(), "the bow tie is invalid");
+    let path = t.path().join("bow.gpkg");
+    write_layer(&path, &srs, &[g]);
+    let base = [
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "-q",
+        "--exclude",
+        s(&path),
+    ];
+    for buffer in [0.0, 5.0] {
+        let mut maps = Vec::new();
+        for tile in ["64", "333"] {
+            let out = t.path().join(format!("o{tile}.tif"));
+            let b = buffer.to_string();
+            let args = [
+                "--out",
+                s(&out),
+                "--exclude-buffer",
+                &b,
+                "--tile-size",
+                tile,
+            ];
+            run_ok(&[&base[..], &args].concat());
+            maps.push(read_u8(&out).2);
+        }
+        assert_eq!(maps[0], maps[1], "buffer {buffer}: tile 64 = tile 333");
+        let (mut covered, mut kept_out) = (0, 0);
+        for y in 0..r.h {
+            for x in 0..r.w {
+                let p = (r.gt[0] + (x as f64 + 0.5), r.gt[3] - (y as f64 + 0.5));
+                let near = (0..bow.len() - 1)
+                    .map(|i| distance_to_line(p, &bow[i..i + 2]))
+                    .fold(f64::INFINITY, f64::min);
+                if inside(p, &bow) || near <= buffer {
+                    covered += 1;
+                    let v = maps[0][y * r.w + x];
+                    assert_ne!(
+                        v, 1,
+                        "buffer {buffer}: landing at ({x}, {y}) in the bow tie"
+                    );
+                    kept_out += usize::from(v == 5);
+                }
+            }
+        }
+        // Both triangles (most of the scene), not one: nearly every covered pixel is class 5
+        // (the rest were nodata or are invalid in both models: none in Athens).
+        assert!(
+            covered > 60_000 && kept_out == covered,
+            "{kept_out} of {covered}"
+        );
+    }
+}
+
+#[test]
 fn polygon_and_line_layers_in_two_crs_are_excluded_for_every_tile_size() {
     let (dsm, dem) = athens();
     let t = tempfile::tempdir().unwrap();

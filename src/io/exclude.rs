@@ -298,6 +298,16 @@ fn read_u8(ds: &Dataset, w: usize, h: usize) -> Result<Vec<u8>> {
     Ok(buf.data().to_vec())
 }
 
+/// `g` made valid by GEOS keeping every ring as a shell's or a hole's outline
+/// (`METHOD=STRUCTURE`): a bow tie becomes its two triangles, a ring wound twice its area.
+fn repair(g: &Geometry) -> Result<Geometry> {
+    let mut opts = gdal::cpl::CslStringList::new();
+    opts.set_name_value("METHOD", "STRUCTURE")
+        .map_err(|e| Error::gdal("MakeValid options", e))?;
+    g.make_valid(&opts)
+        .map_err(|e| Error::gdal("repairing an invalid excluded feature", e))
+}
+
 impl LayerReader<'_> {
     /// The vector features touching `span` (widened by the buffer), in the DSM's CRS, buffered.
     fn geometries(&mut self, span: Span) -> Result<Vec<Geometry>> {
@@ -319,18 +329,33 @@ impl LayerReader<'_> {
                 layer.set_spatial_filter_rect(b[0], b[1], b[2], b[3]);
                 for f in layer.features() {
                     let Some(g) = f.geometry() else { continue };
-                    let mut g = match t {
+                    let g = match t {
                         Some((to_dem, _)) => g
                             .transform(to_dem)
                             .map_err(|e| Error::gdal("transforming an excluded feature", e))?,
                         None => g.clone(),
                     };
+                    // An invalid feature (a ring crossing itself, as in a bow tie) is burnt as
+                    // drawn and as GEOS repairs it: the rasteriser fills rings even-odd, and
+                    // GEOS buffers only part of such a ring (a bow tie's `Buffer` keeps one
+                    // of its two triangles), so neither alone keeps all of it out.
+                    let repaired = match g.is_valid() {
+                        true => None,
+                        false => Some(repair(&g)?),
+                    };
                     if buffer > 0.0 {
-                        g = g
-                            .buffer(widened, QUAD_SEGS)
-                            .map_err(|e| Error::gdal("buffering an excluded feature", e))?;
+                        let whole = repaired.as_ref().unwrap_or(&g);
+                        out.push(
+                            whole
+                                .buffer(widened, QUAD_SEGS)
+                                .map_err(|e| Error::gdal("buffering an excluded feature", e))?,
+                        );
+                    } else {
+                        out.extend(repaired.clone());
                     }
-                    out.push(g);
+                    if buffer == 0.0 || repaired.is_some() {
+                        out.push(g);
+                    }
                 }
             }
         }
