@@ -728,6 +728,79 @@ fn bad_exclusion_arguments_are_refused() {
     );
 }
 
+/// A Shapefile of one polygon and no `.prj` (no CRS).
+fn shapefile_without_crs(path: &Path, ring: &[(f64, f64)]) {
+    let driver = DriverManager::get_driver_by_name("ESRI Shapefile").unwrap();
+    let mut ds = driver.create_vector_only(path).unwrap();
+    let layer = ds
+        .create_layer(LayerOptions {
+            name: "area",
+            srs: None,
+            ty: OGRwkbGeometryType::wkbPolygon,
+            options: None,
+        })
+        .unwrap();
+    let mut f = gdal::vector::Feature::new(layer.defn()).unwrap();
+    f.set_geometry(wkt_polygon(ring)).unwrap();
+    f.create(&layer).unwrap();
+}
+
+#[test]
+fn a_layer_without_a_crs_is_read_in_the_dsms_and_refused_when_it_misses_the_raster() {
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let r = read(&dsm);
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    // The scene's box in degrees, its .prj lost: nothing of it lies on the raster in metres.
+    let degrees = t.path().join("degrees.shp");
+    let box_ll = [
+        (23.70, 37.97),
+        (23.80, 37.97),
+        (23.80, 38.0),
+        (23.70, 38.0),
+        (23.70, 37.97),
+    ];
+    shapefile_without_crs(&degrees, &box_ll);
+    let args = [
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+    ];
+    let err = refused(
+        &[&args[..], &["--exclude", s(&degrees)]].concat(),
+        &outs,
+        "declares no CRS",
+    );
+    assert!(err.contains("none of its features lies on the raster") && err.contains("-a_srs"));
+    // The same without a .prj but in the DSM's metres: read in the DSM's CRS, with a warning.
+    let metres = t.path().join("metres.shp");
+    let square = world(
+        &r.gt,
+        &[
+            (50.0, 50.0),
+            (150.0, 50.0),
+            (150.0, 150.0),
+            (50.0, 150.0),
+            (50.0, 50.0),
+        ],
+    );
+    shapefile_without_crs(&metres, &square);
+    let sum = t.path().join("s.json");
+    let o = run_ok(&[&args[..], &["--exclude", s(&metres), "--summary", s(&sum)]].concat());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("declares no CRS: it is read in the DSM's"));
+    let j = summary(&sum);
+    assert!(j["warnings"].to_string().contains("declares no CRS"), "{j}");
+    // The 100 × 100 px square, and the pixels its edges touch where the rasteriser counts them.
+    let excluded = j["class_pixels"]["excluded"].as_u64().unwrap();
+    assert!((100 * 100..=102 * 102).contains(&excluded), "{excluded}");
+}
+
 #[test]
 fn on_a_scene_with_lakes_and_roads_no_landing_pixel_lies_on_water_or_road() {
     let t = tempfile::tempdir().unwrap();

@@ -630,6 +630,10 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
                 .map(|c| c.wkt.clone()),
             (d.width, d.height),
         )?;
+        for w in layers.warnings() {
+            args.warn(w);
+            warnings.push(w.clone());
+        }
         inputs = inputs.with_exclusion(layers);
     }
     let mut made = produce(

@@ -55,6 +55,8 @@ pub struct ExclusionLayers {
     wkt: Option<String>,
     cell: CellSize,
     size: (usize, usize),
+    /// What the user should know of the layers: a layer without a CRS, read in the DSM's.
+    warnings: Vec<String>,
 }
 
 fn open_vector(path: &str) -> Option<Dataset> {
@@ -81,6 +83,32 @@ fn open_raster(path: &str) -> Option<Dataset> {
     .filter(|ds| ds.raster_count() > 0)
 }
 
+/// A vector layer without a CRS, beside a DSM with one: read in the DSM's CRS, with a
+/// warning, when its extent meets the raster there (or is not known cheaply); refused when it
+/// lies off the raster, as in another CRS (degrees, most often) it would.
+fn without_crs(
+    path: &str,
+    layer: &gdal::vector::Layer,
+    gt: &[f64; 6],
+    (w, h): (usize, usize),
+) -> Result<String> {
+    let (xa, xb) = (gt[0], gt[0] + w as f64 * gt[1]);
+    let (ya, yb) = (gt[3], gt[3] + h as f64 * gt[5]);
+    let (x0, x1, y0, y1) = (xa.min(xb), xa.max(xb), ya.min(yb), ya.max(yb));
+    if let Ok(Some(e)) = layer.try_get_extent() {
+        let off = e.MaxX < x0 || e.MinX > x1 || e.MaxY < y0 || e.MinY > y1;
+        if off {
+            return Err(Error::Input(format!(
+                "--exclude {path}: the layer declares no CRS, so it is read in the DSM's, and there none of its features lies on the raster (the layer spans x {}…{}, y {}…{}; the raster x {x0}…{x1}, y {y0}…{y1}): give the layer its CRS, e.g. `ogr2ogr -a_srs EPSG:4326 with-crs.gpkg {path}`",
+                e.MinX, e.MaxX, e.MinY, e.MaxY
+            )));
+        }
+    }
+    Ok(format!(
+        "--exclude {path}: the layer declares no CRS: it is read in the DSM's"
+    ))
+}
+
 fn traditional(mut srs: SpatialRef) -> SpatialRef {
     srs.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
     srs
@@ -89,7 +117,9 @@ fn traditional(mut srs: SpatialRef) -> SpatialRef {
 impl ExclusionLayers {
     /// Opens and checks every layer of `paths` for a DSM grid (`geo_transform`, `wkt`, `size`).
     /// Refused (exit 2): a path that is neither a vector nor a raster, a negative or non-finite
-    /// buffer, a rotated grid, a layer with a CRS when the DSM has none.
+    /// buffer, a rotated grid, a layer with a CRS when the DSM has none, a layer without a CRS
+    /// (read in the DSM's) none of whose features lies on the raster there — a Shapefile
+    /// without its `.prj` in degrees would otherwise exclude nothing, silently.
     pub fn open(
         paths: &[String],
         buffer_m: f64,
@@ -109,6 +139,7 @@ impl ExclusionLayers {
         }
         let cell = CellSize::new(geo_transform[1].abs(), geo_transform[5].abs())?;
         let mut layers = Vec::new();
+        let mut warnings = Vec::new();
         for path in paths {
             let kind = if let Some(ds) = open_vector(path) {
                 for l in ds.layers() {
@@ -116,6 +147,9 @@ impl ExclusionLayers {
                         return Err(Error::Input(format!(
                             "--exclude {path}: the layer has a CRS but the DSM has none, so it cannot be placed (give the DSM a CRS)"
                         )));
+                    }
+                    if l.spatial_ref().is_none() && wkt.is_some() {
+                        warnings.push(without_crs(path, &l, &geo_transform, size)?);
                     }
                 }
                 Kind::Vector
@@ -147,7 +181,13 @@ impl ExclusionLayers {
             wkt,
             cell,
             size,
+            warnings,
         })
+    }
+
+    /// What the user should know of the layers (warnings).
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
     }
 
     /// The paths as given, for fingerprints and metadata.
