@@ -352,16 +352,21 @@ fn checked_build_vrt(files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
 /// Refuses the first of `files` whose band 1 holds heights stored scaled or in feet
 /// (`checks::height_values`). The mosaic's VRT cannot say it for them: GDAL's builder copies
 /// the first file's scale and offset, and no unit type. A file GDAL cannot open is left to the
-/// builder (which skips it, and says so).
+/// builder (which skips it, and says so). The unit types are read from each file's GDAL
+/// metadata and `.aux.xml` alone (`GDAL_GEOREF_SOURCES=PAM` while they are opened): asking a
+/// GeoTIFF for its unit type otherwise reads its CRS through PROJ first, 2.5 ms a file (36
+/// files in 91 ms against 5 ms, `/usr/bin/python3`).
 fn heights_in_metres(files: &[PathBuf]) -> Result<()> {
-    for f in files {
-        let Ok(ds) = Dataset::open(f) else { continue };
-        let Ok(band) = ds.rasterband(1) else { continue };
-        let what = format!("the mosaic's file {}", f.display());
-        crate::io::checks::height_values(&what, band.scale(), band.offset(), &band.unit())
-            .map_err(Error::Input)?;
-    }
-    Ok(())
+    crate::io::with_thread_option("GDAL_GEOREF_SOURCES", "PAM", || {
+        for f in files {
+            let Ok(ds) = Dataset::open(f) else { continue };
+            let Ok(band) = ds.rasterband(1) else { continue };
+            let what = format!("the mosaic's file {}", f.display());
+            crate::io::checks::height_values(&what, band.scale(), band.offset(), &band.unit())
+                .map_err(Error::Input)?;
+        }
+        Ok(())
+    })
 }
 
 /// A folder mosaic's plan for direct reads; with `--state` (`kept`), the files unchanged
