@@ -954,6 +954,33 @@ fn heights_stored_scaled_or_in_feet_are_refused_in_files_and_mosaics() {
     gdal_edit(&tiles.join("east.tif"), &["-units", "US survey foot"]);
     let e = refused_pair(&tiles, &dem, "declares its heights in feet");
     assert!(e.contains("east.tif") && !e.contains("west.tif"), "{e}");
+    // An image is not heights: an RGB rendering of the DSM, the tool's own class map.
+    let rgb = t.path().join("rendered.tif");
+    let o = std::process::Command::new("gdal_translate")
+        .args([
+            "-q", "-ot", "Byte", "-scale", "-b", "1", "-b", "1", "-b", "1",
+        ])
+        .args(["-co", "PHOTOMETRIC=RGB"])
+        .arg(&dsm)
+        .arg(&rgb)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e = refused_pair(&rgb, &dem, "is an image, not heights");
+    assert!(e.contains("rendered.tif") && e.contains("Red"), "{e}");
+    let classes = t.path().join("classes.tif");
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&classes),
+        "-q",
+    ]);
+    let e = refused_pair(&dsm, &classes, "is an image, not heights");
+    assert!(e.contains("the DTM") && e.contains("Palette"), "{e}");
     // Metres by name pass; a unit type this does not know is a warning, taken as metres.
     let named = t.path().join("dsm-named.tif");
     std::fs::copy(&dsm, &named).unwrap();

@@ -181,6 +181,18 @@ pub fn height_values(
     }
 }
 
+/// Refuses a band that GDAL says is a colour channel (`colour`: GDAL's name of its colour
+/// interpretation — `Red`, `Palette`, `Alpha`, …) for `what`: an orthophoto or a classified
+/// map given as a model. Heights are `Undefined` or `Gray`.
+pub fn height_band(what: &str, colour: &str) -> Result<(), String> {
+    match colour {
+        "" | "Undefined" | "Gray" => Ok(()),
+        c => Err(format!(
+            "{what} is an image, not heights: its band 1 is a colour channel ({c}, GDAL's colour interpretation) — give an elevation raster"
+        )),
+    }
+}
+
 /// The international foot, in metres.
 pub const FOOT_M: f64 = 0.3048;
 /// The US survey foot (1200/3937 m), in metres.
@@ -190,6 +202,19 @@ pub const US_SURVEY_FOOT_M: f64 = 1200.0 / 3937.0;
 mod tests {
     use super::*;
     use crate::algo::tile::Checks;
+
+    #[test]
+    fn colour_channels_are_not_heights() {
+        for c in ["", "Undefined", "Gray"] {
+            assert_eq!(height_band("x", c), Ok(()));
+        }
+        for c in [
+            "Red", "Green", "Blue", "Alpha", "Palette", "Hue", "Cyan", "YCbCr_Y",
+        ] {
+            let e = height_band("the DSM rgb.tif", c).unwrap_err();
+            assert!(e.contains("rgb.tif is an image") && e.contains(c), "{e}");
+        }
+    }
 
     #[test]
     fn heights_in_metres_pass_scaled_or_in_feet_are_refused() {

@@ -362,6 +362,8 @@ fn heights_in_metres(files: &[PathBuf]) -> Result<()> {
             let Ok(ds) = Dataset::open(f) else { continue };
             let Ok(band) = ds.rasterband(1) else { continue };
             let what = format!("the mosaic's file {}", f.display());
+            crate::io::checks::height_band(&what, &band.color_interpretation().name())
+                .map_err(Error::Input)?;
             crate::io::checks::height_values(&what, band.scale(), band.offset(), &band.unit())
                 .map_err(Error::Input)?;
         }
@@ -545,13 +547,12 @@ pub fn resolve_kept(
         .rasterband(1)
         .map_err(|e| Error::gdal(format!("{role} band 1"), e))?;
     let data_type = band.band_type();
-    let unit_warning = crate::io::checks::height_values(
-        &format!("the {role} {given}"),
-        band.scale(),
-        band.offset(),
-        &band.unit(),
-    )
-    .map_err(Error::Input)?;
+    let what = format!("the {role} {given}");
+    crate::io::checks::height_band(&what, &band.color_interpretation().name())
+        .map_err(Error::Input)?;
+    let unit_warning =
+        crate::io::checks::height_values(&what, band.scale(), band.offset(), &band.unit())
+            .map_err(Error::Input)?;
     // A plain GeoTIFF whose block tables cannot be right is refused now, before any work.
     if data_type == GdalDataType::Float32 {
         TiffBlocks::open(&ds, &path, Values::NodataAsNan, false)
