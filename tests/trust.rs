@@ -342,14 +342,20 @@ fn inside(p: (f64, f64), poly: &[(f64, f64)]) -> bool {
     c
 }
 
-#[test]
-fn an_invalid_polygon_is_excluded_whole_with_and_without_a_buffer() {
+/// The Athens pair, the DSM's values and its CRS (x east, y north).
+fn athens_in_its_crs() -> (PathBuf, PathBuf, common::Raster, SpatialRef) {
     let (dsm, dem) = athens();
-    let t = tempfile::tempdir().unwrap();
     let r = read(&dsm);
     let ds = gdal::Dataset::open(&dsm).unwrap();
     let mut srs = ds.spatial_ref().unwrap();
     srs.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+    (dsm, dem, r, srs)
+}
+
+#[test]
+fn an_invalid_polygon_is_excluded_whole_with_and_without_a_buffer() {
+    let (dsm, dem, r, srs) = athens_in_its_crs();
+    let t = tempfile::tempdir().unwrap();
     // A bow tie over most of the scene: one ring crossing itself at its centre, invalid for
     // GEOS (whose buffer of it keeps one of its two triangles).
     let bow = world(
@@ -422,12 +428,8 @@ fn an_invalid_polygon_is_excluded_whole_with_and_without_a_buffer() {
 
 #[test]
 fn polygon_and_line_layers_in_two_crs_are_excluded_for_every_tile_size() {
-    let (dsm, dem) = athens();
+    let (dsm, dem, r, srs) = athens_in_its_crs();
     let t = tempfile::tempdir().unwrap();
-    let r = read(&dsm);
-    let ds = gdal::Dataset::open(&dsm).unwrap();
-    let mut srs = ds.spatial_ref().unwrap();
-    srs.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
     // A lake polygon (EPSG:2100, as the DSM) and a road polyline given in WGS 84.
     let lake = world(
         &r.gt,

@@ -270,7 +270,7 @@ fn mosaic_vrt(
     kept: Option<&Path>,
 ) -> Result<(Vec<Skipped>, Option<Mosaicked>)> {
     let Some(dir) = kept else {
-        return Ok((checked_build_vrt(files, vrt)?, None));
+        return Ok((checked_build_vrt(role, files, vrt)?, None));
     };
     let names: Vec<PathBuf> = files
         .iter()
@@ -278,13 +278,13 @@ fn mosaic_vrt(
         .collect();
     // Fingerprinted before the build: a file changing during it is then seen as changed.
     let Some(prints) = vrt_cache::fingerprints(&names) else {
-        return Ok((checked_build_vrt(files, vrt)?, None));
+        return Ok((checked_build_vrt(role, files, vrt)?, None));
     };
     let work = vrt.parent().unwrap_or(Path::new("."));
     // A changed file whose heights are not metres fails here: the VRT is then built again,
     // and that refuses it.
     let alone = |f: &Path, options: &[String], at: &Path| {
-        heights_in_metres(std::slice::from_ref(&f.to_path_buf())).is_ok()
+        (!holds_heights(role) || heights_in_metres(std::slice::from_ref(&f.to_path_buf())).is_ok())
             && crate::io::capturing(|| build_vrt_raw(&[f.to_path_buf()], at, options))
                 .0
                 .is_ok()
@@ -321,7 +321,7 @@ fn mosaic_vrt(
     }
     // Taken before the build; a file's digest is kept only when it did not move during it.
     let seen = vrt_cache::seen(&names);
-    let skipped = checked_build_vrt(files, vrt)?;
+    let skipped = checked_build_vrt(role, files, vrt)?;
     let text = std::fs::read_to_string(vrt).ok();
     if let (true, Some(seen), Some(text)) = (skipped.is_empty(), seen, &text) {
         vrt_cache::keep(
@@ -343,9 +343,26 @@ fn mosaic_vrt(
     Ok((skipped, Some(m)))
 }
 
-/// [`build_vrt`] after [`heights_in_metres`] of every file.
-fn checked_build_vrt(files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
-    heights_in_metres(files)?;
+/// Whether what `role` names holds heights (the DSM, the DTM) and is checked for them; the
+/// class rasters `eval` compares do not.
+fn holds_heights(role: &str) -> bool {
+    matches!(role, "DSM" | "DTM")
+}
+
+/// Refuses `band` of `what` unless it holds heights in metres (`checks::height_band`,
+/// `checks::height_values`); returns the warning of a unit type it does not know.
+fn band_of_heights(what: &str, band: &gdal::raster::RasterBand) -> Result<Option<String>> {
+    crate::io::checks::height_band(what, &band.color_interpretation().name())
+        .map_err(Error::Input)?;
+    crate::io::checks::height_values(what, band.scale(), band.offset(), &band.unit())
+        .map_err(Error::Input)
+}
+
+/// [`build_vrt`], after [`heights_in_metres`] of every file when they hold heights.
+fn checked_build_vrt(role: &str, files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
+    if holds_heights(role) {
+        heights_in_metres(files)?;
+    }
     build_vrt(files, vrt)
 }
 
@@ -361,11 +378,7 @@ fn heights_in_metres(files: &[PathBuf]) -> Result<()> {
         for f in files {
             let Ok(ds) = Dataset::open(f) else { continue };
             let Ok(band) = ds.rasterband(1) else { continue };
-            let what = format!("the mosaic's file {}", f.display());
-            crate::io::checks::height_band(&what, &band.color_interpretation().name())
-                .map_err(Error::Input)?;
-            crate::io::checks::height_values(&what, band.scale(), band.offset(), &band.unit())
-                .map_err(Error::Input)?;
+            band_of_heights(&format!("the mosaic's file {}", f.display()), &band)?;
         }
         Ok(())
     })
@@ -547,12 +560,10 @@ pub fn resolve_kept(
         .rasterband(1)
         .map_err(|e| Error::gdal(format!("{role} band 1"), e))?;
     let data_type = band.band_type();
-    let what = format!("the {role} {given}");
-    crate::io::checks::height_band(&what, &band.color_interpretation().name())
-        .map_err(Error::Input)?;
-    let unit_warning =
-        crate::io::checks::height_values(&what, band.scale(), band.offset(), &band.unit())
-            .map_err(Error::Input)?;
+    let unit_warning = match holds_heights(role) {
+        true => band_of_heights(&format!("the {role} {given}"), &band)?,
+        false => None,
+    };
     // A plain GeoTIFF whose block tables cannot be right is refused now, before any work.
     if data_type == GdalDataType::Float32 {
         TiffBlocks::open(&ds, &path, Values::NodataAsNan, false)
