@@ -379,7 +379,8 @@ impl LayerReader<'_> {
                     // drawn and as GEOS repairs it: the rasteriser fills rings even-odd, and
                     // GEOS buffers only part of such a ring (a bow tie's `Buffer` keeps one
                     // of its two triangles), so neither alone keeps all of it out.
-                    let repaired = match g.is_valid() {
+                    // (GEOS's reason, a GDAL warning per feature and tile, is not passed on.)
+                    let repaired = match crate::io::capturing(|| g.is_valid()).0 {
                         true => None,
                         false => Some(repair(&g)?),
                     };

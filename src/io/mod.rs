@@ -47,11 +47,13 @@ thread_local! {
 
 /// Runs `f`, gathering the messages GDAL reports on this thread meanwhile (through the error
 /// handler `commands::detect::configure_gdal` installs), e.g. why the VRT builder skipped a file.
+/// Inside another `capturing`, the inner one's messages are its own and the outer one goes on
+/// gathering after it.
 pub fn capturing<T>(f: impl FnOnce() -> T) -> (T, Vec<String>) {
-    CAPTURED.with(|c| *c.borrow_mut() = Some(Vec::new()));
+    let outer = CAPTURED.with(|c| c.borrow_mut().replace(Vec::new()));
     let out = f();
-    let messages = CAPTURED.with(|c| c.borrow_mut().take()).unwrap_or_default();
-    (out, messages)
+    let messages = CAPTURED.with(|c| std::mem::replace(&mut *c.borrow_mut(), outer));
+    (out, messages.unwrap_or_default())
 }
 
 /// Runs `f` with GDAL's configuration option `key` set to `value` on this thread alone
@@ -105,4 +107,23 @@ pub fn background_priority() {
     // SAFETY: setpriority takes plain integers; on Linux, PRIO_PROCESS with 0 names the calling
     // thread (the nice value is per thread there).
     let _ = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_capture_inside_another_keeps_its_own_messages_and_the_outer_goes_on() {
+        assert!(!captured("nobody listens"));
+        let (inner, outer) = capturing(|| {
+            captured("a");
+            let (_, inner) = capturing(|| captured("b"));
+            captured("c");
+            inner
+        });
+        assert_eq!(inner, ["b"]);
+        assert_eq!(outer, ["a", "c"]);
+        assert!(!captured("after both"));
+    }
 }
