@@ -366,9 +366,10 @@ fn checked_build_vrt(role: &str, files: &[PathBuf], vrt: &Path) -> Result<Vec<Sk
     build_vrt(files, vrt)
 }
 
-/// Refuses the first of `files` whose band 1 holds heights stored scaled or in feet
-/// (`checks::height_values`). The mosaic's VRT cannot say it for them: GDAL's builder copies
-/// the first file's scale and offset, and no unit type. A file GDAL cannot open is left to the
+/// Refuses the first of `files` whose band 1 does not hold heights in metres
+/// ([`band_of_heights`]: a colour channel, values stored scaled, feet). The mosaic's VRT
+/// cannot say it for them: GDAL's builder copies the first file's scale and offset, and no
+/// unit type. A file GDAL cannot open is left to the
 /// builder (which skips it, and says so). The unit types are read from each file's GDAL
 /// metadata and `.aux.xml` alone (`GDAL_GEOREF_SOURCES=PAM` while they are opened): asking a
 /// GeoTIFF for its unit type otherwise reads its CRS through PROJ first, 2.5 ms a file (36
