@@ -91,10 +91,18 @@ def main():
     ct = [first_in_process("s = osr.SpatialReference(); s.ImportFromEPSG(27700)\n"
                            "w = osr.SpatialReference(); w.ImportFromEPSG(4326)\n"
                            "osr.CoordinateTransformation(s, w)") for _ in range(rounds)]
+    # The same with an area of interest (run AB: PROJ's search costs the same).
+    aoi = [first_in_process("s = osr.SpatialReference(); s.ImportFromEPSG(27700)\n"
+                            "w = osr.SpatialReference(); w.ImportFromEPSG(4326)\n"
+                            "o = osr.CoordinateTransformationOptions()\n"
+                            "o.SetAreaOfInterest(-0.2, 51.4, -0.1, 51.6)\n"
+                            "osr.CoordinateTransformation(s, w, o)") for _ in range(rounds)]
     print(f"{'a process reading EPSG:27700 first (PROJ database opened)':58} "
           f"{statistics.median(epsg):8.1f}")
     print(f"{'... and making its first transformation to WGS 84':58} "
           f"{statistics.median(ct):8.1f}")
+    print(f"{'... the same with an area of interest':58} "
+          f"{statistics.median(aoi):8.1f}")
 
 
 if __name__ == "__main__":

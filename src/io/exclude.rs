@@ -380,23 +380,17 @@ impl LayerReader<'_> {
                     // GEOS buffers only part of such a ring (a bow tie's `Buffer` keeps one
                     // of its two triangles), so neither alone keeps all of it out.
                     // (GEOS's reason, a GDAL warning per feature and tile, is not passed on.)
-                    let repaired = match crate::io::capturing(|| g.is_valid()).0 {
-                        true => None,
-                        false => Some(repair(&g)?),
+                    let (whole, as_drawn) = match crate::io::capturing(|| g.is_valid()).0 {
+                        true => (g, None),
+                        false => (repair(&g)?, Some(g)),
                     };
-                    if buffer > 0.0 {
-                        let whole = repaired.as_ref().unwrap_or(&g);
-                        out.push(
-                            whole
-                                .buffer(widened, QUAD_SEGS)
-                                .map_err(|e| Error::gdal("buffering an excluded feature", e))?,
-                        );
-                    } else {
-                        out.extend(repaired.clone());
-                    }
-                    if buffer == 0.0 || repaired.is_some() {
-                        out.push(g);
-                    }
+                    out.push(match buffer > 0.0 {
+                        true => whole
+                            .buffer(widened, QUAD_SEGS)
+                            .map_err(|e| Error::gdal("buffering an excluded feature", e))?,
+                        false => whole,
+                    });
+                    out.extend(as_drawn);
                 }
             }
         }

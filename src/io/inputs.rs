@@ -284,7 +284,7 @@ fn mosaic_vrt(
     // A changed file whose heights are not metres fails here: the VRT is then built again,
     // and that refuses it.
     let alone = |f: &Path, options: &[String], at: &Path| {
-        (!holds_heights(role) || heights_in_metres(std::slice::from_ref(&f.to_path_buf())).is_ok())
+        heights_in_metres(role, std::slice::from_ref(&f.to_path_buf())).is_ok()
             && crate::io::capturing(|| build_vrt_raw(&[f.to_path_buf()], at, options))
                 .0
                 .is_ok()
@@ -358,23 +358,24 @@ fn band_of_heights(what: &str, band: &gdal::raster::RasterBand) -> Result<Option
         .map_err(Error::Input)
 }
 
-/// [`build_vrt`], after [`heights_in_metres`] of every file when they hold heights.
+/// [`build_vrt`], after [`heights_in_metres`] of every file.
 fn checked_build_vrt(role: &str, files: &[PathBuf], vrt: &Path) -> Result<Vec<Skipped>> {
-    if holds_heights(role) {
-        heights_in_metres(files)?;
-    }
+    heights_in_metres(role, files)?;
     build_vrt(files, vrt)
 }
 
-/// Refuses the first of `files` whose band 1 does not hold heights in metres
-/// ([`band_of_heights`]: a colour channel, values stored scaled, feet). The mosaic's VRT
-/// cannot say it for them: GDAL's builder copies the first file's scale and offset, and no
-/// unit type. A file GDAL cannot open is left to the
-/// builder (which skips it, and says so). The unit types are read from each file's GDAL
-/// metadata and `.aux.xml` alone (`GDAL_GEOREF_SOURCES=PAM` while they are opened): asking a
-/// GeoTIFF for its unit type otherwise reads its CRS through PROJ first, 2.5 ms a file (36
-/// files in 91 ms against 5 ms, `/usr/bin/python3`).
-fn heights_in_metres(files: &[PathBuf]) -> Result<()> {
+/// Refuses the first of `files` (when `role` [`holds_heights`]) whose band 1 does not hold
+/// heights in metres ([`band_of_heights`]: a colour channel, values stored scaled, feet). The
+/// mosaic's VRT cannot say it for them: GDAL's builder copies the first file's scale and
+/// offset, and no unit type. A file GDAL cannot open is left to the builder (which skips it,
+/// and says so). The unit types are read from each file's GDAL metadata and `.aux.xml` alone
+/// (`GDAL_GEOREF_SOURCES=PAM` while they are opened): asking a GeoTIFF for its unit type
+/// otherwise reads its CRS through PROJ first, 1.7 ms a file (36 files in 62 ms against
+/// 4.5 ms, `scripts/unit-type-costs.py`).
+fn heights_in_metres(role: &str, files: &[PathBuf]) -> Result<()> {
+    if !holds_heights(role) {
+        return Ok(());
+    }
     crate::io::with_thread_option("GDAL_GEOREF_SOURCES", "PAM", || {
         for f in files {
             let Ok(ds) = Dataset::open(f) else { continue };
