@@ -3,7 +3,8 @@
 # GDAL's headers and library (libgdal-dev), its command-line tools (gdal-bin: gdaldem,
 # gdalbuildvrt, gdal_translate, used by the tests and the benchmark), Debian's Python GDAL
 # bindings (python3-gdal: the COG validator and gdal_calc.py), pkg-config, Slurm with munge
-# for the cluster tests, and PostgreSQL 15 with PostGIS 3 for the serving tests.
+# for the cluster tests, PostgreSQL 15 with PostGIS 3 for the serving tests, and strace (its
+# fault injection kills runs at chosen system calls in tests/nightly.rs).
 set -euo pipefail
 
 missing=()
@@ -19,6 +20,7 @@ command -v munged >/dev/null || missing+=(munge)
 # The serving tests start a real PostgreSQL with PostGIS in a temporary folder (tests/pg/start.sh).
 [ -x /usr/lib/postgresql/15/bin/initdb ] || missing+=(postgresql-15)
 [ -f /usr/share/postgresql/15/extension/postgis.control ] || missing+=(postgresql-15-postgis-3)
+command -v strace >/dev/null || missing+=(strace)
 command -v cargo >/dev/null || { echo "cargo is missing: install Rust (https://rustup.rs) first" >&2; exit 1; }
 
 if [ ${#missing[@]} -gt 0 ]; then

@@ -345,6 +345,124 @@ fn a_killed_run_leaves_the_previous_output_and_resumes_to_the_clean_result() {
     }
 }
 
+/// For each of `syscalls`, the most calls one thread of a `detect` run makes (from
+/// `strace -f`): strace's fault injection counts calls per thread, so `when=k` is reached for
+/// every k up to that number.
+fn syscall_counts(args: &[String], syscalls: &str) -> Vec<(String, u32)> {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("trace");
+    let o = Command::new("strace")
+        .args(["-f", "-e"])
+        .arg(format!("trace={syscalls}"))
+        .arg("-o")
+        .arg(&trace)
+        .arg(bin())
+        .args(args)
+        .output()
+        .expect("strace runs (scripts/deps.sh installs it)");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Lines "PID call(arguments…" (a call resumed after another thread's reads "<... call").
+    let mut per_thread = std::collections::HashMap::<(String, String), u32>::new();
+    for line in std::fs::read_to_string(&trace).unwrap().lines() {
+        let Some((pid, rest)) = line.split_once(' ') else {
+            continue;
+        };
+        let Some((call, _)) = rest.trim_start().split_once('(') else {
+            continue;
+        };
+        if syscalls.split(',').any(|c| c == call) {
+            *per_thread
+                .entry((call.to_string(), pid.to_string()))
+                .or_default() += 1;
+        }
+    }
+    let mut most = std::collections::BTreeMap::<String, u32>::new();
+    for ((call, _), n) in per_thread {
+        let m = most.entry(call).or_default();
+        *m = (*m).max(n);
+    }
+    most.into_iter().collect()
+}
+
+#[test]
+fn a_run_killed_at_any_rename_removal_or_lock_leaves_nothing_behind_after_the_next() {
+    // SIGKILL delivered by strace's fault injection at the n-th call of each system call that
+    // makes, names or unmakes a run's files (its work directory, staged outputs, kept tiles):
+    // the moments between two such steps are reached by construction, not by timing. After
+    // each kill, the next run succeeds, equals a clean run and leaves nothing of either beside
+    // --out or in the state. One thread, so that nearly every call is the main thread's:
+    // strace counts calls per thread (not with --seccomp-bpf: strace 6.1 then injects nothing).
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    let size = ["--size", "600", "450", "--tiles", "3", "--seed", "36"];
+    run_ok(
+        &[
+            &["synth", "--out", s(&sc), "--landscape", "rolling"][..],
+            &size,
+        ]
+        .concat(),
+    );
+    let out = t.path().join("out.tif");
+    let zones = t.path().join("zones.gpkg");
+    let extra = ["-q", "--zones", s(&zones), "--threads", "1"];
+    let want = clean(&sc, &[]);
+    let args = |state: &Path| detect_args(&sc, &out, Some(state), Some("64"), &extra);
+    let calls = "mkdir,rename,renameat,renameat2,unlink,unlinkat,rmdir,flock";
+    // Counted as the killed runs will run: a fresh state, the outputs already there.
+    assert!(detect(&sc, &out, None, &extra[..3]).status.success());
+    let counts = syscall_counts(&args(&t.path().join("count")), calls);
+    assert!(
+        counts.iter().any(|(c, n)| c == "flock" && *n > 0),
+        "{counts:?}"
+    );
+    let mut missed = Vec::new();
+    for (call, n) in counts {
+        // Each call's first and last three, and one in the middle: the kept tiles' renames
+        // (one per tile file) are many and all alike.
+        let mut at: Vec<u32> = (1..=n.min(3))
+            .chain(n.saturating_sub(2).max(1)..=n)
+            .collect();
+        at.push(n.div_ceil(2));
+        at.sort_unstable();
+        at.dedup();
+        for k in at {
+            let state = t.path().join(format!("state-{call}-{k}"));
+            let o = Command::new("strace")
+                .args(["-f", "-o", "/dev/null", "-e"])
+                .arg(format!("trace={call}"))
+                .arg("-e")
+                .arg(format!("inject={call}:signal=SIGKILL:when={k}"))
+                .arg(bin())
+                .args(args(&state))
+                .output()
+                .unwrap();
+            if o.status.success() {
+                missed.push(format!("{call} #{k}"));
+            }
+            let o = detect(&sc, &out, Some(&state), &extra[..3]);
+            let what = format!("after a kill at {call} #{k}");
+            assert!(
+                o.status.success(),
+                "{what}: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+            assert_eq!(read_u8(&out).2, want, "{what}");
+            let stray: Vec<String> = listing(t.path())
+                .into_iter()
+                .filter(|f| f.contains(".landing-sites-"))
+                .chain(
+                    listing(&state.join("tiles"))
+                        .into_iter()
+                        .filter(|f| f.starts_with(".landing-sites-")),
+                )
+                .collect();
+            assert!(stray.is_empty(), "{what}: left behind {stray:?}");
+            std::fs::remove_dir_all(&state).unwrap();
+        }
+    }
+    assert!(missed.is_empty(), "runs not killed: {missed:?}");
+}
+
 #[test]
 fn corrupt_state_is_rebuilt_not_trusted_and_other_parameters_void_it() {
     let t = tempfile::tempdir().unwrap();

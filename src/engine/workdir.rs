@@ -1,11 +1,13 @@
-//! Work directories that a killed run cannot leave behind for long: each holds a `lock` file
-//! locked for the life of its run (the kernel drops the lock when the process ends, however it
-//! ends), and every run sweeps its output folders first, removing the work directories whose
-//! lock it can take — never a live run's — and the staged temporary files of processes that
-//! no longer exist.
+//! Work directories that a killed run cannot leave behind for long. While a run lives, its work
+//! directory holds a `lock` file locked by it (the kernel drops the lock when the process
+//! ends, however it ends); while the directory is being made or unmade — the moments it holds
+//! no locked lock — it carries the staging name `.landing-sites-PID-….tmp` instead. Every run
+//! sweeps its output folders first, removing the work directories whose lock it can take —
+//! never a live run's — and whatever bears the staging name of a process that no longer
+//! exists.
 
 use std::fs::File;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 
@@ -15,32 +17,77 @@ pub const TEMP_PREFIX: &str = ".landing-sites-";
 
 /// A run's hidden work directory, locked while it lives, removed when dropped.
 pub struct WorkDir {
-    // Field order: the lock is released only after the directory is gone.
-    dir: tempfile::TempDir,
+    path: PathBuf,
+    // Dropped after `drop` has removed the directory: the lock is released last.
     _lock: File,
 }
 
+/// `parent/.landing-sites-PID-NAME.tmp`: what a work directory is called while it holds no
+/// locked lock, so that a run killed then is known by its process id.
+fn staging_name(parent: &Path, name: &str) -> PathBuf {
+    parent.join(format!("{TEMP_PREFIX}{}-{name}.tmp", std::process::id()))
+}
+
 impl WorkDir {
-    /// A new work directory in `parent`, named `PREFIX…`, locked.
+    /// A new work directory in `parent`, named `PREFIX…`, locked. It is made under its staging
+    /// name and renamed once its lock is held, so that under its own name it is never without.
     pub fn create(parent: &Path, prefix: &str) -> Result<WorkDir> {
-        let dir = tempfile::Builder::new()
-            .prefix(prefix)
+        let cannot_write = |e: std::io::Error| {
+            Error::Input(format!(
+                "cannot write in the output directory {}: {e}",
+                parent.display()
+            ))
+        };
+        let staged = tempfile::Builder::new()
+            .prefix(&format!("{TEMP_PREFIX}{}-", std::process::id()))
+            .suffix(".tmp")
             .tempdir_in(parent)
-            .map_err(|e| {
-                Error::Input(format!(
-                    "cannot write in the output directory {}: {e}",
-                    parent.display()
-                ))
-            })?;
-        let lock = File::create(dir.path().join("lock"))
-            .map_err(|e| Error::io(format!("creating a lock in {}", dir.path().display()), e))?;
+            .map_err(cannot_write)?;
+        let lock = File::create(staged.path().join("lock"))
+            .map_err(|e| Error::io(format!("creating a lock in {}", staged.path().display()), e))?;
         lock.try_lock()
-            .map_err(|e| Error::io(format!("locking {}", dir.path().display()), e.into()))?;
-        Ok(WorkDir { dir, _lock: lock })
+            .map_err(|e| Error::io(format!("locking {}", staged.path().display()), e.into()))?;
+        // The random part tempfile chose names the work directory too.
+        let file_name = staged
+            .path()
+            .file_name()
+            .unwrap_or_default()
+            .to_string_lossy();
+        let random = file_name
+            .trim_start_matches(&format!("{TEMP_PREFIX}{}-", std::process::id()))
+            .trim_end_matches(".tmp");
+        let path = parent.join(format!("{prefix}{random}"));
+        if path.exists() {
+            return Err(Error::Input(format!(
+                "a work directory named {} is already there",
+                path.display()
+            )));
+        }
+        std::fs::rename(staged.path(), &path).map_err(cannot_write)?;
+        let _ = staged.keep(); // renamed away: nothing left for it to remove
+        Ok(WorkDir { path, _lock: lock })
     }
 
     pub fn path(&self) -> &Path {
-        self.dir.path()
+        &self.path
+    }
+}
+
+impl Drop for WorkDir {
+    /// Back to its staging name first (one atomic rename), then removed: a run killed while
+    /// the directory is emptied leaves it under a name the next sweep knows to remove.
+    fn drop(&mut self) {
+        let name = self.path.file_name().unwrap_or_default().to_string_lossy();
+        let parent = self.path.parent().unwrap_or(Path::new("."));
+        let staged = staging_name(parent, &name);
+        match std::fs::rename(&self.path, &staged) {
+            Ok(()) => {
+                let _ = std::fs::remove_dir_all(&staged);
+            }
+            Err(_) => {
+                let _ = std::fs::remove_dir_all(&self.path);
+            }
+        }
     }
 }
 
@@ -50,8 +97,9 @@ fn alive(pid: u32) -> bool {
 }
 
 /// Removes from `dir` what killed runs left: work directories (hidden, `.landing-sites-` in
-/// their name) whose lock can be taken, and staged files `.landing-sites-PID-….tmp` of
-/// processes that are gone. Anything it cannot decide about is left.
+/// their name) whose lock can be taken, and files or directories under the staging name
+/// `.landing-sites-PID-….tmp` of processes that are gone. Anything it cannot decide about is
+/// left.
 pub fn sweep(dir: &Path) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
@@ -62,17 +110,24 @@ pub fn sweep(dir: &Path) {
         if !name.starts_with('.') || !name.contains(TEMP_PREFIX) {
             continue;
         }
-        if path.is_dir() {
+        let staged_by = name
+            .strip_prefix(TEMP_PREFIX)
+            .filter(|_| name.ends_with(".tmp"))
+            .and_then(|rest| rest.split('-').next())
+            .and_then(|p| p.parse::<u32>().ok());
+        if let Some(pid) = staged_by {
+            if !alive(pid) {
+                let _ = match path.is_dir() {
+                    true => std::fs::remove_dir_all(&path),
+                    false => std::fs::remove_file(&path),
+                };
+            }
+        } else if path.is_dir() {
             let Ok(lock) = File::open(path.join("lock")) else {
                 continue; // No lock: not ours to judge.
             };
             if lock.try_lock().is_ok() {
                 let _ = std::fs::remove_dir_all(&path);
-            }
-        } else if let Some(rest) = name.strip_prefix(TEMP_PREFIX) {
-            let pid = rest.split('-').next().and_then(|p| p.parse::<u32>().ok());
-            if name.ends_with(".tmp") && pid.is_some_and(|p| !alive(p)) {
-                let _ = std::fs::remove_file(&path);
             }
         }
     }
@@ -99,13 +154,41 @@ mod tests {
         std::fs::write(&mine, "").unwrap();
         let other = d.path().join("keep.tif");
         std::fs::write(&other, "").unwrap();
+        // Work directories killed while being made or unmade: no locked lock, a staging name.
+        let half_made = d.path().join(format!("{TEMP_PREFIX}4294967295-xyz.tmp"));
+        std::fs::create_dir(&half_made).unwrap();
+        std::fs::write(half_made.join("scratch"), "").unwrap();
+        let being_made = staging_name(d.path(), "xyz");
+        std::fs::create_dir(&being_made).unwrap();
+        // A directory of someone else's that merely looks like ours: no lock, no staging name.
+        let foreign = d.path().join(".o.tif.landing-sites-foreign");
+        std::fs::create_dir(&foreign).unwrap();
         sweep(d.path());
         assert!(live.path().exists(), "a live run's work directory stays");
+        assert!(live.path().join("lock").exists());
         assert!(!dead.exists());
         assert!(!gone.exists());
-        assert!(mine.exists() && other.exists());
+        assert!(
+            !half_made.exists(),
+            "a dead process's staging directory goes"
+        );
+        assert!(
+            being_made.exists(),
+            "a live process's staging directory stays"
+        );
+        assert!(mine.exists() && other.exists() && foreign.exists());
         let p = live.path().to_path_buf();
         drop(live);
         assert!(!p.exists());
+        assert!(!staging_name(d.path(), &p.file_name().unwrap().to_string_lossy()).exists());
+        // Nothing under a staging name is left by a run that ends normally.
+        let left: Vec<_> = std::fs::read_dir(d.path())
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with(TEMP_PREFIX))
+            .filter(|n| !d.path().join(n).is_file() && d.path().join(n) != being_made)
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
     }
 }
