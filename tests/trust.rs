@@ -999,3 +999,131 @@ fn heights_stored_scaled_or_in_feet_are_refused_in_files_and_mosaics() {
         "{err}"
     );
 }
+
+#[test]
+fn a_layer_whose_crs_cannot_be_its_own_is_refused_and_one_off_the_raster_is_warned_of() {
+    let (dsm, dem, r, srs) = athens_in_its_crs();
+    let t = tempfile::tempdir().unwrap();
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    // What a published run leaves in `outs` (the map and its .aux.xml) goes before a refusal.
+    let clear = || {
+        for f in std::fs::read_dir(&outs).unwrap() {
+            std::fs::remove_file(f.unwrap().path()).unwrap();
+        }
+    };
+    let args = [
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+    ];
+    let square = world(
+        &r.gt,
+        &[
+            (50.0, 50.0),
+            (150.0, 50.0),
+            (150.0, 150.0),
+            (50.0, 150.0),
+            (50.0, 50.0),
+        ],
+    );
+    let ring: Vec<String> = square.iter().map(|(x, y)| format!("[{x}, {y}]")).collect();
+    let geojson = |crs: &str| {
+        format!(
+            r#"{{"type": "FeatureCollection", {crs} "features": [{{"type": "Feature", "properties": {{}}, "geometry": {{"type": "Polygon", "coordinates": [[{}]]}}}}]}}"#,
+            ring.join(", ")
+        )
+    };
+    // The Greek Grid metres of the scene in a GeoJSON file without a `crs` member: GDAL reads
+    // it as WGS 84 (RFC 7946), where those numbers are no place on Earth.
+    let no_member = t.path().join("no-member.geojson");
+    std::fs::write(&no_member, geojson("")).unwrap();
+    let err = refused(
+        &[&args[..], &["--exclude", s(&no_member)]].concat(),
+        &outs,
+        "are no place on Earth in it",
+    );
+    assert!(err.contains("WGS 84") && err.contains("-a_srs"), "{err}");
+    // The same with its CRS named: excluded, no warning.
+    let named = t.path().join("named.geojson");
+    let member =
+        r#""crs": {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::2100"}},"#;
+    std::fs::write(&named, geojson(member)).unwrap();
+    let sum = t.path().join("s.json");
+    run_ok(&[&args[..], &["--exclude", s(&named), "--summary", s(&sum)]].concat());
+    let j = summary(&sum);
+    let excluded = j["class_pixels"]["excluded"].as_u64().unwrap();
+    assert!((100 * 100..=102 * 102).contains(&excluded), "{excluded}");
+    assert_eq!(j["warnings"].as_array().map(Vec::len), Some(0), "{j}");
+    clear();
+    // Greek Grid metres declared British National Grid: 4 200 km north of Britain's false
+    // origin, far outside where that CRS is used.
+    let british = t.path().join("british.gpkg");
+    let bng = SpatialRef::from_epsg(27700).unwrap();
+    write_layer(&british, &bng, &[wkt_polygon(&square)]);
+    let err = refused(
+        &[&args[..], &["--exclude", s(&british)]].concat(),
+        &outs,
+        "lie far outside where it is used",
+    );
+    assert!(err.contains("British National Grid"), "{err}");
+    // A layer in the right CRS 100 km away: a national layer may miss a survey; warned of.
+    let far = t.path().join("far.gpkg");
+    let away: Vec<(f64, f64)> = square.iter().map(|&(x, y)| (x + 1e5, y)).collect();
+    write_layer(&far, &srs, &[wkt_polygon(&away)]);
+    let o = run_ok(&[&args[..], &["--exclude", s(&far), "--summary", s(&sum)]].concat());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("it excludes nothing here"));
+    let j = summary(&sum);
+    assert!(
+        j["warnings"].to_string().contains("excludes nothing here"),
+        "{j}"
+    );
+    assert_eq!(j["class_pixels"]["excluded"].as_u64(), Some(0));
+    clear();
+    // The cluster's plan checks the layers as detect does, and says the same.
+    let plan = |layer: &Path, dir: &str| {
+        let st = t.path().join(dir);
+        let a = [
+            "plan",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dem),
+            "--state",
+            s(&st),
+        ];
+        common::run(&[&a[..], &["--shards", "1", "--exclude", s(layer)]].concat())
+    };
+    let o = plan(&far, "plan-far");
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("it excludes nothing here"));
+    let o = plan(&no_member, "plan-no-member");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("are no place on Earth in it"));
+    // A raster mask on the DSM's grid whose CRS says degrees: refused too.
+    let mask = t.path().join("mask.tif");
+    let ones: Vec<f64> = vec![1.0; r.w * r.h];
+    write_like(&dsm, &mask, &ones, true, -1.0);
+    {
+        let mut ds = gdal::Dataset::open_ex(
+            &mask,
+            gdal::DatasetOptions {
+                open_flags: gdal::GdalOpenFlags::GDAL_OF_UPDATE,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        ds.set_spatial_ref(&SpatialRef::from_epsg(4326).unwrap())
+            .unwrap();
+    }
+    refused(
+        &[&args[..], &["--exclude", s(&mask)]].concat(),
+        &outs,
+        "are no place on Earth in it",
+    );
+}

@@ -482,8 +482,9 @@ pub struct OutputsCli {
     #[arg(long, value_name = "ZONES.gpkg|PG:…")]
     pub zones: Option<PathBuf>,
     /// An exclusion layer: any OGR vector (GeoPackage, Shapefile, GeoJSON, FlatGeobuf;
-    /// polygons, lines, points) or a raster mask (non-zero = excluded), in any CRS. Its pixels
-    /// become class 5 before zones are formed. Repeatable
+    /// polygons, lines, points) or a raster mask (non-zero = excluded), in any CRS (refused
+    /// when its coordinates cannot be in the CRS it declares, as a GeoJSON file of metres
+    /// without a `crs` member). Its pixels become class 5 before zones are formed. Repeatable
     #[arg(long, value_name = "PATH")]
     pub exclude: Vec<String>,
     /// Widen every excluded feature by this many metres (e.g. half a road's width plus a margin)

@@ -77,8 +77,8 @@ pub struct PlanOutputs {
 
 impl PlanOutputs {
     /// Everything that can be checked before any work, as `detect` checks it; paths made
-    /// absolute (the steps run elsewhere).
-    fn checked(mut self, d: &RasterInfo, t: &RasterInfo) -> Result<PlanOutputs> {
+    /// absolute (the steps run elsewhere). With the exclusion layers' warnings.
+    fn checked(mut self, d: &RasterInfo, t: &RasterInfo) -> Result<(PlanOutputs, Vec<String>)> {
         if let Some(r) = self.min_radius_m {
             if !(r.is_finite() && r > 0.0) {
                 return Err(Error::Input(format!(
@@ -118,8 +118,11 @@ impl PlanOutputs {
                 *layer = abs(p).display().to_string();
             }
         }
-        self.exclusion(d, t)?;
-        Ok(self)
+        let warnings = self
+            .exclusion(d, t)?
+            .map(|l| l.warnings().to_vec())
+            .unwrap_or_default();
+        Ok((self, warnings))
     }
 
     /// Refuses outputs that are one another or an input file (each model's files, the
@@ -328,7 +331,10 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
     }
     let mode = if quiet { Mode::Quiet } else { Mode::Lines };
     let grid = RunConfig::new(d.width, d.height, params, cell, tile_size, threads, mode)?.grid;
-    let outputs = outputs.clone().checked(&d, &t)?;
+    let (outputs, layer_warnings) = outputs.clone().checked(&d, &t)?;
+    for w in layer_warnings.iter().filter(|_| !quiet) {
+        eprintln!("warning: {w}");
+    }
     outputs.refuse_overwrites(out, &d, &t)?;
     let mut base_key = state::base_key(&params, &grid, (&d, &t), cell);
     // The exclusion layers' files count, as in detect: a changed layer reruns every tile.

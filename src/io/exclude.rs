@@ -83,6 +83,22 @@ fn open_raster(path: &str) -> Option<Dataset> {
     .filter(|ds| ds.raster_count() > 0)
 }
 
+/// A layer's extent: the one its driver knows, else computed (GDAL 3.6's GeoJSON driver knows
+/// none without reading its features, which it holds in memory anyway).
+fn extent(layer: &gdal::vector::Layer) -> Option<gdal::vector::Envelope> {
+    match layer.try_get_extent() {
+        Ok(Some(e)) => Some(e),
+        _ => layer.get_extent().ok(),
+    }
+}
+
+/// The raster's box `[x0, x1, y0, y1]` in its CRS (north-up).
+fn raster_box(gt: &[f64; 6], (w, h): (usize, usize)) -> [f64; 4] {
+    let (xa, xb) = (gt[0], gt[0] + w as f64 * gt[1]);
+    let (ya, yb) = (gt[3], gt[3] + h as f64 * gt[5]);
+    [xa.min(xb), xa.max(xb), ya.min(yb), ya.max(yb)]
+}
+
 /// A vector layer without a CRS, beside a DSM with one: read in the DSM's CRS, with a
 /// warning, when its extent meets the raster there (or is not known cheaply); refused when it
 /// lies off the raster, as in another CRS (degrees, most often) it would.
@@ -92,10 +108,8 @@ fn without_crs(
     gt: &[f64; 6],
     (w, h): (usize, usize),
 ) -> Result<String> {
-    let (xa, xb) = (gt[0], gt[0] + w as f64 * gt[1]);
-    let (ya, yb) = (gt[3], gt[3] + h as f64 * gt[5]);
-    let (x0, x1, y0, y1) = (xa.min(xb), xa.max(xb), ya.min(yb), ya.max(yb));
-    if let Ok(Some(e)) = layer.try_get_extent() {
+    let [x0, x1, y0, y1] = raster_box(gt, (w, h));
+    if let Some(e) = extent(layer) {
         let off = e.MaxX < x0 || e.MinX > x1 || e.MaxY < y0 || e.MinY > y1;
         if off {
             return Err(Error::Input(format!(
@@ -107,6 +121,109 @@ fn without_crs(
     Ok(format!(
         "--exclude {path}: the layer declares no CRS: it is read in the DSM's"
     ))
+}
+
+/// How far beyond its CRS's area of use (degrees) a layer may still lie: data often runs past
+/// a zone's edge (a UTM zone's neighbours, offshore works).
+const AREA_OF_USE_MARGIN_DEG: f64 = 10.0;
+
+/// Points of an extent `[x0, x1, y0, y1]` (a 5 × 5 lattice: corners, edge midpoints, inside)
+/// transformed by `ct`, those that transform to finite coordinates.
+fn lattice(extent: [f64; 4], ct: &CoordTransform) -> Vec<(f64, f64)> {
+    let [x0, x1, y0, y1] = extent;
+    let at = |a: f64, b: f64, i: usize| a + (b - a) * i as f64 / 4.0;
+    let points = (0..5).flat_map(|i| (0..5).map(move |j| (at(x0, x1, i), at(y0, y1, j))));
+    // Failures are expected here (points outside a projection's domain): GDAL's messages of
+    // them are not the user's.
+    crate::io::capturing(|| {
+        points
+            .filter_map(|(x, y)| {
+                let (mut xs, mut ys, mut zs) = ([x], [y], [0.0]);
+                ct.transform_coords(&mut xs, &mut ys, &mut zs).ok()?;
+                (xs[0].is_finite() && ys[0].is_finite()).then_some((xs[0], ys[0]))
+            })
+            .collect()
+    })
+    .0
+}
+
+/// The bounding box `[x0, x1, y0, y1]` of `points`.
+fn bbox(points: &[(f64, f64)]) -> [f64; 4] {
+    points.iter().fold(
+        [
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ],
+        |[a, b, c, d], &(x, y)| [a.min(x), b.max(x), c.min(y), d.max(y)],
+    )
+}
+
+/// Whether two boxes `[x0, x1, y0, y1]` overlap.
+fn overlaps(a: [f64; 4], b: [f64; 4]) -> bool {
+    a[0] <= b[1] && b[0] <= a[1] && a[2] <= b[3] && b[2] <= a[3]
+}
+
+/// Checks where a layer with a CRS lands, from its extent `[x0, x1, y0, y1]` in that CRS.
+/// Refused: coordinates that lie nowhere its CRS is defined — a GeoJSON file of British
+/// National Grid metres reads as WGS 84 (RFC 7946) and, unchecked, would exclude nothing,
+/// silently. A warning: a layer whose extent, in the DSM's CRS, misses the raster (a national
+/// layer beside a local survey may; it then excludes nothing here).
+fn placement(
+    path: &str,
+    extent: [f64; 4],
+    srs: &SpatialRef,
+    dem: &SpatialRef,
+    raster: [f64; 4],
+) -> Result<Option<String>> {
+    let [x0, x1, y0, y1] = extent;
+    let name = srs.name().unwrap_or_else(|| "its CRS".into());
+    let spans = format!("x {x0}…{x1}, y {y0}…{y1}");
+    let wrong = |why: String| {
+        Error::Input(format!(
+            "--exclude {path}: the layer's coordinates ({spans}) {why}, so the CRS it declares ({name}) cannot be its own; a GeoJSON file without a `crs` member is WGS 84 (RFC 7946): give the layer its CRS, e.g. `ogr2ogr -a_srs EPSG:27700 fixed.gpkg {path}`"
+        ))
+    };
+    let geographic = traditional(
+        srs.geog_cs()
+            .map_err(|e| Error::gdal(format!("--exclude {path}"), e))?,
+    );
+    let to_degrees = CoordTransform::new(srs, &geographic)
+        .map_err(|e| Error::gdal(format!("--exclude {path}"), e))?;
+    let degrees: Vec<(f64, f64)> = lattice(extent, &to_degrees)
+        .into_iter()
+        .filter(|&(lon, lat)| lat.abs() <= 90.0 && lon.abs() <= 360.0)
+        .collect();
+    if degrees.is_empty() {
+        return Err(wrong("are no place on Earth in it".into()));
+    }
+    if let Some(a) = srs.area_of_use() {
+        let m = AREA_OF_USE_MARGIN_DEG;
+        let area = [
+            a.west_lon_degree - m,
+            a.east_lon_degree + m,
+            a.south_lat_degree - m,
+            a.north_lat_degree + m,
+        ];
+        // (An area across the antimeridian, west > east, is not judged.)
+        if a.west_lon_degree <= a.east_lon_degree && !overlaps(bbox(&degrees), area) {
+            return Err(wrong(format!(
+                "lie far outside where it is used ({}: longitude {}…{}, latitude {}…{})",
+                a.name,
+                a.west_lon_degree,
+                a.east_lon_degree,
+                a.south_lat_degree,
+                a.north_lat_degree
+            )));
+        }
+    }
+    let to_dem =
+        CoordTransform::new(srs, dem).map_err(|e| Error::gdal(format!("--exclude {path}"), e))?;
+    let there = lattice(extent, &to_dem);
+    Ok((there.is_empty() || !overlaps(bbox(&there), raster)).then(|| {
+        format!("--exclude {path}: no part of the layer ({spans} in {name}) lies on the raster: it excludes nothing here")
+    }))
 }
 
 fn traditional(mut srs: SpatialRef) -> SpatialRef {
@@ -138,23 +255,53 @@ impl ExclusionLayers {
             ));
         }
         let cell = CellSize::new(geo_transform[1].abs(), geo_transform[5].abs())?;
+        let dem = match &wkt {
+            Some(w) => Some(traditional(
+                SpatialRef::from_wkt(w).map_err(|e| Error::gdal("the DSM's CRS", e))?,
+            )),
+            None => None,
+        };
         let mut layers = Vec::new();
         let mut warnings = Vec::new();
         for path in paths {
             let kind = if let Some(ds) = open_vector(path) {
                 for l in ds.layers() {
-                    if l.spatial_ref().is_some() && wkt.is_none() {
-                        return Err(Error::Input(format!(
-                            "--exclude {path}: the layer has a CRS but the DSM has none, so it cannot be placed (give the DSM a CRS)"
-                        )));
-                    }
-                    if l.spatial_ref().is_none() && wkt.is_some() {
-                        warnings.push(without_crs(path, &l, &geo_transform, size)?);
+                    match (l.spatial_ref(), &dem) {
+                        (Some(_), None) => {
+                            return Err(Error::Input(format!(
+                                "--exclude {path}: the layer has a CRS but the DSM has none, so it cannot be placed (give the DSM a CRS)"
+                            )));
+                        }
+                        (None, Some(_)) => {
+                            warnings.push(without_crs(path, &l, &geo_transform, size)?);
+                        }
+                        (Some(srs), Some(dem)) => {
+                            if let Some(e) = extent(&l) {
+                                warnings.extend(placement(
+                                    path,
+                                    [e.MinX, e.MaxX, e.MinY, e.MaxY],
+                                    &traditional(srs),
+                                    dem,
+                                    raster_box(&geo_transform, size),
+                                )?);
+                            }
+                        }
+                        (None, None) => {}
                     }
                 }
                 Kind::Vector
             } else if let Some(ds) = open_raster(path) {
                 let gt = ds.geo_transform().ok();
+                if let (Ok(srs), Some(dem), Some(g)) = (ds.spatial_ref(), &dem, gt) {
+                    let b = raster_box(&g, ds.raster_size());
+                    warnings.extend(placement(
+                        path,
+                        b,
+                        &traditional(srs),
+                        dem,
+                        raster_box(&geo_transform, size),
+                    )?);
+                }
                 let same_crs = ds
                     .spatial_ref()
                     .ok()
