@@ -226,6 +226,16 @@ fn placement(
     }))
 }
 
+/// The DSM's CRS (x east, y north), if it has one.
+fn dem_srs(wkt: Option<&str>) -> Result<Option<SpatialRef>> {
+    wkt.map(|w| {
+        SpatialRef::from_wkt(w)
+            .map(traditional)
+            .map_err(|e| Error::gdal("the DSM's CRS", e))
+    })
+    .transpose()
+}
+
 fn traditional(mut srs: SpatialRef) -> SpatialRef {
     srs.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
     srs
@@ -255,12 +265,7 @@ impl ExclusionLayers {
             ));
         }
         let cell = CellSize::new(geo_transform[1].abs(), geo_transform[5].abs())?;
-        let dem = match &wkt {
-            Some(w) => Some(traditional(
-                SpatialRef::from_wkt(w).map_err(|e| Error::gdal("the DSM's CRS", e))?,
-            )),
-            None => None,
-        };
+        let dem = dem_srs(wkt.as_deref())?;
         let mut layers = Vec::new();
         let mut warnings = Vec::new();
         for path in paths {
@@ -348,12 +353,7 @@ impl ExclusionLayers {
 
     /// One worker's reader: its own datasets and transformations.
     pub fn reader(&self) -> Result<LayerReader<'_>> {
-        let dem = match &self.wkt {
-            Some(w) => Some(traditional(
-                SpatialRef::from_wkt(w).map_err(|e| Error::gdal("the DSM's CRS", e))?,
-            )),
-            None => None,
-        };
+        let dem = dem_srs(self.wkt.as_deref())?;
         let mut vectors = Vec::new();
         let mut rasters = Vec::new();
         for l in &self.layers {
