@@ -1126,4 +1126,45 @@ fn a_layer_whose_crs_cannot_be_its_own_is_refused_and_one_off_the_raster_is_warn
         &outs,
         "are no place on Earth in it",
     );
+    // The mask without a CRS: read in the DSM's, with a warning, as a vector layer is; its
+    // grid in degrees then lies off the raster and is refused; without a geotransform too.
+    let edit = |f: &dyn Fn(&mut gdal::Dataset)| {
+        let mut ds = gdal::Dataset::open_ex(
+            &mask,
+            gdal::DatasetOptions {
+                open_flags: gdal::GdalOpenFlags::GDAL_OF_UPDATE,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        f(&mut ds);
+    };
+    edit(&|ds| ds.set_projection("").unwrap());
+    run_ok(&[&args[..], &["--exclude", s(&mask), "--summary", s(&sum)]].concat());
+    let j = summary(&sum);
+    assert!(j["warnings"].to_string().contains("declares no CRS"), "{j}");
+    assert_eq!(
+        j["class_pixels"]["excluded"].as_u64(),
+        Some((r.w * r.h) as u64)
+    );
+    clear();
+    edit(&|ds| {
+        ds.set_geo_transform(&[23.7, 1e-5, 0.0, 38.0, 0.0, -1e-5])
+            .unwrap()
+    });
+    refused(
+        &[&args[..], &["--exclude", s(&mask)]].concat(),
+        &outs,
+        "none of its pixels lies on the raster",
+    );
+    let bare = t.path().join("bare.tif");
+    let driver = DriverManager::get_driver_by_name("GTiff").unwrap();
+    driver
+        .create_with_band_type::<u8, _>(&bare, r.w, r.h, 1)
+        .unwrap();
+    refused(
+        &[&args[..], &["--exclude", s(&bare)]].concat(),
+        &outs,
+        "the mask has no geotransform",
+    );
 }

@@ -99,24 +99,23 @@ fn raster_box(gt: &[f64; 6], (w, h): (usize, usize)) -> [f64; 4] {
     [xa.min(xb), xa.max(xb), ya.min(yb), ya.max(yb)]
 }
 
-/// A vector layer without a CRS, beside a DSM with one: read in the DSM's CRS, with a
-/// warning, when its extent meets the raster there (or is not known cheaply); refused when it
-/// lies off the raster, as in another CRS (degrees, most often) it would.
+/// A layer (vector or mask) without a CRS, beside a DSM with one: read in the DSM's CRS, with
+/// a warning, when its extent (`[x0, x1, y0, y1]`, if known) meets the raster there; refused
+/// when it lies off the raster, as in another CRS (degrees, most often) it would. `parts`: what
+/// it is made of (features, pixels); `recipe`: the command that gives it a CRS.
 fn without_crs(
     path: &str,
-    layer: &gdal::vector::Layer,
+    extent: Option<[f64; 4]>,
+    (parts, recipe): (&str, &str),
     gt: &[f64; 6],
-    (w, h): (usize, usize),
+    size: (usize, usize),
 ) -> Result<String> {
-    let [x0, x1, y0, y1] = raster_box(gt, (w, h));
-    if let Some(e) = extent(layer) {
-        let off = e.MaxX < x0 || e.MinX > x1 || e.MaxY < y0 || e.MinY > y1;
-        if off {
-            return Err(Error::Input(format!(
-                "--exclude {path}: the layer declares no CRS, so it is read in the DSM's, and there none of its features lies on the raster (the layer spans x {}…{}, y {}…{}; the raster x {x0}…{x1}, y {y0}…{y1}): give the layer its CRS, e.g. `ogr2ogr -a_srs EPSG:4326 with-crs.gpkg {path}`",
-                e.MinX, e.MaxX, e.MinY, e.MaxY
-            )));
-        }
+    let [x0, x1, y0, y1] = raster_box(gt, size);
+    if let Some(e) = extent.filter(|&e| !overlaps(e, [x0, x1, y0, y1])) {
+        return Err(Error::Input(format!(
+            "--exclude {path}: the layer declares no CRS, so it is read in the DSM's, and there none of its {parts} lies on the raster (the layer spans x {}…{}, y {}…{}; the raster x {x0}…{x1}, y {y0}…{y1}): give the layer its CRS, e.g. `{recipe}`",
+            e[0], e[1], e[2], e[3]
+        )));
     }
     Ok(format!(
         "--exclude {path}: the layer declares no CRS: it is read in the DSM's"
@@ -278,7 +277,15 @@ impl ExclusionLayers {
                             )));
                         }
                         (None, Some(_)) => {
-                            warnings.push(without_crs(path, &l, &geo_transform, size)?);
+                            let e = extent(&l).map(|e| [e.MinX, e.MaxX, e.MinY, e.MaxY]);
+                            let recipe = format!("ogr2ogr -a_srs EPSG:4326 with-crs.gpkg {path}");
+                            warnings.push(without_crs(
+                                path,
+                                e,
+                                ("features", &recipe),
+                                &geo_transform,
+                                size,
+                            )?);
                         }
                         (Some(srs), Some(dem)) => {
                             if let Some(e) = extent(&l) {
@@ -296,16 +303,31 @@ impl ExclusionLayers {
                 }
                 Kind::Vector
             } else if let Some(ds) = open_raster(path) {
-                let gt = ds.geo_transform().ok();
-                if let (Ok(srs), Some(dem), Some(g)) = (ds.spatial_ref(), &dem, gt) {
-                    let b = raster_box(&g, ds.raster_size());
-                    warnings.extend(placement(
+                let Ok(g) = ds.geo_transform() else {
+                    return Err(Error::Input(format!(
+                        "--exclude {path}: the mask has no geotransform, so it cannot be placed on the DSM (give it its georeferencing, e.g. `gdal_translate -a_ullr` or a world file)"
+                    )));
+                };
+                let b = raster_box(&g, ds.raster_size());
+                match (ds.spatial_ref().ok(), &dem) {
+                    (Some(srs), Some(dem)) => warnings.extend(placement(
                         path,
                         b,
                         &traditional(srs),
                         dem,
                         raster_box(&geo_transform, size),
-                    )?);
+                    )?),
+                    (None, Some(_)) => {
+                        let recipe = format!("gdal_edit.py -a_srs EPSG:4326 {path}");
+                        warnings.push(without_crs(
+                            path,
+                            Some(b),
+                            ("pixels", &recipe),
+                            &geo_transform,
+                            size,
+                        )?);
+                    }
+                    _ => {}
                 }
                 let same_crs = ds
                     .spatial_ref()
@@ -314,7 +336,7 @@ impl ExclusionLayers {
                     .as_deref()
                     == wkt.as_deref();
                 Kind::Raster {
-                    same_grid: gt == Some(geo_transform) && ds.raster_size() == size && same_crs,
+                    same_grid: g == geo_transform && ds.raster_size() == size && same_crs,
                 }
             } else {
                 return Err(Error::Input(format!(
