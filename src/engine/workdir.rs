@@ -38,8 +38,9 @@ impl WorkDir {
                 parent.display()
             ))
         };
+        let staging = format!("{TEMP_PREFIX}{}-", std::process::id());
         let staged = tempfile::Builder::new()
-            .prefix(&format!("{TEMP_PREFIX}{}-", std::process::id()))
+            .prefix(&staging)
             .suffix(".tmp")
             .tempdir_in(parent)
             .map_err(cannot_write)?;
@@ -54,7 +55,7 @@ impl WorkDir {
             .unwrap_or_default()
             .to_string_lossy();
         let random = file_name
-            .trim_start_matches(&format!("{TEMP_PREFIX}{}-", std::process::id()))
+            .trim_start_matches(&staging)
             .trim_end_matches(".tmp");
         let path = parent.join(format!("{prefix}{random}"));
         if path.exists() {
