@@ -7,5 +7,9 @@ edit() {
   /usr/bin/python3 -c "
 from osgeo import gdal
 d = gdal.Open('$scene/dsm/${FILE:-dsm_3_2.tif}', 1); b = d.GetRasterBand(1); a = b.ReadAsArray()
-a[${BLOCK:-300:420, 500:640}] += $1; b.WriteArray(a)"
+# (Nodata pixels stay nodata.)
+import numpy as np
+blk = a[${BLOCK:-300:420, 500:640}]; nd = b.GetNoDataValue()
+a[${BLOCK:-300:420, 500:640}] = blk + $1 if nd is None else np.where(blk == nd, blk, blk + $1)
+b.WriteArray(a)"
 }

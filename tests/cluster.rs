@@ -110,13 +110,31 @@ fn shards_by_hand_equal_single_machine_detect() {
 }
 
 #[test]
-fn stitch_refuses_a_swapped_pair_and_one_surface_given_twice() {
+fn stitch_refuses_a_swapped_pair_one_surface_given_twice_and_heights_no_terrain_has() {
     let t = tempfile::tempdir().unwrap();
     let sc = scene(t.path());
     let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
+    // The DSM with a block of an undeclared fill value in one file (detect refuses it too).
+    let filled = t.path().join("filled");
+    std::fs::create_dir(&filled).unwrap();
+    for f in std::fs::read_dir(&dsm).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, filled.join(f.file_name().unwrap())).unwrap();
+    }
+    common::sh(
+        "/usr/bin/python3",
+        &[
+            "-c",
+            &format!(
+                "from osgeo import gdal; import numpy as np; d = gdal.Open('{}', 1); d.GetRasterBand(1).WriteArray(np.full((30, 30), -32767.0, dtype='float32'), 40, 40)",
+                s(&filled.join("dsm_1_1.tif"))
+            ),
+        ],
+    );
     for (k, (a, b), needle) in [
         (0, (&dtm, &dsm), "look swapped"),
         (1, (&dsm, &dsm), "one surface given twice"),
+        (2, (&filled, &dtm), "900 pixels of the DSM and 0 of the DTM"),
     ] {
         let st = t.path().join(format!("state{k}"));
         run_ok(&[
@@ -137,7 +155,8 @@ fn stitch_refuses_a_swapped_pair_and_one_surface_given_twice() {
             run_ok(&["pass1", "--state", s(&st), "--shard", i, "-q"]);
         }
         let err = common::refused_with(&["stitch", "--state", s(&st)], needle);
-        assert!(err.contains("run `detect`"), "{err}");
+        // (No --accept anywhere takes heights no terrain has.)
+        assert_eq!(err.contains("run `detect`"), k < 2, "{err}");
         assert!(
             !st.join("seams.bin").exists(),
             "nothing for classify to go on with"

@@ -102,12 +102,12 @@ fn summary(path: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
 }
 
-/// Rewrites `rows × cols` pixels of a source tile in place with GDAL (`f(x, y, old) -> new`
-/// written as a numpy expression of `a`, `y`, `x`).
+/// Rewrites the pixels of a source tile in place with GDAL (`f(x, y, old) -> new` written as a
+/// numpy expression of `a`, `y`, `x`), its nodata pixels left as they are.
 fn edit(tile: &Path, expr: &str) {
     sh(
         "/usr/bin/python3",
-        &["-c", &format!("from osgeo import gdal\nimport numpy as np\nd=gdal.Open('{}', 1)\nb=d.GetRasterBand(1)\na=b.ReadAsArray().astype('float64')\ny,x=np.indices(a.shape)\na={expr}\nb.WriteArray(a)\nd=None", s(tile))],
+        &["-c", &format!("from osgeo import gdal\nimport numpy as np\nd=gdal.Open('{}', 1)\nb=d.GetRasterBand(1)\na=b.ReadAsArray().astype('float64')\ny,x=np.indices(a.shape)\nnd=b.GetNoDataValue()\na=np.where(a == nd, a, {expr}) if nd is not None else {expr}\nb.WriteArray(a)\nd=None", s(tile))],
     );
 }
 

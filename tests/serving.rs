@@ -760,7 +760,7 @@ fn detect_mosaic(sc: &Path, out: &Path, zones: &str, state: Option<&Path>) -> Co
 fn edit(tile: &Path, expr: &str) {
     sh(
         "/usr/bin/python3",
-        &["-c", &format!("from osgeo import gdal\nimport numpy as np\nd=gdal.Open('{}', 1)\nb=d.GetRasterBand(1)\na=b.ReadAsArray().astype('float64')\ny,x=np.indices(a.shape)\na={expr}\nb.WriteArray(a)\nd=None", s(tile))],
+        &["-c", &format!("from osgeo import gdal\nimport numpy as np\nd=gdal.Open('{}', 1)\nb=d.GetRasterBand(1)\na=b.ReadAsArray().astype('float64')\ny,x=np.indices(a.shape)\nnd=b.GetNoDataValue()\na=np.where(a == nd, a, {expr}) if nd is not None else {expr}\nb.WriteArray(a)\nd=None", s(tile))],
     );
 }
 

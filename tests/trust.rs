@@ -1168,3 +1168,139 @@ fn a_layer_whose_crs_cannot_be_its_own_is_refused_and_one_off_the_raster_is_warn
         "the mask has no geotransform",
     );
 }
+
+/// Overwrites rows `rows` × columns `cols` of band 1 of the Float32 GeoTIFF `path` with `v`.
+fn fill_block(path: &Path, cols: std::ops::Range<usize>, rows: std::ops::Range<usize>, v: f32) {
+    let ds = gdal::Dataset::open_ex(
+        path,
+        gdal::DatasetOptions {
+            open_flags: gdal::GdalOpenFlags::GDAL_OF_UPDATE,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut band = ds.rasterband(1).unwrap();
+    let (w, h) = (cols.len(), rows.len());
+    let mut b = gdal::raster::Buffer::new((w, h), vec![v; w * h]);
+    band.write((cols.start as isize, rows.start as isize), (w, h), &mut b)
+        .unwrap();
+}
+
+#[test]
+fn heights_no_terrain_has_are_refused_even_from_kept_tiles() {
+    // A block of Float32's lowest value, a fill value its file does not declare as nodata: flat,
+    // and far below the DTM (no object), it was landing ground (3 364 of its 3 600 pixels on
+    // Athens, exit 0). Refused, before the swapped-models check it would also trip, with no
+    // --accept; declared as nodata, the same file runs and the block is never landing.
+    let (dsm, dem, r, _) = athens_in_its_crs();
+    let t = tempfile::tempdir().unwrap();
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    let filled = t.path().join("filled.tif");
+    write_like(&dsm, &filled, &r.values, true, -9999.0);
+    fill_block(&filled, 100..160, 100..160, f32::MIN);
+    let args = |d: &Path| {
+        let a = ["detect", "--dsm", s(d), "--dtm", s(&dem), "--out", s(&out)];
+        a.iter().map(|x| x.to_string()).collect::<Vec<_>>()
+    };
+    let a = args(&filled);
+    let a: Vec<&str> = a.iter().map(String::as_str).collect();
+    let err = refused(&a, &outs, "3600 pixels of the DSM and 0 of the DTM");
+    assert!(
+        err.contains("-3.4028235e38") && err.contains("-a_nodata"),
+        "{err}"
+    );
+    assert!(!err.contains("swapped"), "{err}");
+    let err = refused(
+        &[&a[..], &["--accept", "swapped-models"]].concat(),
+        &outs,
+        "hold heights outside",
+    );
+    assert!(!err.contains("accepted"), "{err}");
+    // Declared: the block is nodata in the DSM over a valid DTM, class 4.
+    common::sh(
+        "/usr/bin/python3",
+        &[
+            "-c",
+            &format!(
+                "from osgeo import gdal; d = gdal.Open('{}', 1); d.GetRasterBand(1).SetNoDataValue(float.fromhex('-0x1.fffffe0000000p+127'))",
+                s(&filled)
+            ),
+        ],
+    );
+    run_ok(&[&a[..], &["-q"]].concat());
+    let (w, _, classes) = read_u8(&out);
+    for y in 100..160 {
+        for x in 100..160 {
+            assert_eq!(classes[y * w + x], 4, "({x}, {y})");
+        }
+    }
+    // Heights in centimetres (a DTM ×100) are refused too.
+    let cm = t.path().join("dtm-cm.tif");
+    let dtm = read(&dem);
+    let scaled: Vec<f64> = dtm.values.iter().map(|v| v * 100.0).collect();
+    write_like(&dem, &cm, &scaled, true, -9999.0);
+    let outs2 = t.path().join("out2");
+    std::fs::create_dir(&outs2).unwrap();
+    let out2 = outs2.join("o.tif");
+    refused(
+        &[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&cm),
+            "--out",
+            s(&out2),
+        ],
+        &outs2,
+        "0 pixels of the DSM and 160000 of the DTM",
+    );
+}
+
+#[test]
+fn a_kept_tile_still_counts_its_implausible_heights() {
+    // With --state the refused run's tiles are kept; the next run reuses them on their heads
+    // alone, which must carry the count: refused again, not published.
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&sc),
+        "--size",
+        "600",
+        "450",
+        "--tiles",
+        "3",
+        "--seed",
+        "5",
+    ]);
+    fill_block(&sc.join("dsm/dsm_1_1.tif"), 20..60, 20..60, f32::MIN);
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    let st = t.path().join("state");
+    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
+    let a = [
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&out),
+        "--state",
+        s(&st),
+        "--tile-size",
+        "64",
+        "-v",
+    ];
+    refused(&a, &outs, "1600 pixels of the DSM");
+    let err = refused(&a, &outs, "1600 pixels of the DSM");
+    assert!(
+        err.contains("pass 1: 0 tiles to compute") && err.contains(" 80 kept from an earlier run"),
+        "{err}"
+    );
+}

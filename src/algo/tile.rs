@@ -82,7 +82,18 @@ pub struct Checks {
     /// Pixels valid in both models with the very same value in both (the identical-models
     /// check: the same surface given twice finds no object, and flat roofs become landing).
     pub equal: u64,
+    /// Valid pixels of the DSM and of the DTM whose height lies outside [`PLAUSIBLE_M`] (a fill
+    /// value the file does not declare as nodata, as −3.4·10³⁸: a block of it is flat, and
+    /// below the DTM no object, so it would be landing ground).
+    pub implausible: [u64; 2],
+    /// Of those heights, the one farthest from zero, as `f64` bits (0, a plausible height,
+    /// when there is none).
+    pub farthest_bits: u64,
 }
+
+/// The heights a DSM or DTM can hold, in metres: from below the Dead Sea's shore (−430 m) to
+/// above Everest (8 849 m), with room for ellipsoidal heights and survey offsets.
+pub const PLAUSIBLE_M: std::ops::RangeInclusive<f64> = -1000.0..=10000.0;
 
 impl Checks {
     pub fn add(&mut self, o: &Checks) {
@@ -90,6 +101,21 @@ impl Checks {
         self.above_dtm += o.above_dtm;
         self.valid_both += o.valid_both;
         self.equal += o.equal;
+        self.implausible[0] += o.implausible[0];
+        self.implausible[1] += o.implausible[1];
+        self.note_implausible(f64::from_bits(o.farthest_bits));
+    }
+
+    /// The farthest implausible height seen, `v` included.
+    pub fn farthest(&self) -> f64 {
+        f64::from_bits(self.farthest_bits)
+    }
+
+    fn note_implausible(&mut self, v: f64) {
+        // NaN never comes here; ±∞ does, and wins.
+        if v.abs() > self.farthest().abs() {
+            self.farthest_bits = v.to_bits();
+        }
     }
 }
 
@@ -251,12 +277,20 @@ pub const BELOW_DTM_M: f64 = 0.5;
 fn input_counts<T: Sample>(input: &TileInput<T>, params: &Params) -> Checks {
     let (pw, ph) = input.window.padded_size();
     let (mut below, mut valid, mut above, mut equal) = (0u64, 0u64, 0u64, 0u64);
+    let mut c = Checks::default();
     let object = params.object_height_m();
     for y in 1..ph - 1 {
         let s = &input.dsm[y * pw + 1..][..pw - 2];
         let t = &input.dtm[y * pw + 1..][..pw - 2];
         for (s, t) in s.iter().zip(t) {
             let (s, t) = (s.to_f64(), t.to_f64());
+            for (i, v) in [s, t].into_iter().enumerate() {
+                // (NaN, not there, is neither in the range nor counted.)
+                if !v.is_nan() && !PLAUSIBLE_M.contains(&v) {
+                    c.implausible[i] += 1;
+                    c.note_implausible(v);
+                }
+            }
             if s.is_nan() || t.is_nan() {
                 continue;
             }
@@ -271,6 +305,7 @@ fn input_counts<T: Sample>(input: &TileInput<T>, params: &Params) -> Checks {
         above_dtm: above,
         valid_both: valid,
         equal,
+        ..c
     }
 }
 
@@ -287,7 +322,7 @@ pub enum DecodeError {
 /// 07: the identical-models count in the head; 05: the head (what the stitch needs) sealed
 /// apart from the cells; 04: slope sums through `slope::atan_nonneg`, with first pixels and
 /// sizes. Tiles kept by an older build are recomputed.
-const MAGIC: &[u8; 8] = b"LSTILE07";
+const MAGIC: &[u8; 8] = b"LSTILE08";
 const HEAD_MAGIC: &[u8; 8] = b"LSTHEAD1";
 const BODY_MAGIC: &[u8; 8] = b"LSTBODY1";
 
@@ -392,6 +427,9 @@ impl FirstPass {
             self.checks.above_dtm,
             self.checks.valid_both,
             self.checks.equal,
+            self.checks.implausible[0],
+            self.checks.implausible[1],
+            self.checks.farthest_bits,
         ] {
             b.extend_from_slice(&v.to_le_bytes());
         }
@@ -477,6 +515,8 @@ impl FirstPass {
             above_dtm: r.u64()?,
             valid_both: r.u64()?,
             equal: r.u64()?,
+            implausible: [r.u64()?, r.u64()?],
+            farthest_bits: r.u64()?,
         };
         let top = r.u32s(width)?;
         let bottom = r.u32s(width)?;

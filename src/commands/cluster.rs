@@ -441,6 +441,9 @@ pub fn stitch(dir: &Path) -> Result<u64> {
         )));
     }
     // `detect`'s checks on pass 1's counts; the cluster steps take no `--accept`.
+    if let Some(why) = crate::io::checks::implausible_heights(&checks) {
+        return Err(Error::Input(why));
+    }
     let refused = crate::io::checks::swapped_models(&checks)
         .or_else(|| crate::io::checks::identical_models(&checks));
     if let Some(why) = refused {

@@ -401,8 +401,13 @@ impl DetectArgs {
         }
     }
 
-    /// The checks made on pass 1's counts: swapped models, identical models.
+    /// The checks made on pass 1's counts: implausible heights, swapped models, identical
+    /// models.
     fn check_pixels(&self, counts: &crate::algo::tile::Checks) -> Result<Vec<Accepted>> {
+        // First: implausible heights also look like swapped models, and no --accept takes them.
+        if let Some(m) = checks::implausible_heights(counts) {
+            return Err(Error::Input(m));
+        }
         let mut accepted = Vec::new();
         let swapped = checks::swapped_models(counts);
         self.check_input(Accept::SwappedModels, swapped, &mut accepted)?;

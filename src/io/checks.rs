@@ -137,6 +137,30 @@ pub fn identical_models(checks: &crate::algo::tile::Checks) -> Option<String> {
     })
 }
 
+/// Heights no terrain has ([`crate::algo::tile::PLAUSIBLE_M`]) in either model: refused,
+/// with no `--accept` (a block of an undeclared fill value is flat and no object: landing).
+/// Returns the message, or `None` when every valid height is plausible.
+pub fn implausible_heights(checks: &crate::algo::tile::Checks) -> Option<String> {
+    let [dsm, dtm] = checks.implausible;
+    if dsm + dtm == 0 {
+        return None;
+    }
+    let r = crate::algo::tile::PLAUSIBLE_M;
+    let v = checks.farthest();
+    // As the file most likely spells it: a Float32 fill value in its shortest form.
+    let farthest = match v as f32 {
+        f if f as f64 == v && v.abs() >= 1e6 => format!("{f:e}"),
+        f if f as f64 == v => format!("{f}"),
+        _ => format!("{v}"),
+    };
+    Some(format!(
+        "{dsm} pixels of the DSM and {dtm} of the DTM hold heights outside {}…{} m (the farthest: {}): no terrain lies there — most often a fill value the file does not declare as nodata (declare it: `gdal_edit.py -a_nodata VALUE FILE`), or heights that are not metres",
+        r.start(),
+        r.end(),
+        farthest
+    ))
+}
+
 /// See [`identical_models`].
 pub const IDENTICAL_MIN_SHARE: f64 = 0.99;
 
@@ -246,6 +270,25 @@ mod tests {
     }
 
     #[test]
+    fn implausible_rule() {
+        assert!(implausible_heights(&Checks::default()).is_none());
+        let mut c = Checks::default();
+        for (i, v) in [(0, 12000.0), (0, -3.4028235e38_f32 as f64), (1, -1500.0)] {
+            let mut one = Checks::default();
+            one.implausible[i] = 1;
+            one.farthest_bits = f64::to_bits(v);
+            c.add(&one);
+        }
+        let m = implausible_heights(&c).expect("refused");
+        assert!(
+            m.contains("2 pixels of the DSM and 1 of the DTM")
+                && m.contains("-3.4028235e38")
+                && m.contains("-a_nodata"),
+            "{m}"
+        );
+    }
+
+    #[test]
     fn identical_rule() {
         let c = |equal, valid_both| Checks {
             equal,
@@ -272,7 +315,7 @@ mod tests {
             below_dtm: below,
             above_dtm: above,
             valid_both: 1000,
-            equal: 0,
+            ..Checks::default()
         };
         assert!(swapped_models(&c(0, 300)).is_none());
         assert!(swapped_models(&c(9, 0)).is_none(), "under 1 %: noise");
