@@ -11,7 +11,7 @@ use landing_sites::{CellSize, Connectivity, DsmGaps, Order, Params};
 use proptest::prelude::*;
 
 /// A random scene: terrain from a few levels (so both flat runs and steep steps occur), objects,
-/// and nodata holes in either model.
+/// DSM heights under the ground, and nodata holes in either model.
 fn scene() -> impl Strategy<Value = (usize, usize, Vec<f64>, Vec<f64>)> {
     (1usize..48, 1usize..48).prop_flat_map(|(w, h)| {
         let n = w * h;
@@ -30,7 +30,13 @@ fn scene() -> impl Strategy<Value = (usize, usize, Vec<f64>, Vec<f64>)> {
                     } else {
                         f64::from(level) - 5.0
                     };
-                    let s = t + if obj == 0 { 2.0 } else { 0.0 };
+                    // Sometimes an object; sometimes a DSM sunk 12 m under the ground (an
+                    // undeclared fill value), which step 1 takes as a DSM gap.
+                    let s = t + match obj {
+                        0 => 2.0,
+                        1 => -12.0,
+                        _ => 0.0,
+                    };
                     dtm.push(if dtm_hole == 0 { f64::NAN } else { t });
                     dsm.push(if hole == 0 { f64::NAN } else { s });
                 }
@@ -266,6 +272,7 @@ fn quadtree_oracle(
     min_area: f64,
     cell: f64,
 ) -> Vec<u8> {
+    let dsm = &common::sunk_as_gaps(dsm, dtm)[..];
     let valid: Vec<bool> = dtm.iter().map(|t| !t.is_nan()).collect();
     let z = common::fill(dsm, dtm);
     let mut level: Vec<Option<f32>> = vec![None; w * h];

@@ -1187,7 +1187,7 @@ fn fill_block(path: &Path, cols: std::ops::Range<usize>, rows: std::ops::Range<u
 }
 
 #[test]
-fn heights_no_terrain_has_are_refused_even_from_kept_tiles() {
+fn heights_no_terrain_has_are_refused_and_a_dsm_under_the_ground_is_no_surface() {
     // A block of Float32's lowest value, a fill value its file does not declare as nodata: flat,
     // and far below the DTM (no object), it was landing ground (3 364 of its 3 600 pixels on
     // Athens, exit 0). Refused, before the swapped-models check it would also trip, with no
@@ -1236,6 +1236,52 @@ fn heights_no_terrain_has_are_refused_even_from_kept_tiles() {
             assert_eq!(classes[y * w + x], 4, "({x}, {y})");
         }
     }
+    // A fill value in range (0 over ground at 100 m and more), undeclared: flat and far under
+    // the DTM, it was landing too (3 364 pixels). Now DSM gaps, class 4, with a warning.
+    let zero = t.path().join("zero.tif");
+    write_like(&dsm, &zero, &r.values, true, -9999.0);
+    fill_block(&zero, 100..160, 100..160, 0.0);
+    let sum = t.path().join("s.json");
+    let o = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&zero),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "--summary",
+        s(&sum),
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr)
+        .contains("3600 pixels have the DSM more than 10 m below the DTM"));
+    let j = summary(&sum);
+    assert!(
+        j["warnings"]
+            .to_string()
+            .contains("taken as DSM gaps (class 4"),
+        "{j}"
+    );
+    let (w, _, classes) = read_u8(&out);
+    for y in 100..160 {
+        for x in 100..160 {
+            assert_eq!(classes[y * w + x], 4, "({x}, {y})");
+        }
+    }
+    // The same DSM without the block: nothing under the ground, no warning.
+    let o = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "--summary",
+        s(&sum),
+    ]);
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("below the DTM"));
+    assert_eq!(summary(&sum)["warnings"].as_array().map(Vec::len), Some(0));
     // Heights in centimetres (a DTM ×100) are refused too.
     let cm = t.path().join("dtm-cm.tif");
     let dtm = read(&dem);

@@ -142,6 +142,25 @@ pub fn dsm_gaps<T: Sample>(dsm: &[T], dtm: &[T], pw: usize, ph: usize) -> Vec<bo
     gaps
 }
 
+/// How far below the DTM a DSM height can lie and still be a surface (metres). Real pairs stay
+/// within a few metres (Gothenburg's deepest: 6.8 m); deeper is a fill value the file does not
+/// declare (0 over ground above 10 m) or a DSM of another epoch than the DTM: no surface this
+/// tool can vouch for.
+pub const UNDERGROUND_M: f64 = 10.0;
+
+/// Step 1, before the gap fill, on padded buffers: a DSM height more than [`UNDERGROUND_M`]
+/// below a valid DTM becomes a DSM gap (NaN). Decided per pixel, halo included, so every tile
+/// sees the same value at a shared pixel.
+pub fn drop_underground<T: Sample>(dsm: &mut [T], dtm: &[T]) {
+    assert_eq!(dsm.len(), dtm.len());
+    for (s, &t) in dsm.iter_mut().zip(dtm) {
+        // (NaN on either side compares false: left as it is.)
+        if s.to_f64() < t.to_f64() - UNDERGROUND_M {
+            *s = T::NAN;
+        }
+    }
+}
+
 /// Step 1's gap fill, in place on padded buffers: a DSM gap takes the DTM value; where the DTM
 /// is missing the pixel is invalid and both become NaN.
 pub fn fill_dsm_gaps<T: Sample>(dsm: &mut [T], dtm: &[T]) {

@@ -89,6 +89,9 @@ pub struct Checks {
     /// Of those heights, the one farthest from zero, as `f64` bits (0, a plausible height,
     /// when there is none).
     pub farthest_bits: u64,
+    /// Pixels valid in both models whose DSM lies more than [`mask::UNDERGROUND_M`] below the
+    /// DTM: taken as DSM gaps.
+    pub underground: u64,
 }
 
 /// The heights a DSM or DTM can hold, in metres: from below the Dead Sea's shore (−430 m) to
@@ -104,6 +107,7 @@ impl Checks {
         self.implausible[0] += o.implausible[0];
         self.implausible[1] += o.implausible[1];
         self.note_implausible(f64::from_bits(o.farthest_bits));
+        self.underground += o.underground;
     }
 
     /// The farthest implausible height seen, `v` included.
@@ -179,6 +183,7 @@ pub fn first_pass_with<T: Sample>(
     let (pw, ph) = input.window.padded_size();
     let (w, h) = (pw - 2, ph - 2);
     let checks = input_counts(input, params);
+    mask::drop_underground(&mut input.dsm, &input.dtm);
     let gaps = match params.dsm_gaps() {
         DsmGaps::NoSurface => mask::dsm_gaps(&input.dsm, &input.dtm, pw, ph),
         DsmGaps::Ground => Vec::new(),
@@ -295,6 +300,7 @@ fn input_counts<T: Sample>(input: &TileInput<T>, params: &Params) -> Checks {
                 continue;
             }
             valid += 1;
+            c.underground += u64::from(s < t - mask::UNDERGROUND_M);
             below += u64::from(s < t - BELOW_DTM_M);
             above += u64::from(s - t > object);
             equal += u64::from(s == t);
@@ -322,7 +328,7 @@ pub enum DecodeError {
 /// 07: the identical-models count in the head; 05: the head (what the stitch needs) sealed
 /// apart from the cells; 04: slope sums through `slope::atan_nonneg`, with first pixels and
 /// sizes. Tiles kept by an older build are recomputed.
-const MAGIC: &[u8; 8] = b"LSTILE08";
+const MAGIC: &[u8; 8] = b"LSTILE09";
 const HEAD_MAGIC: &[u8; 8] = b"LSTHEAD1";
 const BODY_MAGIC: &[u8; 8] = b"LSTBODY1";
 
@@ -430,6 +436,7 @@ impl FirstPass {
             self.checks.implausible[0],
             self.checks.implausible[1],
             self.checks.farthest_bits,
+            self.checks.underground,
         ] {
             b.extend_from_slice(&v.to_le_bytes());
         }
@@ -517,6 +524,7 @@ impl FirstPass {
             equal: r.u64()?,
             implausible: [r.u64()?, r.u64()?],
             farthest_bits: r.u64()?,
+            underground: r.u64()?,
         };
         let top = r.u32s(width)?;
         let bottom = r.u32s(width)?;

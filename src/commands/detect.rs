@@ -651,11 +651,9 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     )?;
     accepted.append(&mut made.accepted);
     made.accepted = accepted;
-    let pixels = (cfg.grid.width() * cfg.grid.height()) as u64;
-    if made.stats.class_counts[class::NODATA as usize] == pixels {
-        let w = "every pixel is nodata (the DTM has no valid pixel): the output is all nodata";
-        args.warn(w);
-        warnings.push(w.to_string());
+    for w in made_warnings(&cfg, &made.stats, args.params.dsm_gaps()) {
+        args.warn(&w);
+        warnings.push(w);
     }
     let mut summary = summarise(args, &cfg, &inputs, &made, warnings, started);
     // The last point to stop at: after it, the outputs are renamed into place.
@@ -672,6 +670,23 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     }
     drop(work);
     Ok(Report::Ran(Box::new(summary)))
+}
+
+/// What the user should know of what pass 1 saw: an all-nodata output, DSM heights under the
+/// ground taken as gaps.
+fn made_warnings(
+    cfg: &RunConfig,
+    stats: &RunStats,
+    gaps: crate::algo::params::DsmGaps,
+) -> Vec<String> {
+    let pixels = (cfg.grid.width() * cfg.grid.height()) as u64;
+    let all_nodata = (stats.class_counts[class::NODATA as usize] == pixels).then(|| {
+        "every pixel is nodata (the DTM has no valid pixel): the output is all nodata".to_string()
+    });
+    all_nodata
+        .into_iter()
+        .chain(checks::underground(&stats.checks, gaps))
+        .collect()
 }
 
 /// What a run made in its work directory, before publication.

@@ -161,6 +161,26 @@ pub fn implausible_heights(checks: &crate::algo::tile::Checks) -> Option<String>
     ))
 }
 
+/// DSM heights more than [`crate::algo::mask::UNDERGROUND_M`] under the DTM, which pass 1
+/// took as DSM gaps: a warning (the map is sound: those pixels are never landing, unless
+/// `--dsm-gaps ground` says gaps are ground).
+pub fn underground(
+    checks: &crate::algo::tile::Checks,
+    gaps: crate::algo::params::DsmGaps,
+) -> Option<String> {
+    let n = checks.underground;
+    let taken = match gaps {
+        crate::algo::params::DsmGaps::NoSurface => "class 4, no surface data, never landing",
+        crate::algo::params::DsmGaps::Ground => "--dsm-gaps ground: the DTM's height",
+    };
+    (n > 0).then(|| {
+        format!(
+            "{n} pixels have the DSM more than {} m below the DTM, where no surface can lie — most often a fill value the DSM does not declare as nodata (0 over higher ground), or models of different dates: they are taken as DSM gaps ({taken})",
+            crate::algo::mask::UNDERGROUND_M
+        )
+    })
+}
+
 /// See [`identical_models`].
 pub const IDENTICAL_MIN_SHARE: f64 = 0.99;
 

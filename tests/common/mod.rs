@@ -45,6 +45,14 @@ pub struct Oracle {
     pub slope: Vec<f64>,
 }
 
+/// SPEC step 1, first: a DSM height more than 10 m under a valid DTM is no surface, a DSM gap.
+pub fn sunk_as_gaps(dsm: &[f64], dtm: &[f64]) -> Vec<f64> {
+    dsm.iter()
+        .zip(dtm)
+        .map(|(&s, &t)| if s < t - 10.0 { f64::NAN } else { s })
+        .collect()
+}
+
 /// SPEC step 1's gap fill: a DSM gap takes the DTM value; no DTM, no value (NaN).
 pub fn fill(dsm: &[f64], dtm: &[f64]) -> Vec<f64> {
     dsm.iter()
@@ -77,6 +85,7 @@ pub fn oracle_excluding(
     s: Spec,
 ) -> Oracle {
     let n = w * h;
+    let dsm = &sunk_as_gaps(dsm, dtm)[..];
     let valid: Vec<bool> = dtm.iter().map(|t| !t.is_nan()).collect();
     let excluded: Vec<bool> = (0..n).map(|i| valid[i] && excluded[i]).collect();
     let no_surface: Vec<bool> = (0..n)
