@@ -110,11 +110,12 @@ impl Checks {
         self.underground += o.underground;
     }
 
-    /// The farthest implausible height seen, `v` included.
+    /// The implausible height farthest from zero (0 when there is none).
     pub fn farthest(&self) -> f64 {
         f64::from_bits(self.farthest_bits)
     }
 
+    /// Keeps `v` as the farthest implausible height if it is farther than the one kept.
     fn note_implausible(&mut self, v: f64) {
         // NaN never comes here; ±∞ does, and wins.
         if v.abs() > self.farthest().abs() {
@@ -325,7 +326,8 @@ pub enum DecodeError {
     Malformed(&'static str),
 }
 
-/// 07: the identical-models count in the head; 05: the head (what the stitch needs) sealed
+/// 09: the DSM-under-the-ground count in the head; 08: the implausible heights' counts and
+/// farthest value; 07: the identical-models count in the head; 05: the head (what the stitch needs) sealed
 /// apart from the cells; 04: slope sums through `slope::atan_nonneg`, with first pixels and
 /// sizes. Tiles kept by an older build are recomputed.
 const MAGIC: &[u8; 8] = b"LSTILE09";
