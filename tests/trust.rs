@@ -1110,14 +1110,7 @@ fn a_layer_whose_crs_cannot_be_its_own_is_refused_and_one_off_the_raster_is_warn
     let ones: Vec<f64> = vec![1.0; r.w * r.h];
     write_like(&dsm, &mask, &ones, true, -1.0);
     {
-        let mut ds = gdal::Dataset::open_ex(
-            &mask,
-            gdal::DatasetOptions {
-                open_flags: gdal::GdalOpenFlags::GDAL_OF_UPDATE,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let mut ds = open_update(&mask);
         ds.set_spatial_ref(&SpatialRef::from_epsg(4326).unwrap())
             .unwrap();
     }
@@ -1129,14 +1122,7 @@ fn a_layer_whose_crs_cannot_be_its_own_is_refused_and_one_off_the_raster_is_warn
     // The mask without a CRS: read in the DSM's, with a warning, as a vector layer is; its
     // grid in degrees then lies off the raster and is refused; without a geotransform too.
     let edit = |f: &dyn Fn(&mut gdal::Dataset)| {
-        let mut ds = gdal::Dataset::open_ex(
-            &mask,
-            gdal::DatasetOptions {
-                open_flags: gdal::GdalOpenFlags::GDAL_OF_UPDATE,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let mut ds = open_update(&mask);
         f(&mut ds);
     };
     edit(&|ds| ds.set_projection("").unwrap());
@@ -1169,16 +1155,18 @@ fn a_layer_whose_crs_cannot_be_its_own_is_refused_and_one_off_the_raster_is_warn
     );
 }
 
+/// A raster opened by GDAL for update.
+fn open_update(path: &Path) -> gdal::Dataset {
+    let update = gdal::DatasetOptions {
+        open_flags: gdal::GdalOpenFlags::GDAL_OF_UPDATE,
+        ..Default::default()
+    };
+    gdal::Dataset::open_ex(path, update).unwrap()
+}
+
 /// Overwrites rows `rows` × columns `cols` of band 1 of the Float32 GeoTIFF `path` with `v`.
 fn fill_block(path: &Path, cols: std::ops::Range<usize>, rows: std::ops::Range<usize>, v: f32) {
-    let ds = gdal::Dataset::open_ex(
-        path,
-        gdal::DatasetOptions {
-            open_flags: gdal::GdalOpenFlags::GDAL_OF_UPDATE,
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let ds = open_update(path);
     let mut band = ds.rasterband(1).unwrap();
     let (w, h) = (cols.len(), rows.len());
     let mut b = gdal::raster::Buffer::new((w, h), vec![v; w * h]);
