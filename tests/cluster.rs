@@ -165,6 +165,106 @@ fn stitch_refuses_a_swapped_pair_one_surface_given_twice_and_heights_no_terrain_
 }
 
 #[test]
+fn the_cluster_steps_warn_of_a_dsm_under_the_ground_as_detect_does() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path());
+    let dtm = sc.join("dtm");
+    // The DSM with a 30 × 30 block 12 m under its DTM in one file (an undeclared fill, say).
+    let sunk = t.path().join("sunk");
+    std::fs::create_dir(&sunk).unwrap();
+    for f in std::fs::read_dir(sc.join("dsm")).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, sunk.join(f.file_name().unwrap())).unwrap();
+    }
+    common::sh(
+        "/usr/bin/python3",
+        &[
+            "-c",
+            &format!(
+                "from osgeo import gdal; g = gdal.Open('{}'); t = g.GetRasterBand(1).ReadAsArray(40, 40, 30, 30); d = gdal.Open('{}', 1); d.GetRasterBand(1).WriteArray(t - 12.0, 40, 40)",
+                s(&dtm.join("dtm_1_1.tif")),
+                s(&sunk.join("dsm_1_1.tif"))
+            ),
+        ],
+    );
+    let detected = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&sunk),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&t.path().join("single.tif")),
+        "--tile-size",
+        "100",
+    ]);
+    let warning = |o: &std::process::Output| -> Vec<String> {
+        String::from_utf8_lossy(&o.stderr)
+            .lines()
+            .filter(|l| l.contains("below the DTM"))
+            .map(str::to_string)
+            .collect()
+    };
+    let want = warning(&detected);
+    assert_eq!(want.len(), 1, "{want:?}");
+    assert!(want[0].contains("900 pixels"), "{}", want[0]);
+    let st = t.path().join("state");
+    let summary = t.path().join("summary.json");
+    run_ok(&[
+        "plan",
+        "--dsm",
+        s(&sunk),
+        "--dtm",
+        s(&dtm),
+        "--state",
+        s(&st),
+        "--shards",
+        "2",
+        "--tile-size",
+        "100",
+        "--summary",
+        s(&summary),
+        "-q",
+    ]);
+    for i in ["0", "1"] {
+        run_ok(&["pass1", "--state", s(&st), "--shard", i, "-q"]);
+    }
+    assert_eq!(warning(&run_ok(&["stitch", "--state", s(&st)])), want);
+    for i in ["0", "1"] {
+        run_ok(&["classify", "--state", s(&st), "--shard", i, "-q"]);
+    }
+    let out = t.path().join("out.tif");
+    let published = run_ok(&["publish", "--state", s(&st), "--out", s(&out)]);
+    assert_eq!(warning(&published), want);
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let listed: Vec<String> = j["warnings"]
+        .as_array()
+        .expect("the summary lists the warnings")
+        .iter()
+        .map(|w| format!("warning: {}", w.as_str().unwrap()))
+        .collect();
+    assert_eq!(listed, want);
+    // The two maps are the same.
+    assert_eq!(read_u8(&out).2, read_u8(&t.path().join("single.tif")).2);
+    // A new plan voids the stitch's warnings with its results: publish has nothing to go on.
+    run_ok(&[
+        "plan",
+        "--dsm",
+        s(&sc.join("dsm")),
+        "--dtm",
+        s(&dtm),
+        "--state",
+        s(&st),
+        "--shards",
+        "2",
+        "--tile-size",
+        "100",
+        "-q",
+    ]);
+    assert!(!st.join("warnings.json").exists());
+}
+
+#[test]
 fn a_failed_shard_is_rerun_alone() {
     let t = tempfile::tempdir().unwrap();
     let sc = scene(t.path());

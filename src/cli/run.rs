@@ -42,14 +42,23 @@ pub fn dispatch(command: Command) -> Result<(), Error> {
             Ok(())
         }
         Command::Stitch(c) => {
-            let zones = cluster::stitch(&c.state)?;
-            eprintln!("stitched: {zones} landing zones");
+            let stitched = cluster::stitch(&c.state)?;
+            for w in &stitched.warnings {
+                eprintln!("warning: {w}");
+            }
+            eprintln!("stitched: {} landing zones", stitched.zones);
             Ok(())
         }
         Command::Classify(c) => {
             cluster::classify(&c.state, c.shard, Mode::detect(c.quiet)).map(|_| ())
         }
-        Command::Publish(c) => cluster::publish(&c.state, &c.out, Mode::detect(c.quiet)),
+        Command::Publish(c) => {
+            let warnings = cluster::publish(&c.state, &c.out, Mode::detect(c.quiet))?;
+            for w in warnings.iter().filter(|_| !c.quiet) {
+                eprintln!("warning: {w}");
+            }
+            Ok(())
+        }
         Command::Slurm(c) => {
             let mut sbatch: Vec<String> = [
                 ("partition", &c.partition),

@@ -378,6 +378,7 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
     )?;
     // Results of another plan are void.
     let _ = std::fs::remove_file(dir.join("seams.bin"));
+    let _ = std::fs::remove_file(dir.join(WARNINGS_FILE));
     let _ = std::fs::remove_dir_all(dir.join("classes"));
     Ok(plan)
 }
@@ -403,8 +404,18 @@ pub fn pass1(dir: &Path, shard: usize, progress: Mode) -> Result<(usize, usize)>
     Ok((mine.len() - todo.len(), todo.len()))
 }
 
+/// What `stitch` found: the large flat components (the zones in strict order) and what the
+/// user should know of pass 1's counts (as `detect` warns: DSM heights under the ground).
+pub struct Stitched {
+    pub zones: u64,
+    pub warnings: Vec<String>,
+}
+
+/// The stitch's warnings in the state folder, for `publish` to repeat and put in the summary.
+const WARNINGS_FILE: &str = "warnings.json";
+
 /// `stitch`: the global union-find over every tile's seams.
-pub fn stitch(dir: &Path) -> Result<u64> {
+pub fn stitch(dir: &Path) -> Result<Stitched> {
     let o = open(dir, Mode::Quiet)?;
     let scratch = o.tiles()?;
     let (grid, cell) = (o.cfg.grid, o.cfg.cell);
@@ -451,11 +462,35 @@ pub fn stitch(dir: &Path) -> Result<u64> {
             "{why} (the cluster steps take no --accept: run `detect` to go on anyway)"
         )));
     }
+    let warnings: Vec<String> = crate::io::checks::underground(&checks, o.plan.params.dsm_gaps())
+        .into_iter()
+        .collect();
     let table = stitcher.finish(cell, &o.plan.params);
     zones += table.zones;
+    // (Written before the count `publish` requires, so a count found has its warnings.)
+    crate::engine::atomic::write(
+        &dir.join(WARNINGS_FILE),
+        &serde_json::to_vec(&warnings).expect("serialises"),
+    )?;
     crate::engine::atomic::write(&dir.join("seams.bin"), &table.encode())?;
     crate::engine::atomic::write(&dir.join("zones.json"), zones.to_string().as_bytes())?;
-    Ok(zones)
+    Ok(Stitched { zones, warnings })
+}
+
+/// The warnings the stitch wrote into the state folder `dir` (none when it wrote none: a
+/// state stitched by an earlier version).
+fn stitch_warnings(dir: &Path) -> Result<Vec<String>> {
+    let path = dir.join(WARNINGS_FILE);
+    match std::fs::read(&path) {
+        Ok(bytes) => serde_json::from_slice(&bytes).map_err(|e| {
+            Error::Input(format!(
+                "{}: {e} (run `landing-sites stitch` again)",
+                path.display()
+            ))
+        }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+        Err(e) => Err(Error::io(format!("reading {}", path.display()), e)),
+    }
 }
 
 /// Writes tiles into a strip raster whose first row is raster row `y0`.
@@ -526,8 +561,9 @@ pub fn classify(
 /// filter, the zones, the COG, the preview, the summary — in a work directory beside `--out`,
 /// and all renamed into place together (a PostGIS target updated in one transaction first),
 /// as `detect` publishes.
-pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
+pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<Vec<String>> {
     let o = open(dir, progress)?;
+    let warnings = stitch_warnings(dir)?;
     let out_dir = target_dir(out, "--out")?;
     let (mut d, mut t) = (o.dsm.clone(), o.dtm.clone());
     (d.given, t.given) = (o.plan.dsm_given.clone(), o.plan.dtm_given.clone());
@@ -586,7 +622,8 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<()> {
         let staged = work.path().join(detect::zones_file(z));
         crate::io::postgis::update(&z.to_string_lossy(), &staged, &metadata)?;
     }
-    stage_all(&o, out, work.path(), &made)
+    stage_all(&o, out, work.path(), &made, &warnings)?;
+    Ok(warnings)
 }
 
 /// The classes of every strip copied into one raster at `classes`; returns the pixels per
@@ -715,7 +752,13 @@ fn post_steps(
 }
 
 /// Stages every output beside its target, then renames all into place.
-fn stage_all(o: &Opened, out: &Path, work: &Path, made: &Published) -> Result<()> {
+fn stage_all(
+    o: &Opened,
+    out: &Path,
+    work: &Path,
+    made: &Published,
+    warnings: &[String],
+) -> Result<()> {
     use crate::engine::atomic::Staged;
     let outs = &o.plan.outputs;
     let mut staged = Staged::default();
@@ -752,6 +795,7 @@ fn stage_all(o: &Opened, out: &Path, work: &Path, made: &Published) -> Result<()
             "zone_features": made.zone_features,
             "exclude": outs.exclude,
             "exclude_buffer_m": outs.exclude_buffer_m,
+            "warnings": warnings,
         });
         staged.bytes(
             p,
