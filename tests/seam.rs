@@ -7,6 +7,7 @@ use common::{oracle, Spec};
 use landing_sites::engine::{
     run_in_memory, run_inputs_in_memory, Excluding, MemoryInputs, SinglePrecision,
 };
+use landing_sites::grid::{Rect, Window};
 use landing_sites::{CellSize, Connectivity, DsmGaps, Order, Params};
 use proptest::prelude::*;
 
@@ -453,14 +454,69 @@ fn state_config(
 
 /// The engine on `scratch` (a state's), checked against a clean run in memory: the same map,
 /// class counts and zones. Returns its stats.
-fn equals_a_clean_run(
+/// [`MemoryInputs`] whose readers note every rectangle of the inputs they read.
+struct Recording<'a> {
+    inner: &'a MemoryInputs,
+    read: std::sync::Mutex<Vec<Rect>>,
+}
+
+struct RecordingReader<'a> {
+    inner: landing_sites::engine::memory::MemoryReader<'a>,
+    read: &'a std::sync::Mutex<Vec<Rect>>,
+}
+
+impl landing_sites::engine::Reader for RecordingReader<'_> {
+    fn read<T: landing_sites::algo::sample::Sample>(
+        &mut self,
+        window: &Window,
+        buf: &mut [T],
+    ) -> landing_sites::Result<()> {
+        self.read.lock().unwrap().push(window.readable().0);
+        self.inner.read(window, buf)
+    }
+    fn read_core<T: landing_sites::algo::sample::Sample>(
+        &mut self,
+        window: &Window,
+        buf: &mut [T],
+    ) -> landing_sites::Result<()> {
+        self.read.lock().unwrap().push(window.core());
+        self.inner.read_core(window, buf)
+    }
+    fn read_piece<T: landing_sites::algo::sample::Sample>(
+        &mut self,
+        window: &Window,
+        piece: (Rect, usize, usize),
+        buf: &mut [T],
+    ) -> landing_sites::Result<()> {
+        self.read.lock().unwrap().push(piece.0);
+        self.inner.read_piece(window, piece, buf)
+    }
+}
+
+impl landing_sites::engine::Inputs for Recording<'_> {
+    type Reader<'b>
+        = RecordingReader<'b>
+    where
+        Self: 'b;
+    fn reader(
+        &self,
+        model: landing_sites::engine::Model,
+    ) -> landing_sites::Result<RecordingReader<'_>> {
+        Ok(RecordingReader {
+            inner: self.inner.reader(model)?,
+            read: &self.read,
+        })
+    }
+}
+
+fn equals_a_clean_run<I: landing_sites::engine::Inputs>(
     cfg: &landing_sites::RunConfig,
-    inputs: &MemoryInputs,
+    (inputs, read_through): (&MemoryInputs, &I),
     scratch: &landing_sites::engine::DirScratch,
     round: usize,
 ) -> Result<landing_sites::engine::RunStats, TestCaseError> {
     let mut writer = landing_sites::engine::memory::MemoryWriter::new(inputs.width, inputs.height);
-    let stats = landing_sites::engine::run(cfg, inputs, scratch, &mut writer).unwrap();
+    let stats = landing_sites::engine::run(cfg, read_through, scratch, &mut writer).unwrap();
     let (tile, threads) = (cfg.grid.tile_size(), cfg.threads.get());
     let (want, want_stats) = run_in_memory(inputs, &cfg.params, cfg.cell, tile, threads).unwrap();
     prop_assert_eq!(&writer.classes, &want, "round {} tile {}", round, tile);
@@ -511,7 +567,7 @@ proptest! {
             let dsm = walls(w, h, &walls_now);
             let inputs = MemoryInputs { width: w, height: h, dsm: dsm.clone(), dtm: vec![0.0; w * h] };
             let scratch = DirScratch::with_keys(dir.path(), keys.clone()).unwrap();
-            let stats = equals_a_clean_run(&cfg, &inputs, &scratch, round)?;
+            let stats = equals_a_clean_run(&cfg, (&inputs, &inputs), &scratch, round)?;
             if round > 0 {
                 prop_assert!(stats.tiles_reused > 0 || keys.iter().all(|&k| k >= 1000));
             }
@@ -526,9 +582,10 @@ proptest! {
     /// their ring. After edits (walls added; the tiles whose *core* they touch given new core
     /// keys, as a rewritten source file would) and a damaged rim file now and then, the run
     /// gives the map and counts of a clean run, and recomputes exactly the tiles whose core
-    /// key changed, whose ring's pixels changed, or whose rim was lost. The tiles whose
-    /// neighbours' rims are kept read their core only (`MemoryReader::read_core`), so a ring
-    /// filled wrongly from the rims would change the map.
+    /// key changed, whose ring's pixels changed, or whose rim was lost. A recomputed
+    /// tile reads its core and only the pieces of its ring whose neighbour is recomputed too
+    /// (`Reader::read_piece`): no pixel outside the recomputed tiles' cores is read, and a
+    /// ring filled wrongly from the rims would change the map.
     #[test]
     fn tiles_keyed_by_their_ring_recompute_what_changed_and_equal_a_clean_run(
         (w, h, first) in walled(),
@@ -589,9 +646,23 @@ proptest! {
             before = dsm.clone();
             let inputs = MemoryInputs { width: w, height: h, dsm: dsm.clone(), dtm: vec![0.0; w * h] };
             let scratch = DirScratch::with_rims(dir.path(), grid, keys.clone()).unwrap();
-            let stats = equals_a_clean_run(&cfg, &inputs, &scratch, round)?;
+            let recording = Recording { inner: &inputs, read: Default::default() };
+            let stats = equals_a_clean_run(&cfg, (&inputs, &recording), &scratch, round)?;
             if round > 0 {
                 prop_assert_eq!(stats.tiles_computed as usize, expect.len(), "round {} expected {:?}", round, expect);
+                // A recomputed tile reads its ring from its neighbours' rims where they are
+                // kept: no pixel is read from the inputs outside the recomputed tiles' cores.
+                let cores: Vec<Rect> = expect.iter().map(|&i| grid.core(grid.id(i))).collect();
+                for r in recording.read.lock().unwrap().iter() {
+                    let pixels = (r.y..r.y + r.h).flat_map(|y| (r.x..r.x + r.w).map(move |x| (x, y)));
+                    for (x, y) in pixels {
+                        let px = Rect { x, y, w: 1, h: 1 };
+                        prop_assert!(
+                            cores.iter().any(|c| c.contains(px)),
+                            "round {} read {:?} ({}, {}), outside the cores of the recomputed tiles {:?}", round, r, x, y, expect
+                        );
+                    }
+                }
             }
             prop_assert!(scratch.input_keys().is_some());
         }

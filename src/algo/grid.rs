@@ -85,6 +85,26 @@ impl Window {
 }
 
 impl Window {
+    /// The piece of the ring towards direction [`AROUND`]`[d]` that lies inside the raster,
+    /// as [`Window::readable`] gives the whole window: `None` when it lies outside (then there
+    /// is no neighbour tile there either: the tiles cover the raster).
+    pub fn ring_piece(&self, d: usize) -> Option<(Rect, usize, usize)> {
+        let (dr, dc) = AROUND[d];
+        // Along one axis: the pixel before the core, the core's span, or the pixel after it.
+        let span = |c: isize, start: usize, n: usize, limit: usize| match c {
+            -1 => start.checked_sub(1).map(|s| (s, 1)),
+            0 => Some((start, n)),
+            _ => (start + n < limit).then_some((start + n, 1)),
+        };
+        let (x, w) = span(dc, self.core.x, self.core.w, self.raster_w)?;
+        let (y, h) = span(dr, self.core.y, self.core.h, self.raster_h)?;
+        Some((
+            Rect { x, y, w, h },
+            x + 1 - self.core.x,
+            y + 1 - self.core.y,
+        ))
+    }
+
     /// Sets every pixel of a padded buffer that lies outside the raster to `value` (the rest is
     /// what the reader fills).
     pub fn fill_outside<T: Copy>(&self, buf: &mut [T], value: T) {
@@ -343,6 +363,54 @@ mod tests {
             )
         );
         assert_eq!(g.window(TileId { row: 2, col: 2 }).padded_size(), (4, 4));
+    }
+
+    #[test]
+    fn the_ring_pieces_inside_the_raster_are_the_readable_window_less_its_core() {
+        // Hand-computed: the middle tile of a 10 × 10 raster in tiles of 4 (core 4..8 × 4..8).
+        let g = TileGrid::new(10, 10, 4).unwrap();
+        let w = g.window(TileId { row: 1, col: 1 });
+        let r = |x, y, w, h| Rect { x, y, w, h };
+        assert_eq!(w.ring_piece(0), Some((r(3, 3, 1, 1), 0, 0)));
+        assert_eq!(w.ring_piece(1), Some((r(4, 3, 4, 1), 1, 0)));
+        assert_eq!(w.ring_piece(4), Some((r(8, 4, 1, 4), 5, 1)));
+        assert_eq!(w.ring_piece(7), Some((r(8, 8, 1, 1), 5, 5)));
+        // Every tile: the pieces and the core cover the readable window once, each piece
+        // where `readable` puts it; a piece is missing exactly where there is no neighbour.
+        for g in [
+            TileGrid::new(10, 10, 4).unwrap(),
+            TileGrid::new(7, 5, 3).unwrap(),
+        ] {
+            for id in g.tiles() {
+                let w = g.window(id);
+                let (read, ox, oy) = w.readable();
+                let mut covered = vec![0; read.len()];
+                let mut mark = |p: Rect, px: usize, py: usize| {
+                    for y in p.y..p.y + p.h {
+                        for x in p.x..p.x + p.w {
+                            assert_eq!(
+                                (x - read.x + ox, y - read.y + oy),
+                                (x - p.x + px, y - p.y + py)
+                            );
+                            covered[(y - read.y) * read.w + x - read.x] += 1;
+                        }
+                    }
+                };
+                mark(w.core(), 1, 1);
+                for (d, &(dr, dc)) in AROUND.iter().enumerate() {
+                    let piece = w.ring_piece(d);
+                    assert_eq!(
+                        piece.is_some(),
+                        g.neighbour(id, dr, dc).is_some(),
+                        "{id:?} {d}"
+                    );
+                    if let Some((p, px, py)) = piece {
+                        mark(p, px, py);
+                    }
+                }
+                assert!(covered.iter().all(|&c| c == 1), "{id:?}");
+            }
+        }
     }
 
     #[test]

@@ -87,6 +87,15 @@ pub trait Reader {
     fn read_core<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
         self.read(window, buf)
     }
+    /// Fills one piece of the ring, as [`Window::ring_piece`] gives it, for a caller that has
+    /// the other pieces from the neighbours' rims (a neighbour recomputed in the same run has
+    /// none kept).
+    fn read_piece<T: Sample>(
+        &mut self,
+        window: &Window,
+        piece: (Rect, usize, usize),
+        buf: &mut [T],
+    ) -> Result<()>;
 }
 
 /// Reads windows of a class raster (the map pass 2 wrote); pixels outside the raster are
@@ -159,13 +168,15 @@ pub trait Scratch: Sync {
     fn waits(&self, _tile_index: usize) -> bool {
         false
     }
-    /// Whether every neighbour's rim is kept, so that the tile's first pass reads its core
-    /// only and takes its ring from [`Scratch::neighbour_rims`].
-    fn ring_from_rims(&self, _tile_index: usize) -> bool {
-        false
+    /// The neighbours whose rims are kept (bit `d` for direction `rim::DIRS[d]`): the tile's
+    /// first pass takes those pieces of its ring from [`Scratch::neighbour_rims`] and reads
+    /// only its core and the other pieces (none: it reads its whole window).
+    fn rim_sides(&self, _tile_index: usize) -> u8 {
+        0
     }
-    /// The neighbours' rims, in `rim::DIRS` order (`None` outside the raster).
-    fn neighbour_rims(&self, _tile_index: usize) -> Result<[Option<Rim>; 8]> {
+    /// The rims of the neighbours on `sides` ([`Scratch::rim_sides`]), in `rim::DIRS` order
+    /// (`None` elsewhere).
+    fn neighbour_rims(&self, _tile_index: usize, _sides: u8) -> Result<[Option<Rim>; 8]> {
         Err(crate::error::Error::Internal(
             "rims asked of a scratch without them".into(),
         ))

@@ -141,18 +141,19 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     // Spare window buffers; as many circulate as windows can be in flight.
     let (spare_tx, spare_rx) = unbounded::<Vec<T>>();
     // The kernel: first pass of one tile, scratch kept, seams handed to the sink.
-    // Tiles whose neighbours' rims are all kept read their core only (see `algo::rim`).
-    let mut from_rims = vec![false; grid.len()];
+    // The pieces of a tile's ring whose neighbours' rims are kept come from those rims; only
+    // its core and the rest are read (see `algo::rim`).
+    let mut rim_sides = vec![0u8; grid.len()];
     for &id in tiles {
         let i = grid.index(id);
-        from_rims[i] = scratch.ring_from_rims(i);
+        rim_sides[i] = scratch.rim_sides(i);
     }
-    let from_rims = &from_rims;
+    let rim_sides = &rim_sides;
     let compute = |mut input: TileInput<T>| -> Result<(Seams, u64, Checks)> {
         let index = grid.index(input.id);
         let core = input.window.core();
-        if from_rims[index] {
-            let rims = scratch.neighbour_rims(index)?;
+        if rim_sides[index] != 0 {
+            let rims = scratch.neighbour_rims(index, rim_sides[index])?;
             Rim::fill_ring((core.w, core.h), &mut input.dsm, &mut input.dtm, &rims);
         }
         if scratch.keeps_rims() {
@@ -191,8 +192,8 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
         let kernel = |(dsm, dtm, ex): &mut Readers<'_, I>, index| {
             let id = grid.id(index);
             let window = grid.window(id);
-            let dsm = read_window(dsm, &window, from_rims[index], &spare_rx)?;
-            let dtm = read_window(dtm, &window, from_rims[index], &spare_rx)?;
+            let dsm = read_window(dsm, &window, rim_sides[index], &spare_rx)?;
+            let dtm = read_window(dtm, &window, rim_sides[index], &spare_rx)?;
             let excluded = excluded(ex, &window)?;
             compute(TileInput {
                 id,
@@ -214,7 +215,7 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     }
     // Capacity 1: decoding is the slow side, so deeper queues would only hold memory.
     let (tile_tx, tile_rx) = bounded::<TileInput<T>>(1);
-    let feeders = reading_feeders(cfg, (tiles, from_rims), inputs, &tile_tx, &spare_rx);
+    let feeders = reading_feeders(cfg, (tiles, rim_sides), inputs, &tile_tx, &spare_rx);
     drop(tile_tx);
     // The exclusion layers are rasterised by the workers, each with its own datasets.
     drive(
@@ -251,7 +252,7 @@ fn excluded(ex: &mut Option<Box<dyn Exclusion + '_>>, window: &Window) -> Result
 /// parallel, and a third zips their windows into tile inputs.
 fn reading_feeders<'a, T: Sample, I: Inputs>(
     cfg: &RunConfig,
-    (tiles, from_rims): (&[TileId], &'a [bool]),
+    (tiles, rim_sides): (&[TileId], &'a [u8]),
     inputs: &'a I,
     tile_tx: &Sender<TileInput<T>>,
     spare_rx: &'a Receiver<Vec<T>>,
@@ -276,14 +277,9 @@ fn reading_feeders<'a, T: Sample, I: Inputs>(
                     if failure.stopped() {
                         break;
                     }
-                    let core_only = from_rims[grid.index(id)];
+                    let sides = rim_sides[grid.index(id)];
                     if tx
-                        .send(read_window(
-                            &mut reader,
-                            &grid.window(id),
-                            core_only,
-                            spare_rx,
-                        )?)
+                        .send(read_window(&mut reader, &grid.window(id), sides, spare_rx)?)
                         .is_err()
                     {
                         break;
@@ -411,22 +407,28 @@ pub struct Pass2 {
     pub tiles_held: u64,
 }
 
-/// Reads a window into a spare buffer when there is one; with `core_only`, its core alone
-/// (the ring inside the raster is then the neighbours' rims, filled by the kernel).
+/// Reads a window into a spare buffer when there is one, but for the pieces of its ring on
+/// `sides` ([`Scratch::rim_sides`]: the kernel fills those from the neighbours' rims, and
+/// reading them would decode the neighbours' blocks).
 fn read_window<T: Sample, R: Reader>(
     reader: &mut R,
     window: &Window,
-    core_only: bool,
+    sides: u8,
     spare: &Receiver<Vec<T>>,
 ) -> Result<Vec<T>> {
     let (pw, ph) = window.padded_size();
     let mut buf = spare.try_recv().unwrap_or_default();
     buf.resize(pw * ph, T::NAN);
     window.fill_outside(&mut buf, T::NAN);
-    if core_only {
-        reader.read_core(window, &mut buf)?;
-    } else {
+    if sides == 0 {
         reader.read(window, &mut buf)?;
+        return Ok(buf);
+    }
+    reader.read_core(window, &mut buf)?;
+    for d in (0..rim::DIRS.len()).filter(|d| sides & 1 << d == 0) {
+        if let Some(piece) = window.ring_piece(d) {
+            reader.read_piece(window, piece, &mut buf)?;
+        }
     }
     Ok(buf)
 }

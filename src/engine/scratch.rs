@@ -263,18 +263,21 @@ impl Scratch for DirScratch {
         };
         r.digests[tile_index].get().is_some() && self.key(tile_index).is_none()
     }
-    fn ring_from_rims(&self, tile_index: usize) -> bool {
+    fn rim_sides(&self, tile_index: usize) -> u8 {
         let Some(r) = self.keys.as_ref().and_then(|k| k.rims.as_ref()) else {
-            return false;
+            return 0;
         };
         let id = r.grid.id(tile_index);
-        rim::DIRS.iter().all(|&(dr, dc)| {
+        let kept = |&(dr, dc): &(isize, isize)| {
             r.grid
                 .neighbour(id, dr, dc)
-                .is_none_or(|n| r.digests[r.grid.index(n)].get().is_some())
-        })
+                .is_some_and(|n| r.digests[r.grid.index(n)].get().is_some())
+        };
+        (0..rim::DIRS.len())
+            .filter(|&d| kept(&rim::DIRS[d]))
+            .fold(0, |sides, d| sides | 1 << d)
     }
-    fn neighbour_rims(&self, tile_index: usize) -> Result<[Option<Rim>; 8]> {
+    fn neighbour_rims(&self, tile_index: usize, sides: u8) -> Result<[Option<Rim>; 8]> {
         let r = self
             .keys
             .as_ref()
@@ -284,7 +287,7 @@ impl Scratch for DirScratch {
         let mut out: [Option<Rim>; 8] = Default::default();
         for (d, o) in out.iter_mut().enumerate() {
             let (dr, dc) = rim::DIRS[d];
-            let Some(n) = r.grid.neighbour(id, dr, dc) else {
+            let Some(n) = r.grid.neighbour(id, dr, dc).filter(|_| sides & 1 << d != 0) else {
                 continue;
             };
             let j = r.grid.index(n);

@@ -935,6 +935,14 @@ impl engine::Reader for GdalReader {
     fn read_core<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
         self.read_rect(window.core(), (1, 1), window.padded_size(), buf)
     }
+    fn read_piece<T: Sample>(
+        &mut self,
+        window: &Window,
+        (rect, ox, oy): (Rect, usize, usize),
+        buf: &mut [T],
+    ) -> Result<()> {
+        self.read_rect(rect, (ox, oy), window.padded_size(), buf)
+    }
 }
 
 impl GdalReader {
@@ -961,12 +969,14 @@ impl GdalReader {
                 read_padded(ds, (rect, ox, oy), (stride, ph), buf, self.role)?
             }
         }
-        // SPEC: a pixel equal to the band's nodata (or NaN) is nodata. Outside-raster pixels are
-        // already NaN.
+        // SPEC: a pixel equal to the band's nodata (or NaN) is nodata. Only the pixels just read:
+        // the rest of the buffer is read by other calls, or outside the raster (NaN already).
         if self.nodata.value.is_some() {
-            for v in buf.iter_mut() {
-                if self.nodata.is_nodata(v.to_f64()) {
-                    *v = T::NAN;
+            for row in buf.chunks_exact_mut(stride).skip(oy).take(rect.h) {
+                for v in &mut row[ox..ox + rect.w] {
+                    if self.nodata.is_nodata(v.to_f64()) {
+                        *v = T::NAN;
+                    }
                 }
             }
         }
