@@ -33,6 +33,21 @@ fn scene(dir: &Path) -> PathBuf {
     sc
 }
 
+/// A copy of the folder `from` at `to`, then `edit` (Python with GDAL and numpy as `np`; `{}`
+/// in it is the path of the copy) run on it.
+fn edited_copy(from: &Path, to: &Path, edit: &str) {
+    std::fs::create_dir(to).unwrap();
+    for f in std::fs::read_dir(from).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
+    }
+    let script = format!(
+        "from osgeo import gdal; import numpy as np; {}",
+        edit.replace("{}", s(to))
+    );
+    common::sh("/usr/bin/python3", &["-c", &script]);
+}
+
 fn detect_classes(dsm: &str, dtm: &str, dir: &Path, extra: &[&str]) -> Vec<u8> {
     let out = dir.join("single.tif");
     let mut a = vec!["detect", "--dsm", dsm, "--dtm", dtm, "--out", s(&out), "-q"];
@@ -116,20 +131,10 @@ fn stitch_refuses_a_swapped_pair_one_surface_given_twice_and_heights_no_terrain_
     let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
     // The DSM with a block of an undeclared fill value in one file (detect refuses it too).
     let filled = t.path().join("filled");
-    std::fs::create_dir(&filled).unwrap();
-    for f in std::fs::read_dir(&dsm).unwrap() {
-        let f = f.unwrap().path();
-        std::fs::copy(&f, filled.join(f.file_name().unwrap())).unwrap();
-    }
-    common::sh(
-        "/usr/bin/python3",
-        &[
-            "-c",
-            &format!(
-                "from osgeo import gdal; import numpy as np; d = gdal.Open('{}', 1); d.GetRasterBand(1).WriteArray(np.full((30, 30), -32767.0, dtype='float32'), 40, 40)",
-                s(&filled.join("dsm_1_1.tif"))
-            ),
-        ],
+    edited_copy(
+        &dsm,
+        &filled,
+        "d = gdal.Open('{}/dsm_1_1.tif', 1); d.GetRasterBand(1).WriteArray(np.full((30, 30), -32767.0, dtype='float32'), 40, 40)",
     );
     for (k, (a, b), needle) in [
         (0, (&dtm, &dsm), "look swapped"),
@@ -171,22 +176,11 @@ fn the_cluster_steps_warn_of_a_dsm_under_the_ground_as_detect_does() {
     let dtm = sc.join("dtm");
     // The DSM with a 30 × 30 block 12 m under its DTM in one file (an undeclared fill, say).
     let sunk = t.path().join("sunk");
-    std::fs::create_dir(&sunk).unwrap();
-    for f in std::fs::read_dir(sc.join("dsm")).unwrap() {
-        let f = f.unwrap().path();
-        std::fs::copy(&f, sunk.join(f.file_name().unwrap())).unwrap();
-    }
-    common::sh(
-        "/usr/bin/python3",
-        &[
-            "-c",
-            &format!(
-                "from osgeo import gdal; g = gdal.Open('{}'); t = g.GetRasterBand(1).ReadAsArray(40, 40, 30, 30); d = gdal.Open('{}', 1); d.GetRasterBand(1).WriteArray(t - 12.0, 40, 40)",
-                s(&dtm.join("dtm_1_1.tif")),
-                s(&sunk.join("dsm_1_1.tif"))
-            ),
-        ],
+    let edit = format!(
+        "g = gdal.Open('{}'); t = g.GetRasterBand(1).ReadAsArray(40, 40, 30, 30); d = gdal.Open('{{}}/dsm_1_1.tif', 1); d.GetRasterBand(1).WriteArray(t - 12.0, 40, 40)",
+        s(&dtm.join("dtm_1_1.tif"))
     );
+    edited_copy(&sc.join("dsm"), &sunk, &edit);
     let detected = run_ok(&[
         "detect",
         "--dsm",

@@ -474,22 +474,14 @@ impl landing_sites::engine::Reader for RecordingReader<'_> {
         self.read.lock().unwrap().push(window.readable().0);
         self.inner.read(window, buf)
     }
-    fn read_core<T: landing_sites::algo::sample::Sample>(
+    fn read_part<T: landing_sites::algo::sample::Sample>(
         &mut self,
         window: &Window,
+        part: (Rect, usize, usize),
         buf: &mut [T],
     ) -> landing_sites::Result<()> {
-        self.read.lock().unwrap().push(window.core());
-        self.inner.read_core(window, buf)
-    }
-    fn read_piece<T: landing_sites::algo::sample::Sample>(
-        &mut self,
-        window: &Window,
-        piece: (Rect, usize, usize),
-        buf: &mut [T],
-    ) -> landing_sites::Result<()> {
-        self.read.lock().unwrap().push(piece.0);
-        self.inner.read_piece(window, piece, buf)
+        self.read.lock().unwrap().push(part.0);
+        self.inner.read_part(window, part, buf)
     }
 }
 
@@ -584,7 +576,7 @@ proptest! {
     /// gives the map and counts of a clean run, and recomputes exactly the tiles whose core
     /// key changed, whose ring's pixels changed, or whose rim was lost. A recomputed
     /// tile reads its core and only the pieces of its ring whose neighbour is recomputed too
-    /// (`Reader::read_piece`): no pixel outside the recomputed tiles' cores is read, and a
+    /// (`Reader::read_part`): no pixel outside the recomputed tiles' cores is read, and a
     /// ring filled wrongly from the rims would change the map.
     #[test]
     fn tiles_keyed_by_their_ring_recompute_what_changed_and_equal_a_clean_run(

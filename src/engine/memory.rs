@@ -44,11 +44,7 @@ impl Reader for MemoryReader<'_> {
         self.read_rect(rect, (ox, oy), window.padded_size().0, buf);
         Ok(())
     }
-    fn read_core<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
-        self.read_rect(window.core(), (1, 1), window.padded_size().0, buf);
-        Ok(())
-    }
-    fn read_piece<T: Sample>(
+    fn read_part<T: Sample>(
         &mut self,
         window: &Window,
         (rect, ox, oy): (Rect, usize, usize),

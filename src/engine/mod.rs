@@ -81,21 +81,20 @@ pub enum Model {
 pub trait Reader {
     /// Fills `buf` (`padded_size` of the window) for `window`.
     fn read<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()>;
-    /// Fills the core of `buf` only, for a caller that has the ring from the neighbours'
-    /// rims (`algo::rim`): a halo read decodes the neighbours' blocks. Reading the ring too
-    /// (the default) is as right, only slower.
-    fn read_core<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
-        self.read(window, buf)
-    }
-    /// Fills one piece of the ring, as [`Window::ring_piece`] gives it, for a caller that has
-    /// the other pieces from the neighbours' rims (a neighbour recomputed in the same run has
-    /// none kept).
-    fn read_piece<T: Sample>(
+    /// Fills `rect` (in raster coordinates, inside the raster) at `(ox, oy)` of the window's
+    /// padded buffer `buf`: the core, or a piece of the ring ([`Window::ring_piece`]), for a
+    /// caller that has the rest of the ring from the neighbours' rims (`algo::rim`): a halo
+    /// read decodes the neighbours' blocks.
+    fn read_part<T: Sample>(
         &mut self,
         window: &Window,
-        piece: (Rect, usize, usize),
+        part: (Rect, usize, usize),
         buf: &mut [T],
     ) -> Result<()>;
+    /// Fills the core of `buf` only ([`Reader::read_part`]).
+    fn read_core<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
+        self.read_part(window, (window.core(), 1, 1), buf)
+    }
 }
 
 /// Reads windows of a class raster (the map pass 2 wrote); pixels outside the raster are

@@ -427,7 +427,7 @@ fn read_window<T: Sample, R: Reader>(
     reader.read_core(window, &mut buf)?;
     for d in (0..rim::DIRS.len()).filter(|d| sides & 1 << d == 0) {
         if let Some(piece) = window.ring_piece(d) {
-            reader.read_piece(window, piece, &mut buf)?;
+            reader.read_part(window, piece, &mut buf)?;
         }
     }
     Ok(buf)

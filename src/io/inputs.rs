@@ -932,10 +932,7 @@ impl engine::Reader for GdalReader {
         let (rect, ox, oy) = window.readable();
         self.read_rect(rect, (ox, oy), window.padded_size(), buf)
     }
-    fn read_core<T: Sample>(&mut self, window: &Window, buf: &mut [T]) -> Result<()> {
-        self.read_rect(window.core(), (1, 1), window.padded_size(), buf)
-    }
-    fn read_piece<T: Sample>(
+    fn read_part<T: Sample>(
         &mut self,
         window: &Window,
         (rect, ox, oy): (Rect, usize, usize),
