@@ -34,12 +34,15 @@ fn scene(dir: &Path) -> PathBuf {
 }
 
 /// A copy of the folder `from` at `to`, then `edit` (Python with GDAL and numpy as `np`; `{}`
-/// in it is the path of the copy) run on it.
+/// in it is the path of the copy) run on it, unless empty.
 fn edited_copy(from: &Path, to: &Path, edit: &str) {
     std::fs::create_dir(to).unwrap();
     for f in std::fs::read_dir(from).unwrap() {
         let f = f.unwrap().path();
         std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
+    }
+    if edit.is_empty() {
+        return;
     }
     let script = format!(
         "from osgeo import gdal; import numpy as np; {}",
@@ -161,11 +164,134 @@ fn stitch_refuses_a_swapped_pair_one_surface_given_twice_and_heights_no_terrain_
         }
         let err = common::refused_with(&["stitch", "--state", s(&st)], needle);
         // (No --accept anywhere takes heights no terrain has.)
-        assert_eq!(err.contains("run `detect`"), k < 2, "{err}");
+        assert_eq!(err.contains("plan --accept"), k < 2, "{err}");
         assert!(
             !st.join("seams.bin").exists(),
             "nothing for classify to go on with"
         );
+    }
+    // One surface given twice, accepted at plan: the stitch goes on, warns, and the published
+    // summary records what was accepted.
+    let st = t.path().join("accepted");
+    let summary = t.path().join("summary.json");
+    run_ok(&[
+        "plan",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dsm),
+        "--state",
+        s(&st),
+        "--shards",
+        "2",
+        "--tile-size",
+        "100",
+        "--accept",
+        "identical-models",
+        "--summary",
+        s(&summary),
+        "-q",
+    ]);
+    let out = t.path().join("accepted.tif");
+    for i in ["0", "1"] {
+        run_ok(&["pass1", "--state", s(&st), "--shard", i, "-q"]);
+    }
+    let stitched = run_ok(&["stitch", "--state", s(&st)]);
+    let said = String::from_utf8_lossy(&stitched.stderr);
+    assert!(
+        said.contains("warning: accepted: ") && said.contains("one surface given twice"),
+        "{said}"
+    );
+    for i in ["0", "1"] {
+        run_ok(&["classify", "--state", s(&st), "--shard", i, "-q"]);
+    }
+    run_ok(&["publish", "--state", s(&st), "--out", s(&out), "-q"]);
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let accepted = j["accepted"]
+        .as_array()
+        .expect("the summary lists what was accepted");
+    assert_eq!(accepted.len(), 1, "{accepted:?}");
+    assert_eq!(accepted[0]["check"], "identical-models");
+    assert!(accepted[0]["finding"]
+        .as_str()
+        .unwrap()
+        .contains("one surface given twice"));
+}
+
+#[test]
+fn plan_refuses_what_detect_refuses_of_the_files_unless_accepted() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path());
+    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
+    // A folder holding both models' tiles (a DSM partly replaced by the DTM: objects gone,
+    // roofs landing), and a DTM that declares no CRS where the DSM does.
+    let both = t.path().join("both");
+    edited_copy(&dsm, &both, "");
+    for f in std::fs::read_dir(&dtm).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, both.join(f.file_name().unwrap())).unwrap();
+    }
+    let no_crs = t.path().join("no_crs");
+    edited_copy(
+        &dtm,
+        &no_crs,
+        "import glob\nfor f in glob.glob('{}/*.tif'):\n    d = gdal.Open(f, 1); d.SetSpatialRef(None); d = None",
+    );
+    for (k, (a, b), check, needle) in [
+        (0, (&both, &dtm), "overlapping-tiles", "overlap"),
+        (1, (&dsm, &no_crs), "one-sided-crs", "CRS"),
+    ] {
+        let st = t.path().join(format!("state{k}"));
+        let plan = |extra: &[&str]| {
+            let mut a = vec![
+                "plan",
+                "--dsm",
+                s(a),
+                "--dtm",
+                s(b),
+                "--state",
+                s(&st),
+                "--shards",
+                "2",
+                "--tile-size",
+                "100",
+                "-q",
+            ];
+            a.extend_from_slice(extra);
+            a.iter().map(|x| x.to_string()).collect::<Vec<_>>()
+        };
+        let refused = plan(&[]);
+        let refused: Vec<&str> = refused.iter().map(String::as_str).collect();
+        let err = common::refused_with(&refused, needle);
+        assert!(err.contains(&format!("--accept {check}")), "{err}");
+        assert!(
+            !st.join("plan.json").exists(),
+            "a refused plan plans nothing"
+        );
+        // The same as detect says.
+        let detect = run(&[
+            "detect",
+            "--dsm",
+            s(a),
+            "--dtm",
+            s(b),
+            "--out",
+            s(&t.path().join("d.tif")),
+            "-q",
+        ]);
+        assert_eq!(detect.status.code(), Some(2));
+        assert!(String::from_utf8_lossy(&detect.stderr).contains(&format!("--accept {check}")));
+        // Accepted: planned, and the plan carries the finding for publish's summary.
+        let accepted = plan(&["--accept", check]);
+        let accepted: Vec<&str> = accepted.iter().map(String::as_str).collect();
+        run_ok(&accepted);
+        let p: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(st.join("plan.json")).unwrap()).unwrap();
+        assert_eq!(p["accepted"][0]["check"], check, "{p}");
+        assert!(p["accepted"][0]["finding"]
+            .as_str()
+            .unwrap()
+            .contains(needle));
     }
 }
 

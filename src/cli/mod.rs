@@ -41,7 +41,7 @@ pub enum Command {
     Eval(EvalCli),
     /// Cluster step 1 of 5: fix inputs, grid, parameters and shard count in a shared directory
     #[command(after_long_help = CLUSTER_HELP)]
-    Plan(PlanCli),
+    Plan(Box<PlanCli>),
     /// Cluster step 2 (array task I): first pass of shard I's tiles
     Pass1(ShardCli),
     /// Cluster step 3 (one job): join components across all tile seams
@@ -114,6 +114,10 @@ pub struct PlanCli {
     /// The CRS of inputs that declare none (as detect -a_srs)
     #[arg(long = "a_srs", value_name = "SRS")]
     a_srs: Option<String>,
+    /// Go on although an input check failed, as for detect: the checks on the files at plan,
+    /// swapped-models and identical-models at stitch; recorded in publish's summary. Repeatable
+    #[arg(long, value_enum, value_name = "CHECK")]
+    accept: Vec<AcceptArg>,
     /// No progress and no warnings on stderr (errors are still reported)
     #[arg(long, short)]
     quiet: bool,

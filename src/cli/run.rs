@@ -30,7 +30,7 @@ pub fn dispatch(command: Command) -> Result<(), Error> {
         Command::Nearest(c) => run_nearest(c),
         Command::Synth(c) => run_synth(c),
         Command::Eval(c) => run_eval(c),
-        Command::Plan(c) => run_plan(c),
+        Command::Plan(c) => run_plan(*c),
         Command::Pass1(c) => {
             let (reused, computed) = cluster::pass1(&c.state, c.shard, Mode::detect(c.quiet))?;
             if !c.quiet {
@@ -43,7 +43,7 @@ pub fn dispatch(command: Command) -> Result<(), Error> {
         }
         Command::Stitch(c) => {
             let stitched = cluster::stitch(&c.state)?;
-            for w in &stitched.warnings {
+            for w in &stitched.findings.warnings {
                 eprintln!("warning: {w}");
             }
             eprintln!("stitched: {} landing zones", stitched.zones);
@@ -145,17 +145,7 @@ fn run_detect(c: DetectCli) -> Result<(), Error> {
         exclude_buffer: c.outputs.exclude_buffer,
         creation_options: c.outputs.co,
         assign_srs: c.a_srs,
-        accept: c
-            .accept
-            .iter()
-            .map(|a| match a {
-                AcceptArg::SwappedModels => Accept::SwappedModels,
-                AcceptArg::IdenticalModels => Accept::IdenticalModels,
-                AcceptArg::OverlappingTiles => Accept::OverlappingTiles,
-                AcceptArg::OneSidedCrs => Accept::OneSidedCrs,
-                AcceptArg::SkippedTiles => Accept::SkippedTiles,
-            })
-            .collect(),
+        accept: accepted(&c.accept),
     };
     let report = detect(&args)?;
     if !c.quiet {
@@ -205,6 +195,7 @@ fn run_plan(c: PlanCli) -> Result<(), Error> {
         threads: Threads::new(c.threads)?,
         out: c.out.as_deref(),
         quiet: c.quiet,
+        accept: &accepted(&c.accept),
         outputs: cluster::PlanOutputs {
             summary: c.outputs.summary,
             preview: c.outputs.preview,
@@ -330,4 +321,17 @@ fn run_nearest(c: super::NearestCli) -> Result<(), Error> {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
     writeln!(out, "{text}").map_err(|e| Error::io("writing to standard output", e))
+}
+
+/// The input checks `--accept` names, as the library's.
+fn accepted(args: &[AcceptArg]) -> Vec<Accept> {
+    args.iter()
+        .map(|a| match a {
+            AcceptArg::SwappedModels => Accept::SwappedModels,
+            AcceptArg::IdenticalModels => Accept::IdenticalModels,
+            AcceptArg::OverlappingTiles => Accept::OverlappingTiles,
+            AcceptArg::OneSidedCrs => Accept::OneSidedCrs,
+            AcceptArg::SkippedTiles => Accept::SkippedTiles,
+        })
+        .collect()
 }

@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use crate::algo::grid::{Rect, TileGrid, TileId};
 use crate::algo::params::Params;
 use crate::algo::stitch::{SeamTable, Stitcher};
-use crate::commands::detect::{self, target_dir};
+use crate::commands::detect::{self, target_dir, Accept, Accepted};
 use crate::commands::state;
 use crate::engine::config::{RunConfig, Threads};
 use crate::engine::progress::Mode;
@@ -49,6 +49,12 @@ pub struct Plan {
     /// What `publish` writes besides the COG, and the exclusion layers of pass 1.
     #[serde(default)]
     pub outputs: PlanOutputs,
+    /// `plan --accept`: the input checks the user overrides (those on pixels at `stitch`).
+    #[serde(default)]
+    pub accept: Vec<Accept>,
+    /// The checks on the files `plan` made that were accepted, with their findings.
+    #[serde(default)]
+    pub accepted: Vec<Accepted>,
 }
 
 /// The `detect` options that change the published result, fixed by `plan` for every step:
@@ -289,6 +295,8 @@ pub struct PlanRequest<'a> {
     /// Where `slurm`'s publish job writes.
     pub out: Option<&'a Path>,
     pub quiet: bool,
+    /// The input checks to go on past (`--accept`).
+    pub accept: &'a [Accept],
     pub outputs: PlanOutputs,
 }
 
@@ -304,6 +312,7 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
         threads,
         out,
         quiet,
+        accept,
         ref outputs,
     } = *req;
     if shards == 0 {
@@ -317,24 +326,32 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
     let st = state::State::open(dir)?;
     let mut d = io::resolve("DSM", dsm, &inputs)?;
     let mut t = io::resolve("DTM", dtm, &inputs)?;
-    for w in detect::assign_srs(outputs.assign_srs.as_deref(), [&mut d, &mut t])? {
+    let warn = |w: &str| {
         if !quiet {
             eprintln!("warning: {w}");
         }
+    };
+    for w in detect::assign_srs(outputs.assign_srs.as_deref(), [&mut d, &mut t])? {
+        warn(&w);
     }
+    // `detect`'s checks on the files, in its order: a skipped or overlapping tile explains a
+    // grid mismatch.
+    let how = (accept, "--accept", &warn as &dyn Fn(&str));
+    let mut accepted = Vec::new();
+    let overlaps = detect::overlapping_tiles(&[&d, &t]);
+    detect::check_input(how, Accept::OverlappingTiles, overlaps, &mut accepted)?;
+    let skipped = detect::skipped_tiles(&[&d, &t]);
+    detect::check_input(how, Accept::SkippedTiles, skipped, &mut accepted)?;
     let (cell, warning) = io::check_pair(&d, &t)?;
-    if let Some(s) = detect::skipped_tiles(&[&d, &t]) {
-        return Err(Error::Input(s));
+    if let Some(w) = warning {
+        warn(&w);
     }
-    if let (Some(w), false) = (warning, quiet) {
-        eprintln!("warning: {w}");
-    }
+    let one_sided = crate::io::checks::one_sided_crs(&d, &t);
+    detect::check_input(how, Accept::OneSidedCrs, one_sided, &mut accepted)?;
     let mode = if quiet { Mode::Quiet } else { Mode::Lines };
     let grid = RunConfig::new(d.width, d.height, params, cell, tile_size, threads, mode)?.grid;
     let (outputs, layer_warnings) = outputs.clone().checked(&d, &t)?;
-    for w in layer_warnings.iter().filter(|_| !quiet) {
-        eprintln!("warning: {w}");
-    }
+    layer_warnings.iter().for_each(|w| warn(w));
     outputs.refuse_overwrites(out, &d, &t)?;
     let mut base_key = state::base_key(&params, &grid, (&d, &t), cell);
     // The exclusion layers' files count, as in detect: a changed layer reruns every tile.
@@ -367,6 +384,8 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
         threads,
         out: out.map(|o| std::path::absolute(o).unwrap_or_else(|_| o.to_path_buf())),
         outputs,
+        accept: accept.to_vec(),
+        accepted,
     };
     crate::engine::atomic::write(
         &dir.join("keys.json"),
@@ -378,7 +397,7 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
     )?;
     // Results of another plan are void.
     let _ = std::fs::remove_file(dir.join("seams.bin"));
-    let _ = std::fs::remove_file(dir.join(WARNINGS_FILE));
+    let _ = std::fs::remove_file(dir.join(FINDINGS_FILE));
     let _ = std::fs::remove_dir_all(dir.join("classes"));
     Ok(plan)
 }
@@ -405,14 +424,23 @@ pub fn pass1(dir: &Path, shard: usize, progress: Mode) -> Result<(usize, usize)>
 }
 
 /// What `stitch` found: the large flat components (the zones in strict order) and what the
-/// user should know of pass 1's counts (as `detect` warns: DSM heights under the ground).
+/// user should know of pass 1's counts.
 pub struct Stitched {
     pub zones: u64,
-    pub warnings: Vec<String>,
+    pub findings: Findings,
 }
 
-/// The stitch's warnings in the state folder, for `publish` to repeat and put in the summary.
-const WARNINGS_FILE: &str = "warnings.json";
+/// What `stitch` tells of pass 1's counts, as `detect` would: its warnings (DSM heights under
+/// the ground) and the checks `plan --accept` let through. Kept in the state folder for
+/// `publish` to repeat and put in the summary.
+#[derive(Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct Findings {
+    pub warnings: Vec<String>,
+    pub accepted: Vec<Accepted>,
+}
+
+/// Where the stitch keeps its [`Findings`].
+const FINDINGS_FILE: &str = "findings.json";
 
 /// `stitch`: the global union-find over every tile's seams.
 pub fn stitch(dir: &Path) -> Result<Stitched> {
@@ -451,36 +479,40 @@ pub fn stitch(dir: &Path) -> Result<Stitched> {
             missing.len()
         )));
     }
-    // `detect`'s checks on pass 1's counts; the cluster steps take no `--accept`.
+    // `detect`'s checks on pass 1's counts: heights no terrain has refused whatever `plan
+    // --accept` said, the pair's checks unless it named them.
     if let Some(why) = crate::io::checks::implausible_heights(&checks) {
         return Err(Error::Input(why));
     }
-    let refused = crate::io::checks::swapped_models(&checks)
-        .or_else(|| crate::io::checks::identical_models(&checks));
-    if let Some(why) = refused {
-        return Err(Error::Input(format!(
-            "{why} (the cluster steps take no --accept: run `detect` to go on anyway)"
-        )));
-    }
-    let warnings: Vec<String> = crate::io::checks::underground(&checks, o.plan.params.dsm_gaps())
-        .into_iter()
-        .collect();
+    let mut accepted = Vec::new();
+    let warn = |w: &str| eprintln!("warning: {w}");
+    let how = (&o.plan.accept[..], "plan --accept", &warn as &dyn Fn(&str));
+    let swapped = crate::io::checks::swapped_models(&checks);
+    detect::check_input(how, Accept::SwappedModels, swapped, &mut accepted)?;
+    let identical = crate::io::checks::identical_models(&checks);
+    detect::check_input(how, Accept::IdenticalModels, identical, &mut accepted)?;
+    let findings = Findings {
+        warnings: crate::io::checks::underground(&checks, o.plan.params.dsm_gaps())
+            .into_iter()
+            .collect(),
+        accepted,
+    };
     let table = stitcher.finish(cell, &o.plan.params);
     zones += table.zones;
-    // (Written before the count `publish` requires, so a count found has its warnings.)
+    // (Written before the count `publish` requires, so a count found has its findings.)
     crate::engine::atomic::write(
-        &dir.join(WARNINGS_FILE),
-        &serde_json::to_vec(&warnings).expect("serialises"),
+        &dir.join(FINDINGS_FILE),
+        &serde_json::to_vec(&findings).expect("serialises"),
     )?;
     crate::engine::atomic::write(&dir.join("seams.bin"), &table.encode())?;
     crate::engine::atomic::write(&dir.join("zones.json"), zones.to_string().as_bytes())?;
-    Ok(Stitched { zones, warnings })
+    Ok(Stitched { zones, findings })
 }
 
-/// The warnings the stitch wrote into the state folder `dir` (none when it wrote none: a
+/// The findings the stitch wrote into the state folder `dir` (none when it wrote none: a
 /// state stitched by an earlier version).
-fn stitch_warnings(dir: &Path) -> Result<Vec<String>> {
-    let path = dir.join(WARNINGS_FILE);
+fn stitch_findings(dir: &Path) -> Result<Findings> {
+    let path = dir.join(FINDINGS_FILE);
     match std::fs::read(&path) {
         Ok(bytes) => serde_json::from_slice(&bytes).map_err(|e| {
             Error::Input(format!(
@@ -488,7 +520,7 @@ fn stitch_warnings(dir: &Path) -> Result<Vec<String>> {
                 path.display()
             ))
         }),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Findings::default()),
         Err(e) => Err(Error::io(format!("reading {}", path.display()), e)),
     }
 }
@@ -563,7 +595,7 @@ pub fn classify(
 /// as `detect` publishes.
 pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<Vec<String>> {
     let o = open(dir, progress)?;
-    let warnings = stitch_warnings(dir)?;
+    let findings = stitch_findings(dir)?;
     let out_dir = target_dir(out, "--out")?;
     let (mut d, mut t) = (o.dsm.clone(), o.dtm.clone());
     (d.given, t.given) = (o.plan.dsm_given.clone(), o.plan.dtm_given.clone());
@@ -622,8 +654,8 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<Vec<String>> {
         let staged = work.path().join(detect::zones_file(z));
         crate::io::postgis::update(&z.to_string_lossy(), &staged, &metadata)?;
     }
-    stage_all(&o, out, work.path(), &made, &warnings)?;
-    Ok(warnings)
+    stage_all(&o, out, work.path(), &made, &findings)?;
+    Ok(findings.warnings)
 }
 
 /// The classes of every strip copied into one raster at `classes`; returns the pixels per
@@ -757,7 +789,7 @@ fn stage_all(
     out: &Path,
     work: &Path,
     made: &Published,
-    warnings: &[String],
+    findings: &Findings,
 ) -> Result<()> {
     use crate::engine::atomic::Staged;
     let outs = &o.plan.outputs;
@@ -795,7 +827,8 @@ fn stage_all(
             "zone_features": made.zone_features,
             "exclude": outs.exclude,
             "exclude_buffer_m": outs.exclude_buffer_m,
-            "warnings": warnings,
+            "warnings": findings.warnings,
+            "accepted": o.plan.accepted.iter().chain(&findings.accepted).collect::<Vec<_>>(),
         });
         staged.bytes(
             p,

@@ -67,7 +67,7 @@ pub struct DetectArgs {
 }
 
 /// An input check that refuses a run unless the user accepts it (`--accept`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Accept {
     /// The pixels say the DSM and the DTM are swapped (see `io::checks::swapped_models`).
@@ -162,7 +162,7 @@ pub struct Summary {
 }
 
 /// A check overridden with `--accept`, and its finding.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Accepted {
     pub check: Accept,
     pub finding: Option<String>,
@@ -382,23 +382,8 @@ impl DetectArgs {
         finding: Option<String>,
         accepted: &mut Vec<Accepted>,
     ) -> Result<()> {
-        let accept = self.accept.contains(&check);
-        match (&finding, accept) {
-            (Some(f), false) => Err(Error::Input(format!(
-                "{f} (if this is intended: --accept {})",
-                check.name()
-            ))),
-            (Some(f), true) => {
-                self.warn(&format!("accepted: {f}"));
-                accepted.push(Accepted { check, finding });
-                Ok(())
-            }
-            (None, true) => {
-                accepted.push(Accepted { check, finding });
-                Ok(())
-            }
-            (None, false) => Ok(()),
-        }
+        let warn = |w: &str| self.warn(w);
+        check_input((&self.accept, "--accept", &warn), check, finding, accepted)
     }
 
     /// The checks made on pass 1's counts: implausible heights, swapped models, identical
@@ -424,6 +409,37 @@ impl DetectArgs {
         if !self.quiet() {
             eprintln!("warning: {w}");
         }
+    }
+}
+
+/// How [`check_input`] decides: the checks accepted, the option that accepts them (named in a
+/// refusal), and where an accepted finding is warned of.
+pub type Acceptance<'a> = (&'a [Accept], &'a str, &'a dyn Fn(&str));
+
+/// An input check's `finding`: refused (exit 2) unless `accept` names the check (the option
+/// `flag` does, which the refusal names), then recorded in `accepted` and warned of with `warn`.
+/// An accepted check that found nothing is recorded too, with no finding.
+pub fn check_input(
+    (accept, flag, warn): Acceptance<'_>,
+    check: Accept,
+    finding: Option<String>,
+    accepted: &mut Vec<Accepted>,
+) -> Result<()> {
+    match (&finding, accept.contains(&check)) {
+        (Some(f), false) => Err(Error::Input(format!(
+            "{f} (if this is intended: {flag} {})",
+            check.name()
+        ))),
+        (Some(f), true) => {
+            warn(&format!("accepted: {f}"));
+            accepted.push(Accepted { check, finding });
+            Ok(())
+        }
+        (None, true) => {
+            accepted.push(Accepted { check, finding });
+            Ok(())
+        }
+        (None, false) => Ok(()),
     }
 }
 
@@ -489,6 +505,21 @@ pub(crate) fn assign_srs(srs: Option<&str>, inputs: [&mut RasterInfo; 2]) -> Res
 }
 
 /// What GDAL's VRT builder left out of the inputs' mosaics, as one finding.
+/// The first two tiles of a folder or glob mosaic that overlap, as the `overlapping-tiles`
+/// check's finding.
+pub fn overlapping_tiles(inputs: &[&RasterInfo]) -> Option<String> {
+    inputs.iter().find_map(|r| {
+        checks::overlapping_sources(r).map(|(a, b)| {
+            format!(
+                "the {} tiles {a} and {b} overlap: is this a folder holding both the DSM and the DTM?",
+                r.role
+            )
+        })
+    })
+}
+
+/// The tiles GDAL's VRT builder left out of a folder or glob mosaic, as the `skipped-tiles`
+/// check's finding.
 pub fn skipped_tiles(inputs: &[&RasterInfo]) -> Option<String> {
     let all: Vec<String> = inputs
         .iter()
@@ -580,15 +611,11 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     args.check_outputs_against_inputs(&dsm, &dtm)?;
     // What the mosaics say first: a skipped or overlapping tile explains a grid mismatch.
     let mut accepted = Vec::new();
-    let overlaps = [&dsm, &dtm].into_iter().find_map(|r| {
-        checks::overlapping_sources(r).map(|(a, b)| {
-            format!(
-                "the {} tiles {a} and {b} overlap: is this a folder holding both the DSM and the DTM?",
-                r.role
-            )
-        })
-    });
-    args.check_input(Accept::OverlappingTiles, overlaps, &mut accepted)?;
+    args.check_input(
+        Accept::OverlappingTiles,
+        overlapping_tiles(&[&dsm, &dtm]),
+        &mut accepted,
+    )?;
     args.check_input(
         Accept::SkippedTiles,
         skipped_tiles(&[&dsm, &dtm]),
