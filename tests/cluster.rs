@@ -293,6 +293,25 @@ fn plan_refuses_what_detect_refuses_of_the_files_unless_accepted() {
             .unwrap()
             .contains(needle));
     }
+    // And warns of what detect warns of: a DSM named like a terrain model.
+    let named = t.path().join("DTM_1_1.tif");
+    std::fs::copy(dsm.join("dsm_1_1.tif"), &named).unwrap();
+    let st = t.path().join("named");
+    let o = run_ok(&[
+        "plan",
+        "--dsm",
+        s(&named),
+        "--dtm",
+        s(&dtm.join("dtm_1_1.tif")),
+        "--state",
+        s(&st),
+        "--shards",
+        "1",
+        "--tile-size",
+        "100",
+    ]);
+    let said = String::from_utf8_lossy(&o.stderr);
+    assert!(said.contains("named like a terrain model"), "{said}");
 }
 
 #[test]

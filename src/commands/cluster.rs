@@ -343,9 +343,10 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
     let skipped = detect::skipped_tiles(&[&d, &t]);
     detect::check_input(how, Accept::SkippedTiles, skipped, &mut accepted)?;
     let (cell, warning) = io::check_pair(&d, &t)?;
-    if let Some(w) = warning {
-        warn(&w);
-    }
+    warning
+        .into_iter()
+        .chain(detect::model_warnings(&d, &t))
+        .for_each(|w| warn(&w));
     let one_sided = crate::io::checks::one_sided_crs(&d, &t);
     detect::check_input(how, Accept::OneSidedCrs, one_sided, &mut accepted)?;
     let mode = if quiet { Mode::Quiet } else { Mode::Lines };

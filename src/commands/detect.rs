@@ -571,7 +571,7 @@ fn start_proj(args: &DetectArgs, state: Option<&State>) -> Result<Option<ProjThr
 
 /// What each model's own name and band say that is worth a warning: a name that says the other
 /// model, a unit type that is not known to be metres.
-fn model_warnings(dsm: &RasterInfo, dtm: &RasterInfo) -> Vec<String> {
+pub fn model_warnings(dsm: &RasterInfo, dtm: &RasterInfo) -> Vec<String> {
     let names = [dsm, dtm]
         .into_iter()
         .filter_map(checks::name_says_other_model);
