@@ -478,6 +478,15 @@ fn a_failed_shard_is_rerun_alone() {
     );
     let o = run(&["classify", "--state", s(&st), "--shard", "4"]);
     assert_eq!(o.status.code(), Some(2));
+    // A tile lost after the stitch: the next stitch refuses, and leaves classify and publish
+    // nothing of the one before to go on with.
+    std::fs::remove_file(&last[0]).unwrap();
+    assert_eq!(run(&["stitch", "--state", s(&st)]).status.code(), Some(1));
+    common::refused_with(
+        &["classify", "--state", s(&st), "--shard", "0"],
+        "no stitch result",
+    );
+    assert!(!st.join("zones.json").exists() && !st.join("findings.json").exists());
 }
 
 fn free_port() -> u16 {

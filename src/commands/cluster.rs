@@ -446,6 +446,11 @@ const FINDINGS_FILE: &str = "findings.json";
 /// `stitch`: the global union-find over every tile's seams.
 pub fn stitch(dir: &Path) -> Result<Stitched> {
     let o = open(dir, Mode::Quiet)?;
+    // An earlier stitch's results go first: a stitch that refuses leaves `classify` and
+    // `publish` nothing to go on with, not the results of tiles since recomputed.
+    for f in ["seams.bin", "zones.json", FINDINGS_FILE] {
+        let _ = std::fs::remove_file(dir.join(f));
+    }
     let scratch = o.tiles()?;
     let (grid, cell) = (o.cfg.grid, o.cfg.cell);
     let mut stitcher = Stitcher::new(
@@ -593,7 +598,7 @@ pub fn classify(
 /// `publish --out`: the strips into one class raster, then what `plan` asked for — the radius
 /// filter, the zones, the COG, the preview, the summary — in a work directory beside `--out`,
 /// and all renamed into place together (a PostGIS target updated in one transaction first),
-/// as `detect` publishes.
+/// as `detect` publishes. Returns the stitch's warnings, for the caller to repeat.
 pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<Vec<String>> {
     let o = open(dir, progress)?;
     let findings = stitch_findings(dir)?;
