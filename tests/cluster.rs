@@ -237,12 +237,13 @@ fn plan_refuses_what_detect_refuses_of_the_files_unless_accepted() {
         &no_crs,
         "import glob\nfor f in glob.glob('{}/*.tif'):\n    d = gdal.Open(f, 1); d.SetSpatialRef(None); d = None",
     );
-    for (k, (a, b), check, needle) in [
-        (0, (&both, &dtm), "overlapping-tiles", "overlap"),
-        (1, (&dsm, &no_crs), "one-sided-crs", "CRS"),
-    ] {
+    let cases = [
+        ((&both, &dtm), "overlapping-tiles", "overlap"),
+        ((&dsm, &no_crs), "one-sided-crs", "CRS"),
+    ];
+    for (k, &((a, b), check, needle)) in cases.iter().enumerate() {
         let st = t.path().join(format!("state{k}"));
-        let plan = |extra: &[&str]| {
+        let plan_of = |(a, b): (&PathBuf, &PathBuf), extra: &[&str]| {
             let mut a = vec![
                 "plan",
                 "--dsm",
@@ -260,13 +261,14 @@ fn plan_refuses_what_detect_refuses_of_the_files_unless_accepted() {
             a.extend_from_slice(extra);
             a.iter().map(|x| x.to_string()).collect::<Vec<_>>()
         };
+        let plan = |extra: &[&str]| plan_of((a, b), extra);
         let refused = plan(&[]);
         let refused: Vec<&str> = refused.iter().map(String::as_str).collect();
         let err = common::refused_with(&refused, needle);
         assert!(err.contains(&format!("--accept {check}")), "{err}");
         assert!(
-            !st.join("plan.json").exists(),
-            "a refused plan plans nothing"
+            !st.exists(),
+            "a refused plan leaves nothing of the folder it made"
         );
         // The same as detect says.
         let detect = run(&[
@@ -292,6 +294,24 @@ fn plan_refuses_what_detect_refuses_of_the_files_unless_accepted() {
             .as_str()
             .unwrap()
             .contains(needle));
+        // Planned again on the other case's inputs, refused: the plan before stays whole (the
+        // mosaics it names are not rebuilt under it from other files).
+        let listed = common::listing(&st);
+        let vrts: Vec<(String, Vec<u8>)> = [&p["dsm"], &p["dtm"]]
+            .iter()
+            .filter_map(|v| v.as_str())
+            .filter(|v| v.ends_with(".vrt"))
+            .map(|v| (v.to_string(), std::fs::read(v).unwrap()))
+            .collect();
+        assert!(!vrts.is_empty(), "{p}");
+        let ((oa, ob), _, other_needle) = cases[1 - k];
+        let other = plan_of((oa, ob), &[]);
+        let other: Vec<&str> = other.iter().map(String::as_str).collect();
+        common::refused_with(&other, other_needle);
+        assert_eq!(common::listing(&st), listed);
+        for (path, bytes) in &vrts {
+            assert_eq!(&std::fs::read(path).unwrap(), bytes, "{path}");
+        }
     }
     // And warns of what detect warns of: a DSM named like a terrain model.
     let named = t.path().join("DTM_1_1.tif");

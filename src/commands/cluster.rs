@@ -5,7 +5,7 @@
 //! ```text
 //! DIR/plan.json            inputs, grid, parameters, shard count (written by plan)
 //! DIR/keys.json            each tile's input key (plan)
-//! DIR/inputs/*.vrt         mosaics of directory or glob inputs (plan)
+//! DIR/inputs-…/*.vrt       mosaics of directory or glob inputs (plan; plan.json names it)
 //! DIR/tiles/tile-N.bin     first pass of each tile (pass1 shards; reused when still valid)
 //! DIR/seams.bin            one bit per seam component: large or not (stitch)
 //! DIR/classes/strip-I.tif  classes of shard I's rows (classify shards)
@@ -31,7 +31,7 @@ use crate::io::{self, GdalInputs, RasterInfo};
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Plan {
     pub version: String,
-    /// What GDAL opens for each model (a file, a `/vsi…` path or `DIR/inputs/*.vrt`).
+    /// What GDAL opens for each model (a file, a `/vsi…` path or `DIR/inputs-…/*.vrt`).
     pub dsm: String,
     pub dtm: String,
     /// As the user gave them, for the output's metadata.
@@ -300,8 +300,49 @@ pub struct PlanRequest<'a> {
     pub outputs: PlanOutputs,
 }
 
-/// `plan`: resolve and check the inputs, key every tile, fix the shard count.
+/// `plan`: resolve and check the inputs, key every tile, fix the shard count. The mosaics of
+/// folder inputs are built into a folder of this plan's own (`DIR/inputs-…`), which
+/// `plan.json` names: a plan that fails (a refused input) leaves an earlier plan of the folder
+/// whole, and a folder it made itself is removed again.
 pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
+    if req.shards == 0 {
+        return Err(Error::Input("--shards must be at least 1".into()));
+    }
+    RunConfig::check_tile_size(req.tile_size)?;
+    detect::configure_gdal(req.quiet);
+    let dir = req.dir;
+    let made_dir = !dir.exists();
+    let st = state::State::open(dir)?;
+    let stamp = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    let inputs = dir.join(format!("inputs-{}-{stamp:x}", std::process::id()));
+    let planned = std::fs::create_dir(&inputs)
+        .map_err(|e| Error::Input(format!("cannot create {}: {e}", inputs.display())))
+        .and_then(|()| plan_in(req, &inputs, &st));
+    match &planned {
+        // The inputs of earlier plans (and `inputs`, as older versions named it) are void.
+        Ok(_) => {
+            for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if (name == "inputs" || name.starts_with("inputs-")) && e.path() != inputs {
+                    let _ = std::fs::remove_dir_all(e.path());
+                }
+            }
+        }
+        Err(_) if made_dir => {
+            drop(st);
+            let _ = std::fs::remove_dir_all(dir);
+        }
+        Err(_) => {
+            let _ = std::fs::remove_dir_all(&inputs);
+        }
+    }
+    planned
+}
+
+/// [`plan`] with the state folder locked and the folder for its mosaics made.
+fn plan_in(req: &PlanRequest<'_>, inputs: &Path, st: &state::State) -> Result<Plan> {
     let PlanRequest {
         dsm,
         dtm,
@@ -315,17 +356,8 @@ pub fn plan(req: &PlanRequest<'_>) -> Result<Plan> {
         accept,
         ref outputs,
     } = *req;
-    if shards == 0 {
-        return Err(Error::Input("--shards must be at least 1".into()));
-    }
-    RunConfig::check_tile_size(tile_size)?;
-    detect::configure_gdal(quiet);
-    let inputs = dir.join("inputs");
-    std::fs::create_dir_all(&inputs)
-        .map_err(|e| Error::Input(format!("cannot create {}: {e}", inputs.display())))?;
-    let st = state::State::open(dir)?;
-    let mut d = io::resolve("DSM", dsm, &inputs)?;
-    let mut t = io::resolve("DTM", dtm, &inputs)?;
+    let mut d = io::resolve("DSM", dsm, inputs)?;
+    let mut t = io::resolve("DTM", dtm, inputs)?;
     let warn = |w: &str| {
         if !quiet {
             eprintln!("warning: {w}");
