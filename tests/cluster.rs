@@ -51,6 +51,31 @@ fn edited_copy(from: &Path, to: &Path, edit: &str) {
     common::sh("/usr/bin/python3", &["-c", &script]);
 }
 
+/// `plan` of `dsm` and `dtm` into `state` in two shards of 100-px tiles, quietly, with `extra`.
+fn two_shards<'a>(
+    dsm: &'a Path,
+    dtm: &'a Path,
+    state: &'a Path,
+    extra: &[&'a str],
+) -> Vec<&'a str> {
+    let mut a = vec![
+        "plan",
+        "--dsm",
+        s(dsm),
+        "--dtm",
+        s(dtm),
+        "--state",
+        s(state),
+        "--shards",
+        "2",
+        "--tile-size",
+        "100",
+        "-q",
+    ];
+    a.extend_from_slice(extra);
+    a
+}
+
 fn detect_classes(dsm: &str, dtm: &str, dir: &Path, extra: &[&str]) -> Vec<u8> {
     let out = dir.join("single.tif");
     let mut a = vec!["detect", "--dsm", dsm, "--dtm", dtm, "--out", s(&out), "-q"];
@@ -145,20 +170,7 @@ fn stitch_refuses_a_swapped_pair_one_surface_given_twice_and_heights_no_terrain_
         (2, (&filled, &dtm), "900 pixels of the DSM and 0 of the DTM"),
     ] {
         let st = t.path().join(format!("state{k}"));
-        run_ok(&[
-            "plan",
-            "--dsm",
-            s(a),
-            "--dtm",
-            s(b),
-            "--state",
-            s(&st),
-            "--shards",
-            "2",
-            "--tile-size",
-            "100",
-            "-q",
-        ]);
+        run_ok(&two_shards(a, b, &st, &[]));
         for i in ["0", "1"] {
             run_ok(&["pass1", "--state", s(&st), "--shard", i, "-q"]);
         }
@@ -174,24 +186,8 @@ fn stitch_refuses_a_swapped_pair_one_surface_given_twice_and_heights_no_terrain_
     // summary records what was accepted.
     let st = t.path().join("accepted");
     let summary = t.path().join("summary.json");
-    run_ok(&[
-        "plan",
-        "--dsm",
-        s(&dsm),
-        "--dtm",
-        s(&dsm),
-        "--state",
-        s(&st),
-        "--shards",
-        "2",
-        "--tile-size",
-        "100",
-        "--accept",
-        "identical-models",
-        "--summary",
-        s(&summary),
-        "-q",
-    ]);
+    let extra = ["--accept", "identical-models", "--summary", s(&summary)];
+    run_ok(&two_shards(&dsm, &dsm, &st, &extra));
     let out = t.path().join("accepted.tif");
     for i in ["0", "1"] {
         run_ok(&["pass1", "--state", s(&st), "--shard", i, "-q"]);
@@ -243,27 +239,7 @@ fn plan_refuses_what_detect_refuses_of_the_files_unless_accepted() {
     ];
     for (k, &((a, b), check, needle)) in cases.iter().enumerate() {
         let st = t.path().join(format!("state{k}"));
-        let plan_of = |(a, b): (&PathBuf, &PathBuf), extra: &[&str]| {
-            let mut a = vec![
-                "plan",
-                "--dsm",
-                s(a),
-                "--dtm",
-                s(b),
-                "--state",
-                s(&st),
-                "--shards",
-                "2",
-                "--tile-size",
-                "100",
-                "-q",
-            ];
-            a.extend_from_slice(extra);
-            a.iter().map(|x| x.to_string()).collect::<Vec<_>>()
-        };
-        let plan = |extra: &[&str]| plan_of((a, b), extra);
-        let refused = plan(&[]);
-        let refused: Vec<&str> = refused.iter().map(String::as_str).collect();
+        let refused = two_shards(a, b, &st, &[]);
         let err = common::refused_with(&refused, needle);
         assert!(err.contains(&format!("--accept {check}")), "{err}");
         assert!(
@@ -284,9 +260,7 @@ fn plan_refuses_what_detect_refuses_of_the_files_unless_accepted() {
         assert_eq!(detect.status.code(), Some(2));
         assert!(String::from_utf8_lossy(&detect.stderr).contains(&format!("--accept {check}")));
         // Accepted: planned, and the plan carries the finding for publish's summary.
-        let accepted = plan(&["--accept", check]);
-        let accepted: Vec<&str> = accepted.iter().map(String::as_str).collect();
-        run_ok(&accepted);
+        run_ok(&two_shards(a, b, &st, &["--accept", check]));
         let p: serde_json::Value =
             serde_json::from_slice(&std::fs::read(st.join("plan.json")).unwrap()).unwrap();
         assert_eq!(p["accepted"][0]["check"], check, "{p}");
@@ -305,9 +279,7 @@ fn plan_refuses_what_detect_refuses_of_the_files_unless_accepted() {
             .collect();
         assert!(!vrts.is_empty(), "{p}");
         let ((oa, ob), _, other_needle) = cases[1 - k];
-        let other = plan_of((oa, ob), &[]);
-        let other: Vec<&str> = other.iter().map(String::as_str).collect();
-        common::refused_with(&other, other_needle);
+        common::refused_with(&two_shards(oa, ob, &st, &[]), other_needle);
         assert_eq!(common::listing(&st), listed);
         for (path, bytes) in &vrts {
             assert_eq!(&std::fs::read(path).unwrap(), bytes, "{path}");
@@ -369,22 +341,7 @@ fn the_cluster_steps_warn_of_a_dsm_under_the_ground_as_detect_does() {
     assert!(want[0].contains("900 pixels"), "{}", want[0]);
     let st = t.path().join("state");
     let summary = t.path().join("summary.json");
-    run_ok(&[
-        "plan",
-        "--dsm",
-        s(&sunk),
-        "--dtm",
-        s(&dtm),
-        "--state",
-        s(&st),
-        "--shards",
-        "2",
-        "--tile-size",
-        "100",
-        "--summary",
-        s(&summary),
-        "-q",
-    ]);
+    run_ok(&two_shards(&sunk, &dtm, &st, &["--summary", s(&summary)]));
     for i in ["0", "1"] {
         run_ok(&["pass1", "--state", s(&st), "--shard", i, "-q"]);
     }
