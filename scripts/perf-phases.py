@@ -2,11 +2,11 @@
 # Where a run's CPU goes, by module (docs/NIGHTLY.md, "The tile side on a 3 × 3 mosaic"): reads
 # `perf script -F tid,time,ip,sym,dso` of a `perf record -F 4000 -g --call-graph dwarf` run and
 # prints, per 10 ms of the run, the leading landing_sites modules (or the library, outside
-# them), then the milliseconds of CPU each took (at 4 kHz, 4 samples a millisecond).
+# them), then the milliseconds of CPU each took (HZ: the `perf record -F` rate, 4000 unless given).
 #
 #   perf record -q -F 4000 -g --call-graph dwarf,16384 -o run.perf -- landing-sites detect ...
 #   perf script -i run.perf -F tid,time,ip,sym,dso > run.txt
-#   /usr/bin/python3 scripts/perf-phases.py run.txt [BUCKET_SECONDS]
+#   /usr/bin/python3 scripts/perf-phases.py run.txt [BUCKET_SECONDS [HZ [MODULE]]]
 import sys, re, collections
 # timeline: per 10 ms bucket, per thread, the innermost landing_sites frame (phase) or dso
 samples=[];cur=None
@@ -38,5 +38,16 @@ for s in samples:
     bk[int((s[1]-t0)/B)][ph]+=1
 for b in sorted(bk):
     c=bk[b]; print(f"{b*B*1e3:6.0f} ms n={sum(c.values()):4d} "+", ".join(f"{k}:{v}" for k,v in c.most_common(4)))
-print("total by phase (ms CPU at 4 kHz):")
-for k,v in tot.most_common(25): print(f"  {v/4:7.1f} {k}")
+HZ=float(sys.argv[3]) if len(sys.argv)>3 else 4000.0
+print(f"total by phase (ms CPU, {HZ:.0f} samples a second):")
+for k,v in tot.most_common(25): print(f"  {v*1000/HZ:7.1f} {k}")
+# With MODULE (e.g. io::cog): that module's innermost functions by CPU, where its time went.
+if len(sys.argv) > 4:
+    mod = 'landing_sites::' + sys.argv[4] + '::'
+    fns = collections.Counter()
+    for s in samples:
+        inner = [f for f in s[2] if mod in f]
+        if inner:
+            fns[re.sub(r'\+0x\S*|\s*\(.*\)\s*$', '', inner[0])[:110]] += 1
+    print(f"{sys.argv[4]} by function (ms CPU):")
+    for k, v in fns.most_common(15): print(f"  {v*1000/HZ:7.1f} {k}")
