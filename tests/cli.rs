@@ -658,6 +658,23 @@ fn bad_inputs_are_refused_with_exit_2_and_nothing_written() {
             s(&geo_dtm),
         ],
     );
+    // Degrees read as metres: the same corner in the Athens CRS (which says metres), and in
+    // ESRI ASCII grids, which carry no CRS.
+    let deg = |model: &str, name: &str, opts: &[&str]| {
+        let p = dir.path().join(name);
+        let mut a = vec!["-q", "-a_ullr", "23.7", "38.0", "23.704", "37.996"];
+        a.extend_from_slice(opts);
+        a.extend_from_slice(&[model, s(&p)]);
+        sh("gdal_translate", &a);
+        p
+    };
+    let deg_dsm = deg(dsm, "deg_dsm.tif", &[]);
+    let deg_dtm = deg(dtm, "deg_dtm.tif", &[]);
+    let deg_dsm_asc = deg(dsm, "deg_dsm.asc", &["-of", "AAIGrid"]);
+    let deg_dtm_asc = deg(dtm, "deg_dtm.asc", &["-of", "AAIGrid"]);
+    for p in [&deg_dsm_asc, &deg_dtm_asc] {
+        let _ = std::fs::remove_file(p.with_extension("prj"));
+    }
     let rotated = dir.path().join("rotated.tif");
     sh("gdal_translate", &["-q", dtm, s(&rotated)]);
     sh("/usr/bin/python3", &["-c", &format!("from osgeo import gdal; d=gdal.Open('{}', 1); g=list(d.GetGeoTransform()); g[2]=0.1; g[4]=0.1; d.SetGeoTransform(g)", s(&rotated))]);
@@ -679,6 +696,9 @@ fn bad_inputs_are_refused_with_exit_2_and_nothing_written() {
     );
     refused(dsm, s(&other_crs), &[], "EPSG:3006");
     refused(s(&geo_dsm), s(&geo_dtm), &[], "geographic CRS");
+    let fine = "has cells of 1.000e-5 × 1.000e-5 m: no surface model is that fine";
+    refused(s(&deg_dsm), s(&deg_dtm), &[], fine);
+    refused(s(&deg_dsm_asc), s(&deg_dtm_asc), &[], fine);
     refused(s(&rotated_dsm), s(&rotated), &[], "rotated geotransform");
     refused(s(&empty_dir), dtm, &[], "names no raster files");
     refused(

@@ -717,8 +717,24 @@ fn metric_cell_size(dsm: &RasterInfo, dtm: &RasterInfo) -> Result<(CellSize, Opt
     }
     let cell = CellSize::new(a[1].abs() * to_metres, a[5].abs() * to_metres)
         .map_err(|e| Error::Input(format!("DSM {}: unusable cell size: {e}", dsm.given)))?;
+    if cell.dx().min(cell.dy()) < MIN_CELL_M {
+        return Err(Error::Input(format!(
+            "{} {} has cells of {:.3e} × {:.3e} m: no surface model is that fine. Coordinates in degrees (a 1 m cell is about 0.00001°) under a CRS that says metres, or none, look like this: give both models their true CRS (`gdal_edit.py -a_srs EPSG:4326 FILE`) and reproject them to a projected one (`gdalwarp -t_srs EPSG:27700 in.tif out.tif`)",
+            dsm.role,
+            dsm.given,
+            cell.dx(),
+            cell.dy()
+        )));
+    }
     Ok((cell, warning))
 }
+
+/// The finest cell accepted, in metres. Surface models from LiDAR come at 0.25–2 m, those from
+/// drone photogrammetry at a few centimetres; a cell of a millimetre or less is what degrees
+/// give when read as metres (1 m is about 0.00001°, 30 m about 0.0003°): slopes would come out
+/// thousands of times too steep and areas a billion times too small, a map of nothing that
+/// exits 0 (SPEC "Inputs").
+pub const MIN_CELL_M: f64 = 0.001;
 
 /// The pair of inputs, opened by every reading thread for itself.
 pub struct GdalInputs {
