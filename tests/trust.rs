@@ -1294,9 +1294,11 @@ fn heights_no_terrain_has_are_refused_and_a_dsm_under_the_ground_is_no_surface()
 }
 
 #[test]
-fn a_kept_tile_still_counts_its_implausible_heights() {
-    // With --state the refused run's tiles are kept; the next run reuses them on their heads
-    // alone, which must carry the count: refused again, not published.
+fn implausible_heights_stop_pass_1_at_the_first_tile_and_a_kept_tile_still_counts_them() {
+    // No --accept takes heights no terrain has, so pass 1 stops at the first tile that holds
+    // them rather than after both passes (on a national run, hours sooner). With --state the
+    // tiles computed by then are kept; the next run reuses them on their heads alone, which
+    // must carry the count: refused again, before reading anything, not published.
     let t = tempfile::tempdir().unwrap();
     let sc = t.path().join("scene");
     run_ok(&[
@@ -1311,7 +1313,8 @@ fn a_kept_tile_still_counts_its_implausible_heights() {
         "--seed",
         "5",
     ]);
-    fill_block(&sc.join("dsm/dsm_1_1.tif"), 20..60, 20..60, f32::MIN);
+    // In the first tile read (64 px tiles, the top left).
+    fill_block(&sc.join("dsm/dsm_0_0.tif"), 20..60, 20..60, f32::MIN);
     let outs = t.path().join("out");
     std::fs::create_dir(&outs).unwrap();
     let out = outs.join("o.tif");
@@ -1331,10 +1334,31 @@ fn a_kept_tile_still_counts_its_implausible_heights() {
         "64",
         "-v",
     ];
-    refused(&a, &outs, "1600 pixels of the DSM");
-    let err = refused(&a, &outs, "1600 pixels of the DSM");
+    let err = refused(&a, &outs, "1600 pixels of the DSM and 0 of the DTM");
     assert!(
-        err.contains("pass 1: 0 tiles to compute") && err.contains(" 80 kept from an earlier run"),
+        err.contains(
+            "pass 1 stopped at the first tile found to hold them (rows 0…63, columns 0…63)"
+        ) && err.contains("-3.4028235e38"),
+        "{err}"
+    );
+    assert!(!err.contains("pass 2") && !err.contains("stitch:"), "{err}");
+    // Stopped early: of the 80 tiles, those the two workers and the reader's queue held.
+    let kept = std::fs::read_dir(st.join("tiles"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().extension() == Some("bin".as_ref()))
+        .count();
+    assert!((1..=10).contains(&kept), "{kept} tiles computed");
+    // (The tile holding them waits for its neighbours' rims, which the stop left unmade.)
+    let err = refused(&a, &outs, "1600 pixels of the DSM and 0 of the DTM");
+    assert!(
+        err.contains("in tiles kept from an earlier run (--state)") && !err.contains("pass 2"),
+        "{err}"
+    );
+    // Every tile is in the state now, each with its rim: all kept, refused before reading.
+    let err = refused(&a, &outs, "1600 pixels of the DSM and 0 of the DTM");
+    assert!(
+        err.contains("pass 1: 0 tiles to compute, 0 waiting for their neighbours, 80 kept")
+            && err.contains("in tiles kept from an earlier run (--state): pass 1 stopped before reading the rest"),
         "{err}"
     );
 }

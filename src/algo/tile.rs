@@ -115,6 +115,31 @@ impl Checks {
         f64::from_bits(self.farthest_bits)
     }
 
+    /// Heights no terrain has ([`PLAUSIBLE_M`]) in either model: the refusal's message, or
+    /// `None` when every valid height is plausible. No `--accept` takes it (a block of an
+    /// undeclared fill value is flat and no object: landing), so the engine refuses a run at
+    /// the first tile that holds one (`engine::run`).
+    pub fn implausible_heights(&self) -> Option<String> {
+        let [dsm, dtm] = self.implausible;
+        if dsm + dtm == 0 {
+            return None;
+        }
+        let r = PLAUSIBLE_M;
+        let v = self.farthest();
+        // As the file most likely spells it: a Float32 fill value in its shortest form.
+        let farthest = match v as f32 {
+            f if f as f64 == v && v.abs() >= 1e6 => format!("{f:e}"),
+            f if f as f64 == v => format!("{f}"),
+            _ => format!("{v}"),
+        };
+        Some(format!(
+            "{dsm} pixels of the DSM and {dtm} of the DTM hold heights outside {}…{} m (the farthest: {}): no terrain lies there — most often a fill value the file does not declare as nodata (declare it: `gdal_edit.py -a_nodata VALUE FILE`), or heights that are not metres",
+            r.start(),
+            r.end(),
+            farthest
+        ))
+    }
+
     /// Keeps `v` as the farthest implausible height if it is farther than the one kept.
     fn note_implausible(&mut self, v: f64) {
         // NaN never comes here; ±∞ does, and wins.
@@ -653,6 +678,25 @@ mod tests {
 
     fn sample() -> FirstPass {
         sample_with(false)
+    }
+
+    #[test]
+    fn implausible_rule() {
+        assert!(Checks::default().implausible_heights().is_none());
+        let mut c = Checks::default();
+        for (i, v) in [(0, 12000.0), (0, -3.4028235e38_f32 as f64), (1, -1500.0)] {
+            let mut one = Checks::default();
+            one.implausible[i] = 1;
+            one.farthest_bits = f64::to_bits(v);
+            c.add(&one);
+        }
+        let m = c.implausible_heights().expect("refused");
+        assert!(
+            m.contains("2 pixels of the DSM and 1 of the DTM")
+                && m.contains("-3.4028235e38")
+                && m.contains("-a_nodata"),
+            "{m}"
+        );
     }
 
     fn sample_with(zone_slopes: bool) -> FirstPass {

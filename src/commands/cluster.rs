@@ -452,7 +452,7 @@ pub fn pass1(dir: &Path, shard: usize, progress: Mode) -> Result<(usize, usize)>
     if let Some(layers) = exclusion {
         inputs = inputs.with_exclusion(layers);
     }
-    engine::pass1(&o.cfg, &todo, &inputs, &scratch, &mut |_, _, _| {})?;
+    engine::pass1(&o.cfg, &todo, &inputs, &scratch, &mut |_, _, _| Ok(()))?;
     Ok((mine.len() - todo.len(), todo.len()))
 }
 
@@ -519,7 +519,7 @@ pub fn stitch(dir: &Path) -> Result<Stitched> {
     }
     // `detect`'s checks on pass 1's counts: heights no terrain has refused whatever `plan
     // --accept` said, the pair's checks unless it named them.
-    if let Some(why) = crate::io::checks::implausible_heights(&checks) {
+    if let Some(why) = checks.implausible_heights() {
         return Err(Error::Input(why));
     }
     let mut accepted = Vec::new();

@@ -390,7 +390,7 @@ impl DetectArgs {
     /// models.
     fn check_pixels(&self, counts: &crate::algo::tile::Checks) -> Result<Vec<Accepted>> {
         // First: implausible heights also look like swapped models, and no --accept takes them.
-        if let Some(m) = checks::implausible_heights(counts) {
+        if let Some(m) = counts.implausible_heights() {
             return Err(Error::Input(m));
         }
         let mut accepted = Vec::new();

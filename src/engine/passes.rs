@@ -61,13 +61,17 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
         waiting.len(),
         grid.len() - order.len() - waiting.len(),
     );
+    refuse_implausible(&stats.checks, Seen::KeptFirst)?;
     let mut seconds = pass1(cfg, &order, inputs, scratch, &mut |seams, zones, checks| {
+        let core = grid.core(seams.id);
         stitcher.add(seams);
         interior_zones += zones;
         stats.checks.add(&checks);
+        refuse_implausible(&stats.checks, Seen::Tile(core))
     })?;
     // Their neighbours' rims are all known now: kept, or computed again.
     waiting.retain(|&id| !keep(id, &mut stitcher, &mut stats, &mut interior_zones));
+    refuse_implausible(&stats.checks, Seen::Kept)?;
     if !waiting.is_empty() {
         log::info!("pass 1: {} tiles whose ring changed", waiting.len());
         computed += waiting.len();
@@ -77,9 +81,11 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
             inputs,
             scratch,
             &mut |seams, zones, checks| {
+                let core = grid.core(seams.id);
                 stitcher.add(seams);
                 interior_zones += zones;
                 stats.checks.add(&checks);
+                refuse_implausible(&stats.checks, Seen::Tile(core))
             },
         )?;
     }
@@ -107,15 +113,51 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     Ok(stats)
 }
 
+/// Where pass 1 saw the heights [`refuse_implausible`] refuses.
+#[derive(Clone, Copy)]
+enum Seen {
+    /// In the tile whose core this is, just computed.
+    Tile(Rect),
+    /// In tiles kept from an earlier run, before any was computed.
+    KeptFirst,
+    /// In tiles kept from an earlier run that waited for their neighbours.
+    Kept,
+}
+
+/// Heights no terrain has refuse a run whatever else it finds (no `--accept` takes them:
+/// `Checks::implausible_heights`), so pass 1 stops at the first tile found to hold them, or
+/// before reading anything when the tiles kept from an earlier run hold them, rather than
+/// after both passes: on a national run, hours sooner. The counts are then of the tiles seen
+/// by that moment, which the message says.
+fn refuse_implausible(checks: &Checks, seen: Seen) -> Result<()> {
+    let Some(m) = checks.implausible_heights() else {
+        return Ok(());
+    };
+    Err(Error::Input(match seen {
+        Seen::Tile(c) => format!(
+            "{m} — pass 1 stopped at the first tile found to hold them (rows {}…{}, columns {}…{}): the counts are of the tiles read by then",
+            c.y,
+            c.y + c.h - 1,
+            c.x,
+            c.x + c.w - 1
+        ),
+        Seen::KeptFirst => format!(
+            "{m} — in tiles kept from an earlier run (--state): pass 1 stopped before reading the rest"
+        ),
+        Seen::Kept => format!("{m} — in tiles kept from an earlier run (--state)"),
+    }))
+}
+
 /// Pass 1 over `tiles` (in reading order): read, compute, keep the scratch; each tile's seams
-/// interior zone count and input-check counts are handed to `on_seams` on this thread. Returns its seconds.
+/// interior zone count and input-check counts are handed to `on_seams` on this thread, whose
+/// error stops the pass. Returns its seconds.
 /// Windows hold `f32` when the inputs allow it (`Inputs::single_precision`), else `f64`.
 pub fn pass1<I: Inputs, S: Scratch + ?Sized>(
     cfg: &RunConfig,
     tiles: &[TileId],
     inputs: &I,
     scratch: &S,
-    on_seams: &mut dyn FnMut(Seams, u64, Checks),
+    on_seams: &mut dyn FnMut(Seams, u64, Checks) -> Result<()>,
 ) -> Result<f64> {
     if inputs.single_precision() {
         pass1_as::<f32, I, S>(cfg, tiles, inputs, scratch, on_seams)
@@ -129,7 +171,7 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
     tiles: &[TileId],
     inputs: &I,
     scratch: &S,
-    on_seams: &mut dyn FnMut(Seams, u64, Checks),
+    on_seams: &mut dyn FnMut(Seams, u64, Checks) -> Result<()>,
 ) -> Result<f64> {
     let (grid, params, cell) = (cfg.grid, &cfg.params, cfg.cell);
     let progress = Progress {
@@ -175,10 +217,7 @@ fn pass1_as<T: Sample, I: Inputs, S: Scratch + ?Sized>(
         scratch.put(grid.index(input.id), &fp)?;
         Ok((fp.seams, fp.interior_zones, fp.checks))
     };
-    let mut sink = |(seams, zones, checks)| {
-        on_seams(seams, zones, checks);
-        Ok(())
-    };
+    let mut sink = |(seams, zones, checks)| on_seams(seams, zones, checks);
     if cfg.threads.get() == 1 {
         // One thread: read both models and compute in turn, so --threads 1 uses one core.
         let indices: Vec<usize> = tiles.iter().map(|&id| grid.index(id)).collect();

@@ -137,30 +137,6 @@ pub fn identical_models(checks: &crate::algo::tile::Checks) -> Option<String> {
     })
 }
 
-/// Heights no terrain has ([`crate::algo::tile::PLAUSIBLE_M`]) in either model: refused,
-/// with no `--accept` (a block of an undeclared fill value is flat and no object: landing).
-/// Returns the message, or `None` when every valid height is plausible.
-pub fn implausible_heights(checks: &crate::algo::tile::Checks) -> Option<String> {
-    let [dsm, dtm] = checks.implausible;
-    if dsm + dtm == 0 {
-        return None;
-    }
-    let r = crate::algo::tile::PLAUSIBLE_M;
-    let v = checks.farthest();
-    // As the file most likely spells it: a Float32 fill value in its shortest form.
-    let farthest = match v as f32 {
-        f if f as f64 == v && v.abs() >= 1e6 => format!("{f:e}"),
-        f if f as f64 == v => format!("{f}"),
-        _ => format!("{v}"),
-    };
-    Some(format!(
-        "{dsm} pixels of the DSM and {dtm} of the DTM hold heights outside {}…{} m (the farthest: {}): no terrain lies there — most often a fill value the file does not declare as nodata (declare it: `gdal_edit.py -a_nodata VALUE FILE`), or heights that are not metres",
-        r.start(),
-        r.end(),
-        farthest
-    ))
-}
-
 /// DSM heights more than [`crate::algo::mask::UNDERGROUND_M`] under the DTM, which pass 1
 /// took as DSM gaps: a warning (the map is sound: those pixels are never landing, unless
 /// `--dsm-gaps ground` says gaps are ground).
@@ -287,25 +263,6 @@ mod tests {
         }
         let w = height_values("DSM c.tif", None, None, "elevation").unwrap();
         assert!(w.is_some_and(|w| w.contains("`elevation`") && w.contains("taken as metres")));
-    }
-
-    #[test]
-    fn implausible_rule() {
-        assert!(implausible_heights(&Checks::default()).is_none());
-        let mut c = Checks::default();
-        for (i, v) in [(0, 12000.0), (0, -3.4028235e38_f32 as f64), (1, -1500.0)] {
-            let mut one = Checks::default();
-            one.implausible[i] = 1;
-            one.farthest_bits = f64::to_bits(v);
-            c.add(&one);
-        }
-        let m = implausible_heights(&c).expect("refused");
-        assert!(
-            m.contains("2 pixels of the DSM and 1 of the DTM")
-                && m.contains("-3.4028235e38")
-                && m.contains("-a_nodata"),
-            "{m}"
-        );
     }
 
     #[test]
