@@ -731,6 +731,70 @@ fn bad_inputs_are_refused_with_exit_2_and_nothing_written() {
 }
 
 #[test]
+fn a_refused_pair_of_grids_gives_the_gdalwarp_that_mends_it() {
+    // A DTM at 2 m under a 1 m DSM, one cut to part of it, one warped to another CRS: each refusal
+    // ends with a gdalwarp command; run as given, it makes a DTM the DSM runs with.
+    let dir = tempfile::tempdir().unwrap();
+    let (dsm, dtm) = (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"));
+    let made = |name: &str, opts: &[&str]| {
+        let p = dir.path().join(name);
+        sh(
+            "gdal_translate",
+            &[&["-q"], opts, &[s(&dtm), s(&p)]].concat(),
+        );
+        p
+    };
+    let warped = |name: &str, crs: &str| {
+        let p = dir.path().join(name);
+        sh("gdalwarp", &["-q", "-t_srs", crs, s(&dtm), s(&p)]);
+        p
+    };
+    for (dtm, needle) in [
+        (made("coarse.tif", &["-tr", "2", "2"]), "-ts 400 400 -r"),
+        (
+            made("part.tif", &["-srcwin", "50", "50", "300", "300"]),
+            "-ts 400 400 -r",
+        ),
+        (warped("other.tif", "EPSG:3857"), "-t_srs EPSG:2100 -r"),
+    ] {
+        let out = dir.path().join("o.tif");
+        let args = [
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&out),
+        ];
+        let err = common::refused_with(&args, "the DSM and DTM must share");
+        let cmd = err.split('`').nth(1).unwrap_or_default().to_string();
+        assert!(
+            cmd.starts_with("gdalwarp -te 476800 4205850 477200 4206250 ") && cmd.contains(needle),
+            "{err}"
+        );
+        let mended = dir.path().join("dtm-on-dsm-grid.tif");
+        let _ = std::fs::remove_file(&mended);
+        let o = std::process::Command::new("sh")
+            .args(["-c", &format!("{cmd} -q")])
+            .current_dir(dir.path())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{cmd}: {o:?}");
+        run_ok(&[
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&mended),
+            "--out",
+            s(&out),
+            "-q",
+        ]);
+    }
+}
+
+#[test]
 fn unusable_output_locations_are_refused() {
     let (dsm, dtm) = (data("umep_athens/DSM.tif"), data("umep_athens/DEM.tif"));
     let dir = tempfile::tempdir().unwrap();

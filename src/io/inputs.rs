@@ -632,8 +632,44 @@ pub fn check_pair(dsm: &RasterInfo, dtm: &RasterInfo) -> Result<(CellSize, Optio
         dsm,
         dtm,
         "(the DSM and DTM must share size, geotransform and CRS)",
-    )?;
+    )
+    .map_err(|e| match (e, onto_dsm_grid(dsm, dtm)) {
+        (Error::Input(m), Some(hint)) => Error::Input(format!("{m}; {hint}")),
+        (e, _) => e,
+    })?;
     metric_cell_size(dsm, dtm)
+}
+
+/// The `gdalwarp` command that puts a DTM file on the DSM's grid (its extent, size and CRS):
+/// what a refusal of two grids suggests. `None` when the DSM's grid is not north-up (its own
+/// refusal says so) or the DTM is a folder or glob mosaic (a command over its files would be
+/// long; the same options apply).
+fn onto_dsm_grid(dsm: &RasterInfo, dtm: &RasterInfo) -> Option<String> {
+    let g = &dsm.geo_transform;
+    if g[2] != 0.0 || g[4] != 0.0 || !dtm.sources.is_empty() {
+        return None;
+    }
+    let (x0, x1) = (g[0], g[0] + dsm.width as f64 * g[1]);
+    let (y0, y1) = (g[3], g[3] + dsm.height as f64 * g[5]);
+    let srs = match (&dsm.crs, &dtm.crs) {
+        (Some(c), Some(d)) if c.wkt != d.wkt => match c.epsg {
+            Some(code) => format!(" -t_srs EPSG:{code}"),
+            // (GDAL takes a raster file's CRS from its path.)
+            None if dsm.sources.is_empty() => format!(" -t_srs '{}'", dsm.given),
+            None => return None,
+        },
+        _ => String::new(),
+    };
+    Some(format!(
+        "to put the DTM on the DSM's grid: `gdalwarp -te {} {} {} {} -ts {} {}{srs} -r bilinear '{}' dtm-on-dsm-grid.tif`",
+        x0.min(x1),
+        y0.min(y1),
+        x0.max(x1),
+        y0.max(y1),
+        dsm.width,
+        dsm.height,
+        dtm.given
+    ))
 }
 
 /// Refuses two rasters that are not on one north-up grid in one CRS; `both` ends each message.
