@@ -153,7 +153,8 @@ fn shards_by_hand_equal_single_machine_detect() {
 }
 
 #[test]
-fn stitch_refuses_a_swapped_pair_one_surface_given_twice_and_heights_no_terrain_has() {
+fn stitch_refuses_a_swapped_pair_one_surface_given_twice_heights_no_terrain_has_and_no_dsm_as_ground(
+) {
     let t = tempfile::tempdir().unwrap();
     let sc = scene(t.path());
     let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
@@ -164,18 +165,35 @@ fn stitch_refuses_a_swapped_pair_one_surface_given_twice_and_heights_no_terrain_
         &filled,
         "d = gdal.Open('{}/dsm_1_1.tif', 1); d.GetRasterBand(1).WriteArray(np.full((30, 30), -32767.0, dtype='float32'), 40, 40)",
     );
+    // A DSM of nothing but nodata, its gaps taken as ground: a map of the DTM alone.
+    let empty = t.path().join("empty");
+    edited_copy(
+        &dsm,
+        &empty,
+        "import glob; [(lambda d: d.GetRasterBand(1).Fill(-9999.0))(gdal.Open(f, 1)) for f in glob.glob('{}/*.tif')]",
+    );
     for (k, (a, b), needle) in [
         (0, (&dtm, &dsm), "look swapped"),
         (1, (&dsm, &dsm), "one surface given twice"),
         (2, (&filled, &dtm), "900 pixels of the DSM and 0 of the DTM"),
+        (
+            3,
+            (&empty, &dtm),
+            "the DSM has no valid pixel where the DTM has one",
+        ),
     ] {
         let st = t.path().join(format!("state{k}"));
-        run_ok(&two_shards(a, b, &st, &[]));
+        let gaps: &[&str] = if k == 3 {
+            &["--dsm-gaps", "ground"]
+        } else {
+            &[]
+        };
+        run_ok(&two_shards(a, b, &st, gaps));
         for i in ["0", "1"] {
             run_ok(&["pass1", "--state", s(&st), "--shard", i, "-q"]);
         }
         let err = common::refused_with(&["stitch", "--state", s(&st)], needle);
-        // (No --accept anywhere takes heights no terrain has.)
+        // (No --accept anywhere takes heights no terrain has, or a DSM of nothing.)
         assert_eq!(err.contains("plan --accept"), k < 2, "{err}");
         assert!(
             !st.join("seams.bin").exists(),

@@ -1294,6 +1294,92 @@ fn heights_no_terrain_has_are_refused_and_a_dsm_under_the_ground_is_no_surface()
 }
 
 #[test]
+fn a_model_with_no_valid_pixel_is_warned_of_and_no_dsm_is_refused_as_ground() {
+    // A DSM all nodata over a valid DTM: every pixel a gap, class 4, with a warning that
+    // points at the nodata value; with --dsm-gaps ground it would be a map of the DTM alone
+    // (12 landing zones on Athens, every roof bare ground): refused. A DTM all nodata: the
+    // output is all nodata, with its own warning.
+    let (dsm, dem, r, _) = athens_in_its_crs();
+    let t = tempfile::tempdir().unwrap();
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    let sum = t.path().join("s.json");
+    let none = t.path().join("none.tif");
+    write_like(&dsm, &none, &vec![-9999.0; r.values.len()], true, -9999.0);
+    let no_dsm = "the DSM has no valid pixel where the DTM has one";
+    let o = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&none),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "--summary",
+        s(&sum),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!(
+            "warning: {no_dsm}: every valid pixel is a DSM gap"
+        )),
+        "{err}"
+    );
+    assert!(summary(&sum)["warnings"].to_string().contains(no_dsm));
+    let (_, _, classes) = read_u8(&out);
+    assert!(classes.iter().all(|&c| c == 4));
+    let outs2 = t.path().join("out2");
+    std::fs::create_dir(&outs2).unwrap();
+    let out2 = outs2.join("o.tif");
+    let a = [
+        "detect",
+        "--dsm",
+        s(&none),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out2),
+        "--dsm-gaps",
+        "ground",
+    ];
+    let err = refused(&a, &outs2, no_dsm);
+    assert!(
+        err.contains("--dsm-gaps ground") && err.contains("nodata value"),
+        "{err}"
+    );
+    // The other way round.
+    let o = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&none),
+        "--out",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("every pixel is nodata (the DTM has no valid pixel)"),
+        "{err}"
+    );
+    assert!(!err.contains(no_dsm), "{err}");
+    // And a DSM with valid pixels warns of neither.
+    let o = run_ok(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "--dsm-gaps",
+        "ground",
+    ]);
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("no valid pixel"));
+}
+
+#[test]
 fn implausible_heights_stop_pass_1_at_the_first_tile_and_a_kept_tile_still_counts_them() {
     // No --accept takes heights no terrain has, so pass 1 stops at the first tile that holds
     // them rather than after both passes (on a national run, hours sooner). With --state the

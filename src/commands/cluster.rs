@@ -522,6 +522,12 @@ pub fn stitch(dir: &Path) -> Result<Stitched> {
     if let Some(why) = checks.implausible_heights() {
         return Err(Error::Input(why));
     }
+    // (Whether the DTM has a valid pixel is not counted here: with none, there is no map to
+    // make either.)
+    let gaps = o.plan.params.dsm_gaps();
+    if let Some(why) = crate::io::checks::no_dsm_as_ground(&checks, gaps, true) {
+        return Err(Error::Input(why));
+    }
     let mut accepted = Vec::new();
     let warn = |w: &str| eprintln!("warning: {w}");
     let how = (&o.plan.accept[..], "plan --accept", &warn as &dyn Fn(&str));

@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use crate::algo::grid::TileGrid;
 use crate::algo::mask::class;
-use crate::algo::params::{CellSize, Params};
+use crate::algo::params::{CellSize, DsmGaps, Params};
 use crate::commands::kept_classes::Keeping;
 use crate::commands::paths;
 use crate::commands::state::{self, fnv, Fingerprint, Manifest, Published, Source, State};
@@ -386,11 +386,16 @@ impl DetectArgs {
         check_input((&self.accept, "--accept", &warn), check, finding, accepted)
     }
 
-    /// The checks made on pass 1's counts: implausible heights, swapped models, identical
-    /// models.
-    fn check_pixels(&self, counts: &crate::algo::tile::Checks) -> Result<Vec<Accepted>> {
+    /// The checks made on the passes' counts: implausible heights, a DSM with no valid pixel
+    /// taken as ground, swapped models, identical models.
+    fn check_pixels(&self, stats: &RunStats, pixels: u64) -> Result<Vec<Accepted>> {
+        let counts = &stats.checks;
         // First: implausible heights also look like swapped models, and no --accept takes them.
         if let Some(m) = counts.implausible_heights() {
+            return Err(Error::Input(m));
+        }
+        let dtm_valid = stats.class_counts[class::NODATA as usize] < pixels;
+        if let Some(m) = checks::no_dsm_as_ground(counts, self.params.dsm_gaps(), dtm_valid) {
             return Err(Error::Input(m));
         }
         let mut accepted = Vec::new();
@@ -699,19 +704,23 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     Ok(Report::Ran(Box::new(summary)))
 }
 
-/// What the user should know of what pass 1 saw: an all-nodata output, DSM heights under the
-/// ground taken as gaps.
-fn made_warnings(
-    cfg: &RunConfig,
-    stats: &RunStats,
-    gaps: crate::algo::params::DsmGaps,
-) -> Vec<String> {
+/// What the user should know of what pass 1 saw: an all-nodata output, a DSM with no valid
+/// pixel over the DTM's, DSM heights under the ground taken as gaps.
+fn made_warnings(cfg: &RunConfig, stats: &RunStats, gaps: DsmGaps) -> Vec<String> {
     let pixels = (cfg.grid.width() * cfg.grid.height()) as u64;
-    let all_nodata = (stats.class_counts[class::NODATA as usize] == pixels).then(|| {
+    let all_nodata = stats.class_counts[class::NODATA as usize] == pixels;
+    let nodata = all_nodata.then(|| {
         "every pixel is nodata (the DTM has no valid pixel): the output is all nodata".to_string()
     });
-    all_nodata
+    // (The map is sound, all gaps; but a DSM whose every pixel reads as nodata is more often
+    // a wrong nodata value than a survey of nothing.)
+    // (With `--dsm-gaps ground` it is refused: `check_pixels`.)
+    let no_dsm = (!all_nodata && stats.checks.valid_both == 0).then(|| {
+        "the DSM has no valid pixel where the DTM has one: every valid pixel is a DSM gap, class 4 (no surface data), and none is landing — check the DSM's nodata value (`gdalinfo -stats`)".to_string()
+    });
+    nodata
         .into_iter()
+        .chain(no_dsm)
         .chain(checks::underground(&stats.checks, gaps))
         .collect()
 }
@@ -773,7 +782,7 @@ fn produce(
         None => (passes(), None),
     };
     let (mut stats, mut class_keys) = engine?;
-    let accepted = args.check_pixels(&stats.checks)?;
+    let accepted = args.check_pixels(&stats, (cfg.grid.width() * cfg.grid.height()) as u64)?;
     let scratch_bytes = engine::dir_bytes(scratch.dir());
     raster.close()?;
     let keeping = keeping.map(|k| k.closed(&stats, class_keys.as_ref()));

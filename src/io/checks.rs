@@ -137,6 +137,19 @@ pub fn identical_models(checks: &crate::algo::tile::Checks) -> Option<String> {
     })
 }
 
+/// Gaps taken as ground (`--dsm-gaps ground`) where the DSM has no valid pixel over the DTM's
+/// (`dtm_valid`: the DTM has one): a map of the DTM alone, every roof and tree in it bare
+/// ground — refused, with no `--accept`. (With the default, all gaps are class 4: a warning.)
+pub fn no_dsm_as_ground(
+    checks: &crate::algo::tile::Checks,
+    gaps: crate::algo::params::DsmGaps,
+    dtm_valid: bool,
+) -> Option<String> {
+    (gaps == crate::algo::params::DsmGaps::Ground && checks.valid_both == 0 && dtm_valid).then(|| {
+        "the DSM has no valid pixel where the DTM has one: with --dsm-gaps ground every pixel would take the DTM's height, a map with no building or tree in it — check the DSM's nodata value (`gdalinfo -stats`)".to_string()
+    })
+}
+
 /// DSM heights more than [`crate::algo::mask::UNDERGROUND_M`] under the DTM, which pass 1
 /// took as DSM gaps: a warning (the map is sound: those pixels are never landing, unless
 /// `--dsm-gaps ground` says gaps are ground).
