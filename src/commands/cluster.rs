@@ -470,6 +470,9 @@ pub struct Stitched {
 pub struct Findings {
     pub warnings: Vec<String>,
     pub accepted: Vec<Accepted>,
+    /// Pixels valid in both models (`publish` warns of a DSM with none: `empty_models`).
+    #[serde(default)]
+    pub valid_both: Option<u64>,
 }
 
 /// Where the stitch keeps its [`Findings`].
@@ -540,6 +543,7 @@ pub fn stitch(dir: &Path) -> Result<Stitched> {
             .into_iter()
             .collect(),
         accepted,
+        valid_both: Some(checks.valid_both),
     };
     let table = stitcher.finish(cell, &o.plan.params);
     zones += table.zones;
@@ -636,10 +640,11 @@ pub fn classify(
 /// `publish --out`: the strips into one class raster, then what `plan` asked for — the radius
 /// filter, the zones, the COG, the preview, the summary — in a work directory beside `--out`,
 /// and all renamed into place together (a PostGIS target updated in one transaction first),
-/// as `detect` publishes. Returns the stitch's warnings, for the caller to repeat.
+/// as `detect` publishes. Returns the stitch's warnings and its own (a model with no valid
+/// pixel: `empty_models`), for the caller to repeat.
 pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<Vec<String>> {
     let o = open(dir, progress)?;
-    let findings = stitch_findings(dir)?;
+    let mut findings = stitch_findings(dir)?;
     let out_dir = target_dir(out, "--out")?;
     let (mut d, mut t) = (o.dsm.clone(), o.dtm.clone());
     (d.given, t.given) = (o.plan.dsm_given.clone(), o.plan.dtm_given.clone());
@@ -672,6 +677,9 @@ pub fn publish(dir: &Path, out: &Path, progress: Mode) -> Result<Vec<String>> {
     }
     let classes = work.path().join("classes.tif");
     let counts = assemble(&o, &strips, &classes, &georef, &metadata)?;
+    let pixels = (o.cfg.grid.width() * o.cfg.grid.height()) as u64;
+    let empty = crate::io::checks::empty_models(&counts, pixels, findings.valid_both);
+    findings.warnings.splice(0..0, empty);
     let made = post_steps(&o, work.path(), &classes, counts, (&georef, &metadata))?;
     let tmp = work.path().join("out.tif");
     cog::write_cog(

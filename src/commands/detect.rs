@@ -704,23 +704,13 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     Ok(Report::Ran(Box::new(summary)))
 }
 
-/// What the user should know of what pass 1 saw: an all-nodata output, a DSM with no valid
-/// pixel over the DTM's, DSM heights under the ground taken as gaps.
+/// What the user should know of what the passes saw: an all-nodata output or a DSM with no
+/// valid pixel over the DTM's, DSM heights under the ground taken as gaps.
 fn made_warnings(cfg: &RunConfig, stats: &RunStats, gaps: DsmGaps) -> Vec<String> {
     let pixels = (cfg.grid.width() * cfg.grid.height()) as u64;
-    let all_nodata = stats.class_counts[class::NODATA as usize] == pixels;
-    let nodata = all_nodata.then(|| {
-        "every pixel is nodata (the DTM has no valid pixel): the output is all nodata".to_string()
-    });
-    // (The map is sound, all gaps; but a DSM whose every pixel reads as nodata is more often
-    // a wrong nodata value than a survey of nothing.)
-    // (With `--dsm-gaps ground` it is refused: `check_pixels`.)
-    let no_dsm = (!all_nodata && stats.checks.valid_both == 0).then(|| {
-        "the DSM has no valid pixel where the DTM has one: every valid pixel is a DSM gap, class 4 (no surface data), and none is landing — check the DSM's nodata value (`gdalinfo -stats`)".to_string()
-    });
-    nodata
+    let valid_both = Some(stats.checks.valid_both);
+    checks::empty_models(&stats.class_counts, pixels, valid_both)
         .into_iter()
-        .chain(no_dsm)
         .chain(checks::underground(&stats.checks, gaps))
         .collect()
 }

@@ -150,6 +150,26 @@ pub fn no_dsm_as_ground(
     })
 }
 
+/// A model with no valid pixel, from the published map's class counts (`pixels` in all) and
+/// the pixels valid in both models (`valid_both`, when counted): an all-nodata output (the DTM
+/// has none), or a DSM with none where the DTM has one (every valid pixel a gap, class 4; with
+/// `--dsm-gaps ground` that is refused: [`no_dsm_as_ground`]). A warning: the map is sound,
+/// but a model that reads as all nodata more often has a wrong nodata value than no data.
+pub fn empty_models(
+    counts: &[u64; crate::algo::mask::class::COUNT],
+    pixels: u64,
+    valid_both: Option<u64>,
+) -> Option<String> {
+    if counts[crate::algo::mask::class::NODATA as usize] == pixels {
+        return Some(
+            "every pixel is nodata (the DTM has no valid pixel): the output is all nodata".into(),
+        );
+    }
+    (valid_both == Some(0)).then(|| {
+        "the DSM has no valid pixel where the DTM has one: every valid pixel is a DSM gap, class 4 (no surface data), and none is landing — check the DSM's nodata value (`gdalinfo -stats`)".to_string()
+    })
+}
+
 /// DSM heights more than [`crate::algo::mask::UNDERGROUND_M`] under the DTM, which pass 1
 /// took as DSM gaps: a warning (the map is sound: those pixels are never landing, unless
 /// `--dsm-gaps ground` says gaps are ground).
