@@ -325,57 +325,69 @@ fn plan_refuses_what_detect_refuses_of_the_files_unless_accepted() {
 }
 
 #[test]
-fn publish_warns_of_a_dsm_with_no_valid_pixel_as_detect_does() {
+fn the_cluster_steps_warn_of_a_dsm_with_no_valid_pixel_or_no_ground_as_detect_does() {
     let t = tempfile::tempdir().unwrap();
     let sc = scene(t.path());
     let dtm = sc.join("dtm");
+    // A DSM all nodata (publish's warning: it needs the map's counts), and one standing 45 m
+    // above its DTM, as on another vertical datum (the stitch's, repeated by publish).
     let empty = t.path().join("empty");
     edited_copy(
         &sc.join("dsm"),
         &empty,
         "import glob; [(lambda d: d.GetRasterBand(1).Fill(-9999.0))(gdal.Open(f, 1)) for f in glob.glob('{}/*.tif')]",
     );
-    let warning = |o: &std::process::Output| -> Vec<String> {
-        String::from_utf8_lossy(&o.stderr)
-            .lines()
-            .filter(|l| l.contains("no valid pixel"))
-            .map(str::to_string)
-            .collect()
-    };
-    let single = t.path().join("single.tif");
-    let detected = run_ok(&[
-        "detect",
-        "--dsm",
-        s(&empty),
-        "--dtm",
-        s(&dtm),
-        "--out",
-        s(&single),
-    ]);
-    let want = warning(&detected);
-    assert_eq!(want.len(), 1, "{want:?}");
-    assert!(want[0].contains("the DSM has no valid pixel where the DTM has one"));
-    let st = t.path().join("state");
-    let summary = t.path().join("summary.json");
-    run_ok(&two_shards(&empty, &dtm, &st, &["--summary", s(&summary)]));
-    for i in ["0", "1"] {
-        run_ok(&["pass1", "--state", s(&st), "--shard", i, "-q"]);
-    }
-    run_ok(&["stitch", "--state", s(&st)]);
-    for i in ["0", "1"] {
-        run_ok(&["classify", "--state", s(&st), "--shard", i, "-q"]);
-    }
-    let out = t.path().join("out.tif");
-    let published = run_ok(&["publish", "--state", s(&st), "--out", s(&out)]);
-    assert_eq!(warning(&published), want);
-    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
-    assert!(
-        j["warnings"]
-            .to_string()
-            .contains("no valid pixel where the DTM"),
-        "{j}"
+    let raised = t.path().join("raised");
+    edited_copy(
+        &sc.join("dsm"),
+        &raised,
+        "import glob; [(lambda b, a: b.WriteArray(np.where(a == -9999.0, a, a + 45.0)))(d.GetRasterBand(1), d.GetRasterBand(1).ReadAsArray()) for d in [gdal.Open(f, 1) for f in glob.glob('{}/*.tif')]]",
     );
-    assert_eq!(read_u8(&out).2, read_u8(&single).2);
+    for (k, (dsm, needle)) in [
+        (&empty, "the DSM has no valid pixel where the DTM has one"),
+        (&raised, "have the DSM near the DTM"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let warning = |o: &std::process::Output| -> Vec<String> {
+            String::from_utf8_lossy(&o.stderr)
+                .lines()
+                .filter(|l| l.starts_with("warning: "))
+                .map(str::to_string)
+                .collect()
+        };
+        let single = t.path().join(format!("single{k}.tif"));
+        let detected = run_ok(&[
+            "detect",
+            "--dsm",
+            s(dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(&single),
+        ]);
+        let want = warning(&detected);
+        assert!(want.len() == 1 && want[0].contains(needle), "{want:?}");
+        let st = t.path().join(format!("state{k}"));
+        let summary = t.path().join(format!("summary{k}.json"));
+        run_ok(&two_shards(dsm, &dtm, &st, &["--summary", s(&summary)]));
+        for i in ["0", "1"] {
+            run_ok(&["pass1", "--state", s(&st), "--shard", i, "-q"]);
+        }
+        let stitched = warning(&run_ok(&["stitch", "--state", s(&st)]));
+        assert_eq!(stitched, if k == 0 { vec![] } else { want.clone() });
+        for i in ["0", "1"] {
+            run_ok(&["classify", "--state", s(&st), "--shard", i, "-q"]);
+        }
+        let out = t.path().join(format!("out{k}.tif"));
+        let published = run_ok(&["publish", "--state", s(&st), "--out", s(&out)]);
+        assert_eq!(warning(&published), want);
+        let j: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+        assert!(j["warnings"].to_string().contains(needle), "{j}");
+        assert_eq!(read_u8(&out).2, read_u8(&single).2);
+    }
 }
 
 #[test]

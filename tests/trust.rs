@@ -1380,6 +1380,46 @@ fn a_model_with_no_valid_pixel_is_warned_of_and_no_dsm_is_refused_as_ground() {
 }
 
 #[test]
+fn a_dsm_on_another_vertical_datum_is_warned_of() {
+    // The Athens DSM 45 m higher, as ellipsoidal heights over an orthometric DTM: every pixel
+    // an object, 0 landing zones, exit 0 with nothing said before. Now a warning (the map is
+    // sound for what it was given: nothing is landing); the real pair has none.
+    let (dsm, dem, r, _) = athens_in_its_crs();
+    let t = tempfile::tempdir().unwrap();
+    let raised = t.path().join("raised.tif");
+    let up: Vec<f64> = r.values.iter().map(|v| v + 45.0).collect();
+    write_like(&dsm, &raised, &up, true, -9999.0);
+    let (out, sum) = (t.path().join("o.tif"), t.path().join("s.json"));
+    let run = |d: &Path| {
+        let o = run_ok(&[
+            "detect",
+            "--dsm",
+            s(d),
+            "--dtm",
+            s(&dem),
+            "--out",
+            s(&out),
+            "--summary",
+            s(&sum),
+        ]);
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let err = run(&raised);
+    assert!(
+        err.contains("warning: only 0 of the 160000 pixels valid in both models (0.00 %) have the DSM near the DTM")
+            && err.contains("vertical datums"),
+        "{err}"
+    );
+    assert!(summary(&sum)["warnings"]
+        .to_string()
+        .contains("vertical datums"));
+    let (_, _, classes) = read_u8(&out);
+    assert!(classes.iter().all(|&c| c == 3));
+    let err = run(&dsm);
+    assert!(!err.contains("near the DTM"), "{err}");
+}
+
+#[test]
 fn implausible_heights_stop_pass_1_at_the_first_tile_and_a_kept_tile_still_counts_them() {
     // No --accept takes heights no terrain has, so pass 1 stops at the first tile that holds
     // them rather than after both passes (on a national run, hours sooner). With --state the

@@ -538,9 +538,11 @@ pub fn stitch(dir: &Path) -> Result<Stitched> {
     detect::check_input(how, Accept::SwappedModels, swapped, &mut accepted)?;
     let identical = crate::io::checks::identical_models(&checks);
     detect::check_input(how, Accept::IdenticalModels, identical, &mut accepted)?;
+    let params = &o.plan.params;
     let findings = Findings {
-        warnings: crate::io::checks::underground(&checks, o.plan.params.dsm_gaps())
+        warnings: crate::io::checks::no_ground(&checks, params.object_height_m())
             .into_iter()
+            .chain(crate::io::checks::underground(&checks, params.dsm_gaps()))
             .collect(),
         accepted,
         valid_both: Some(checks.valid_both),

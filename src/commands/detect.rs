@@ -705,12 +705,17 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
 }
 
 /// What the user should know of what the passes saw: an all-nodata output or a DSM with no
-/// valid pixel over the DTM's, DSM heights under the ground taken as gaps.
+/// valid pixel over the DTM's, almost no bare ground, DSM heights under the ground taken as
+/// gaps.
 fn made_warnings(cfg: &RunConfig, stats: &RunStats, gaps: DsmGaps) -> Vec<String> {
     let pixels = (cfg.grid.width() * cfg.grid.height()) as u64;
     let valid_both = Some(stats.checks.valid_both);
     checks::empty_models(&stats.class_counts, pixels, valid_both)
         .into_iter()
+        .chain(checks::no_ground(
+            &stats.checks,
+            cfg.params.object_height_m(),
+        ))
         .chain(checks::underground(&stats.checks, gaps))
         .collect()
 }

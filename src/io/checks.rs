@@ -119,6 +119,32 @@ pub fn swapped_models(checks: &crate::algo::tile::Checks) -> Option<String> {
     })
 }
 
+/// The share of the pixels valid in both models under which too few have the DSM near the DTM
+/// ([`no_ground`]). Real pairs have far more bare ground than that: Athens' dense blocks about
+/// half their pixels, Gothenburg's wooded campus (29 % canopy) most.
+pub const GROUND_MIN_SHARE: f64 = 0.001;
+
+/// Almost no pixel with the DSM near the DTM (from `tile::BELOW_DTM_M` below it to the object
+/// height above): every other one is an object, so almost nothing can be landing. A warning:
+/// the map is sound for what it was given, but two models on different vertical datums (the
+/// DSM in ellipsoidal heights, the DTM orthometric: about 50 m apart in Britain) look like
+/// this, and make a map of nothing. Returns the message, or `None` when the pair has ground.
+pub fn no_ground(checks: &crate::algo::tile::Checks, object_height_m: f64) -> Option<String> {
+    if checks.valid_both == 0 {
+        return None;
+    }
+    let near = checks.valid_both - checks.above_dtm - checks.below_dtm;
+    let share = near as f64 / checks.valid_both as f64;
+    (share < GROUND_MIN_SHARE).then(|| {
+        format!(
+            "only {near} of the {} pixels valid in both models ({:.2} %) have the DSM near the DTM (from {} m below it to {object_height_m} m above): nearly every pixel is an object, and almost none can be landing. Unless the scene is all roofs and canopy, the two models may stand on different vertical datums (ellipsoidal and orthometric heights differ by about 50 m in Britain): compare both at a road or field (`gdallocationinfo -geoloc DSM X Y`, then the DTM)",
+            checks.valid_both,
+            100.0 * share,
+            crate::algo::tile::BELOW_DTM_M,
+        )
+    })
+}
+
 /// The identical-models rule: refused when more than [`IDENTICAL_MIN_SHARE`] of the pixels
 /// valid in both models have the very same value in both. The same surface given twice (one
 /// file as both, or a copy) finds no object at all, and every flat roof then becomes landing
