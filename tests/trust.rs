@@ -1001,7 +1001,7 @@ fn heights_stored_scaled_or_in_feet_are_refused_in_files_and_mosaics() {
 }
 
 #[test]
-fn a_layer_whose_crs_cannot_be_its_own_is_refused_and_one_off_the_raster_is_warned_of() {
+fn a_layer_whose_crs_cannot_be_its_own_is_refused_and_one_off_the_raster_or_empty_is_warned_of() {
     let (dsm, dem, r, srs) = athens_in_its_crs();
     let t = tempfile::tempdir().unwrap();
     let outs = t.path().join("out");
@@ -1084,6 +1084,19 @@ fn a_layer_whose_crs_cannot_be_its_own_is_refused_and_one_off_the_raster_is_warn
         "{j}"
     );
     assert_eq!(j["class_pixels"]["excluded"].as_u64(), Some(0));
+    clear();
+    // A layer with no feature at all (most likely not the one meant): warned of too.
+    let none = t.path().join("none.gpkg");
+    write_layer(&none, &srs, &[]);
+    let o = run_ok(&[&args[..], &["--exclude", s(&none), "--summary", s(&sum)]].concat());
+    let said = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        said.contains("--exclude") && said.contains("holds no feature: it excludes nothing"),
+        "{said}"
+    );
+    assert!(summary(&sum)["warnings"]
+        .to_string()
+        .contains("holds no feature"));
     clear();
     // The cluster's plan checks the layers as detect does, and says the same.
     let plan = |layer: &Path, dir: &str| {

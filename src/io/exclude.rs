@@ -269,7 +269,20 @@ impl ExclusionLayers {
         let mut warnings = Vec::new();
         for path in paths {
             let kind = if let Some(ds) = open_vector(path) {
+                // (A layer with nothing in it was most likely not the one meant.)
+                if ds.layer_count() == 0 {
+                    warnings.push(format!(
+                        "--exclude {path}: it holds no layer: it excludes nothing"
+                    ));
+                }
                 for l in ds.layers() {
+                    if l.feature_count() == 0 {
+                        warnings.push(format!(
+                            "--exclude {path}: its layer {} holds no feature: it excludes nothing",
+                            l.name()
+                        ));
+                        continue;
+                    }
                     match (l.spatial_ref(), &dem) {
                         (Some(_), None) => {
                             return Err(Error::Input(format!(
