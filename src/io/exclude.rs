@@ -240,6 +240,66 @@ fn traditional(mut srs: SpatialRef) -> SpatialRef {
     srs
 }
 
+/// The checks of a vector `--exclude` file `ds` at `path` against the DSM's CRS `dem` and grid
+/// (`geo_transform`, `size`): refused, a layer with a CRS when the DSM has none, or one without
+/// a CRS that lies off the raster; warned of, a layer with no feature (or a file with no layer:
+/// most likely not the one meant), one without a CRS (read in the DSM's), one whose extent
+/// misses the raster. Returns the warnings.
+fn vector_checks(
+    path: &str,
+    ds: &Dataset,
+    dem: Option<&SpatialRef>,
+    geo_transform: &[f64; 6],
+    size: (usize, usize),
+) -> Result<Vec<String>> {
+    let mut warnings = Vec::new();
+    if ds.layer_count() == 0 {
+        warnings.push(format!(
+            "--exclude {path}: it holds no layer: it excludes nothing"
+        ));
+    }
+    for l in ds.layers() {
+        if l.feature_count() == 0 {
+            warnings.push(format!(
+                "--exclude {path}: its layer {} holds no feature: it excludes nothing",
+                l.name()
+            ));
+            continue;
+        }
+        match (l.spatial_ref(), dem) {
+            (Some(_), None) => {
+                return Err(Error::Input(format!(
+                    "--exclude {path}: the layer has a CRS but the DSM has none, so it cannot be placed (give the DSM a CRS)"
+                )));
+            }
+            (None, Some(_)) => {
+                let e = extent(&l).map(|e| [e.MinX, e.MaxX, e.MinY, e.MaxY]);
+                let recipe = format!("ogr2ogr -a_srs EPSG:4326 with-crs.gpkg {path}");
+                warnings.push(without_crs(
+                    path,
+                    e,
+                    ("features", &recipe),
+                    geo_transform,
+                    size,
+                )?);
+            }
+            (Some(srs), Some(dem)) => {
+                if let Some(e) = extent(&l) {
+                    warnings.extend(placement(
+                        path,
+                        [e.MinX, e.MaxX, e.MinY, e.MaxY],
+                        &traditional(srs),
+                        dem,
+                        raster_box(geo_transform, size),
+                    )?);
+                }
+            }
+            (None, None) => {}
+        }
+    }
+    Ok(warnings)
+}
+
 impl ExclusionLayers {
     /// Opens and checks every layer of `paths` for a DSM grid (`geo_transform`, `wkt`, `size`).
     /// Refused (exit 2): a path that is neither a vector nor a raster, a negative or non-finite
@@ -269,51 +329,13 @@ impl ExclusionLayers {
         let mut warnings = Vec::new();
         for path in paths {
             let kind = if let Some(ds) = open_vector(path) {
-                // (A layer with nothing in it was most likely not the one meant.)
-                if ds.layer_count() == 0 {
-                    warnings.push(format!(
-                        "--exclude {path}: it holds no layer: it excludes nothing"
-                    ));
-                }
-                for l in ds.layers() {
-                    if l.feature_count() == 0 {
-                        warnings.push(format!(
-                            "--exclude {path}: its layer {} holds no feature: it excludes nothing",
-                            l.name()
-                        ));
-                        continue;
-                    }
-                    match (l.spatial_ref(), &dem) {
-                        (Some(_), None) => {
-                            return Err(Error::Input(format!(
-                                "--exclude {path}: the layer has a CRS but the DSM has none, so it cannot be placed (give the DSM a CRS)"
-                            )));
-                        }
-                        (None, Some(_)) => {
-                            let e = extent(&l).map(|e| [e.MinX, e.MaxX, e.MinY, e.MaxY]);
-                            let recipe = format!("ogr2ogr -a_srs EPSG:4326 with-crs.gpkg {path}");
-                            warnings.push(without_crs(
-                                path,
-                                e,
-                                ("features", &recipe),
-                                &geo_transform,
-                                size,
-                            )?);
-                        }
-                        (Some(srs), Some(dem)) => {
-                            if let Some(e) = extent(&l) {
-                                warnings.extend(placement(
-                                    path,
-                                    [e.MinX, e.MaxX, e.MinY, e.MaxY],
-                                    &traditional(srs),
-                                    dem,
-                                    raster_box(&geo_transform, size),
-                                )?);
-                            }
-                        }
-                        (None, None) => {}
-                    }
-                }
+                warnings.extend(vector_checks(
+                    path,
+                    &ds,
+                    dem.as_ref(),
+                    &geo_transform,
+                    size,
+                )?);
                 Kind::Vector
             } else if let Some(ds) = open_raster(path) {
                 let Ok(g) = ds.geo_transform() else {
