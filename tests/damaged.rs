@@ -1,7 +1,8 @@
 //! Damaged inputs and careless output paths, end to end: a bad tile in a folder is refused
 //! (exit 2) unless accepted, no output flag can overwrite an input or another output, special
 //! files stay special, symlinks are written through, `--summary -` prints the JSON, absurd
-//! thread counts answer at once, and what a killed run left is swept by the next one.
+//! thread counts answer at once, a full disk is named in the error, and what a killed run left
+//! is swept by the next one.
 
 mod common;
 
@@ -231,6 +232,54 @@ fn absurd_thread_counts_answer_at_once() {
         assert_eq!(o.status.code(), Some(2), "--threads {n}");
     }
     assert!(listing(t.path()).is_empty());
+}
+
+/// Unmounts the tmpfs at its path when dropped (also when the test fails).
+struct Unmount(PathBuf);
+
+impl Drop for Unmount {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_is_named_in_the_error_and_leaves_nothing() {
+    // GDAL says a full disk as "Write error at scanline 0": the error adds which disk and how
+    // much room it has. A 200 KiB tmpfs holds less than the Athens run's class raster. (Mounting
+    // needs root, as CI has: `.ci/run` installs GDAL with apt-get.)
+    let dir = tempfile::tempdir().unwrap();
+    let disk = dir.path().join("disk");
+    std::fs::create_dir(&disk).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=200k", "tmpfs", s(&disk)])
+        .status()
+        .is_ok_and(|st| st.success());
+    if !mounted {
+        eprintln!("skipped: cannot mount a tmpfs here (needs root)");
+        return;
+    }
+    let _unmount = Unmount(disk.clone());
+    let (dsm, dtm) = athens();
+    let out = disk.join("o.tif");
+    let o = run(&[
+        "detect",
+        "--dsm",
+        s(&dsm),
+        "--dtm",
+        s(&dtm),
+        "--out",
+        s(&out),
+        "-q",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains(&format!("— the disk holding {} has ", disk.display()))
+            && err.contains("KiB free: make room"),
+        "{err}"
+    );
+    assert!(listing(&disk).is_empty(), "left {:?}", listing(&disk));
 }
 
 #[test]

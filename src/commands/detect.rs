@@ -673,6 +673,10 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         }
         inputs = inputs.with_exclusion(layers);
     }
+    let written: Vec<&Path> = [Some(out_dir.as_path()), kept]
+        .into_iter()
+        .flatten()
+        .collect();
     let mut made = produce(
         args,
         &cfg,
@@ -680,7 +684,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
         work.path(),
         (state.as_ref(), plan.as_ref()),
         proj.as_ref(),
-    )?;
+    )
+    .map_err(|e| workdir::with_free_space(e, &written))?;
     accepted.append(&mut made.accepted);
     made.accepted = accepted;
     for w in made_warnings(&cfg, &made.stats, args.params.dsm_gaps()) {
@@ -693,7 +698,8 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     // PostGIS first: its one transaction is what is most likely to fail (then nothing at all
     // is published); the renames after it are on local files already checked.
     summary.postgis = update_postgis(args, &inputs, cfg.cell, work.path())?;
-    publish(args, work.path(), &summary, state.as_ref(), plan)?;
+    publish(args, work.path(), &summary, state.as_ref(), plan)
+        .map_err(|e| workdir::with_free_space(e, &written))?;
     if let Some(st) = &state {
         keep_zone_index(args, st, made.zone_index.take());
     }

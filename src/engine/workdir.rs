@@ -15,6 +15,36 @@ use crate::error::{Error, Result};
 /// the process id.
 pub const TEMP_PREFIX: &str = ".landing-sites-";
 
+/// Free space under which a failure while writing is told together with the free space of
+/// the disks written to ([`with_free_space`]).
+pub const LOW_SPACE_BYTES: u64 = 64 << 20;
+
+/// `e`, a failure while running (exit 1), with the free space of whichever of `dirs` has less
+/// than [`LOW_SPACE_BYTES`] left: GDAL says a full disk as `Write error at scanline 0`, which
+/// names neither the disk nor the cause. Other errors, and runs with room, are `e` unchanged.
+/// (Measured now, while the run's files still hold their space.)
+pub fn with_free_space(e: Error, dirs: &[&Path]) -> Error {
+    if e.exit_code() != 1 {
+        return e;
+    }
+    let free = |d: &Path| {
+        rustix::fs::statvfs(d)
+            .ok()
+            .map(|s| s.f_bavail.saturating_mul(s.f_frsize))
+    };
+    match dirs
+        .iter()
+        .find_map(|d| free(d).filter(|&b| b < LOW_SPACE_BYTES).map(|b| (d, b)))
+    {
+        Some((d, b)) => Error::Runtime(format!(
+            "{e} — the disk holding {} has {} KiB free: make room, or write elsewhere (--out, --state)",
+            d.display(),
+            b / 1024
+        )),
+        None => e,
+    }
+}
+
 /// A run's hidden work directory, locked while it lives, removed when dropped.
 pub struct WorkDir {
     path: PathBuf,
@@ -137,6 +167,22 @@ pub fn sweep(dir: &Path) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn free_space_is_told_only_for_failures_while_running_on_a_full_disk() {
+        // (A full disk is tested end to end in tests/damaged.rs, on a tmpfs.)
+        let d = tempfile::tempdir().unwrap();
+        let roomy = [d.path()];
+        let said = |e: Error| with_free_space(e, &roomy).to_string();
+        assert_eq!(said(Error::Runtime("x".into())), "x", "room enough");
+        assert_eq!(said(Error::Input("y".into())), "y", "the user's doing");
+        let gone = d.path().join("gone");
+        assert_eq!(
+            with_free_space(Error::Runtime("z".into()), &[&gone]).to_string(),
+            "z",
+            "a folder that is not there tells nothing"
+        );
+    }
 
     #[test]
     fn sweeps_dead_runs_and_keeps_live_ones() {
