@@ -280,6 +280,51 @@ fn a_full_disk_is_named_in_the_error_and_leaves_nothing() {
         "{err}"
     );
     assert!(listing(&disk).is_empty(), "left {:?}", listing(&disk));
+    // The cluster's steps with their state and output on that disk: the first that fails says
+    // the same (which one depends on what fits).
+    let st = disk.join("state");
+    let c = disk.join("c.tif");
+    let steps: [&[&str]; 5] = [
+        &[
+            "plan",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--state",
+            s(&st),
+            "--shards",
+            "1",
+            "-q",
+        ],
+        &["pass1", "--state", s(&st), "--shard", "0", "-q"],
+        &["stitch", "--state", s(&st)],
+        &["classify", "--state", s(&st), "--shard", "0", "-q"],
+        &["publish", "--state", s(&st), "--out", s(&c), "-q"],
+    ];
+    let failed = steps.iter().find_map(|a| {
+        let o = run(a);
+        (!o.status.success()).then(|| (a[0], o))
+    });
+    let (step, o) = failed.expect("a step fails on a 200 KiB disk");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{step}: {err}");
+    assert!(err.contains("KiB free: make room"), "{step}: {err}");
+    // And the step left nothing half written (a failed classify left its strip's part file,
+    // which kept the disk full).
+    let mut left = Vec::new();
+    let mut dirs = vec![disk.clone()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else if s(&p).contains(".part.") {
+                left.push(p);
+            }
+        }
+    }
+    assert!(left.is_empty(), "{step} left {left:?}");
 }
 
 #[test]

@@ -4,6 +4,7 @@
 use landing_sites::cluster::{self, PlanRequest};
 use landing_sites::detect::{detect, Accept, DetectArgs, Report, Summary};
 use landing_sites::engine::progress::Mode;
+use landing_sites::engine::workdir::with_free_space;
 use landing_sites::synth::{generate, Landscape, SynthParams};
 use landing_sites::{Connectivity, DsmGaps, Error, Order, Params, Quadtree, Threads};
 
@@ -32,7 +33,8 @@ pub fn dispatch(command: Command) -> Result<(), Error> {
         Command::Eval(c) => run_eval(c),
         Command::Plan(c) => run_plan(*c),
         Command::Pass1(c) => {
-            let (reused, computed) = cluster::pass1(&c.state, c.shard, Mode::detect(c.quiet))?;
+            let (reused, computed) = cluster::pass1(&c.state, c.shard, Mode::detect(c.quiet))
+                .map_err(|e| with_free_space(e, &[&c.state]))?;
             if !c.quiet {
                 eprintln!(
                     "shard {}: {computed} tiles computed, {reused} already done",
@@ -42,18 +44,23 @@ pub fn dispatch(command: Command) -> Result<(), Error> {
             Ok(())
         }
         Command::Stitch(c) => {
-            let stitched = cluster::stitch(&c.state)?;
+            let stitched =
+                cluster::stitch(&c.state).map_err(|e| with_free_space(e, &[&c.state]))?;
             for w in &stitched.findings.warnings {
                 eprintln!("warning: {w}");
             }
             eprintln!("stitched: {} landing zones", stitched.zones);
             Ok(())
         }
-        Command::Classify(c) => {
-            cluster::classify(&c.state, c.shard, Mode::detect(c.quiet)).map(|_| ())
-        }
+        Command::Classify(c) => cluster::classify(&c.state, c.shard, Mode::detect(c.quiet))
+            .map(|_| ())
+            .map_err(|e| with_free_space(e, &[&c.state])),
         Command::Publish(c) => {
-            let warnings = cluster::publish(&c.state, &c.out, Mode::detect(c.quiet))?;
+            // (The COG and the products are made beside --out.)
+            let beside = c.out.parent().filter(|p| !p.as_os_str().is_empty());
+            let written = [beside.unwrap_or(std::path::Path::new(".")), &c.state];
+            let warnings = cluster::publish(&c.state, &c.out, Mode::detect(c.quiet))
+                .map_err(|e| with_free_space(e, &written))?;
             for w in warnings.iter().filter(|_| !c.quiet) {
                 eprintln!("warning: {w}");
             }
@@ -206,6 +213,11 @@ fn run_plan(c: PlanCli) -> Result<(), Error> {
             creation_options: c.outputs.co,
             assign_srs: c.a_srs,
         },
+    })
+    // (The state folder may be the plan's to make: its parent's disk then.)
+    .map_err(|e| {
+        let parent = c.state.parent().filter(|p| !p.as_os_str().is_empty());
+        with_free_space(e, &[&c.state, parent.unwrap_or(std::path::Path::new("."))])
     })?;
     if !c.quiet {
         eprintln!(

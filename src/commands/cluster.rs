@@ -631,10 +631,17 @@ pub fn classify(
         [gt[0], gt[1], 0.0, gt[3] + y0 as f64 * gt[5], 0.0, gt[5]],
         o.dsm.crs.as_ref().or(o.dtm.crs.as_ref()),
     );
-    let raster = ClassRaster::create(&tmp, grid.width(), y1 - y0, t, &georef, &[])?;
-    let mut w = StripWriter { raster, y0 };
-    let counts = engine::pass2(&o.cfg, &tiles, &table, &scratch, &mut w)?.counts;
-    w.raster.close()?;
+    let write = || -> Result<_> {
+        let raster = ClassRaster::create(&tmp, grid.width(), y1 - y0, t, &georef, &[])?;
+        let mut w = StripWriter { raster, y0 };
+        let counts = engine::pass2(&o.cfg, &tiles, &table, &scratch, &mut w)?.counts;
+        w.raster.close()?;
+        Ok(counts)
+    };
+    // A strip half written goes (on a full disk it held the room the next step needs).
+    let counts = write().inspect_err(|_| {
+        let _ = std::fs::remove_file(&tmp);
+    })?;
     std::fs::rename(&tmp, &out).map_err(|e| Error::io(format!("writing {}", out.display()), e))?;
     Ok(counts)
 }
