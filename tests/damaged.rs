@@ -1,7 +1,8 @@
 //! Damaged inputs and careless output paths, end to end: a bad tile in a folder is refused
 //! (exit 2) unless accepted, no output flag can overwrite an input or another output, special
 //! files stay special, symlinks are written through, `--summary -` prints the JSON, absurd
-//! thread counts answer at once, a full disk is named in the error, and what a killed run left
+//! thread counts answer at once, a full disk is named in the error (detect, the cluster steps,
+//! synth) with nothing half written left, and what a killed run left
 //! is swept by the next one.
 
 mod common;
@@ -325,6 +326,23 @@ fn a_full_disk_is_named_in_the_error_and_leaves_nothing() {
         }
     }
     assert!(left.is_empty(), "{step} left {left:?}");
+    // `synth` too: named, and the half-written scene removed with the folder it made.
+    let _ = std::fs::remove_dir_all(&st);
+    let scene = disk.join("scene");
+    let o = run(&[
+        "synth",
+        "--out",
+        s(&scene),
+        "--size",
+        "400",
+        "400",
+        "--tiles",
+        "2",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("KiB free: make room"), "{err}");
+    assert!(!scene.exists(), "left {:?}", listing(&scene));
 }
 
 #[test]

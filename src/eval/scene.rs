@@ -25,13 +25,46 @@ pub struct SceneFiles {
 }
 
 /// Writes `dsm`, `dtm` (as `k × k` tiles behind a VRT when `tiles > 1`), `truth` and `ground`
-/// into `dir`.
+/// into `dir`. On failure what it wrote is removed (and `dir`, when it made it and nothing else
+/// is in it), after the error has measured the disk (a full one is named: `with_free_space`).
 pub fn write_scene(scene: &Scene, dir: &Path, tiles: usize) -> Result<SceneFiles> {
-    let p = &scene.params;
-    if !dir.is_dir() {
+    let made = !dir.is_dir();
+    if made {
         std::fs::create_dir_all(dir)
             .map_err(|e| Error::Input(format!("cannot create --out {}: {e}", dir.display())))?;
     }
+    write_into(scene, dir, tiles).map_err(|e| {
+        let e = crate::engine::workdir::with_free_space(e, &[dir]);
+        remove_scene(dir, tiles, made);
+        e
+    })
+}
+
+/// Removes the files [`write_into`] writes into `dir` (only those: `--out` may hold others),
+/// the tile folders when left empty, and `dir` when `made` and left empty.
+fn remove_scene(dir: &Path, tiles: usize, made: bool) {
+    for name in ["dsm", "dtm"] {
+        let folder = dir.join(name);
+        for r in 0..tiles {
+            for c in 0..tiles {
+                let _ = std::fs::remove_file(folder.join(format!("{name}_{r}_{c}.tif")));
+            }
+        }
+        let _ = std::fs::remove_dir(&folder);
+        for ext in ["vrt", "tif"] {
+            let _ = std::fs::remove_file(dir.join(format!("{name}.{ext}")));
+        }
+    }
+    for f in ["ground.tif", "truth.tif", "truth.tif.aux.xml", "roads.gpkg"] {
+        let _ = std::fs::remove_file(dir.join(f));
+    }
+    if made {
+        let _ = std::fs::remove_dir(dir);
+    }
+}
+
+fn write_into(scene: &Scene, dir: &Path, tiles: usize) -> Result<SceneFiles> {
+    let p = &scene.params;
     let wkt = gdal::spatial_ref::SpatialRef::from_epsg(SCENE_EPSG)
         .and_then(|s| s.to_wkt())
         .map_err(|e| Error::gdal("EPSG:27700", e))?;
