@@ -44,16 +44,17 @@ pub fn write_scene(scene: &Scene, dir: &Path, tiles: usize) -> Result<SceneFiles
 /// the tile folders when left empty, and `dir` when `made` and left empty.
 fn remove_scene(dir: &Path, tiles: usize, made: bool) {
     for name in ["dsm", "dtm"] {
-        let folder = dir.join(name);
-        for r in 0..tiles {
-            for c in 0..tiles {
-                let _ = std::fs::remove_file(folder.join(format!("{name}_{r}_{c}.tif")));
+        if tiles > 1 {
+            let folder = dir.join(name);
+            for r in 0..tiles {
+                for c in 0..tiles {
+                    let _ = std::fs::remove_file(folder.join(format!("{name}_{r}_{c}.tif")));
+                }
             }
+            let _ = std::fs::remove_dir(&folder);
         }
-        let _ = std::fs::remove_dir(&folder);
-        for ext in ["vrt", "tif"] {
-            let _ = std::fs::remove_file(dir.join(format!("{name}.{ext}")));
-        }
+        let ext = if tiles > 1 { "vrt" } else { "tif" };
+        let _ = std::fs::remove_file(dir.join(format!("{name}.{ext}")));
     }
     for f in ["ground.tif", "truth.tif", "truth.tif.aux.xml", "roads.gpkg"] {
         let _ = std::fs::remove_file(dir.join(f));
