@@ -63,11 +63,8 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     );
     refuse_implausible(&stats.checks, Seen::KeptFirst)?;
     let mut seconds = pass1(cfg, &order, inputs, scratch, &mut |seams, zones, checks| {
-        let core = grid.core(seams.id);
-        stitcher.add(seams);
-        interior_zones += zones;
-        stats.checks.add(&checks);
-        refuse_implausible(&stats.checks, Seen::Tile(core))
+        let into = (&mut stitcher, &mut interior_zones, &mut stats);
+        add_computed(&grid, into, (seams, zones, checks))
     })?;
     // Their neighbours' rims are all known now: kept, or computed again.
     waiting.retain(|&id| !keep(id, &mut stitcher, &mut stats, &mut interior_zones));
@@ -81,11 +78,8 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
             inputs,
             scratch,
             &mut |seams, zones, checks| {
-                let core = grid.core(seams.id);
-                stitcher.add(seams);
-                interior_zones += zones;
-                stats.checks.add(&checks);
-                refuse_implausible(&stats.checks, Seen::Tile(core))
+                let into = (&mut stitcher, &mut interior_zones, &mut stats);
+                add_computed(&grid, into, (seams, zones, checks))
             },
         )?;
     }
@@ -111,6 +105,20 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     stats.class_stamps = p2.class_stamps;
     stats.tiles_held = p2.tiles_held;
     Ok(stats)
+}
+
+/// A tile pass 1 computed, into the stitcher, the interior zone count and the checks' counts,
+/// which refuse the run at once when it holds heights no terrain has.
+fn add_computed(
+    grid: &TileGrid,
+    (stitcher, zones, stats): (&mut Stitcher, &mut u64, &mut RunStats),
+    (seams, interior, checks): (Seams, u64, Checks),
+) -> Result<()> {
+    let core = grid.core(seams.id);
+    stitcher.add(seams);
+    *zones += interior;
+    stats.checks.add(&checks);
+    refuse_implausible(&stats.checks, Seen::Tile(core))
 }
 
 /// Where pass 1 saw the heights [`refuse_implausible`] refuses.

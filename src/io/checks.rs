@@ -133,7 +133,11 @@ pub fn no_ground(checks: &crate::algo::tile::Checks, object_height_m: f64) -> Op
     if checks.valid_both == 0 {
         return None;
     }
-    let near = checks.valid_both - checks.above_dtm - checks.below_dtm;
+    // (Disjoint subsets of `valid_both`; saturating all the same: counts come from files.)
+    let near = checks
+        .valid_both
+        .saturating_sub(checks.above_dtm)
+        .saturating_sub(checks.below_dtm);
     let share = near as f64 / checks.valid_both as f64;
     (share < GROUND_MIN_SHARE).then(|| {
         format!(

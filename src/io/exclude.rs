@@ -258,8 +258,14 @@ fn vector_checks(
             "--exclude {path}: it holds no layer: it excludes nothing"
         ));
     }
-    for l in ds.layers() {
-        if l.feature_count() == 0 {
+    for mut l in ds.layers() {
+        // The driver's count when it has one; else one feature read, not a count of them all
+        // (a forced count reads every feature of a GML or KML file).
+        let empty = match l.try_feature_count() {
+            Some(n) => n == 0,
+            None => l.features().next().is_none(),
+        };
+        if empty {
             warnings.push(format!(
                 "--exclude {path}: its layer {} holds no feature: it excludes nothing",
                 l.name()

@@ -655,21 +655,26 @@ fn onto_dsm_grid(dsm: &RasterInfo, dtm: &RasterInfo) -> Option<String> {
         (Some(c), Some(d)) if c.wkt != d.wkt => match c.epsg {
             Some(code) => format!(" -t_srs EPSG:{code}"),
             // (GDAL takes a raster file's CRS from its path.)
-            None if dsm.sources.is_empty() => format!(" -t_srs '{}'", dsm.given),
+            None if dsm.sources.is_empty() => format!(" -t_srs {}", shell_quoted(&dsm.given)),
             None => return None,
         },
         _ => String::new(),
     };
     Some(format!(
-        "to put the DTM on the DSM's grid: `gdalwarp -te {} {} {} {} -ts {} {}{srs} -r bilinear '{}' dtm-on-dsm-grid.tif`",
+        "to put the DTM on the DSM's grid: `gdalwarp -te {} {} {} {} -ts {} {}{srs} -r bilinear {} dtm-on-dsm-grid.tif`",
         x0.min(x1),
         y0.min(y1),
         x0.max(x1),
         y0.max(y1),
         dsm.width,
         dsm.height,
-        dtm.given
+        shell_quoted(&dtm.given)
     ))
+}
+
+/// `s` in single quotes for a POSIX shell, a single quote in it written `'\''`.
+fn shell_quoted(s: &str) -> String {
+    format!("'{}'", s.replace('\'', r"'\''"))
 }
 
 /// Refuses two rasters that are not on one north-up grid in one CRS; `both` ends each message.
@@ -1167,6 +1172,22 @@ pub fn write_model_tiles(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_quoted_path_reads_back_through_the_shell() {
+        for p in [
+            "dtm.tif",
+            "my dtm's copy.tif",
+            "a'b'c $HOME `x` \\.tif",
+            "'",
+        ] {
+            let o = std::process::Command::new("sh")
+                .args(["-c", &format!("printf %s {}", shell_quoted(p))])
+                .output()
+                .unwrap();
+            assert_eq!(String::from_utf8_lossy(&o.stdout), p);
+        }
+    }
 
     #[test]
     fn nodata_compares_at_band_precision_and_nan_is_always_nodata() {
