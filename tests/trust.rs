@@ -68,6 +68,84 @@ fn swapped_models_are_refused_unless_accepted() {
         .contains("swapped"));
 }
 
+/// The `N` and `M` of "pass 1 stopped after N of M tiles" in `err`.
+fn stopped_after(err: &str) -> (usize, usize) {
+    let rest = err.split("pass 1 stopped after ").nth(1).expect(err);
+    let words: Vec<&str> = rest.split_whitespace().take(3).collect();
+    (words[0].parse().unwrap(), words[2].parse().unwrap())
+}
+
+#[test]
+fn a_swapped_pair_stops_pass_1_once_the_tiles_left_cannot_change_the_verdict() {
+    // Swapped, half of Athens' pixels hang below the ground: a few of 169 tiles decide what
+    // all would, so pass 1 stops there rather than both passes running to the refusal.
+    let (dsm, dem) = athens();
+    let t = tempfile::tempdir().unwrap();
+    let outs = t.path().join("out");
+    std::fs::create_dir(&outs).unwrap();
+    let out = outs.join("o.tif");
+    let st = t.path().join("state");
+    let mut args = vec![
+        "detect",
+        "--dsm",
+        s(&dem),
+        "--dtm",
+        s(&dsm),
+        "--out",
+        s(&out),
+        "--tile-size",
+        "32",
+        "-v",
+    ];
+    let err = refused(&args, &outs, "look swapped");
+    let (n, all) = stopped_after(&err);
+    assert!(all == 169 && n < all / 2, "{err}");
+    assert!(
+        err.contains(&format!("whatever the other {} hold", all - n))
+            && err.contains("--accept swapped-models")
+            && !err.contains("pass 2:"),
+        "{err}"
+    );
+    // With --state the tiles computed by then are kept and still count: refused again.
+    args.extend(["--state", s(&st)]);
+    for _ in 0..2 {
+        let err = refused(&args, &outs, "look swapped");
+        assert!(err.contains("--accept swapped-models"), "{err}");
+    }
+    // Accepted, the whole raster is read and its counts say the same.
+    let sum = t.path().join("s.json");
+    args.truncate(args.len() - 3);
+    args.extend(["--accept", "swapped-models", "--summary", s(&sum)]);
+    run_ok(&args);
+    let finding = summary(&sum)["accepted"][0]["finding"].to_string();
+    assert!(finding.contains("look swapped"), "{finding}");
+    // Exact, not a guess from the first tiles: the right pair with its top 32 rows (the
+    // first band of tiles read) lowered a metre under the DTM looks swapped in those tiles,
+    // yet the whole has 9 % below and far more above the object height, and passes.
+    let lowered = t.path().join("lowered-dsm.tif");
+    let (top, bare) = (read(&dsm), read(&dem));
+    let values: Vec<f64> = (0..top.w * top.h)
+        .map(|i| match i / top.w < 32 {
+            true if !bare.values[i].is_nan() => bare.values[i] - 1.0,
+            _ => top.values[i],
+        })
+        .map(|v| if v.is_nan() { -9999.0 } else { v })
+        .collect();
+    write_like(&dsm, &lowered, &values, false, -9999.0);
+    run_ok(&[
+        "detect",
+        "--dsm",
+        s(&lowered),
+        "--dtm",
+        s(&dem),
+        "--out",
+        s(&out),
+        "--tile-size",
+        "32",
+        "-q",
+    ]);
+}
+
 #[test]
 fn one_surface_given_as_both_models_is_refused_unless_accepted() {
     let (dsm, dem) = athens();

@@ -110,6 +110,33 @@ impl Checks {
         self.underground += o.underground;
     }
 
+    /// The swapped-models rule: refused when more than [`SWAP_MAX_SHARE`] of the pixels valid
+    /// in both models have the DSM more than [`BELOW_DTM_M`] below the DTM, or more than
+    /// [`SWAP_MIN_SHARE`] do and they outnumber the pixels standing above the object height (on
+    /// a correct pair objects stand above the ground; on a swapped pair they hang below it).
+    /// Returns the finding, or `None` when the pair passes.
+    pub fn swapped_models(&self) -> Option<String> {
+        if !swapped(self.below_dtm, self.above_dtm, self.valid_both) {
+            return None;
+        }
+        let share = |n: u64| 100.0 * n as f64 / self.valid_both as f64;
+        Some(format!(
+            "{:.1} % of the pixels valid in both models have the DSM more than {} m below the DTM (and {:.1} % stand above the object height): the DSM and the DTM look swapped — give the surface model (with buildings and trees) as --dsm and the bare ground as --dtm",
+            share(self.below_dtm),
+            BELOW_DTM_M,
+            share(self.above_dtm)
+        ))
+    }
+
+    /// Whether [`Checks::swapped_models`] refuses the pair whatever `unseen` more pixels hold,
+    /// so that pass 1 can stop before reading them. The rule refuses less as pixels valid in
+    /// both and pixels above the object height are added, and more as pixels below the DTM
+    /// are, so the one completion to try is every unseen pixel valid in both and above.
+    pub fn swapped_whatever_the_rest(&self, unseen: u64) -> bool {
+        let (above, valid) = (self.above_dtm + unseen, self.valid_both + unseen);
+        swapped(self.below_dtm, above, valid)
+    }
+
     /// The implausible height farthest from zero (0 when there is none).
     pub fn farthest(&self) -> f64 {
         f64::from_bits(self.farthest_bits)
@@ -147,6 +174,20 @@ impl Checks {
             self.farthest_bits = v.to_bits();
         }
     }
+}
+
+/// See [`Checks::swapped_models`].
+pub const SWAP_MAX_SHARE: f64 = 0.10;
+/// See [`Checks::swapped_models`].
+pub const SWAP_MIN_SHARE: f64 = 0.01;
+
+/// The swapped-models rule on counts (see [`Checks::swapped_models`]).
+fn swapped(below: u64, above: u64, valid: u64) -> bool {
+    if valid == 0 {
+        return false;
+    }
+    let share = below as f64 / valid as f64;
+    share > SWAP_MAX_SHARE || (share > SWAP_MIN_SHARE && below > above)
 }
 
 /// Labels the cells of a tile the way both passes must: same mask, same order, same numbers.
@@ -678,6 +719,77 @@ mod tests {
 
     fn sample() -> FirstPass {
         sample_with(false)
+    }
+
+    #[test]
+    fn swapped_rule() {
+        let c = |below, above| Checks {
+            below_dtm: below,
+            above_dtm: above,
+            valid_both: 1000,
+            ..Checks::default()
+        };
+        assert!(c(0, 300).swapped_models().is_none());
+        assert!(c(9, 0).swapped_models().is_none(), "under 1 %: noise");
+        assert!(
+            c(20, 300).swapped_models().is_none(),
+            "2 % below, 30 % above"
+        );
+        assert!(c(20, 5).swapped_models().is_some(), "rural swapped");
+        let m = c(490, 600).swapped_models().expect("over 10 %");
+        assert!(m.contains("49.0 %") && m.contains("60.0 %"), "{m}");
+        assert!(Checks::default().swapped_models().is_none());
+        // Whatever the rest: 490 of 1000 below stay over 10 % of up to 4900 pixels, not of more.
+        assert!(c(490, 600).swapped_whatever_the_rest(3899));
+        assert!(!c(490, 600).swapped_whatever_the_rest(3900));
+        // Under 10 %, the second clause needs the count above to stay under the count below.
+        assert!(c(50, 0).swapped_whatever_the_rest(49) && !c(50, 0).swapped_whatever_the_rest(50));
+        assert!(
+            !c(20, 5).swapped_whatever_the_rest(1000),
+            "20 of 2000: 1 %, not over"
+        );
+    }
+
+    proptest::proptest! {
+        /// Refusing early is never wrong: whenever the counts of the tiles seen so far refuse
+        /// whatever the other tiles' pixels hold, the counts of all the tiles refuse too.
+        #[test]
+        fn refusing_whatever_the_rest_agrees_with_the_whole(
+            tiles in proptest::collection::vec(
+                (proptest::bool::weighted(0.2), 0u64..100, 0u64..100, 0u64..100, 1u64..400),
+                1..40,
+            )
+        ) {
+            // Each tile: pixels, of which valid in both, of which below or above; most tiles
+            // of a right pair (few below), some that look swapped, so the whole goes both ways.
+            let tiles: Vec<(u64, Checks)> = tiles
+                .into_iter()
+                .map(|(swappedish, b, a, v, px)| {
+                    let b = if swappedish { b } else { b / 25 };
+                    let valid = v * px / 100;
+                    let below = b * valid / 100;
+                    let above = (a * valid / 100).min(valid - below);
+                    let c = Checks { below_dtm: below, above_dtm: above, valid_both: valid, ..Checks::default() };
+                    (px, c)
+                })
+                .collect();
+            let mut whole = Checks::default();
+            tiles.iter().for_each(|(_, c)| whole.add(c));
+            let total: u64 = tiles.iter().map(|(px, _)| px).sum();
+            let (mut seen, mut px_seen) = (Checks::default(), 0);
+            for (px, c) in &tiles {
+                seen.add(c);
+                px_seen += px;
+                if seen.swapped_whatever_the_rest(total - px_seen) {
+                    proptest::prop_assert!(whole.swapped_models().is_some(), "{seen:?} of {whole:?}");
+                }
+            }
+            // At the end nothing is unseen: the two rules are one.
+            proptest::prop_assert_eq!(
+                seen.swapped_whatever_the_rest(0),
+                whole.swapped_models().is_some()
+            );
+        }
     }
 
     #[test]

@@ -534,7 +534,7 @@ pub fn stitch(dir: &Path) -> Result<Stitched> {
     let mut accepted = Vec::new();
     let warn = |w: &str| eprintln!("warning: {w}");
     let how = (&o.plan.accept[..], "plan --accept", &warn as &dyn Fn(&str));
-    let swapped = crate::io::checks::swapped_models(&checks);
+    let swapped = checks.swapped_models();
     detect::check_input(how, Accept::SwappedModels, swapped, &mut accepted)?;
     let identical = crate::io::checks::identical_models(&checks);
     detect::check_input(how, Accept::IdenticalModels, identical, &mut accepted)?;

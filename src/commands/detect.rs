@@ -70,7 +70,7 @@ pub struct DetectArgs {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Accept {
-    /// The pixels say the DSM and the DTM are swapped (see `io::checks::swapped_models`).
+    /// The pixels say the DSM and the DTM are swapped (see `algo::tile::Checks::swapped_models`).
     SwappedModels,
     /// The pixels say the DSM and the DTM are one surface (see `io::checks::identical_models`).
     IdenticalModels,
@@ -399,7 +399,7 @@ impl DetectArgs {
             return Err(Error::Input(m));
         }
         let mut accepted = Vec::new();
-        let swapped = checks::swapped_models(counts);
+        let swapped = counts.swapped_models();
         self.check_input(Accept::SwappedModels, swapped, &mut accepted)?;
         let identical = checks::identical_models(counts);
         self.check_input(Accept::IdenticalModels, identical, &mut accepted)?;
@@ -1262,6 +1262,8 @@ fn run_config(
     // Pass 1 keeps the zones' slope sums (=pixel: the per-pixel reference of the tests).
     cfg.zone_slopes = args.zones.is_some()
         && std::env::var("LANDING_SITES_ZONE_SLOPES").as_deref() != Ok("pixel");
+    // A swapped pair is refused in pass 1 once the tiles left cannot change that.
+    cfg.refuse_swapped = !args.accept.contains(&Accept::SwappedModels);
     for r in [dsm, dtm] {
         log::info!(
             "{}: {} ({} file{}), {} × {} px, {}, nodata {}, {}",

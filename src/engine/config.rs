@@ -74,6 +74,11 @@ pub struct RunConfig {
     /// Keep each label's slope sum and maximum in pass 1's scratch, for the zones pass
     /// (`algo::tile::first_pass_with`); set by `detect --zones` in strict order.
     pub zone_slopes: bool,
+    /// Pass 1 refuses a swapped pair as soon as the counts of the tiles seen refuse it
+    /// whatever the other tiles hold (`Checks::swapped_whatever_the_rest`); false where
+    /// swapped models are accepted (`--accept swapped-models`) or judged by another step (a
+    /// cluster shard: `stitch` judges).
+    pub refuse_swapped: bool,
 }
 
 impl RunConfig {
@@ -104,6 +109,7 @@ impl RunConfig {
             threads,
             progress,
             zone_slopes: false,
+            refuse_swapped: false,
         })
     }
 

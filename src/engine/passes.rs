@@ -26,33 +26,31 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     writer: &mut W,
 ) -> Result<RunStats> {
     let (grid, params) = (cfg.grid, &cfg.params);
-    let mut stats = RunStats::default();
     // Tiles kept from an earlier run go straight to the stitcher; the rest are read.
     let mut order = grid.reading_order(READ_BAND_PX);
-    let mut interior_zones = 0u64;
-    let mut stitcher = Stitcher::new(grid, params.connectivity(), params.merge_tolerance());
+    let mut g = Gathered {
+        stitcher: Stitcher::new(grid, params.connectivity(), params.merge_tolerance()),
+        stats: RunStats::default(),
+        interior_zones: 0,
+        seen: Seen::default(),
+    };
     // (A kept tile without zone slopes is still reused: the zones pass then takes its slope
     // from the DSM, to the same values.)
     // A tile whose key waits for a neighbour's new rim is decided after the others.
     let mut waiting = Vec::new();
-    let keep =
-        |id: TileId, stitcher: &mut Stitcher, stats: &mut RunStats, zones: &mut u64| match scratch
-            .reuse(grid.index(id))
-        {
-            Some(fp) => {
-                *zones += fp.interior_zones;
-                stats.checks.add(&fp.checks);
-                stitcher.add(fp.seams);
-                true
-            }
-            None => false,
-        };
+    let keep = |id: TileId, g: &mut Gathered| match scratch.reuse(grid.index(id)) {
+        Some(fp) => {
+            g.add(grid.core(id), fp.seams, fp.interior_zones, &fp.checks);
+            true
+        }
+        None => false,
+    };
     order.retain(|&id| {
         if scratch.waits(grid.index(id)) {
             waiting.push(id);
             return false;
         }
-        !keep(id, &mut stitcher, &mut stats, &mut interior_zones)
+        !keep(id, &mut g)
     });
     let mut computed = order.len();
     log::info!(
@@ -61,14 +59,13 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
         waiting.len(),
         grid.len() - order.len() - waiting.len(),
     );
-    refuse_implausible(&stats.checks, Seen::KeptFirst)?;
+    g.refuse_early(cfg, Stop::KeptFirst)?;
     let mut seconds = pass1(cfg, &order, inputs, scratch, &mut |seams, zones, checks| {
-        let into = (&mut stitcher, &mut interior_zones, &mut stats);
-        add_computed(&grid, into, (seams, zones, checks))
+        g.add_computed(cfg, seams, zones, checks)
     })?;
     // Their neighbours' rims are all known now: kept, or computed again.
-    waiting.retain(|&id| !keep(id, &mut stitcher, &mut stats, &mut interior_zones));
-    refuse_implausible(&stats.checks, Seen::Kept)?;
+    waiting.retain(|&id| !keep(id, &mut g));
+    g.refuse_early(cfg, Stop::Kept)?;
     if !waiting.is_empty() {
         log::info!("pass 1: {} tiles whose ring changed", waiting.len());
         computed += waiting.len();
@@ -77,12 +74,15 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
             &waiting,
             inputs,
             scratch,
-            &mut |seams, zones, checks| {
-                let into = (&mut stitcher, &mut interior_zones, &mut stats);
-                add_computed(&grid, into, (seams, zones, checks))
-            },
+            &mut |seams, zones, checks| g.add_computed(cfg, seams, zones, checks),
         )?;
     }
+    let Gathered {
+        stitcher,
+        mut stats,
+        interior_zones,
+        ..
+    } = g;
     stats.seconds_pass1 = seconds;
     stats.tiles_computed = computed as u64;
     stats.tiles_reused = (grid.len() - computed) as u64;
@@ -107,24 +107,60 @@ pub fn run<I: Inputs, S: Scratch + ?Sized, W: ClassWriter>(
     Ok(stats)
 }
 
-/// A tile pass 1 computed, into the stitcher, the interior zone count and the checks' counts,
-/// which refuse the run at once when it holds heights no terrain has.
-fn add_computed(
-    grid: &TileGrid,
-    (stitcher, zones, stats): (&mut Stitcher, &mut u64, &mut RunStats),
-    (seams, interior, checks): (Seams, u64, Checks),
-) -> Result<()> {
-    let core = grid.core(seams.id);
-    stitcher.add(seams);
-    *zones += interior;
-    stats.checks.add(&checks);
-    refuse_implausible(&stats.checks, Seen::Tile(core))
+/// What pass 1 gathers from each tile, computed or kept: its seams, its interior zones and
+/// its input checks' counts.
+struct Gathered {
+    stitcher: Stitcher,
+    stats: RunStats,
+    interior_zones: u64,
+    /// The tiles whose counts are in `stats.checks` (what an early refusal may rest on).
+    seen: Seen,
 }
 
-/// Where pass 1 saw the heights [`refuse_implausible`] refuses.
+impl Gathered {
+    fn add(&mut self, core: Rect, seams: Seams, interior: u64, checks: &Checks) {
+        self.stitcher.add(seams);
+        self.interior_zones += interior;
+        self.stats.checks.add(checks);
+        self.seen.add(core);
+    }
+
+    /// A tile pass 1 computed, whose counts refuse the run at once when they can.
+    fn add_computed(
+        &mut self,
+        cfg: &RunConfig,
+        seams: Seams,
+        interior: u64,
+        checks: Checks,
+    ) -> Result<()> {
+        let core = cfg.grid.core(seams.id);
+        self.add(core, seams, interior, &checks);
+        self.refuse_early(cfg, Stop::Tile(core))
+    }
+
+    fn refuse_early(&self, cfg: &RunConfig, stop: Stop) -> Result<()> {
+        refuse_early(cfg, &self.stats.checks, &self.seen, stop)
+    }
+}
+
+/// The tiles pass 1 has counted so far.
+#[derive(Default)]
+struct Seen {
+    tiles: usize,
+    pixels: u64,
+}
+
+impl Seen {
+    fn add(&mut self, core: Rect) {
+        self.tiles += 1;
+        self.pixels += (core.w * core.h) as u64;
+    }
+}
+
+/// Where pass 1 was when [`refuse_early`] refused.
 #[derive(Clone, Copy)]
-enum Seen {
-    /// In the tile whose core this is, just computed.
+enum Stop {
+    /// At the tile whose core this is, just computed.
     Tile(Rect),
     /// In tiles kept from an earlier run, before any was computed.
     KeptFirst,
@@ -132,28 +168,54 @@ enum Seen {
     Kept,
 }
 
-/// Heights no terrain has refuse a run whatever else it finds (no `--accept` takes them:
-/// `Checks::implausible_heights`), so pass 1 stops at the first tile found to hold them, or
-/// before reading anything when the tiles kept from an earlier run hold them, rather than
-/// after both passes: on a national run, hours sooner. The counts are then of the tiles seen
-/// by that moment, which the message says.
-fn refuse_implausible(checks: &Checks, seen: Seen) -> Result<()> {
-    let Some(m) = checks.implausible_heights() else {
+/// Refuses the run in pass 1, rather than after both passes (on a national run, hours sooner),
+/// when what pass 1 has counted already decides it. Heights no terrain has refuse a run
+/// whatever else it finds (no `--accept` takes them: `Checks::implausible_heights`), so at
+/// the first tile found to hold them, or before reading anything when the tiles kept from an
+/// earlier run hold them. A swapped pair, unless accepted (`RunConfig::refuse_swapped`), once
+/// the tiles left could not bring it under the rule's shares
+/// (`Checks::swapped_whatever_the_rest`): a refusal the whole raster's counts would make too.
+/// The counts are then of the tiles seen by that moment, which the message says.
+fn refuse_early(cfg: &RunConfig, checks: &Checks, seen: &Seen, stop: Stop) -> Result<()> {
+    if let Some(m) = checks.implausible_heights() {
+        return Err(Error::Input(match stop {
+            Stop::Tile(c) => format!(
+                "{m} — pass 1 stopped at the first tile found to hold them (rows {}…{}, columns {}…{}): the counts are of the tiles read by then",
+                c.y,
+                c.y + c.h - 1,
+                c.x,
+                c.x + c.w - 1
+            ),
+            Stop::KeptFirst => format!(
+                "{m} — in tiles kept from an earlier run (--state): pass 1 stopped before reading the rest"
+            ),
+            Stop::Kept => format!("{m} — in tiles kept from an earlier run (--state)"),
+        }));
+    }
+    if !cfg.refuse_swapped {
+        return Ok(());
+    }
+    let (grid, total) = (cfg.grid, (cfg.grid.width() * cfg.grid.height()) as u64);
+    if !checks.swapped_whatever_the_rest(total.saturating_sub(seen.pixels)) {
+        return Ok(());
+    }
+    let Some(m) = checks.swapped_models() else {
         return Ok(());
     };
-    Err(Error::Input(match seen {
-        Seen::Tile(c) => format!(
-            "{m} — pass 1 stopped at the first tile found to hold them (rows {}…{}, columns {}…{}): the counts are of the tiles read by then",
-            c.y,
-            c.y + c.h - 1,
-            c.x,
-            c.x + c.w - 1
-        ),
-        Seen::KeptFirst => format!(
-            "{m} — in tiles kept from an earlier run (--state): pass 1 stopped before reading the rest"
-        ),
-        Seen::Kept => format!("{m} — in tiles kept from an earlier run (--state)"),
-    }))
+    let (n, all) = (seen.tiles, grid.len());
+    let accept = "(if this is intended: --accept swapped-models)";
+    if n == all {
+        // Every tile counted: the refusal the checks after pass 2 would make, without pass 2.
+        return Err(Error::Input(format!("{m} {accept}")));
+    }
+    let kept = match stop {
+        Stop::Tile(_) => "",
+        Stop::KeptFirst | Stop::Kept => " (kept from an earlier run, --state)",
+    };
+    Err(Error::Input(format!(
+        "{m} — pass 1 stopped after {n} of {all} tiles{kept}: whatever the other {} hold, the whole pair is refused too {accept}",
+        all - n
+    )))
 }
 
 /// Pass 1 over `tiles` (in reading order): read, compute, keep the scratch; each tile's seams

@@ -96,29 +96,6 @@ pub fn overlapping_sources(r: &RasterInfo) -> Option<(String, String)> {
     None
 }
 
-/// The swapped-models rule: refused when more than [`SWAP_MAX_SHARE`] of the pixels valid in
-/// both models have the DSM more than `tile::BELOW_DTM_M` below the DTM, or more than
-/// [`SWAP_MIN_SHARE`] do and they outnumber the pixels standing above the object height (on a
-/// correct pair objects stand above the ground; on a swapped pair they hang below it).
-/// Returns the message, or `None` when the pair passes.
-pub fn swapped_models(checks: &crate::algo::tile::Checks) -> Option<String> {
-    if checks.valid_both == 0 {
-        return None;
-    }
-    let share = checks.below_dtm as f64 / checks.valid_both as f64;
-    let above = checks.above_dtm as f64 / checks.valid_both as f64;
-    let swapped =
-        share > SWAP_MAX_SHARE || (share > SWAP_MIN_SHARE && checks.below_dtm > checks.above_dtm);
-    swapped.then(|| {
-        format!(
-            "{:.1} % of the pixels valid in both models have the DSM more than {} m below the DTM (and {:.1} % stand above the object height): the DSM and the DTM look swapped — give the surface model (with buildings and trees) as --dsm and the bare ground as --dtm",
-            100.0 * share,
-            crate::algo::tile::BELOW_DTM_M,
-            100.0 * above
-        )
-    })
-}
-
 /// The share of the pixels valid in both models under which too few have the DSM near the DTM
 /// ([`no_ground`]). Real pairs have far more bare ground than that: Athens' dense blocks about
 /// half their pixels, Gothenburg's wooded campus (29 % canopy) most.
@@ -222,11 +199,6 @@ pub fn underground(
 
 /// See [`identical_models`].
 pub const IDENTICAL_MIN_SHARE: f64 = 0.99;
-
-/// See [`swapped_models`].
-pub const SWAP_MAX_SHARE: f64 = 0.10;
-/// See [`swapped_models`].
-pub const SWAP_MIN_SHARE: f64 = 0.01;
 
 /// What a band's GDAL scale, offset and unit type say of its values as heights in metres, for
 /// `what` (a model or one of its files). Refused (an input error): values stored scaled (GDAL
@@ -347,24 +319,5 @@ mod tests {
             "{m}"
         );
         assert!(identical_models(&c(1000, 1000)).is_some());
-    }
-
-    #[test]
-    fn swapped_rule() {
-        let c = |below, above| Checks {
-            below_dtm: below,
-            above_dtm: above,
-            valid_both: 1000,
-            ..Checks::default()
-        };
-        assert!(swapped_models(&c(0, 300)).is_none());
-        assert!(swapped_models(&c(9, 0)).is_none(), "under 1 %: noise");
-        assert!(
-            swapped_models(&c(20, 300)).is_none(),
-            "2 % below, 30 % above"
-        );
-        assert!(swapped_models(&c(20, 5)).is_some(), "rural swapped");
-        assert!(swapped_models(&c(490, 600)).is_some(), "over 10 %");
-        assert!(swapped_models(&Checks::default()).is_none());
     }
 }
