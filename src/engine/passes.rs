@@ -210,7 +210,8 @@ fn refuse_early(cfg: &RunConfig, checks: &Checks, seen: &Seen, stop: Stop) -> Re
     }
     let kept = match stop {
         Stop::Tile(_) => "",
-        Stop::KeptFirst | Stop::Kept => " (kept from an earlier run, --state)",
+        Stop::KeptFirst => " kept from an earlier run (--state), before reading any",
+        Stop::Kept => " computed or kept from an earlier run (--state)",
     };
     Err(Error::Input(format!(
         "{m} — pass 1 stopped after {n} of {all} tiles{kept}: whatever the other {} hold, the whole pair is refused too {accept}",
