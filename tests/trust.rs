@@ -119,6 +119,23 @@ fn a_swapped_pair_stops_pass_1_once_the_tiles_left_cannot_change_the_verdict() {
     run_ok(&args);
     let finding = summary(&sum)["accepted"][0]["finding"].to_string();
     assert!(finding.contains("look swapped"), "{finding}");
+    // Accepted under --state, then run again without --accept: refused as a clean run is
+    // (not "up to date" with the last run's acceptance), the published map left as it was;
+    // with the acceptance again, up to date.
+    let st2 = t.path().join("state-accepted");
+    let mut accepted = args.clone();
+    accepted.extend(["--state", s(&st2)]);
+    run_ok(&accepted);
+    let published = std::fs::read(&out).unwrap();
+    let plain = accepted[..accepted.len() - 6].to_vec();
+    let mut without = plain.clone();
+    without.extend(["--state", s(&st2)]);
+    let err = common::refused_with(&without, "look swapped");
+    assert!(err.contains("--accept swapped-models"), "{err}");
+    assert_eq!(std::fs::read(&out).unwrap(), published);
+    let o = common::run(&accepted);
+    let said = String::from_utf8_lossy(&o.stderr).to_string() + &String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && said.contains("up to date"), "{said}");
     // Exact, not a guess from the first tiles: the right pair with its top 32 rows (the
     // first band of tiles read) lowered a metre under the DTM looks swapped in those tiles,
     // yet the whole has 9 % below and far more above the object height, and passes.

@@ -1630,11 +1630,18 @@ fn plan_state(
     } else {
         DirScratch::with_keys(st.tiles_dir(), state::tile_keys(grid, base_key, &sources))?
     };
+    // The checks accepted too: a run that no longer accepts what the last one did must make
+    // the checks again (and refuse, as a clean run would), not report that run's map and its
+    // acceptance up to date.
+    let mut accepted: Vec<&str> = args.accept.iter().map(|a| a.name()).collect();
+    accepted.sort_unstable();
+    accepted.dedup();
     let after = serde_json::to_vec(&(
         args.min_radius,
         &args.zones,
         &args.preview,
         &args.creation_options,
+        accepted,
     ))
     .expect("serialises");
     Ok(StatePlan {
