@@ -134,8 +134,17 @@ fn a_swapped_pair_stops_pass_1_once_the_tiles_left_cannot_change_the_verdict() {
     assert!(err.contains("--accept swapped-models"), "{err}");
     assert_eq!(std::fs::read(&out).unwrap(), published);
     let o = common::run(&accepted);
-    let said = String::from_utf8_lossy(&o.stderr).to_string() + &String::from_utf8_lossy(&o.stdout);
+    let said = String::from_utf8_lossy(&o.stderr).to_string();
     assert!(o.status.success() && said.contains("up to date"), "{said}");
+    // Up to date, it still says what the map rests on: the recorded run's acceptance and
+    // warnings (the DSM gaps it found), the name warnings once.
+    assert!(
+        said.contains("accepted: ")
+            && said.contains("look swapped")
+            && said.contains("taken as DSM gaps")
+            && said.matches("is named like a terrain model").count() == 1,
+        "{said}"
+    );
     // Exact, not a guess from the first tiles: the right pair with its top 32 rows (the
     // first band of tiles read) lowered a metre under the DTM looks swapped in those tiles,
     // yet the whole has 9 % below and far more above the object height, and passes.

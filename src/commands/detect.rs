@@ -639,6 +639,7 @@ pub fn detect(args: &DetectArgs) -> Result<Report> {
     let (cfg, plan) = configure(args, state.as_ref(), (&dsm, &dtm), cell)?;
     if let (Some(st), Some(p)) = (&state, &plan) {
         if let Some(mut previous) = p.run_key().and_then(|k| up_to_date(st, &args.out, k)) {
+            recorded_warnings(args, &previous, &warnings);
             previous["up_to_date"] = serde_json::Value::Bool(true);
             let json = serde_json::to_vec_pretty(&previous).expect("serialises");
             match &args.summary {
@@ -1650,6 +1651,31 @@ fn plan_state(
         scratch,
         after_key: fnv(0, &after),
     })
+}
+
+/// Passes on what the run recorded in the state warned of and accepted (its summary's
+/// `warnings` and `accepted`) when this run finds its map up to date: the map has the same
+/// caveats every night it is kept, and a nightly log shows them each time. Warnings this run
+/// has already given (`given`: names, CRS) are not repeated.
+fn recorded_warnings(args: &DetectArgs, previous: &serde_json::Value, given: &[String]) {
+    let texts = |key: &str, field: Option<&str>| -> Vec<String> {
+        let items = previous[key].as_array().cloned().unwrap_or_default();
+        items
+            .iter()
+            .filter_map(|v| match field {
+                Some(f) => v[f].as_str().map(String::from),
+                None => v.as_str().map(String::from),
+            })
+            .collect()
+    };
+    for w in texts("warnings", None) {
+        if !given.contains(&w) {
+            args.warn(&format!("{w} (found by the run recorded in the state)"));
+        }
+    }
+    for f in texts("accepted", Some("finding")) {
+        args.warn(&format!("accepted: {f} (by the run recorded in the state)"));
+    }
 }
 
 /// The previous run's summary when it published exactly this run's result and `out` is still
