@@ -1659,13 +1659,13 @@ fn plan_state(
 /// has already given (`given`: names, CRS) are not repeated.
 fn recorded_warnings(args: &DetectArgs, previous: &serde_json::Value, given: &[String]) {
     let texts = |key: &str, field: Option<&str>| -> Vec<String> {
-        let items = previous[key].as_array().cloned().unwrap_or_default();
+        let items = previous[key]
+            .as_array()
+            .map(Vec::as_slice)
+            .unwrap_or_default();
         items
             .iter()
-            .filter_map(|v| match field {
-                Some(f) => v[f].as_str().map(String::from),
-                None => v.as_str().map(String::from),
-            })
+            .filter_map(|v| field.map_or(v, |f| &v[f]).as_str().map(String::from))
             .collect()
     };
     for w in texts("warnings", None) {

@@ -1,7 +1,9 @@
 //! Checks for inputs that are wrong but plausible (a map made from them would be confidently
 //! wrong): a DSM with a CRS and a DTM without (or the reverse), a folder or glob whose tiles
 //! overlap (usually a folder holding both models), a file whose name says the other model.
-//! The swapped-models check needs the pixels and is made from pass 1's counts (`detect`);
+//! The pixel checks are made from pass 1's counts (`detect`): identical models here, swapped
+//! models by the engine's own rule (`algo::tile::Checks::swapped_models`, which pass 1 refuses
+//! with as soon as it can);
 //! the heights' encoding (GDAL's scale, offset and unit type) is checked on every file opened.
 
 use std::path::Path;
