@@ -1444,3 +1444,203 @@ fn kept_layouts_describe_only_unchanged_files() {
     let err = rerun("a sidecar");
     assert!(said(&err, "DTM", 0, 9) && said(&err, "DSM", 9, 0), "{err}");
 }
+
+/// Swaps the `<DstRect>`s of the sources of `a` and `b` in the VRT at `vrt`: the VRT then
+/// paints each where the other's georeferencing says it lies.
+fn swap_placements(vrt: &Path, a: &str, b: &str) {
+    let text = std::fs::read_to_string(vrt).unwrap();
+    let dst = |name: &str| {
+        let at = text
+            .find(name)
+            .unwrap_or_else(|| panic!("{name} in {text}"));
+        let start = text[at..].find("<DstRect").unwrap() + at;
+        let end = text[start..].find("/>").unwrap() + start + 2;
+        (start, end)
+    };
+    let ((a0, a1), (b0, b1)) = (dst(a), dst(b));
+    assert!(a1 < b0, "{a} before {b}");
+    let swapped = format!(
+        "{}{}{}{}{}",
+        &text[..a0],
+        &text[b0..b1],
+        &text[a1..b0],
+        &text[a0..a1],
+        &text[b1..]
+    );
+    std::fs::write(vrt, swapped).unwrap();
+}
+
+#[test]
+fn a_vrt_given_as_such_reruns_like_a_folder_mosaic() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&sc),
+        "--size",
+        "1200",
+        "1200",
+        "--tiles",
+        "3",
+        "--seed",
+        "5",
+    ]);
+    let (out, st, z) = (
+        t.path().join("out.tif"),
+        t.path().join("state"),
+        t.path().join("zones.gpkg"),
+    );
+    let (dsm, dtm) = (sc.join("dsm.vrt"), sc.join("dtm.vrt"));
+    let go = |out: &Path, state: Option<&Path>, zones: &Path| {
+        let sj = out.with_extension("json");
+        let mut a = vec![
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(out),
+        ];
+        a.extend(["--zones", s(zones), "--min-area", "4", "--tile-size", "200"]);
+        a.extend(["-v", "--summary", s(&sj)]);
+        if let Some(st) = state {
+            a.extend(["--state", s(st)]);
+        }
+        let o = run(&a);
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success(), "{err}");
+        (summary(&sj)["tiles_computed"].as_u64().unwrap(), err)
+    };
+    // Each rerun's map and zones are a clean run's (no state) on the same VRTs.
+    let same_as_clean = |what: &str| {
+        let d = tempfile::tempdir().unwrap();
+        let (co, cz) = (d.path().join("c.tif"), d.path().join("c.gpkg"));
+        go(&co, None, &cz);
+        let (a, b) = (read_u8(&out).2, read_u8(&co).2);
+        let differ = a.iter().zip(&b).filter(|(x, y)| x != y).count();
+        assert!(
+            a.len() == b.len() && differ == 0,
+            "{what}: {differ} pixels differ"
+        );
+        assert_eq!(zone_features(&z), zone_features(&cz), "{what}");
+    };
+    let said = |err: &str, role: &str, kept: usize, read: usize| {
+        err.contains(&format!(
+            "{role}: {kept} files' layouts kept from the state, {read} read"
+        ))
+    };
+    // The CRS: read through PROJ once, then kept for the VRTs' `<SRS>` elements (GDAL opens a
+    // copy of each VRT without it, its sources named from anywhere).
+    let kept = |err: &str| {
+        ["DSM", "DTM"].map(|r| err.contains(&format!("{r}: the CRS kept from the state")))
+    };
+    let (n, err) = go(&out, Some(&st), &z);
+    assert_eq!(n, 36);
+    assert!(said(&err, "DSM", 0, 9) && said(&err, "DTM", 0, 9), "{err}");
+    assert_eq!(kept(&err), [false, false], "{err}");
+    assert!(st.join("crs-dsm.json").is_file() && st.join("crs-dtm.json").is_file());
+
+    // As for the folder (`a_changed_file_recomputes_the_tiles_it_covers_and_the_rings_it_
+    // reaches`): inside dsm_1_1, its 4 tiles; on its left column, the left tile's ring too.
+    // The changed file alone has its layout read again.
+    let dsm_1_1 = sc.join("dsm").join("dsm_1_1.tif");
+    for (i, (expr, want)) in [
+        (
+            "np.where((y > 50) & (y < 100) & (x > 50) & (x < 100), a + 6.0, a)",
+            4,
+        ),
+        ("np.where((y > 50) & (y < 100) & (x == 0), a + 6.0, a)", 5),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        edit(&dsm_1_1, expr);
+        let (n, err) = go(&out, Some(&st), &z);
+        assert_eq!(n, want, "change {i}: {err}");
+        assert!(said(&err, "DSM", 8, 1) && said(&err, "DTM", 9, 0), "{err}");
+        assert_eq!(kept(&err), [true, true], "{err}");
+        assert!(crs_of(&out, 27700).1, "change {i}");
+        same_as_clean(&format!("change {i}"));
+    }
+
+    // A sidecar beside an unchanged file (GDAL may read that file otherwise): no kept layout
+    // of that model is used.
+    std::fs::write(
+        sc.join("dtm").join("dtm_2_2.tif.aux.xml"),
+        "<PAMDataset><Metadata><MDI key=\"NOTE\">x</MDI></Metadata></PAMDataset>",
+    )
+    .unwrap();
+    edit(&dsm_1_1, "a - 1.0 * (x > y)");
+    let (_, err) = go(&out, Some(&st), &z);
+    assert!(said(&err, "DTM", 0, 9) && said(&err, "DSM", 8, 1), "{err}");
+    same_as_clean("a sidecar");
+
+    // VRTs painting two files where their georeferencing does not place them: a change to
+    // one recomputes the tiles where it is painted (by its georeferencing, the other corner's
+    // tiles would be recomputed and these kept stale).
+    for (vrt, m) in [(&dsm, "dsm"), (&dtm, "dtm")] {
+        swap_placements(vrt, &format!("{m}_0_0.tif"), &format!("{m}_2_2.tif"));
+    }
+    let (n, _) = go(&out, Some(&st), &z);
+    assert_eq!(n, 36, "a changed VRT recomputes every tile");
+    same_as_clean("swapped");
+    edit(
+        &sc.join("dsm").join("dsm_0_0.tif"),
+        "np.where((y > 50) & (y < 100) & (x > 50) & (x < 100), a + 6.0, a)",
+    );
+    let (n, err) = go(&out, Some(&st), &z);
+    assert_eq!(n, 4, "{err}");
+    same_as_clean("a swapped file changed");
+
+    // The VRTs say another CRS (the files' grid unchanged): read again, every tile recomputed,
+    // the outputs in it; the next run takes it from the state.
+    let utm = Command::new("/usr/bin/python3")
+        .args([
+            "-c",
+            "from osgeo import osr\ns = osr.SpatialReference()\ns.ImportFromEPSG(32630)\nprint(s.ExportToWkt())",
+        ])
+        .output()
+        .unwrap();
+    let utm = String::from_utf8(utm.stdout).unwrap();
+    for vrt in [&dsm, &dtm] {
+        let text = std::fs::read_to_string(vrt).unwrap();
+        let (a, b) = (text.find("<SRS").unwrap(), text.find("</SRS>").unwrap() + 6);
+        let srs = format!("<SRS dataAxisToSRSAxisMapping=\"1,2\">{}</SRS>", utm.trim());
+        std::fs::write(vrt, format!("{}{srs}{}", &text[..a], &text[b..])).unwrap();
+    }
+    let (n, err) = go(&out, Some(&st), &z);
+    assert_eq!((n, kept(&err)), (36, [false, false]), "{err}");
+    assert!(crs_of(&out, 32630).1, "the output is in the VRTs' new CRS");
+    same_as_clean("another CRS");
+    edit(&dsm_1_1, "a + 1.0 * (x > y)");
+    let (_, err) = go(&out, Some(&st), &z);
+    assert_eq!(kept(&err), [true, true], "{err}");
+    assert!(crs_of(&out, 32630).1);
+    same_as_clean("another CRS, kept");
+
+    // The VRTs named relative to the working folder, or in it: their copies still find the
+    // sources.
+    for (i, (cwd, folder)) in [(t.path(), "scene/"), (sc.as_path(), "")]
+        .into_iter()
+        .enumerate()
+    {
+        edit(
+            &dsm_1_1,
+            &format!("a + {} * (x > y)", 1 - 2 * (i as i32 % 2)),
+        );
+        let (dsm, dtm) = (format!("{folder}dsm.vrt"), format!("{folder}dtm.vrt"));
+        let o = Command::new(common::bin())
+            .current_dir(cwd)
+            .args(["detect", "--dsm", &dsm, "--dtm", &dtm])
+            .args(["--out", s(&out), "--zones", s(&z), "--min-area", "4"])
+            .args(["--tile-size", "200", "-v", "--state", s(&st)])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success(), "{err}");
+        assert_eq!(kept(&err), [true, true], "{err}");
+        same_as_clean(&format!("relative names {i}"));
+    }
+}

@@ -152,7 +152,7 @@ impl PlanOutputs {
         let mut inputs: Vec<PathBuf> = Vec::new();
         for r in [d, t] {
             inputs.extend(r.sources.iter().cloned());
-            inputs.extend(state::gdal_file_list(&r.path).unwrap_or_default());
+            inputs.extend(state::model_files(r).unwrap_or_default());
         }
         for layer in &self.exclude {
             inputs.extend(state::gdal_file_list(Path::new(layer)).unwrap_or_default());

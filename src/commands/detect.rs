@@ -366,7 +366,7 @@ impl DetectArgs {
         let mut inputs: Vec<PathBuf> = Vec::new();
         for r in [dsm, dtm] {
             inputs.extend(r.sources.iter().cloned());
-            inputs.extend(state::gdal_file_list(&r.path).unwrap_or_default());
+            inputs.extend(state::model_files(r).unwrap_or_default());
         }
         for layer in &self.exclude {
             inputs.extend(state::gdal_file_list(Path::new(layer)).unwrap_or_default());
@@ -1269,7 +1269,7 @@ fn run_config(
         log::info!(
             "{}: {} ({} file{}), {} × {} px, {}, nodata {}, {}",
             r.role,
-            r.path.display(),
+            r.listed.display(),
             r.files,
             if r.files == 1 { "" } else { "s" },
             r.width,

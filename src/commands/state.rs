@@ -169,6 +169,16 @@ pub fn gdal_file_list(path: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// The files GDAL reads for the model `r`: [`gdal_file_list`] of what GDAL opens, under the
+/// name of the VRT given when that is this run's copy of it (`RasterInfo::listed`).
+pub fn model_files(r: &crate::io::RasterInfo) -> Result<Vec<PathBuf>> {
+    let mut files = gdal_file_list(&r.path)?;
+    for f in files.iter_mut().filter(|f| **f == r.path) {
+        *f = r.listed.clone();
+    }
+    Ok(files)
+}
+
 /// The window of the run's grid (geotransform `gt`, `w × h`) covered by raster `path`.
 fn window_of(path: &Path, gt: &[f64; 6], w: usize, h: usize) -> ([usize; 4], bool) {
     let whole = ([0, 0, w, h], false);
@@ -255,19 +265,38 @@ pub fn input_sources(
     let mut all = Vec::new();
     for r in [dsm, dtm] {
         let files = if r.sources.is_empty() {
-            gdal_file_list(&r.path)?
+            model_files(r)?
         } else {
             r.sources.clone()
         };
-        all.extend(sources(
-            &files,
-            &dsm.geo_transform,
-            dsm.width,
-            dsm.height,
-            previous,
-        )?);
+        let mut found = sources(&files, &dsm.geo_transform, dsm.width, dsm.height, previous)?;
+        if let Some(pasted) = &r.pasted {
+            placed(&mut found, pasted, &r.listed);
+        }
+        all.extend(found);
     }
     Ok(all)
+}
+
+/// The sources of a VRT whose files its plan pastes (`RasterInfo::pasted`): each file's
+/// window is where the VRT paints it (its georeferencing may say otherwise), on the grid by
+/// construction. Any other file GDAL lists for the VRT but the VRT itself (a nested VRT, say)
+/// is not known to be read value for value: it is marked off the grid, so that tiles do not
+/// take their rings from their neighbours (`rims_apply`).
+fn placed(sources: &mut [Source], pasted: &[(PathBuf, [usize; 4])], vrt: &Path) {
+    let windows: HashMap<&Path, [usize; 4]> =
+        pasted.iter().map(|(p, w)| (p.as_path(), *w)).collect();
+    let vrt = std::fs::canonicalize(vrt).unwrap_or_else(|_| vrt.to_path_buf());
+    for s in sources {
+        match windows.get(s.path.as_path()) {
+            Some(w) => {
+                s.window = *w;
+                s.aligned = Some(true);
+            }
+            None if s.path == vrt => {}
+            None => s.aligned = Some(false),
+        }
+    }
 }
 
 /// What every tile's first pass depends on besides its inputs — version, parameters, grid,
@@ -300,17 +329,17 @@ pub fn core_keys(grid: &TileGrid, base_key: u64, sources: &[Source]) -> Vec<u64>
 }
 
 /// Whether a run's tiles can take their rings from their neighbours' rims: both models are
-/// folder mosaics (built here) of files on the run's pixel grid, so a pixel reads the same
-/// in a tile's core as in its neighbour's ring. Anything else (a VRT given as such may
-/// resample) keys tiles by the files their padded window touches.
+/// folder mosaics (built here) of files on the run's pixel grid, or VRTs whose plan pastes
+/// their files' pixels as they are (`RasterInfo::pasted`), so a pixel reads the same in a
+/// tile's core as in its neighbour's ring. Anything else (a VRT that resamples, scales or
+/// nests) keys tiles by the files their padded window touches.
 pub fn rims_apply(
     dsm: &crate::io::RasterInfo,
     dtm: &crate::io::RasterInfo,
     sources: &[Source],
 ) -> bool {
-    !dsm.sources.is_empty()
-        && !dtm.sources.is_empty()
-        && sources.iter().all(|s| s.aligned == Some(true))
+    let pastes = |r: &crate::io::RasterInfo| !r.sources.is_empty() || r.pasted.is_some();
+    pastes(dsm) && pastes(dtm) && sources.iter().all(|s| s.aligned == Some(true))
 }
 
 /// The processing tile for a `--state` run on folder mosaics of files on the run's pixel grid:

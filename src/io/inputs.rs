@@ -32,8 +32,12 @@ pub struct RasterInfo {
     pub role: &'static str,
     /// What the user gave.
     pub given: String,
-    /// What GDAL opens: the file itself or the mosaic VRT built for a directory or glob.
+    /// What GDAL opens: the file itself or the mosaic VRT built for a directory or glob (or,
+    /// with `--state`, this run's copy of a VRT given as such without its CRS: `given_vrt`).
     pub path: PathBuf,
+    /// The file the model's files are listed from (`state::model_files`) and named by in
+    /// messages: `path`, or the VRT given when `path` is this run's copy of it.
+    pub listed: PathBuf,
     /// Number of source files (1 unless a directory or glob).
     pub files: usize,
     /// The files of a directory or glob mosaic (empty for a single file or VRT given as such).
@@ -50,10 +54,18 @@ pub struct RasterInfo {
     pub skipped: Vec<Skipped>,
     /// A folder mosaic's plan for direct reads, worked out where the mosaic was opened.
     pub plan: PreparedPlan,
+    /// A VRT given as such whose plan (with `--state`) pastes its files' pixels as they are
+    /// (`io::mosaic`): the window `[x0, y0, x1, y1)` each file is painted in, by canonical
+    /// path. Then a pixel reads the same in any window, as in a folder mosaic, and a changed
+    /// file changes only its window (`state::input_sources`).
+    pub pasted: Option<Windows>,
     /// A unit type on its band that is not known to be metres, taken as metres
     /// (`checks::height_values`).
     pub unit_warning: Option<String>,
 }
+
+/// Files and the windows `[x0, y0, x1, y1)` of a raster they cover.
+pub type Windows = Vec<(PathBuf, [usize; 4])>;
 
 /// A mosaic's plan worked out by [`resolve`] on the thread that opened the mosaic: readers
 /// then need no GDAL dataset of their own, and their threads skip PROJ's start-up (opening
@@ -401,7 +413,7 @@ fn mosaic_plan(
         return MosaicPlan::open(ds, path);
     };
     let known = match m.kept_vrt {
-        true => vrt_cache::kept_layouts(dir, role),
+        true => vrt_cache::kept_layouts(dir, role).0,
         false => Vec::new(),
     };
     let had = known.len();
@@ -414,7 +426,192 @@ fn mosaic_plan(
             l.found.len() - l.reused
         );
         if l.reused != l.found.len() || had != l.found.len() {
-            vrt_cache::keep_layouts(dir, role, &l.found);
+            vrt_cache::keep_layouts(dir, role, &l.found, &[]);
+        }
+    }
+    Ok(plan)
+}
+
+/// The CRS of the model open as `ds`: the one the state kept for its VRT's `<SRS>` element
+/// when `srs` holds it, else read through PROJ (and, with `--state`, kept for that element).
+fn model_crs(
+    ds: &Dataset,
+    role: &str,
+    kept: Option<&Path>,
+    srs: Option<(String, Option<Crs>)>,
+) -> Option<Crs> {
+    if let Some((_, Some(known))) = srs {
+        log::info!("{role}: the CRS kept from the state ({})", known.name);
+        return Some(known);
+    }
+    let read = ds
+        .spatial_ref()
+        .ok()
+        .and_then(|s| Crs::of(&s).ok())
+        .filter(|c| !c.wkt.is_empty());
+    if let (Some(dir), Some((element, _)), Some(c)) = (kept, &srs, &read) {
+        crs::keep(dir, role, element, c);
+    }
+    read
+}
+
+/// A VRT given as such, with `--state` (`dir`): its `<SRS>` element, with the CRS kept for it
+/// when the same GDAL and PROJ read it last time (`io::crs::kept`), and what GDAL is to open.
+/// With a kept CRS, a copy of the VRT in `workdir` without the element (sources named from
+/// any folder: [`movable_vrt`]), so that PROJ reads nothing (GDAL parses a VRT's CRS on every
+/// open: 30 ms a thread); else the VRT itself, whose CRS is then kept for the next run.
+/// Anything that is not such a VRT is opened as it is.
+fn given_vrt(
+    role: &str,
+    vrt: &Path,
+    workdir: &Path,
+    dir: &Path,
+) -> (PathBuf, Option<(String, Option<Crs>)>) {
+    let as_is = (vrt.to_path_buf(), None);
+    let is_vrt = vrt
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("vrt"));
+    if !is_vrt || vrt.to_string_lossy().starts_with("/vsi") {
+        return as_is;
+    }
+    let Ok(text) = std::fs::read_to_string(vrt) else {
+        return as_is;
+    };
+    let Some((element, without)) = crs::split_srs(&text) else {
+        return as_is;
+    };
+    let known = crs::kept(dir, role, element);
+    // (A VRT named without a folder is in the working one.)
+    let base = vrt.parent().filter(|p| !p.as_os_str().is_empty());
+    let base = base.unwrap_or(Path::new("."));
+    let copy = workdir.join(format!("{}-given.vrt", role.to_ascii_lowercase()));
+    let moved = known
+        .is_some()
+        .then(|| movable_vrt(&without, base))
+        .flatten();
+    match moved.map(|t| std::fs::write(&copy, t)) {
+        Some(Ok(())) => (copy, Some((element.to_string(), known))),
+        _ => (vrt.to_path_buf(), Some((element.to_string(), None))),
+    }
+}
+
+/// The text of a VRT in folder `base` readable from any folder: every `<SourceFilename>` or
+/// `<SourceDataset>` relative to the VRT named by `base` joined to it, as GDAL joins them
+/// (`base` made absolute); `None` when the text does not parse or names anything else
+/// relative to the VRT.
+fn movable_vrt(text: &str, base: &Path) -> Option<String> {
+    let doc = roxmltree::Document::parse(text).ok()?;
+    let base = std::path::absolute(base).ok()?;
+    let esc = |v: &str| {
+        v.replace('&', "&amp;")
+            .replace('<', "&lt;")
+            .replace('>', "&gt;")
+            .replace('"', "&quot;")
+    };
+    let (mut out, mut at) = (String::with_capacity(text.len()), 0);
+    for n in doc.descendants().filter(|n| n.is_element()) {
+        let is_rel = |a: &roxmltree::Attribute| a.name().eq_ignore_ascii_case("relativeToVRT");
+        let Some(rel) = n.attributes().find(is_rel) else {
+            continue;
+        };
+        match rel.value().trim() {
+            "0" => continue,
+            "1" if matches!(n.tag_name().name(), "SourceFilename" | "SourceDataset") => {}
+            _ => return None,
+        }
+        let tag = n.tag_name().name();
+        let name = base.join(n.text().unwrap_or("").trim());
+        let mut el = format!("<{tag}");
+        for a in n.attributes().filter(|a| !is_rel(a)) {
+            el.push_str(&format!(" {}=\"{}\"", a.name(), esc(a.value())));
+        }
+        el.push_str(&format!(
+            " relativeToVRT=\"0\">{}</{tag}>",
+            esc(name.to_str()?)
+        ));
+        let r = n.range();
+        out.push_str(&text[at..r.start]);
+        out.push_str(&el);
+        at = r.end;
+    }
+    out.push_str(&text[at..]);
+    Some(out)
+}
+
+/// A mosaic's plan for direct reads while it is open on this thread (it opens every file): a
+/// folder mosaic's, and with `--state` a VRT's given as such; for such a VRT, the windows its
+/// files are painted in ([`RasterInfo::pasted`]).
+fn prepared_plan(
+    ds: &Dataset,
+    (path, role): (&Path, &str),
+    kept: Option<&Path>,
+    (files, sources): (usize, &[PathBuf]),
+    mosaicked: Option<Mosaicked>,
+) -> Result<(PreparedPlan, Option<Windows>)> {
+    let direct = crate::io::tiff::direct_reads_enabled();
+    let plan = match kept {
+        _ if !direct => PreparedPlan::default(),
+        _ if files > 1 => PreparedPlan(Mutex::new(Some(mosaic_plan(
+            ds, path, role, kept, mosaicked,
+        )?))),
+        Some(dir) if sources.is_empty() && ds.driver().short_name() == "VRT" => {
+            PreparedPlan(Mutex::new(Some(vrt_plan(ds, path, role, dir)?)))
+        }
+        _ => PreparedPlan::default(),
+    };
+    let pasted = match (files, plan.get()) {
+        (1, Some(Some(p))) => Some(placed_windows(&p, ds.raster_size())),
+        _ => None,
+    };
+    Ok((plan, pasted))
+}
+
+/// The windows of the raster (`size`) that `plan` paints its files in, by canonical path.
+fn placed_windows(plan: &MosaicPlan, (w, h): (usize, usize)) -> Windows {
+    let clamp = |v: i64, hi: usize| v.clamp(0, hi as i64) as usize;
+    plan.placements()
+        .into_iter()
+        .map(|(p, b)| {
+            let p = std::fs::canonicalize(&p).unwrap_or(p);
+            (
+                p,
+                [
+                    clamp(b[0], w),
+                    clamp(b[1], h),
+                    clamp(b[2], w),
+                    clamp(b[3], h),
+                ],
+            )
+        })
+        .collect()
+}
+
+/// A VRT given as such, with `--state` (`dir`): its plan for direct reads, made here once for
+/// every reader (none of them then opens the VRT, whose CRS each would parse through PROJ),
+/// describing the files unchanged since the last run from the layouts kept there — only while
+/// the sidecars beside them are unchanged too: one may change what GDAL reads of a file — and
+/// this run's kept for the next. A file is fingerprinted when the plan first meets it.
+fn vrt_plan(ds: &Dataset, path: &Path, role: &str, dir: &Path) -> Result<Option<MosaicPlan>> {
+    let (known, then) = vrt_cache::kept_layouts(dir, role);
+    let paths: Vec<&Path> = known.iter().map(|(p, _, _)| p.as_path()).collect();
+    let known = match vrt_cache::sidecar_prints(&paths) {
+        Some(now) if now == then => known,
+        _ => Vec::new(),
+    };
+    let had = known.len();
+    let layouts = crate::io::mosaic::Layouts::fingerprinting(known);
+    let (plan, layouts) = MosaicPlan::open_with(ds, path, Some(layouts))?;
+    if let (Some(_), Some(l)) = (&plan, layouts) {
+        log::info!(
+            "{role}: {} files' layouts kept from the state, {} read",
+            l.reused,
+            l.found.len() - l.reused
+        );
+        let found: Vec<&Path> = l.found.iter().map(|(p, _, _)| p.as_path()).collect();
+        if let Some(sidecars) = vrt_cache::sidecar_prints(&found) {
+            if l.reused != l.found.len() || had != l.found.len() || sidecars != then {
+                vrt_cache::keep_layouts(dir, role, &l.found, &sidecars);
+            }
         }
     }
     Ok(plan)
@@ -517,6 +714,16 @@ pub fn resolve_kept(
             (p, 1, Vec::new())
         }
     };
+    // With --state, a VRT given as such: its CRS as for a folder mosaic's VRT (`io::crs`).
+    let (listed, mut given_srs) = (path.clone(), None);
+    let path = match (kept, sources.is_empty()) {
+        (Some(dir), true) => {
+            let (p, srs) = given_vrt(role, &path, workdir, dir);
+            given_srs = srs;
+            p
+        }
+        _ => path,
+    };
     let (opened, messages) = crate::io::capturing(|| Dataset::open(&path));
     let ds = opened.map_err(|e| {
         // GDAL's own words when it said any; when it said nothing, say what that means.
@@ -540,24 +747,8 @@ pub fn resolve_kept(
             "{role} {given} has no geotransform: cell sizes are unknown"
         ))
     })?;
-    let srs = mosaicked.as_mut().and_then(|m| m.srs.take());
-    let crs = match srs {
-        Some((_, Some(known))) => {
-            log::info!("{role}: the CRS kept from the state ({})", known.name);
-            Some(known)
-        }
-        _ => {
-            let read = ds
-                .spatial_ref()
-                .ok()
-                .and_then(|s| Crs::of(&s).ok())
-                .filter(|c| !c.wkt.is_empty());
-            if let (Some(dir), Some((element, _)), Some(c)) = (kept, &srs, &read) {
-                crs::keep(dir, role, element, c);
-            }
-            read
-        }
-    };
+    let srs = mosaicked.as_mut().and_then(|m| m.srs.take()).or(given_srs);
+    let crs = model_crs(&ds, role, kept, srs);
     let band = ds
         .rasterband(1)
         .map_err(|e| Error::gdal(format!("{role} band 1"), e))?;
@@ -582,20 +773,16 @@ pub fn resolve_kept(
             MAX_BLOCK_BYTES >> 20
         )));
     }
-    // A folder mosaic's plan (it opens every file) while the mosaic is open on this thread.
-    let plan = match files > 1 && crate::io::tiff::direct_reads_enabled() {
-        true => PreparedPlan(Mutex::new(Some(mosaic_plan(
-            &ds, &path, role, kept, mosaicked,
-        )?))),
-        false => PreparedPlan::default(),
-    };
+    let (plan, pasted) = prepared_plan(&ds, (&path, role), kept, (files, &sources), mosaicked)?;
     Ok(RasterInfo {
         role,
         given: given.to_string(),
         path,
+        listed,
         files,
         sources,
         plan,
+        pasted,
         width,
         height,
         geo_transform,
@@ -1172,6 +1359,53 @@ pub fn write_model_tiles(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_moved_vrt_names_its_relative_sources_from_the_vrt_s_folder() {
+        let text = r#"<VRTDataset rasterXSize="2" rasterYSize="1">
+  <VRTRasterBand dataType="Float32" band="1">
+    <SimpleSource><SourceFilename relativeToVRT="1" shared="0">a&amp;b.tif</SourceFilename></SimpleSource>
+    <SimpleSource><SourceFilename relativeToVRT="0">/abs/c.tif</SourceFilename></SimpleSource>
+    <SimpleSource><SourceFilename>here.tif</SourceFilename></SimpleSource>
+  </VRTRasterBand>
+</VRTDataset>"#;
+        let moved = movable_vrt(text, Path::new("/data/tiles")).unwrap();
+        let doc = roxmltree::Document::parse(&moved).unwrap();
+        let names: Vec<(Option<&str>, Option<&str>, &str)> = doc
+            .descendants()
+            .filter(|n| n.has_tag_name("SourceFilename"))
+            .map(|n| {
+                let a = |k| n.attribute(k);
+                (a("relativeToVRT"), a("shared"), n.text().unwrap())
+            })
+            .collect();
+        assert_eq!(
+            names,
+            [
+                (Some("0"), Some("0"), "/data/tiles/a&b.tif"),
+                (Some("0"), None, "/abs/c.tif"),
+                (None, None, "here.tif"),
+            ]
+        );
+        // Everything else as it was.
+        assert_eq!(
+            moved.replace(
+                r#"<SourceFilename shared="0" relativeToVRT="0">/data/tiles/a&amp;b.tif"#,
+                ""
+            ),
+            text.replace(
+                r#"<SourceFilename relativeToVRT="1" shared="0">a&amp;b.tif"#,
+                ""
+            )
+        );
+        // A name relative to the VRT elsewhere (here a warped VRT's source in another element):
+        // not moved.
+        let other = text.replace(
+            "<SimpleSource>",
+            r#"<X relativeToVRT="1">x.tif</X><SimpleSource>"#,
+        );
+        assert_eq!(movable_vrt(&other, Path::new("/data")), None);
+    }
 
     #[test]
     fn a_quoted_path_reads_back_through_the_shell() {

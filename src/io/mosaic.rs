@@ -134,6 +134,30 @@ impl MosaicPlan {
         Ok((plan, files.layouts.take()))
     }
 
+    /// Where the plan paints each file: the smallest window `[x0, y0, x1, y1)` of the mosaic
+    /// holding every piece of it, by the file's path as the VRT names it. A file no piece
+    /// shows is not listed.
+    pub fn placements(&self) -> Vec<(PathBuf, [i64; 4])> {
+        let mut boxes: Vec<Option<[i64; 4]>> = vec![None; self.files.len()];
+        for p in &self.pieces {
+            if let Paint::File { file, .. } = p.paint {
+                let r = p.rect;
+                let b = boxes[file].get_or_insert([r.x, r.y, r.x + r.w, r.y + r.h]);
+                *b = [
+                    b[0].min(r.x),
+                    b[1].min(r.y),
+                    b[2].max(r.x + r.w),
+                    b[3].max(r.y + r.h),
+                ];
+            }
+        }
+        self.files
+            .iter()
+            .zip(boxes)
+            .filter_map(|(f, b)| Some((PathBuf::from(f.path()), b?)))
+            .collect()
+    }
+
     fn flattened(ds: &Dataset, path: &Path, files: &mut Files) -> Result<Option<MosaicPlan>> {
         let Some(vrt) = Vrt::of(ds, path) else {
             return Ok(None);
@@ -289,6 +313,9 @@ pub struct Layouts {
     known: HashMap<PathBuf, (Fingerprint, KeptLayout)>,
     /// This run's fingerprints of the mosaic's files (taken before anything was read).
     now: HashMap<PathBuf, Fingerprint>,
+    /// Whether a file missing from `now` is fingerprinted when the plan first meets it, before
+    /// anything is read of it (a VRT given as such: its files are known only from it).
+    lazy: bool,
     /// What this run's plan holds of each file, for the next run.
     pub found: Vec<(PathBuf, Fingerprint, KeptLayout)>,
     /// How many files were described from `known`.
@@ -304,13 +331,27 @@ impl Layouts {
         Layouts {
             known: known.into_iter().map(|(p, f, l)| (p, (f, l))).collect(),
             now: now.iter().cloned().collect(),
+            lazy: false,
             found: Vec::new(),
             reused: 0,
         }
     }
 
+    /// [`Layouts::new`] for files not listed before the plan: each is fingerprinted when the
+    /// plan first meets it.
+    pub fn fingerprinting(known: Vec<(PathBuf, Fingerprint, KeptLayout)>) -> Layouts {
+        Layouts {
+            lazy: true,
+            ..Layouts::new(known, &[])
+        }
+    }
+
     /// The reader of `path` from its kept layout, when its fingerprint has not moved.
     fn unchanged(&mut self, path: &Path) -> Option<TiffBlocks> {
+        if self.lazy && !self.now.contains_key(path) {
+            let print = Fingerprint::of(path).ok()?;
+            self.now.insert(path.to_path_buf(), print);
+        }
         let now = self.now.get(path)?;
         let (_, layout) = self.known.get(path).filter(|(then, _)| then == now)?;
         let reader = TiffBlocks::from_kept(path, layout)?;

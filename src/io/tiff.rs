@@ -195,6 +195,11 @@ impl TiffBlocks {
     pub fn size(&self) -> (usize, usize) {
         (self.grid.width, self.grid.height)
     }
+
+    /// The file's path, as it was opened.
+    pub fn path(&self) -> &str {
+        &self.path
+    }
 }
 
 /// Whether direct reads are allowed (`LANDING_SITES_DIRECT_READ=0` turns them off).

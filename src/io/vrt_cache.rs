@@ -94,7 +94,7 @@ pub(crate) struct Seen {
 }
 
 /// Files with their fingerprints.
-type Prints = Vec<(PathBuf, Fingerprint)>;
+pub(crate) type Prints = Vec<(PathBuf, Fingerprint)>;
 
 /// The sidecars beside `files`, fingerprinted, and for each file whether it has none; `None`
 /// when a folder cannot be listed or a sidecar fingerprinted.
@@ -109,6 +109,12 @@ fn sidecars(files: &[&Path]) -> Option<(Prints, Vec<bool>)> {
         .map(|p| Fingerprint::of(&p).ok().map(|f| (p, f)))
         .collect::<Option<_>>()?;
     Some((prints, alone))
+}
+
+/// Every sidecar beside `files` ([`header::sidecars`]), fingerprinted and sorted: what GDAL
+/// may read with them besides the files; `None` when a folder cannot be listed.
+pub(crate) fn sidecar_prints(files: &[&Path]) -> Option<Prints> {
+    sidecars(files).map(|(prints, _)| prints)
 }
 
 /// [`Seen`] of `files`, taken before a build; `None` when a folder cannot be listed (then
@@ -188,12 +194,15 @@ struct KeptLayouts {
     version: String,
     gdal: String,
     files: Vec<(PathBuf, Fingerprint, KeptLayout)>,
+    /// For a VRT given as such, the sidecars beside its files ([`sidecar_prints`]) when the
+    /// layouts were read (a folder mosaic's are vouched for by its kept VRT: empty).
+    sidecars: Vec<(PathBuf, Fingerprint)>,
     check: u64,
 }
 
 /// Raised whenever what `TiffBlocks::open` finds of a file, or how, changes: layouts kept by
 /// another reader are then not used.
-const LAYOUTS_FORMAT: u32 = 1;
+const LAYOUTS_FORMAT: u32 = 2;
 
 fn layouts_version() -> String {
     format!("{}/{LAYOUTS_FORMAT}", crate::VERSION)
@@ -203,35 +212,50 @@ fn layouts_path(dir: &Path, role: &str) -> PathBuf {
     dir.join(format!("layouts-{}.json", role.to_ascii_lowercase()))
 }
 
-fn layouts_sum(version: &str, gdal: &str, files: &[(PathBuf, Fingerprint, KeptLayout)]) -> u64 {
-    let bytes = serde_json::to_vec(&(version, gdal, files)).expect("serialises");
+/// Files' layouts with their fingerprints.
+pub(crate) type FileLayouts = Vec<(PathBuf, Fingerprint, KeptLayout)>;
+
+fn layouts_sum(
+    version: &str,
+    gdal: &str,
+    files: &[(PathBuf, Fingerprint, KeptLayout)],
+    sidecars: &[(PathBuf, Fingerprint)],
+) -> u64 {
+    let bytes = serde_json::to_vec(&(version, gdal, files, sidecars)).expect("serialises");
     crate::algo::tile::checksum(&bytes)
 }
 
-/// The layouts kept in `dir` for `role`'s mosaic (none when missing, damaged or from another
-/// build or GDAL).
-pub(crate) fn kept_layouts(dir: &Path, role: &str) -> Vec<(PathBuf, Fingerprint, KeptLayout)> {
+/// The layouts kept in `dir` for `role`'s mosaic and the sidecars kept with them (none when
+/// missing, damaged or from another build or GDAL).
+pub(crate) fn kept_layouts(dir: &Path, role: &str) -> (FileLayouts, Prints) {
     let Some(k) = std::fs::read(layouts_path(dir, role))
         .ok()
         .and_then(|b| serde_json::from_slice::<KeptLayouts>(&b).ok())
     else {
-        return Vec::new();
+        return Default::default();
     };
     let fresh = k.version == layouts_version() && k.gdal == gdal_version();
-    match fresh && k.check == layouts_sum(&k.version, &k.gdal, &k.files) {
-        true => k.files,
-        false => Vec::new(),
+    match fresh && k.check == layouts_sum(&k.version, &k.gdal, &k.files, &k.sidecars) {
+        true => (k.files, k.sidecars),
+        false => Default::default(),
     }
 }
 
-/// Keeps `files`' layouts in `dir` for the next run (best effort, as [`keep`]).
-pub(crate) fn keep_layouts(dir: &Path, role: &str, files: &[(PathBuf, Fingerprint, KeptLayout)]) {
+/// Keeps `files`' layouts in `dir` for the next run, with `sidecars` (best effort, as
+/// [`keep`]).
+pub(crate) fn keep_layouts(
+    dir: &Path,
+    role: &str,
+    files: &[(PathBuf, Fingerprint, KeptLayout)],
+    sidecars: &[(PathBuf, Fingerprint)],
+) {
     let (version, gdal) = (layouts_version(), gdal_version());
-    let check = layouts_sum(&version, &gdal, files);
+    let check = layouts_sum(&version, &gdal, files, sidecars);
     let kept = KeptLayouts {
         version,
         gdal,
         files: files.to_vec(),
+        sidecars: sidecars.to_vec(),
         check,
     };
     let json = serde_json::to_vec(&kept).expect("serialises");
