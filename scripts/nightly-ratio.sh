@@ -4,7 +4,9 @@
 # source file (a 120 × 140 px block of dsm_3_2.tif raised or lowered 12 m); prints the first
 # run, the reruns and the median rerun over the first. Binaries alternate, so both see the
 # same load. Needs Debian's python3-gdal for the edit. FILE and BLOCK choose another file and
-# block (for files smaller than 640 px: FILE=dsm_1_1.tif BLOCK="100:220, 200:340").
+# block (for files smaller than 640 px: FILE=dsm_1_1.tif BLOCK="100:220, 200:340"). VRT=1
+# gives the scene's VRTs (`SCENE/dsm.vrt`, `dtm.vrt`, as `synth` writes them) instead of its
+# folders.
 #
 #   scripts/nightly-ratio.sh SCENE ROUNDS [--plain] BIN...
 #   e.g. landing-sites synth --out m36 --size 6000 6000 --tiles 6 --seed 8
@@ -27,7 +29,9 @@ for _ in $(seq 1 "$rounds"); do
     rm -rf "$work/st" "$work/o.tif" "$work/z.gpkg"
     zones=()
     [ "$plain" = no ] && zones=(--zones "$work/z.gpkg")
-    run=("$bin" detect --dsm "$scene/dsm" --dtm "$scene/dtm" --out "$work/o.tif" "${zones[@]}" --state "$work/st" -q ${EXTRA:-})
+    ext=""
+    [ "${VRT:-}" = 1 ] && ext=.vrt
+    run=("$bin" detect --dsm "$scene/dsm$ext" --dtm "$scene/dtm$ext" --out "$work/o.tif" "${zones[@]}" --state "$work/st" -q ${EXTRA:-})
     first=$(timed "${run[@]}")
     reruns=()
     for i in 1 2 3; do

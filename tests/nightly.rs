@@ -1644,3 +1644,99 @@ fn a_vrt_given_as_such_reruns_like_a_folder_mosaic() {
         same_as_clean(&format!("relative names {i}"));
     }
 }
+
+/// What GDAL reads besides the files named are inputs too: a nested VRT's files (GDAL lists
+/// the nested VRT, not its sources) and a sidecar beside a file (here a PAM `.aux.xml` that
+/// makes one of a tile's heights its nodata). A change to either is not `up to date`: the
+/// rerun is the clean run's map.
+#[test]
+fn a_nested_vrts_files_and_a_files_sidecar_are_inputs_too() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = scene(t.path(), "31");
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    let cell = |f: &Path| {
+        let o = Command::new("/usr/bin/python3")
+            .args([
+                "-c",
+                &format!(
+                    "from osgeo import gdal\nprint(repr(float(gdal.Open('{}').ReadAsArray()[60, 60])))",
+                    s(f)
+                ),
+            ])
+            .output()
+            .unwrap();
+        String::from_utf8(o.stdout).unwrap().trim().to_string()
+    };
+    let rerun = |args: &[&str], what: &str| {
+        let mut a = vec!["detect"];
+        a.extend_from_slice(args);
+        let o = run(&[&a[..], &["--out", s(&out), "--state", s(&st), "-v"]].concat());
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success(), "{what}: {err}");
+        assert!(!err.contains("up to date"), "{what}: {err}");
+        let d = tempfile::tempdir().unwrap();
+        let c = d.path().join("c.tif");
+        run_ok(&[&a[..], &["--out", s(&c), "-q"]].concat());
+        assert_eq!(read_u8(&out).2, read_u8(&c).2, "{what}: {err}");
+    };
+    // A sidecar beside a file of a folder mosaic, added then removed.
+    let folders = [
+        "--dsm",
+        &*sc.join("dsm").to_string_lossy(),
+        "--dtm",
+        &*sc.join("dtm").to_string_lossy(),
+    ]
+    .map(String::from);
+    let folders: Vec<&str> = folders.iter().map(String::as_str).collect();
+    let o = run(&[
+        &["detect"],
+        &folders[..],
+        &["--out", s(&out), "--state", s(&st), "-q"],
+    ]
+    .concat());
+    assert!(o.status.success());
+    let tile = sc.join("dsm").join("dsm_1_1.tif");
+    let aux = sc.join("dsm").join("dsm_1_1.tif.aux.xml");
+    let pam = format!(
+        "<PAMDataset><PAMRasterBand band=\"1\"><NoDataValue>{}</NoDataValue></PAMRasterBand></PAMDataset>",
+        cell(&tile)
+    );
+    std::fs::write(&aux, pam).unwrap();
+    rerun(&folders, "a sidecar added");
+    std::fs::remove_file(&aux).unwrap();
+    rerun(&folders, "a sidecar removed");
+
+    // A VRT of a VRT and files: a file behind the nested one changed.
+    let (mut outer, mut inner) = (Vec::new(), Vec::new());
+    for m in ["dsm", "dtm"] {
+        let files: Vec<String> = (0..3)
+            .flat_map(|y| (0..3).map(move |x| (x, y)))
+            .map(|(x, y)| s(&sc.join(m).join(format!("{m}_{y}_{x}.tif"))).to_string())
+            .collect();
+        let (i, o) = (
+            sc.join(format!("{m}_inner.vrt")),
+            sc.join(format!("{m}_outer.vrt")),
+        );
+        let mut a = vec!["-q", s(&i)];
+        a.extend(files[..6].iter().map(String::as_str));
+        sh("gdalbuildvrt", &a);
+        let mut a = vec!["-q", s(&o), s(&i)];
+        a.extend(files[6..].iter().map(String::as_str));
+        sh("gdalbuildvrt", &a);
+        inner.push(i);
+        outer.push(o);
+    }
+    let vrts = ["--dsm", s(&outer[0]), "--dtm", s(&outer[1])];
+    let o = run(&[
+        &["detect"],
+        &vrts[..],
+        &["--out", s(&out), "--state", s(&st), "-q"],
+    ]
+    .concat());
+    assert!(o.status.success());
+    edit(
+        &tile,
+        "np.where((y > 50) & (y < 100) & (x > 50) & (x < 100), a + 6.0, a)",
+    );
+    rerun(&vrts, "a file behind a nested VRT");
+}

@@ -15,7 +15,7 @@
 //! recomputed. The tiles are an `engine::DirScratch` with keys: written to a temporary name and
 //! renamed, so a killed run leaves only whole tiles behind, and the next run resumes from them.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
@@ -35,6 +35,11 @@ pub struct Source {
     /// a manifest written before it was recorded.
     #[serde(default)]
     pub aligned: Option<bool>,
+    /// A name beside a file that GDAL may read with it (`.aux.xml`, a world file, a mask…:
+    /// `io::header::sidecars`), keyed over that file's window: one added, changed or removed
+    /// can change what the file reads as.
+    #[serde(default)]
+    pub sidecar: bool,
 }
 
 #[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
@@ -146,9 +151,69 @@ impl State {
     }
 }
 
-/// The files GDAL reads for `path` (a VRT lists its sources), minus `exclude` (a mosaic VRT
-/// built by this run, whose sources are listed instead).
+/// The files GDAL reads for `path`: what GDAL lists for it (a VRT lists its sources), and for
+/// each VRT among them what GDAL lists for that one, and so on (GDAL lists a nested VRT, not
+/// its sources: a change to those would go unseen).
 pub fn gdal_file_list(path: &Path) -> Result<Vec<PathBuf>> {
+    let (mut out, mut seen) = (Vec::new(), HashSet::new());
+    list_into(path, 0, &mut out, &mut seen)?;
+    Ok(out)
+}
+
+/// How deep nested VRTs are followed (as `io::mosaic` flattens them).
+const MAX_NESTING: usize = 8;
+
+fn list_into(
+    path: &Path,
+    depth: usize,
+    out: &mut Vec<PathBuf>,
+    seen: &mut HashSet<PathBuf>,
+) -> Result<()> {
+    for (i, name) in gdal_list_one(path)?.into_iter().enumerate() {
+        if !seen.insert(name.clone()) {
+            continue;
+        }
+        let nested = i > 0 && is_vrt(&name);
+        out.push(name.clone());
+        if nested {
+            if depth >= MAX_NESTING {
+                return Err(Error::Input(format!(
+                    "{}: VRTs nested more than {MAX_NESTING} deep",
+                    path.display()
+                )));
+            }
+            list_into(&name, depth + 1, out, seen)?;
+        }
+    }
+    Ok(())
+}
+
+/// Whether GDAL would read `path` as a VRT: named `.vrt`, or (any name but a GeoTIFF's) a
+/// file whose text starts as a VRT's.
+fn is_vrt(path: &Path) -> bool {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    match ext.as_deref() {
+        Some("vrt") => true,
+        Some("tif" | "tiff") => false,
+        _ if path.to_string_lossy().starts_with("/vsi") => false,
+        _ => {
+            use std::io::Read;
+            let mut head = [0u8; 64];
+            let n = File::open(path)
+                .and_then(|mut f| f.read(&mut head))
+                .unwrap_or(0);
+            String::from_utf8_lossy(&head[..n])
+                .trim_start()
+                .starts_with("<VRTDataset")
+        }
+    }
+}
+
+/// What GDAL lists for `path` (`GDALGetFileList`).
+fn gdal_list_one(path: &Path) -> Result<Vec<PathBuf>> {
     let ds = gdal::Dataset::open(path)
         .map_err(|e| Error::gdal(format!("opening {}", path.display()), e))?;
     let mut out = Vec::new();
@@ -229,12 +294,8 @@ pub fn sources(
         .unwrap_or_default();
     files
         .iter()
-        .map(|f| {
-            let path = if f.to_string_lossy().starts_with("/vsi") {
-                f.clone()
-            } else {
-                std::fs::canonicalize(f).unwrap_or_else(|_| f.clone())
-            };
+        .map(|path| {
+            let path = path.clone();
             let fingerprint = Fingerprint::of(&path)?;
             let (window, aligned) = match known.get(path.as_path()) {
                 Some(Source {
@@ -250,30 +311,98 @@ pub fn sources(
                 fingerprint,
                 window,
                 aligned: Some(aligned),
+                sidecar: false,
             })
         })
         .collect()
 }
 
+/// A file's name as the state keeps it: canonical (GDAL's virtual files as they are).
+fn canonical(f: &Path) -> PathBuf {
+    if f.to_string_lossy().starts_with("/vsi") {
+        return f.to_path_buf();
+    }
+    std::fs::canonicalize(f).unwrap_or_else(|_| f.to_path_buf())
+}
+
+/// The sidecars beside each of `files` with their fingerprints; `None` when a folder cannot
+/// be listed or a sidecar fingerprinted.
+fn sidecar_prints(files: &[PathBuf]) -> Option<Vec<Vec<(PathBuf, Fingerprint)>>> {
+    let paths: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
+    crate::io::header::sidecars(&paths)?
+        .into_iter()
+        .map(|names| {
+            let print = |p: PathBuf| Fingerprint::of(&p).ok().map(|f| (p, f));
+            names.into_iter().map(print).collect()
+        })
+        .collect()
+}
+
 /// The sources of both models of a run (a mosaic's files, or what GDAL lists for a file or
-/// VRT), with windows on the DSM's grid.
+/// VRT, a nested VRT's included), with windows on the DSM's grid, and the sidecars beside
+/// them, each keyed over its file's window. The windows of unchanged files come from
+/// `previous` only while every sidecar is as it was (a world file moves its file). A model
+/// whose folders cannot be listed has every file keyed over the whole raster.
 pub fn input_sources(
     dsm: &crate::io::RasterInfo,
     dtm: &crate::io::RasterInfo,
     previous: Option<&Manifest>,
 ) -> Result<Vec<Source>> {
-    let mut all = Vec::new();
+    let mut models = Vec::new();
     for r in [dsm, dtm] {
         let files = if r.sources.is_empty() {
             model_files(r)?
         } else {
             r.sources.clone()
         };
-        let mut found = sources(&files, &dsm.geo_transform, dsm.width, dsm.height, previous)?;
+        let files: Vec<PathBuf> = files.iter().map(|f| canonical(f)).collect();
+        let beside = sidecar_prints(&files);
+        models.push((r, files, beside));
+    }
+    let now: Option<HashSet<(&Path, &Fingerprint)>> = models
+        .iter()
+        .map(|(_, _, b)| b.as_ref())
+        .collect::<Option<Vec<_>>>()
+        .map(|b| {
+            b.into_iter()
+                .flatten()
+                .flatten()
+                .map(|(p, f)| (p.as_path(), f))
+                .collect()
+        });
+    let trusted = previous.filter(|m| {
+        let side = m.sources.iter().filter(|s| s.sidecar);
+        let then: HashSet<(&Path, &Fingerprint)> =
+            side.map(|s| (s.path.as_path(), &s.fingerprint)).collect();
+        now.as_ref() == Some(&then)
+    });
+    let (gt, (w, h)) = (&dsm.geo_transform, (dsm.width, dsm.height));
+    let mut all = Vec::new();
+    for (r, files, beside) in models {
+        let mut found = sources(&files, gt, w, h, trusted)?;
         if let Some(pasted) = &r.pasted {
             placed(&mut found, pasted, &r.listed);
         }
+        let Some(beside) = beside else {
+            for s in &mut found {
+                (s.window, s.aligned) = ([0, 0, w, h], Some(false));
+            }
+            all.extend(found);
+            continue;
+        };
+        let mut side = Vec::new();
+        for (file, prints) in found.iter().zip(beside) {
+            for (path, fingerprint) in prints {
+                side.push(Source {
+                    path,
+                    fingerprint,
+                    sidecar: true,
+                    ..file.clone()
+                });
+            }
+        }
         all.extend(found);
+        all.extend(side);
     }
     Ok(all)
 }
@@ -357,10 +486,12 @@ pub fn tile_for_files(
     raster: (usize, usize),
     usable: impl Fn(usize) -> bool,
 ) -> Option<usize> {
-    if sources.len() < 2 || sources.iter().any(|s| s.aligned != Some(true)) {
+    // (A sidecar has its file's window.)
+    let files: Vec<&Source> = sources.iter().filter(|s| !s.sidecar).collect();
+    if files.len() < 2 || files.iter().any(|s| s.aligned != Some(true)) {
         return None;
     }
-    let windows = Windows::of(sources.iter().map(|s| s.window), raster);
+    let windows = Windows::of(files.iter().map(|s| s.window), raster);
     let mut sides: Vec<usize> = FILE_TILES.step_by(16).collect();
     let spans = windows.columns.iter().chain(&windows.rows);
     let mut own: Vec<usize> = spans.map(|(a, b)| b - a).collect();
@@ -542,6 +673,7 @@ mod tests {
                     },
                     window: [x, y, (x + fw).min(w), (y + fh).min(h)],
                     aligned: Some(true),
+                    sidecar: false,
                 });
             }
         }
