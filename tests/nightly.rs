@@ -1740,3 +1740,65 @@ fn a_nested_vrts_files_and_a_files_sidecar_are_inputs_too() {
     );
     rerun(&vrts, "a file behind a nested VRT");
 }
+
+/// A VRT given as such that scales its sources (a scale of 1: the same heights, but not a
+/// plain paste for the direct reader) and paints two files where their georeferencing does
+/// not place them: a change to one recomputes the tiles where it is painted, not only those
+/// where its georeferencing says it lies.
+#[test]
+fn a_vrt_that_does_more_than_paste_keys_the_tiles_where_it_paints_a_file() {
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&sc),
+        "--size",
+        "1200",
+        "1200",
+        "--tiles",
+        "3",
+        "--seed",
+        "7",
+    ]);
+    let (dsm, dtm) = (sc.join("dsm.vrt"), sc.join("dtm.vrt"));
+    for (vrt, m) in [(&dsm, "dsm"), (&dtm, "dtm")] {
+        let text = std::fs::read_to_string(vrt).unwrap();
+        let scaled = text.replace(
+            "</ComplexSource>",
+            "<ScaleRatio>1</ScaleRatio></ComplexSource>",
+        );
+        assert_ne!(scaled, text);
+        std::fs::write(vrt, scaled).unwrap();
+        swap_placements(vrt, &format!("{m}_0_0.tif"), &format!("{m}_2_2.tif"));
+    }
+    let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
+    let go = |out: &Path, state: Option<&Path>| {
+        let mut a = vec![
+            "detect",
+            "--dsm",
+            s(&dsm),
+            "--dtm",
+            s(&dtm),
+            "--out",
+            s(out),
+        ];
+        a.extend(["--tile-size", "200", "-q"]);
+        if let Some(st) = state {
+            a.extend(["--state", s(st)]);
+        }
+        let o = run(&a);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    go(&out, Some(&st));
+    edit(
+        &sc.join("dsm").join("dsm_0_0.tif"),
+        "np.where((y > 50) & (y < 150) & (x > 50) & (x < 150), a + 8.0, a)",
+    );
+    go(&out, Some(&st));
+    let c = t.path().join("clean.tif");
+    go(&c, None);
+    let (a, b) = (read_u8(&out).2, read_u8(&c).2);
+    let differ = a.iter().zip(&b).filter(|(x, y)| x != y).count();
+    assert_eq!(differ, 0, "pixels differing from a clean run");
+}

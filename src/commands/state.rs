@@ -380,8 +380,10 @@ pub fn input_sources(
     let mut all = Vec::new();
     for (r, files, beside) in models {
         let mut found = sources(&files, gt, w, h, trusted)?;
-        if let Some(pasted) = &r.pasted {
-            placed(&mut found, pasted, &r.listed);
+        match &r.pasted {
+            Some(pasted) => placed(&mut found, pasted, &r.listed),
+            None if r.sources.is_empty() && is_vrt(&r.listed) => painted(&mut found, r, (w, h)),
+            None => {}
         }
         let Some(beside) = beside else {
             for s in &mut found {
@@ -405,6 +407,86 @@ pub fn input_sources(
         all.extend(side);
     }
     Ok(all)
+}
+
+/// The sources of a VRT given as such that does more than paste its files (resampling,
+/// scaling, nesting): each of its own sources' files keyed over its georeferenced window and
+/// where the VRT paints it (`<DstRect>`: a source paints nowhere else, however it resamples),
+/// so that a VRT placing a file away from its georeferencing keys the right tiles; a file found
+/// only through a nested VRT, or any file of a VRT that does not parse, over the whole raster.
+fn painted(sources: &mut [Source], r: &crate::io::RasterInfo, (w, h): (usize, usize)) {
+    let windows = painted_windows(&r.path, &r.listed, (w, h));
+    let vrt = canonical(&r.listed);
+    for s in sources.iter_mut().filter(|s| s.path != vrt) {
+        match windows.as_ref().and_then(|m| m.get(&s.path)) {
+            Some(p) => {
+                let o = s.window;
+                s.window = [
+                    o[0].min(p[0]),
+                    o[1].min(p[1]),
+                    o[2].max(p[2]),
+                    o[3].max(p[3]),
+                ];
+            }
+            None => (s.window, s.aligned) = ([0, 0, w, h], Some(false)),
+        }
+    }
+}
+
+/// The window `[x0, y0, x1, y1)` each file named by a source of the VRT at `path` is painted
+/// in (the union of its `<DstRect>`s, clipped to the raster; the whole raster for a source
+/// without one), by canonical name; relative names are relative to `named` (the VRT given,
+/// of which `path` may be a copy). `None` when the text does not parse.
+fn painted_windows(
+    path: &Path,
+    named: &Path,
+    (w, h): (usize, usize),
+) -> Option<HashMap<PathBuf, [usize; 4]>> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let doc = roxmltree::Document::parse(&text).ok()?;
+    let base = named.parent().unwrap_or(Path::new(""));
+    let mut out: HashMap<PathBuf, [usize; 4]> = HashMap::new();
+    for src in doc.descendants().filter(|n| n.is_element()) {
+        let child = |tag: &str| src.children().find(|c| c.has_tag_name(tag));
+        let Some(file) = child("SourceFilename") else {
+            continue;
+        };
+        let name = file.text().unwrap_or("").trim();
+        let relative = file
+            .attributes()
+            .any(|a| a.name().eq_ignore_ascii_case("relativeToVRT") && a.value().trim() == "1");
+        let name = if relative {
+            base.join(name)
+        } else {
+            PathBuf::from(name)
+        };
+        let clamp = |v: f64, hi: usize| v.max(0.0).min(hi as f64);
+        let win = child("DstRect").and_then(|d| {
+            let v = |k: &str| {
+                d.attribute(k)?
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+            };
+            let (x, y) = (v("xOff")?, v("yOff")?);
+            let (x1, y1) = (x + v("xSize")?, y + v("ySize")?);
+            Some([
+                clamp(x.floor(), w) as usize,
+                clamp(y.floor(), h) as usize,
+                clamp(x1.ceil(), w) as usize,
+                clamp(y1.ceil(), h) as usize,
+            ])
+        });
+        let win = win.unwrap_or([0, 0, w, h]);
+        let b = out.entry(canonical(&name)).or_insert(win);
+        *b = [
+            b[0].min(win[0]),
+            b[1].min(win[1]),
+            b[2].max(win[2]),
+            b[3].max(win[3]),
+        ];
+    }
+    Some(out)
 }
 
 /// The sources of a VRT whose files its plan pastes (`RasterInfo::pasted`): each file's
