@@ -460,3 +460,35 @@ fn a_wide_mosaic_of_many_files_paints_across_index_squares() {
     sh("gdalbuildvrt", &args);
     assert_same_windows(&vrt, true, "wide mosaic");
 }
+
+/// A VRT reached through a symlink in another folder names its relative sources from its own
+/// folder, as GDAL does (the VRT driver follows the link), not from the link's: there, files of
+/// the same names hold other heights, and the direct reader must not take them.
+#[test]
+fn a_symlinked_vrt_reads_its_own_files_not_the_links_neighbours() {
+    let t = tempfile::tempdir().unwrap();
+    let src = base(t.path());
+    let (real, link) = (t.path().join("real"), t.path().join("link"));
+    std::fs::create_dir_all(&real).unwrap();
+    std::fs::create_dir_all(&link).unwrap();
+    for (dir, add) in [(&real, 0), (&link, 50)] {
+        piece(&src, &dir.join("a.tif"), [0, 0, 150, H], add);
+        piece(&src, &dir.join("b.tif"), [150, 0, W - 150, H], add);
+    }
+    let vrt = real.join("m.vrt");
+    let (a, b) = (real.join("a.tif"), real.join("b.tif"));
+    sh(
+        "gdalbuildvrt",
+        &[
+            "-q",
+            vrt.to_str().unwrap(),
+            a.to_str().unwrap(),
+            b.to_str().unwrap(),
+        ],
+    );
+    let text = std::fs::read_to_string(&vrt).unwrap();
+    assert!(text.contains("relativeToVRT=\"1\">a.tif"), "{text}");
+    let linked = link.join("m.vrt");
+    std::os::unix::fs::symlink("../real/m.vrt", &linked).unwrap();
+    assert_same_windows(&linked, true, "a symlinked VRT");
+}

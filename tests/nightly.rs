@@ -1643,6 +1643,47 @@ fn a_vrt_given_as_such_reruns_like_a_folder_mosaic() {
         assert_eq!(kept(&err), [true, true], "{err}");
         same_as_clean(&format!("relative names {i}"));
     }
+
+    // The VRTs reached through symlinks in a folder holding other files of the same names:
+    // their sources are named from the VRTs' own folder, as GDAL names them.
+    let linked = t.path().join("linked");
+    for m in ["dsm", "dtm"] {
+        std::fs::create_dir_all(linked.join(m)).unwrap();
+        for e in std::fs::read_dir(sc.join(m)).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_none_or(|x| x != "tif") {
+                continue;
+            }
+            std::fs::copy(&p, linked.join(m).join(p.file_name().unwrap())).unwrap();
+            edit(&linked.join(m).join(p.file_name().unwrap()), "a + 40.0");
+        }
+        let to = format!("../scene/{m}.vrt");
+        std::os::unix::fs::symlink(to, linked.join(format!("{m}.vrt"))).unwrap();
+    }
+    edit(&dsm_1_1, "a + 1.0 * (x > y)");
+    let (ld, lt) = (linked.join("dsm.vrt"), linked.join("dtm.vrt"));
+    let o = run(&[
+        "detect",
+        "--dsm",
+        s(&ld),
+        "--dtm",
+        s(&lt),
+        "--out",
+        s(&out),
+        "--zones",
+        s(&z),
+        "--min-area",
+        "4",
+        "--tile-size",
+        "200",
+        "-v",
+        "--state",
+        s(&st),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(o.status.success(), "{err}");
+    assert_eq!(kept(&err), [true, true], "{err}");
+    same_as_clean("through symlinks");
 }
 
 /// What GDAL reads besides the files named are inputs too: a nested VRT's files (GDAL lists

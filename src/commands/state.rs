@@ -444,7 +444,7 @@ fn painted_windows(
 ) -> Option<HashMap<PathBuf, [usize; 4]>> {
     let text = std::fs::read_to_string(path).ok()?;
     let doc = roxmltree::Document::parse(&text).ok()?;
-    let base = named.parent().unwrap_or(Path::new(""));
+    let base = crate::io::mosaic::vrt_folder(named);
     let mut out: HashMap<PathBuf, [usize; 4]> = HashMap::new();
     for src in doc.descendants().filter(|n| n.is_element()) {
         let child = |tag: &str| src.children().find(|c| c.has_tag_name(tag));

@@ -481,13 +481,11 @@ fn given_vrt(
         return as_is;
     };
     let known = crs::kept(dir, role, element);
-    // (A VRT named without a folder is in the working one.)
-    let base = vrt.parent().filter(|p| !p.as_os_str().is_empty());
-    let base = base.unwrap_or(Path::new("."));
+    let base = crate::io::mosaic::vrt_folder(vrt);
     let copy = workdir.join(format!("{}-given.vrt", role.to_ascii_lowercase()));
     let moved = known
         .is_some()
-        .then(|| movable_vrt(&without, base))
+        .then(|| movable_vrt(&without, &base))
         .flatten();
     match moved.map(|t| std::fs::write(&copy, t)) {
         Some(Ok(())) => (copy, Some((element.to_string(), known))),
@@ -497,11 +495,14 @@ fn given_vrt(
 
 /// The text of a VRT in folder `base` readable from any folder: every `<SourceFilename>` or
 /// `<SourceDataset>` relative to the VRT named by `base` joined to it, as GDAL joins them
-/// (`base` made absolute); `None` when the text does not parse or names anything else
-/// relative to the VRT.
+/// (`base` made absolute; the working folder when empty); `None` when the text does not parse
+/// or names anything else relative to the VRT.
 fn movable_vrt(text: &str, base: &Path) -> Option<String> {
     let doc = roxmltree::Document::parse(text).ok()?;
-    let base = std::path::absolute(base).ok()?;
+    let base = match base.as_os_str().is_empty() {
+        true => std::env::current_dir().ok()?,
+        false => std::path::absolute(base).ok()?,
+    };
     let esc = |v: &str| {
         v.replace('&', "&amp;")
             .replace('<', "&lt;")

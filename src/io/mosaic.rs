@@ -430,6 +430,16 @@ impl Files {
     }
 }
 
+/// The folder GDAL names a VRT's relative sources from: the real one of the file, a symlink
+/// followed to its target (GDAL's VRT driver does; the link's own folder would name other
+/// files), else its folder as named.
+pub fn vrt_folder(path: &Path) -> PathBuf {
+    let real = std::fs::canonicalize(path).ok();
+    let named = || path.parent().map(Path::to_path_buf).unwrap_or_default();
+    real.and_then(|r| r.parent().map(Path::to_path_buf))
+        .unwrap_or_else(named)
+}
+
 /// One source element of a VRT band, as far as this reader understands it.
 #[derive(Debug)]
 struct Source {
@@ -473,7 +483,7 @@ impl Vrt {
         if band_el.attr("subClass").is_some() {
             return None; // derived or warped bands
         }
-        let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let base = vrt_folder(path);
         let mut sources = vec![];
         for el in &band_el.children {
             match el.name.as_str() {
