@@ -325,19 +325,6 @@ fn canonical(f: &Path) -> PathBuf {
     std::fs::canonicalize(f).unwrap_or_else(|_| f.to_path_buf())
 }
 
-/// The sidecars beside each of `files` with their fingerprints; `None` when a folder cannot
-/// be listed or a sidecar fingerprinted.
-fn sidecar_prints(files: &[PathBuf]) -> Option<Vec<Vec<(PathBuf, Fingerprint)>>> {
-    let paths: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
-    crate::io::header::sidecars(&paths)?
-        .into_iter()
-        .map(|names| {
-            let print = |p: PathBuf| Fingerprint::of(&p).ok().map(|f| (p, f));
-            names.into_iter().map(print).collect()
-        })
-        .collect()
-}
-
 /// The sources of both models of a run (a mosaic's files, or what GDAL lists for a file or
 /// VRT, a nested VRT's included), with windows on the DSM's grid, and the sidecars beside
 /// them, each keyed over its file's window. The windows of unchanged files come from
@@ -356,7 +343,8 @@ pub fn input_sources(
             r.sources.clone()
         };
         let files: Vec<PathBuf> = files.iter().map(|f| canonical(f)).collect();
-        let beside = sidecar_prints(&files);
+        let paths: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
+        let beside = crate::io::vrt_cache::sidecars_of_each(&paths);
         models.push((r, files, beside));
     }
     let now: Option<HashSet<(&Path, &Fingerprint)>> = models

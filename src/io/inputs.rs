@@ -418,18 +418,33 @@ fn mosaic_plan(
     };
     let had = known.len();
     let layouts = crate::io::mosaic::Layouts::new(known, &m.prints);
-    let (plan, layouts) = MosaicPlan::open_with(ds, path, Some(layouts))?;
-    if let (Some(_), Some(l)) = (&plan, layouts) {
-        log::info!(
-            "{role}: {} files' layouts kept from the state, {} read",
-            l.reused,
-            l.found.len() - l.reused
-        );
+    let (plan, layouts) = plan_told(ds, path, role, layouts)?;
+    if let Some(l) = layouts {
         if l.reused != l.found.len() || had != l.found.len() {
             vrt_cache::keep_layouts(dir, role, &l.found, &[]);
         }
     }
     Ok(plan)
+}
+
+/// [`MosaicPlan::open_with`] `layouts`, and what `-v` says of them; the layouts only with a
+/// plan.
+fn plan_told(
+    ds: &Dataset,
+    path: &Path,
+    role: &str,
+    layouts: crate::io::mosaic::Layouts,
+) -> Result<(Option<MosaicPlan>, Option<crate::io::mosaic::Layouts>)> {
+    let (plan, layouts) = MosaicPlan::open_with(ds, path, Some(layouts))?;
+    let layouts = layouts.filter(|_| plan.is_some());
+    if let Some(l) = &layouts {
+        log::info!(
+            "{role}: {} files' layouts kept from the state, {} read",
+            l.reused,
+            l.found.len() - l.reused
+        );
+    }
+    Ok((plan, layouts))
 }
 
 /// The CRS of the model open as `ds`: the one the state kept for its VRT's `<SRS>` element
@@ -601,13 +616,8 @@ fn vrt_plan(ds: &Dataset, path: &Path, role: &str, dir: &Path) -> Result<Option<
     };
     let had = known.len();
     let layouts = crate::io::mosaic::Layouts::fingerprinting(known);
-    let (plan, layouts) = MosaicPlan::open_with(ds, path, Some(layouts))?;
-    if let (Some(_), Some(l)) = (&plan, layouts) {
-        log::info!(
-            "{role}: {} files' layouts kept from the state, {} read",
-            l.reused,
-            l.found.len() - l.reused
-        );
+    let (plan, layouts) = plan_told(ds, path, role, layouts)?;
+    if let Some(l) = layouts {
         let found: Vec<&Path> = l.found.iter().map(|(p, _, _)| p.as_path()).collect();
         if let Some(sidecars) = vrt_cache::sidecar_prints(&found) {
             if l.reused != l.found.len() || had != l.found.len() || sidecars != then {

@@ -99,16 +99,22 @@ pub(crate) type Prints = Vec<(PathBuf, Fingerprint)>;
 /// The sidecars beside `files`, fingerprinted, and for each file whether it has none; `None`
 /// when a folder cannot be listed or a sidecar fingerprinted.
 fn sidecars(files: &[&Path]) -> Option<(Prints, Vec<bool>)> {
-    let found = header::sidecars(files)?;
-    let alone = found.iter().map(Vec::is_empty).collect();
-    let mut all: Vec<PathBuf> = found.into_iter().flatten().collect();
-    all.sort();
-    all.dedup();
-    let prints = all
+    let each = sidecars_of_each(files)?;
+    let alone = each.iter().map(Vec::is_empty).collect();
+    let mut all: Prints = each.into_iter().flatten().collect();
+    all.sort_by(|a, b| a.0.cmp(&b.0));
+    all.dedup_by(|a, b| a.0 == b.0);
+    Some((all, alone))
+}
+
+/// The sidecars beside each of `files` ([`header::sidecars`]) with their fingerprints; `None`
+/// when a folder cannot be listed or a sidecar fingerprinted.
+pub(crate) fn sidecars_of_each(files: &[&Path]) -> Option<Vec<Prints>> {
+    let print = |p: PathBuf| Fingerprint::of(&p).ok().map(|f| (p, f));
+    header::sidecars(files)?
         .into_iter()
-        .map(|p| Fingerprint::of(&p).ok().map(|f| (p, f)))
-        .collect::<Option<_>>()?;
-    Some((prints, alone))
+        .map(|names| names.into_iter().map(print).collect())
+        .collect()
 }
 
 /// Every sidecar beside `files` ([`header::sidecars`]), fingerprinted and sorted: what GDAL
