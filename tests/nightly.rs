@@ -77,6 +77,14 @@ fn detect_args(
     a.into_iter().map(String::from).collect()
 }
 
+/// `synth`'s default landscape in 3 × 3 files of 400 px (1200 × 1200 px) in `dir/scene`.
+fn square_scene(dir: &Path, seed: &str) -> PathBuf {
+    let sc = dir.join("scene");
+    let size = ["--size", "1200", "1200", "--tiles", "3", "--seed", seed];
+    run_ok(&[&["synth", "--out", s(&sc)][..], &size].concat());
+    sc
+}
+
 /// The classes of a clean run (no state) on the current inputs.
 fn clean(sc: &Path, extra: &[&str]) -> Vec<u8> {
     let dir = tempfile::tempdir().unwrap();
@@ -831,19 +839,7 @@ fn an_updated_zones_file_holds_the_rows_of_a_new_one() {
 #[test]
 fn a_changed_file_recomputes_the_tiles_it_covers_and_the_rings_it_reaches() {
     let t = tempfile::tempdir().unwrap();
-    let sc = t.path().join("scene");
-    run_ok(&[
-        "synth",
-        "--out",
-        s(&sc),
-        "--size",
-        "1200",
-        "1200",
-        "--tiles",
-        "3",
-        "--seed",
-        "5",
-    ]);
+    let sc = square_scene(t.path(), "5");
     let (out, st, z) = (
         t.path().join("out.tif"),
         t.path().join("state"),
@@ -1473,19 +1469,7 @@ fn swap_placements(vrt: &Path, a: &str, b: &str) {
 #[test]
 fn a_vrt_given_as_such_reruns_like_a_folder_mosaic() {
     let t = tempfile::tempdir().unwrap();
-    let sc = t.path().join("scene");
-    run_ok(&[
-        "synth",
-        "--out",
-        s(&sc),
-        "--size",
-        "1200",
-        "1200",
-        "--tiles",
-        "3",
-        "--seed",
-        "5",
-    ]);
+    let sc = square_scene(t.path(), "5");
     let (out, st, z) = (
         t.path().join("out.tif"),
         t.path().join("state"),
@@ -1789,19 +1773,7 @@ fn a_nested_vrts_files_and_a_files_sidecar_are_inputs_too() {
 #[test]
 fn a_vrt_that_does_more_than_paste_keys_the_tiles_where_it_paints_a_file() {
     let t = tempfile::tempdir().unwrap();
-    let sc = t.path().join("scene");
-    run_ok(&[
-        "synth",
-        "--out",
-        s(&sc),
-        "--size",
-        "1200",
-        "1200",
-        "--tiles",
-        "3",
-        "--seed",
-        "7",
-    ]);
+    let sc = square_scene(t.path(), "7");
     let (dsm, dtm) = (sc.join("dsm.vrt"), sc.join("dtm.vrt"));
     for (vrt, m) in [(&dsm, "dsm"), (&dtm, "dtm")] {
         let text = std::fs::read_to_string(vrt).unwrap();
