@@ -46,12 +46,20 @@ fn limit_malloc_arenas() {
     landing_sites::engine::set_memory_release(trim_heap);
 }
 
-/// Gives the pages of freed memory back to the system, those between live blocks included.
+/// Gives the pages of freed memory back to the system, those between live blocks included,
+/// when there is enough of it to matter to peak memory: a small run's few MiB are left (the
+/// trim walks every arena's chunks, and the pages it returns fault in again when reused; a
+/// 3 Mpx rerun held 7–18 MiB free at its two trims, 4 ms of its CPU in `perf record`; a 9 Mpx
+/// run 41–44 MiB).
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn trim_heap() {
-    // SAFETY: malloc_trim only releases free memory the allocator holds; any thread may call it.
+    const WORTH_TRIMMING: usize = 32 << 20;
+    // SAFETY: mallinfo2 only reads the allocator's counts; malloc_trim only releases free
+    // memory the allocator holds; any thread may call either.
     unsafe {
-        libc::malloc_trim(0);
+        if libc::mallinfo2().fordblks >= WORTH_TRIMMING {
+            libc::malloc_trim(0);
+        }
     }
 }
 

@@ -176,24 +176,28 @@ impl<S: BlockSource> BlockCache<S> {
     }
 }
 
-/// Undoes TIFF's floating-point predictor (PREDICTOR=3) on one row of `out.len()` Float32
-/// samples. The encoder split the row's values into four byte planes, most significant byte
+/// The values of one row of Float32 samples (`row.len() / 4` of them) with TIFF's
+/// floating-point predictor (PREDICTOR=3) undone, for appending to a buffer without writing it
+/// twice. The encoder split the row's values into four byte planes, most significant byte
 /// first, and replaced every byte of the plane sequence by its difference from the previous
 /// one (TIFF Technical Note 3); so a running sum restores the planes, and each value is the
 /// big-endian number made of its four plane bytes.
 ///
 /// Values equal to `nodata` become NaN on the way (pass NaN for none).
-pub fn undo_float_predictor(row: &mut [u8], out: &mut [f32], nodata: f32) {
-    let n = out.len();
-    assert_eq!(row.len(), 4 * n, "a row of Float32 samples");
+pub fn predicted_values(row: &mut [u8], nodata: f32) -> impl ExactSizeIterator<Item = f32> + '_ {
+    let n = row.len() / 4;
     running_sum(row);
     let (p0, rest) = row.split_at(n);
     let (p1, rest) = rest.split_at(n);
     let (p2, p3) = rest.split_at(n);
-    for (x, o) in out.iter_mut().enumerate() {
+    (0..n).map(move |x| {
         let v = f32::from_bits(u32::from_be_bytes([p0[x], p1[x], p2[x], p3[x]]));
-        *o = if v == nodata { f32::NAN } else { v };
-    }
+        if v == nodata {
+            f32::NAN
+        } else {
+            v
+        }
+    })
 }
 
 /// Replaces each byte by the wrapping sum of it and all bytes before it.
@@ -246,12 +250,15 @@ fn running_sum_sse2(bytes: &mut [u8]) -> usize {
 
 /// Values of little-endian Float32 bytes (a TIFF without predictor, byte order `II`), with
 /// `nodata` as NaN (pass NaN for none).
-pub fn from_le_bytes(bytes: &[u8], out: &mut [f32], nodata: f32) {
-    assert_eq!(bytes.len(), 4 * out.len());
-    for (o, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+pub fn le_values(bytes: &[u8], nodata: f32) -> impl ExactSizeIterator<Item = f32> + '_ {
+    bytes.chunks_exact(4).map(move |b| {
         let v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-        *o = if v == nodata { f32::NAN } else { v };
-    }
+        if v == nodata {
+            f32::NAN
+        } else {
+            v
+        }
+    })
 }
 
 #[cfg(test)]
@@ -289,8 +296,8 @@ mod tests {
             1e-40,
         ];
         let mut row = encode(&values);
-        let mut out = vec![0f32; values.len()];
-        undo_float_predictor(&mut row, &mut out, f32::NAN);
+        let out: Vec<f32> = predicted_values(&mut row, f32::NAN).collect();
+        assert_eq!(out.len(), values.len());
         for (a, b) in values.iter().zip(&out) {
             assert_eq!(a.to_bits(), b.to_bits());
         }
@@ -320,10 +327,9 @@ mod tests {
         // 1.0 = 3f800000, 2.0 = 40000000: planes 3f 40 | 80 00 | 00 00 | 00 00, differenced
         // along the whole sequence: 3f 01 40 80 00 00 00 00.
         let mut row = vec![0x3f, 0x01, 0x40, 0x80, 0x00, 0x00, 0x00, 0x00];
-        let mut out = [0f32; 2];
-        undo_float_predictor(&mut row.clone(), &mut out, f32::NAN);
+        let out: Vec<f32> = predicted_values(&mut row.clone(), f32::NAN).collect();
         assert_eq!(out, [1.0, 2.0]);
-        undo_float_predictor(&mut row, &mut out, 2.0);
+        let out: Vec<f32> = predicted_values(&mut row, 2.0).collect();
         assert!(out[0] == 1.0 && out[1].is_nan(), "nodata 2.0 becomes NaN");
     }
 

@@ -15,7 +15,7 @@ use std::path::Path;
 use gdal::Dataset;
 
 use crate::error::{Error, Result};
-use crate::io::blocks::{from_le_bytes, undo_float_predictor, BlockGrid, BlockSource};
+use crate::io::blocks::{le_values, predicted_values, BlockGrid, BlockSource};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Compression {
@@ -378,37 +378,38 @@ impl BlockSource for TiffBlocks {
 
     fn decode(&mut self, bx: usize, by: usize, out: &mut Vec<f32>) -> Result<()> {
         let g = self.grid;
-        // Every value a caller reads is written below: no zeroing of recycled buffers.
-        if out.len() != g.block_w * g.block_h {
-            out.clear();
-            out.resize(g.block_w * g.block_h, 0.0);
-        }
+        // Only the rows inside the raster are made, each value written once (no zeroing): the
+        // padding rows of a tile larger than its file (half of a 250-row file's 512-row block)
+        // are inflated but never converted. (In `perf record` of a 3 Mpx rerun, whose blocks
+        // land in fresh memory, zeroing whole blocks and converting them took 2.4 × the CPU
+        // of inflating them.)
+        let rows = g.valid(bx, by).h;
+        out.clear();
         let Some((offset, size)) = self.extents[by * g.blocks_x() + bx] else {
             let fill = match self.to_nan {
                 Some(nd) if nd == self.fill => f32::NAN,
                 _ => self.fill,
             };
-            out.fill(fill);
+            out.resize(g.block_w * rows, fill);
             return Ok(());
         };
+        out.reserve_exact(g.block_w * rows);
         // Tiles are stored whole; the last strip of a stripped file may hold only its valid
         // rows. Either is accepted, as long as the valid rows are there.
         let row_bytes = g.block_w * 4;
-        let needed = g.valid(bx, by).h * row_bytes;
+        let needed = rows * row_bytes;
         let (mut compressed, mut raw) = BYTES.with(|b| std::mem::take(&mut *b.borrow_mut()));
         // One byte more than a block: a stream that inflates to more than its block does not
         // belong to this layout (a patched width, say) and is left to GDAL.
         let block_bytes = g.block_h * row_bytes;
         raw.resize(block_bytes + 1, 0);
         let result = (|| {
-            let got = match self.compression {
+            match self.compression {
                 Compression::None => {
-                    let got = size.min(block_bytes) / row_bytes * row_bytes;
-                    if got < needed {
+                    if size.min(block_bytes) < needed {
                         return Err(self.corrupt(bx, by, "is shorter than its block"));
                     }
-                    self.read_at(offset, &mut raw[..got])?;
-                    got
+                    self.read_at(offset, &mut raw[..needed])?;
                 }
                 Compression::Deflate => {
                     compressed.resize(size, 0);
@@ -431,17 +432,15 @@ impl BlockSource for TiffBlocks {
                     {
                         return Err(self.corrupt(bx, by, "does not inflate to its block size"));
                     }
-                    got
                 }
-            };
+            }
             // NaN never equals anything, so without nodata nothing is replaced.
             let nd = self.to_nan.unwrap_or(f32::NAN);
-            for (y, row) in raw[..got].chunks_exact_mut(row_bytes).enumerate() {
-                let o = &mut out[y * g.block_w..(y + 1) * g.block_w];
+            for row in raw[..needed].chunks_exact_mut(row_bytes) {
                 if self.float_predictor {
-                    undo_float_predictor(row, o, nd);
+                    out.extend(predicted_values(row, nd));
                 } else {
-                    from_le_bytes(row, o, nd);
+                    out.extend(le_values(row, nd));
                 }
             }
             Ok(())
