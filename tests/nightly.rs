@@ -57,16 +57,19 @@ fn detect_args(
     tile: Option<&str>,
     extra: &[&str],
 ) -> Vec<String> {
-    let (dsm, dtm) = (sc.join("dsm"), sc.join("dtm"));
-    let mut a = vec![
-        "detect",
-        "--dsm",
-        s(&dsm),
-        "--dtm",
-        s(&dtm),
-        "--out",
-        s(out),
-    ];
+    let models = (sc.join("dsm"), sc.join("dtm"));
+    model_args((&models.0, &models.1), out, state, tile, extra)
+}
+
+/// [`detect_args`] on any DSM and DTM (a folder, a VRT, a file).
+fn model_args(
+    (dsm, dtm): (&Path, &Path),
+    out: &Path,
+    state: Option<&Path>,
+    tile: Option<&str>,
+    extra: &[&str],
+) -> Vec<String> {
+    let mut a = vec!["detect", "--dsm", s(dsm), "--dtm", s(dtm), "--out", s(out)];
     if let Some(t) = tile {
         a.extend(["--tile-size", t]);
     }
@@ -1478,21 +1481,17 @@ fn a_vrt_given_as_such_reruns_like_a_folder_mosaic() {
     let (dsm, dtm) = (sc.join("dsm.vrt"), sc.join("dtm.vrt"));
     let go = |out: &Path, state: Option<&Path>, zones: &Path| {
         let sj = out.with_extension("json");
-        let mut a = vec![
-            "detect",
-            "--dsm",
-            s(&dsm),
-            "--dtm",
-            s(&dtm),
-            "--out",
-            s(out),
+        let extra = [
+            "--zones",
+            s(zones),
+            "--min-area",
+            "4",
+            "-v",
+            "--summary",
+            s(&sj),
         ];
-        a.extend(["--zones", s(zones), "--min-area", "4", "--tile-size", "200"]);
-        a.extend(["-v", "--summary", s(&sj)]);
-        if let Some(st) = state {
-            a.extend(["--state", s(st)]);
-        }
-        let o = run(&a);
+        let a = model_args((&dsm, &dtm), out, state, Some("200"), &extra);
+        let o = run(&a.iter().map(String::as_str).collect::<Vec<_>>());
         let err = String::from_utf8_lossy(&o.stderr).to_string();
         assert!(o.status.success(), "{err}");
         (summary(&sj)["tiles_computed"].as_u64().unwrap(), err)
@@ -1692,6 +1691,16 @@ fn a_nested_vrts_files_and_a_files_sidecar_are_inputs_too() {
             .unwrap();
         String::from_utf8(o.stdout).unwrap().trim().to_string()
     };
+    // The run that makes the state for `args` (the models), then a rerun after a change.
+    let first = |args: &[&str]| {
+        let o = run(&[
+            &["detect"],
+            args,
+            &["--out", s(&out), "--state", s(&st), "-q"],
+        ]
+        .concat());
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
     let rerun = |args: &[&str], what: &str| {
         let mut a = vec!["detect"];
         a.extend_from_slice(args);
@@ -1713,13 +1722,7 @@ fn a_nested_vrts_files_and_a_files_sidecar_are_inputs_too() {
     ]
     .map(String::from);
     let folders: Vec<&str> = folders.iter().map(String::as_str).collect();
-    let o = run(&[
-        &["detect"],
-        &folders[..],
-        &["--out", s(&out), "--state", s(&st), "-q"],
-    ]
-    .concat());
-    assert!(o.status.success());
+    first(&folders);
     let tile = sc.join("dsm").join("dsm_1_1.tif");
     let aux = sc.join("dsm").join("dsm_1_1.tif.aux.xml");
     let pam = format!(
@@ -1752,13 +1755,7 @@ fn a_nested_vrts_files_and_a_files_sidecar_are_inputs_too() {
         outer.push(o);
     }
     let vrts = ["--dsm", s(&outer[0]), "--dtm", s(&outer[1])];
-    let o = run(&[
-        &["detect"],
-        &vrts[..],
-        &["--out", s(&out), "--state", s(&st), "-q"],
-    ]
-    .concat());
-    assert!(o.status.success());
+    first(&vrts);
     edit(
         &tile,
         "np.where((y > 50) & (y < 100) & (x > 50) & (x < 100), a + 6.0, a)",
@@ -1787,20 +1784,8 @@ fn a_vrt_that_does_more_than_paste_keys_the_tiles_where_it_paints_a_file() {
     }
     let (out, st) = (t.path().join("out.tif"), t.path().join("state"));
     let go = |out: &Path, state: Option<&Path>| {
-        let mut a = vec![
-            "detect",
-            "--dsm",
-            s(&dsm),
-            "--dtm",
-            s(&dtm),
-            "--out",
-            s(out),
-        ];
-        a.extend(["--tile-size", "200", "-q"]);
-        if let Some(st) = state {
-            a.extend(["--state", s(st)]);
-        }
-        let o = run(&a);
+        let a = model_args((&dsm, &dtm), out, state, Some("200"), &["-q"]);
+        let o = run(&a.iter().map(String::as_str).collect::<Vec<_>>());
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     };
     go(&out, Some(&st));
